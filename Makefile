@@ -1,0 +1,37 @@
+# Every target sets up its own virtualenv at .venv. torch is installed first, pinned to the
+# CPU wheel, so that nothing else pulls a CUDA build.
+VENV    := .venv
+PY      := $(VENV)/bin/python
+STAMP   := $(VENV)/.installed
+
+# Loopback-only Ray, no SDL window, headless MuJoCo.
+export RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER := 0
+export SDL_VIDEODRIVER := dummy
+export MUJOCO_GL := egl
+export PYTHONUNBUFFERED := 1
+
+.PHONY: venv test demo serve bench clean-venv
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+test: venv
+	$(VENV)/bin/pytest -q -ra
+
+demo: venv
+	$(VENV)/bin/higoc demo
+
+serve: venv
+	$(VENV)/bin/higoc serve
+
+bench: venv
+	$(PY) -m bench.run
+
+clean-venv:
+	rm -rf $(VENV)

@@ -1,0 +1,9 @@
+"""Science commands of the `higoc` script: `higoc collect`, `higoc run`."""
+
+from __future__ import annotations
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    """Add this layer's commands to the top-level app (workers/cli.py)."""

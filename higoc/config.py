@@ -1,0 +1,421 @@
+"""The experiment config: one cell of a sweep, as the service stores it and the workers run it.
+
+This module is the contract between the API (which validates and hashes configs) and the
+science (which runs them). It imports no torch and no environment package, so the API process
+can validate a config without loading either.
+
+A config names the paper's knobs (task, dataset quality, algorithm, look-ahead H, goal period
+N, goal noise eta, TDM weight beta, prior weight lambda, goal model) plus a preset that supplies
+the budget (training steps, dataset and evaluation episodes, network sizes, CEM knobs). Any of
+the preset's values can be overridden per group (``{"policy": {"steps": 2000}}``). After
+construction every group is complete, so the stored JSON is the resolved config and a run can
+be reproduced even if a preset's defaults change later.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
+
+# --------------------------------------------------------------------------------------
+# Task registry: names only, so configs validate without highway-env or gymnasium-robotics.
+# higoc.tasks maps each name to its environment.
+
+TaskKind = Literal["driving", "maze"]
+
+TASKS: dict[str, TaskKind] = {
+    "roundabout": "driving",
+    "intersection": "driving",
+    "pointmaze-umaze": "maze",
+    "pointmaze-medium": "maze",
+    "pointmaze-large": "maze",
+}
+
+Quality = Literal["expert", "medium"]
+Algo = Literal["higoc", "cql", "iris"]
+GoalModelKind = Literal["cvae", "vae"]
+Preset = Literal["smoke", "standard", "paper"]
+
+ALGOS: tuple[str, ...] = ("higoc", "cql", "iris")
+
+# Which of the top-level knobs mean something for each algorithm. A sweep that puts one of
+# the others on a grid axis is refused; a base config that sets one has it dropped for the
+# algorithms it means nothing to (so CQL cells hash the same whatever the base says).
+HIERARCHICAL_FIELDS: tuple[str, ...] = (
+    "horizon",
+    "goal_period",
+    "goal_noise_prob",
+    "beta",
+    "prior_weight",
+    "goal_model",
+)
+RELEVANT_FIELDS: dict[str, frozenset[str]] = {
+    "higoc": frozenset(HIERARCHICAL_FIELDS),
+    # IRIS: goal proposer (goal_model, goal_period) and look-ahead; no TDM reward, no goal
+    # noise, no latent prior term in its candidate scoring.
+    "iris": frozenset({"horizon", "goal_period", "goal_model"}),
+    "cql": frozenset(),
+}
+
+# Defaults of the hierarchical knobs, applied only where the algorithm uses them.
+HIERARCHICAL_DEFAULTS: dict[str, Any] = {
+    "horizon": 3,
+    "goal_period": 4,
+    "goal_noise_prob": 0.2,
+    "beta": 1.0,
+    "prior_weight": 0.1,
+    "goal_model": "cvae",
+}
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class DataSettings(_Frozen):
+    """Dataset collection (stage 1)."""
+
+    episodes: int = Field(ge=1, description="episodes the behaviour policy records")
+    seed: int = Field(0, ge=0, description="collection seed; shared by every training seed")
+    reference_episodes: int = Field(
+        ge=1, description="episodes of the random and expert policies for the normalized score"
+    )
+
+
+class GoalModelSettings(_Frozen):
+    """CVAE / VAE goal model training (paper 4.A, Alg. 1 first loop)."""
+
+    steps: int = Field(ge=1, description="gradient steps C")
+    latent_dim: int = Field(ge=1, description="dimension of z")
+    hidden_dim: int = Field(ge=1, description="width of encoder and decoder MLPs")
+    batch_size: int = Field(ge=1)
+    lr: float = Field(gt=0)
+    kl_weight: float = Field(ge=0, description="weight of the KL term of the ELBO")
+
+
+class PolicySettings(_Frozen):
+    """Goal-conditioned CQL low level (paper 4.B, Alg. 1 second loop) or a baseline's policy."""
+
+    steps: int = Field(ge=1, description="gradient steps M")
+    hidden_dim: int = Field(ge=1)
+    hidden_layers: int = Field(ge=1)
+    batch_size: int = Field(ge=1)
+    actor_lr: float = Field(gt=0)
+    critic_lr: float = Field(gt=0)
+    discount: float = Field(gt=0, le=1)
+    tau: float = Field(gt=0, le=1, description="soft target update rate")
+    cql_alpha: float = Field(ge=0, description="weight of the CQL regulariser")
+    n_action_samples: int = Field(ge=1, description="sampled actions per state in CQL's logsumexp")
+    metrics_every: int = Field(ge=1, description="learning-curve period in gradient steps")
+    compute_dtype: Literal["float32", "bfloat16"] = Field(
+        "float32", description="matmul precision; master weights stay float32"
+    )
+
+
+class PlannerSettings(_Frozen):
+    """CEM over latent sequences (paper eq. 4-5)."""
+
+    population: int = Field(ge=2)
+    elites: int = Field(ge=1)
+    iterations: int = Field(ge=1)
+    init_std: float = Field(gt=0)
+
+    @model_validator(mode="after")
+    def _elites_fit(self) -> PlannerSettings:
+        if self.elites > self.population:
+            raise ValueError("planner.elites must not exceed planner.population")
+        return self
+
+
+class EvalSettings(_Frozen):
+    """Evaluation protocol (paper 5.A.4)."""
+
+    episodes: int = Field(ge=1)
+
+
+GROUPS: dict[str, type[_Frozen]] = {
+    "data": DataSettings,
+    "goal_model_train": GoalModelSettings,
+    "policy": PolicySettings,
+    "planner": PlannerSettings,
+    "evaluation": EvalSettings,
+}
+
+_COMMON_POLICY: dict[str, Any] = {
+    "batch_size": 256,
+    "actor_lr": 3e-4,
+    "critic_lr": 3e-4,
+    "discount": 0.99,
+    "tau": 0.005,
+    "cql_alpha": 1.0,
+    "n_action_samples": 10,
+}
+
+# Budgets per (preset, task kind). smoke: seconds, for CI. standard: a real study on a 2-core
+# machine, minutes per run. paper: the paper's scale (500K gradient steps for driving, 1M for
+# mazes, 100 evaluation episodes).
+PRESETS: dict[tuple[str, str], dict[str, dict[str, Any]]] = {}
+
+
+def _preset(
+    episodes: int,
+    gm_steps: int,
+    pol_steps: int,
+    hidden: int,
+    layers: int,
+    latent: int,
+    eval_episodes: int,
+    population: int,
+    elites: int,
+    iterations: int,
+    metrics_every: int,
+    reference_episodes: int,
+    batch_size: int = 256,
+) -> dict[str, dict[str, Any]]:
+    return {
+        "data": {"episodes": episodes, "seed": 0, "reference_episodes": reference_episodes},
+        "goal_model_train": {
+            "steps": gm_steps,
+            "latent_dim": latent,
+            "hidden_dim": hidden,
+            "batch_size": batch_size,
+            "lr": 1e-3,
+            "kl_weight": 0.5,
+        },
+        "policy": {
+            **_COMMON_POLICY,
+            "batch_size": batch_size,
+            "steps": pol_steps,
+            "hidden_dim": hidden,
+            "hidden_layers": layers,
+            "metrics_every": metrics_every,
+            "compute_dtype": "float32",
+        },
+        "planner": {
+            "population": population,
+            "elites": elites,
+            "iterations": iterations,
+            "init_std": 1.0,
+        },
+        "evaluation": {"episodes": eval_episodes},
+    }
+
+
+for _kind in ("driving", "maze"):
+    PRESETS[("smoke", _kind)] = _preset(
+        episodes=4, gm_steps=30, pol_steps=30, hidden=32, layers=2, latent=4,
+        eval_episodes=2, population=32, elites=4, iterations=2, metrics_every=10, reference_episodes=3,
+        batch_size=64,
+    )
+PRESETS[("standard", "driving")] = _preset(
+    episodes=100, gm_steps=2000, pol_steps=3000, hidden=256, layers=3, latent=8,
+    eval_episodes=20, population=256, elites=25, iterations=5, metrics_every=250, reference_episodes=50,
+)
+PRESETS[("standard", "maze")] = _preset(
+    episodes=100, gm_steps=2000, pol_steps=5000, hidden=256, layers=3, latent=4,
+    eval_episodes=20, population=256, elites=25, iterations=5, metrics_every=250, reference_episodes=50,
+)
+PRESETS[("paper", "driving")] = _preset(
+    episodes=1000, gm_steps=50_000, pol_steps=500_000, hidden=256, layers=3, latent=16,
+    eval_episodes=100, population=512, elites=50, iterations=5, metrics_every=5000, reference_episodes=100,
+)
+PRESETS[("paper", "maze")] = _preset(
+    episodes=1000, gm_steps=50_000, pol_steps=1_000_000, hidden=256, layers=3, latent=8,
+    eval_episodes=100, population=512, elites=50, iterations=5, metrics_every=5000, reference_episodes=100,
+)
+
+
+class ExperimentConfig(_Frozen):
+    """One experiment: what to train, on which data, and how to evaluate it.
+
+    Knobs that mean nothing for ``algo`` (see ``RELEVANT_FIELDS``) are ``None`` after
+    construction; setting one explicitly to a value is an error. Groups not given, or given in
+    part, are completed from ``preset`` for the task's kind.
+    """
+
+    task: str = Field(description="task name, one of higoc.config.TASKS")
+    quality: Quality = Field("expert", description="dataset quality: expert or medium behaviour")
+    algo: Algo = Field("higoc", description="higoc | cql | iris")
+    label: str = Field("", max_length=200, description="free text; a table column. Default: algo")
+    horizon: int | None = Field(None, ge=1, description="look-ahead H in segments (higoc, iris)")
+    goal_period: int | None = Field(None, ge=1, description="N: low-level steps per sub-goal")
+    goal_noise_prob: float | None = Field(
+        None, ge=0, le=1, description="eta: probability a training goal is perturbed (higoc)"
+    )
+    beta: float | None = Field(None, ge=0, description="TDM reward weight beta (higoc)")
+    prior_weight: float | None = Field(
+        None, ge=0, description="lambda: weight of log p(z) in the planner objective (higoc)"
+    )
+    goal_model: GoalModelKind | None = Field(None, description="cvae | vae (higoc, iris)")
+    preset: Preset = Field("standard", description="budget: smoke | standard | paper")
+    seed: int = Field(0, ge=0, description="training and evaluation seed")
+
+    data: DataSettings | None = None
+    goal_model_train: GoalModelSettings | None = None
+    policy: PolicySettings | None = None
+    planner: PlannerSettings | None = None
+    evaluation: EvalSettings | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _resolve(cls, values: Any) -> Any:
+        if not isinstance(values, dict):
+            return values
+        values = dict(values)
+        task = values.get("task")
+        algo = values.get("algo", "higoc")
+        if task not in TASKS or algo not in RELEVANT_FIELDS:
+            return values  # the field validators report it, naming the field
+        for name in RELEVANT_FIELDS[algo]:
+            if values.get(name) is None:
+                values[name] = HIERARCHICAL_DEFAULTS[name]
+        if not values.get("label"):
+            values["label"] = algo
+        preset = values.get("preset", "standard")
+        defaults = PRESETS.get((preset, TASKS[task]))
+        if defaults is None:
+            return values  # the Literal check reports the preset
+        for group, group_defaults in defaults.items():
+            given = values.get(group)
+            if isinstance(given, BaseModel):
+                given = given.model_dump()
+            if given is None:
+                given = {}
+            if not isinstance(given, dict):
+                raise ValueError(f"{group}: must be an object of overrides")
+            values[group] = {**group_defaults, **given}
+        return values
+
+    @field_validator("task")
+    @classmethod
+    def _known_task(cls, task: str) -> str:
+        if task not in TASKS:
+            raise ValueError(f"unknown task {task!r}; known tasks: {', '.join(sorted(TASKS))}")
+        return task
+
+    @field_validator(*HIERARCHICAL_FIELDS)
+    @classmethod
+    def _relevant_to_algo(cls, value: Any, info: ValidationInfo) -> Any:
+        algo = info.data.get("algo")
+        if value is not None and algo in RELEVANT_FIELDS and info.field_name not in RELEVANT_FIELDS[algo]:
+            raise ValueError(f"means nothing for algo {algo!r}; leave it unset")
+        return value
+
+    # -- canonical forms ------------------------------------------------------------------
+
+    @property
+    def task_kind(self) -> TaskKind:
+        return TASKS[self.task]
+
+    def to_dict(self) -> dict[str, Any]:
+        return self.model_dump(mode="json")
+
+    def canonical_json(self) -> str:
+        """Sorted keys, no whitespace: equal configs give equal strings."""
+        return canonical_json(self.to_dict())
+
+    def config_hash(self) -> str:
+        """Hash of the whole resolved config (label and preset included)."""
+        return stable_hash(self.to_dict())
+
+    def group_key(self) -> str:
+        """Hash of the config without its seed: runs that differ only by seed share it."""
+        d = self.to_dict()
+        d.pop("seed")
+        return stable_hash(d)
+
+    # -- stage keys: each the hash of exactly what that stage's output depends on ---------
+
+    def dataset_key(self) -> str:
+        assert self.data is not None
+        return stable_hash(
+            {"stage": "dataset", "task": self.task, "quality": self.quality,
+             "data": self.data.model_dump(mode="json")}
+        )
+
+    def goal_model_key(self) -> str | None:
+        """None for algorithms without a goal model (cql)."""
+        if self.algo == "cql":
+            return None
+        assert self.goal_model_train is not None
+        return stable_hash(
+            {"stage": "goal_model", "dataset": self.dataset_key(),
+             "goal_period": self.goal_period, "goal_model": self.goal_model,
+             "train": self.goal_model_train.model_dump(mode="json"), "seed": self.seed}
+        )
+
+    def policy_key(self) -> str:
+        assert self.policy is not None
+        fields: dict[str, Any] = {
+            "stage": "policy", "algo": self.algo, "dataset": self.dataset_key(),
+            "policy": self.policy.model_dump(mode="json"), "seed": self.seed,
+        }
+        if self.algo == "higoc":
+            # the goal model perturbs training goals (eta > 0); with eta = 0 it is unused
+            fields.update(
+                goal_period=self.goal_period, goal_noise_prob=self.goal_noise_prob,
+                beta=self.beta,
+                goal_model=self.goal_model_key() if (self.goal_noise_prob or 0) > 0 else None,
+            )
+        elif self.algo == "iris":
+            fields.update(goal_period=self.goal_period)
+        return stable_hash(fields)
+
+    def evaluation_key(self) -> str:
+        assert self.planner is not None and self.evaluation is not None
+        return stable_hash(
+            {"stage": "evaluation", "policy": self.policy_key(),
+             "goal_model": self.goal_model_key(), "horizon": self.horizon,
+             "prior_weight": self.prior_weight,
+             "planner": self.planner.model_dump(mode="json") if self.algo != "cql" else None,
+             "evaluation": self.evaluation.model_dump(mode="json"), "seed": self.seed}
+        )
+
+    def stage_keys(self) -> dict[str, str | None]:
+        return {
+            "dataset": self.dataset_key(),
+            "goal_model": self.goal_model_key(),
+            "policy": self.policy_key(),
+            "evaluation": self.evaluation_key(),
+        }
+
+
+def canonical_json(value: Any) -> str:
+    return json.dumps(value, sort_keys=True, separators=(",", ":"), ensure_ascii=False)
+
+
+def stable_hash(value: Any) -> str:
+    """sha256 of the canonical JSON, hex, first 32 characters."""
+    return hashlib.sha256(canonical_json(value).encode("utf-8")).hexdigest()[:32]
+
+
+def set_dotted(target: dict[str, Any], dotted: str, value: Any) -> None:
+    """Set ``target["policy"]["steps"]`` from ``"policy.steps"``; used by grid axes and --set."""
+    parts = dotted.split(".")
+    node = target
+    for part in parts[:-1]:
+        child = node.get(part)
+        if child is None:
+            child = {}
+        elif isinstance(child, BaseModel):
+            child = child.model_dump()
+        elif not isinstance(child, dict):
+            raise ValueError(f"{dotted}: {part!r} is not a group of settings")
+        else:
+            child = dict(child)
+        node[part] = child
+        node = child
+    node[parts[-1]] = value
+
+
+def strip_irrelevant(values: dict[str, Any]) -> dict[str, Any]:
+    """Drop the hierarchical knobs that mean nothing for ``values['algo']``."""
+    algo = values.get("algo", "higoc")
+    relevant = RELEVANT_FIELDS.get(algo, frozenset(HIERARCHICAL_FIELDS))
+    return {k: v for k, v in values.items() if k in relevant or k not in HIERARCHICAL_FIELDS}
+
+
+CONFIG_FIELDS: tuple[str, ...] = tuple(ExperimentConfig.model_fields)
