@@ -1,0 +1,180 @@
+"""Network building blocks shared by the goal models, the CQL learners, IRIS and the planner.
+
+Everything here is plain PyTorch: an observation normaliser (dataset statistics, kept in each
+checkpoint), MLPs, a tanh-Gaussian actor, and the twin critics as one batched ensemble.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+
+class Diverged(RuntimeError):
+    """A loss became NaN or inf; training stops and the run gets no score."""
+
+    def __init__(self, step: int) -> None:
+        super().__init__(f"diverged at step {step}")
+        self.step = step
+
+
+def check_finite(loss: Tensor, step: int) -> None:
+    """Raise Diverged(step) unless ``loss`` is finite (one sync per step, cheap on CPU)."""
+    if not bool(torch.isfinite(loss).all()):
+        raise Diverged(step)
+
+
+class Normalizer(nn.Module):
+    """(x - mean) / std with dataset statistics; goals use the same statistics as observations."""
+
+    mean: Tensor
+    std: Tensor
+
+    def __init__(self, dim: int, mean: np.ndarray | None = None, std: np.ndarray | None = None):
+        super().__init__()
+        m = torch.zeros(dim) if mean is None else torch.as_tensor(mean, dtype=torch.float32)
+        s = torch.ones(dim) if std is None else torch.as_tensor(std, dtype=torch.float32)
+        self.register_buffer("mean", m.clone())
+        # constant dimensions (a maze's unused coordinates) would divide by zero
+        self.register_buffer("std", s.clamp_min(1e-3).clone())
+
+    @classmethod
+    def from_data(cls, observations: np.ndarray) -> Normalizer:
+        obs = np.asarray(observations, dtype=np.float64)
+        return cls(obs.shape[1], obs.mean(axis=0).astype(np.float32), obs.std(axis=0).astype(np.float32))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return (x - self.mean) / self.std
+
+    def denormalize(self, x: Tensor) -> Tensor:
+        return x * self.std + self.mean
+
+
+def mlp(in_dim: int, hidden_dim: int, hidden_layers: int, out_dim: int) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    d = in_dim
+    for _ in range(hidden_layers):
+        layers += [nn.Linear(d, hidden_dim), nn.ReLU()]
+        d = hidden_dim
+    layers.append(nn.Linear(d, out_dim))
+    return nn.Sequential(*layers)
+
+
+def goal_features(obs_n: Tensor, goal_n: Tensor | None, steps_left: Tensor | None, goal_period: int) -> Tensor:
+    """Network input from normalised observation, goal and steps left k (1..N).
+
+    The goal enters as g - s (translation-friendly: "how far, which way") and k as k / N.
+    Flat learners (no goals) get the observation alone.
+    """
+    if goal_n is None:
+        return obs_n
+    assert steps_left is not None
+    k = (steps_left.to(obs_n.dtype) / goal_period).unsqueeze(-1)  # (..., 1)
+    return torch.cat([obs_n, goal_n - obs_n, k], dim=-1)  # (..., 2 * obs_dim + 1)
+
+
+def feature_dim(obs_dim: int, goal_conditioned: bool) -> int:
+    return 2 * obs_dim + 1 if goal_conditioned else obs_dim
+
+
+_LOG2 = math.log(2.0)
+
+
+class TanhGaussianActor(nn.Module):
+    """SAC-style actor: a ~ tanh(N(mu(x), sigma(x))), actions in [-1, 1]^act_dim."""
+
+    def __init__(self, in_dim: int, act_dim: int, hidden_dim: int, hidden_layers: int) -> None:
+        super().__init__()
+        self.act_dim = act_dim
+        self.trunk = mlp(in_dim, hidden_dim, hidden_layers, 2 * act_dim)
+
+    def _dist(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        out = self.trunk(x).float()
+        mean, log_std = out.chunk(2, dim=-1)  # (B, act_dim) each
+        return mean, log_std.clamp(-5.0, 2.0)
+
+    def mean_action(self, x: Tensor) -> Tensor:
+        mean, _ = self._dist(x)
+        return torch.tanh(mean)
+
+    def sample(self, x: Tensor, n: int, generator: torch.Generator | None) -> tuple[Tensor, Tensor]:
+        """n reparameterised samples per row: actions (B, n, act_dim), log-probs (B, n)."""
+        mean, log_std = self._dist(x)
+        std = log_std.exp()
+        eps = torch.randn((x.shape[0], n, self.act_dim), generator=generator, dtype=mean.dtype)
+        u = mean.unsqueeze(1) + std.unsqueeze(1) * eps  # (B, n, act_dim)
+        normal_logp = -0.5 * eps.pow(2) - log_std.unsqueeze(1) - 0.5 * math.log(2 * math.pi)
+        # log|d tanh(u)/du| = 2 (log 2 - u - softplus(-2u)), stable for large |u|
+        log_det = 2.0 * (_LOG2 - u - nn.functional.softplus(-2.0 * u))
+        logp = (normal_logp - log_det).sum(-1)  # (B, n)
+        return torch.tanh(u), logp
+
+
+def _uniform_(t: Tensor, fan_in: int) -> None:
+    bound = 1.0 / math.sqrt(fan_in)
+    nn.init.uniform_(t, -bound, bound)
+
+
+class EnsembleCritic(nn.Module):
+    """E critics Q_e(x, a) as one batched network (weights carry a leading ensemble dim).
+
+    The first layer is split into a state(+goal) part and an action part, so that when a state
+    is scored against n actions (CQL's sampled actions) its part is computed once and broadcast.
+    """
+
+    def __init__(self, state_dim: int, act_dim: int, hidden_dim: int, hidden_layers: int,
+                 ensemble: int = 2) -> None:
+        super().__init__()
+        self.ensemble = ensemble
+        e, h = ensemble, hidden_dim
+        fan0 = state_dim + act_dim
+        self.w_state = nn.Parameter(torch.empty(e, state_dim, h))
+        self.w_action = nn.Parameter(torch.empty(e, act_dim, h))
+        self.b0 = nn.Parameter(torch.empty(e, 1, h))
+        for t in (self.w_state, self.w_action, self.b0):
+            _uniform_(t, fan0)
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for _ in range(hidden_layers - 1):
+            w, b = nn.Parameter(torch.empty(e, h, h)), nn.Parameter(torch.empty(e, 1, h))
+            _uniform_(w, h)
+            _uniform_(b, h)
+            self.weights.append(w)
+            self.biases.append(b)
+        self.w_out = nn.Parameter(torch.empty(e, h, 1))
+        self.b_out = nn.Parameter(torch.empty(e, 1, 1))
+        _uniform_(self.w_out, h)
+        _uniform_(self.b_out, h)
+
+    def forward(self, x: Tensor, actions: Tensor) -> Tensor:
+        """x (B, state_dim), actions (B, n, act_dim) -> Q (E, B, n)."""
+        e = self.ensemble
+        b, n, a = actions.shape
+        hs = torch.baddbmm(self.b0, x.unsqueeze(0).expand(e, b, x.shape[-1]), self.w_state)  # (E, B, h)
+        ha = torch.bmm(actions.reshape(1, b * n, a).expand(e, b * n, a), self.w_action)  # (E, B*n, h)
+        h = torch.relu(hs.unsqueeze(2) + ha.view(e, b, n, -1))  # (E, B, n, h)
+        h = h.view(e, b * n, -1)  # (E, B*n, h)
+        for w, bias in zip(self.weights, self.biases, strict=True):
+            h = torch.relu(torch.baddbmm(bias, h, w))
+        q = torch.baddbmm(self.b_out, h, self.w_out)  # (E, B*n, 1)
+        return q.view(e, b, n).float()
+
+
+@torch.no_grad()
+def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """target <- (1 - tau) target + tau source (Alg. 1, soft target update)."""
+    tp = list(target.parameters())
+    sp = list(source.parameters())
+    torch._foreach_lerp_(tp, sp, tau)
+
+
+def state_dict_cpu(module: nn.Module) -> dict[str, Tensor]:
+    return {k: v.detach().cpu().clone() for k, v in module.state_dict().items()}
+
+
+def load_state(module: nn.Module, state: Mapping[str, Tensor]) -> None:
+    module.load_state_dict(dict(state), strict=True)

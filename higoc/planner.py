@@ -1,0 +1,128 @@
+"""The HiGoC high level: CEM over latent sub-goal sequences z_1..z_H (paper eq. 4 with the
+-lambda log p(z) regulariser of 4.A), decoding sub-goals with the goal model and scoring
+them with the low level's goal-conditioned value. Fully batched over the population.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from higoc.goal_models import GoalModel
+
+# objective(z (P, H, zd)) -> (scores (P,), named terms {name: (P,)})
+Objective = Callable[[Tensor], tuple[Tensor, dict[str, Tensor]]]
+# value(x_n (R, obs), g_n (R, obs)) -> (R,): V(x, g) = Q(x, pi(x, g, N), g, N)
+ValueFn = Callable[[Tensor, Tensor], Tensor]
+
+
+@dataclass(frozen=True)
+class CEMResult:
+    latents: Tensor  # (H, latent_dim): the best sequence found
+    score: float
+    terms: dict[str, float]  # the objective's named terms for the best sequence
+    mean: Tensor  # (H, latent_dim): the final sampling mean (the next warm start)
+
+
+def cem_maximize(objective: Objective, mean: Tensor, std: Tensor, population: int, elites: int,
+                 iterations: int, generator: torch.Generator) -> CEMResult:
+    """Cross-entropy method: sample N(mean, std^2), refit to the elites, keep the best ever seen."""
+    h, zd = mean.shape
+    best_score = -float("inf")
+    best_z = mean.clone()
+    best_terms: dict[str, float] = {}
+    for _ in range(iterations):
+        eps = torch.randn((population, h, zd), generator=generator)
+        z = mean.unsqueeze(0) + std.unsqueeze(0) * eps  # (P, H, zd)
+        scores, terms = objective(z)
+        top = torch.topk(scores, elites).indices
+        elite = z[top]  # (elites, H, zd)
+        mean = elite.mean(0)
+        std = elite.std(0, unbiased=False).clamp_min(1e-3)
+        i = int(top[0])
+        if float(scores[i]) > best_score:
+            best_score = float(scores[i])
+            best_z = z[i].clone()
+            best_terms = {k: float(v[i]) for k, v in terms.items()}
+    return CEMResult(latents=best_z, score=best_score, terms=best_terms, mean=mean)
+
+
+@dataclass(frozen=True)
+class Plan:
+    latents: Tensor  # (H, latent_dim)
+    subgoals_n: Tensor  # (H, obs_dim) normalised g_1..g_H
+    score: float
+    terms: dict[str, float]
+
+
+def decode_chain(goal_model: GoalModel, s0_n: Tensor, z: Tensor) -> Tensor:
+    """g_i = D(g_{i-1}, z_i), g_0 = s_0: z (P, H, zd), s0_n (obs,) -> goals (P, H, obs)."""
+    p, h, _ = z.shape
+    g = s0_n.unsqueeze(0).expand(p, -1)  # (P, obs)
+    out = []
+    for i in range(h):
+        g = goal_model.decode_n(g, z[:, i])
+        out.append(g)
+    return torch.stack(out, dim=1)  # (P, H, obs)
+
+
+class SubgoalPlanner:
+    """CEM planner of paper eq. (4): maximise over z_1..z_H
+
+    J(z) = V(s_0, g_1) + sum_{i=1}^{H-1} V(g_i, g_{i+1}) + lambda * sum_{i=1}^{H} log N(z_i; 0, I),
+
+    with g_i = D(g_{i-1}, z_i), g_0 = s_0. The prior term uses N(0, I), not CEM's sampling
+    distribution. Each plan warm-starts from the previous one shifted by one segment.
+    """
+
+    def __init__(self, goal_model: GoalModel, value: ValueFn, horizon: int, population: int, elites: int,
+                 iterations: int, init_std: float, prior_weight: float, seed: int) -> None:
+        self.goal_model = goal_model
+        self.value = value
+        self.horizon = horizon
+        self.population = population
+        self.elites = elites
+        self.iterations = iterations
+        self.init_std = init_std
+        self.prior_weight = prior_weight
+        self.generator = torch.Generator().manual_seed(seed)
+        self._warm: Tensor | None = None
+
+    def reset(self) -> None:
+        self._warm = None
+
+    def objective(self, s0_n: Tensor) -> Objective:
+        h = self.horizon
+
+        def score(z: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+            p = z.shape[0]
+            goals = decode_chain(self.goal_model, s0_n, z)  # (P, H, obs)
+            starts = torch.cat([s0_n.expand(p, 1, -1), goals[:, :-1]], dim=1)  # (P, H, obs): g_0..g_{H-1}
+            # every segment value in one call: rows (P*H, obs)
+            v = self.value(starts.reshape(p * h, -1), goals.reshape(p * h, -1)).view(p, h)  # (P, H)
+            terms = {
+                "first_segment_value": v[:, 0],
+                "later_segment_values": v[:, 1:].sum(1),
+                "latent_prior": self.prior_weight * GoalModel.log_prior(z).sum(1),
+            }
+            total = terms["first_segment_value"] + terms["later_segment_values"] + terms["latent_prior"]
+            return total, terms
+
+        return score
+
+    @torch.inference_mode()
+    def plan(self, s0_n: Tensor) -> Plan:
+        zd = self.goal_model.latent_dim
+        mean = torch.zeros(self.horizon, zd)
+        if self._warm is not None:
+            # shift by one segment: the old z_2..z_H become z_1..z_{H-1}, a fresh prior mean last
+            mean[:-1] = self._warm[1:]
+        std = torch.full((self.horizon, zd), self.init_std)
+        res = cem_maximize(self.objective(s0_n), mean, std, self.population, self.elites, self.iterations,
+                           self.generator)
+        self._warm = res.latents
+        goals = decode_chain(self.goal_model, s0_n, res.latents.unsqueeze(0))[0]  # (H, obs)
+        return Plan(latents=res.latents, subgoals_n=goals, score=res.score, terms=res.terms)
