@@ -1,0 +1,351 @@
+"""The REST API (FastAPI) over the store and queue: sweeps, runs, tables, artifacts, queue.
+
+`create_app(settings)` builds everything; nothing is created at import. Migrations run at
+startup. Routes are thin: parse, call one function of service.records / service.queue, return
+a typed schema. Bad input is a 4xx naming the field and the rule, never a 500.
+"""
+
+from __future__ import annotations
+
+import hmac
+from collections.abc import AsyncIterator, Awaitable, Callable, MutableMapping
+from contextlib import asynccontextmanager
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException, Path, Query, Request, status
+from fastapi.responses import JSONResponse, PlainTextResponse, Response
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from sqlalchemy import Engine
+
+from service import records, tables
+from service.errors import Conflict, InvalidTransition, NotFound, RequestInvalid
+from service.queue import RunQueue
+from service.schemas import (
+    ArtifactKind,
+    ArtifactPage,
+    CancelOut,
+    Health,
+    QueueOut,
+    RetryOut,
+    RunDetail,
+    RunPage,
+    RunStatus,
+    SweepCreated,
+    SweepDetail,
+    SweepPage,
+    SweepRequest,
+    TableOut,
+)
+from service.settings import Settings
+from service.store import make_engine, upgrade
+from service.sweeps import expand
+
+API_PREFIX = "/api/v1"
+MAX_ID = 2**53
+Scope = MutableMapping[str, Any]
+Message = MutableMapping[str, Any]
+ASGIApp = Callable[[Scope, Callable[[], Awaitable[Message]], Callable[[Message], Awaitable[None]]], Awaitable[None]]
+
+IdPath = Annotated[int, Path(ge=1, le=MAX_ID, description="database id")]
+Limit = Annotated[int, Query(ge=1, le=1000)]
+Offset = Annotated[int, Query(ge=0, le=MAX_ID)]
+TextFilter = Annotated[str | None, Query(max_length=200, pattern=r"^[^\x00]*$")]
+IntFilter = Annotated[int | None, Query(ge=0, le=MAX_ID)]
+FloatFilter = Annotated[float | None, Query(allow_inf_nan=False, ge=-1e300, le=1e300)]
+
+
+class BodyLimit:
+    """Refuse request bodies over ``limit`` bytes (413) before the app parses them, whether
+    or not the client sent Content-Length."""
+
+    def __init__(self, app: ASGIApp, limit: int) -> None:
+        self.app = app
+        self.limit = limit
+
+    async def _refuse(self, scope: Scope, receive: Any, send: Any, code: int, msg: str) -> None:
+        resp = JSONResponse(
+            {"detail": [{"loc": ["body"], "msg": msg, "type": "body_too_large" if code == 413 else "bad_request"}]},
+            status_code=code,
+        )
+        await resp(scope, receive, send)
+
+    async def __call__(self, scope: Scope, receive: Any, send: Any) -> None:
+        if scope["type"] != "http" or scope["method"] in ("GET", "HEAD", "OPTIONS"):
+            await self.app(scope, receive, send)
+            return
+        too_large = f"request body larger than {self.limit} bytes (HIGOC_MAX_BODY_BYTES)"
+        for name, value in scope.get("headers", []):
+            if name == b"content-length":
+                try:
+                    declared = int(value)
+                except ValueError:
+                    await self._refuse(scope, receive, send, 400, "Content-Length is not an integer")
+                    return
+                if declared > self.limit:
+                    await self._refuse(scope, receive, send, 413, too_large)
+                    return
+        chunks: list[bytes] = []
+        size = 0
+        more = True
+        while more:
+            message = await receive()
+            if message["type"] == "http.disconnect":
+                return
+            body = message.get("body", b"")
+            size += len(body)
+            if size > self.limit:
+                await self._refuse(scope, receive, send, 413, too_large)
+                return
+            chunks.append(body)
+            more = message.get("more_body", False)
+        data = b"".join(chunks)
+        replayed = False
+
+        async def replay() -> Message:
+            nonlocal replayed
+            if not replayed:
+                replayed = True
+                return {"type": "http.request", "body": data, "more_body": False}
+            return await receive()
+
+        await self.app(scope, replay, send)
+
+
+def _engine(request: Request) -> Engine:
+    engine: Engine = request.app.state.engine
+    return engine
+
+
+def _queue(request: Request) -> RunQueue:
+    queue: RunQueue = request.app.state.queue
+    return queue
+
+
+def _settings(request: Request) -> Settings:
+    settings: Settings = request.app.state.settings
+    return settings
+
+
+EngineDep = Annotated[Engine, Depends(_engine)]
+QueueDep = Annotated[RunQueue, Depends(_queue)]
+SettingsDep = Annotated[Settings, Depends(_settings)]
+_bearer = HTTPBearer(auto_error=False, description="HIGOC_API_TOKEN, when the service has one")
+
+
+def _require_token(
+    settings: SettingsDep,
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+) -> None:
+    token = settings.token
+    if token is None:
+        return
+    given = credentials.credentials if credentials is not None else ""
+    if not hmac.compare_digest(given.encode(), token.encode()):
+        raise HTTPException(
+            status.HTTP_401_UNAUTHORIZED,
+            detail="missing or wrong bearer token (Authorization: Bearer <HIGOC_API_TOKEN>)",
+            headers={"WWW-Authenticate": "Bearer"},
+        )
+
+
+AuthDep = Depends(_require_token)
+ERRORS: dict[int | str, dict[str, Any]] = {
+    404: {"description": "unknown id"}, 409: {"description": "invalid transition"},
+}
+
+sweeps = APIRouter(prefix="/sweeps", tags=["sweeps"])
+runs = APIRouter(prefix="/runs", tags=["runs"])
+misc = APIRouter(tags=["service"])
+
+
+@sweeps.post("", status_code=201, response_model=SweepCreated, dependencies=[AuthDep],
+             responses={401: {"description": "token required"}, 409: {"description": "Idempotency-Key reused"},
+                        413: {"description": "body too large"}})
+def create_sweep(
+    body: SweepRequest, engine: EngineDep, settings: SettingsDep, response: Response,
+    idempotency_key: Annotated[
+        str | None, Header(alias="Idempotency-Key", min_length=1, max_length=200, pattern=r"^[\x21-\x7e]+$")
+    ] = None,
+) -> SweepCreated:
+    """Expand the grid into runs and queue them. A repeat with the same Idempotency-Key
+    returns the first request's sweep (200)."""
+    request = body.model_dump(mode="json")
+    if idempotency_key is not None:
+        found = records.find_idempotent(engine, idempotency_key, records.request_hash(request))
+        if found is not None:
+            response.status_code = 200
+            return SweepCreated(id=found[0], run_ids=found[1], runs=len(found[1]))
+    cells = expand(body.base, body.grid, settings.max_runs)
+    if not cells:
+        raise RequestInvalid([{"loc": ["body", "grid"], "msg": "the grid makes no runs", "type": "empty_grid"}])
+    sweep_id, run_ids, created = records.create_sweep(engine, body.name, request, cells, idempotency_key)
+    if not created:
+        response.status_code = 200
+    return SweepCreated(id=sweep_id, run_ids=run_ids, runs=len(run_ids))
+
+
+@sweeps.get("", response_model=SweepPage)
+def list_sweeps(engine: EngineDep, limit: Limit = 100, offset: Offset = 0) -> SweepPage:
+    items, total = records.list_sweeps(engine, limit, offset)
+    return SweepPage.model_validate({"items": items, "total": total, "limit": limit, "offset": offset})
+
+
+@sweeps.get("/{sweep_id}", response_model=SweepDetail, responses=ERRORS)
+def get_sweep(sweep_id: IdPath, engine: EngineDep) -> SweepDetail:
+    """The sweep, with its run counts by status."""
+    return SweepDetail.model_validate(records.sweep_summary(engine, sweep_id))
+
+
+@sweeps.post("/{sweep_id}/retry", response_model=RetryOut, dependencies=[AuthDep], responses=ERRORS)
+def retry_sweep(sweep_id: IdPath, engine: EngineDep, queue: QueueDep) -> RetryOut:
+    """Requeue the sweep's failed and cancelled runs (never succeeded ones)."""
+    records.sweep_exists(engine, sweep_id)
+    return RetryOut(sweep_id=sweep_id, requeued=queue.requeue_sweep(sweep_id))
+
+
+TABLE_MEDIA = {"csv": "text/csv", "markdown": "text/markdown", "latex": "application/x-latex"}
+
+
+def _fields(param: str, text: str) -> list[str]:
+    names = [f.strip() for f in text.split(",") if f.strip()]
+    if not names:
+        raise RequestInvalid([{"loc": ["query", param], "msg": "name at least one config field", "type": "value_error"}])
+    bad = [f for f in names if f not in tables.TABLE_FIELDS]
+    if bad:
+        raise RequestInvalid([{
+            "loc": ["query", param], "type": "value_error",
+            "msg": f"unknown field {bad[0]!r}; must be top-level config fields: {', '.join(tables.TABLE_FIELDS)}",
+        }])
+    if len(set(names)) != len(names):
+        raise RequestInvalid([{"loc": ["query", param], "msg": "a field is named twice", "type": "value_error"}])
+    return names
+
+
+@sweeps.get(
+    "/{sweep_id}/table", response_model=TableOut,
+    responses={**ERRORS, 200: {"content": {m: {"schema": {"type": "string"}} for m in TABLE_MEDIA.values()}}},
+)
+def sweep_table(
+    sweep_id: IdPath, engine: EngineDep,
+    rows: Annotated[str, Query(max_length=500, description="comma-separated config fields")] = "quality,horizon",
+    cols: Annotated[str, Query(max_length=500, description="comma-separated config fields")] = "label",
+    metric: Literal["normalized_score", "mean_return", "collision_rate", "success_rate"] = "normalized_score",
+    format: Literal["json", "csv", "markdown", "latex"] = "json",
+    digits: Annotated[int | None, Query(ge=0, le=10, description="decimals in text formats")] = None,
+) -> Any:
+    """Mean ± one sample standard deviation (ddof=1) and n over seeds per cell; cells with no
+    result are missing (null, "-", empty), never zero."""
+    row_fields = _fields("rows", rows)
+    col_fields = _fields("cols", cols)
+    if set(row_fields) & set(col_fields):
+        raise RequestInvalid([{"loc": ["query", "cols"], "msg": "a field cannot be both a row and a column", "type": "value_error"}])
+    table = tables.build_table(records.table_rows(engine, sweep_id, metric), metric, row_fields, col_fields)
+    out = tables.render(table, format, digits)
+    if isinstance(out, dict):
+        return TableOut.model_validate(out)
+    return PlainTextResponse(out, media_type=TABLE_MEDIA[format])
+
+
+@runs.get("", response_model=RunPage)
+def list_runs(
+    engine: EngineDep,
+    sweep_id: IntFilter = None, status: RunStatus | None = None,
+    task: TextFilter = None, quality: TextFilter = None, algo: TextFilter = None,
+    label: TextFilter = None, horizon: IntFilter = None, goal_period: IntFilter = None,
+    goal_noise_prob: FloatFilter = None, beta: FloatFilter = None, prior_weight: FloatFilter = None,
+    goal_model: TextFilter = None, preset: TextFilter = None, seed: IntFilter = None,
+    limit: Limit = 100, offset: Offset = 0,
+) -> RunPage:
+    """Runs, oldest first, filtered by sweep, status and any top-level config field."""
+    filters = {
+        "sweep_id": sweep_id, "status": status, "task": task, "quality": quality, "algo": algo,
+        "label": label, "horizon": horizon, "goal_period": goal_period,
+        "goal_noise_prob": goal_noise_prob, "beta": beta, "prior_weight": prior_weight,
+        "goal_model": goal_model, "preset": preset, "seed": seed,
+    }
+    items, total = records.list_runs(engine, filters, limit, offset)
+    return RunPage.model_validate({"items": items, "total": total, "limit": limit, "offset": offset})
+
+
+@runs.get("/{run_id}", response_model=RunDetail, responses=ERRORS)
+def get_run(run_id: IdPath, engine: EngineDep) -> RunDetail:
+    """Config, status, attempts, error, result and learning curves (name -> [[step, value]])."""
+    return RunDetail.model_validate(records.run_detail(engine, run_id))
+
+
+@runs.post("/{run_id}/cancel", response_model=CancelOut, dependencies=[AuthDep], responses=ERRORS)
+def cancel_run(run_id: IdPath, queue: QueueDep) -> CancelOut:
+    """A queued run is cancelled at once; a running one is flagged for its dispatcher to stop.
+    409 once finished."""
+    new = queue.request_cancel(run_id)
+    return CancelOut(id=run_id, status=new, cancel_requested=True)  # type: ignore[arg-type]
+
+
+@misc.get("/artifacts", response_model=ArtifactPage, tags=["artifacts"])
+def list_artifacts(
+    engine: EngineDep, kind: ArtifactKind | None = None, limit: Limit = 100, offset: Offset = 0
+) -> ArtifactPage:
+    """Stage outputs: key, path, the run that built each, and the runs that used it."""
+    items, total = records.list_artifacts(engine, kind, limit, offset)
+    return ArtifactPage.model_validate({"items": items, "total": total, "limit": limit, "offset": offset})
+
+
+@misc.get("/queue", response_model=QueueOut)
+def queue_stats(engine: EngineDep) -> QueueOut:
+    """Run counts by status and the age of the oldest queued run."""
+    return QueueOut.model_validate(records.queue_stats(engine))
+
+
+@misc.get("/healthz", response_model=Health)
+def healthz(request: Request, engine: EngineDep) -> Health:
+    return Health(status="ok", database=engine.dialect.name, revision=request.app.state.revision)
+
+
+def _error_handlers(app: FastAPI) -> None:
+    async def not_found(request: Request, exc: Exception) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=404)
+
+    async def conflict(request: Request, exc: Exception) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=409)
+
+    async def invalid(request: Request, exc: Exception) -> JSONResponse:
+        assert isinstance(exc, RequestInvalid)
+        return JSONResponse({"detail": exc.errors}, status_code=422)
+
+    app.add_exception_handler(NotFound, not_found)
+    app.add_exception_handler(InvalidTransition, conflict)
+    app.add_exception_handler(Conflict, conflict)
+    app.add_exception_handler(RequestInvalid, invalid)
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The API for ``settings`` (default: from HIGOC_* variables). Applies migrations and opens
+    the engine at startup, disposes it at shutdown."""
+    settings = settings if settings is not None else Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        from service.store import current_revision
+
+        upgrade(settings.database_url)
+        engine = make_engine(settings.database_url)
+        app.state.engine = engine
+        app.state.queue = RunQueue(engine)
+        app.state.revision = current_revision(settings.database_url)
+        try:
+            yield
+        finally:
+            engine.dispose()
+
+    app = FastAPI(
+        title="higoc", version="0.1.0", lifespan=lifespan,
+        description="Experiment service for HiGoC (hierarchical planning through goal-conditioned "
+        "offline RL): sweeps, a durable run queue, results and ablation tables.",
+    )
+    app.state.settings = settings
+    for router in (sweeps, runs, misc):
+        app.include_router(router, prefix=API_PREFIX)
+    app.add_api_route("/healthz", healthz, methods=["GET"], include_in_schema=False)
+    _error_handlers(app)
+    app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    return app

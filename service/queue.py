@@ -1,0 +1,387 @@
+"""The durable run queue: what claim, renew, complete, fail and cancel mean for a run.
+
+Workers change runs only through RunQueue. Every write is one short transaction (BEGIN
+IMMEDIATE on SQLite, row locks with SKIP LOCKED on PostgreSQL). Completion and failure are
+compare-and-set on (id, lease owner, status = running): a worker whose lease was taken over
+is told so (False / None) and nothing it sends is written. Runs are never deleted.
+
+Lease owners must be unique per claimer process (e.g. "host:pid:uuid"): the CAS trusts them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from datetime import datetime, timedelta
+from typing import Any
+
+from sqlalchemy import Engine, and_, func, insert, or_, select, update
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from service.errors import InvalidTransition, NotFound
+from service.store import (
+    FINISHED_STATUSES,
+    RUN_STATUSES,
+    Artifact,
+    ArtifactUse,
+    MetricRow,
+    Result,
+    Run,
+    utcnow,
+    write_engine,
+)
+
+MAX_RETRY_DELAY_S = 3600.0
+
+
+@dataclass(frozen=True)
+class ClaimedRun:
+    id: int
+    sweep_id: int | None
+    config: dict[str, Any]
+    attempts: int
+    max_attempts: int
+    lease_owner: str
+    lease_expires_at: datetime
+
+
+@dataclass(frozen=True)
+class RunResult:
+    normalized_score: float
+    mean_return: float
+    collision_rate: float
+    success_rate: float
+    episodes: int
+    returns: list[float]
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Metric:
+    step: int
+    name: str
+    value: float
+
+
+@dataclass(frozen=True)
+class ArtifactInfo:
+    id: int
+    kind: str
+    key: str
+    path: str
+    size_bytes: int
+    built_by_run_id: int | None
+    created_at: datetime
+
+
+def _artifact_info(a: Artifact) -> ArtifactInfo:
+    return ArtifactInfo(a.id, a.kind, a.key, a.path, a.size_bytes, a.built_by_run_id, a.created_at)
+
+
+def retry_delay(retry_delay_s: float, attempts: int) -> float:
+    """Exponential backoff: retry_delay_s * 2**(attempts-1), capped at an hour."""
+    return min(retry_delay_s * 2.0 ** max(attempts - 1, 0), MAX_RETRY_DELAY_S)
+
+
+class RunQueue:
+    def __init__(self, engine: Engine) -> None:
+        self._engine = engine
+        self._write = write_engine(engine)
+
+    @contextmanager
+    def _tx(self) -> Iterator[Session]:
+        with Session(self._write, expire_on_commit=False) as session, session.begin():
+            yield session
+
+    # -- claiming ----------------------------------------------------------------------
+
+    def claim(self, owner: str, lease_seconds: float, limit: int = 1) -> list[ClaimedRun]:
+        """Lease up to ``limit`` runs to ``owner``: queued ones whose run_after has come and
+        whose cancel flag is clear, oldest first, and running ones whose lease expired.
+        attempts + 1 on each. Atomic: no run is leased to two owners at once."""
+        if limit < 1 or lease_seconds <= 0:
+            raise ValueError("claim: limit must be >= 1 and lease_seconds > 0")
+        self.reclaim_expired()  # exhausted expired leases become failed, not claimable
+        now = utcnow()
+        expires = now + timedelta(seconds=lease_seconds)
+        claimable = or_(
+            and_(Run.status == "queued", Run.run_after <= now, Run.cancel_requested.is_(False)),
+            and_(
+                Run.status == "running",
+                Run.lease_expires_at < now,
+                Run.cancel_requested.is_(False),
+                Run.attempts < Run.max_attempts,
+            ),
+        )
+        with self._tx() as s:
+            ids = list(
+                s.scalars(
+                    select(Run.id).where(claimable).order_by(Run.id).limit(limit)
+                    .with_for_update(skip_locked=True)
+                )
+            )
+            if not ids:
+                return []
+            rows = s.execute(
+                update(Run)
+                .where(Run.id.in_(ids), claimable)
+                .values(
+                    status="running", lease_owner=owner, lease_expires_at=expires,
+                    attempts=Run.attempts + 1, started_at=now,
+                )
+                .returning(Run.id, Run.sweep_id, Run.config, Run.attempts, Run.max_attempts)
+                .execution_options(synchronize_session=False)
+            ).all()
+        return sorted(
+            (ClaimedRun(r.id, r.sweep_id, r.config, r.attempts, r.max_attempts, owner, expires)
+             for r in rows),
+            key=lambda c: c.id,
+        )
+
+    def renew(self, run_id: int, owner: str, lease_seconds: float) -> bool:
+        """Extend our lease; False if the run is no longer running under ``owner``."""
+        now = utcnow()
+        with self._tx() as s:
+            n = s.execute(
+                update(Run)
+                .where(Run.id == run_id, Run.lease_owner == owner, Run.status == "running")
+                .values(lease_expires_at=now + timedelta(seconds=lease_seconds))
+                .execution_options(synchronize_session=False)
+            ).rowcount
+        return n == 1
+
+    def reclaim_expired(self) -> int:
+        """Expired leases: back to queued (claimable now), or failed when attempts are used up,
+        or cancelled when a cancel was requested. Returns how many runs changed."""
+        now = utcnow()
+        expired = and_(Run.status == "running", Run.lease_expires_at < now)
+        with self._tx() as s:
+            n = s.execute(
+                update(Run)
+                .where(expired, Run.cancel_requested.is_(True))
+                .values(status="cancelled", lease_expires_at=None, finished_at=now)
+                .execution_options(synchronize_session=False)
+            ).rowcount
+            n += s.execute(
+                update(Run)
+                .where(expired, Run.attempts >= Run.max_attempts)
+                .values(
+                    status="failed", lease_expires_at=None, finished_at=now,
+                    error=func.coalesce(Run.error + "\n", "")
+                    + "lease expired on the last attempt (worker lost)",
+                )
+                .execution_options(synchronize_session=False)
+            ).rowcount
+            n += s.execute(
+                update(Run)
+                .where(expired)
+                .values(status="queued", lease_owner=None, lease_expires_at=None, run_after=now)
+                .execution_options(synchronize_session=False)
+            ).rowcount
+        return n
+
+    # -- reporting back ------------------------------------------------------------------
+
+    def _held(self, s: Session, run_id: int, owner: str) -> bool:
+        held = s.scalar(
+            select(Run.id)
+            .where(Run.id == run_id, Run.lease_owner == owner, Run.status == "running")
+            .with_for_update()
+        )
+        return held is not None
+
+    def add_metrics(self, run_id: int, owner: str, metrics: Sequence[Metric]) -> bool:
+        """Append learning-curve points while running; False (nothing written) if stale."""
+        with self._tx() as s:
+            if not self._held(s, run_id, owner):
+                return False
+            self._insert_metrics(s, run_id, metrics)
+        return True
+
+    @staticmethod
+    def _insert_metrics(s: Session, run_id: int, metrics: Sequence[Metric]) -> None:
+        if metrics:
+            s.execute(
+                insert(MetricRow),
+                [{"run_id": run_id, "step": m.step, "name": m.name, "value": m.value}
+                 for m in metrics],
+            )
+
+    def complete(
+        self, run_id: int, owner: str, result: RunResult, metrics: Sequence[Metric] = ()
+    ) -> bool:
+        """CAS running -> succeeded on (id, owner); writes the result and final metrics.
+        False means the lease was lost and nothing was written."""
+        now = utcnow()
+        with self._tx() as s:
+            n = s.execute(
+                update(Run)
+                .where(Run.id == run_id, Run.lease_owner == owner, Run.status == "running")
+                .values(status="succeeded", lease_expires_at=None, finished_at=now)
+                .execution_options(synchronize_session=False)
+            ).rowcount
+            if n != 1:
+                return False
+            s.execute(
+                insert(Result).values(
+                    run_id=run_id, normalized_score=result.normalized_score,
+                    mean_return=result.mean_return, collision_rate=result.collision_rate,
+                    success_rate=result.success_rate, episodes=result.episodes,
+                    returns=list(result.returns), extra=dict(result.extra), created_at=now,
+                )
+            )
+            self._insert_metrics(s, run_id, metrics)
+        return True
+
+    def fail(self, run_id: int, owner: str, error: str, retry_delay_s: float = 5.0) -> str | None:
+        """An application failure: 'queued' again after a backoff while attempts remain,
+        else 'failed' (the error is kept either way); 'cancelled' if a cancel was pending.
+        None if the lease is no longer ours (nothing written)."""
+        now = utcnow()
+        with self._tx() as s:
+            run = s.execute(
+                select(Run.attempts, Run.max_attempts, Run.cancel_requested)
+                .where(Run.id == run_id, Run.lease_owner == owner, Run.status == "running")
+                .with_for_update()
+            ).one_or_none()
+            if run is None:
+                return None
+            values: dict[str, Any] = {"error": error, "lease_expires_at": None}
+            if run.cancel_requested:
+                values.update(status="cancelled", finished_at=now)
+            elif run.attempts >= run.max_attempts:
+                values.update(status="failed", finished_at=now)
+            else:
+                values.update(
+                    status="queued", lease_owner=None,
+                    run_after=now + timedelta(seconds=retry_delay(retry_delay_s, run.attempts)),
+                )
+            s.execute(
+                update(Run).where(Run.id == run_id).values(**values)
+                .execution_options(synchronize_session=False)
+            )
+        return str(values["status"])
+
+    # -- cancellation --------------------------------------------------------------------
+
+    def request_cancel(self, run_id: int) -> str:
+        """queued -> cancelled at once; running -> cancel flag for its dispatcher (status stays
+        'running' until it calls mark_cancelled); finished -> InvalidTransition."""
+        now = utcnow()
+        with self._tx() as s:
+            status = s.scalar(select(Run.status).where(Run.id == run_id).with_for_update())
+            if status is None:
+                raise NotFound("run", run_id)
+            if status in FINISHED_STATUSES:
+                raise InvalidTransition(f"run {run_id} is already {status}; cannot cancel")
+            values: dict[str, Any] = (
+                {"status": "cancelled", "finished_at": now, "cancel_requested": True}
+                if status == "queued" else {"cancel_requested": True}
+            )
+            s.execute(
+                update(Run).where(Run.id == run_id).values(**values)
+                .execution_options(synchronize_session=False)
+            )
+        return "cancelled" if status == "queued" else status
+
+    def cancel_requested(self, owner: str) -> list[int]:
+        with Session(self._engine) as s:
+            return list(
+                s.scalars(
+                    select(Run.id).where(
+                        Run.lease_owner == owner, Run.status == "running",
+                        Run.cancel_requested.is_(True),
+                    ).order_by(Run.id)
+                )
+            )
+
+    def mark_cancelled(self, run_id: int, owner: str) -> bool:
+        now = utcnow()
+        with self._tx() as s:
+            n = s.execute(
+                update(Run)
+                .where(Run.id == run_id, Run.lease_owner == owner, Run.status == "running")
+                .values(status="cancelled", lease_expires_at=None, finished_at=now)
+                .execution_options(synchronize_session=False)
+            ).rowcount
+        return n == 1
+
+    def requeue_sweep(self, sweep_id: int) -> list[int]:
+        """Failed and cancelled runs of a sweep back to queued with fresh attempts; succeeded,
+        queued and running runs are left alone. Returns the requeued ids."""
+        now = utcnow()
+        with self._tx() as s:
+            ids = list(
+                s.scalars(
+                    select(Run.id)
+                    .where(Run.sweep_id == sweep_id, Run.status.in_(("failed", "cancelled")))
+                    .order_by(Run.id).with_for_update()
+                )
+            )
+            if ids:
+                s.execute(
+                    update(Run)
+                    .where(Run.id.in_(ids), Run.status.in_(("failed", "cancelled")))
+                    .values(
+                        status="queued", attempts=0, cancel_requested=False, lease_owner=None,
+                        lease_expires_at=None, run_after=now, finished_at=None,
+                    )
+                    .execution_options(synchronize_session=False)
+                )
+        return ids
+
+    def counts(self) -> dict[str, int]:
+        with Session(self._engine) as s:
+            got = {st: n for st, n in s.execute(select(Run.status, func.count()).group_by(Run.status)).tuples()}
+        return {status: int(got.get(status, 0)) for status in RUN_STATUSES}
+
+    # -- artifacts -----------------------------------------------------------------------
+
+    def record_artifact(
+        self, kind: str, key: str, path: str, size_bytes: int, built_by_run_id: int | None
+    ) -> ArtifactInfo:
+        """Upsert by (kind, key): a rebuilt artifact replaces path, size, builder and time."""
+        for _ in range(3):
+            try:
+                with self._tx() as s:
+                    art = s.scalars(
+                        select(Artifact).where(Artifact.kind == kind, Artifact.key == key)
+                        .with_for_update()
+                    ).one_or_none()
+                    if art is None:
+                        art = Artifact(kind=kind, key=key)
+                        s.add(art)
+                    art.path = path
+                    art.size_bytes = size_bytes
+                    art.built_by_run_id = built_by_run_id
+                    art.created_at = utcnow()
+                    s.flush()
+                    return _artifact_info(art)
+            except IntegrityError:
+                continue  # a concurrent insert of the same key won; update it instead
+        raise RuntimeError(f"could not record artifact {kind}/{key}")
+
+    def find_artifact(self, kind: str, key: str) -> ArtifactInfo | None:
+        with Session(self._engine) as s:
+            art = s.scalars(
+                select(Artifact).where(Artifact.kind == kind, Artifact.key == key)
+            ).one_or_none()
+            return None if art is None else _artifact_info(art)
+
+    def mark_artifact_used(self, kind: str, key: str, run_id: int) -> None:
+        """Record that ``run_id`` used the artifact; idempotent."""
+        with self._tx() as s:
+            art_id = s.scalar(select(Artifact.id).where(Artifact.kind == kind, Artifact.key == key))
+            if art_id is None:
+                raise NotFound("artifact", f"{kind}/{key}")
+            if s.get(Run, run_id) is None:
+                raise NotFound("run", run_id)
+            used = s.scalar(
+                select(ArtifactUse.run_id).where(
+                    ArtifactUse.artifact_id == art_id, ArtifactUse.run_id == run_id
+                )
+            )
+            if used is None:
+                s.add(ArtifactUse(artifact_id=art_id, run_id=run_id, used_at=utcnow()))

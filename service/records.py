@@ -1,0 +1,246 @@
+"""Reads and writes the API needs beyond the queue: storing sweeps, listing runs with their
+results and curves, queue statistics, artifacts and table inputs. SQL only; routes call these."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Mapping
+from datetime import datetime
+from typing import Any
+
+from sqlalchemy import Engine, func, insert, select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from service.errors import Conflict, NotFound
+from service.store import (
+    RUN_CONFIG_COLUMNS,
+    RUN_STATUSES,
+    Artifact,
+    ArtifactUse,
+    MetricRow,
+    Result,
+    Run,
+    Sweep,
+    utcnow,
+    write_engine,
+)
+from service.sweeps import Cell
+
+
+def request_hash(request: Mapping[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(request, sort_keys=True).encode()).hexdigest()
+
+
+def find_idempotent(engine: Engine, key: str, req_hash: str) -> tuple[int, list[int]] | None:
+    """The sweep an earlier request with this Idempotency-Key made, if any; Conflict when the
+    key was used for a different request."""
+    with Session(engine) as s:
+        sweep = s.scalars(select(Sweep).where(Sweep.idempotency_key == key)).one_or_none()
+        if sweep is None:
+            return None
+        if sweep.request_hash != req_hash:
+            raise Conflict("Idempotency-Key was already used for a different sweep request")
+        ids = list(s.scalars(select(Run.id).where(Run.sweep_id == sweep.id).order_by(Run.id)))
+        return sweep.id, ids
+
+
+def create_sweep(
+    engine: Engine, name: str, request: Mapping[str, Any], cells: list[Cell],
+    idempotency_key: str | None, max_attempts: int = 3,
+) -> tuple[int, list[int], bool]:
+    """Store the sweep and one queued run per cell. Returns (id, run ids, created); a racing
+    request with the same Idempotency-Key gets the first one's sweep (created False)."""
+    req_hash = request_hash(request)
+    if idempotency_key is not None:
+        found = find_idempotent(engine, idempotency_key, req_hash)
+        if found is not None:
+            return (*found, False)
+    now = utcnow()
+    try:
+        with Session(write_engine(engine)) as s, s.begin():
+            sweep = Sweep(name=name, request=dict(request), request_hash=req_hash,
+                          idempotency_key=idempotency_key, created_at=now)
+            s.add(sweep)
+            s.flush()
+            rows = []
+            for cell in cells:
+                cfg = cell.config
+                d = cfg.to_dict()
+                rows.append({
+                    "sweep_id": sweep.id, "config": d, "config_hash": cfg.config_hash(),
+                    "group_key": cfg.group_key(), "status": "queued", "attempts": 0,
+                    "max_attempts": max_attempts, "run_after": now, "cancel_requested": False,
+                    "created_at": now, **{c: d[c] for c in RUN_CONFIG_COLUMNS},
+                })
+            if rows:
+                s.execute(insert(Run), rows)
+            ids = list(s.scalars(select(Run.id).where(Run.sweep_id == sweep.id).order_by(Run.id)))
+            sweep_id = sweep.id
+    except IntegrityError:
+        if idempotency_key is None:
+            raise
+        found = find_idempotent(engine, idempotency_key, req_hash)
+        if found is None:
+            raise
+        return (*found, False)
+    return sweep_id, ids, True
+
+
+def _status_counts(s: Session, sweep_id: int | None = None) -> dict[str, int]:
+    q = select(Run.status, func.count()).group_by(Run.status)
+    if sweep_id is not None:
+        q = q.where(Run.sweep_id == sweep_id)
+    got = {st: n for st, n in s.execute(q).tuples()}
+    return {st: int(got.get(st, 0)) for st in RUN_STATUSES}
+
+
+def sweep_summary(engine: Engine, sweep_id: int) -> dict[str, Any]:
+    with Session(engine) as s:
+        sweep = s.get(Sweep, sweep_id)
+        if sweep is None:
+            raise NotFound("sweep", sweep_id)
+        counts = _status_counts(s, sweep_id)
+        return {
+            "id": sweep.id, "name": sweep.name, "created_at": sweep.created_at,
+            "idempotency_key": sweep.idempotency_key, "runs": sum(counts.values()),
+            "counts": counts, "request": sweep.request,
+        }
+
+
+def list_sweeps(engine: Engine, limit: int, offset: int) -> tuple[list[dict[str, Any]], int]:
+    with Session(engine) as s:
+        total = int(s.scalar(select(func.count()).select_from(Sweep)) or 0)
+        sweeps = list(s.scalars(select(Sweep).order_by(Sweep.id).limit(limit).offset(offset)))
+        counts: dict[int, dict[str, int]] = {sw.id: dict.fromkeys(RUN_STATUSES, 0) for sw in sweeps}
+        if sweeps:
+            for sid, st, n in s.execute(
+                select(Run.sweep_id, Run.status, func.count())
+                .where(Run.sweep_id.in_(list(counts))).group_by(Run.sweep_id, Run.status)
+            ):
+                counts[sid][st] = int(n)
+        items = [
+            {"id": sw.id, "name": sw.name, "created_at": sw.created_at,
+             "runs": sum(counts[sw.id].values()), "counts": counts[sw.id]}
+            for sw in sweeps
+        ]
+    return items, total
+
+
+def _run_brief(run: Run) -> dict[str, Any]:
+    return {
+        "id": run.id, "sweep_id": run.sweep_id, "status": run.status, "attempts": run.attempts,
+        "max_attempts": run.max_attempts, "config_hash": run.config_hash,
+        "group_key": run.group_key, "cancel_requested": run.cancel_requested,
+        "error": run.error, "created_at": run.created_at, "started_at": run.started_at,
+        "finished_at": run.finished_at, **{c: getattr(run, c) for c in RUN_CONFIG_COLUMNS},
+    }
+
+
+def list_runs(
+    engine: Engine, filters: Mapping[str, Any], limit: int, offset: int
+) -> tuple[list[dict[str, Any]], int]:
+    """Runs matching every given filter (sweep_id, status, any top-level config field)."""
+    conds = [getattr(Run, k) == v for k, v in filters.items() if v is not None]
+    with Session(engine) as s:
+        total = int(s.scalar(select(func.count()).select_from(Run).where(*conds)) or 0)
+        runs = s.scalars(select(Run).where(*conds).order_by(Run.id).limit(limit).offset(offset))
+        return [_run_brief(r) for r in runs], total
+
+
+def _result_dict(res: Result | None) -> dict[str, Any] | None:
+    if res is None:
+        return None
+    return {
+        "normalized_score": res.normalized_score, "mean_return": res.mean_return,
+        "collision_rate": res.collision_rate, "success_rate": res.success_rate,
+        "episodes": res.episodes, "returns": res.returns, "extra": res.extra,
+        "created_at": res.created_at,
+    }
+
+
+def run_detail(engine: Engine, run_id: int) -> dict[str, Any]:
+    with Session(engine) as s:
+        run = s.get(Run, run_id)
+        if run is None:
+            raise NotFound("run", run_id)
+        res = s.scalars(select(Result).where(Result.run_id == run_id)).one_or_none()
+        curve: dict[str, list[list[float]]] = {}
+        for name, step, value in s.execute(
+            select(MetricRow.name, MetricRow.step, MetricRow.value)
+            .where(MetricRow.run_id == run_id).order_by(MetricRow.name, MetricRow.step, MetricRow.id)
+        ):
+            curve.setdefault(name, []).append([step, value])
+        used = list(s.execute(
+            select(Artifact.kind, Artifact.key).join(ArtifactUse, ArtifactUse.artifact_id == Artifact.id)
+            .where(ArtifactUse.run_id == run_id).order_by(Artifact.kind)
+        ).tuples())
+        return {
+            **_run_brief(run), "config": run.config, "lease_owner": run.lease_owner,
+            "lease_expires_at": run.lease_expires_at, "run_after": run.run_after,
+            "result": _result_dict(res), "curve": curve,
+            "artifacts": [{"kind": k, "key": key} for k, key in used],
+        }
+
+
+def sweep_exists(engine: Engine, sweep_id: int) -> None:
+    with Session(engine) as s:
+        if s.get(Sweep, sweep_id) is None:
+            raise NotFound("sweep", sweep_id)
+
+
+def table_rows(engine: Engine, sweep_id: int, metric: str) -> list[dict[str, Any]]:
+    """One mapping per run of the sweep: its config columns and ``metric`` (None unless the
+    run succeeded with a result)."""
+    sweep_exists(engine, sweep_id)
+    cols = [getattr(Run, c) for c in RUN_CONFIG_COLUMNS]
+    with Session(engine) as s:
+        rows = s.execute(
+            select(*cols, getattr(Result, metric).label("_metric"), Run.status)
+            .outerjoin(Result, Result.run_id == Run.id)
+            .where(Run.sweep_id == sweep_id).order_by(Run.id)
+        ).all()
+    out = []
+    for r in rows:
+        d = {c: getattr(r, c) for c in RUN_CONFIG_COLUMNS}
+        d[metric] = r._metric if r.status == "succeeded" else None
+        out.append(d)
+    return out
+
+
+def queue_stats(engine: Engine) -> dict[str, Any]:
+    now = utcnow()
+    with Session(engine) as s:
+        counts = _status_counts(s)
+        oldest: datetime | None = s.scalar(
+            select(func.min(Run.created_at)).where(Run.status == "queued")
+        )
+    if oldest is not None and oldest.tzinfo is None:
+        oldest = oldest.replace(tzinfo=now.tzinfo)
+    return {
+        "counts": counts,
+        "oldest_queued_age_s": None if oldest is None else max((now - oldest).total_seconds(), 0.0),
+    }
+
+
+def list_artifacts(
+    engine: Engine, kind: str | None, limit: int, offset: int
+) -> tuple[list[dict[str, Any]], int]:
+    conds = [Artifact.kind == kind] if kind is not None else []
+    with Session(engine) as s:
+        total = int(s.scalar(select(func.count()).select_from(Artifact).where(*conds)) or 0)
+        arts = list(s.scalars(select(Artifact).where(*conds).order_by(Artifact.id).limit(limit).offset(offset)))
+        used: dict[int, list[int]] = {a.id: [] for a in arts}
+        if arts:
+            for aid, rid in s.execute(
+                select(ArtifactUse.artifact_id, ArtifactUse.run_id)
+                .where(ArtifactUse.artifact_id.in_(list(used))).order_by(ArtifactUse.run_id)
+            ):
+                used[aid].append(rid)
+        items = [
+            {"id": a.id, "kind": a.kind, "key": a.key, "path": a.path, "size_bytes": a.size_bytes,
+             "built_by_run_id": a.built_by_run_id, "created_at": a.created_at, "used_by": used[a.id]}
+            for a in arts
+        ]
+    return items, total

@@ -1,0 +1,176 @@
+"""Request and response schemas of the REST API (separate from the store's models)."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+RunStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
+ArtifactKind = Literal["dataset", "goal_model", "policy"]
+Scalar = str | int | float | bool | None
+AxisValue = Scalar | dict[str, Any] | list[Scalar | dict[str, Any]]
+
+
+class SweepRequest(BaseModel):
+    """A sweep: ``base`` config fields, and a grid (axis -> value or values, or a list of such
+    mappings whose union is taken). Dotted axes override inside a group: ``policy.steps``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(min_length=1, max_length=200, pattern=r"^[^\x00-\x1f]*$")
+    base: dict[str, Any] = Field(default_factory=dict)
+    grid: dict[str, AxisValue] | list[dict[str, AxisValue]] = Field(default_factory=dict)
+
+
+class SweepCreated(BaseModel):
+    id: int
+    run_ids: list[int]
+    runs: int
+
+
+class StatusCounts(BaseModel):
+    queued: int
+    running: int
+    succeeded: int
+    failed: int
+    cancelled: int
+
+
+class SweepBrief(BaseModel):
+    id: int
+    name: str
+    created_at: datetime
+    runs: int
+    counts: StatusCounts
+
+
+class SweepDetail(SweepBrief):
+    idempotency_key: str | None
+    request: dict[str, Any]
+
+
+class SweepPage(BaseModel):
+    items: list[SweepBrief]
+    total: int
+    limit: int
+    offset: int
+
+
+class RunBrief(BaseModel):
+    id: int
+    sweep_id: int | None
+    status: RunStatus
+    attempts: int
+    max_attempts: int
+    config_hash: str
+    group_key: str
+    cancel_requested: bool
+    error: str | None
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    task: str
+    quality: str
+    algo: str
+    label: str
+    horizon: int | None
+    goal_period: int | None
+    goal_noise_prob: float | None
+    beta: float | None
+    prior_weight: float | None
+    goal_model: str | None
+    preset: str
+    seed: int
+
+
+class RunPage(BaseModel):
+    items: list[RunBrief]
+    total: int
+    limit: int
+    offset: int
+
+
+class ResultOut(BaseModel):
+    normalized_score: float
+    mean_return: float
+    collision_rate: float
+    success_rate: float
+    episodes: int
+    returns: list[float]
+    extra: dict[str, Any]
+    created_at: datetime
+
+
+class ArtifactRef(BaseModel):
+    kind: str
+    key: str
+
+
+class RunDetail(RunBrief):
+    config: dict[str, Any]
+    lease_owner: str | None
+    lease_expires_at: datetime | None
+    run_after: datetime
+    result: ResultOut | None
+    curve: dict[str, list[tuple[int, float]]] = Field(
+        description="learning curves: metric name -> [[step, value], ...]"
+    )
+    artifacts: list[ArtifactRef]
+
+
+class CancelOut(BaseModel):
+    id: int
+    status: RunStatus
+    cancel_requested: bool
+
+
+class RetryOut(BaseModel):
+    sweep_id: int
+    requeued: list[int]
+
+
+class CellOut(BaseModel):
+    mean: float
+    std: float | None = Field(description="sample std (ddof=1); null when n = 1")
+    n: int
+
+
+class TableOut(BaseModel):
+    metric: str
+    rows: list[str]
+    cols: list[str]
+    row_values: list[list[Scalar]]
+    col_values: list[list[Scalar]]
+    cells: list[list[CellOut | None]]
+    std: str
+
+
+class ArtifactOut(BaseModel):
+    id: int
+    kind: str
+    key: str
+    path: str
+    size_bytes: int
+    built_by_run_id: int | None
+    created_at: datetime
+    used_by: list[int]
+
+
+class ArtifactPage(BaseModel):
+    items: list[ArtifactOut]
+    total: int
+    limit: int
+    offset: int
+
+
+class QueueOut(BaseModel):
+    counts: StatusCounts
+    oldest_queued_age_s: float | None
+
+
+class Health(BaseModel):
+    status: Literal["ok"]
+    database: str
+    revision: str | None

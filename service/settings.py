@@ -1,0 +1,44 @@
+"""Service settings, read from HIGOC_* environment variables (pydantic-settings).
+
+The app factory and the CLI take a Settings object; nothing reads the environment at import.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+DEFAULT_DATABASE_URL = "sqlite:///./var/higoc.db"
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="HIGOC_", frozen=True, extra="ignore")
+
+    database_url: str = Field(DEFAULT_DATABASE_URL, description="SQLAlchemy URL; SQLite or PostgreSQL")
+    api_token: SecretStr | None = Field(
+        None, description="bearer token for mutating endpoints; required to listen beyond loopback"
+    )
+    max_runs: int = Field(5000, ge=1, description="most cells one sweep may expand to")
+    max_body_bytes: int = Field(1 << 20, ge=1024, description="largest request body accepted")
+    artifacts: Path = Field(Path("./var/artifacts"), description="artifact root (reported only)")
+
+    @field_validator("api_token")
+    @classmethod
+    def _token_not_blank(cls, token: SecretStr | None) -> SecretStr | None:
+        # An empty HIGOC_API_TOKEN= would otherwise look like "auth on" while accepting "Bearer ".
+        if token is not None and not token.get_secret_value().strip():
+            return None
+        return token
+
+    @field_validator("database_url")
+    @classmethod
+    def _known_backend(cls, url: str) -> str:
+        if not (url.startswith("sqlite") or url.startswith("postgresql")):
+            raise ValueError("database_url must be a sqlite:// or postgresql:// SQLAlchemy URL")
+        return url
+
+    @property
+    def token(self) -> str | None:
+        return self.api_token.get_secret_value() if self.api_token is not None else None

@@ -1,0 +1,218 @@
+"""Ablation tables: results of a sweep's runs aggregated over seeds, like the paper's Table I.
+
+Each cell is mean ± one sample standard deviation (ddof = 1, as the paper's error bars) and
+n, over the succeeded runs whose row and column fields match. With n = 1 the std is undefined
+and reported as missing (null / empty / "-"), never 0. Cells without any result are missing,
+never zero. Pure: takes rows of (config fields, metric value), renders JSON, CSV, Markdown or
+LaTeX (booktabs).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import statistics
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from service.store import RUN_CONFIG_COLUMNS
+
+TABLE_FIELDS: tuple[str, ...] = RUN_CONFIG_COLUMNS
+METRICS: tuple[str, ...] = ("normalized_score", "mean_return", "collision_rate", "success_rate")
+FORMATS: tuple[str, ...] = ("json", "csv", "markdown", "latex")
+STD_NOTE = "mean ± sample std (ddof=1) over seeds; std missing when n = 1"
+DEFAULT_DIGITS: dict[str, int] = {
+    "normalized_score": 1, "mean_return": 1, "collision_rate": 3, "success_rate": 3,
+}
+
+Key = tuple[Any, ...]
+
+
+@dataclass(frozen=True)
+class CellStats:
+    mean: float
+    std: float | None
+    n: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"mean": self.mean, "std": self.std, "n": self.n}
+
+
+@dataclass(frozen=True)
+class Table:
+    metric: str
+    rows: tuple[str, ...]
+    cols: tuple[str, ...]
+    row_keys: list[Key]
+    col_keys: list[Key]
+    cells: dict[tuple[Key, Key], CellStats]
+
+    def cell(self, r: Key, c: Key) -> CellStats | None:
+        return self.cells.get((r, c))
+
+
+def _order(values: Iterable[Any]) -> list[Any]:
+    """Numbers numerically, strings in order of first appearance (the sweep's own order),
+    None last."""
+    seen: list[Any] = []
+    for v in values:
+        if v not in seen:
+            seen.append(v)
+    nums = sorted(v for v in seen if isinstance(v, int | float) and not isinstance(v, bool))
+    others = [v for v in seen if v is not None and v not in nums]
+    return nums + others + ([None] if None in seen else [])
+
+
+def _ordered_keys(keys: list[Key]) -> list[Key]:
+    if not keys:
+        return []
+    orders = [_order(k[i] for k in keys) for i in range(len(keys[0]))]
+    unique = list(dict.fromkeys(keys))
+    return sorted(unique, key=lambda k: tuple(orders[i].index(v) for i, v in enumerate(k)))
+
+
+def stats(values: Sequence[float]) -> CellStats:
+    n = len(values)
+    mean = math.fsum(values) / n
+    std = statistics.stdev(values) if n > 1 else None
+    return CellStats(mean, std, n)
+
+
+def build_table(
+    runs: Iterable[Mapping[str, Any]], metric: str, rows: Sequence[str], cols: Sequence[str]
+) -> Table:
+    """``runs``: one mapping per run of the sweep with its config fields and ``metric``
+    (None when the run has no result). Every run's row/col values appear in the table, so
+    cells of unfinished runs show as missing."""
+    row_keys: list[Key] = []
+    col_keys: list[Key] = []
+    groups: dict[tuple[Key, Key], list[float]] = {}
+    for run in runs:
+        r = tuple(run.get(f) for f in rows)
+        c = tuple(run.get(f) for f in cols)
+        row_keys.append(r)
+        col_keys.append(c)
+        value = run.get(metric)
+        if value is not None:
+            groups.setdefault((r, c), []).append(float(value))
+    return Table(
+        metric, tuple(rows), tuple(cols), _ordered_keys(row_keys), _ordered_keys(col_keys),
+        {k: stats(v) for k, v in groups.items()},
+    )
+
+
+def _label(value: Any) -> str:
+    return "-" if value is None else str(value)
+
+
+def _col_title(key: Key) -> str:
+    return ", ".join(_label(v) for v in key)
+
+
+def _fmt(x: float, digits: int) -> str:
+    return f"{x:.{digits}f}"
+
+
+def to_json(t: Table) -> dict[str, Any]:
+    return {
+        "metric": t.metric,
+        "rows": list(t.rows),
+        "cols": list(t.cols),
+        "row_values": [list(k) for k in t.row_keys],
+        "col_values": [list(k) for k in t.col_keys],
+        "cells": [
+            [None if (s := t.cell(r, c)) is None else s.to_dict() for c in t.col_keys]
+            for r in t.row_keys
+        ],
+        "std": "sample (ddof=1); null when n = 1",
+    }
+
+
+def to_csv(t: Table) -> str:
+    """Long format: one line per (row, column) pair; missing cells have empty mean/std, n 0."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow([*t.rows, *t.cols, f"{t.metric}_mean", f"{t.metric}_std", "n"])
+    for r in t.row_keys:
+        for c in t.col_keys:
+            s = t.cell(r, c)
+            row_vals = ["" if v is None else v for v in (*r, *c)]
+            if s is None:
+                w.writerow([*row_vals, "", "", 0])
+            else:
+                w.writerow([*row_vals, repr(s.mean), "" if s.std is None else repr(s.std), s.n])
+    return buf.getvalue()
+
+
+def to_markdown(t: Table, digits: int) -> str:
+    head = [*t.rows, *(_col_title(c) for c in t.col_keys)]
+    lines = [
+        "| " + " | ".join(head) + " |",
+        "|" + "|".join(["---"] * len(t.rows) + ["---:"] * len(t.col_keys)) + "|",
+    ]
+    for r in t.row_keys:
+        cells = []
+        for c in t.col_keys:
+            s = t.cell(r, c)
+            if s is None:
+                cells.append("-")
+            elif s.std is None:
+                cells.append(f"{_fmt(s.mean, digits)} (n=1)")
+            else:
+                cells.append(f"{_fmt(s.mean, digits)} ± {_fmt(s.std, digits)} (n={s.n})")
+        lines.append("| " + " | ".join([*(_label(v) for v in r), *cells]) + " |")
+    lines.append("")
+    lines.append(f"{t.metric}: {STD_NOTE}.")
+    return "\n".join(lines) + "\n"
+
+
+_LATEX_SPECIAL = {
+    "\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_",
+    "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}",
+}
+
+
+def latex_escape(text: str) -> str:
+    return "".join(_LATEX_SPECIAL.get(ch, ch) for ch in text)
+
+
+def to_latex(t: Table, digits: int) -> str:
+    """A booktabs tabular (needs \\usepackage{booktabs}); cells $mean \\pm std$, "-" missing."""
+    spec = "l" * len(t.rows) + "r" * len(t.col_keys)
+    head = [latex_escape(f.replace("_", " ")) for f in t.rows]
+    head += [latex_escape(_col_title(c)) for c in t.col_keys]
+    lines = [
+        "% " + latex_escape(t.metric) + ": " + STD_NOTE.replace("±", "$\\pm$"),
+        f"\\begin{{tabular}}{{{spec}}}",
+        "\\toprule",
+        " & ".join(head) + " \\\\",
+        "\\midrule",
+    ]
+    for r in t.row_keys:
+        cells = []
+        for c in t.col_keys:
+            s = t.cell(r, c)
+            if s is None:
+                cells.append("-")
+            elif s.std is None:
+                cells.append(f"${_fmt(s.mean, digits)}$")
+            else:
+                cells.append(f"${_fmt(s.mean, digits)} \\pm {_fmt(s.std, digits)}$")
+        lines.append(" & ".join([*(latex_escape(_label(v)) for v in r), *cells]) + " \\\\")
+    lines += ["\\bottomrule", "\\end{tabular}"]
+    return "\n".join(lines) + "\n"
+
+
+def render(t: Table, fmt: str, digits: int | None = None) -> str | dict[str, Any]:
+    d = DEFAULT_DIGITS.get(t.metric, 2) if digits is None else digits
+    if fmt == "json":
+        return to_json(t)
+    if fmt == "csv":
+        return to_csv(t)
+    if fmt == "markdown":
+        return to_markdown(t, d)
+    if fmt == "latex":
+        return to_latex(t, d)
+    raise ValueError(f"format must be one of {', '.join(FORMATS)}")
