@@ -1,0 +1,136 @@
+"""Fixtures of the workers tests: ONE local Ray for the session (loopback, 2 CPUs, files under
+a short temp dir), a fresh migrated SQLite store per test, and helpers to queue runs and to
+drive a dispatcher until the queue is drained."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # worker_fakes, for subprocesses too
+
+import ray  # noqa: E402
+from sqlalchemy import select  # noqa: E402
+from sqlalchemy.orm import Session  # noqa: E402
+
+from higoc.config import ExperimentConfig  # noqa: E402
+from service.queue import RunQueue  # noqa: E402
+from service.store import Result, Run, Sweep, make_engine, upgrade  # noqa: E402
+from workers import ray_runtime  # noqa: E402
+from workers.dispatcher import Dispatcher, DispatcherSettings  # noqa: E402
+
+WORKERS_TEST_DIR = Path(__file__).resolve().parent
+REPO = WORKERS_TEST_DIR.parent.parent
+
+
+@pytest.fixture(scope="session")
+def short_tmp() -> Iterator[Path]:
+    """A short absolute dir (Ray's unix socket paths must stay under 107 characters)."""
+    path = Path(tempfile.mkdtemp(prefix="hgw-", dir="/tmp"))
+    yield path
+    shutil.rmtree(path, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def ray_session(short_tmp: Path) -> Iterator[ray_runtime.RayConnection]:
+    os.environ.pop("RAY_ADDRESS", None)
+    conn = ray_runtime.connect(num_cpus=2, temp_dir=short_tmp / "ray")
+    yield conn
+    ray_runtime.shutdown()
+
+
+@dataclass
+class Store:
+    url: str
+    queue: RunQueue
+    artifacts: Path
+    markers: Path
+    root: Path
+
+    def engine(self) -> Any:
+        return self.queue._engine
+
+    def add_sweep(self, configs: list[dict[str, Any]], name: str = "t", max_attempts: int = 3) -> list[int]:
+        """Queue one run per config (resolved as the API would store it); returns their ids."""
+        with Session(self.engine()) as s, s.begin():
+            sweep = Sweep(name=name, request={"configs": configs}, request_hash=name)
+            s.add(sweep)
+            s.flush()
+            ids = []
+            for raw in configs:
+                cfg = ExperimentConfig.model_validate(raw)
+                d = cfg.to_dict()
+                run = Run(
+                    sweep_id=sweep.id, config=d, config_hash=cfg.config_hash(),
+                    group_key=cfg.group_key(), max_attempts=max_attempts,
+                    **{k: d[k] for k in ("task", "quality", "algo", "label", "horizon",
+                                         "goal_period", "goal_noise_prob", "beta",
+                                         "prior_weight", "goal_model", "preset", "seed")},
+                )
+                s.add(run)
+                s.flush()
+                ids.append(run.id)
+        return ids
+
+    def runs(self, ids: list[int]) -> dict[int, Run]:
+        with Session(self.engine()) as s:
+            return {r.id: r for r in s.scalars(select(Run).where(Run.id.in_(ids)))}
+
+    def results(self, ids: list[int]) -> dict[int, list[Result]]:
+        with Session(self.engine()) as s:
+            out: dict[int, list[Result]] = {i: [] for i in ids}
+            for r in s.scalars(select(Result).where(Result.run_id.in_(ids))):
+                out[r.run_id].append(r)
+            return out
+
+
+@pytest.fixture
+def store(tmp_path: Path) -> Store:
+    url = f"sqlite:///{tmp_path / 'higoc.db'}"
+    upgrade(url)
+    return Store(url, RunQueue(make_engine(url)), tmp_path / "artifacts", tmp_path / "markers", tmp_path)
+
+
+FAST = DispatcherSettings(lease_s=6.0, poll_s=0.1, reclaim_every_s=0.5, retry_base_s=0.2)
+
+
+def drain(dispatcher: Dispatcher, store: Store, ids: list[int], timeout_s: float = 90.0) -> dict[int, Run]:
+    """Step `dispatcher` until every run in `ids` is finished; returns the runs."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        dispatcher.step()
+        runs = store.runs(ids)
+        if all(r.status in ("succeeded", "failed", "cancelled") for r in runs.values()):
+            return runs
+    raise AssertionError(f"runs not finished in {timeout_s} s: {[(r.id, r.status) for r in store.runs(ids).values()]}")
+
+
+def run_in_thread(dispatcher: Dispatcher) -> tuple[threading.Event, threading.Thread]:
+    stop = threading.Event()
+    t = threading.Thread(target=dispatcher.run, args=(stop,), daemon=True)
+    t.start()
+    return stop, t
+
+
+def wait_for(predicate: Any, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+def smoke(**fields: Any) -> dict[str, Any]:
+    return {"task": "roundabout", "preset": "smoke", **fields}

@@ -1,0 +1,324 @@
+"""The dispatcher: claims runs from the store's queue, runs their stages on Ray, writes back.
+
+It only does concurrency: every change to a run goes through service.queue.RunQueue (claim,
+renew, complete, fail, cancel), never SQL of its own. Ray tasks return their results here;
+they never open the database. Attempts are counted in the store; Ray's own retries cover
+crashed worker processes only. A dispatcher that dies leaves leases that expire, and the next
+dispatcher (or another one beside it) takes the runs over; a stale completion is dropped by
+the queue's compare-and-set, so no run gets two results.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import threading
+import time
+import traceback
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from higoc.config import ExperimentConfig
+from service.queue import ClaimedRun, Metric, RunQueue, RunResult, retry_delay
+from workers.stages import StageBuild, StageCache, StageHandle, StageOutput, StagePlan, plan_run
+from workers.tasks import STAGE_KINDS, Pipeline, RealPipeline
+
+import ray
+
+log = logging.getLogger("higoc.dispatcher")
+
+
+@dataclass(frozen=True)
+class DispatcherSettings:
+    """Timing and capacity of the dispatcher loop."""
+
+    lease_s: float = 60.0  # a run's lease; renewed every lease_s / 3 while it runs
+    poll_s: float = 0.5  # longest wait for a Ray result before looking at the queue again
+    reclaim_every_s: float = 5.0
+    retry_base_s: float = 5.0  # backoff of application failures; the queue doubles it per attempt
+    runs_per_cpu: int = 2  # runs held per cluster CPU, so CPUs stay busy while runs share a stage
+    max_runs: int | None = None  # fixed cap on runs held, overriding runs_per_cpu
+    ray_max_retries: int = 3  # Ray's retries of a crashed worker process, per stage task
+
+    def __post_init__(self) -> None:
+        if self.lease_s <= 0 or self.poll_s <= 0:
+            raise ValueError("lease_s and poll_s: must be > 0")
+        if self.max_runs is not None and self.max_runs < 1:
+            raise ValueError(f"max_runs: must be >= 1, got {self.max_runs}")
+
+
+@dataclass
+class LiveRun:
+    """A run this dispatcher holds the lease of."""
+
+    claim: ClaimedRun
+    cfg: ExperimentConfig
+    plan: StagePlan
+    outputs: dict[str, StageOutput] = field(default_factory=dict)
+    handles: dict[str, StageHandle] = field(default_factory=dict)
+    renewed_at: float = field(default_factory=time.monotonic)
+
+    @property
+    def id(self) -> int:
+        return self.claim.id
+
+    def done(self) -> bool:
+        return all(kind in self.outputs for kind, _ in self.plan.stages)
+
+
+def default_owner() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+
+
+class Dispatcher:
+    """One dispatcher loop over a RunQueue and a connected Ray."""
+
+    def __init__(
+        self,
+        queue: RunQueue,
+        artifacts_root: str | Path,
+        settings: DispatcherSettings | None = None,
+        pipeline: Pipeline | None = None,
+        owner: str | None = None,
+    ) -> None:
+        self.queue = queue
+        self.settings = settings or DispatcherSettings()
+        self.owner = owner or default_owner()
+        self.cache = StageCache(
+            queue, artifacts_root, pipeline or RealPipeline(), self.settings.ray_max_retries
+        )
+        self.live: dict[int, LiveRun] = {}
+        self.counts = {"completed": 0, "failed": 0, "cancelled": 0, "stale": 0, "lost": 0}
+        self._last_reclaim = 0.0
+        self._capacity = 0
+        self._capacity_at = 0.0
+
+    # -- the loop ------------------------------------------------------------------------
+
+    def run(self, stop: threading.Event) -> None:
+        """Work until `stop` is set; then stop claiming and return, cancelling nothing.
+
+        What is in flight is left to its leases: they expire and another dispatcher (or
+        this one, restarted) takes the runs over.
+        """
+        log.info("dispatcher %s started", self.owner)
+        while not stop.is_set():
+            try:
+                self.step(stop)
+            except Exception:
+                # a database hiccup (locked, connection reset) must not end the loop: the
+                # leases of what runs survive a few seconds' pause
+                log.exception("dispatcher step failed; retrying")
+                stop.wait(min(5.0, self.settings.lease_s / 6))
+        log.info(
+            "dispatcher %s stopping with %d run(s) in flight; their leases will expire",
+            self.owner, len(self.live),
+        )
+
+    def step(self, stop: threading.Event | None = None) -> None:
+        """One iteration: reclaim, claim, honour cancellations, renew, collect results."""
+        now = time.monotonic()
+        if now - self._last_reclaim >= self.settings.reclaim_every_s:
+            self._last_reclaim = now
+            n = self.queue.reclaim_expired()
+            if n:
+                log.info("reclaimed %d run(s) with expired leases", n)
+        if stop is None or not stop.is_set():
+            self._claim()
+        self._cancellations()
+        self._renew()
+        self._collect(stop)
+
+    def capacity(self) -> int:
+        if self.settings.max_runs is not None:
+            return self.settings.max_runs
+        now = time.monotonic()
+        if now - self._capacity_at > 30.0 or self._capacity == 0:
+            cpus = int(ray.cluster_resources().get("CPU", 0))
+            self._capacity = max(1, cpus * self.settings.runs_per_cpu)
+            self._capacity_at = now
+        return self._capacity
+
+    def _claim(self) -> None:
+        free = self.capacity() - len(self.live)
+        if free <= 0:
+            return
+        for claim in self.queue.claim(self.owner, self.settings.lease_s, limit=free):
+            self._start(claim)
+
+    def _start(self, claim: ClaimedRun) -> None:
+        try:
+            cfg = ExperimentConfig.model_validate(claim.config)
+            plan = plan_run(cfg)
+        except Exception:
+            self._fail_run_claim(claim, f"invalid config:\n{traceback.format_exc()}")
+            return
+        run = LiveRun(claim, cfg, plan)
+        self.live[run.id] = run
+        cfg_dict = cfg.to_dict()
+        log.info("run %d (attempt %d/%d) claimed", run.id, claim.attempts, claim.max_attempts)
+        try:
+            eval_key = plan.stages[-1][1]
+            if (("evaluation", eval_key) not in self.cache.in_flight
+                    and (found := self.cache.lookup("evaluation", eval_key)) is not None):
+                # evaluated before (another sweep, an earlier dispatcher): nothing to build
+                self.queue.mark_artifact_used("evaluation", eval_key, run.id)
+                for kind, key in plan.stages[:-1]:
+                    run.outputs[kind] = self.cache.recorded(kind, key, run.id)
+                run.outputs["evaluation"] = found
+                self._complete(run)
+                return
+            for kind, key in plan.stages:
+                upstream = {name: run.handles[name] for name in plan.inputs[kind]}
+                handle = self.cache.acquire(kind, key, run.id, cfg_dict, upstream)
+                run.handles[kind] = handle
+                if isinstance(handle, StageOutput):
+                    run.outputs[kind] = handle
+        except Exception:
+            self._fail(run, f"could not start its stages:\n{traceback.format_exc()}")
+            return
+        if run.done():
+            self._complete(run)  # everything was built before: reuse only
+
+    # -- cancellation, leases ------------------------------------------------------------
+
+    def _cancellations(self) -> None:
+        for run_id in self.queue.cancel_requested(self.owner):
+            run = self.live.get(run_id)
+            if run is not None:
+                self._release(run)
+            if self.queue.mark_cancelled(run_id, self.owner):
+                self.counts["cancelled"] += 1
+                log.info("run %d cancelled", run_id)
+
+    def _renew(self) -> None:
+        now = time.monotonic()
+        every = self.settings.lease_s / 3
+        for run in list(self.live.values()):
+            if now - run.renewed_at < every:
+                continue
+            if self.queue.renew(run.id, self.owner, self.settings.lease_s):
+                run.renewed_at = now
+            else:
+                # the lease expired and someone else may hold the run: stop working on it
+                log.warning("run %d: lease lost; dropping it", run.id)
+                self.counts["lost"] += 1
+                self._release(run)
+
+    def _release(self, run: LiveRun) -> None:
+        """Forget `run` and cancel the builds only it waits on (downstream first)."""
+        self.live.pop(run.id, None)
+        for kind in reversed(STAGE_KINDS):
+            handle = run.handles.get(kind)
+            if isinstance(handle, StageBuild):
+                self.cache.release(handle.kind, handle.key, run.id)
+
+    # -- results -------------------------------------------------------------------------
+
+    def _collect(self, stop: threading.Event | None) -> None:
+        refs = self.cache.pending_refs()
+        if not refs:
+            if stop is not None:
+                stop.wait(self.settings.poll_s)
+            else:
+                time.sleep(self.settings.poll_s)
+            return
+        ready, _ = ray.wait(refs, num_returns=1, timeout=self.settings.poll_s)
+        if not ready:
+            return
+        ready, _ = ray.wait(refs, num_returns=len(refs), timeout=0)
+        builds = [b for b in (self.cache.build_for(r) for r in ready) if b is not None]
+        # upstream before downstream, so a run's outputs fill in chain order
+        builds.sort(key=lambda b: STAGE_KINDS.index(b.kind))
+        for build in builds:
+            users = [self.live[u] for u in sorted(build.users) if u in self.live]
+            outcome = self.cache.finish(build)
+            if isinstance(outcome, BaseException):
+                log.warning("build %s %s failed: %s", build.kind, build.key, _first_line(outcome))
+                for run in users:
+                    self._fail(run, f"stage {build.kind} {build.key} failed:\n{_error_text(outcome)}")
+                continue
+            for run in users:
+                run.outputs[build.kind] = outcome
+                run.handles[build.kind] = outcome
+        for run in [r for r in self.live.values() if r.done()]:
+            self._complete(run)
+
+    def _complete(self, run: LiveRun) -> None:
+        self.live.pop(run.id, None)
+        evaluation = run.outputs["evaluation"]
+        result = evaluation.result or {}
+        metrics: list[Metric] = []
+        for kind, _ in run.plan.stages:
+            metrics.extend(Metric(step, name, value) for name, step, value in run.outputs[kind].metrics)
+        extra = {k: v for k, v in result.items() if k not in _RESULT_FIELDS}
+        extra["stage_keys"] = {kind: key for kind, key in run.plan.stages}
+        extra["reused"] = [kind for kind, _ in run.plan.stages if not run.outputs[kind].built]
+        run_result = RunResult(
+            normalized_score=float(result["normalized_score"]),
+            mean_return=float(result["mean_return"]),
+            collision_rate=float(result["collision_rate"]),
+            success_rate=float(result["success_rate"]),
+            episodes=int(result["episodes"]),
+            returns=[float(r) for r in result["returns"]],
+            extra=_jsonable(extra),
+        )
+        if self.queue.complete(run.id, self.owner, run_result, metrics):
+            self.counts["completed"] += 1
+            log.info(
+                "run %d succeeded: normalized_score %.1f, collision_rate %.2f",
+                run.id, run_result.normalized_score, run_result.collision_rate,
+            )
+        else:
+            # our lease expired and the run moved on; the queue kept the other result
+            self.counts["stale"] += 1
+            log.warning("run %d: result dropped, the lease was stale", run.id)
+
+    def _fail(self, run: LiveRun, error: str) -> None:
+        self._release(run)
+        self._fail_run_claim(run.claim, error)
+
+    def _fail_run_claim(self, claim: ClaimedRun, error: str) -> None:
+        delay = retry_delay(self.settings.retry_base_s, claim.attempts)
+        status = self.queue.fail(claim.id, self.owner, error, retry_delay_s=self.settings.retry_base_s)
+        if status is None:
+            self.counts["stale"] += 1
+            log.warning("run %d: failure dropped, the lease was stale", claim.id)
+            return
+        if status == "failed":
+            self.counts["failed"] += 1
+        log.warning(
+            "run %d attempt %d/%d failed -> %s%s", claim.id, claim.attempts, claim.max_attempts,
+            status, f" (retry in {delay:.0f} s)" if status != "failed" else "",
+        )
+
+
+_RESULT_FIELDS = frozenset(
+    {"normalized_score", "mean_return", "collision_rate", "success_rate", "episodes", "returns"}
+)
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return text[0] if text else type(exc).__name__
+
+
+def _error_text(exc: BaseException) -> str:
+    # a RayTaskError's str() carries the remote traceback; others get their local one
+    text = str(exc)
+    if "Traceback" in text:
+        return text
+    return "".join(traceback.format_exception(exc)).strip()
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, (str, int, float, bool)) or value is None:
+        return value
+    return str(value)

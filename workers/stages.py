@@ -1,0 +1,241 @@
+"""The stage cache: one artifact per stage key, built once, shared while in flight, reused after.
+
+A run's chain is dataset -> goal model -> policy -> evaluation (DESIGN.md "Stages"). For each
+stage the dispatcher asks `acquire`: an artifact recorded in the store whose file passes the
+pipeline's check is reused; a build already in flight is joined (its ObjectRef is shared, so
+runs that need it at the same time build it once); otherwise a Ray task is submitted. Files
+live at <artifacts>/<kind>/<key><ext>; a missing or corrupt file is rebuilt, never used.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+from higoc.config import ExperimentConfig
+from workers.tasks import EXTENSIONS, STAGE_KINDS, Pipeline, read_evaluation, read_metrics, run_stage
+
+import ray
+
+log = logging.getLogger("higoc.stages")
+
+MetricRow = tuple[str, int, float]
+
+
+class ArtifactStore(Protocol):
+    """The artifact half of service.queue.RunQueue that the cache uses."""
+
+    def record_artifact(
+        self, kind: str, key: str, path: str, size_bytes: int, built_by_run_id: int | None
+    ) -> Any: ...
+
+    def find_artifact(self, kind: str, key: str) -> Any: ...
+
+    def mark_artifact_used(self, kind: str, key: str, run_id: int) -> Any: ...
+
+
+@dataclass(frozen=True)
+class StageOutput:
+    """A finished stage: its artifact and the curve it was trained with."""
+
+    kind: str
+    key: str
+    path: str
+    size_bytes: int
+    metrics: tuple[MetricRow, ...]
+    result: dict[str, Any] | None = None  # evaluation only
+    built: bool = False  # True: built by this dispatcher now; False: reused from the store
+
+    def as_task_arg(self) -> dict[str, Any]:
+        return {"path": self.path}
+
+
+@dataclass
+class StageBuild:
+    """A stage in flight: one Ray task, whichever live runs wait on it."""
+
+    kind: str
+    key: str
+    path: str
+    ref: Any  # ray.ObjectRef
+    builder_run_id: int
+    users: set[int] = field(default_factory=set)
+
+
+StageHandle = StageOutput | StageBuild
+
+
+@dataclass(frozen=True)
+class StagePlan:
+    """What one run needs: (kind, key) per stage in order, and each stage's inputs."""
+
+    stages: tuple[tuple[str, str], ...]
+    inputs: dict[str, tuple[str, ...]]  # kind -> upstream kinds it reads
+
+
+def plan_run(cfg: ExperimentConfig) -> StagePlan:
+    """The stage chain of a config, with exactly the dependencies its stage keys hash.
+
+    The policy reads the goal model only where its key includes it (HiGoC with eta > 0), so
+    HiGoC-no-noise and IRIS policies train beside their goal model, not after it.
+    """
+    stages: list[tuple[str, str]] = [("dataset", cfg.dataset_key())]
+    inputs: dict[str, tuple[str, ...]] = {"dataset": ()}
+    gm_key = cfg.goal_model_key()
+    if gm_key is not None:
+        stages.append(("goal_model", gm_key))
+        inputs["goal_model"] = ("dataset",)
+    policy_uses_goal_model = cfg.algo == "higoc" and (cfg.goal_noise_prob or 0) > 0
+    stages.append(("policy", cfg.policy_key()))
+    inputs["policy"] = ("dataset", "goal_model") if policy_uses_goal_model else ("dataset",)
+    stages.append(("evaluation", cfg.evaluation_key()))
+    inputs["evaluation"] = ("dataset", "goal_model", "policy") if gm_key else ("dataset", "policy")
+    return StagePlan(tuple(stages), inputs)
+
+
+class StageCache:
+    """Shares and reuses stage artifacts; the dispatcher's only way to start a Ray task."""
+
+    def __init__(
+        self,
+        store: ArtifactStore,
+        artifacts_root: str | Path,
+        pipeline: Pipeline,
+        max_retries: int = 3,
+    ) -> None:
+        self.store = store
+        self.root = Path(artifacts_root).resolve()
+        self.pipeline = pipeline
+        self.max_retries = max_retries
+        self.in_flight: dict[tuple[str, str], StageBuild] = {}
+        # (kind, key) -> (path, size, mtime_ns) of a file that passed the check: a changed or
+        # deleted file no longer matches and is checked (or rebuilt) again
+        self._checked: dict[tuple[str, str], tuple[str, int, int]] = {}
+        self.builds_submitted: dict[str, int] = {kind: 0 for kind in STAGE_KINDS}
+
+    def artifact_path(self, kind: str, key: str) -> Path:
+        return self.root / kind / f"{key}{EXTENSIONS[kind]}"
+
+    # -- lookups -------------------------------------------------------------------------
+
+    def lookup(self, kind: str, key: str) -> StageOutput | None:
+        """The recorded artifact for (kind, key) if its file is there and passes the check."""
+        info = self.store.find_artifact(kind, key)
+        if info is None:
+            return None
+        path = str(info.path)
+        try:
+            st = os.stat(path)
+        except OSError:
+            log.warning("artifact %s %s recorded at %s is missing: rebuilding", kind, key, path)
+            return None
+        stamp = (path, st.st_size, st.st_mtime_ns)
+        if self._checked.get((kind, key)) != stamp:
+            try:
+                self.pipeline.check(kind, path)
+            except Exception as exc:  # any failure of the check means "do not use"
+                log.warning("artifact %s %s at %s is unusable (%s): rebuilding", kind, key, path, exc)
+                return None
+            self._checked[(kind, key)] = stamp
+        result = read_evaluation(path) if kind == "evaluation" else None
+        return StageOutput(kind, key, path, st.st_size, tuple(read_metrics(path)), result)
+
+    def recorded(self, kind: str, key: str, run_id: int) -> StageOutput:
+        """An upstream stage of a reused evaluation: noted as used, not checked or rebuilt.
+
+        Nothing is built from it, so a damaged file there does not matter to this run.
+        """
+        info = self.store.find_artifact(kind, key)
+        if info is None:
+            return StageOutput(kind, key, "", 0, ())
+        self.store.mark_artifact_used(kind, key, run_id)
+        return StageOutput(kind, key, str(info.path), int(info.size_bytes), tuple(read_metrics(info.path)))
+
+    # -- acquire / release ---------------------------------------------------------------
+
+    def acquire(
+        self,
+        kind: str,
+        key: str,
+        run_id: int,
+        cfg: dict[str, Any],
+        upstream: dict[str, StageHandle],
+    ) -> StageHandle:
+        """The stage for `run_id`: reused, joined in flight, or submitted now."""
+        build = self.in_flight.get((kind, key))
+        if build is not None:
+            build.users.add(run_id)
+            return build
+        found = self.lookup(kind, key)
+        if found is not None:
+            self.store.mark_artifact_used(kind, key, run_id)
+            return found
+        path = self.artifact_path(kind, key)
+        args = {
+            name: (h.ref if isinstance(h, StageBuild) else h.as_task_arg())
+            for name, h in upstream.items()
+        }
+        ref = run_stage.options(
+            num_cpus=1,
+            max_retries=self.max_retries,
+            retry_exceptions=False,
+            name=f"{kind}:{key[:12]}",
+        ).remote(
+            self.pipeline, kind, key, cfg, str(path),
+            args.get("dataset"), args.get("goal_model"), args.get("policy"),
+        )
+        build = StageBuild(kind, key, str(path), ref, run_id, {run_id})
+        self.in_flight[(kind, key)] = build
+        self.builds_submitted[kind] += 1
+        log.info("build %s %s for run %d", kind, key, run_id)
+        return build
+
+    def release(self, kind: str, key: str, run_id: int) -> bool:
+        """`run_id` no longer waits on (kind, key); cancel the task if nobody else does.
+
+        Returns True when a Ray task was cancelled. A build other live runs share goes on.
+        """
+        build = self.in_flight.get((kind, key))
+        if build is None:
+            return False
+        build.users.discard(run_id)
+        if build.users:
+            return False
+        del self.in_flight[(kind, key)]
+        # force: a task deep in a torch loop or a C call never sees a KeyboardInterrupt
+        ray.cancel(build.ref, force=True, recursive=True)
+        log.info("cancelled build %s %s (no run waits on it)", kind, key)
+        return True
+
+    def build_for(self, ref: Any) -> StageBuild | None:
+        for build in self.in_flight.values():
+            if build.ref == ref:
+                return build
+        return None
+
+    def pending_refs(self) -> list[Any]:
+        return [b.ref for b in self.in_flight.values()]
+
+    def finish(self, build: StageBuild) -> StageOutput | BaseException:
+        """Collect a finished build: record it in the store, or return the task's error."""
+        self.in_flight.pop((build.kind, build.key), None)
+        try:
+            out: dict[str, Any] = ray.get(build.ref)
+        except Exception as exc:  # RayTaskError, WorkerCrashedError, TaskCancelledError, ...
+            return exc
+        self.store.record_artifact(
+            build.kind, build.key, out["path"], int(out["size_bytes"]), build.builder_run_id
+        )
+        for run_id in sorted(build.users):
+            self.store.mark_artifact_used(build.kind, build.key, run_id)
+        st = os.stat(out["path"])
+        self._checked[(build.kind, build.key)] = (out["path"], st.st_size, st.st_mtime_ns)
+        summary = out.get("summary") or {}
+        result = summary.get("result") if build.kind == "evaluation" else None
+        metrics = tuple((str(n), int(s), float(v)) for n, s, v in out.get("metrics", ()))
+        return StageOutput(
+            build.kind, build.key, out["path"], int(out["size_bytes"]), metrics, result, built=True
+        )

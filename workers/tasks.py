@@ -1,0 +1,206 @@
+"""The Ray task that builds one stage (dataset, goal model, policy, evaluation) of a run.
+
+The dispatcher submits `run_stage` once per stage key; the task calls the science
+(higoc.pipeline, through a `Pipeline`) and returns what it built, with its learning curve.
+It never opens the database: results travel back to the dispatcher as the task's return.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any, Callable, Protocol
+
+from workers.ray_runtime import RAY_ENV, apply_ray_env
+
+apply_ray_env()
+import ray  # noqa: E402  (after the loopback variables are set)
+
+MetricSink = Callable[[str, int, float], None]
+StageInputs = dict[str, str | None]  # kind -> artifact path of an upstream stage, or None
+
+STAGE_KINDS: tuple[str, ...] = ("dataset", "goal_model", "policy", "evaluation")
+EXTENSIONS: dict[str, str] = {
+    "dataset": ".npz",
+    "goal_model": ".pt",
+    "policy": ".pt",
+    "evaluation": ".json",
+}
+
+
+class Pipeline(Protocol):
+    """What a stage task needs from the science; `RealPipeline` is higoc.pipeline.
+
+    Tests run the same dispatcher and stage cache with fast stand-ins of this protocol.
+    """
+
+    def prepare(self) -> None:
+        """Called once per task before anything else (thread counts, imports)."""
+
+    def build(
+        self,
+        kind: str,
+        cfg: dict[str, Any],
+        out_path: str,
+        inputs: StageInputs,
+        on_metric: MetricSink,
+    ) -> dict[str, Any]:
+        """Write the stage's artifact at `out_path`; return its summary (evaluation: result)."""
+
+    def check(self, kind: str, path: str) -> None:
+        """Raise if the artifact at `path` is unusable (missing, truncated, wrong version)."""
+
+
+def write_json_atomic(path: Path, value: Any) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(value), encoding="utf-8")
+    os.replace(tmp, path)
+
+
+class RealPipeline:
+    """higoc.pipeline behind the `Pipeline` protocol; imported lazily in the Ray worker."""
+
+    def prepare(self) -> None:
+        import torch
+
+        # one Ray CPU per task: several tasks on a node must not oversubscribe its cores
+        torch.set_num_threads(1)
+
+    def build(
+        self,
+        kind: str,
+        cfg: dict[str, Any],
+        out_path: str,
+        inputs: StageInputs,
+        on_metric: MetricSink,
+    ) -> dict[str, Any]:
+        from higoc import pipeline
+        from higoc.config import ExperimentConfig
+
+        config = ExperimentConfig.model_validate(cfg)
+        out = Path(out_path)
+        if kind == "dataset":
+            return {"meta": pipeline.build_dataset(config, out)}
+        dataset = Path(_need(inputs, "dataset", kind))
+        goal_model = Path(inputs["goal_model"]) if inputs.get("goal_model") else None
+        if kind == "goal_model":
+            pipeline.build_goal_model(config, dataset, out, on_metric)
+            return {}
+        if kind == "policy":
+            pipeline.build_policy(config, dataset, goal_model, out, on_metric)
+            return {}
+        if kind == "evaluation":
+            policy = Path(_need(inputs, "policy", kind))
+            result = pipeline.run_evaluation(config, dataset, goal_model, policy, on_metric)
+            write_json_atomic(out, {"result": result})
+            return {"result": result}
+        raise ValueError(f"kind: unknown stage {kind!r}; known: {', '.join(STAGE_KINDS)}")
+
+    def check(self, kind: str, path: str) -> None:
+        if kind == "evaluation":
+            read_evaluation(path)
+            return
+        from higoc import pipeline
+
+        pipeline.check_artifact(kind, Path(path))
+
+
+def _need(inputs: StageInputs, name: str, kind: str) -> str:
+    value = inputs.get(name)
+    if not value:
+        raise ValueError(f"inputs.{name}: stage {kind!r} needs the {name} artifact")
+    return value
+
+
+RESULT_FIELDS: tuple[str, ...] = (
+    "normalized_score",
+    "mean_return",
+    "collision_rate",
+    "success_rate",
+    "episodes",
+    "returns",
+)
+
+
+def read_evaluation(path: str | Path) -> dict[str, Any]:
+    """The result dict of an evaluation artifact; raises ValueError naming what is wrong."""
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"evaluation artifact {path}: unreadable ({exc})") from exc
+    result = data.get("result") if isinstance(data, dict) else None
+    if not isinstance(result, dict):
+        raise ValueError(f"evaluation artifact {path}: no 'result' object")
+    missing = [f for f in RESULT_FIELDS if f not in result]
+    if missing:
+        raise ValueError(f"evaluation artifact {path}: result lacks {', '.join(missing)}")
+    return result
+
+
+def metrics_path(artifact: str | Path) -> Path:
+    """The learning curve beside an artifact, so runs that reuse it get the curve too."""
+    p = Path(artifact)
+    return p.with_name(p.name + ".metrics.json")
+
+
+def read_metrics(artifact: str | Path) -> list[tuple[str, int, float]]:
+    try:
+        rows = json.loads(metrics_path(artifact).read_text(encoding="utf-8"))
+        return [(str(n), int(s), float(v)) for n, s, v in rows]
+    except (OSError, ValueError, TypeError):
+        return []  # a curve is nice to have; a missing one never blocks reuse
+
+
+def _input_path(upstream: dict[str, Any] | None) -> str | None:
+    return None if upstream is None else str(upstream["path"])
+
+
+def _run_stage(
+    pipeline: Pipeline,
+    kind: str,
+    key: str,
+    cfg: dict[str, Any],
+    out_path: str,
+    dataset: dict[str, Any] | None,
+    goal_model: dict[str, Any] | None,
+    policy: dict[str, Any] | None,
+) -> dict[str, Any]:
+    """Build one stage. Upstream outputs arrive resolved (Ray passes a finished ref's value)."""
+    for name, value in RAY_ENV.items():
+        os.environ.setdefault(name, value)
+    pipeline.prepare()
+    started = time.monotonic()
+    metrics: list[tuple[str, int, float]] = []
+
+    def on_metric(name: str, step: int, value: float) -> None:
+        metrics.append((name, int(step), float(value)))
+
+    out = Path(out_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    inputs: StageInputs = {
+        "dataset": _input_path(dataset),
+        "goal_model": _input_path(goal_model),
+        "policy": _input_path(policy),
+    }
+    summary = pipeline.build(kind, cfg, out_path, inputs, on_metric)
+    if not out.exists():
+        raise RuntimeError(f"stage {kind} {key}: the pipeline wrote nothing at {out}")
+    write_json_atomic(metrics_path(out), metrics)
+    return {
+        "kind": kind,
+        "key": key,
+        "path": str(out),
+        "size_bytes": out.stat().st_size,
+        "metrics": metrics,
+        "summary": summary,
+        "pid": os.getpid(),
+        "wall_s": time.monotonic() - started,
+    }
+
+
+# num_cpus, max_retries and the name are set per submission with .options(); Ray retries
+# only crashed worker processes (retry_exceptions=False): application errors come back to
+# the dispatcher, which counts attempts in the store.
+run_stage = ray.remote(num_cpus=1, max_retries=3, retry_exceptions=False)(_run_stage)
