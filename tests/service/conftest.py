@@ -1,0 +1,148 @@
+"""Fixtures of the service tests: a real uvicorn on 127.0.0.1 over a real SQLite file (one
+per session), fresh SQLite stores per test, and PostgreSQL schemas when
+HIGOC_TEST_POSTGRES_URL is set."""
+
+from __future__ import annotations
+
+import os
+import socket
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+import uvicorn
+from sqlalchemy import Engine, create_engine, text
+
+from service.app import create_app
+from service.queue import RunQueue
+from service.records import create_sweep
+from service.settings import Settings
+from service.store import make_engine, upgrade
+from service.sweeps import expand
+
+TOKEN = "test-token-7f3a"
+PG_ENV = "HIGOC_TEST_POSTGRES_URL"
+# the API server's limits in these tests (table1 needs 170 runs)
+MAX_RUNS = 200
+MAX_BODY = 64 * 1024
+
+
+@dataclass(frozen=True)
+class Server:
+    url: str
+    db_url: str
+    token: str
+
+    def client(self, token: str | None = TOKEN) -> httpx.Client:
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        return httpx.Client(base_url=self.url + "/api/v1", headers=headers, timeout=30.0)
+
+
+@pytest.fixture(scope="session")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    db = tmp_path_factory.mktemp("api") / "higoc.db"
+    db_url = f"sqlite:///{db}"
+    settings = Settings(database_url=db_url, api_token=TOKEN, max_runs=MAX_RUNS,
+                        max_body_bytes=MAX_BODY, artifacts=db.parent / "artifacts")
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    config = uvicorn.Config(create_app(settings), log_level="warning", lifespan="on")
+    srv = uvicorn.Server(config)
+    thread = threading.Thread(target=srv.run, kwargs={"sockets": [sock]}, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 30
+    while not srv.started:
+        if not thread.is_alive() or time.monotonic() > deadline:
+            raise RuntimeError("uvicorn did not start")
+        time.sleep(0.02)
+    try:
+        yield Server(f"http://127.0.0.1:{port}", db_url, TOKEN)
+    finally:
+        srv.should_exit = True
+        thread.join(timeout=10)
+        sock.close()
+
+
+@pytest.fixture()
+def api(server: Server) -> Iterator[httpx.Client]:
+    with server.client() as c:
+        yield c
+
+
+@pytest.fixture()
+def anon(server: Server) -> Iterator[httpx.Client]:
+    with server.client(token=None) as c:
+        yield c
+
+
+@pytest.fixture()
+def server_queue(server: Server) -> Iterator[RunQueue]:
+    """The queue over the API server's own database file, as a worker would open it."""
+    engine = make_engine(server.db_url)
+    try:
+        yield RunQueue(engine)
+    finally:
+        engine.dispose()
+
+
+# -- stores for the store/queue tests: SQLite file, and PostgreSQL when configured --------
+
+
+def _pg_schema_url(base: str, schema: str) -> str:
+    sep = "&" if "?" in base else "?"
+    return f"{base}{sep}options=-csearch_path%3D{schema}"
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
+    """A migrated, empty store: a new SQLite file, or a new schema on the PostgreSQL server."""
+    if request.param == "sqlite":
+        url = f"sqlite:///{tmp_path / 'store.db'}"
+        upgrade(url)
+        yield url
+        return
+    base = os.environ.get(PG_ENV)
+    if not base:
+        pytest.skip(f"{PG_ENV} is not set: PostgreSQL store tests need a server (.ci/run starts one)")
+    schema = f"t_{uuid.uuid4().hex[:12]}"
+    admin = create_engine(base)
+    with admin.begin() as conn:
+        conn.execute(text(f"CREATE SCHEMA {schema}"))
+    url = _pg_schema_url(base, schema)
+    try:
+        upgrade(url)
+        yield url
+    finally:
+        with admin.begin() as conn:
+            conn.execute(text(f"DROP SCHEMA {schema} CASCADE"))
+        admin.dispose()
+
+
+@pytest.fixture()
+def engine(db_url: str) -> Iterator[Engine]:
+    eng = make_engine(db_url)
+    try:
+        yield eng
+    finally:
+        eng.dispose()
+
+
+@pytest.fixture()
+def queue(engine: Engine) -> RunQueue:
+    return RunQueue(engine)
+
+
+def add_runs(engine: Engine, n: int, name: str = "t", max_attempts: int = 3, **base: Any) -> list[int]:
+    """Queue ``n`` smoke runs (seeds 0..n-1) in a new sweep; returns their ids."""
+    cells = expand({"task": "roundabout", "preset": "smoke", **base}, {"seed": list(range(n))}, n)
+    _, ids, _ = create_sweep(engine, name, {"name": name, "n": n, "uid": uuid.uuid4().hex}, cells,
+                             None, max_attempts=max_attempts)
+    return ids
