@@ -97,10 +97,13 @@ class RunQueue:
 
     # -- claiming ----------------------------------------------------------------------
 
-    def claim(self, owner: str, lease_seconds: float, limit: int = 1) -> list[ClaimedRun]:
+    def claim(
+        self, owner: str, lease_seconds: float, limit: int = 1, sweep_id: int | None = None
+    ) -> list[ClaimedRun]:
         """Lease up to ``limit`` runs to ``owner``: queued ones whose run_after has come and
         whose cancel flag is clear, oldest first, and running ones whose lease expired.
-        attempts + 1 on each. Atomic: no run is leased to two owners at once."""
+        attempts + 1 on each. Atomic: no run is leased to two owners at once. ``sweep_id``
+        limits the claim to one sweep (a dispatcher dedicated to a study)."""
         if limit < 1 or lease_seconds <= 0:
             raise ValueError("claim: limit must be >= 1 and lease_seconds > 0")
         self.reclaim_expired()  # exhausted expired leases become failed, not claimable
@@ -115,6 +118,8 @@ class RunQueue:
                 Run.attempts < Run.max_attempts,
             ),
         )
+        if sweep_id is not None:
+            claimable = and_(claimable, Run.sweep_id == sweep_id)
         with self._tx() as s:
             ids = list(
                 s.scalars(
