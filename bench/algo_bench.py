@@ -79,10 +79,10 @@ def plan_ms(horizon: int, policy: PolicySettings, gm: GoalModelSettings, planner
     nets = make_cql_nets(OBS_DIM, ACT_DIM, policy, True, GOAL_PERIOD, norm).eval()
     model = make_goal_model(OBS_DIM, "cvae", gm, norm).eval()
     p = SubgoalPlanner(model, goal_value_fn(nets, model, GOAL_PERIOD), horizon, planner.population,
-                       planner.elites, planner.iterations, planner.init_std, prior_weight=0.1, seed=0)
+                       planner.elites, planner.iterations, planner.init_std, prior_weight=0.1, seed=0,
+                       compute_dtype=dtype)
     s0 = torch.randn(OBS_DIM)
-    ctx: Any = torch.autocast("cpu", dtype=torch.bfloat16) if dtype == "bfloat16" else torch.no_grad()
-    with ctx:
+    with torch.inference_mode():
         for _ in range(3):
             p.plan(s0)
         times = []

@@ -154,6 +154,8 @@ class EnsembleCritic(nn.Module):
         """x (B, state_dim), actions (B, n, act_dim) -> Q (E, B, n)."""
         e = self.ensemble
         b, n, a = actions.shape
+        if n == 1:
+            return self._forward_one(x, actions[:, 0])
         hs = torch.baddbmm(self.b0, x.unsqueeze(0).expand(e, b, x.shape[-1]), self.w_state)  # (E, B, h)
         ha = torch.bmm(actions.reshape(1, b * n, a).expand(e, b * n, a), self.w_action)  # (E, B*n, h)
         h = torch.relu(hs.unsqueeze(2) + ha.view(e, b, n, -1))  # (E, B, n, h)
@@ -162,6 +164,17 @@ class EnsembleCritic(nn.Module):
             h = torch.relu(torch.baddbmm(bias, h, w))
         q = torch.baddbmm(self.b_out, h, self.w_out)  # (E, B*n, 1)
         return q.view(e, b, n).float()
+
+    def _forward_one(self, x: Tensor, action: Tensor) -> Tensor:
+        """One action per state (targets, actor loss, planning): plain 2-d matmuls per member,
+        which beat the batched kernels here, bf16 above all. x (B, ds), action (B, da) -> (E, B, 1)."""
+        out = []
+        for m in range(self.ensemble):
+            h = torch.relu(torch.addmm(self.b0[m], x, self.w_state[m]) + action @ self.w_action[m])
+            for w, bias in zip(self.weights, self.biases, strict=True):
+                h = torch.relu(torch.addmm(bias[m], h, w[m]))
+            out.append(torch.addmm(self.b_out[m], h, self.w_out[m]))  # (B, 1)
+        return torch.stack(out).float()  # (E, B, 1)
 
 
 @torch.no_grad()

@@ -222,7 +222,8 @@ def load_agent(cfg: ExperimentConfig, goal_model_path: Path | None, policy_path:
         return IrisAgent(gm, nets, gcbc, cfg.horizon, cfg.goal_period, cfg.planner.population, seed=cfg.seed)
     p = cfg.planner
     planner = SubgoalPlanner(gm, goal_value_fn(nets, gm, cfg.goal_period), cfg.horizon, p.population, p.elites,
-                             p.iterations, p.init_std, cfg.prior_weight or 0.0, seed=cfg.seed)
+                             p.iterations, p.init_std, cfg.prior_weight or 0.0, seed=cfg.seed,
+                             compute_dtype=cfg.policy.compute_dtype if cfg.policy is not None else "float32")
     return HierarchicalAgent(nets, gm, planner, cfg.goal_period)
 
 

@@ -5,6 +5,7 @@ them with the low level's goal-conditioned value. Fully batched over the populat
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -79,7 +80,11 @@ class SubgoalPlanner:
     """
 
     def __init__(self, goal_model: GoalModel, value: ValueFn, horizon: int, population: int, elites: int,
-                 iterations: int, init_std: float, prior_weight: float, seed: int) -> None:
+                 iterations: int, init_std: float, prior_weight: float, seed: int,
+                 compute_dtype: str = "float32") -> None:
+        if compute_dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"compute_dtype: must be float32 or bfloat16, got {compute_dtype!r}")
+        self.compute_dtype = compute_dtype
         self.goal_model = goal_model
         self.value = value
         self.horizon = horizon
@@ -102,7 +107,7 @@ class SubgoalPlanner:
             goals = decode_chain(self.goal_model, s0_n, z)  # (P, H, obs)
             starts = torch.cat([s0_n.expand(p, 1, -1), goals[:, :-1]], dim=1)  # (P, H, obs): g_0..g_{H-1}
             # every segment value in one call: rows (P*H, obs)
-            v = self.value(starts.reshape(p * h, -1), goals.reshape(p * h, -1)).view(p, h)  # (P, H)
+            v = self.value(starts.reshape(p * h, -1), goals.reshape(p * h, -1)).float().view(p, h)  # (P, H)
             terms = {
                 "first_segment_value": v[:, 0],
                 "later_segment_values": v[:, 1:].sum(1),
@@ -121,8 +126,12 @@ class SubgoalPlanner:
             # shift by one segment: the old z_2..z_H become z_1..z_{H-1}, a fresh prior mean last
             mean[:-1] = self._warm[1:]
         std = torch.full((self.horizon, zd), self.init_std)
-        res = cem_maximize(self.objective(s0_n), mean, std, self.population, self.elites, self.iterations,
-                           self.generator)
+        # bf16 matmuls (fp32 weights, autocast) are several times faster on AMX CPUs
+        ctx = (torch.autocast("cpu", dtype=torch.bfloat16) if self.compute_dtype == "bfloat16"
+               else contextlib.nullcontext())
+        with ctx:
+            res = cem_maximize(self.objective(s0_n), mean, std, self.population, self.elites, self.iterations,
+                               self.generator)
+            goals = decode_chain(self.goal_model, s0_n, res.latents.unsqueeze(0))[0].float()  # (H, obs)
         self._warm = res.latents
-        goals = decode_chain(self.goal_model, s0_n, res.latents.unsqueeze(0))[0]  # (H, obs)
         return Plan(latents=res.latents, subgoals_n=goals, score=res.score, terms=res.terms)

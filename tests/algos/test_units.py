@@ -182,3 +182,12 @@ def test_planner_prefers_high_value_goals() -> None:
     assert float(plan.subgoals_n[0]) < float(plan.subgoals_n[1]) < float(plan.subgoals_n[2]) <= 3.2
     assert set(plan.terms) == {"first_segment_value", "later_segment_values", "latent_prior"}
     assert plan.score == pytest.approx(sum(plan.terms.values()), abs=1e-4)
+
+
+def test_ensemble_critic_single_action_path_matches_batched_path() -> None:
+    torch.manual_seed(0)
+    c = EnsembleCritic(5, 2, 16, 3, ensemble=2)
+    x, a = torch.randn(4, 5), torch.randn(4, 2, 2)
+    both = c(x, a)  # batched path (n = 2)
+    for j in range(2):
+        assert torch.allclose(c(x, a[:, j:j + 1])[..., 0], both[..., j], atol=1e-5)
