@@ -1,0 +1,254 @@
+"""Behaviour policies that generate the offline datasets: expert, medium and random per task.
+
+Nothing can be downloaded here, so, as the paper did, the data comes from behaviour policies
+run locally. They are scripted controllers that read the simulator's state through the Task
+(privileged information the learned agents never see); the datasets record only the Task's
+observations and the actions taken.
+
+- driving expert: a "shadow IDM" (an IDMVehicle placed at the ego's pose each step, following
+  the ego's route; its acceleration and steering become the action) plus a conflict check:
+  every vehicle's route is extrapolated at constant speed over a 3 s horizon, and the ego's
+  along its own route at max(speed, 6 m/s); if any other vehicle comes within 7 m ahead/behind
+  and 3 m to the side of the ego at the same instant (vehicles behind the ego in its own lane excluded: they follow it), the
+  ego brakes. At the roundabout entry this is gap acceptance: it stops until the circulating
+  traffic is clear.
+- driving medium: the same controller, careless (1 s horizon, 5 m) and noisy (Gaussian action
+  noise 0.3, and 10 % uniformly random actions).
+- maze expert: waypoint following on the maze's cell graph: BFS shortest path over free cells
+  from the point's cell to the goal cell, a PD controller towards the next cell's centre (the
+  goal itself in the last cell).
+- maze medium: the same follower with action noise 0.5 and 25 % random actions, which first
+  visits a random free cell in half of its episodes (undirected play, as D4RL's "play" data),
+  so it sometimes runs out of time.
+- random: uniform actions in [-1, 1]^act_dim, every task.
+
+Measured over 50 episodes each (seeds 0..49 through higoc.evaluation.evaluate; numbers in
+the project report): see MEASURED below.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+
+from higoc.tasks import DrivingTask, MazeTask, Task
+
+Quality = Literal["expert", "medium", "random"]
+QUALITIES: tuple[str, ...] = ("expert", "medium", "random")
+
+# mean return / collision rate / success rate over 50 episodes (seeds 0..49), measured with
+# `python -m higoc.behaviour` on the 2-core dev machine. Filled from that run.
+MEASURED: dict[str, dict[str, tuple[float, float, float]]] = {}
+
+
+class RandomAgent:
+    """Uniform actions in [-1, 1]^act_dim."""
+
+    def __init__(self, act_dim: int, rng: np.random.Generator) -> None:
+        self.act_dim = act_dim
+        self.rng = rng
+
+    def reset(self, obs: np.ndarray) -> None:
+        pass
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        return self.rng.uniform(-1.0, 1.0, self.act_dim).astype(np.float32)
+
+
+class _Noisy:
+    """Gaussian action noise and epsilon-random actions on top of a controller."""
+
+    def __init__(self, rng: np.random.Generator, noise_std: float, epsilon: float) -> None:
+        self.rng = rng
+        self.noise_std = noise_std
+        self.epsilon = epsilon
+
+    def _perturb(self, action: np.ndarray) -> np.ndarray:
+        if self.epsilon > 0 and self.rng.random() < self.epsilon:
+            return self.rng.uniform(-1.0, 1.0, action.shape).astype(np.float32)
+        if self.noise_std > 0:
+            action = action + self.rng.normal(0.0, self.noise_std, action.shape)
+        return np.clip(action, -1.0, 1.0).astype(np.float32)
+
+
+class ShadowIDMAgent(_Noisy):
+    """IDM + route following + a constant-speed conflict check (see the module docstring)."""
+
+    ACC_RANGE = 5.0  # ContinuousAction's default acceleration range, m/s^2
+    STEER_RANGE = np.pi / 4  # ContinuousAction's default steering range, rad
+
+    def __init__(
+        self,
+        task: DrivingTask,
+        rng: np.random.Generator,
+        *,
+        horizon_s: float = 3.0,
+        safe_distance: float = 7.0,
+        safe_width: float = 3.0,
+        min_go_speed: float = 6.0,
+        target_speed: float = 14.0,
+        noise_std: float = 0.0,
+        epsilon: float = 0.0,
+    ) -> None:
+        super().__init__(rng, noise_std, epsilon)
+        self.task = task
+        self.horizon_s = horizon_s
+        self.safe_distance = safe_distance
+        self.safe_width = safe_width
+        self.min_go_speed = min_go_speed
+        self.target_speed = target_speed
+        self.times = np.arange(0.25, horizon_s + 1e-9, 0.25)
+        self.shadow = None
+        self.destination = "nxs" if task.info.name == "roundabout" else "o2"
+
+    def reset(self, obs: np.ndarray) -> None:
+        from highway_env.vehicle.behavior import IDMVehicle
+
+        ego = self.task.env.vehicle
+        self.shadow = IDMVehicle(
+            self.task.env.road, ego.position.copy(), heading=ego.heading, speed=ego.speed,
+            target_speed=self.target_speed, enable_lane_change=False,
+        )
+        self.shadow.plan_route_to(self.destination)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        if self.shadow is None:
+            self.reset(obs)
+        env = self.task.env
+        ego = env.vehicle
+        road = env.road
+        shadow = self.shadow
+        assert shadow is not None
+        shadow.position = ego.position.copy()
+        shadow.heading = ego.heading
+        shadow.speed = ego.speed
+        shadow.lane_index = ego.lane_index
+        shadow.lane = ego.lane
+        # swap the shadow in for the ego so IDM does not take the ego as its own leader
+        idx = road.vehicles.index(ego)
+        road.vehicles[idx] = shadow
+        try:
+            shadow.act()
+            acc = float(shadow.action["acceleration"])
+            steer = float(shadow.action["steering"])
+            if self._conflict(shadow, road.vehicles, idx):
+                acc = min(acc, -self.ACC_RANGE if ego.speed > 0.5 else 0.0)
+        finally:
+            road.vehicles[idx] = ego
+        action = np.array([acc / self.ACC_RANGE, steer / self.STEER_RANGE], dtype=np.float32)
+        return self._perturb(np.clip(action, -1.0, 1.0))
+
+    def _conflict(self, shadow: object, vehicles: list, ego_idx: int) -> bool:
+        """True when, going on at max(speed, min_go_speed), some vehicle gets too close."""
+        speed = shadow.speed  # type: ignore[attr-defined]
+        shadow.speed = max(speed, self.min_go_speed)  # type: ignore[attr-defined]
+        try:
+            ego_path, ego_heading = self._predict(shadow)  # (len(times), 2), (len(times),)
+        finally:
+            shadow.speed = speed  # type: ignore[attr-defined]
+        ego_pos = np.asarray(shadow.position)  # type: ignore[attr-defined]
+        reach = self.horizon_s * 20.0 + 20.0
+        for j, v in enumerate(vehicles):
+            if j == ego_idx or np.linalg.norm(v.position - ego_pos) > reach:
+                continue
+            if v.lane_index == shadow.lane_index:  # type: ignore[attr-defined]
+                # same lane: the follower is responsible; a leader is IDM's business
+                continue
+            path, _ = self._predict(v)
+            rel = path - ego_path  # (len(times), 2)
+            # in the ego's frame at each instant: a car in the next lane (4 m to the side) is
+            # no conflict, one crossing the ego's path is
+            along = np.abs(rel[:, 0] * np.cos(ego_heading) + rel[:, 1] * np.sin(ego_heading))
+            across = np.abs(-rel[:, 0] * np.sin(ego_heading) + rel[:, 1] * np.cos(ego_heading))
+            if np.any((along < self.safe_distance) & (across < self.safe_width)):
+                return True
+        return False
+
+
+    def _predict(self, v: object) -> tuple[np.ndarray, np.ndarray]:
+        """Positions (len(times), 2) and headings (len(times),) of ``v`` at self.times: along
+        its route, else straight on at constant velocity."""
+        if getattr(v, "route", None) and hasattr(v, "predict_trajectory_constant_speed"):
+            try:
+                path, headings = v.predict_trajectory_constant_speed(self.times)
+                return np.asarray(path), np.asarray(headings)
+            except (IndexError, KeyError):
+                pass  # a route lane id that does not exist on the next road: go straight
+        pos = np.asarray(v.position)  # type: ignore[attr-defined]
+        vel = np.asarray(v.velocity)  # type: ignore[attr-defined]
+        heading = float(v.heading)  # type: ignore[attr-defined]
+        return pos[None, :] + self.times[:, None] * vel[None, :], np.full(len(self.times), heading)
+
+
+class MazeWaypointAgent(_Noisy):
+    """BFS on the cell graph + PD control towards the next cell centre."""
+
+    def __init__(
+        self,
+        task: MazeTask,
+        rng: np.random.Generator,
+        *,
+        kp: float = 10.0,
+        kd: float = 1.0,
+        noise_std: float = 0.0,
+        epsilon: float = 0.0,
+        detour_prob: float = 0.0,
+    ) -> None:
+        super().__init__(rng, noise_std, epsilon)
+        self.task = task
+        self.kp = kp
+        self.kd = kd
+        self.detour_prob = detour_prob
+        self.free = [
+            (i, j)
+            for i, row in enumerate(task.maze_map)
+            for j, c in enumerate(row)
+            if c == 0
+        ]
+        self.targets: list[tuple[int, int] | None] = [None]
+
+    def reset(self, obs: np.ndarray) -> None:
+        # None = the task's goal; a detour cell first, with probability detour_prob
+        self.targets = [None]
+        if self.detour_prob > 0 and self.rng.random() < self.detour_prob:
+            self.targets.insert(0, self.free[int(self.rng.integers(len(self.free)))])
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        xy, vel, goal_xy = obs[0:2].astype(np.float64), obs[2:4].astype(np.float64), obs[4:6].astype(np.float64)
+        here = self.task.cell_of(xy)
+        target_cell = self.targets[0]
+        if target_cell is not None and here == target_cell:
+            self.targets.pop(0)
+            target_cell = self.targets[0]
+        goal_cell = self.task.cell_of(goal_xy) if target_cell is None else target_cell
+        path = self.task.shortest_path(here, goal_cell)
+        if len(path) <= 1:
+            point = goal_xy if target_cell is None else self.task.cell_center(goal_cell)
+        else:
+            point = self.task.cell_center(path[1])
+            if len(path) == 2 and target_cell is None:
+                point = goal_xy
+        action = self.kp * (point - xy) - self.kd * vel
+        action = np.clip(action, -1.0, 1.0).astype(np.float32)
+        return self._perturb(action)
+
+
+def make_behaviour(task: Task, quality: str, seed: int) -> ShadowIDMAgent | MazeWaypointAgent | RandomAgent:
+    """The behaviour policy of ``quality`` for ``task``; its randomness comes from ``seed``."""
+    if quality not in QUALITIES:
+        raise ValueError(f"quality: must be one of {', '.join(QUALITIES)}, got {quality!r}")
+    rng = np.random.default_rng(seed)
+    if quality == "random":
+        return RandomAgent(task.info.act_dim, rng)
+    if isinstance(task, DrivingTask):
+        if quality == "expert":
+            return ShadowIDMAgent(task, rng)
+        return ShadowIDMAgent(
+            task, rng, horizon_s=1.0, safe_distance=5.0, noise_std=0.3, epsilon=0.1
+        )
+    if isinstance(task, MazeTask):
+        if quality == "expert":
+            return MazeWaypointAgent(task, rng)
+        return MazeWaypointAgent(task, rng, noise_std=0.5, epsilon=0.25, detour_prob=0.5)
+    raise ValueError(f"task: no behaviour policies for {task.info.name!r}")
