@@ -161,31 +161,29 @@ class RunQueue:
         """Expired leases: back to queued (claimable now), or failed when attempts are used up,
         or cancelled when a cancel was requested. Returns how many runs changed."""
         now = utcnow()
-        expired = and_(Run.status == "running", Run.lease_expires_at < now)
         with self._tx() as s:
-            n = s.execute(
-                update(Run)
-                .where(expired, Run.cancel_requested.is_(True))
-                .values(status="cancelled", lease_expires_at=None, finished_at=now)
-                .execution_options(synchronize_session=False)
-            ).rowcount
-            n += s.execute(
-                update(Run)
-                .where(expired, Run.attempts >= Run.max_attempts)
-                .values(
-                    status="failed", lease_expires_at=None, finished_at=now,
-                    error=func.coalesce(Run.error + "\n", "")
-                    + "lease expired on the last attempt (worker lost)",
+            # SKIP LOCKED: rows a claimer holds right now are its business; never wait on them
+            expired = s.execute(
+                select(Run.id, Run.cancel_requested, Run.attempts, Run.max_attempts, Run.error)
+                .where(Run.status == "running", Run.lease_expires_at < now)
+                .order_by(Run.id).with_for_update(skip_locked=True)
+            ).all()
+            for r in expired:
+                values: dict[str, Any]
+                if r.cancel_requested:
+                    values = {"status": "cancelled", "lease_expires_at": None, "finished_at": now}
+                elif r.attempts >= r.max_attempts:
+                    note = f"lease expired on the last attempt ({r.attempts} of {r.max_attempts}): worker lost"
+                    values = {"status": "failed", "lease_expires_at": None, "finished_at": now,
+                              "error": f"{r.error}\n{note}" if r.error else note}
+                else:
+                    values = {"status": "queued", "lease_owner": None, "lease_expires_at": None,
+                              "run_after": now}
+                s.execute(
+                    update(Run).where(Run.id == r.id, Run.status == "running").values(**values)
+                    .execution_options(synchronize_session=False)
                 )
-                .execution_options(synchronize_session=False)
-            ).rowcount
-            n += s.execute(
-                update(Run)
-                .where(expired)
-                .values(status="queued", lease_owner=None, lease_expires_at=None, run_after=now)
-                .execution_options(synchronize_session=False)
-            ).rowcount
-        return n
+        return len(expired)
 
     # -- reporting back ------------------------------------------------------------------
 
@@ -389,4 +387,8 @@ class RunQueue:
                 )
             )
             if used is None:
-                s.add(ArtifactUse(artifact_id=art_id, run_id=run_id, used_at=utcnow()))
+                try:
+                    with s.begin_nested():
+                        s.add(ArtifactUse(artifact_id=art_id, run_id=run_id, used_at=utcnow()))
+                except IntegrityError:
+                    pass  # recorded by a concurrent call: idempotent
