@@ -12,7 +12,6 @@ import json
 import os
 import time
 from collections.abc import Callable
-from dataclasses import asdict, is_dataclass
 from pathlib import Path
 from typing import Any
 
@@ -99,7 +98,8 @@ def _sampler(cfg: ExperimentConfig, dataset: Any, perturb: Any = None) -> Any:
 
     info = task_info(cfg.task)
     return GoalSampler(dataset, info.distance_weights, goal_period=cfg.goal_period or 1, beta=cfg.beta or 0.0,
-                       goal_noise_prob=cfg.goal_noise_prob or 0.0, perturb=perturb)
+                       goal_noise_prob=(cfg.goal_noise_prob or 0.0) if perturb is not None else 0.0,
+                       perturb=perturb)
 
 
 # -- stage 1: dataset ------------------------------------------------------------------------
@@ -113,8 +113,7 @@ def build_dataset(cfg: ExperimentConfig, out_path: Path, progress: bool = False)
                          progress=progress)
     Path(out_path).parent.mkdir(parents=True, exist_ok=True)
     save_dataset(ds, Path(out_path))
-    meta = ds.meta
-    return asdict(meta) if is_dataclass(meta) else dict(meta)
+    return dict(ds.meta.to_dict())
 
 
 # -- stage 2: goal model ---------------------------------------------------------------------

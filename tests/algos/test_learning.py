@@ -1,0 +1,39 @@
+"""End-to-end learning: HiGoC on pointmaze-umaze at a small budget reaches the goal in most
+episodes and beats the random policy by a wide margin (fixed seeds)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from higoc import pipeline
+from higoc.config import ExperimentConfig
+
+torch.set_num_threads(1)
+
+
+@pytest.mark.slow
+def test_higoc_learns_pointmaze_umaze(tmp_path: Path) -> None:
+    cfg = ExperimentConfig.model_validate({
+        "task": "pointmaze-umaze", "algo": "higoc", "preset": "smoke", "seed": 0,
+        "horizon": 3, "goal_period": 4, "goal_noise_prob": 0.2,
+        "data": {"episodes": 20, "reference_episodes": 5},
+        "goal_model_train": {"steps": 500, "hidden_dim": 64, "latent_dim": 2, "batch_size": 128},
+        "policy": {"steps": 1000, "hidden_dim": 64, "hidden_layers": 2, "batch_size": 128, "metrics_every": 250},
+        "planner": {"population": 64, "elites": 8, "iterations": 3},
+        "evaluation": {"episodes": 10},
+    })
+    result = pipeline.run_local(cfg, tmp_path, progress=False)
+    assert result["built"] == ["dataset", "goal_model", "policy", "evaluation"]
+    assert result["episodes"] == 10
+    # most episodes reach the goal; the random policy (score 0 by definition) never does here
+    assert result["success_rate"] >= 0.7, result
+    assert result["normalized_score"] >= 50.0, result
+    # the metrics file holds the learning curves, namespaced
+    names = {line.split('"name": "')[1].split('"')[0] for line in (tmp_path / "metrics.jsonl").read_text().splitlines()}
+    assert {"goal_model/kl", "critic/td_loss", "actor/entropy", "eval/normalized_score"} <= names
+    # a second run finds every artifact usable and builds nothing
+    again = pipeline.run_local(cfg, tmp_path, progress=False)
+    assert again["built"] == [] and again["normalized_score"] == result["normalized_score"]
