@@ -67,10 +67,15 @@ class GoalSampler:
     after row t is s_{t+k} = next_observations[t + k - 1]. For each sample:
 
     1. t uniform over all rows; its trajectory is [start, end).
-    2. k uniform in 1..N; clipped to the trajectory: k = min(k, end - t), so a goal never
-       lies past the trajectory's last state (near the end, small k is more likely).
+    2. k uniform in 1..N. Near a trajectory's end (t + k > end):
+       - a time-out (truncated) trajectory: k = end - t, the goal is its last state, reached
+         in exactly k steps (near the end, small k is more likely);
+       - a terminated trajectory (a crash, a maze goal): k stays as drawn and the goal is the
+         terminal state. The terminal state is absorbing: every later "state" is s_term,
+         so the distance after k steps is d(s_term, g), which step 5 charges.
+       Either way a goal never lies past the trajectory's last state.
     3. Goal mixture: with probability 1 - future_goal_prob (default 0.8) the goal is exactly
-       the state k steps ahead, u = t + k - 1 (reachable in k steps by construction); with
+       the state k steps ahead, u = min(t + k, end) - 1 (reachable in k steps); with
        probability future_goal_prob (default 0.2) it is a uniformly later state of the same
        trajectory, u uniform in [t + k - 1, end - 1] (teaches "how close can I get in k
        steps" to a goal that is further). The goal is next_observations[u].
@@ -124,6 +129,8 @@ class GoalSampler:
         self.row_start = np.repeat(starts[:-1], lengths).astype(np.int64)  # (T,)
         self.row_end = np.repeat(starts[1:], lengths).astype(np.int64)  # (T,)
         self._dones_env = dataset.terminals.astype(np.float32)
+        # per row: its trajectory ends in a terminal state (absorbing), not a time-out
+        self._row_terminates = np.repeat(dataset.terminals[starts[1:] - 1], lengths)  # (T,)
         # rows from which s_{t+N} exists in the same trajectory (for goal pairs)
         self._pair_rows = np.nonzero(np.arange(T) + self.goal_period <= self.row_end)[0]
 
@@ -141,8 +148,9 @@ class GoalSampler:
         t = rng.integers(0, ds.num_transitions, size=batch_size)  # (B,)
         start, end = self.row_start[t], self.row_end[t]
         k = rng.integers(1, self.goal_period + 1, size=batch_size)
-        k = np.minimum(k, end - t)  # the trajectory may end before t + k
-        u = t + k - 1
+        # the trajectory may end before t + k: see the class docstring, step 2
+        k = np.where(self._row_terminates[t], k, np.minimum(k, end - t))
+        u = np.minimum(t + k, end) - 1
         later = rng.random(batch_size) < self.future_goal_prob
         if np.any(later):
             lo, hi = u[later], end[later] - 1

@@ -1,0 +1,66 @@
+"""Every task: flat float32 observations, actions in [-1, 1], same seed -> same episode."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from higoc.config import TASKS
+from higoc.tasks import TaskError, make_task, task_info
+
+
+def _rollout(name: str, seed: int, steps: int) -> tuple[list[np.ndarray], list[float]]:
+    task = make_task(name)
+    rng = np.random.default_rng(123)  # same action sequence for every call
+    try:
+        obs = [task.reset(seed)]
+        rewards = []
+        for _ in range(steps):
+            step = task.step(rng.uniform(-1, 1, task.info.act_dim))
+            obs.append(step.obs)
+            rewards.append(step.reward)
+            if step.terminated or step.truncated:
+                break
+    finally:
+        task.close()
+    return obs, rewards
+
+
+@pytest.mark.parametrize("name", sorted(TASKS))
+def test_same_seed_same_episode(name: str) -> None:
+    steps = 12 if TASKS[name] == "driving" else 60
+    obs_a, rew_a = _rollout(name, 7, steps)
+    obs_b, rew_b = _rollout(name, 7, steps)
+    assert len(obs_a) == len(obs_b) > 1
+    for a, b in zip(obs_a, obs_b):
+        np.testing.assert_array_equal(a, b)
+    assert rew_a == rew_b
+    obs_c, _ = _rollout(name, 8, 1)
+    assert not np.array_equal(obs_a[0], obs_c[0]), "a different seed should give a different start"
+    info = task_info(name)
+    assert obs_a[0].dtype == np.float32 and obs_a[0].shape == (info.obs_dim,)
+    assert len(info.distance_weights) == info.obs_dim
+    assert np.all(np.abs(np.stack(obs_a)) <= 20.0), "observations should be roughly unit scale"
+
+
+def test_maze_fixed_start_goal_and_distance() -> None:
+    task = make_task("pointmaze-umaze")
+    try:
+        a, b = task.reset(0), task.reset(1)
+        # start and goal cells are fixed; only the env's +-0.25 cell noise differs
+        assert task.cell_of(a[:2]) == task.cell_of(b[:2]) == (3, 1)
+        assert task.cell_of(a[4:6]) == task.cell_of(b[4:6]) == (1, 1)
+        s = np.stack([a, b])
+        g = s + np.array([3.0, 4.0, 9.0, 9.0, 9.0, 9.0], dtype=np.float32)
+        np.testing.assert_allclose(task.distance(s, g), [5.0, 5.0], rtol=1e-6)  # xy only
+        with pytest.raises(TaskError, match="action"):
+            task.step(np.zeros(3))
+        step = task.step(np.array([5.0, -5.0]))  # clipped into [-1, 1], not an error
+        assert step.obs.shape == (6,) and step.reward == -1.0 and not step.crashed
+    finally:
+        task.close()
+
+
+def test_unknown_task_names_the_known_ones() -> None:
+    with pytest.raises(TaskError, match="known tasks: intersection"):
+        make_task("antmaze-umaze")
