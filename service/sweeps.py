@@ -16,6 +16,7 @@ from typing import Any
 from pydantic import ValidationError
 
 from higoc.config import (
+    CONFIG_FIELDS,
     HIERARCHICAL_FIELDS,
     RELEVANT_FIELDS,
     ExperimentConfig,
@@ -115,6 +116,7 @@ def expand(
                 except ValueError as exc:
                     raise RequestInvalid([_err([*entry_loc, axis], str(exc))]) from None
             cell_axes = dict(zip(names, combo))
+            _check_scalars(values, names, entry_loc)
             algo = values.get("algo", "higoc")
             if algo in RELEVANT_FIELDS:
                 for axis in names:
@@ -131,7 +133,10 @@ def expand(
                 values = strip_irrelevant(values)
             try:
                 cfg = ExperimentConfig.model_validate(values)
-            except ValidationError as exc:
+            except (TypeError, ValueError) as exc:
+                if not isinstance(exc, ValidationError):  # a check that crashed on odd input
+                    raise RequestInvalid([_err(["body", "base"], f"invalid config: {exc}",
+                                               grid_entry=i, cell=_jsonable(cell_axes))]) from None
                 raise RequestInvalid([
                     _err(
                         [*(entry_loc if _from_grid(e["loc"], names) else ["body", "base"]),
@@ -146,6 +151,16 @@ def expand(
             seen.add(h)
             cells.append(Cell(cfg, i, cell_axes))
     return cells
+
+
+def _check_scalars(values: Mapping[str, Any], axes: list[str], entry_loc: list[str | int]) -> None:
+    """Top-level knobs are single values. higoc.config looks task/algo/preset up in dicts
+    before its field checks run, so an object or array there must be refused here first."""
+    for name, value in values.items():
+        if name not in CONFIG_FIELDS or name in _GROUPS or not isinstance(value, dict | list):
+            continue
+        loc = [*entry_loc, name] if name in axes else ["body", "base", name]
+        raise RequestInvalid([_err(loc, "must be a single value, not an object or array", "scalar_type")])
 
 
 def _from_grid(loc: tuple[Any, ...], axes: list[str]) -> bool:

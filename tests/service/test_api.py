@@ -125,6 +125,8 @@ def test_422_names_the_field_and_rule(api: httpx.Client) -> None:
     assert "horizon" in d[0]["msg"] and "'cql'" in d[0]["msg"] and d[0]["grid_entry"] == 1
     d = _detail_of(api.post("/sweeps", json=_sweep(base={"task": "roundabout", "bogus": 1})))
     assert d[0]["loc"][-1] == "bogus" and "Extra inputs" in d[0]["msg"]
+    d = _detail_of(api.post("/sweeps", json=_sweep(base={"task": {"name": "roundabout"}})))
+    assert d[0]["loc"] == ["body", "base", "task"] and "single value" in d[0]["msg"]
     d = _detail_of(api.post("/sweeps", json=_sweep(grid={"seed": []})))
     assert d[0]["loc"][-1] == "seed"
     d = _detail_of(api.post("/sweeps", json={"base": {}, "grid": {}}))

@@ -4,9 +4,11 @@ and refusals that name the field; settings refuse unsafe values."""
 from __future__ import annotations
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pydantic import ValidationError
 
-from higoc.config import ExperimentConfig
+from higoc.config import CONFIG_FIELDS, ExperimentConfig
 from service.errors import RequestInvalid
 from service.settings import Settings
 from service.sweeps import count_cells, expand, grid_entries
@@ -62,6 +64,12 @@ def test_refusals_name_the_field() -> None:
     assert "out of range" in _errors(BASE, {"seed": 2**60})[0]["msg"]
     assert _errors(BASE, [1])[0]["loc"] == ["body", "grid", 0]
     assert _errors(BASE, {"": 1})[0]["loc"] == ["body", "grid", ""]
+    # objects where a single value belongs: refused, not a crash in the config's lookups
+    for field in ("task", "algo", "preset", "quality"):
+        err = _errors({**BASE, field: {"a": 1}}, {})
+        assert err[0]["loc"] == ["body", "base", field] and "single value" in err[0]["msg"]
+    assert _errors(BASE, {"algo": [{"x": 1}]})[0]["loc"] == ["body", "grid", "algo"]
+    assert "Extra inputs" in _errors({**BASE, "bogus": {"a": 1}}, {})[0]["msg"]
 
 
 def test_settings_refuse_unsafe_values(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -73,3 +81,25 @@ def test_settings_refuse_unsafe_values(monkeypatch: pytest.MonkeyPatch) -> None:
         Settings(database_url="mysql://x")
     with pytest.raises(ValidationError, match="max_runs"):
         Settings(max_runs=0)
+
+
+_json = st.recursive(
+    st.none() | st.booleans() | st.integers(-3, 2**54) | st.floats(allow_nan=True) | st.text(max_size=5)
+    | st.sampled_from(["roundabout", "higoc", "cql", "iris", "smoke", "expert", "vae"]),
+    lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=4), inner, max_size=3),
+    max_leaves=6,
+)
+_fields = st.sampled_from([*CONFIG_FIELDS, "policy.steps", "planner.elites", "bogus"])
+
+
+@settings(max_examples=300, deadline=None, database=None, derandomize=True)
+@given(base=st.dictionaries(_fields, _json, max_size=5),
+       grid=st.dictionaries(_fields, _json, max_size=3) | st.lists(st.dictionaries(_fields, _json, max_size=3), max_size=3))
+def test_any_json_is_a_config_or_a_named_refusal(base: dict, grid: object) -> None:
+    """Odd JSON in any config field gives RequestInvalid with a location, never a crash."""
+    try:
+        cells = expand({"task": "roundabout", **base}, grid, 50)  # type: ignore[arg-type]
+    except RequestInvalid as exc:
+        assert exc.errors and all(e["loc"] and e["msg"] for e in exc.errors)
+    else:
+        assert all(isinstance(c.config, ExperimentConfig) for c in cells)
