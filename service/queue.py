@@ -10,6 +10,8 @@ Lease owners must be unique per claimer process (e.g. "host:pid:uuid"): the CAS 
 
 from __future__ import annotations
 
+import json
+import math
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -78,6 +80,29 @@ class ArtifactInfo:
 
 def _artifact_info(a: Artifact) -> ArtifactInfo:
     return ArtifactInfo(a.id, a.kind, a.key, a.path, a.size_bytes, a.built_by_run_id, a.created_at)
+
+
+def _check_result(result: RunResult) -> None:
+    """Refuse what the store cannot keep or the API cannot serve (NaN, inf): a worker bug
+    must surface at the call, not as a failed insert or an unserialisable response."""
+    for name in ("normalized_score", "mean_return", "collision_rate", "success_rate"):
+        if not math.isfinite(getattr(result, name)):
+            raise ValueError(f"RunResult.{name} must be finite, got {getattr(result, name)!r}")
+    if result.episodes < 0:
+        raise ValueError("RunResult.episodes must be >= 0")
+    try:
+        json.dumps([result.returns, result.extra], allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"RunResult.returns/extra must be finite JSON: {exc}") from None
+
+
+def _storable(metrics: Sequence[Metric]) -> list[Metric]:
+    """Learning-curve points that can be stored: non-finite values (a diverging loss) are
+    left out, since SQLite stores NaN as NULL and JSON has no NaN; names are checked."""
+    for m in metrics:
+        if not m.name or len(m.name) > 200:
+            raise ValueError(f"metric name must be 1..200 characters: {m.name[:50]!r}")
+    return [m for m in metrics if math.isfinite(m.value)]
 
 
 def retry_delay(retry_delay_s: float, attempts: int) -> float:
@@ -205,6 +230,7 @@ class RunQueue:
 
     @staticmethod
     def _insert_metrics(s: Session, run_id: int, metrics: Sequence[Metric]) -> None:
+        metrics = _storable(metrics)
         if metrics:
             s.execute(
                 insert(MetricRow),
@@ -216,7 +242,9 @@ class RunQueue:
         self, run_id: int, owner: str, result: RunResult, metrics: Sequence[Metric] = ()
     ) -> bool:
         """CAS running -> succeeded on (id, owner); writes the result and final metrics.
-        False means the lease was lost and nothing was written."""
+        False means the lease was lost and nothing was written. ValueError (before anything
+        is written) for a result with NaN or inf."""
+        _check_result(result)
         now = utcnow()
         with self._tx() as s:
             n = s.execute(

@@ -222,3 +222,19 @@ def test_concurrent_claimers_claim_each_run_once(engine: Engine, db_url: str) ->
         rows = s.execute(select(Run.id, Run.lease_owner, Run.attempts, Run.status)).all()
     owner_of = {rid: name for name, got in claims.items() for rid in got}
     assert all(r.status == "running" and r.attempts == 1 and r.lease_owner == owner_of[r.id] for r in rows)
+
+
+def test_non_finite_values_never_reach_the_store(engine: Engine, queue: RunQueue) -> None:
+    (rid,) = add_runs(engine, 1)
+    queue.claim("w", 60)
+    assert queue.add_metrics(rid, "w", [Metric(1, "critic/td_loss", float("nan")),
+                                        Metric(2, "critic/td_loss", 0.5)])
+    bad = RunResult(float("nan"), 1.0, 0.0, 0.0, 1, [1.0])
+    with pytest.raises(ValueError, match="normalized_score must be finite"):
+        queue.complete(rid, "w", bad)
+    with pytest.raises(ValueError, match="returns/extra"):
+        queue.complete(rid, "w", RunResult(1.0, 1.0, 0.0, 0.0, 1, [float("inf")]))
+    assert _run(engine, rid).status == "running"  # nothing written; it can still finish
+    assert queue.complete(rid, "w", RESULT)
+    with Session(engine) as s:
+        assert list(s.scalars(select(MetricRow.value))) == [0.5]
