@@ -11,7 +11,7 @@ from torch import Tensor
 from higoc.cql import CQLNets
 from higoc.goal_models import GoalModel
 from higoc.iris import GCBCPolicy
-from higoc.planner import Plan, SubgoalPlanner, decode_chain
+from higoc.planner import Plan, SubgoalPlanner, ValueFn, decode_chain
 
 
 def _obs_tensor(obs: np.ndarray) -> Tensor:
@@ -109,7 +109,7 @@ class IrisAgent:
         return self.low_level.act(o, self._goal)[0].numpy().astype(np.float32)
 
 
-def goal_value_fn(nets: CQLNets, goal_model: GoalModel, goal_period: int):  # type: ignore[no-untyped-def]
+def goal_value_fn(nets: CQLNets, goal_model: GoalModel, goal_period: int) -> ValueFn:
     """V(x, g) = Q(x, pi(x, g, N), g, N) for the planner, in the goal model's normalised space.
 
     The goal model and the policy are trained on the same dataset and share its statistics, but

@@ -10,7 +10,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -219,10 +219,10 @@ class CQLTrainer:
         polyak_update(nets.target_critic, nets.critic, s.tau)
         return {**metrics, **a_metrics, **t_metrics}
 
-    def fit(self, batches: Iterator[TrainBatch] | Callable[[int], TrainBatch], steps: int,
-            on_metric: MetricSink | None = None, progress: bool = False, desc: str = "policy") -> dict[str, float]:
-        """Run ``steps`` updates; metrics every settings.metrics_every steps (and at the end)."""
-        get = batches if callable(batches) else (lambda _step: next(batches))  # type: ignore[arg-type]
+    def fit(self, batches: Callable[[int], TrainBatch], steps: int, on_metric: MetricSink | None = None,
+            progress: bool = False, desc: str = "policy") -> dict[str, float]:
+        """Run ``steps`` updates, batches(step) giving each one's batch; metrics every
+        settings.metrics_every steps (and at the end) through on_metric."""
         last: dict[str, float] = {}
         rng: Any = range(1, steps + 1)
         if progress:
@@ -230,7 +230,7 @@ class CQLTrainer:
             rng = tqdm(rng, desc=desc, leave=False)
         self.nets.train()
         for step in rng:
-            metrics = self.update(get(step), step)
+            metrics = self.update(batches(step), step)
             if step % self.settings.metrics_every == 0 or step == steps:
                 last = {k: float(v) for k, v in metrics.items()}
                 if on_metric is not None:

@@ -13,7 +13,7 @@ import os
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -32,12 +32,18 @@ from higoc.iris import MAX_GOAL_SEGMENTS, FutureGoalSampler, GCBCPolicy, GCBCSpe
 from higoc.nets import Diverged, Normalizer
 from higoc.planner import SubgoalPlanner
 
+if TYPE_CHECKING:
+    from higoc.data import Dataset
+    from higoc.evaluation import Agent
+    from higoc.sampler import GoalBatch, GoalSampler, TransitionBatch
+
 __all__ = [
     "ArtifactError", "Diverged", "MetricSink", "build_dataset", "build_goal_model", "build_policy",
     "run_evaluation", "run_local", "check_artifact", "load_agent",
 ]
 
 MetricSink = Callable[[str, int, float], None]
+PerturbFn = Callable[[np.ndarray, np.ndarray, np.random.Generator], np.ndarray]
 CHECKPOINT_FORMAT = 1
 ARTIFACT_KINDS = ("dataset", "goal_model", "policy", "evaluation")
 EXTENSIONS = {"dataset": ".npz", "goal_model": ".pt", "policy": ".pt", "evaluation": ".json"}
@@ -86,13 +92,13 @@ def _load_torch(path: Path, kind: str) -> dict[str, Any]:
     return ckpt
 
 
-def _load_dataset(path: Path) -> Any:
+def _load_dataset(path: Path) -> Dataset:
     from higoc.data import load_dataset
 
     return load_dataset(path)
 
 
-def _sampler(cfg: ExperimentConfig, dataset: Any, perturb: Any = None) -> Any:
+def _sampler(cfg: ExperimentConfig, dataset: Dataset, perturb: PerturbFn | None = None) -> GoalSampler:
     from higoc.sampler import GoalSampler
     from higoc.tasks import task_info
 
@@ -140,12 +146,12 @@ def load_goal_model(path: Path) -> GoalModel:
 
 # -- stage 3: policy -------------------------------------------------------------------------
 
-def _goal_batch(b: Any) -> TrainBatch:
+def _goal_batch(b: GoalBatch) -> TrainBatch:
     return TrainBatch.from_numpy(b.observations, b.actions, b.next_observations, b.rewards, b.dones,
                                  b.goals, b.steps_left)
 
 
-def _flat_batch(b: Any) -> TrainBatch:
+def _flat_batch(b: TransitionBatch) -> TrainBatch:
     return TrainBatch.from_numpy(b.observations, b.actions, b.next_observations, b.rewards, b.dones)
 
 
@@ -205,7 +211,7 @@ def load_policy(path: Path) -> tuple[str, CQLNets, GCBCPolicy | None]:
 
 # -- stage 4: evaluation ---------------------------------------------------------------------
 
-def load_agent(cfg: ExperimentConfig, goal_model_path: Path | None, policy_path: Path) -> Any:
+def load_agent(cfg: ExperimentConfig, goal_model_path: Path | None, policy_path: Path) -> Agent:
     """The evaluation agent of cfg.algo from its artifacts (deterministic actions)."""
     algo, nets, gcbc = load_policy(policy_path)
     if algo != cfg.algo:
