@@ -267,6 +267,8 @@ class ExperimentConfig(_Frozen):
         values = dict(values)
         task = values.get("task")
         algo = values.get("algo", "higoc")
+        if not isinstance(task, str) or not isinstance(algo, str):
+            return values  # the field validators report the wrong type, naming the field
         if task not in TASKS or algo not in RELEVANT_FIELDS:
             return values  # the field validators report it, naming the field
         for name in RELEVANT_FIELDS[algo]:
@@ -275,7 +277,7 @@ class ExperimentConfig(_Frozen):
         if not values.get("label"):
             values["label"] = algo
         preset = values.get("preset", "standard")
-        defaults = PRESETS.get((preset, TASKS[task]))
+        defaults = PRESETS.get((preset, TASKS[task])) if isinstance(preset, str) else None
         if defaults is None:
             return values  # the Literal check reports the preset
         for group, group_defaults in defaults.items():
