@@ -4,6 +4,8 @@ the HiGoC hierarchical agent (Alg. 2), flat CQL, and IRIS. Deterministic at eval
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import torch
 from torch import Tensor
@@ -43,12 +45,20 @@ class HierarchicalAgent:
         self._t = 0
         self._goal_n: Tensor | None = None
         self.last_plan: Plan | None = None
-        self.plans = 0
+        self.plans = 0  # over the agent's life, for the planner/ metrics
+        self.plan_seconds = 0.0
+        self.plan_score_sum = 0.0
 
     def reset(self, obs: np.ndarray) -> None:
         self._t = 0
         self._goal_n = None
         self.planner.reset()
+
+    def planner_metrics(self) -> dict[str, float]:
+        if self.plans == 0:
+            return {}
+        return {"planner/plans": float(self.plans), "planner/mean_plan_ms": 1000.0 * self.plan_seconds / self.plans,
+                "planner/mean_best_value": self.plan_score_sum / self.plans}
 
     @torch.inference_mode()
     def act(self, obs: np.ndarray) -> np.ndarray:
@@ -56,7 +66,10 @@ class HierarchicalAgent:
         s_n = self.nets.normalizer(o)  # (1, obs_dim)
         j = self._t % self.goal_period
         if j == 0 or self._goal_n is None:
+            t0 = time.perf_counter()
             self.last_plan = self.planner.plan(self.goal_model.normalizer(o)[0])
+            self.plan_seconds += time.perf_counter() - t0
+            self.plan_score_sum += self.last_plan.score
             g1 = self.goal_model.normalizer.denormalize(self.last_plan.subgoals_n[:1])  # (1, obs_dim) raw g_1
             self._goal_n = self.nets.normalizer(g1)
             self.plans += 1

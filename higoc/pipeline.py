@@ -244,7 +244,10 @@ def run_evaluation(cfg: ExperimentConfig, dataset_path: Path, goal_model_path: P
     torch.manual_seed(cfg.seed)
     res = evaluate(agent, cfg.task, cfg.evaluation.episodes, cfg.seed, ds.meta.random_return,
                    ds.meta.expert_return, progress=progress)
-    for name, value in res.metrics().items():
+    metrics = dict(res.metrics())
+    if isinstance(agent, HierarchicalAgent):
+        metrics.update(agent.planner_metrics())
+    for name, value in metrics.items():
         sink(name, res.episodes, float(value))
     return res.to_dict()
 

@@ -84,7 +84,10 @@ def test_fit_save_load_act(variant: str, dataset_path: Path, tmp_path: Path) -> 
 
     result = pipeline.run_evaluation(cfg, dataset_path, gm_path, pol_path, sink)
     assert result["episodes"] == 1 and np.isfinite(result["mean_return"])
-    assert {"eval/normalized_score", "eval/success_rate"} <= {n for n, _, _ in metrics}
+    names = {n for n, _, _ in metrics}
+    assert {"eval/normalized_score", "eval/success_rate"} <= names
+    if cfg.algo == "higoc":
+        assert {"planner/plans", "planner/mean_plan_ms"} <= names
 
 
 def test_checkpoint_round_trip_keeps_actions(tmp_path: Path) -> None:
