@@ -53,9 +53,11 @@ def connect(
     `num_cpus` defaults to HIGOC_NUM_CPUS, then the machine's core count.
     """
     apply_ray_env()
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    if address:
+        _auth_like_ray_start()  # before `import ray`, which reads RAY_AUTH_MODE once
     import ray
 
-    address = address or os.environ.get("RAY_ADDRESS") or None
     if ray.is_initialized():
         ctx = ray.get_runtime_context()
         return RayConnection(address, ctx.gcs_address, _cluster_cpus())
@@ -83,6 +85,20 @@ def connect(
         log_to_driver=False,
     )
     return RayConnection(None, ray.get_runtime_context().gcs_address, num_cpus)
+
+
+def _auth_like_ray_start() -> None:
+    """Use the token that `ray start` uses, when there is one and no mode was chosen.
+
+    `ray start --head` turns token auth on by default (with ~/.ray/auth_token), but a driver
+    joining it with RAY_AUTH_MODE unset connects without a token and is refused. An explicit
+    RAY_AUTH_MODE (token or disabled) is left alone.
+    """
+    if "RAY_AUTH_MODE" in os.environ:
+        return
+    token_file = Path(os.environ.get("RAY_AUTH_TOKEN_PATH") or Path.home() / ".ray" / "auth_token")
+    if os.environ.get("RAY_AUTH_TOKEN") or token_file.is_file():
+        os.environ["RAY_AUTH_MODE"] = "token"
 
 
 def _cluster_cpus() -> int:

@@ -134,3 +134,66 @@ def wait_for(predicate: Any, timeout_s: float, what: str) -> None:
 
 def smoke(**fields: Any) -> dict[str, Any]:
     return {"task": "roundabout", "preset": "smoke", **fields}
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class Api:
+    base: str  # http://127.0.0.1:<port>/api/v1
+    store: Store
+
+    def client(self) -> Any:
+        import httpx
+
+        return httpx.Client(base_url=self.base, timeout=30.0)
+
+
+@pytest.fixture
+def api(store: Store) -> Iterator[Api]:
+    """The real REST app under uvicorn on 127.0.0.1, over this test's SQLite store."""
+    import uvicorn
+
+    from service.app import create_app
+    from service.settings import Settings
+
+    settings = Settings(database_url=store.url, artifacts=store.artifacts, api_token=None)
+    port = free_port()
+    server = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1", port=port, log_level="warning"))
+    t = threading.Thread(target=server.run, daemon=True)
+    t.start()
+    wait_for(lambda: server.started, 30, "uvicorn to start")
+    yield Api(f"http://127.0.0.1:{port}/api/v1", store)
+    server.should_exit = True
+    t.join(timeout=10)
+
+
+def dispatcher_env(store: Store, **extra: str) -> dict[str, str]:
+    env = dict(os.environ)
+    env.update(
+        HIGOC_DATABASE_URL=store.url,
+        HIGOC_ARTIFACTS=str(store.artifacts),
+        HIGOC_FAKE_MARKERS=str(store.markers),
+        PYTHONPATH=os.pathsep.join([str(WORKERS_TEST_DIR), str(REPO)]),
+        PYTHONUNBUFFERED="1",
+    )
+    env.update(extra)
+    return env
+
+
+def start_dispatcher(store: Store, log_name: str, args: list[str], **env: str) -> Any:
+    """`higoc dispatcher ARGS` as a subprocess of its own process group, output to a log."""
+    import subprocess
+
+    log = open(store.root / log_name, "wb")
+    return subprocess.Popen(
+        [sys.executable, "-m", "workers.cli", "dispatcher", *args],
+        cwd=str(store.root), env=dispatcher_env(store, **env), stdout=log, stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )

@@ -45,7 +45,7 @@ class FakePipeline:
         marker.mkdir(parents=True, exist_ok=True)
         # one line per build, so tests count what was built (appends are atomic this small)
         with open(marker / "builds.log", "a", encoding="utf-8") as f:
-            f.write(f"{kind} {Path(out_path).stem} {os.getpid()}\n")
+            f.write(f"{kind} {Path(out_path).stem} {os.getpid()} {os.getppid()}\n")
         for name, path in inputs.items():
             if path is not None and not Path(path).exists():
                 raise FileNotFoundError(f"input {name} missing at {path}")

@@ -1,0 +1,140 @@
+"""Dispatchers as real processes: kill -9 mid-sweep and a successor takes over; a dispatcher
+against an existing Ray cluster started with `ray start`; SIGTERM exits cleanly; local Ray
+listens on loopback only."""
+
+from __future__ import annotations
+
+import ipaddress
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import psutil
+import pytest
+
+from conftest import Store, free_port, smoke, start_dispatcher, wait_for
+
+FAKE = ["--pipeline", "worker_fakes:fake_pipeline", "--retry-base", "0.2"]
+
+
+def statuses(store: Store, ids: list[int]) -> list[str]:
+    return [r.status for r in store.runs(ids).values()]
+
+
+def stop(proc: subprocess.Popen[Any], sig: int = signal.SIGTERM, timeout: float = 30.0) -> int:
+    if proc.poll() is None:
+        proc.send_signal(sig)
+    try:
+        return proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+        raise
+
+
+def test_local_ray_listens_on_loopback_only(ray_session: Any, short_tmp: Path) -> None:
+    ray_pids = {
+        p.pid for p in psutil.process_iter(["cmdline"])
+        if any(str(short_tmp) in part for part in (p.info["cmdline"] or []))
+    }
+    assert ray_pids, "no process of the session's Ray found"
+    listening = [
+        c for c in psutil.net_connections(kind="inet")
+        if c.status == psutil.CONN_LISTEN and c.pid in ray_pids
+    ]
+    assert listening, "the session's Ray listens on nothing?"
+    exposed = [(c.laddr.ip, c.laddr.port, c.pid) for c in listening if not loopback(c.laddr.ip)]
+    assert exposed == []
+
+
+def loopback(ip: str) -> bool:
+    addr = ipaddress.ip_address(ip)
+    if isinstance(addr, ipaddress.IPv6Address) and addr.ipv4_mapped is not None:
+        addr = addr.ipv4_mapped  # ::ffff:127.0.0.1
+    return addr.is_loopback
+
+
+def test_kill_9_mid_sweep_then_a_new_dispatcher_finishes_every_run_once(ray_session: Any, store: Store) -> None:
+    ids = store.add_sweep([smoke(horizon=h, seed=s) for h in (1, 3, 5) for s in (0, 1)])
+    address = ray_session.gcs_address
+    first = start_dispatcher(store, "d1.log", [*FAKE, "--lease", "4", "--max-runs", "2"],
+                             RAY_ADDRESS=address, HIGOC_FAKE_DELAY="0.6")
+    try:
+        wait_for(lambda: "succeeded" in statuses(store, ids) and "running" in statuses(store, ids), 90,
+                 "the first dispatcher to be mid-sweep")
+    finally:
+        os.kill(first.pid, signal.SIGKILL)
+        first.wait(timeout=30)
+    held = [r.id for r in store.runs(ids).values() if r.status == "running"]
+    assert held, "nothing was running when the dispatcher died"
+
+    second = start_dispatcher(store, "d2.log", [*FAKE, "--lease", "4"], RAY_ADDRESS=address,
+                              HIGOC_FAKE_DELAY="0.1")
+    try:
+        wait_for(lambda: set(statuses(store, ids)) == {"succeeded"}, 120, "every run to succeed")
+    finally:
+        assert stop(second) == 0, (store.root / "d2.log").read_text()[-3000:]
+    results = store.results(ids)
+    assert {i: len(r) for i, r in results.items()} == {i: 1 for i in ids}
+    runs = store.runs(ids)
+    assert all(runs[i].attempts >= 2 for i in held)  # taken over after the lease expired
+    assert "stopping" in (store.root / "d2.log").read_text()
+
+
+@pytest.fixture
+def ray_cluster(short_tmp: Path) -> Any:
+    """A separate Ray head on 127.0.0.1 started with `ray start`, stopped afterwards by
+    signalling only the processes it started (`ray stop` would stop every Ray here).
+
+    One node only: with RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 (what keeps Ray on loopback)
+    `ray start --address` refuses to add a second node ("Multi-node Ray clusters are not
+    supported"), and with it unset the ports bind to every interface.
+    """
+    ray_bin = str(Path(sys.executable).with_name("ray"))
+    port = free_port()
+    temp = short_tmp / f"rc{port}"
+    env = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+    common = ["--block", "--num-cpus", "1", "--object-store-memory", str(150 * 1024 * 1024),
+              "--disable-usage-stats"]
+    head = subprocess.Popen(
+        [ray_bin, "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port),
+         "--include-dashboard", "false", "--temp-dir", str(temp), *common],
+        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+    )
+    procs = [head]
+    try:
+        address = f"127.0.0.1:{port}"
+        status_env = {**env, "RAY_AUTH_MODE": "token"}  # the head turned token auth on
+        wait_for(lambda: subprocess.run([ray_bin, "status", "--address", address], env=status_env,
+                                        capture_output=True).returncode == 0, 60, "the Ray head")
+        yield address, head.pid
+    finally:
+        for p in reversed(procs):
+            stop(p, signal.SIGTERM, timeout=30)
+            try:
+                os.killpg(p.pid, signal.SIGKILL)  # anything of that group still left
+            except ProcessLookupError:
+                pass
+
+
+def test_dispatcher_against_an_existing_ray_cluster(ray_cluster: tuple[str, int], store: Store) -> None:
+    address, head_pid = ray_cluster
+    ids = store.add_sweep([smoke(horizon=h, seed=s) for h in (1, 3) for s in (0, 1)])
+    d = start_dispatcher(store, "dc.log", [*FAKE, "--lease", "10"], RAY_ADDRESS=address,
+                         HIGOC_FAKE_DELAY="0.3")
+    try:
+        wait_for(lambda: set(statuses(store, ids)) == {"succeeded"}, 120, "the sweep on the cluster")
+    finally:
+        assert stop(d) == 0
+    log = (store.root / "dc.log").read_text()
+    assert f"Ray: {address}, 1 CPU(s)" in log  # joined the cluster, started no Ray of its own
+    # the stages ran in the cluster's workers (descendants of `ray start`), not the session's Ray
+    # (workers exit with the job; their parent, the cluster's raylet, is still there)
+    parents = {int(line.split()[3]) for line in (store.markers / "builds.log").read_text().splitlines()}
+    for pid in parents:
+        assert head_pid in {pid} | {p.pid for p in psutil.Process(pid).parents()}
+    assert all(len(r) == 1 for r in store.results(ids).values())
