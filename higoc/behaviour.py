@@ -11,9 +11,12 @@ observations and the actions taken.
   along its own route at max(speed, 6 m/s); if any other vehicle comes within 7 m ahead/behind
   and 3 m to the side of the ego at the same instant (vehicles behind the ego in its own lane excluded: they follow it), the
   ego brakes. At the roundabout entry this is gap acceptance: it stops until the circulating
-  traffic is clear.
-- driving medium: the same controller, careless (1 s horizon, 5 m) and noisy (Gaussian action
-  noise 0.3, and 10 % uniformly random actions).
+  traffic is clear. At the intersection it applies only before the crossing box: once in
+  it, the ego commits (stopping there blocks the crossing and highway-env's traffic jams).
+- driving medium: the same controller, noisy (Gaussian action noise 0.3, and 10 % uniformly
+  random actions) and, at the roundabout, careless (1 s horizon, 5 m); at the intersection,
+  where carelessness is lucky as often as not, hesitant instead (full braking on 25 % of its
+  steps).
 - maze expert: waypoint following on the maze's cell graph: BFS shortest path over free cells
   from the point's cell to the goal cell, a PD controller towards the next cell's centre (the
   goal itself in the last cell).
@@ -37,8 +40,8 @@ from higoc.tasks import DrivingTask, MazeTask, Task
 Quality = Literal["expert", "medium", "random"]
 QUALITIES: tuple[str, ...] = ("expert", "medium", "random")
 
-# mean return / collision rate / success rate over 50 episodes (seeds 0..49), measured with
-# `python -m higoc.behaviour` on the 2-core dev machine. Filled from that run.
+# mean return / collision rate / success rate over 50 episodes (reset seeds 0..49, behaviour seed 0),
+# measured with `python -m higoc.behaviour` (see the module docstring for the table).
 MEASURED: dict[str, dict[str, tuple[float, float, float]]] = {}
 
 
@@ -90,9 +93,11 @@ class ShadowIDMAgent(_Noisy):
         target_speed: float = 14.0,
         noise_std: float = 0.0,
         epsilon: float = 0.0,
+        brake_prob: float = 0.0,
     ) -> None:
         super().__init__(rng, noise_std, epsilon)
         self.task = task
+        self.brake_prob = brake_prob
         self.horizon_s = horizon_s
         self.safe_distance = safe_distance
         self.safe_width = safe_width
@@ -132,10 +137,18 @@ class ShadowIDMAgent(_Noisy):
             shadow.act()
             acc = float(shadow.action["acceleration"])
             steer = float(shadow.action["steering"])
-            if self._conflict(shadow, road.vehicles, idx):
-                acc = min(acc, -self.ACC_RANGE if ego.speed > 0.5 else 0.0)
+            committed = self.task.info.name == "intersection" and ego.lane_index[0][:2] in ("ir", "il")
+            # inside the crossing box (or past it) stopping only blocks it: commit, and leave
+            # leaders to IDM; the gap is accepted or refused before the stop line
+            if not committed and self._conflict(shadow, road.vehicles, idx):
+                acc = min(acc, -self.ACC_RANGE)
         finally:
             road.vehicles[idx] = ego
+        # never command reversing: braking stops at speed 0 within one step (the plain
+        # Vehicle of ContinuousAction would otherwise roll backwards)
+        acc = max(acc, -max(float(ego.speed), 0.0) / self.task.info.step_period_s)
+        if self.brake_prob > 0 and self.rng.random() < self.brake_prob:
+            acc = -self.ACC_RANGE
         action = np.array([acc / self.ACC_RANGE, steer / self.STEER_RANGE], dtype=np.float32)
         return self._perturb(np.clip(action, -1.0, 1.0))
 
@@ -242,8 +255,16 @@ def make_behaviour(task: Task, quality: str, seed: int) -> ShadowIDMAgent | Maze
     if quality == "random":
         return RandomAgent(task.info.act_dim, rng)
     if isinstance(task, DrivingTask):
+        # the crossing box is ~28 m from the stop line: a gap must last that long
+        horizon = 5.0 if task.info.name == "intersection" else 3.0
         if quality == "expert":
-            return ShadowIDMAgent(task, rng)
+            return ShadowIDMAgent(task, rng, horizon_s=horizon)
+        if task.info.name == "intersection":
+            # careless there means lucky as often as not (the expert loses time waiting for
+            # gaps): the medium driver hesitates instead (brakes on a quarter of its steps)
+            return ShadowIDMAgent(
+                task, rng, horizon_s=horizon, noise_std=0.3, epsilon=0.1, brake_prob=0.25
+            )
         return ShadowIDMAgent(
             task, rng, horizon_s=1.0, safe_distance=5.0, noise_std=0.3, epsilon=0.1
         )
@@ -252,3 +273,31 @@ def make_behaviour(task: Task, quality: str, seed: int) -> ShadowIDMAgent | Maze
             return MazeWaypointAgent(task, rng)
         return MazeWaypointAgent(task, rng, noise_std=0.5, epsilon=0.25, detour_prob=0.5)
     raise ValueError(f"task: no behaviour policies for {task.info.name!r}")
+
+
+def measure(names: list[str], episodes: int, seed: int = 0) -> dict[str, dict[str, tuple[float, float, float]]]:
+    """(mean return, collision rate, success rate) of each quality on each task."""
+    from higoc.evaluation import evaluate
+    from higoc.tasks import make_task
+
+    table: dict[str, dict[str, tuple[float, float, float]]] = {}
+    for name in names:
+        task = make_task(name)
+        try:
+            table[name] = {}
+            for q in QUALITIES:
+                res = evaluate(make_behaviour(task, q, seed), task, episodes, seed, 0.0, 1.0)
+                table[name][q] = (res.mean_return, res.collision_rate, res.success_rate)
+                print(f"{name:18s} {q:7s} return {res.mean_return:9.2f}  collision {res.collision_rate:.2f}  "
+                      f"success {res.success_rate:.2f}  ({res.wall_time_s:.0f} s)", flush=True)
+        finally:
+            task.close()
+    return table
+
+
+if __name__ == "__main__":
+    import sys
+
+    from higoc.config import TASKS
+
+    measure(sys.argv[1:] or list(TASKS), episodes=50)

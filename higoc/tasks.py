@@ -17,9 +17,10 @@ Driving (highway-env, continuous acceleration + steering at 10 Hz, a 0.1 s step 
 - ``intersection``: intersection-v0's 4-way crossing, denser (15 vehicles at start, spawn
   probability 0.8 per step) and with continuous actions, standing in for the paper's whole-town
   map. Ego enters from the south and turns left (destination "o1"), crossing the priority
-  road. 8 vehicles observed: 56 dims. Reward per step in [0, 1]: 0.5 * speed (0-9 m/s mapped
-  to 0-1) + 0.5 * arrived, 0 when crashed or off-road. Only a crash terminates (arrival keeps
-  paying, so arriving early never returns less than dawdling). Success: arrived, on-road.
+  road; 20 s episodes. 8 vehicles observed: 56 dims. Reward per step in [0, 1]: 1 once
+  arrived (25 m down the exit road, sticky), else 0.5 * speed (0-9 m/s mapped to 0-1), 0 when
+  crashed or off-road. Only a crash terminates (arrival keeps paying, so arriving early
+  returns more than dawdling). Success: arrived.
 
   Distance for both: d(s, g) over the ego's (x, y, vx, vy) features only (weights 1 on those
   4 dims of the first row, 0 elsewhere): a sub-goal says where the ego should be and how fast;
@@ -128,7 +129,7 @@ _INFOS: dict[str, TaskInfo] = {
     ),
     "intersection": TaskInfo(
         name="intersection", kind="driving", obs_dim=_INTERSECTION_VEHICLES * _N_FEAT,
-        act_dim=2, step_period_s=1.0 / _POLICY_HZ, max_episode_steps=13 * _POLICY_HZ,
+        act_dim=2, step_period_s=1.0 / _POLICY_HZ, max_episode_steps=20 * _POLICY_HZ,
         distance_weights=_driving_weights(_INTERSECTION_VEHICLES),
     ),
     **{
@@ -239,13 +240,29 @@ def _highway_classes() -> dict[str, type]:
         def _is_terminated(self) -> bool:
             return bool(self.vehicle.crashed)
 
+        def _reset(self) -> None:
+            self.arrived = False
+            super()._reset()
+
+        def has_arrived(self, vehicle: Any, exit_distance: float = 25) -> bool:
+            # sticky for the ego: driving on past the end of the exit road is still arrived
+            arrived = super().has_arrived(vehicle, exit_distance) and bool(vehicle.on_road)
+            if self.controlled_vehicles and vehicle is self.vehicle:
+                self.arrived = self.arrived or arrived
+                return self.arrived
+            return arrived
+
         def _agent_reward(self, action: Any, vehicle: Any) -> float:
-            # 0.5 * speed (0..9 m/s -> 0..1) + 0.5 * arrived, 0 once crashed or off-road: a
-            # waiting car earns little, arriving earns most, a crash ends the earnings.
-            if vehicle.crashed or not vehicle.on_road:
+            # 1 per step once arrived (sticky: an absorbing success, whatever the car does
+            # after the exit road), else 0.5 * speed (0..9 m/s -> 0..1), 0 when crashed or
+            # off-road: waiting earns little, arriving early earns most, a crash ends it.
+            if vehicle.crashed:
                 return 0.0
-            speed = float(np.clip(vehicle.speed / 9.0, 0.0, 1.0))
-            return 0.5 * speed + 0.5 * float(self.has_arrived(vehicle))
+            if self.has_arrived(vehicle):
+                return 1.0
+            if not vehicle.on_road:
+                return 0.0
+            return 0.5 * float(np.clip(vehicle.speed / 9.0, 0.0, 1.0))
 
     _HIGHWAY_CLASSES = {
         "roundabout": RoundaboutContinuous,
@@ -284,7 +301,7 @@ def _driving_config(name: str) -> dict[str, Any]:
         "action": continuous,
         "policy_frequency": _POLICY_HZ,
         "simulation_frequency": 10,
-        "duration": 13,
+        "duration": 20,
         "destination": "o2",
         "initial_vehicle_count": 10,
         "spawn_probability": 0.3,
@@ -329,7 +346,7 @@ class DrivingTask(Task):
             # on the exit branch, having stayed on the road all along (random driving can
             # cross the roundabout's centre off-road and land near the exit)
             return self._stayed_on_road and ego.lane_index[0] in ("nx", "nxs")
-        return self._stayed_on_road and bool(self.env.has_arrived(ego))
+        return bool(self.env.has_arrived(ego))
 
     @staticmethod
     def _flat(obs: np.ndarray) -> np.ndarray:
