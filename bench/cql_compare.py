@@ -1,0 +1,194 @@
+"""Our CQL against d3rlpy 2.8.1's, in one script run (issue 6, goal 1).
+
+    .venv/bin/python -m bench.cql_compare [--small] [--threads 2] [--rounds 2]
+
+Both sides train at d3rlpy's defaults: critic and actor 256x256 (hidden_layers=2,
+hidden_dim=256), 2 critics, batch 256, n_action_samples 10, on random data with roundabout's
+observation and action dims (speed does not depend on the values). d3rlpy runs in its own
+virtualenv (var/d3rlpy-venv, bench/setup_d3rlpy.sh) as a subprocess; the two sides take turns,
+``--rounds`` times, so that a burst of load on the shared cores hits both, and each side's best
+round is its figure. A step on either side includes drawing its minibatch from the dataset
+(d3rlpy: ``sample_transition_batch``; ours: the numpy draw and ``TrainBatch.from_numpy``).
+
+Ours is measured goal-conditioned (the HiGoC low level, the figure the target is set on:
+critic input 2 * obs_dim + 1) and flat (d3rlpy's own input), each in float32 and bfloat16.
+Prints one line per figure and, last, one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+D3RLPY_VENV = Path(os.environ.get("D3RLPY_VENV", ROOT / "var" / "d3rlpy-venv"))
+D3RLPY_STAMP = ".installed-d3rlpy-2.8.1"
+GOAL_PERIOD = 4  # N = 4, the paper's 0.4 s at 10 Hz
+
+# d3rlpy 2.8.1 CQLConfig defaults (VectorEncoderFactory hidden_units [256, 256], n_critics 2)
+HIDDEN_DIM, HIDDEN_LAYERS, BATCH_SIZE, N_ACTION_SAMPLES = 256, 2, 256, 10
+
+
+def d3rlpy_python() -> Path | None:
+    """The d3rlpy venv's python, or None when the venv has not been built."""
+    py = D3RLPY_VENV / "bin" / "python"
+    return py if py.exists() and (D3RLPY_VENV / D3RLPY_STAMP).exists() else None
+
+
+def build_d3rlpy() -> Path:
+    """Build var/d3rlpy-venv if absent (idempotent, about 40 s the first time)."""
+    subprocess.run(["bash", str(ROOT / "bench" / "setup_d3rlpy.sh")], check=True)
+    py = d3rlpy_python()
+    if py is None:
+        raise RuntimeError(f"bench/setup_d3rlpy.sh ran but {D3RLPY_VENV} has no d3rlpy")
+    return py
+
+
+def d3rlpy_steps_per_s(python: Path, obs_dim: int, act_dim: int, threads: int, steps: int,
+                       warmup: int) -> dict[str, Any]:
+    cmd = [str(python), str(ROOT / "bench" / "d3rlpy_cql.py"), "--obs-dim", str(obs_dim),
+           "--act-dim", str(act_dim), "--threads", str(threads), "--steps", str(steps),
+           "--warmup", str(warmup)]
+    # a clean environment for the other venv: nothing of ours on its path
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    if proc.returncode != 0:
+        raise RuntimeError(f"d3rlpy_cql.py failed ({proc.returncode}): {proc.stderr[-2000:]}")
+    result: dict[str, Any] = json.loads(proc.stdout.strip().splitlines()[-1])
+    return result
+
+
+class RandomBatches:
+    """Minibatches drawn with replacement from a fixed random pool, as a sampler would."""
+
+    def __init__(self, obs_dim: int, act_dim: int, goal_conditioned: bool, size: int, seed: int) -> None:
+        rng = np.random.default_rng(seed)
+        self.rng = rng
+        self.goal_conditioned = goal_conditioned
+        self.obs = rng.standard_normal((size, obs_dim), dtype=np.float32)
+        self.next_obs = rng.standard_normal((size, obs_dim), dtype=np.float32)
+        self.goals = rng.standard_normal((size, obs_dim), dtype=np.float32)
+        self.actions = rng.uniform(-1.0, 1.0, (size, act_dim)).astype(np.float32)
+        self.rewards = rng.standard_normal(size, dtype=np.float32)
+        self.steps_left = rng.integers(1, GOAL_PERIOD + 1, size).astype(np.float32)
+        # segment ends where k == 1 (the TDM done); flat: episode ends every ~110 steps
+        self.dones = (self.steps_left == 1).astype(np.float32) if goal_conditioned else (
+            rng.random(size) < 1 / 110).astype(np.float32)
+
+    def __call__(self, batch_size: int) -> Any:
+        from higoc.cql import TrainBatch
+
+        i = self.rng.integers(0, len(self.obs), batch_size)
+        gc = self.goal_conditioned
+        return TrainBatch.from_numpy(self.obs[i], self.actions[i], self.next_obs[i], self.rewards[i],
+                                     self.dones[i], self.goals[i] if gc else None,
+                                     self.steps_left[i] if gc else None)
+
+
+def our_steps_per_s(obs_dim: int, act_dim: int, goal_conditioned: bool, compute_dtype: str, steps: int,
+                    warmup: int, seed: int = 0) -> dict[str, Any]:
+    import torch
+
+    from higoc.config import PolicySettings
+    from higoc.cql import CQLTrainer, make_cql_nets
+    from higoc.nets import Normalizer
+
+    torch.manual_seed(seed)
+    settings = PolicySettings(
+        steps=steps, hidden_dim=HIDDEN_DIM, hidden_layers=HIDDEN_LAYERS, batch_size=BATCH_SIZE,
+        actor_lr=1e-4, critic_lr=3e-4, discount=0.99, tau=0.005, cql_alpha=5.0,
+        n_action_samples=N_ACTION_SAMPLES, metrics_every=10**9, compute_dtype=compute_dtype,  # type: ignore[arg-type]
+    )
+    nets = make_cql_nets(obs_dim, act_dim, settings, goal_conditioned, GOAL_PERIOD, Normalizer(obs_dim))
+    trainer = CQLTrainer(nets, settings, seed=seed)
+    batches = RandomBatches(obs_dim, act_dim, goal_conditioned, 20_000, seed)
+    for i in range(warmup):
+        trainer.update(batches(BATCH_SIZE), i + 1)
+    start = time.perf_counter()
+    for i in range(steps):
+        trainer.update(batches(BATCH_SIZE), warmup + i + 1)
+    elapsed = time.perf_counter() - start
+    return {"steps": steps, "seconds": elapsed, "steps_per_s": steps / elapsed}
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--small", action="store_true", help="a few steps: checks the script, measures nothing")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads, the same on both sides")
+    ap.add_argument("--rounds", type=int, default=2, help="turns each side takes; the best counts")
+    ap.add_argument("--steps", type=int, default=None, help="timed steps per turn (default: ours 200, d3rlpy 80)")
+    ap.add_argument("--build-d3rlpy", action="store_true", help="build var/d3rlpy-venv if it is absent")
+    args = ap.parse_args(argv)
+
+    import torch
+
+    from higoc.tasks import task_info
+
+    torch.set_num_threads(args.threads)
+    info = task_info("roundabout")
+    obs_dim, act_dim = info.obs_dim, info.act_dim
+    rounds = 1 if args.small else args.rounds
+    our_steps = 3 if args.small else (args.steps or 200)
+    ref_steps = 3 if args.small else (args.steps or 80)
+    warmup = 1 if args.small else 10
+
+    python = d3rlpy_python()
+    if python is None and args.build_d3rlpy:
+        python = build_d3rlpy()
+    out: dict[str, Any] = {
+        "threads": args.threads, "small": args.small, "obs_dim": obs_dim, "act_dim": act_dim,
+        "goal_period": GOAL_PERIOD, "hidden": f"{HIDDEN_LAYERS}x{HIDDEN_DIM}", "n_critics": 2,
+        "batch_size": BATCH_SIZE, "n_action_samples": N_ACTION_SAMPLES, "rounds": rounds,
+    }
+    if python is None:
+        out["d3rlpy"] = f"not available: {D3RLPY_VENV} absent (bash bench/setup_d3rlpy.sh builds it)"
+        print(f"d3rlpy side skipped: {out['d3rlpy']}", file=sys.stderr)
+
+    variants = [("higoc", True, "bfloat16"), ("higoc", True, "float32"),
+                ("cql", False, "bfloat16"), ("cql", False, "float32")]
+    if args.small:
+        variants = variants[:2]
+    best: dict[str, float] = {}
+    per_round: dict[str, list[float]] = {}
+
+    def record(key: str, value: float) -> None:
+        per_round.setdefault(key, []).append(round(value, 2))
+        best[key] = max(best.get(key, 0.0), value)
+        print(f"{key}: {value:.2f} steps/s", file=sys.stderr)
+
+    for _ in range(rounds):
+        if python is not None:
+            ref = d3rlpy_steps_per_s(python, obs_dim, act_dim, args.threads, ref_steps, warmup)
+            out["d3rlpy_version"] = ref["d3rlpy_version"]
+            record("d3rlpy_cql_steps_per_s", float(ref["steps_per_s"]))
+        for algo, gc, dtype in variants:
+            r = our_steps_per_s(obs_dim, act_dim, gc, dtype, our_steps, warmup)
+            record(f"{algo}_{'bf16' if dtype == 'bfloat16' else 'fp32'}_steps_per_s", r["steps_per_s"])
+
+    for key, value in best.items():
+        out[key] = round(value, 2)
+    out["per_round"] = per_round
+    # the headline: our goal-conditioned CQL at bf16 (fp32 stays selectable and is shown too)
+    out["cql_steps_per_s"] = out["higoc_bf16_steps_per_s"]
+    out["cql_dtype"] = "bfloat16"
+    if "d3rlpy_cql_steps_per_s" in out:
+        ref_rate = out["d3rlpy_cql_steps_per_s"]
+        out["cql_speedup_vs_d3rlpy"] = round(out["cql_steps_per_s"] / ref_rate, 2)
+        out["cql_fp32_speedup_vs_d3rlpy"] = round(out["higoc_fp32_steps_per_s"] / ref_rate, 2)
+        if "cql_bf16_steps_per_s" in out:
+            out["flat_cql_bf16_speedup_vs_d3rlpy"] = round(out["cql_bf16_steps_per_s"] / ref_rate, 2)
+        print(f"speedup vs d3rlpy (goal-conditioned, bf16): {out['cql_speedup_vs_d3rlpy']}x", file=sys.stderr)
+    print(json.dumps(out))
+    return out
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,275 @@
+"""`make bench`: every benchmark of the project in one run, each figure beside its target.
+
+    .venv/bin/python -m bench.run [--small] [--only NAME,...] [--out bench/results.json]
+
+Each measurement is a script under bench/ with main(argv), a --small flag and one JSON object
+on its last line of output. They run one after another as subprocesses (so each sets its own
+torch threads and a crash in one does not take down the rest), and the results land in
+bench/results.json with the machine they ran on and the load around each. A script that is
+not there gives a "not available" entry, not a crash; a full run builds what it needs
+(d3rlpy's own virtualenv under var/, for the CQL comparison).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_OUT = ROOT / "bench" / "results.json"
+
+
+@dataclass(frozen=True)
+class Measurement:
+    name: str  # module bench.<name>
+    what: str
+    full_args: tuple[str, ...]  # a full run's arguments (threads are set explicitly here)
+    small_args: tuple[str, ...]  # with --small (which is always passed then)
+    timeout_s: float  # for a full run; --small runs get SMALL_TIMEOUT_S
+
+
+@dataclass(frozen=True)
+class Target:
+    figure: str
+    source: str  # measurement name
+    keys: tuple[str, ...]  # the first key present in that measurement's JSON is the figure
+    op: str  # ">=" or "<="
+    bound: float
+    unit: str
+    why: str
+
+
+SMALL_TIMEOUT_S = 120.0
+
+MEASUREMENTS: tuple[Measurement, ...] = (
+    Measurement("env_bench", "env steps/s raw and through our wrappers; roundabout collection time (issue 3)",
+                (), (), 180.0),
+    Measurement("service_bench", "sweep acceptance over HTTP and ablation table time (service)",
+                (), (), 120.0),
+    Measurement("algo_bench", "gradient steps/s per algo, CEM plan latency at H = 1, 3, 5, 7 (issue 4), 1 thread",
+                ("--threads", "1"), ("--threads", "1"), 180.0),
+    # the tiny run uses one thread: it checks the script, and 2 threads on busy cores crawl
+    Measurement("cql_compare", "our CQL vs d3rlpy 2.8.1 at d3rlpy's defaults, 2 threads, one script run (issue 6)",
+                ("--threads", "2", "--build-d3rlpy"), ("--threads", "1"), 300.0),
+    Measurement("ray_bench", "sweep throughput with 2 Ray workers vs 1 on equal runs (issue 5)",
+                (), (), 240.0),
+)
+
+TARGETS: tuple[Target, ...] = (
+    Target("cql_speedup_vs_d3rlpy", "cql_compare", ("cql_speedup_vs_d3rlpy",), ">=", 5.0, "x",
+           "goal-conditioned CQL steps/s over d3rlpy CQL's at identical sizes"),
+    Target("cem_ms_h7", "algo_bench", ("cem_ms_h7",), "<=", 10.0, "ms",
+           "one CEM plan, H=7, population 256, 5 iterations, one thread"),
+    Target("ray_2_vs_1_workers", "ray_bench", ("ray_2_vs_1_workers", "speedup_2_vs_1", "throughput_ratio"),
+           ">=", 1.8, "x", "sweep throughput, 2 Ray workers over 1"),
+    Target("env_wrapper_overhead", "env_bench",
+           ("wrapper_overhead_max", "max_wrapper_overhead", "wrapper_overhead"), "<=", 0.10, "",
+           "our task wrappers' slowdown over the raw env, worst task (fraction)"),
+)
+
+# headline figures copied to the top level of results.json: (key there, source, keys in source)
+HEADLINE: tuple[tuple[str, str, tuple[str, ...]], ...] = (
+    ("cql_steps_per_s", "cql_compare", ("cql_steps_per_s",)),
+    ("d3rlpy_cql_steps_per_s", "cql_compare", ("d3rlpy_cql_steps_per_s",)),
+    ("cql_speedup_vs_d3rlpy", "cql_compare", ("cql_speedup_vs_d3rlpy",)),
+    ("cem_ms_h7", "algo_bench", ("cem_ms_h7",)),
+    ("ray_2_vs_1_workers", "ray_bench", ("ray_2_vs_1_workers", "speedup_2_vs_1", "throughput_ratio")),
+)
+
+
+def machine_info() -> dict[str, Any]:
+    model, flags = "unknown", set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name") and model == "unknown":
+                model = line.split(":", 1)[1].strip()
+            elif line.startswith("flags") and not flags:
+                flags = set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    info: dict[str, Any] = {
+        "cpu_model": model,
+        "cores": os.cpu_count(),
+        "avx512f": "avx512f" in flags,
+        "amx_bf16": "amx_bf16" in flags,
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "date_utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+    }
+    try:
+        import torch
+
+        info["torch_version"] = torch.__version__
+    except ImportError:
+        info["torch_version"] = None
+    try:
+        info["git_commit"] = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True,
+                                            text=True, timeout=10).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        info["git_commit"] = None
+    return info
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env.setdefault("SDL_VIDEODRIVER", "dummy")
+    env.setdefault("MUJOCO_GL", "egl")
+    env.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+    env["PYTHONUNBUFFERED"] = "1"
+    env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    return env
+
+
+def _last_json(stdout: str) -> dict[str, Any] | None:
+    for line in reversed(stdout.strip().splitlines()):
+        line = line.strip()
+        if line.startswith("{"):
+            try:
+                value = json.loads(line)
+            except json.JSONDecodeError:
+                return None
+            return value if isinstance(value, dict) else None
+    return None
+
+
+def run_measurement(m: Measurement, small: bool, python: str = sys.executable) -> dict[str, Any]:
+    """Run bench/<name>.py as ``python -m bench.<name>``; never raises for the script's failures."""
+    script = ROOT / "bench" / f"{m.name}.py"
+    entry: dict[str, Any] = {"what": m.what}
+    if not script.exists():
+        entry.update(status="not available", reason=f"bench/{m.name}.py does not exist")
+        return entry
+    args = ["--small", *m.small_args] if small else list(m.full_args)
+    cmd = [python, "-m", f"bench.{m.name}", *args]
+    timeout = SMALL_TIMEOUT_S if small else m.timeout_s
+    entry["command"] = " ".join(["python", "-m", f"bench.{m.name}", *args])
+    entry["load_before"] = round(os.getloadavg()[0], 2)
+    start = time.perf_counter()
+    try:
+        proc = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired as e:
+        entry.update(status="failed", reason=f"timed out after {timeout:.0f} s",
+                     stderr_tail=_tail(e.stderr), wall_s=round(time.perf_counter() - start, 1))
+        return entry
+    entry["wall_s"] = round(time.perf_counter() - start, 1)
+    entry["load_after"] = round(os.getloadavg()[0], 2)
+    result = _last_json(proc.stdout)
+    if proc.returncode != 0 or result is None:
+        why = f"exit code {proc.returncode}" if proc.returncode != 0 else "no JSON object on its last line"
+        entry.update(status="failed", reason=why, stderr_tail=_tail(proc.stderr), stdout_tail=_tail(proc.stdout))
+        return entry
+    entry.update(status="ok", result=result)
+    return entry
+
+
+def _tail(text: str | bytes | None, n: int = 2000) -> str:
+    if text is None:
+        return ""
+    if isinstance(text, bytes):
+        text = text.decode(errors="replace")
+    return text[-n:]
+
+
+def _lookup(measurements: dict[str, dict[str, Any]], source: str, keys: tuple[str, ...]) -> float | None:
+    entry = measurements.get(source, {})
+    result = entry.get("result") or {}
+    for key in keys:
+        value = result.get(key)
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+    return None
+
+
+def judge(measurements: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
+    """Each target with its measured value, ratio (value / bound) and whether it is met."""
+    rows = []
+    for t in TARGETS:
+        value = _lookup(measurements, t.source, t.keys)
+        row: dict[str, Any] = {"figure": t.figure, "target": f"{t.op} {t.bound:g}{t.unit}", "why": t.why,
+                               "value": value}
+        if value is None:
+            row.update(ratio=None, met=None, note=f"not measured ({t.source}: "
+                       f"{measurements.get(t.source, {}).get('status', 'not run')})")
+        else:
+            row["ratio"] = round(value / t.bound, 3) if t.bound else None
+            row["met"] = value >= t.bound if t.op == ">=" else value <= t.bound
+        rows.append(row)
+    return rows
+
+
+def _print_entry(name: str, entry: dict[str, Any]) -> None:
+    status = entry.get("status")
+    if status != "ok":
+        print(f"  {name}: {status}: {entry.get('reason', '')}")
+        return
+    load = f"load {entry.get('load_before')} -> {entry.get('load_after')}"
+    print(f"  {name} ({entry['wall_s']} s, {load}): {entry['command']}")
+    for key, value in entry["result"].items():
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            print(f"      {key} = {value}")
+        elif isinstance(value, str) and key != "command":
+            print(f"      {key}: {value}")
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--small", action="store_true", help="tiny sizes: checks the runner, measures nothing")
+    ap.add_argument("--only", default="", help="comma-separated measurement names (default: all)")
+    ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help="where results.json goes")
+    args = ap.parse_args(argv)
+
+    known = {m.name: m for m in MEASUREMENTS}
+    names = [n for n in args.only.split(",") if n] or list(known)
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        ap.error(f"--only: unknown measurement(s) {', '.join(unknown)}; known: {', '.join(known)}")
+
+    started = time.perf_counter()
+    machine = machine_info()
+    print(f"bench on {machine['cpu_model']}, {machine['cores']} cores, torch {machine['torch_version']}, "
+          f"{machine['date_utc']}{' (--small: sizes too tiny to mean anything)' if args.small else ''}")
+    measurements: dict[str, dict[str, Any]] = {}
+    for name in names:
+        print(f"-> {name}: {known[name].what}", flush=True)
+        entry = run_measurement(known[name], args.small)
+        measurements[name] = entry
+        _print_entry(name, entry)
+
+    results: dict[str, Any] = {}
+    for key, source, keys in HEADLINE:
+        results[key] = _lookup(measurements, source, keys)
+    targets = judge(measurements)
+    results.update(small=args.small, machine=machine, targets=targets, measurements=measurements,
+                   total_wall_s=round(time.perf_counter() - started, 1))
+
+    print("targets:")
+    for row in targets:
+        if row["value"] is None:
+            print(f"  {row['figure']:<24} {row['note']}  (target {row['target']})")
+        else:
+            verdict = "met" if row["met"] else "MISSED"
+            print(f"  {row['figure']:<24} {row['value']:>10.3f}  target {row['target']:<8} "
+                  f"ratio {row['ratio']:.2f}  {verdict}")
+    cql = measurements.get("cql_compare", {}).get("result", {})
+    if cql and "d3rlpy" in cql:
+        print(f"  note: {cql['d3rlpy']}")
+
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = args.out.with_name(args.out.name + ".tmp")
+    tmp.write_text(json.dumps(results, indent=2) + "\n")
+    os.replace(tmp, args.out)
+    print(f"wrote {args.out} ({results['total_wall_s']} s)")
+    return results
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,62 @@
+"""`make bench`'s runner at a tiny size: every measurement runs (or is reported missing) and
+bench/results.json carries the headline figures, the targets and the machine."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+# bench/ is scripts beside the packages, not an installed package
+sys.path.insert(0, str(ROOT))
+
+from bench.cql_compare import d3rlpy_python  # noqa: E402
+from bench.run import HEADLINE, MEASUREMENTS, TARGETS, Measurement, judge, run_measurement  # noqa: E402
+
+
+def test_small_run_writes_results(tmp_path: Path) -> None:
+    out = tmp_path / "results.json"
+    proc = subprocess.run([sys.executable, "-m", "bench.run", "--small", "--out", str(out)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=150)
+    print(proc.stdout[-4000:])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    results = json.loads(out.read_text())
+    for key, _, _ in HEADLINE:
+        assert key in results
+    machine = results["machine"]
+    assert machine["cores"] >= 1 and machine["torch_version"] and machine["date_utc"]
+    assert {m.name for m in MEASUREMENTS} == set(results["measurements"])
+    for name, entry in results["measurements"].items():
+        script_exists = (ROOT / "bench" / f"{name}.py").exists()
+        # a script that exists must run at the tiny size; a missing one is reported, not fatal
+        assert entry["status"] == ("ok" if script_exists else "not available"), (name, entry)
+    cql = results["measurements"]["cql_compare"]["result"]
+    assert cql["higoc_bf16_steps_per_s"] > 0 and cql["hidden"] == "2x256" and cql["batch_size"] == 256
+    if d3rlpy_python() is None:
+        # the tiny run does not build d3rlpy's venv (the full `make bench` does): it must say so
+        assert "not available" in cql["d3rlpy"] and "d3rlpy" in proc.stdout
+        print("NOTE: d3rlpy venv absent; the tiny run measured our side only")
+    else:
+        assert cql["d3rlpy_cql_steps_per_s"] > 0
+        assert results["d3rlpy_cql_steps_per_s"] == cql["d3rlpy_cql_steps_per_s"]
+    assert [row["figure"] for row in results["targets"]] == [t.figure for t in TARGETS]
+    assert "targets:" in proc.stdout
+
+
+def test_missing_script_is_reported_not_raised() -> None:
+    entry = run_measurement(Measurement("no_such_bench", "nothing", (), (), 5.0), small=True)
+    assert entry["status"] == "not available" and "no_such_bench" in entry["reason"]
+
+
+def test_judge_ratios_and_verdicts() -> None:
+    measurements = {
+        "cql_compare": {"status": "ok", "result": {"cql_speedup_vs_d3rlpy": 6.0}},
+        "algo_bench": {"status": "ok", "result": {"cem_ms_h7": 12.5}},
+        "ray_bench": {"status": "not available"},
+    }
+    rows = {r["figure"]: r for r in judge(measurements)}
+    assert rows["cql_speedup_vs_d3rlpy"]["met"] is True and rows["cql_speedup_vs_d3rlpy"]["ratio"] == 1.2
+    assert rows["cem_ms_h7"]["met"] is False and rows["cem_ms_h7"]["ratio"] == 1.25
+    assert rows["ray_2_vs_1_workers"]["value"] is None and "not available" in rows["ray_2_vs_1_workers"]["note"]
