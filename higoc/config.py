@@ -210,12 +210,14 @@ for _kind in ("driving", "maze"):
         eval_episodes=2, population=32, elites=4, iterations=2, metrics_every=10, reference_episodes=3,
         batch_size=64,
     )
+# standard: 2x128 networks (about 4x cheaper per step than 3x256 on these CPUs) so a policy
+# trains in about 3 minutes single-threaded; measured stage times are in BENCHMARKS.md.
 PRESETS[("standard", "driving")] = _preset(
-    episodes=100, gm_steps=2000, pol_steps=3000, hidden=256, layers=3, latent=8,
+    episodes=100, gm_steps=2000, pol_steps=3000, hidden=128, layers=2, latent=8,
     eval_episodes=20, population=256, elites=25, iterations=5, metrics_every=250, reference_episodes=50,
 )
 PRESETS[("standard", "maze")] = _preset(
-    episodes=100, gm_steps=2000, pol_steps=5000, hidden=256, layers=3, latent=4,
+    episodes=100, gm_steps=2000, pol_steps=5000, hidden=128, layers=2, latent=4,
     eval_episodes=20, population=256, elites=25, iterations=5, metrics_every=250, reference_episodes=50,
 )
 PRESETS[("paper", "driving")] = _preset(
