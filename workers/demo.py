@@ -1,0 +1,186 @@
+"""`higoc demo`: the README's main job. Starts `higoc serve`, submits the demo sweep over HTTP,
+shows progress, prints the ablation tables and stops everything it started.
+
+The service runs as a child process (its log goes to var/demo-serve.log), so Ctrl-C here or
+a crash there leaves nothing behind. A re-run reuses every artifact of the first (fast).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any, TextIO
+
+import httpx
+
+REPO = Path(__file__).resolve().parent.parent
+DEFAULT_SWEEP = "examples/demo-sweep.json"
+TERMINAL = ("succeeded", "failed", "cancelled")
+STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
+
+
+def find_sweep(path: Path | None) -> Path:
+    if path is not None:
+        if not path.is_file():
+            raise FileNotFoundError(f"--sweep: no file at {path}")
+        return path
+    for candidate in (Path.cwd() / DEFAULT_SWEEP, REPO / DEFAULT_SWEEP):
+        if candidate.is_file():
+            return candidate
+    raise FileNotFoundError(f"--sweep: {DEFAULT_SWEEP} not found; pass --sweep FILE")
+
+
+def port_free(port: int) -> bool:
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def pick_port(port: int) -> int:
+    if port and port_free(port):
+        return port
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _headers() -> dict[str, str]:
+    token = os.environ.get("HIGOC_API_TOKEN")
+    return {"Authorization": f"Bearer {token}"} if token else {}
+
+
+def _counts_line(elapsed: float, counts: dict[str, int]) -> str:
+    parts = "  ".join(f"{s} {counts.get(s, 0):>3}" for s in STATUSES)
+    return f"[{elapsed:6.0f} s] {parts}"
+
+
+def stop_service(proc: subprocess.Popen[bytes], out: TextIO) -> None:
+    """SIGINT (what Ctrl-C sends `higoc serve`), then SIGTERM, then SIGKILL of its group."""
+    if proc.poll() is not None:
+        return
+    for sig, wait_s in ((signal.SIGINT, 60.0), (signal.SIGTERM, 20.0)):
+        proc.send_signal(sig)
+        try:
+            proc.wait(timeout=wait_s)
+            return
+        except subprocess.TimeoutExpired:
+            continue
+    print("the service did not stop; killing it", file=out)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+
+
+def run_demo(
+    sweep: Path | None = None,
+    port: int = 8000,
+    num_cpus: int | None = None,
+    timeout_s: float = 3600.0,
+    out: TextIO = sys.stdout,
+) -> int:
+    """Run the demo; 0 when every run succeeded, 1 otherwise (tables are printed either way)."""
+    from service.settings import Settings
+
+    settings = Settings()
+    sweep_path = find_sweep(sweep)
+    request = json.loads(sweep_path.read_text(encoding="utf-8"))
+    port = pick_port(port)
+    var = Path.cwd() / "var"
+    var.mkdir(parents=True, exist_ok=True)
+    log_path = var / "demo-serve.log"
+    cmd = [sys.executable, "-m", "workers.cli", "serve", "--host", "127.0.0.1", "--port", str(port)]
+    if num_cpus is not None:
+        cmd += ["--num-cpus", str(num_cpus)]
+    base = f"http://127.0.0.1:{port}"
+    print(f"starting the service on {base} (log: {log_path})", file=out, flush=True)
+    started = time.monotonic()
+    with open(log_path, "ab") as log:
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    code = 1
+    try:
+        code = _drive(proc, base, request, sweep_path, timeout_s, started, out)
+    except KeyboardInterrupt:
+        print("\ninterrupted; stopping the service (runs left queued resume on the next start)", file=out)
+        code = 130
+    finally:
+        stop_service(proc, out)
+        print(f"stopped the service, its dispatcher and Ray ({time.monotonic() - started:.0f} s in all)",
+              file=out, flush=True)
+    print(
+        "\nTo keep the service up and explore: `make serve` (or `.venv/bin/higoc serve`), then open "
+        "http://127.0.0.1:8000/docs\n"
+        f"  database:  {settings.database_url}\n"
+        f"  artifacts: {settings.artifacts.resolve()}\n"
+        f"  service log of this demo: {log_path}",
+        file=out, flush=True,
+    )
+    return code
+
+
+def _drive(
+    proc: subprocess.Popen[bytes], base: str, request: dict[str, Any], sweep_path: Path,
+    timeout_s: float, started: float, out: TextIO,
+) -> int:
+    with httpx.Client(base_url=base + "/api/v1", headers=_headers(), timeout=60.0) as c:
+        deadline = started + 180.0
+        while True:
+            if proc.poll() is not None:
+                print(f"the service exited with code {proc.returncode} before it was ready", file=out)
+                return 1
+            try:
+                if c.get("/healthz").status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            if time.monotonic() > deadline:
+                print("the service did not come up within 180 s", file=out)
+                return 1
+            time.sleep(0.5)
+        resp = c.post("/sweeps", json=request)
+        if resp.status_code not in (200, 201):
+            print(f"the sweep was refused: HTTP {resp.status_code} {resp.text}", file=out)
+            return 1
+        sweep_id = int(resp.json()["id"])
+        n_runs = len(resp.json()["run_ids"])
+        print(f"submitted sweep {sweep_id} ({sweep_path.name}): {n_runs} runs", file=out, flush=True)
+
+        last: dict[str, int] | None = None
+        t0 = time.monotonic()
+        while True:
+            if proc.poll() is not None:
+                print(f"the service exited with code {proc.returncode} mid-sweep", file=out)
+                return 1
+            counts = c.get(f"/sweeps/{sweep_id}").json()["counts"]
+            if counts != last:
+                print(_counts_line(time.monotonic() - t0, counts), file=out, flush=True)
+                last = counts
+            if sum(counts[s] for s in TERMINAL) >= n_runs:
+                break
+            if time.monotonic() - started > timeout_s:
+                print(f"gave up after {timeout_s:.0f} s (--timeout)", file=out)
+                return 1
+            time.sleep(2.0)
+        print(f"sweep {sweep_id} finished in {time.monotonic() - t0:.0f} s", file=out)
+
+        for metric, title in (("normalized_score", "Normalized score"), ("collision_rate", "Collision rate")):
+            table = c.get(
+                f"/sweeps/{sweep_id}/table",
+                params={"rows": "quality,horizon", "cols": "label", "metric": metric, "format": "markdown"},
+            )
+            print(f"\n## {title} (mean ± std over seeds)\n\n{table.text.rstrip()}", file=out, flush=True)
+        failed = [
+            r for r in c.get("/runs", params={"sweep_id": sweep_id, "status": "failed", "limit": 1000})
+            .json()["items"]
+        ]
+        if failed:
+            print(f"\n{len(failed)} run(s) failed; see GET /api/v1/runs/<id> for the error", file=out)
+            return 1
+    return 0
