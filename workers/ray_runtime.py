@@ -59,11 +59,10 @@ def connect(
     import ray
 
     if ray.is_initialized():
-        ctx = ray.get_runtime_context()
-        return RayConnection(address, ctx.gcs_address, _cluster_cpus())
+        return RayConnection(address, _gcs_address(address), _cluster_cpus())
     if address:
         ray.init(address=address, log_to_driver=False)
-        return RayConnection(address, ray.get_runtime_context().gcs_address, _cluster_cpus())
+        return RayConnection(address, _gcs_address(address), _cluster_cpus())
 
     if num_cpus is None:
         env_cpus = os.environ.get("HIGOC_NUM_CPUS")
@@ -84,7 +83,7 @@ def connect(
         object_store_memory=OBJECT_STORE_BYTES,
         log_to_driver=False,
     )
-    return RayConnection(None, ray.get_runtime_context().gcs_address, num_cpus)
+    return RayConnection(None, _gcs_address(None), num_cpus)
 
 
 def _auth_like_ray_start() -> None:
@@ -99,6 +98,15 @@ def _auth_like_ray_start() -> None:
     token_file = Path(os.environ.get("RAY_AUTH_TOKEN_PATH") or Path.home() / ".ray" / "auth_token")
     if os.environ.get("RAY_AUTH_TOKEN") or token_file.is_file():
         os.environ["RAY_AUTH_MODE"] = "token"
+
+
+def _gcs_address(address: str | None) -> str:
+    import ray
+
+    try:
+        return str(ray.get_runtime_context().gcs_address)
+    except Exception:  # Ray Client (ray://) does not expose it
+        return address or ""
 
 
 def _cluster_cpus() -> int:

@@ -24,9 +24,10 @@ import ray  # noqa: E402
 from sqlalchemy import select  # noqa: E402
 from sqlalchemy.orm import Session  # noqa: E402
 
-from higoc.config import ExperimentConfig  # noqa: E402
 from service.queue import RunQueue  # noqa: E402
-from service.store import Result, Run, Sweep, make_engine, upgrade  # noqa: E402
+from service.records import create_sweep  # noqa: E402
+from service.store import Result, Run, make_engine, upgrade  # noqa: E402
+from service.sweeps import expand  # noqa: E402
 from workers import ray_runtime  # noqa: E402
 from workers.dispatcher import Dispatcher, DispatcherSettings  # noqa: E402
 
@@ -62,26 +63,10 @@ class Store:
         return self.queue._engine
 
     def add_sweep(self, configs: list[dict[str, Any]], name: str = "t", max_attempts: int = 3) -> list[int]:
-        """Queue one run per config (resolved as the API would store it); returns their ids."""
-        with Session(self.engine()) as s, s.begin():
-            sweep = Sweep(name=name, request={"configs": configs}, request_hash=name)
-            s.add(sweep)
-            s.flush()
-            ids = []
-            for raw in configs:
-                cfg = ExperimentConfig.model_validate(raw)
-                d = cfg.to_dict()
-                run = Run(
-                    sweep_id=sweep.id, config=d, config_hash=cfg.config_hash(),
-                    group_key=cfg.group_key(), max_attempts=max_attempts,
-                    **{k: d[k] for k in ("task", "quality", "algo", "label", "horizon",
-                                         "goal_period", "goal_noise_prob", "beta",
-                                         "prior_weight", "goal_model", "preset", "seed")},
-                )
-                s.add(run)
-                s.flush()
-                ids.append(run.id)
-        return ids
+        """Queue one run per config, stored as the API stores a sweep; returns their ids."""
+        cells = [cell for raw in configs for cell in expand(raw, {}, max_runs=10)]
+        _, ids, _ = create_sweep(self.engine(), name, {"configs": configs}, cells, None, max_attempts)
+        return list(ids)
 
     def runs(self, ids: list[int]) -> dict[int, Run]:
         with Session(self.engine()) as s:

@@ -1,0 +1,156 @@
+"""Benchmark of the workers layer: run throughput with 2 Ray workers vs 1, and (full mode,
+--demo) the wall time of `higoc demo` on a fresh directory and of its re-run.
+
+    .venv/bin/python -m bench.ray_bench --small     # ~2 min: throughput only, small runs
+    .venv/bin/python -m bench.ray_bench --demo      # adds the demo (about 10 min on 2 cores)
+
+Throughput: N equal CQL runs (distinct seeds, one dataset built beforehand and not timed)
+through the real dispatcher and pipeline on a local Ray with num_cpus=1, then num_cpus=2;
+the ratio of their wall times is the speed-up from the second worker. Prints one JSON object
+on its last line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+for _name, _value in (("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0"), ("SDL_VIDEODRIVER", "dummy"),
+                      ("MUJOCO_GL", "egl")):
+    os.environ.setdefault(_name, _value)
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def bench_config(seed: int, steps: int) -> dict[str, Any]:
+    return {
+        "task": "roundabout", "preset": "smoke", "algo": "cql", "seed": seed,
+        "policy": {"steps": steps, "hidden_dim": 128, "hidden_layers": 2, "batch_size": 128},
+        "evaluation": {"episodes": 2},
+    }
+
+
+def _submit(queue_engine: Any, configs: list[dict[str, Any]], name: str) -> list[int]:
+    from service.records import create_sweep
+    from service.sweeps import expand
+
+    cells = [c for cfg in configs for c in expand(cfg, {}, max_runs=10)]
+    _, run_ids, _ = create_sweep(queue_engine, name, {"configs": configs}, cells, None)
+    return list(run_ids)
+
+
+def _wait(queue: Any, dispatcher: Any, ids: list[int], timeout_s: float) -> float:
+    """Run `dispatcher` in a thread until every run in `ids` succeeded; the wall time."""
+    from sqlalchemy import select
+    from sqlalchemy.orm import Session
+
+    from service.store import Run
+
+    stop = threading.Event()
+    t = threading.Thread(target=dispatcher.run, args=(stop,), daemon=True)
+    started = time.perf_counter()
+    t.start()
+    try:
+        while True:
+            with Session(queue._engine) as s:
+                statuses = list(s.scalars(select(Run.status).where(Run.id.in_(ids))))
+            if all(st in ("succeeded", "failed", "cancelled") for st in statuses):
+                break
+            if time.perf_counter() - started > timeout_s:
+                raise TimeoutError(f"runs not done after {timeout_s} s: {statuses}")
+            time.sleep(0.2)
+        wall = time.perf_counter() - started
+        if any(st != "succeeded" for st in statuses):
+            raise RuntimeError(f"some benchmark runs did not succeed: {statuses}")
+        return wall
+    finally:
+        stop.set()
+        t.join(timeout=30)
+
+
+def throughput(num_cpus: int, runs: int, steps: int, root: Path) -> float:
+    """Wall time of `runs` equal runs on a local Ray with `num_cpus` CPUs (dataset pre-built)."""
+    from service.queue import RunQueue
+    from service.store import make_engine, upgrade
+    from workers import ray_runtime
+    from workers.dispatcher import Dispatcher, DispatcherSettings
+
+    work = root / f"cpus{num_cpus}"
+    work.mkdir(parents=True)
+    url = f"sqlite:///{work / 'higoc.db'}"
+    upgrade(url)
+    engine = make_engine(url)
+    queue = RunQueue(engine)
+    ray_runtime.connect(num_cpus=num_cpus, temp_dir=root / f"r{num_cpus}")
+    try:
+        settings = DispatcherSettings(lease_s=120.0, poll_s=0.05, reclaim_every_s=5.0)
+        dispatcher = Dispatcher(queue, work / "artifacts", settings)
+        # warm-up, not timed: the shared dataset, Ray worker start and torch import
+        warm = _submit(engine, [bench_config(1000 + i, 20) for i in range(num_cpus)], "warm-up")
+        _wait(queue, dispatcher, warm, 600)
+        ids = _submit(engine, [bench_config(seed, steps) for seed in range(runs)], "timed")
+        return _wait(queue, dispatcher, ids, 1800)
+    finally:
+        ray_runtime.shutdown()
+        engine.dispose()
+
+
+def demo_wall(root: Path) -> tuple[float, float]:
+    """`higoc demo` on a fresh directory, then again (everything reused)."""
+    cwd = root / "demo"
+    cwd.mkdir()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("HIGOC_") and k != "RAY_ADDRESS"}
+    times = []
+    for _ in range(2):
+        t0 = time.perf_counter()
+        done = subprocess.run([sys.executable, "-m", "workers.cli", "demo", "--port", "0"],
+                              cwd=cwd, env=env, capture_output=True, text=True)
+        times.append(time.perf_counter() - t0)
+        sys.stderr.write(done.stdout[-4000:])
+        if done.returncode != 0:
+            raise RuntimeError(f"higoc demo failed ({done.returncode}): {done.stderr[-2000:]}")
+    return times[0], times[1]
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--small", action="store_true", help="fewer, shorter runs (CI-sized)")
+    parser.add_argument("--demo", action="store_true", help="also time `higoc demo` (about 10 min)")
+    parser.add_argument("--runs", type=int, default=None, help="runs per throughput measurement")
+    parser.add_argument("--steps", type=int, default=None, help="policy gradient steps per run")
+    args = parser.parse_args(argv)
+    runs = args.runs or (4 if args.small else 8)
+    steps = args.steps or (150 if args.small else 600)
+
+    import torch
+
+    torch.set_num_threads(1)
+    root = Path(tempfile.mkdtemp(prefix="hgb-", dir="/tmp"))  # short: Ray's socket paths
+    out: dict[str, Any] = {"runs": runs, "policy_steps": steps, "cpus_on_machine": os.cpu_count()}
+    try:
+        one = throughput(1, runs, steps, root)
+        two = throughput(2, runs, steps, root)
+        out.update(wall_s_1_worker=round(one, 2), wall_s_2_workers=round(two, 2),
+                   runs_per_min_1_worker=round(60 * runs / one, 2),
+                   runs_per_min_2_workers=round(60 * runs / two, 2),
+                   ray_2_vs_1_workers=round(one / two, 3))
+        if args.demo:
+            first, again = demo_wall(root)
+            out.update(demo_wall_s=round(first, 1), demo_rerun_wall_s=round(again, 1))
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+    print(json.dumps(out))
+    return out
+
+
+if __name__ == "__main__":
+    main()
