@@ -39,8 +39,9 @@ class Normalizer(nn.Module):
         m = torch.zeros(dim) if mean is None else torch.as_tensor(mean, dtype=torch.float32)
         s = torch.ones(dim) if std is None else torch.as_tensor(std, dtype=torch.float32)
         self.register_buffer("mean", m.clone())
-        # constant dimensions (a maze's unused coordinates) would divide by zero
-        self.register_buffer("std", s.clamp_min(1e-3).clone())
+        # constant or near-constant dimensions (the goal coordinates of a fixed-goal maze, the
+        # ego's presence flag) would divide by ~0 and blow up any deviation at evaluation
+        self.register_buffer("std", s.clamp_min(1e-2).clone())
 
     @classmethod
     def from_data(cls, observations: np.ndarray) -> Normalizer:
