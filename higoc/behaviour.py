@@ -21,8 +21,8 @@ observations and the actions taken.
   from the point's cell to the goal cell, a PD controller towards the next cell's centre (the
   goal itself in the last cell).
 - maze medium: the same follower with action noise 0.5 and 25 % random actions, which first
-  visits a random free cell in half of its episodes (undirected play, as D4RL's "play" data),
-  so it sometimes runs out of time.
+  visits a random free cell in half of its episodes (undirected play, as D4RL's "play" data):
+  it still reaches the goal, later (a lower return) and over a wider spread of states.
 - random: uniform actions in [-1, 1]^act_dim, every task.
 
 Measured over 50 episodes each (seeds 0..49 through higoc.evaluation.evaluate; numbers in

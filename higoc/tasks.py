@@ -22,9 +22,10 @@ Driving (highway-env, continuous acceleration + steering at 10 Hz, a 0.1 s step 
   crashed or off-road. Only a crash terminates (arrival keeps paying, so arriving early
   returns more than dawdling). Success: arrived.
 
-  Distance for both: d(s, g) over the ego's (x, y, vx, vy) features only (weights 1 on those
-  4 dims of the first row, 0 elsewhere): a sub-goal says where the ego should be and how fast;
-  the other vehicles are not the agent's to reach.
+  Distance for both: d(s, g) over the ego's (x, y, vx, vy) features only (the first row; 0
+  elsewhere), weighted so that d = 1 is 10 m off in position or 5 m/s off in velocity
+  (weights 10, 10 and range/5 on the normalised features): a sub-goal says where the ego
+  should be and how fast; the other vehicles are not the agent's to reach.
 
 Navigation (gymnasium-robotics PointMaze v3, continuing_task=False, sparse reward):
 
@@ -43,6 +44,7 @@ Navigation (gymnasium-robotics PointMaze v3, continuing_task=False, sparse rewar
 
 from __future__ import annotations
 
+import math
 import os
 import warnings
 from collections import deque
@@ -95,9 +97,13 @@ _INTERSECTION_VEHICLES = 8
 _POLICY_HZ = 10
 
 
-def _driving_weights(vehicles: int) -> tuple[float, ...]:
+def _driving_weights(vehicles: int, speed_range: float) -> tuple[float, ...]:
+    """Weights on the ego row's x, y (normalised by 100 m) and vx, vy (by ``speed_range``)
+    such that d = 1 means 10 m off in position or 5 m/s off in velocity: the same order as
+    the per-step env reward (0..1), so beta = 1 weighs goal reaching and driving alike."""
     w = np.zeros(vehicles * _N_FEAT)
-    w[1:5] = 1.0  # the ego row's x, y, vx, vy
+    w[1:3] = 100.0 / 10.0
+    w[3:5] = speed_range / 5.0
     return tuple(float(v) for v in w)
 
 
@@ -125,12 +131,12 @@ _INFOS: dict[str, TaskInfo] = {
     "roundabout": TaskInfo(
         name="roundabout", kind="driving", obs_dim=_ROUNDABOUT_VEHICLES * _N_FEAT, act_dim=2,
         step_period_s=1.0 / _POLICY_HZ, max_episode_steps=11 * _POLICY_HZ,
-        distance_weights=_driving_weights(_ROUNDABOUT_VEHICLES),
+        distance_weights=_driving_weights(_ROUNDABOUT_VEHICLES, 15.0),
     ),
     "intersection": TaskInfo(
         name="intersection", kind="driving", obs_dim=_INTERSECTION_VEHICLES * _N_FEAT,
         act_dim=2, step_period_s=1.0 / _POLICY_HZ, max_episode_steps=20 * _POLICY_HZ,
-        distance_weights=_driving_weights(_INTERSECTION_VEHICLES),
+        distance_weights=_driving_weights(_INTERSECTION_VEHICLES, 20.0),
     ),
     **{
         name: TaskInfo(
@@ -184,13 +190,19 @@ class Task:
         pass
 
     def _check_action(self, action: np.ndarray) -> np.ndarray:
-        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        a = np.asarray(action, dtype=np.float64)
         if a.shape != (self.info.act_dim,):
-            raise TaskError(
-                f"action: expected shape ({self.info.act_dim},), got {np.shape(action)}"
-            )
-        if not np.all(np.isfinite(a)):
-            raise TaskError(f"action: must be finite, got {a.tolist()}")
+            if a.size != self.info.act_dim:
+                raise TaskError(
+                    f"action: expected shape ({self.info.act_dim},), got {np.shape(action)}"
+                )
+            a = a.reshape(-1)
+        # plain-float checks: numpy's isfinite/clip cost more than a maze step's physics
+        values = a.tolist()
+        if all(-1.0 <= v <= 1.0 for v in values):
+            return a
+        if not all(math.isfinite(v) for v in values):
+            raise TaskError(f"action: must be finite, got {values}")
         return np.clip(a, -1.0, 1.0)
 
     def __enter__(self) -> Task:
@@ -412,7 +424,10 @@ class MazeTask(Task):
     @staticmethod
     def _flat(obs: dict[str, np.ndarray]) -> np.ndarray:
         # (x, y, vx, vy) ++ (gx, gy): (6,)
-        return np.concatenate([obs["observation"], obs["desired_goal"]]).astype(np.float32)
+        out = np.empty(6, dtype=np.float32)
+        out[:4] = obs["observation"]
+        out[4:] = obs["desired_goal"]
+        return out
 
     # maze geometry, for the waypoint behaviour policies
 

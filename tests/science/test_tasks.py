@@ -64,3 +64,22 @@ def test_maze_fixed_start_goal_and_distance() -> None:
 def test_unknown_task_names_the_known_ones() -> None:
     with pytest.raises(TaskError, match="known tasks: intersection"):
         make_task("antmaze-umaze")
+
+
+def test_driving_distance_is_ego_position_and_speed() -> None:
+    task = make_task("roundabout")
+    try:
+        s = task.reset(0)
+        g = s.copy()
+        g[1] += 0.1  # the ego's x, normalised by 100 m: 10 m further
+        assert task.distance(s, g) == pytest.approx(1.0, rel=1e-5)
+        g = s.copy()
+        g[3] += 5.0 / 15.0  # the ego's vx, normalised by 15 m/s: 5 m/s faster
+        assert task.distance(s, g) == pytest.approx(1.0, rel=1e-5)
+        g = s.copy()
+        g[8:] += 0.5  # other vehicles' features do not count
+        assert task.distance(s, g) == 0.0
+        step = task.step(np.zeros(2))
+        assert step.obs.shape == (35,) and 0.0 <= step.reward <= 1.0
+    finally:
+        task.close()
