@@ -241,6 +241,10 @@ class Dispatcher:
                 for run in users:
                     self._fail(run, f"stage {build.kind} {build.key} failed:\n{_error_text(outcome)}")
                 continue
+            log.info(
+                "built %s %s in %.1f s for run(s) %s", build.kind, build.key, outcome.wall_s,
+                ",".join(str(r.id) for r in users) or "-",
+            )
             for run in users:
                 run.outputs[build.kind] = outcome
                 run.handles[build.kind] = outcome

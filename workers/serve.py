@@ -8,7 +8,6 @@ dispatcher thread and a local Ray in one process; Ctrl-C stops all three.
 from __future__ import annotations
 
 import importlib
-import ipaddress
 import logging
 import signal
 import sys
@@ -40,15 +39,6 @@ def load_pipeline(spec: str | None) -> Any:
     obj = getattr(importlib.import_module(module_name), attr)
     # a class or a factory function is called; an object with build() is used as it is
     return obj() if isinstance(obj, type) or not hasattr(obj, "build") else obj
-
-
-def is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def make_dispatcher(
@@ -120,6 +110,7 @@ def run_serve(
     import uvicorn
 
     from service.app import create_app
+    from service.cli import is_loopback
     from service.settings import Settings
     from service.store import upgrade
     from workers import ray_runtime

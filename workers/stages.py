@@ -48,6 +48,7 @@ class StageOutput:
     metrics: tuple[MetricRow, ...]
     result: dict[str, Any] | None = None  # evaluation only
     built: bool = False  # True: built by this dispatcher now; False: reused from the store
+    wall_s: float = 0.0  # build time in the Ray task (0 when reused)
 
     def as_task_arg(self) -> dict[str, Any]:
         return {"path": self.path}
@@ -237,5 +238,6 @@ class StageCache:
         result = summary.get("result") if build.kind == "evaluation" else None
         metrics = tuple((str(n), int(s), float(v)) for n, s, v in out.get("metrics", ()))
         return StageOutput(
-            build.kind, build.key, out["path"], int(out["size_bytes"]), metrics, result, built=True
+            build.kind, build.key, out["path"], int(out["size_bytes"]), metrics, result,
+            built=True, wall_s=float(out.get("wall_s", 0.0)),
         )

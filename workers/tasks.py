@@ -84,7 +84,8 @@ class RealPipeline:
         if kind == "dataset":
             return {"meta": pipeline.build_dataset(config, out)}
         dataset = Path(_need(inputs, "dataset", kind))
-        goal_model = Path(inputs["goal_model"]) if inputs.get("goal_model") else None
+        gm_input = inputs.get("goal_model")
+        goal_model = Path(gm_input) if gm_input else None
         if kind == "goal_model":
             pipeline.build_goal_model(config, dataset, out, on_metric)
             return {}
@@ -99,9 +100,6 @@ class RealPipeline:
         raise ValueError(f"kind: unknown stage {kind!r}; known: {', '.join(STAGE_KINDS)}")
 
     def check(self, kind: str, path: str) -> None:
-        if kind == "evaluation":
-            read_evaluation(path)
-            return
         from higoc import pipeline
 
         pipeline.check_artifact(kind, Path(path))

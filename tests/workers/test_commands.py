@@ -115,3 +115,13 @@ def test_docker_compose_file_is_valid_and_runs_real_commands() -> None:
     for name in ("api", "dispatcher", "ray-head", "ray-worker"):
         assert any(str(v).startswith("higoc-var:") for v in services[name]["volumes"]), name
     assert services["postgres"]["profiles"] == ["postgres"]
+
+
+def test_serve_refuses_a_public_address_without_a_token(tmp_path: Path) -> None:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("HIGOC_")}
+    env["COLUMNS"] = "300"  # one line per message in typer's error box
+    done = subprocess.run([sys.executable, "-m", "workers.cli", "serve", "--host", "0.0.0.0", "--port", "8123"],
+                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60)
+    assert done.returncode != 0
+    assert "--host" in done.stderr and "HIGOC_API_TOKEN" in done.stderr
+    assert not (tmp_path / "var" / "ray").exists()  # refused before starting anything
