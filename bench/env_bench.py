@@ -30,7 +30,7 @@ def _raw_steps(task: Task, actions: np.ndarray, seed: int) -> tuple[int, float]:
     """Steps of the underlying env (highway-env / unwrapped PointMaze), same resets."""
     env = task.env  # type: ignore[attr-defined]
     maze = isinstance(task, MazeTask)
-    options = task._options if maze else None  # type: ignore[attr-defined]
+    options: dict[str, Any] = task._options if maze else {}  # type: ignore[attr-defined]
     n, t = 0, 0.0
     episode = 0
     env.reset(seed=seed, options=dict(options)) if maze else env.reset(seed=seed)

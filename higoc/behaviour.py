@@ -31,7 +31,7 @@ the project report): see MEASURED below.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -104,18 +104,19 @@ class ShadowIDMAgent(_Noisy):
         self.min_go_speed = min_go_speed
         self.target_speed = target_speed
         self.times = np.arange(0.25, horizon_s + 1e-9, 0.25)
-        self.shadow = None
+        self.shadow: Any = None  # highway_env IDMVehicle, built at each reset
         self.destination = "nxs" if task.info.name == "roundabout" else "o2"
 
     def reset(self, obs: np.ndarray) -> None:
         from highway_env.vehicle.behavior import IDMVehicle
 
         ego = self.task.env.vehicle
-        self.shadow = IDMVehicle(
+        shadow = IDMVehicle(
             self.task.env.road, ego.position.copy(), heading=ego.heading, speed=ego.speed,
             target_speed=self.target_speed, enable_lane_change=False,
         )
-        self.shadow.plan_route_to(self.destination)
+        shadow.plan_route_to(self.destination)
+        self.shadow = shadow
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         if self.shadow is None:

@@ -171,6 +171,7 @@ class Task:
     """A task: reset(seed) -> obs, step(action) -> Step. Same seed, same episode."""
 
     info: TaskInfo
+    env: Any  # the underlying environment (highway-env scene, unwrapped PointMaze)
 
     def __init__(self, info: TaskInfo) -> None:
         self.info = info
