@@ -6,6 +6,11 @@ they never open the database. Attempts are counted in the store; Ray's own retri
 crashed worker processes only. A dispatcher that dies leaves leases that expire, and the next
 dispatcher (or another one beside it) takes the runs over; a stale completion is dropped by
 the queue's compare-and-set, so no run gets two results.
+
+Learning curves: a run's curve is the metrics of every stage of its chain (goal_model/...,
+critic/..., actor/..., eval/...), stored with its result in one `complete` call. A shared or
+reused stage gives its curve to every run that uses it (it is kept beside the artifact as
+<artifact>.metrics.json), so each run's page shows how its policy was trained.
 """
 
 from __future__ import annotations

@@ -15,7 +15,7 @@ import pytest
 import yaml
 from sqlalchemy import create_engine, text
 
-from conftest import REPO
+from workers_support import REPO
 
 TINY_SWEEP = {
     "name": "tiny-demo",

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import ray
 
-from conftest import FAST, Store, drain, smoke, wait_for
+from workers_support import FAST, Store, drain, smoke, wait_for
 from higoc.config import ExperimentConfig
 from service.sweeps import expand
 from worker_fakes import FakePipeline

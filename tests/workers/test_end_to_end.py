@@ -9,7 +9,7 @@ from typing import Any
 
 import pytest
 
-from conftest import Api, run_in_thread, wait_for
+from workers_support import Api, run_in_thread, wait_for
 from workers.dispatcher import Dispatcher, DispatcherSettings
 
 pytestmark = pytest.mark.usefixtures("ray_session")

@@ -16,7 +16,7 @@ from typing import Any
 import psutil
 import pytest
 
-from conftest import Store, free_port, smoke, start_dispatcher, wait_for
+from workers_support import Store, free_port, smoke, start_dispatcher, wait_for
 
 FAKE = ["--pipeline", "worker_fakes:fake_pipeline", "--retry-base", "0.2"]
 
