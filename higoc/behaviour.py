@@ -25,8 +25,28 @@ observations and the actions taken.
   it still reaches the goal, later (a lower return) and over a wider spread of states.
 - random: uniform actions in [-1, 1]^act_dim, every task.
 
-Measured over 50 episodes each (seeds 0..49 through higoc.evaluation.evaluate; numbers in
-the project report): see MEASURED below.
+Measured over 50 episodes each (`python -m higoc.behaviour`: evaluation seed 0, so reset
+seeds 0..49, behaviour seed 0; 2-core dev machine):
+
+    task               quality   mean return   collision rate   success rate
+    roundabout         expert        92.04          0.08            0.62
+    roundabout         medium        75.43          0.36            0.42
+    roundabout         random        30.31          0.44            0.00
+    intersection       expert       113.48          0.04            0.80
+    intersection       medium        72.76          0.40            0.52
+    intersection       random        38.68          0.52            0.18
+    pointmaze-umaze    expert      -119.52          0               1.00
+    pointmaze-umaze    medium      -139.54          0               1.00
+    pointmaze-umaze    random      -300.00          0               0.00
+    pointmaze-medium   expert      -194.32          0               1.00
+    pointmaze-medium   medium      -246.64          0               1.00
+    pointmaze-medium   random      -600.00          0               0.00
+    pointmaze-large    expert      -334.30          0               1.00
+    pointmaze-large    medium      -439.36          0               1.00
+    pointmaze-large    random      -800.00          0               0.00
+
+(roundabout success = reached the exit branch on-road within the 11 s episode; the random
+policy's intersection "arrivals" are straight-ahead drives, the ego's route being straight.)
 """
 
 from __future__ import annotations
@@ -40,9 +60,14 @@ from higoc.tasks import DrivingTask, MazeTask, Task
 Quality = Literal["expert", "medium", "random"]
 QUALITIES: tuple[str, ...] = ("expert", "medium", "random")
 
-# mean return / collision rate / success rate over 50 episodes (reset seeds 0..49, behaviour seed 0),
-# measured with `python -m higoc.behaviour` (see the module docstring for the table).
-MEASURED: dict[str, dict[str, tuple[float, float, float]]] = {}
+# (mean return, collision rate, success rate) over 50 episodes: the table above, as data
+MEASURED: dict[str, dict[str, tuple[float, float, float]]] = {
+    "roundabout": {"expert": (92.04, 0.08, 0.62), "medium": (75.43, 0.36, 0.42), "random": (30.31, 0.44, 0.00)},
+    "intersection": {"expert": (113.48, 0.04, 0.80), "medium": (72.76, 0.40, 0.52), "random": (38.68, 0.52, 0.18)},
+    "pointmaze-umaze": {"expert": (-119.52, 0.0, 1.0), "medium": (-139.54, 0.0, 1.0), "random": (-300.0, 0.0, 0.0)},
+    "pointmaze-medium": {"expert": (-194.32, 0.0, 1.0), "medium": (-246.64, 0.0, 1.0), "random": (-600.0, 0.0, 0.0)},
+    "pointmaze-large": {"expert": (-334.30, 0.0, 1.0), "medium": (-439.36, 0.0, 1.0), "random": (-800.0, 0.0, 0.0)},
+}
 
 
 class RandomAgent:
