@@ -25,8 +25,19 @@ from higoc.tasks import Task, make_task, task_info
 FORMAT_VERSION = 1
 FORMAT_NAME = "higoc-dataset"
 
-# reference episodes use seeds from a range the collection never uses
+# Reset seeds, three disjoint ranges, so no evaluation episode replays a training episode:
+# evaluation (higoc.evaluation.episode_seed): seed * 1000 + i, below 10^9 for seeds < 10^6;
+# reference scores: evaluations under seed REFERENCE_SEED_OFFSET + data seed, i.e. from 10^9;
+# collection: COLLECTION_SEED_BASE + data seed * 100_000 + i, from 3 * 10^9 (< 2^32).
 REFERENCE_SEED_OFFSET = 1_000_000
+COLLECTION_SEED_BASE = 3_000_000_000
+
+
+def collection_seed(seed: int, episode: int) -> int:
+    """Reset seed of collected episode ``episode`` under data seed ``seed``."""
+    if not 0 <= seed < 12_000 or not 0 <= episode < 100_000:
+        raise ValueError(f"seed: collection needs 0 <= seed < 12000 and < 100000 episodes, got {seed}, {episode}")
+    return COLLECTION_SEED_BASE + seed * 100_000 + episode
 
 
 class DatasetError(ValueError):
@@ -239,10 +250,10 @@ def collect_dataset(
 ) -> Dataset:
     """Run the ``quality`` behaviour policy for ``episodes`` episodes on ``task``.
 
-    Episode i resets with seed ``seed * 1000 + i`` (higoc.evaluation.episode_seed), the
-    behaviour's own noise comes from ``seed``; the reference scores are measured on
-    ``reference_episodes`` episodes of the random and expert policies with seeds from a
-    disjoint range. Same arguments, same dataset.
+    Episode i resets with seed ``collection_seed(seed, i)``, a range disjoint from the
+    evaluation's and the reference scores' (see COLLECTION_SEED_BASE); the behaviour's own
+    noise comes from ``seed``. The reference scores are the random and expert policies' mean
+    returns over ``reference_episodes`` episodes. Same arguments, same dataset.
     """
     if episodes < 1:
         raise ValueError(f"episodes: must be >= 1, got {episodes}")
@@ -252,7 +263,6 @@ def collect_dataset(
     env = make_task(task)
     try:
         agent = make_behaviour(env, quality, seed)
-        from higoc.evaluation import episode_seed
 
         obs_l: list[np.ndarray] = []
         act_l: list[np.ndarray] = []
@@ -271,7 +281,7 @@ def collect_dataset(
 
             bar = tqdm(total=episodes, desc=f"collect {task} {quality}", unit="ep")
         for i in range(episodes):
-            obs = env.reset(episode_seed(seed, i))
+            obs = env.reset(collection_seed(seed, i))
             agent.reset(obs)
             ret, crashed = 0.0, False
             while True:

@@ -12,7 +12,17 @@ import typer
 from typer.testing import CliRunner
 
 from higoc import commands_data
-from higoc.data import FORMAT_VERSION, Dataset, DatasetError, collect_dataset, load_dataset, save_dataset
+from higoc.data import (
+    FORMAT_VERSION,
+    Dataset,
+    DatasetError,
+    collect_dataset,
+    collection_seed,
+    load_dataset,
+    save_dataset,
+)
+from higoc.evaluation import episode_seed
+from higoc.tasks import make_task
 
 
 @pytest.fixture(scope="module")
@@ -114,3 +124,15 @@ def test_collect_command_writes_a_loadable_file(tmp_path: Path) -> None:
     assert ds.meta.episodes == 3 and ds.meta.quality == "expert"
     bad = CliRunner().invoke(app, ["collect", "--task", "nowhere", "--out", str(out)])
     assert bad.exit_code != 0 and "unknown task" in bad.output
+
+
+def test_collection_never_replays_evaluation_episodes(small: Dataset) -> None:
+    evaluation = {episode_seed(s, i) for s in range(20) for i in range(1000)}
+    collection = {collection_seed(s, i) for s in range(20) for i in range(1000)}
+    assert not evaluation & collection
+    assert max(collection) < 2**32
+    task = make_task("pointmaze-umaze")
+    try:
+        np.testing.assert_array_equal(task.reset(collection_seed(3, 0)), small.observations[0])
+    finally:
+        task.close()
