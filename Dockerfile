@@ -22,8 +22,9 @@ COPY service ./service
 COPY workers ./workers
 COPY migrations ./migrations
 COPY examples ./examples
-# editable, so the migrations and examples are read from /app as in a checkout
-RUN pip install -e .
+# editable, so the migrations and examples are read from /app as in a checkout; ray[client]
+# for the dispatcher's Ray Client connection (RAY_ADDRESS=ray://...)
+RUN pip install -e . "ray[client]"
 
 # the one shared volume: database (SQLite default) and artifacts
 ENV HIGOC_DATABASE_URL=sqlite:////var/higoc/higoc.db \

@@ -53,6 +53,16 @@ def pick_port(port: int) -> int:
         return int(s.getsockname()[1])
 
 
+def describe_database(url: str) -> str:
+    """The URL, with a relative SQLite path made absolute and a password hidden."""
+    from sqlalchemy.engine import make_url
+
+    parsed = make_url(url)
+    if parsed.get_backend_name() == "sqlite" and parsed.database and parsed.database != ":memory:":
+        return f"{Path(parsed.database).resolve()} (SQLite)"
+    return parsed.render_as_string(hide_password=True)
+
+
 def _headers() -> dict[str, str]:
     token = os.environ.get("HIGOC_API_TOKEN")
     return {"Authorization": f"Bearer {token}"} if token else {}
@@ -117,7 +127,7 @@ def run_demo(
     print(
         "\nTo keep the service up and explore: `make serve` (or `.venv/bin/higoc serve`), then open "
         "http://127.0.0.1:8000/docs\n"
-        f"  database:  {settings.database_url}\n"
+        f"  database:  {describe_database(settings.database_url)}\n"
         f"  artifacts: {settings.artifacts.resolve()}\n"
         f"  service log of this demo: {log_path}",
         file=out, flush=True,

@@ -46,6 +46,7 @@ def test_demo_on_a_fresh_directory_then_again_reusing_everything(short_tmp: Path
     assert "| higoc" in out or "higoc |" in out  # the label column
     assert "stopped the service" in out and "higoc serve" in out
     assert str((cwd / "var" / "artifacts").resolve()) in out
+    assert f"database:  {(cwd / 'var' / 'higoc.db').resolve()} (SQLite)" in out
     db = cwd / "var" / "higoc.db"
     assert db.is_file()
     engine = create_engine(f"sqlite:///{db}")

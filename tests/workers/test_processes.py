@@ -95,13 +95,14 @@ def ray_cluster(short_tmp: Path) -> Any:
     supported"), and with it unset the ports bind to every interface.
     """
     ray_bin = str(Path(sys.executable).with_name("ray"))
-    port = free_port()
+    port, client_port = free_port(), free_port()
     temp = short_tmp / f"rc{port}"
     env = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
     common = ["--block", "--num-cpus", "1", "--object-store-memory", str(150 * 1024 * 1024),
               "--disable-usage-stats"]
     head = subprocess.Popen(
         [ray_bin, "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port),
+         "--ray-client-server-port", str(client_port),
          "--include-dashboard", "false", "--temp-dir", str(temp), *common],
         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
     )
@@ -111,7 +112,7 @@ def ray_cluster(short_tmp: Path) -> Any:
         status_env = {**env, "RAY_AUTH_MODE": "token"}  # the head turned token auth on
         wait_for(lambda: subprocess.run([ray_bin, "status", "--address", address], env=status_env,
                                         capture_output=True).returncode == 0, 60, "the Ray head")
-        yield address, head.pid
+        yield address, f"ray://127.0.0.1:{client_port}", head.pid
     finally:
         for p in reversed(procs):
             stop(p, signal.SIGTERM, timeout=30)
@@ -121,20 +122,23 @@ def ray_cluster(short_tmp: Path) -> Any:
                 pass
 
 
-def test_dispatcher_against_an_existing_ray_cluster(ray_cluster: tuple[str, int], store: Store) -> None:
-    address, head_pid = ray_cluster
-    ids = store.add_sweep([smoke(horizon=h, seed=s) for h in (1, 3) for s in (0, 1)])
-    d = start_dispatcher(store, "dc.log", [*FAKE, "--lease", "10"], RAY_ADDRESS=address,
-                         HIGOC_FAKE_DELAY="0.3")
-    try:
-        wait_for(lambda: set(statuses(store, ids)) == {"succeeded"}, 120, "the sweep on the cluster")
-    finally:
-        assert stop(d) == 0
-    log = (store.root / "dc.log").read_text()
-    assert f"Ray: {address}, 1 CPU(s)" in log  # joined the cluster, started no Ray of its own
-    # the stages ran in the cluster's workers (descendants of `ray start`), not the session's Ray
-    # (workers exit with the job; their parent, the cluster's raylet, is still there)
+def test_dispatcher_against_an_existing_ray_cluster(ray_cluster: tuple[str, str, int], store: Store) -> None:
+    """As a driver on the cluster's node (HOST:PORT), then through Ray Client (ray://), the
+    way docker-compose's dispatcher connects."""
+    gcs_address, client_address, head_pid = ray_cluster
+    for n, address in enumerate((gcs_address, client_address)):
+        ids = store.add_sweep([smoke(horizon=h, seed=10 * n + s) for h in (1, 3) for s in (0, 1)], name=f"c{n}")
+        d = start_dispatcher(store, f"dc{n}.log", [*FAKE, "--lease", "10"], RAY_ADDRESS=address,
+                             HIGOC_FAKE_DELAY="0.3")
+        try:
+            wait_for(lambda: set(statuses(store, ids)) == {"succeeded"}, 120, f"the sweep via {address}")
+        finally:
+            assert stop(d) == 0
+        log = (store.root / f"dc{n}.log").read_text()
+        assert f"Ray: {address}, 1 CPU(s)" in log  # joined the cluster, started no Ray of its own
+        assert all(len(r) == 1 for r in store.results(ids).values())
+    # the stages ran in the cluster's workers (descendants of `ray start`), not the session's
+    # Ray (workers exit with their job; their parent, the cluster's raylet, is still there)
     parents = {int(line.split()[3]) for line in (store.markers / "builds.log").read_text().splitlines()}
     for pid in parents:
         assert head_pid in {pid} | {p.pid for p in psutil.Process(pid).parents()}
-    assert all(len(r) == 1 for r in store.results(ids).values())
