@@ -135,7 +135,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     torch.set_num_threads(1)
     root = Path(tempfile.mkdtemp(prefix="hgb-", dir="/tmp"))  # short: Ray's socket paths
-    out: dict[str, Any] = {"runs": runs, "policy_steps": steps, "cpus_on_machine": os.cpu_count()}
+    # On a shared machine the numbers say little unless the load is known: with the kernel's
+    # autogroup scheduling every process of this session (all Ray workers included) shares one
+    # group's CPU time, so other sessions' load caps what a second worker can add.
+    out: dict[str, Any] = {"runs": runs, "policy_steps": steps, "cpus_on_machine": os.cpu_count(),
+                           "load_avg_1min_start": round(os.getloadavg()[0], 2)}
     try:
         one = throughput(1, runs, steps, root)
         two = throughput(2, runs, steps, root)
@@ -148,6 +152,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             out.update(demo_wall_s=round(first, 1), demo_rerun_wall_s=round(again, 1))
     finally:
         shutil.rmtree(root, ignore_errors=True)
+    out["load_avg_1min_end"] = round(os.getloadavg()[0], 2)
     print(json.dumps(out))
     return out
 
