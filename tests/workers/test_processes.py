@@ -16,6 +16,7 @@ from typing import Any
 import psutil
 import pytest
 
+from worker_fakes import worker_pid
 from workers_support import Store, free_port, smoke, start_dispatcher, wait_for
 
 FAKE = ["--pipeline", "worker_fakes:fake_pipeline", "--retry-base", "0.2"]
@@ -37,11 +38,17 @@ def stop(proc: subprocess.Popen[Any], sig: int = signal.SIGTERM, timeout: float 
 
 
 def test_local_ray_listens_on_loopback_only(ray_session: Any, short_tmp: Path) -> None:
-    ray_pids = {
-        p.pid for p in psutil.process_iter(["cmdline"])
+    import ray
+
+    pid = ray.get(ray.remote(num_cpus=1)(worker_pid).remote())  # at least one worker is up
+    daemons = [
+        p for p in psutil.process_iter(["cmdline"])
         if any(str(short_tmp) in part for part in (p.info["cmdline"] or []))
-    }
-    assert ray_pids, "no process of the session's Ray found"
+    ]
+    assert daemons, "no process of the session's Ray found"
+    # workers rename themselves (ray::IDLE): find them as the daemons' children
+    ray_pids = {p.pid for d in daemons for p in [d, *d.children(recursive=True)]}
+    assert pid in ray_pids
     listening = [
         c for c in psutil.net_connections(kind="inet")
         if c.status == psutil.CONN_LISTEN and c.pid in ray_pids

@@ -84,3 +84,8 @@ class FakePipeline:
 def fake_pipeline() -> FakePipeline:
     """For `higoc dispatcher --pipeline worker_fakes:fake_pipeline` in subprocess tests."""
     return FakePipeline(os.environ["HIGOC_FAKE_MARKERS"], float(os.environ.get("HIGOC_FAKE_DELAY", "0.3")))
+
+
+def worker_pid() -> int:
+    """A Ray task body that tells which process ran it."""
+    return os.getpid()
