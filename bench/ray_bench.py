@@ -77,8 +77,23 @@ def _wait(queue: Any, dispatcher: Any, ids: list[int], timeout_s: float) -> floa
         t.join(timeout=30)
 
 
-def throughput(num_cpus: int, runs: int, steps: int, root: Path) -> float:
-    """Wall time of `runs` equal runs on a local Ray with `num_cpus` CPUs (dataset pre-built)."""
+def _ray_cpu_seconds() -> float:
+    """CPU time used so far by this process's children: the local Ray and its workers."""
+    import psutil
+
+    total = 0.0
+    for p in psutil.Process().children(recursive=True):
+        try:
+            t = p.cpu_times()
+            total += t.user + t.system
+        except psutil.Error:
+            pass  # a worker that exited meanwhile
+    return total
+
+
+def throughput(num_cpus: int, runs: int, steps: int, root: Path) -> tuple[float, float]:
+    """Wall time of `runs` equal runs on a local Ray with `num_cpus` CPUs (dataset pre-built),
+    and the cores Ray's processes got meanwhile (CPU seconds / wall seconds)."""
     from service.queue import RunQueue
     from service.store import make_engine, upgrade
     from workers import ray_runtime
@@ -98,7 +113,9 @@ def throughput(num_cpus: int, runs: int, steps: int, root: Path) -> float:
         warm = _submit(engine, [bench_config(1000 + i, 20) for i in range(num_cpus)], "warm-up")
         _wait(queue, dispatcher, warm, 600)
         ids = _submit(engine, [bench_config(seed, steps) for seed in range(runs)], "timed")
-        return _wait(queue, dispatcher, ids, 1800)
+        cpu0 = _ray_cpu_seconds()
+        wall = _wait(queue, dispatcher, ids, 1800)
+        return wall, (_ray_cpu_seconds() - cpu0) / wall
     finally:
         ray_runtime.shutdown()
         engine.dispose()
@@ -141,9 +158,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     out: dict[str, Any] = {"runs": runs, "policy_steps": steps, "cpus_on_machine": os.cpu_count(),
                            "load_avg_1min_start": round(os.getloadavg()[0], 2)}
     try:
-        one = throughput(1, runs, steps, root)
-        two = throughput(2, runs, steps, root)
+        one, cores_one = throughput(1, runs, steps, root)
+        two, cores_two = throughput(2, runs, steps, root)
         out.update(wall_s_1_worker=round(one, 2), wall_s_2_workers=round(two, 2),
+                   cores_used_1_worker=round(cores_one, 2), cores_used_2_workers=round(cores_two, 2),
                    runs_per_min_1_worker=round(60 * runs / one, 2),
                    runs_per_min_2_workers=round(60 * runs / two, 2),
                    ray_2_vs_1_workers=round(one / two, 3))
