@@ -29,7 +29,7 @@ from typing import Any
 from higoc.config import ExperimentConfig
 from service.queue import ClaimedRun, Metric, RunQueue, RunResult, retry_delay
 from workers.stages import StageBuild, StageCache, StageHandle, StageOutput, StagePlan, plan_run
-from workers.tasks import STAGE_KINDS, Pipeline, RealPipeline
+from workers.tasks import RESULT_FIELDS, STAGE_KINDS, Pipeline, RealPipeline
 
 import ray
 
@@ -263,7 +263,7 @@ class Dispatcher:
         metrics: list[Metric] = []
         for kind, _ in run.plan.stages:
             metrics.extend(Metric(step, name, value) for name, step, value in run.outputs[kind].metrics)
-        extra = {k: v for k, v in result.items() if k not in _RESULT_FIELDS}
+        extra = {k: v for k, v in result.items() if k not in RESULT_FIELDS}
         extra["stage_keys"] = {kind: key for kind, key in run.plan.stages}
         extra["reused"] = [kind for kind, _ in run.plan.stages if not run.outputs[kind].built]
         run_result = RunResult(
@@ -303,11 +303,6 @@ class Dispatcher:
             "run %d attempt %d/%d failed -> %s%s", claim.id, claim.attempts, claim.max_attempts,
             status, f" (retry in {delay:.0f} s)" if status != "failed" else "",
         )
-
-
-_RESULT_FIELDS = frozenset(
-    {"normalized_score", "mean_return", "collision_rate", "success_rate", "episodes", "returns"}
-)
 
 
 def _first_line(exc: BaseException) -> str:

@@ -116,11 +116,6 @@ def _cluster_cpus() -> int:
     return int(resources.get("CPU", 0))
 
 
-def cluster_cpus() -> int:
-    """CPUs the connected cluster has now (a cluster may grow or shrink)."""
-    return _cluster_cpus()
-
-
 def shutdown() -> None:
     import ray
 
