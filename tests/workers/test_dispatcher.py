@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import ray
 
-from workers_support import FAST, Store, drain, smoke, wait_for
+from workers_support import FAST, REPO, Store, drain, smoke, wait_for
 from higoc.config import ExperimentConfig
 from service.sweeps import expand
 from worker_fakes import FakePipeline
@@ -22,7 +22,7 @@ from workers.stages import plan_run
 
 pytestmark = pytest.mark.usefixtures("ray_session")
 
-TABLE1 = Path("/work/shared/sweeps/table1.json")
+TABLE1 = REPO / "examples" / "sweeps" / "table1.json"  # the paper's Table I as a sweep
 
 
 def builds(store: Store) -> Counter[str]:
