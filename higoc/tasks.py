@@ -191,7 +191,9 @@ class Task:
         pass
 
     def _check_action(self, action: np.ndarray) -> np.ndarray:
-        a = np.asarray(action, dtype=np.float64)
+        a = np.asarray(action)
+        if a.dtype.kind != "f":
+            a = a.astype(np.float64)
         if a.shape != (self.info.act_dim,):
             if a.size != self.info.act_dim:
                 raise TaskError(
@@ -200,7 +202,10 @@ class Task:
             a = a.reshape(-1)
         # plain-float checks: numpy's isfinite/clip cost more than a maze step's physics
         values = a.tolist()
-        if all(-1.0 <= v <= 1.0 for v in values):
+        for v in values:
+            if not -1.0 <= v <= 1.0:  # NaN fails this too
+                break
+        else:
             return a
         if not all(math.isfinite(v) for v in values):
             raise TaskError(f"action: must be finite, got {values}")

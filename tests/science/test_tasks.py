@@ -55,6 +55,8 @@ def test_maze_fixed_start_goal_and_distance() -> None:
         np.testing.assert_allclose(task.distance(s, g), [5.0, 5.0], rtol=1e-6)  # xy only
         with pytest.raises(TaskError, match="action"):
             task.step(np.zeros(3))
+        with pytest.raises(TaskError, match="action: must be finite"):
+            task.step(np.array([0.0, np.nan]))
         step = task.step(np.array([5.0, -5.0]))  # clipped into [-1, 1], not an error
         assert step.obs.shape == (6,) and step.reward == -1.0 and not step.crashed
     finally:
