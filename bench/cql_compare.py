@@ -10,6 +10,9 @@ virtualenv (var/d3rlpy-venv, bench/setup_d3rlpy.sh) as a subprocess; the two sid
 round is its figure. A step on either side includes drawing its minibatch from the dataset
 (d3rlpy: ``sample_transition_batch``; ours: the numpy draw and ``TrainBatch.from_numpy``).
 
+Each rate is also given per CPU second (``*_steps_per_cpu_s``, ``cql_speedup_vs_d3rlpy_cpu``):
+with --threads 1 that is the work per step, which load from other processes barely changes.
+
 Ours is measured goal-conditioned (the HiGoC low level, the figure the target is set on:
 critic input 2 * obs_dim + 1) and flat (d3rlpy's own input), each in float32 and bfloat16.
 Prints one line per figure and, last, one JSON object.
@@ -53,10 +56,10 @@ def build_d3rlpy() -> Path:
 
 
 def d3rlpy_steps_per_s(python: Path, obs_dim: int, act_dim: int, threads: int, steps: int,
-                       warmup: int) -> dict[str, Any]:
+                       warmup: int, seconds: float) -> dict[str, Any]:
     cmd = [str(python), str(ROOT / "bench" / "d3rlpy_cql.py"), "--obs-dim", str(obs_dim),
            "--act-dim", str(act_dim), "--threads", str(threads), "--steps", str(steps),
-           "--warmup", str(warmup)]
+           "--warmup", str(warmup), "--seconds", str(seconds)]
     # a clean environment for the other venv: nothing of ours on its path
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
@@ -94,7 +97,7 @@ class RandomBatches:
 
 
 def our_steps_per_s(obs_dim: int, act_dim: int, goal_conditioned: bool, compute_dtype: str, steps: int,
-                    warmup: int, seed: int = 0) -> dict[str, Any]:
+                    warmup: int, seconds: float, seed: int = 0) -> dict[str, Any]:
     import torch
 
     from higoc.config import PolicySettings
@@ -112,11 +115,17 @@ def our_steps_per_s(obs_dim: int, act_dim: int, goal_conditioned: bool, compute_
     batches = RandomBatches(obs_dim, act_dim, goal_conditioned, 20_000, seed)
     for i in range(warmup):
         trainer.update(batches(BATCH_SIZE), i + 1)
-    start = time.perf_counter()
-    for i in range(steps):
-        trainer.update(batches(BATCH_SIZE), warmup + i + 1)
+    start, cpu_start = time.perf_counter(), time.process_time()
+    done = 0
+    while done < steps:
+        trainer.update(batches(BATCH_SIZE), warmup + done + 1)
+        done += 1
+        if seconds and done >= 3 and time.perf_counter() - start >= seconds:
+            break  # a time cap keeps the whole comparison bounded on busy cores
     elapsed = time.perf_counter() - start
-    return {"steps": steps, "seconds": elapsed, "steps_per_s": steps / elapsed}
+    cpu = time.process_time() - cpu_start
+    return {"steps": done, "seconds": elapsed, "steps_per_s": done / elapsed, "cpu_seconds": cpu,
+            "steps_per_cpu_s": done / cpu}
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -124,7 +133,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--small", action="store_true", help="a few steps: checks the script, measures nothing")
     ap.add_argument("--threads", type=int, default=2, help="torch threads, the same on both sides")
     ap.add_argument("--rounds", type=int, default=2, help="turns each side takes; the best counts")
-    ap.add_argument("--steps", type=int, default=None, help="timed steps per turn (default: ours 200, d3rlpy 80)")
+    ap.add_argument("--steps", type=int, default=None, help="timed steps per turn, at most (default: ours 300, d3rlpy 100)")
+    ap.add_argument("--seconds", type=float, default=10.0, help="time cap per turn, after at least 3 steps")
     ap.add_argument("--build-d3rlpy", action="store_true", help="build var/d3rlpy-venv if it is absent")
     args = ap.parse_args(argv)
 
@@ -136,8 +146,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     info = task_info("roundabout")
     obs_dim, act_dim = info.obs_dim, info.act_dim
     rounds = 1 if args.small else args.rounds
-    our_steps = 3 if args.small else (args.steps or 200)
-    ref_steps = 3 if args.small else (args.steps or 80)
+    our_steps = 3 if args.small else (args.steps or 300)
+    ref_steps = 3 if args.small else (args.steps or 100)
     warmup = 1 if args.small else 10
 
     python = d3rlpy_python()
@@ -159,19 +169,23 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     best: dict[str, float] = {}
     per_round: dict[str, list[float]] = {}
 
-    def record(key: str, value: float) -> None:
-        per_round.setdefault(key, []).append(round(value, 2))
-        best[key] = max(best.get(key, 0.0), value)
-        print(f"{key}: {value:.2f} steps/s", file=sys.stderr)
+    def record(key: str, r: dict[str, Any]) -> None:
+        for k, suffix in (("steps_per_s", "steps_per_s"), ("steps_per_cpu_s", "steps_per_cpu_s")):
+            name = key + suffix
+            value = float(r[k])
+            per_round.setdefault(name, []).append(round(value, 2))
+            best[name] = max(best.get(name, 0.0), value)
+        print(f"{key}steps_per_s: {r['steps_per_s']:.2f} steps/s ({r['steps_per_cpu_s']:.2f} per CPU second)",
+              file=sys.stderr)
 
     for _ in range(rounds):
         if python is not None:
-            ref = d3rlpy_steps_per_s(python, obs_dim, act_dim, args.threads, ref_steps, warmup)
+            ref = d3rlpy_steps_per_s(python, obs_dim, act_dim, args.threads, ref_steps, warmup, args.seconds)
             out["d3rlpy_version"] = ref["d3rlpy_version"]
-            record("d3rlpy_cql_steps_per_s", float(ref["steps_per_s"]))
+            record("d3rlpy_cql_", ref)
         for algo, gc, dtype in variants:
-            r = our_steps_per_s(obs_dim, act_dim, gc, dtype, our_steps, warmup)
-            record(f"{algo}_{'bf16' if dtype == 'bfloat16' else 'fp32'}_steps_per_s", r["steps_per_s"])
+            r = our_steps_per_s(obs_dim, act_dim, gc, dtype, our_steps, warmup, args.seconds)
+            record(f"{algo}_{'bf16' if dtype == 'bfloat16' else 'fp32'}_", r)
 
     for key, value in best.items():
         out[key] = round(value, 2)
@@ -185,6 +199,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         out["cql_fp32_speedup_vs_d3rlpy"] = round(out["higoc_fp32_steps_per_s"] / ref_rate, 2)
         if "cql_bf16_steps_per_s" in out:
             out["flat_cql_bf16_speedup_vs_d3rlpy"] = round(out["cql_bf16_steps_per_s"] / ref_rate, 2)
+        # the same ratio in steps per CPU second: with --threads 1 it shows the work per step
+        # even when other processes load the cores (wall-clock rates then swing with the load)
+        out["cql_speedup_vs_d3rlpy_cpu"] = round(
+            out["higoc_bf16_steps_per_cpu_s"] / out["d3rlpy_cql_steps_per_cpu_s"], 2)
         print(f"speedup vs d3rlpy (goal-conditioned, bf16): {out['cql_speedup_vs_d3rlpy']}x", file=sys.stderr)
     print(json.dumps(out))
     return out

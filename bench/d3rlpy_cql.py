@@ -22,7 +22,9 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     parser.add_argument("--act-dim", type=int, default=2)
     parser.add_argument("--transitions", type=int, default=20_000)
     parser.add_argument("--warmup", type=int, default=10, help="untimed steps first")
-    parser.add_argument("--steps", type=int, default=100, help="timed gradient steps")
+    parser.add_argument("--steps", type=int, default=100, help="timed gradient steps (at most)")
+    parser.add_argument("--seconds", type=float, default=0.0,
+                        help="stop timing after this long (0: no limit), after at least 3 steps")
     parser.add_argument("--threads", type=int, default=2, help="torch.set_num_threads")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
@@ -60,10 +62,15 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
 
     for _ in range(args.warmup):
         step()
-    start = time.perf_counter()
-    for _ in range(args.steps):
+    start, cpu_start = time.perf_counter(), time.process_time()
+    steps = 0
+    while steps < args.steps:
         step()
+        steps += 1
+        if args.seconds and steps >= 3 and time.perf_counter() - start >= args.seconds:
+            break
     elapsed = time.perf_counter() - start
+    cpu = time.process_time() - cpu_start
     result: dict[str, object] = {
         "d3rlpy_version": d3rlpy.__version__,
         "torch_version": torch.__version__,
@@ -74,9 +81,12 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         "n_critics": config.n_critics,
         "batch_size": config.batch_size,
         "n_action_samples": config.n_action_samples,
-        "steps": args.steps,
+        "steps": steps,
         "seconds": elapsed,
-        "steps_per_s": args.steps / elapsed,
+        "steps_per_s": steps / elapsed,
+        # CPU seconds of all threads: with one thread, a rate that load on other cores barely moves
+        "cpu_seconds": cpu,
+        "steps_per_cpu_s": steps / cpu,
     }
     print(json.dumps(result))
     return result

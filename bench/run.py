@@ -81,6 +81,8 @@ HEADLINE: tuple[tuple[str, str, tuple[str, ...]], ...] = (
     ("cql_steps_per_s", "cql_compare", ("cql_steps_per_s",)),
     ("d3rlpy_cql_steps_per_s", "cql_compare", ("d3rlpy_cql_steps_per_s",)),
     ("cql_speedup_vs_d3rlpy", "cql_compare", ("cql_speedup_vs_d3rlpy",)),
+    ("cql_speedup_vs_d3rlpy_cpu", "cql_compare", ("cql_speedup_vs_d3rlpy_cpu",)),
+    ("cem_ms_h7_bf16", "algo_bench", ("cem_ms_h7_bf16",)),
     ("cem_ms_h7", "algo_bench", ("cem_ms_h7",)),
     ("ray_2_vs_1_workers", "ray_bench", ("ray_2_vs_1_workers", "speedup_2_vs_1", "throughput_ratio")),
 )
