@@ -61,7 +61,7 @@ MEASUREMENTS: tuple[Measurement, ...] = (
     Measurement("cql_compare", "our CQL vs d3rlpy 2.8.1 at d3rlpy's defaults, 2 threads, one script run (issue 6)",
                 ("--threads", "2", "--build-d3rlpy"), ("--threads", "1"), 300.0),
     Measurement("ray_bench", "sweep throughput with 2 Ray workers vs 1 on equal runs (issue 5)",
-                (), (), 240.0),
+                (), ("--runs", "2", "--steps", "20"), 240.0),
 )
 
 TARGETS: tuple[Target, ...] = (
@@ -226,14 +226,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--small", action="store_true", help="tiny sizes: checks the runner, measures nothing")
     ap.add_argument("--only", default="", help="comma-separated measurement names (default: all)")
+    ap.add_argument("--skip", default="", help="comma-separated measurement names to leave out (reported as skipped)")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help="where results.json goes")
     args = ap.parse_args(argv)
 
     known = {m.name: m for m in MEASUREMENTS}
     names = [n for n in args.only.split(",") if n] or list(known)
-    unknown = [n for n in names if n not in known]
-    if unknown:
-        ap.error(f"--only: unknown measurement(s) {', '.join(unknown)}; known: {', '.join(known)}")
+    skip = [n for n in args.skip.split(",") if n]
+    for flag, given in (("--only", names), ("--skip", skip)):
+        unknown = [n for n in given if n not in known]
+        if unknown:
+            ap.error(f"{flag}: unknown measurement(s) {', '.join(unknown)}; known: {', '.join(known)}")
 
     started = time.perf_counter()
     machine = machine_info()
@@ -242,6 +245,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     measurements: dict[str, dict[str, Any]] = {}
     for name in names:
         print(f"-> {name}: {known[name].what}", flush=True)
+        if name in skip:
+            entry = {"what": known[name].what, "status": "skipped", "reason": "--skip"}
+            measurements[name] = entry
+            _print_entry(name, entry)
+            continue
         entry = run_measurement(known[name], args.small)
         measurements[name] = entry
         _print_entry(name, entry)
