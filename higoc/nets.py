@@ -13,13 +13,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-
-class Diverged(RuntimeError):
-    """A loss became NaN or inf; training stops and the run gets no score."""
-
-    def __init__(self, step: int) -> None:
-        super().__init__(f"diverged at step {step}")
-        self.step = step
+from higoc.errors import Diverged as Diverged  # re-exported: raised by check_finite
 
 
 def check_finite(loss: Tensor, step: int) -> None:
@@ -181,8 +175,8 @@ class EnsembleCritic(nn.Module):
 @torch.no_grad()
 def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:
     """target <- (1 - tau) target + tau source (Alg. 1, soft target update)."""
-    tp = list(target.parameters())
-    sp = list(source.parameters())
+    tp: list[Tensor] = list(target.parameters())
+    sp: list[Tensor] = list(source.parameters())
     torch._foreach_lerp_(tp, sp, tau)
 
 

@@ -16,9 +16,10 @@ from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta
-from typing import Any
+from typing import Any, cast
 
-from sqlalchemy import Engine, and_, func, insert, or_, select, update
+from sqlalchemy import CursorResult, Engine, and_, func, insert, or_, select, update
+from sqlalchemy.engine import Result as SqlResult
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -36,6 +37,11 @@ from service.store import (
 )
 
 MAX_RETRY_DELAY_S = 3600.0
+
+
+def _rowcount(result: SqlResult[Any]) -> int:
+    """Rows an UPDATE matched; DML through Session.execute returns a CursorResult."""
+    return cast("CursorResult[Any]", result).rowcount
 
 
 @dataclass(frozen=True)
@@ -174,12 +180,12 @@ class RunQueue:
         """Extend our lease; False if the run is no longer running under ``owner``."""
         now = utcnow()
         with self._tx() as s:
-            n = s.execute(
+            n = _rowcount(s.execute(
                 update(Run)
                 .where(Run.id == run_id, Run.lease_owner == owner, Run.status == "running")
                 .values(lease_expires_at=now + timedelta(seconds=lease_seconds))
                 .execution_options(synchronize_session=False)
-            ).rowcount
+            ))
         return n == 1
 
     def reclaim_expired(self) -> int:
@@ -247,12 +253,12 @@ class RunQueue:
         _check_result(result)
         now = utcnow()
         with self._tx() as s:
-            n = s.execute(
+            n = _rowcount(s.execute(
                 update(Run)
                 .where(Run.id == run_id, Run.lease_owner == owner, Run.status == "running")
                 .values(status="succeeded", lease_expires_at=None, finished_at=now)
                 .execution_options(synchronize_session=False)
-            ).rowcount
+            ))
             if n != 1:
                 return False
             s.execute(
@@ -266,10 +272,13 @@ class RunQueue:
             self._insert_metrics(s, run_id, metrics)
         return True
 
-    def fail(self, run_id: int, owner: str, error: str, retry_delay_s: float = 5.0) -> str | None:
-        """An application failure: 'queued' again after a backoff while attempts remain,
-        else 'failed' (the error is kept either way); 'cancelled' if a cancel was pending.
-        None if the lease is no longer ours (nothing written)."""
+    def fail(
+        self, run_id: int, owner: str, error: str, retry_delay_s: float = 5.0,
+        retryable: bool = True,
+    ) -> str | None:
+        """An application failure: 'queued' again after a backoff while attempts remain and
+        the error is ``retryable``, else 'failed' (the error is kept either way); 'cancelled'
+        if a cancel was pending. None if the lease is no longer ours (nothing written)."""
         now = utcnow()
         with self._tx() as s:
             run = s.execute(
@@ -282,7 +291,7 @@ class RunQueue:
             values: dict[str, Any] = {"error": error, "lease_expires_at": None}
             if run.cancel_requested:
                 values.update(status="cancelled", finished_at=now)
-            elif run.attempts >= run.max_attempts:
+            elif run.attempts >= run.max_attempts or not retryable:
                 values.update(status="failed", finished_at=now)
             else:
                 values.update(
@@ -331,12 +340,12 @@ class RunQueue:
     def mark_cancelled(self, run_id: int, owner: str) -> bool:
         now = utcnow()
         with self._tx() as s:
-            n = s.execute(
+            n = _rowcount(s.execute(
                 update(Run)
                 .where(Run.id == run_id, Run.lease_owner == owner, Run.status == "running")
                 .values(status="cancelled", lease_expires_at=None, finished_at=now)
                 .execution_options(synchronize_session=False)
-            ).rowcount
+            ))
         return n == 1
 
     def requeue_sweep(self, sweep_id: int) -> list[int]:

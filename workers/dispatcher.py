@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from higoc.config import ExperimentConfig
+from higoc.errors import Diverged
 from service.queue import ClaimedRun, Metric, RunQueue, RunResult, retry_delay
 from workers.stages import StageBuild, StageCache, StageHandle, StageOutput, StagePlan, plan_run
 from workers.tasks import RESULT_FIELDS, STAGE_KINDS, Pipeline, RealPipeline
@@ -243,8 +244,12 @@ class Dispatcher:
             outcome = self.cache.finish(build)
             if isinstance(outcome, BaseException):
                 log.warning("build %s %s failed: %s", build.kind, build.key, _first_line(outcome))
+                retryable = not _is_diverged(outcome)
                 for run in users:
-                    self._fail(run, f"stage {build.kind} {build.key} failed:\n{_error_text(outcome)}")
+                    self._fail(
+                        run, f"stage {build.kind} {build.key} failed:\n{_error_text(outcome)}",
+                        retryable=retryable,
+                    )
                 continue
             log.info(
                 "built %s %s in %.1f s for run(s) %s", build.kind, build.key, outcome.wall_s,
@@ -286,13 +291,16 @@ class Dispatcher:
             self.counts["stale"] += 1
             log.warning("run %d: result dropped, the lease was stale", run.id)
 
-    def _fail(self, run: LiveRun, error: str) -> None:
+    def _fail(self, run: LiveRun, error: str, retryable: bool = True) -> None:
         self._release(run)
-        self._fail_run_claim(run.claim, error)
+        self._fail_run_claim(run.claim, error, retryable)
 
-    def _fail_run_claim(self, claim: ClaimedRun, error: str) -> None:
+    def _fail_run_claim(self, claim: ClaimedRun, error: str, retryable: bool = True) -> None:
         delay = retry_delay(self.settings.retry_base_s, claim.attempts)
-        status = self.queue.fail(claim.id, self.owner, error, retry_delay_s=self.settings.retry_base_s)
+        status = self.queue.fail(
+            claim.id, self.owner, error, retry_delay_s=self.settings.retry_base_s,
+            retryable=retryable,
+        )
         if status is None:
             self.counts["stale"] += 1
             log.warning("run %d: failure dropped, the lease was stale", claim.id)
@@ -303,6 +311,12 @@ class Dispatcher:
             "run %d attempt %d/%d failed -> %s%s", claim.id, claim.attempts, claim.max_attempts,
             status, f" (retry in {delay:.0f} s)" if status != "failed" else "",
         )
+
+
+def _is_diverged(exc: BaseException) -> bool:
+    """A diverged training is deterministic under its seed: a retry would diverge again.
+    Ray wraps a task's exception; the original is its ``cause``."""
+    return isinstance(exc, Diverged) or isinstance(getattr(exc, "cause", None), Diverged)
 
 
 def _first_line(exc: BaseException) -> str:

@@ -118,6 +118,15 @@ def test_fail_backs_off_then_fails_with_error_kept(engine: Engine, queue: RunQue
     assert retry_delay(5.0, 30) == 3600.0
 
 
+def test_non_retryable_failure_ends_the_run_at_once(engine: Engine, queue: RunQueue) -> None:
+    (rid,) = add_runs(engine, 1, max_attempts=3)
+    queue.claim("w", 60)
+    assert queue.fail(rid, "w", "diverged at step 5", retryable=False) == "failed"
+    run = _run(engine, rid)
+    assert run.status == "failed" and run.attempts == 1 and run.error == "diverged at step 5"
+    assert queue.claim("w", 60) == []
+
+
 def test_expired_lease_on_last_attempt_fails(engine: Engine, queue: RunQueue) -> None:
     (rid,) = add_runs(engine, 1, max_attempts=1)
     queue.claim("lost", lease_seconds=0.05)

@@ -93,6 +93,16 @@ def test_application_error_is_retried_then_failed_with_traceback(store: Store) -
     assert store.results(ids)[ids[0]] == []
 
 
+def test_diverged_training_fails_at_once_without_retries(store: Store) -> None:
+    ids = store.add_sweep([smoke(label="diverge", seed=3)], max_attempts=3)
+    runs = drain(make(store), store, ids)
+    run = runs[ids[0]]
+    assert run.status == "failed" and run.attempts == 1
+    assert "diverged at step 17" in (run.error or "")
+    assert builds(store)["policy"] == 1
+    assert store.results(ids)[ids[0]] == []
+
+
 def test_cancel_stops_own_tasks_not_shared_ones(store: Store) -> None:
     # two runs share one policy (label and horizon are not in the policy key); it hangs
     ids = store.add_sweep([smoke(label="hang", horizon=1, seed=3), smoke(label="hang", horizon=3, seed=3)])

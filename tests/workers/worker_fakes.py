@@ -12,6 +12,8 @@ from typing import Any, Callable
 
 import ray.cloudpickle
 
+from higoc.errors import Diverged
+
 # Ray workers cannot import this test file; ship its code with each task instead.
 ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
 
@@ -19,7 +21,8 @@ ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
 class FakePipeline:
     """Each stage sleeps `delay_s` and writes a small JSON artifact.
 
-    Labels steer a run: "raise" (the policy stage raises), "hang" (the policy stage sleeps
+    Labels steer a run: "raise" (the policy stage raises), "diverge" (it raises Diverged),
+    "hang" (the policy stage sleeps
     until cancelled), "crash-once" (the policy stage writes its pid to `marker_dir` and
     sleeps on its first try, so a test can kill -9 the worker; a retry finds the pid file
     and goes on).
@@ -52,6 +55,8 @@ class FakePipeline:
         if kind == "policy":
             if label == "raise":
                 raise RuntimeError(f"planned failure in the policy stage (seed {cfg['seed']})")
+            if label == "diverge":
+                raise Diverged(17)
             if label == "hang":
                 (marker / f"hang-{cfg['seed']}.pid").write_text(str(os.getpid()))
                 time.sleep(600)
