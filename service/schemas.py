@@ -8,7 +8,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 RunStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
-ArtifactKind = Literal["dataset", "goal_model", "policy"]
+ArtifactKind = Literal["dataset", "goal_model", "policy", "evaluation"]
 Scalar = str | int | float | bool | None
 AxisValue = Scalar | dict[str, Any] | list[Scalar | dict[str, Any]]
 

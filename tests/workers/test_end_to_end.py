@@ -57,6 +57,8 @@ def test_sweep_over_http_runs_end_to_end_with_shared_stages(api: Api) -> None:
             policies = c.get("/artifacts", params={"kind": "policy"}).json()
             assert policies["total"] == 2
             assert sorted(len(p["used_by"]) for p in policies["items"]) == [2, 2]
+            evaluations = c.get("/artifacts", params={"kind": "evaluation"}).json()
+            assert evaluations["total"] == 4
             table = c.get(f"/sweeps/{sweep_id}/table", params={"format": "markdown"})
             assert table.status_code == 200 and "higoc" in table.text
 
