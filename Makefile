@@ -10,7 +10,7 @@ export SDL_VIDEODRIVER := dummy
 export MUJOCO_GL := egl
 export PYTHONUNBUFFERED := 1
 
-.PHONY: venv test demo serve bench clean-venv
+.PHONY: venv test typecheck demo serve bench clean-venv
 
 venv: $(STAMP)
 
@@ -21,8 +21,11 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $(STAMP)
 
-test: venv
+test: venv typecheck
 	$(VENV)/bin/pytest -q -ra
+
+typecheck: venv
+	$(VENV)/bin/mypy
 
 demo: venv
 	$(VENV)/bin/higoc demo

@@ -278,7 +278,7 @@ def cancel_run(run_id: IdPath, queue: QueueDep) -> CancelOut:
     """A queued run is cancelled at once; a running one is flagged for its dispatcher to stop.
     409 once finished."""
     new = queue.request_cancel(run_id)
-    return CancelOut(id=run_id, status=new, cancel_requested=True)  # type: ignore[arg-type]
+    return CancelOut(id=run_id, status=new, cancel_requested=True)
 
 
 @misc.get("/artifacts", response_model=ArtifactPage, tags=["artifacts"])

@@ -7,7 +7,7 @@ import hashlib
 import json
 from collections.abc import Mapping
 from datetime import datetime
-from typing import Any
+from typing import Any, cast
 
 from sqlalchemy import Engine, func, insert, select
 from sqlalchemy.exc import IntegrityError
@@ -115,11 +115,11 @@ def list_sweeps(engine: Engine, limit: int, offset: int) -> tuple[list[dict[str,
         sweeps = list(s.scalars(select(Sweep).order_by(Sweep.id).limit(limit).offset(offset)))
         counts: dict[int, dict[str, int]] = {sw.id: dict.fromkeys(RUN_STATUSES, 0) for sw in sweeps}
         if sweeps:
-            for sid, st, n in s.execute(
+            for sid, st, n in s.execute(  # sweep_id is never None here: filtered by IN
                 select(Run.sweep_id, Run.status, func.count())
                 .where(Run.sweep_id.in_(list(counts))).group_by(Run.sweep_id, Run.status)
             ):
-                counts[sid][st] = int(n)
+                counts[cast(int, sid)][st] = int(n)
         items = [
             {"id": sw.id, "name": sw.name, "created_at": sw.created_at,
              "runs": sum(counts[sw.id].values()), "counts": counts[sw.id]}

@@ -9,7 +9,7 @@ from __future__ import annotations
 import copy
 import itertools
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -37,8 +37,8 @@ class Cell:
     axes: dict[str, Any]
 
 
-def _err(loc: list[str | int], msg: str, type_: str = "value_error", **ctx: Any) -> dict[str, Any]:
-    return {"loc": loc, "msg": msg, "type": type_, **ctx}
+def _err(loc: Sequence[str | int], msg: str, type_: str = "value_error", **ctx: Any) -> dict[str, Any]:
+    return {"loc": list(loc), "msg": msg, "type": type_, **ctx}
 
 
 def check_json_values(value: Any, loc: list[str | int]) -> None:
@@ -64,7 +64,7 @@ def check_json_values(value: Any, loc: list[str | int]) -> None:
             check_json_values(v, [*loc, i])
 
 
-def grid_entries(grid: Mapping[str, Any] | list[Mapping[str, Any]]) -> list[dict[str, list[Any]]]:
+def grid_entries(grid: Mapping[str, Any] | Sequence[Mapping[str, Any]]) -> list[dict[str, list[Any]]]:
     """Normalise the grid to a list of {axis: [values]} (a scalar is a one-value axis)."""
     entries = [grid] if isinstance(grid, Mapping) else list(grid)
     out: list[dict[str, list[Any]]] = []
@@ -89,7 +89,7 @@ def count_cells(entries: list[dict[str, list[Any]]]) -> int:
 
 
 def expand(
-    base: Mapping[str, Any], grid: Mapping[str, Any] | list[Mapping[str, Any]], max_runs: int
+    base: Mapping[str, Any], grid: Mapping[str, Any] | Sequence[Mapping[str, Any]], max_runs: int
 ) -> list[Cell]:
     """All cells of the grid's union, in grid order, identical configs merged (first kept)."""
     check_json_values(dict(base), ["body", "base"])
