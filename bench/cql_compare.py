@@ -69,31 +69,48 @@ def d3rlpy_steps_per_s(python: Path, obs_dim: int, act_dim: int, threads: int, s
     return result
 
 
-class RandomBatches:
-    """Minibatches drawn with replacement from a fixed random pool, as a sampler would."""
+class SampledBatches:
+    """Minibatches as training draws them: higoc.sampler.GoalSampler (goal relabelling, TDM
+    reward) or its flat transitions, over a synthetic dataset of ~110-step episodes with
+    roundabout's dims, then TrainBatch.from_numpy, as higoc.pipeline does."""
 
     def __init__(self, obs_dim: int, act_dim: int, goal_conditioned: bool, size: int, seed: int) -> None:
+        from higoc.data import FORMAT_VERSION, Dataset, DatasetMeta
+        from higoc.sampler import GoalSampler
+        from higoc.tasks import task_info
+
         rng = np.random.default_rng(seed)
+        episodes = max(1, size // 110)
+        size = episodes * 110
+        obs = rng.standard_normal((size, obs_dim), dtype=np.float32)
+        next_obs = np.roll(obs, -1, axis=0)
+        timeouts = np.zeros(size, dtype=bool)
+        timeouts[109::110] = True
+        meta = DatasetMeta(task="roundabout", quality="expert", behaviour="synthetic", episodes=episodes,
+                           seed=seed, format_version=FORMAT_VERSION, random_return=0.0, expert_return=1.0,
+                           behaviour_return=0.0, behaviour_collision_rate=0.0, behaviour_success_rate=0.0)
+        dataset = Dataset(
+            observations=obs, actions=rng.uniform(-1.0, 1.0, (size, act_dim)).astype(np.float32),
+            rewards=rng.random(size, dtype=np.float32), next_observations=next_obs,
+            terminals=np.zeros(size, dtype=bool), timeouts=timeouts, collisions=np.zeros(size, dtype=bool),
+            episode_starts=np.arange(0, size + 1, 110, dtype=np.int64), meta=meta,
+        )
+        weights = task_info("roundabout").distance_weights
+        if len(weights) != obs_dim:
+            weights = tuple([1.0] * obs_dim)
+        self.sampler = GoalSampler(dataset, weights, goal_period=GOAL_PERIOD, beta=1.0, goal_noise_prob=0.0)
         self.rng = rng
         self.goal_conditioned = goal_conditioned
-        self.obs = rng.standard_normal((size, obs_dim), dtype=np.float32)
-        self.next_obs = rng.standard_normal((size, obs_dim), dtype=np.float32)
-        self.goals = rng.standard_normal((size, obs_dim), dtype=np.float32)
-        self.actions = rng.uniform(-1.0, 1.0, (size, act_dim)).astype(np.float32)
-        self.rewards = rng.standard_normal(size, dtype=np.float32)
-        self.steps_left = rng.integers(1, GOAL_PERIOD + 1, size).astype(np.float32)
-        # segment ends where k == 1 (the TDM done); flat: episode ends every ~110 steps
-        self.dones = (self.steps_left == 1).astype(np.float32) if goal_conditioned else (
-            rng.random(size) < 1 / 110).astype(np.float32)
 
     def __call__(self, batch_size: int) -> Any:
         from higoc.cql import TrainBatch
 
-        i = self.rng.integers(0, len(self.obs), batch_size)
-        gc = self.goal_conditioned
-        return TrainBatch.from_numpy(self.obs[i], self.actions[i], self.next_obs[i], self.rewards[i],
-                                     self.dones[i], self.goals[i] if gc else None,
-                                     self.steps_left[i] if gc else None)
+        if self.goal_conditioned:
+            b = self.sampler.sample(batch_size, self.rng)
+            return TrainBatch.from_numpy(b.observations, b.actions, b.next_observations, b.rewards, b.dones,
+                                         b.goals, b.steps_left)
+        t = self.sampler.sample_transitions(batch_size, self.rng)
+        return TrainBatch.from_numpy(t.observations, t.actions, t.next_observations, t.rewards, t.dones)
 
 
 def our_steps_per_s(obs_dim: int, act_dim: int, goal_conditioned: bool, compute_dtype: str, steps: int,
@@ -112,7 +129,7 @@ def our_steps_per_s(obs_dim: int, act_dim: int, goal_conditioned: bool, compute_
     )
     nets = make_cql_nets(obs_dim, act_dim, settings, goal_conditioned, GOAL_PERIOD, Normalizer(obs_dim))
     trainer = CQLTrainer(nets, settings, seed=seed)
-    batches = RandomBatches(obs_dim, act_dim, goal_conditioned, 20_000, seed)
+    batches = SampledBatches(obs_dim, act_dim, goal_conditioned, 20_000, seed)
     for i in range(warmup):
         trainer.update(batches(BATCH_SIZE), i + 1)
     start, cpu_start = time.perf_counter(), time.process_time()
