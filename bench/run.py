@@ -52,14 +52,14 @@ SMALL_TIMEOUT_S = 120.0
 
 MEASUREMENTS: tuple[Measurement, ...] = (
     Measurement("env_bench", "env steps/s raw and through our wrappers; roundabout collection time (issue 3)",
-                (), (), 180.0),
+                (), (), 600.0),
     Measurement("service_bench", "sweep acceptance over HTTP and ablation table time (service)",
                 (), (), 120.0),
     Measurement("algo_bench", "gradient steps/s per algo, CEM plan latency at H = 1, 3, 5, 7 (issue 4), 1 thread",
                 ("--threads", "1"), ("--threads", "1"), 180.0),
     # the tiny run uses one thread: it checks the script, and 2 threads on busy cores crawl
     Measurement("cql_compare", "our CQL vs d3rlpy 2.8.1 at d3rlpy's defaults, 2 threads, one script run (issue 6)",
-                ("--threads", "2", "--build-d3rlpy"), ("--threads", "1"), 300.0),
+                ("--threads", "2", "--build-d3rlpy", "--seconds", "6"), ("--threads", "1"), 300.0),
     Measurement("ray_bench", "sweep throughput with 2 Ray workers vs 1 on equal runs (issue 5)",
                 (), ("--runs", "2", "--steps", "20"), 240.0),
 )
@@ -73,9 +73,8 @@ TARGETS: tuple[Target, ...] = (
            "the same plan with the planner in bf16 (policy.compute_dtype=bfloat16)"),
     Target("ray_2_vs_1_workers", "ray_bench", ("ray_2_vs_1_workers", "speedup_2_vs_1", "throughput_ratio"),
            ">=", 1.8, "x", "sweep throughput, 2 Ray workers over 1"),
-    Target("env_wrapper_overhead", "env_bench",
-           ("wrapper_overhead_max", "max_wrapper_overhead", "wrapper_overhead"), "<=", 0.10, "",
-           "our task wrappers' slowdown over the raw env, worst task (fraction)"),
+    Target("env_wrapper_overhead_pct", "env_bench", ("wrapper_overhead_max_pct",), "<=", 10.0, "%",
+           "our task wrappers' slowdown over the raw env, worst task"),
 )
 
 # headline figures copied to the top level of results.json: (key there, source, keys in source)
@@ -87,7 +86,22 @@ HEADLINE: tuple[tuple[str, str, tuple[str, ...]], ...] = (
     ("cem_ms_h7_bf16", "algo_bench", ("cem_ms_h7_bf16",)),
     ("cem_ms_h7", "algo_bench", ("cem_ms_h7",)),
     ("ray_2_vs_1_workers", "ray_bench", ("ray_2_vs_1_workers", "speedup_2_vs_1", "throughput_ratio")),
+    ("env_wrapper_overhead_max_pct", "env_bench", ("wrapper_overhead_max_pct",)),
+    ("collect_roundabout_s", "env_bench", ("collect_roundabout_s",)),
 )
+
+
+def derive(name: str, result: dict[str, Any]) -> None:
+    """Figures the runner reads out of a script's nested JSON, added beside it (named here)."""
+    if name == "env_bench":
+        tasks = result.get("tasks") or {}
+        overheads = [t["overhead_pct"] for t in tasks.values() if isinstance(t, dict) and "overhead_pct" in t]
+        if overheads:
+            result["wrapper_overhead_max_pct"] = round(max(overheads), 2)
+        collect = result.get("collect_roundabout") or {}
+        if "seconds" in collect:
+            result["collect_roundabout_s"] = round(float(collect["seconds"]), 1)
+            result["collect_roundabout_episodes"] = collect.get("episodes")
 
 
 def machine_info() -> dict[str, Any]:
@@ -171,6 +185,7 @@ def run_measurement(m: Measurement, small: bool, python: str = sys.executable) -
         why = f"exit code {proc.returncode}" if proc.returncode != 0 else "no JSON object on its last line"
         entry.update(status="failed", reason=why, stderr_tail=_tail(proc.stderr), stdout_tail=_tail(proc.stdout))
         return entry
+    derive(m.name, result)
     entry.update(status="ok", result=result)
     return entry
 
