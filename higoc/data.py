@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import zipfile
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -18,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from higoc.atomic import write_atomic
 from higoc.behaviour import make_behaviour
 from higoc.evaluation import EvalResult, evaluate
 from higoc.tasks import Task, make_task, task_info
@@ -148,17 +148,7 @@ def save_dataset(ds: Dataset, path: str | os.PathLike[str]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     header = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "meta": ds.meta.to_dict()}
     arrays = {f.name: getattr(ds, f.name) for f in fields(ds) if f.name != "meta"}
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, header=np.array(json.dumps(header)), **arrays)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    write_atomic(path, lambda fh: np.savez(fh, header=np.array(json.dumps(header)), **arrays))
 
 
 def load_dataset(path: str | os.PathLike[str]) -> Dataset:

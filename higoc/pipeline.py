@@ -9,7 +9,6 @@ for every algo: higoc (goal model + goal-conditioned CQL + CEM), cql (flat), iri
 from __future__ import annotations
 
 import json
-import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -19,6 +18,7 @@ import numpy as np
 import torch
 
 from higoc.agents import FlatAgent, HierarchicalAgent, IrisAgent, goal_value_fn
+from higoc.atomic import write_atomic, write_json_atomic
 from higoc.config import ExperimentConfig
 from higoc.cql import CQLNets, CQLTrainer, TrainBatch, cql_checkpoint, cql_from_checkpoint, make_cql_nets
 from higoc.goal_models import (
@@ -63,19 +63,7 @@ def _seed_all(seed: int) -> None:
 
 
 def _save_torch_atomic(obj: dict[str, Any], path: Path) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
-def _write_json_atomic(value: Any, path: Path) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(value), encoding="utf-8")
-    os.replace(tmp, path)
+    write_atomic(path, lambda fh: torch.save(obj, fh))
 
 
 def _load_torch(path: Path, kind: str) -> dict[str, Any]:
@@ -344,7 +332,7 @@ def run_local(cfg: ExperimentConfig, workdir: Path, progress: bool = True) -> di
 
     def evaluate_into(p: Path) -> None:
         result = run_evaluation(cfg, ds_path, gm_path, pol_path, sink_for("evaluation"), progress)
-        _write_json_atomic({"result": result, "config": cfg.to_dict()}, p)
+        write_json_atomic(p, {"result": result, "config": cfg.to_dict()})
 
     eval_path = paths["evaluation"]
     assert eval_path is not None

@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Protocol
 
+from higoc.atomic import write_json_atomic
 from workers.ray_runtime import RAY_ENV, apply_ray_env
 
 apply_ray_env()
@@ -51,12 +52,6 @@ class Pipeline(Protocol):
 
     def check(self, kind: str, path: str) -> None:
         """Raise if the artifact at `path` is unusable (missing, truncated, wrong version)."""
-
-
-def write_json_atomic(path: Path, value: Any) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(value), encoding="utf-8")
-    os.replace(tmp, path)
 
 
 class RealPipeline:
