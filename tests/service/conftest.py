@@ -111,6 +111,8 @@ def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
         return
     base = os.environ.get(PG_ENV)
     if not base:
+        if os.environ.get("CI"):
+            pytest.fail(f"{PG_ENV} is not set under CI: .ci/run must start PostgreSQL")
         pytest.skip(f"{PG_ENV} is not set: PostgreSQL store tests need a server (.ci/run starts one)")
     schema = f"t_{uuid.uuid4().hex[:12]}"
     admin = create_engine(base)

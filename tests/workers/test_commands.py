@@ -81,7 +81,7 @@ def test_cli_registers_the_workers_commands() -> None:
     assert {"dispatcher", "serve", "demo"} <= registered_commands()
 
 
-@pytest.mark.skipif(shutil.which("docker-compose") is None,
+@pytest.mark.skipif(shutil.which("docker-compose") is None and not os.environ.get("CI"),
                     reason="docker-compose not installed (apt-get install docker-compose; .ci/run does)")
 def test_docker_compose_file_is_valid_and_runs_real_commands() -> None:
     def config(*args: str, **env: str) -> subprocess.CompletedProcess[str]:
