@@ -27,6 +27,7 @@ from higoc.nets import (
     feature_dim,
     goal_features,
     polyak_update,
+    tune_allocator,
 )
 
 MetricSink = Callable[[str, int, float], None]
@@ -185,8 +186,11 @@ class CQLTrainer:
         self.nets = nets
         self.settings = settings
         self.generator = torch.Generator().manual_seed(seed)
-        self.critic_opt = torch.optim.Adam(nets.critic.parameters(), lr=settings.critic_lr)
-        self.actor_opt = torch.optim.Adam(nets.actor.parameters(), lr=settings.actor_lr)
+        tune_allocator()  # a step frees and reallocates multi-MB activations: keep them on the heap
+        # foreach, not fused: fused Adam does not bump the parameters' version counters, which
+        # the nets' inference weight caches (higoc.nets.inference_weights) rely on
+        self.critic_opt = torch.optim.Adam(nets.critic.parameters(), lr=settings.critic_lr, foreach=True)
+        self.actor_opt = torch.optim.Adam(nets.actor.parameters(), lr=settings.actor_lr, foreach=True)
         self.alpha_opt = torch.optim.Adam([nets.log_alpha], lr=settings.actor_lr)
         self.target_entropy = -float(nets.spec.act_dim)
         self._critic_params = list(nets.critic.parameters())

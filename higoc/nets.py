@@ -7,7 +7,8 @@ checkpoint), MLPs, a tanh-Gaussian actor, and the twin critics as one batched en
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from typing import Any
 
 import numpy as np
 import torch
@@ -20,6 +21,34 @@ def check_finite(loss: Tensor, step: int) -> None:
     """Raise Diverged(step) unless ``loss`` is finite (one sync per step, cheap on CPU)."""
     if not bool(torch.isfinite(loss).all()):
         raise Diverged(step)
+
+
+_ALLOCATOR_TUNED = False
+
+
+def tune_allocator() -> None:
+    """Let glibc keep freed multi-MB blocks for reuse instead of unmapping them (process-wide).
+
+    A CQL step allocates and frees activations of several MB each (E x B(3n+1) x hidden).
+    Above glibc's mmap threshold every such block is mmapped, page-faulted on first touch and
+    unmapped again when freed, on every step: measured here, a quarter of a bf16 step. Raising
+    the mmap and trim thresholds keeps them on the heap (the process's RSS then stays at its
+    peak instead of shrinking between steps). Idempotent; a no-op off glibc.
+    """
+    global _ALLOCATOR_TUNED
+    if _ALLOCATOR_TUNED:
+        return
+    _ALLOCATOR_TUNED = True
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return
+    m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
+    mallopt(m_mmap_threshold, 1 << 30)
+    mallopt(m_trim_threshold, 1 << 30)
 
 
 class Normalizer(nn.Module):
@@ -49,14 +78,113 @@ class Normalizer(nn.Module):
         return x * self.std + self.mean
 
 
-def mlp(in_dim: int, hidden_dim: int, hidden_layers: int, out_dim: int) -> nn.Sequential:
+def _has_fused_linear() -> bool:
+    try:
+        return bool(torch.backends.mkldnn.is_available()) and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+    except (AttributeError, RuntimeError):
+        return False
+
+
+_FUSED_LINEAR = _has_fused_linear()
+
+
+def compute_dtype_now(x: Tensor) -> torch.dtype:
+    """The dtype matmuls run in here: autocast's lower precision when it is on, else x's."""
+    if x.device.type == "cpu" and torch.is_autocast_enabled("cpu"):
+        return torch.get_autocast_dtype("cpu")
+    return x.dtype
+
+
+def inference_weights(owner: nn.Module, dtype: torch.dtype,
+                      build: Callable[[], list[tuple[Tensor, Tensor, bool]]]) -> list[tuple[Tensor, Tensor, bool]]:
+    """``build()``'s (weight, bias, relu) layers cast to ``dtype``, kept on ``owner`` until a
+    parameter of ``owner`` changes.
+
+    Inference (planning, acting, targets) reads the same weights many times between updates;
+    autocast would cast them (and slice out ensemble members) again on every call, and the
+    Python around each layer costs as much as a small matmul. Parameters' ``_version``
+    counters are bumped by every in-place update (optimiser steps, polyak, load_state_dict),
+    so a stale copy is never used. Not by torch.optim's ``fused=True`` kernels, which leave
+    the counters as they are: step these nets' optimisers with ``foreach`` or the default.
+    """
+    versions = tuple(p._version for p in owner.parameters())
+    hit = owner.__dict__.get("_inference_cache")
+    if hit is not None and hit[0] == versions and hit[1] == dtype:
+        cached: list[tuple[Tensor, Tensor, bool]] = hit[2]
+        return cached
+    with torch.no_grad():
+        layers = [(w.detach().to(dtype).contiguous(), b.detach().to(dtype).contiguous(), relu)
+                  for w, b, relu in build()]
+    owner.__dict__["_inference_cache"] = (versions, dtype, layers)
+    return layers
+
+
+def linear_act(x: Tensor, weight: Tensor, bias: Tensor, relu: bool) -> Tensor:
+    """relu(x W^T + b) (or without relu), weight (out, in); inference only (no autograd).
+
+    In bf16 it is one oneDNN call with the relu fused: that saves a pass over the activations,
+    which costs as much as the matmul itself at bf16 on AMX. In fp32 MKL's plain linear is
+    faster at the planner's small shapes (measured: 24 vs 45 us at 256x43x128).
+    """
+    if _FUSED_LINEAR and x.dtype == torch.bfloat16:
+        return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "relu" if relu else "none", [], "")
+    y = nn.functional.linear(x, weight, bias)
+    return torch.relu_(y) if relu else y
+
+
+class LinearReLU(torch.autograd.Function):
+    """relu(x W^T + b) as one fused oneDNN call, weight (out, in); the backward is what autograd
+    would compute for linear then relu (the relu mask from the saved output)."""
+
+    @staticmethod
+    def forward(ctx: Any, x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
+        y = torch.ops.mkldnn._linear_pointwise(x, weight, bias, "relu", [], "")
+        ctx.save_for_backward(x, weight, y)
+        return y
+
+    @staticmethod
+    def backward(ctx: Any, grad_y: Tensor) -> tuple[Tensor | None, Tensor | None, Tensor | None]:
+        x, weight, y = ctx.saved_tensors
+        g = torch.ops.aten.threshold_backward(grad_y, y, 0)  # (R, out)
+        grad_x = g @ weight if ctx.needs_input_grad[0] else None  # (R, in)
+        grad_w = g.t() @ x if ctx.needs_input_grad[1] else None  # (out, in)
+        grad_b = g.sum(0) if ctx.needs_input_grad[2] else None  # (out,)
+        return grad_x, grad_w, grad_b
+
+
+class MLP(nn.Sequential):
+    """Linear/ReLU stack. Without autograd it runs each Linear+ReLU as one fused call on weights
+    cast once to the compute dtype; with autograd it is a plain nn.Sequential."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        if torch.is_grad_enabled() or x.device.type != "cpu":
+            return super().forward(x)
+        dtype = compute_dtype_now(x)
+        h = x.to(dtype)
+        for w, b, relu in inference_weights(self, dtype, self._layers):
+            h = linear_act(h, w, b, relu)
+        return h
+
+    def _layers(self) -> list[tuple[Tensor, Tensor, bool]]:
+        mods = list(self)
+        out: list[tuple[Tensor, Tensor, bool]] = []
+        for i, m in enumerate(mods):
+            if isinstance(m, nn.Linear):
+                assert m.bias is not None
+                out.append((m.weight, m.bias, i + 1 < len(mods) and isinstance(mods[i + 1], nn.ReLU)))
+            elif not isinstance(m, nn.ReLU):
+                raise TypeError(f"MLP holds Linear and ReLU layers only, not {type(m).__name__}")
+        return out
+
+
+def mlp(in_dim: int, hidden_dim: int, hidden_layers: int, out_dim: int) -> MLP:
     layers: list[nn.Module] = []
     d = in_dim
     for _ in range(hidden_layers):
         layers += [nn.Linear(d, hidden_dim), nn.ReLU()]
         d = hidden_dim
     layers.append(nn.Linear(d, out_dim))
-    return nn.Sequential(*layers)
+    return MLP(*layers)
 
 
 def goal_features(obs_n: Tensor, goal_n: Tensor | None, steps_left: Tensor | None, goal_period: int) -> Tensor:
@@ -94,7 +222,8 @@ class TanhGaussianActor(nn.Module):
 
     def mean_action(self, x: Tensor) -> Tensor:
         mean, _ = self._dist(x)
-        return torch.tanh(mean)
+        # tanh of the strided chunk takes 8x as long as of a contiguous copy (1792 x 2: 62 vs 7 us)
+        return torch.tanh(mean.contiguous())
 
     def sample(self, x: Tensor, n: int, generator: torch.Generator | None) -> tuple[Tensor, Tensor]:
         """n reparameterised samples per row: actions (B, n, act_dim), log-probs (B, n)."""
@@ -151,6 +280,10 @@ class EnsembleCritic(nn.Module):
         b, n, a = actions.shape
         if n == 1:
             return self._forward_one(x, actions[:, 0])
+        # measured (bf16 CQL step at 2x256, batch 256, n 10): on one thread the fused per-member
+        # path is 8 % faster; on two, the batched kernels below are 10 % faster
+        if _FUSED_LINEAR and x.device.type == "cpu" and torch.get_num_threads() == 1:
+            return self._forward_many_fused(x, actions)
         hs = torch.baddbmm(self.b0, x.unsqueeze(0).expand(e, b, x.shape[-1]), self.w_state)  # (E, B, h)
         ha = torch.bmm(actions.reshape(1, b * n, a).expand(e, b * n, a), self.w_action)  # (E, B*n, h)
         h = torch.relu(hs.unsqueeze(2) + ha.view(e, b, n, -1))  # (E, B, n, h)
@@ -160,9 +293,36 @@ class EnsembleCritic(nn.Module):
         q = torch.baddbmm(self.b_out, h, self.w_out)  # (E, B*n, 1)
         return q.view(e, b, n).float()
 
+    def _forward_many_fused(self, x: Tensor, actions: Tensor) -> Tensor:
+        """forward for many actions per state (CQL's sampled actions) on one CPU thread, per
+        member: [x, a] (B*n, ds + da) against [W_state; W_action] and every hidden layer as one
+        fused oneDNN linear+relu with a hand-written backward (LinearReLU).
+
+        Measured against the split first layer (x's part once per state, broadcast over n): the
+        K = ds + da matmul over B*n rows costs what the K = da matmul plus the broadcast add
+        cost, and fusing the relu into it saves a pass over (B*n, hidden), on one thread the
+        dearest thing in a bf16 step. -> (E, B, n)
+        """
+        e = self.ensemble
+        b, n, a = actions.shape
+        dtype = compute_dtype_now(x)
+        with torch.autocast("cpu", enabled=False):
+            xa = torch.cat([x.unsqueeze(1).expand(b, n, x.shape[-1]).to(dtype), actions.to(dtype)], dim=-1)
+            xa = xa.reshape(b * n, -1)  # (B*n, ds + da)
+            out = []
+            for m in range(e):
+                w0 = torch.cat([self.w_state[m], self.w_action[m]], 0).t().to(dtype)  # (h, ds + da)
+                h = LinearReLU.apply(xa, w0, self.b0[m, 0].to(dtype))  # (B*n, h)
+                for w, bias in zip(self.weights, self.biases, strict=True):
+                    h = LinearReLU.apply(h, w[m].t().to(dtype), bias[m, 0].to(dtype))
+                out.append(torch.addmm(self.b_out[m].to(dtype), h, self.w_out[m].to(dtype)))  # (B*n, 1)
+        return torch.stack(out).view(e, b, n).float()
+
     def _forward_one(self, x: Tensor, action: Tensor) -> Tensor:
         """One action per state (targets, actor loss, planning): plain 2-d matmuls per member,
         which beat the batched kernels here, bf16 above all. x (B, ds), action (B, da) -> (E, B, 1)."""
+        if not torch.is_grad_enabled() and x.device.type == "cpu":
+            return self._infer_one(x, action)
         out = []
         for m in range(self.ensemble):
             h = torch.relu(torch.addmm(self.b0[m], x, self.w_state[m]) + action @ self.w_action[m])
@@ -170,6 +330,31 @@ class EnsembleCritic(nn.Module):
                 h = torch.relu(torch.addmm(bias[m], h, w[m]))
             out.append(torch.addmm(self.b_out[m], h, self.w_out[m]))  # (B, 1)
         return torch.stack(out).float()  # (E, B, 1)
+
+    def _infer_one(self, x: Tensor, action: Tensor) -> Tensor:
+        """_forward_one without autograd: [x, a] against [W_state; W_action], then every layer as
+        a fused linear(+relu) call on per-member weights cast once per update. -> (E, B, 1)."""
+        dtype = compute_dtype_now(x)
+        layers = inference_weights(self, dtype, self._member_layers)
+        xa = torch.cat([x, action.to(x.dtype)], dim=-1).to(dtype)  # (B, ds + da)
+        depth = len(layers) // self.ensemble
+        out = []
+        for m in range(self.ensemble):
+            h = xa
+            for w, b, relu in layers[m * depth:(m + 1) * depth]:
+                h = linear_act(h, w, b, relu)
+            out.append(h)  # (B, 1)
+        return torch.stack(out).float()  # (E, B, 1)
+
+    def _member_layers(self) -> list[tuple[Tensor, Tensor, bool]]:
+        """Per member, (weight (out, in), bias (out,), relu) for each layer, members in order."""
+        out = []
+        for m in range(self.ensemble):
+            out.append((torch.cat([self.w_state[m], self.w_action[m]], 0).t(), self.b0[m, 0], True))
+            for w, bias in zip(self.weights, self.biases, strict=True):
+                out.append((w[m].t(), bias[m, 0], True))
+            out.append((self.w_out[m].t(), self.b_out[m, 0], False))
+        return out
 
 
 @torch.no_grad()

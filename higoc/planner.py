@@ -13,6 +13,7 @@ import torch
 from torch import Tensor
 
 from higoc.goal_models import GoalModel
+from higoc.nets import tune_allocator
 
 # objective(z (P, H, zd)) -> (scores (P,), named terms {name: (P,)})
 Objective = Callable[[Tensor], tuple[Tensor, dict[str, Tensor]]]
@@ -85,6 +86,7 @@ class SubgoalPlanner:
         if compute_dtype not in ("float32", "bfloat16"):
             raise ValueError(f"compute_dtype: must be float32 or bfloat16, got {compute_dtype!r}")
         self.compute_dtype = compute_dtype
+        tune_allocator()  # every iteration allocates (P*H, hidden) activations afresh
         self.goal_model = goal_model
         self.value = value
         self.horizon = horizon
