@@ -26,11 +26,13 @@ from higoc.nets import (
     check_finite,
     feature_dim,
     goal_features,
+    MetricSink,
     polyak_update,
+    state_dict_cpu,
+    train_loop,
     tune_allocator,
 )
 
-MetricSink = Callable[[str, int, float], None]
 
 
 @dataclass(frozen=True)
@@ -227,26 +229,16 @@ class CQLTrainer:
             progress: bool = False, desc: str = "policy") -> dict[str, float]:
         """Run ``steps`` updates, batches(step) giving each one's batch; metrics every
         settings.metrics_every steps (and at the end) through on_metric."""
-        last: dict[str, float] = {}
-        rng: Any = range(1, steps + 1)
-        if progress:
-            from tqdm import tqdm
-            rng = tqdm(rng, desc=desc, leave=False)
         self.nets.train()
-        for step in rng:
-            metrics = self.update(batches(step), step)
-            if step % self.settings.metrics_every == 0 or step == steps:
-                last = {k: float(v) for k, v in metrics.items()}
-                if on_metric is not None:
-                    for k, v in last.items():
-                        on_metric(k, step, v)
+        last = train_loop(steps, lambda step: self.update(batches(step), step),
+                          self.settings.metrics_every, on_metric, progress, desc)
         self.nets.eval()
         return last
 
 
 def cql_checkpoint(nets: CQLNets) -> dict[str, Any]:
     return {"spec": asdict(nets.spec),
-            "state_dict": {k: v.detach().clone() for k, v in nets.state_dict().items()}}
+            "state_dict": state_dict_cpu(nets)}
 
 
 def cql_from_checkpoint(ckpt: dict[str, Any]) -> CQLNets:

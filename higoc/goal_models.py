@@ -17,14 +17,13 @@ import torch
 from torch import Tensor, nn
 
 from higoc.config import GoalModelSettings
-from higoc.nets import Normalizer, check_finite, mlp
+from higoc.nets import MetricSink, Normalizer, check_finite, mlp, state_dict_cpu, train_loop
 
 # Perturbation scale sigma_p (paper 4.B.2): eps ~ N(0, sigma_p^2 I) in latent units. With a
 # prior N(0, I), sigma_p = 1 moves a goal about one prior standard deviation away: far enough
 # to leave the data manifold, near enough to stay a plausible-looking observation.
 PERTURB_STD = 1.0
 
-MetricSink = Callable[[str, int, float], None]
 PairSampler = Callable[[int, np.random.Generator], tuple[np.ndarray, np.ndarray]]
 
 
@@ -136,13 +135,8 @@ def fit_goal_model(model: GoalModel, sample_pairs: PairSampler, settings: GoalMo
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)
     opt = torch.optim.Adam(model.parameters(), lr=settings.lr)
-    last: dict[str, float] = {}
-    steps = range(1, settings.steps + 1)
-    if progress:
-        from tqdm import tqdm
-        steps = tqdm(steps, desc="goal model", leave=False)
-    model.train()
-    for step in steps:
+
+    def update(step: int) -> dict[str, Tensor]:
         ctx, goals = sample_pairs(settings.batch_size, rng)
         c_n = model.normalizer(torch.as_tensor(ctx, dtype=torch.float32))
         g_n = model.normalizer(torch.as_tensor(goals, dtype=torch.float32))
@@ -151,18 +145,17 @@ def fit_goal_model(model: GoalModel, sample_pairs: PairSampler, settings: GoalMo
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        if step % metrics_every == 0 or step == settings.steps:
-            last = {k: float(v) for k, v in metrics.items()}
-            if on_metric is not None:
-                for k, v in last.items():
-                    on_metric(k, step, v)
+        return metrics
+
+    model.train()
+    last = train_loop(settings.steps, update, metrics_every, on_metric, progress, "goal model")
     model.eval()
     return last
 
 
 def goal_model_checkpoint(model: GoalModel) -> dict[str, Any]:
     return {"kind": "goal_model", "format": 1, "spec": asdict(model.spec),
-            "state_dict": {k: v.detach().clone() for k, v in model.state_dict().items()}}
+            "state_dict": state_dict_cpu(model)}
 
 
 def goal_model_from_checkpoint(ckpt: dict[str, Any]) -> GoalModel:

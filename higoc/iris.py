@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from higoc.nets import Normalizer, check_finite, mlp
+from higoc.nets import MetricSink, Normalizer, check_finite, mlp, state_dict_cpu, train_loop
 
 # Training goals lie 1..MAX_GOAL_SEGMENTS * N steps ahead (capped at the episode's end). At
 # evaluation the proposer hands over a goal H segments ahead; with H <= 8 it stays inside the
@@ -78,34 +78,28 @@ class FutureGoalSampler:
 
 def fit_gcbc(policy: GCBCPolicy, sample: Callable[[int, np.random.Generator], tuple[np.ndarray, np.ndarray, np.ndarray]],
              steps: int, batch_size: int, lr: float, seed: int,
-             on_metric: Callable[[str, int, float], None] | None = None, metrics_every: int = 100,
+             on_metric: MetricSink | None = None, metrics_every: int = 100,
              progress: bool = False) -> dict[str, float]:
     rng = np.random.default_rng(seed)
     opt = torch.optim.Adam(policy.parameters(), lr=lr)
-    last: dict[str, float] = {}
-    it: Any = range(1, steps + 1)
-    if progress:
-        from tqdm import tqdm
-        it = tqdm(it, desc="gcbc", leave=False)
-    policy.train()
-    for step in it:
+
+    def update(step: int) -> dict[str, Tensor]:
         obs, act, goals = sample(batch_size, rng)
         loss, metrics = gcbc_loss(policy, torch.as_tensor(obs), torch.as_tensor(goals), torch.as_tensor(act))
         check_finite(loss, step)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        if step % metrics_every == 0 or step == steps:
-            last = {k: float(v) for k, v in metrics.items()}
-            if on_metric is not None:
-                for k, v in last.items():
-                    on_metric(k, step, v)
+        return metrics
+
+    policy.train()
+    last = train_loop(steps, update, metrics_every, on_metric, progress, "gcbc")
     policy.eval()
     return last
 
 
 def gcbc_checkpoint(policy: GCBCPolicy) -> dict[str, Any]:
-    return {"spec": asdict(policy.spec), "state_dict": {k: v.detach().clone() for k, v in policy.state_dict().items()}}
+    return {"spec": asdict(policy.spec), "state_dict": state_dict_cpu(policy)}
 
 
 def gcbc_from_checkpoint(ckpt: dict[str, Any]) -> GCBCPolicy:

@@ -7,7 +7,7 @@ checkpoint), MLPs, a tanh-Gaussian actor, and the twin critics as one batched en
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
 import numpy as np
@@ -367,6 +367,31 @@ def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:
 
 def state_dict_cpu(module: nn.Module) -> dict[str, Tensor]:
     return {k: v.detach().cpu().clone() for k, v in module.state_dict().items()}
+
+
+MetricSink = Callable[[str, int, float], None]  # (name, step, value)
+
+
+def train_loop(steps: int, update: Callable[[int], Mapping[str, Tensor | float]],
+               metrics_every: int, on_metric: MetricSink | None, progress: bool,
+               desc: str) -> dict[str, float]:
+    """Run ``update(step)`` for step 1..steps (one optimiser step each). Every
+    ``metrics_every`` steps and at the last one, that step's metrics go to ``on_metric``;
+    returns the last ones reported. The one loop of every learner here."""
+    last: dict[str, float] = {}
+    it: Iterable[int] = range(1, steps + 1)
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc=desc, leave=False)
+    for step in it:
+        metrics = update(step)
+        if step % metrics_every == 0 or step == steps:
+            last = {k: float(v) for k, v in metrics.items()}
+            if on_metric is not None:
+                for k, v in last.items():
+                    on_metric(k, step, v)
+    return last
 
 
 def load_state(module: nn.Module, state: Mapping[str, Tensor]) -> None:

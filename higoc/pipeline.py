@@ -29,7 +29,7 @@ from higoc.goal_models import (
     make_goal_model,
 )
 from higoc.iris import MAX_GOAL_SEGMENTS, FutureGoalSampler, GCBCPolicy, GCBCSpec, fit_gcbc, gcbc_checkpoint, gcbc_from_checkpoint
-from higoc.nets import Diverged, Normalizer
+from higoc.nets import Diverged, MetricSink, Normalizer
 from higoc.planner import SubgoalPlanner
 
 if TYPE_CHECKING:
@@ -42,7 +42,6 @@ __all__ = [
     "run_evaluation", "run_local", "check_artifact", "load_agent",
 ]
 
-MetricSink = Callable[[str, int, float], None]
 PerturbFn = Callable[[np.ndarray, np.ndarray, np.random.Generator], np.ndarray]
 CHECKPOINT_FORMAT = 1
 ARTIFACT_KINDS = ("dataset", "goal_model", "policy", "evaluation")
