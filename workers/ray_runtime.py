@@ -6,10 +6,14 @@ environment Ray needs (loopback binding, a short temp dir) is set in one place.
 
 from __future__ import annotations
 
+import logging
 import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+log = logging.getLogger(__name__)
 
 # Variables every Ray process of this project needs: loopback-only ports, headless envs.
 RAY_ENV: dict[str, str] = {
@@ -61,7 +65,7 @@ def connect(
     if ray.is_initialized():
         return RayConnection(address, _gcs_address(address), _cluster_cpus())
     if address:
-        ray.init(address=address, log_to_driver=False)
+        _join(ray, address)
         return RayConnection(address, _gcs_address(address), _cluster_cpus())
 
     if num_cpus is None:
@@ -84,6 +88,27 @@ def connect(
         log_to_driver=False,
     )
     return RayConnection(None, _gcs_address(None), num_cpus)
+
+
+JOIN_ATTEMPTS = 4
+JOIN_RETRY_S = 3.0
+
+
+def _join(ray: Any, address: str) -> None:
+    """ray.init(address) with a few retries: a head that is still starting, or a Ray Client
+    server whose per-driver server failed to start, refuses one attempt and takes the next."""
+    for attempt in range(1, JOIN_ATTEMPTS + 1):
+        try:
+            ray.init(address=address, log_to_driver=False)
+            return
+        except ConnectionError as exc:  # ConnectionAbortedError from Ray Client included
+            ray.shutdown()
+            if attempt == JOIN_ATTEMPTS:
+                raise
+            log.warning("joining Ray at %s failed (attempt %d/%d): %s; retrying in %.0f s",
+                        address, attempt, JOIN_ATTEMPTS, str(exc).strip().splitlines()[0],
+                        JOIN_RETRY_S)
+            time.sleep(JOIN_RETRY_S)
 
 
 def _auth_like_ray_start() -> None:
