@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from datetime import datetime, timedelta
 from typing import Any, cast
 
-from sqlalchemy import CursorResult, Engine, and_, func, insert, or_, select, update
+from sqlalchemy import ColumnElement, CursorResult, Engine, and_, func, insert, or_, select, update
 from sqlalchemy.engine import Result as SqlResult
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -42,6 +42,19 @@ MAX_RETRY_DELAY_S = 3600.0
 def _rowcount(result: SqlResult[Any]) -> int:
     """Rows an UPDATE matched; DML through Session.execute returns a CursorResult."""
     return cast("CursorResult[Any]", result).rowcount
+
+
+def _leased_to(run_id: int, owner: str) -> tuple[ColumnElement[bool], ...]:
+    """The compare of every compare-and-set: the run is running under ``owner``'s lease."""
+    return (Run.id == run_id, Run.lease_owner == owner, Run.status == "running")
+
+
+def _cas(s: Session, run_id: int, owner: str, **values: Any) -> int:
+    """UPDATE the run with ``values`` only while ``owner`` holds its lease; rows changed."""
+    return _rowcount(s.execute(
+        update(Run).where(*_leased_to(run_id, owner)).values(**values)
+        .execution_options(synchronize_session=False)
+    ))
 
 
 @dataclass(frozen=True)
@@ -180,12 +193,7 @@ class RunQueue:
         """Extend our lease; False if the run is no longer running under ``owner``."""
         now = utcnow()
         with self._tx() as s:
-            n = _rowcount(s.execute(
-                update(Run)
-                .where(Run.id == run_id, Run.lease_owner == owner, Run.status == "running")
-                .values(lease_expires_at=now + timedelta(seconds=lease_seconds))
-                .execution_options(synchronize_session=False)
-            ))
+            n = _cas(s, run_id, owner, lease_expires_at=now + timedelta(seconds=lease_seconds))
         return n == 1
 
     def reclaim_expired(self) -> int:
@@ -221,7 +229,7 @@ class RunQueue:
     def _held(self, s: Session, run_id: int, owner: str) -> bool:
         held = s.scalar(
             select(Run.id)
-            .where(Run.id == run_id, Run.lease_owner == owner, Run.status == "running")
+            .where(*_leased_to(run_id, owner))
             .with_for_update()
         )
         return held is not None
@@ -253,12 +261,7 @@ class RunQueue:
         _check_result(result)
         now = utcnow()
         with self._tx() as s:
-            n = _rowcount(s.execute(
-                update(Run)
-                .where(Run.id == run_id, Run.lease_owner == owner, Run.status == "running")
-                .values(status="succeeded", lease_expires_at=None, finished_at=now)
-                .execution_options(synchronize_session=False)
-            ))
+            n = _cas(s, run_id, owner, status="succeeded", lease_expires_at=None, finished_at=now)
             if n != 1:
                 return False
             s.execute(
@@ -283,7 +286,7 @@ class RunQueue:
         with self._tx() as s:
             run = s.execute(
                 select(Run.attempts, Run.max_attempts, Run.cancel_requested)
-                .where(Run.id == run_id, Run.lease_owner == owner, Run.status == "running")
+                .where(*_leased_to(run_id, owner))
                 .with_for_update()
             ).one_or_none()
             if run is None:
@@ -340,12 +343,7 @@ class RunQueue:
     def mark_cancelled(self, run_id: int, owner: str) -> bool:
         now = utcnow()
         with self._tx() as s:
-            n = _rowcount(s.execute(
-                update(Run)
-                .where(Run.id == run_id, Run.lease_owner == owner, Run.status == "running")
-                .values(status="cancelled", lease_expires_at=None, finished_at=now)
-                .execution_options(synchronize_session=False)
-            ))
+            n = _cas(s, run_id, owner, status="cancelled", lease_expires_at=None, finished_at=now)
         return n == 1
 
     def requeue_sweep(self, sweep_id: int) -> list[int]:
