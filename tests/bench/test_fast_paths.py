@@ -67,22 +67,46 @@ def test_weight_cache_follows_every_kind_of_update() -> None:
     assert torch.allclose(_fast(c, x, a), _plain_critic(c, x, a), atol=1e-5)
 
 
-def test_fused_many_action_critic_matches_split_path(monkeypatch: pytest.MonkeyPatch) -> None:
-    # the fused path runs on one thread (the autouse fixture sets it), the split one without fusion
-    c = EnsembleCritic(71, 2, 64, 3)
+@pytest.mark.parametrize("hidden_layers", [1, 2, 3])
+def test_hand_written_many_action_critic_matches_autograd(hidden_layers: int) -> None:
+    # the hand-written forward and backward (EnsembleManyActions) against autograd's batched
+    # path, values and every parameter's gradient, in fp32 and (looser) in bf16
+    c = EnsembleCritic(71, 2, 64, hidden_layers)
     x, a = torch.randn(32, 71), torch.rand(32, 31, 2) * 2 - 1
     gq = torch.randn(2, 32, 31)
 
-    def run() -> tuple[torch.Tensor, list[torch.Tensor]]:
+    def run(path: str, bf16: bool) -> tuple[torch.Tensor, list[torch.Tensor]]:
         c.zero_grad()
-        q = c(x, a)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            q = getattr(c, path)(x, a)
         (q * gq).sum().backward()
         return q.detach(), [p.grad.clone() for p in c.parameters() if p.grad is not None]
 
-    q_fused, g_fused = run()
-    monkeypatch.setattr(nets, "_FUSED_LINEAR", False)
-    q_split, g_split = run()
-    assert torch.allclose(q_fused, q_split, atol=1e-5)
-    assert len(g_fused) == len(g_split) == len(list(c.parameters()))
-    for gf, gs in zip(g_fused, g_split, strict=True):
-        assert torch.allclose(gf, gs, atol=1e-4, rtol=1e-4)
+    fn = c(x, a).grad_fn  # forward dispatches to the hand-written path (under a view)
+    assert fn is not None and "EnsembleManyActions" in type(fn.next_functions[0][0]).__name__
+    q_hand, g_hand = run("_forward_many_by_hand", False)
+    q_auto, g_auto = run("_forward_many_batched", False)
+    assert torch.allclose(q_hand, q_auto, atol=1e-5)
+    assert len(g_hand) == len(g_auto) == len(list(c.parameters()))
+    for gh, ga in zip(g_hand, g_auto, strict=True):
+        assert gh.shape == ga.shape and gh.dtype == torch.float32
+        assert torch.allclose(gh, ga, atol=1e-4, rtol=1e-4)
+    # bf16: no further from the fp32 gradients than autocast's own bf16 autograd is
+    q_ref, g_ref = q_auto, g_auto
+    q_hand, g_hand = run("_forward_many_by_hand", True)
+    q_auto, g_auto = run("_forward_many_batched", True)
+
+    def rel(g: torch.Tensor, ref: torch.Tensor) -> float:
+        return float((g - ref).norm() / ref.norm().clamp_min(1e-6))
+
+    assert rel(q_hand, q_ref) < 0.02
+    for gh, ga, gr in zip(g_hand, g_auto, g_ref, strict=True):
+        assert rel(gh, gr) < 0.1 and rel(gh, gr) <= 1.5 * rel(ga, gr) + 1e-3, (tuple(gh.shape), rel(gh, gr), rel(ga, gr))
+
+
+def test_many_action_critic_passes_gradients_to_inputs_that_need_them() -> None:
+    # with grad-requiring actions the autograd path runs, and the actions get their gradient
+    c = EnsembleCritic(8, 2, 16, 2)
+    x, a = torch.randn(4, 8), (torch.rand(4, 3, 2) * 2 - 1).requires_grad_(True)
+    c(x, a).sum().backward()
+    assert a.grad is not None and a.grad.abs().sum() > 0
