@@ -13,7 +13,8 @@ from torch import Tensor
 from higoc.cql import CQLNets
 from higoc.goal_models import GoalModel
 from higoc.iris import GCBCPolicy
-from higoc.planner import Plan, SubgoalPlanner, ValueFn, decode_chain
+from higoc.plan_kernels import GoalValue
+from higoc.planner import Plan, SubgoalPlanner, decode_chain
 
 
 def _obs_tensor(obs: np.ndarray) -> Tensor:
@@ -122,20 +123,7 @@ class IrisAgent:
         return self.low_level.act(o, self._goal)[0].numpy().astype(np.float32)
 
 
-def goal_value_fn(nets: CQLNets, goal_model: GoalModel, goal_period: int) -> ValueFn:
-    """V(x, g) = Q(x, pi(x, g, N), g, N) for the planner, in the goal model's normalised space.
-
-    The goal model and the policy are trained on the same dataset and share its statistics, but
-    each keeps its own copy; map between them in case they differ.
-    """
-    same = torch.equal(nets.normalizer.mean, goal_model.normalizer.mean) and torch.equal(
-        nets.normalizer.std, goal_model.normalizer.std)
-
-    def value(x_n: Tensor, g_n: Tensor) -> Tensor:
-        if not same:
-            x_n = nets.normalizer(goal_model.normalizer.denormalize(x_n))
-            g_n = nets.normalizer(goal_model.normalizer.denormalize(g_n))
-        k = torch.full((x_n.shape[0],), float(goal_period))
-        return nets.value_n(x_n, g_n, k)
-
-    return value
+def goal_value_fn(nets: CQLNets, goal_model: GoalModel, goal_period: int) -> GoalValue:
+    """V(x, g) = Q(x, pi(x, g, N), g, N) for the planner, in the goal model's normalised space
+    (higoc.plan_kernels.GoalValue: the planner recognises it and runs its fused path)."""
+    return GoalValue(nets, goal_model, goal_period)

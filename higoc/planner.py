@@ -14,6 +14,7 @@ from torch import Tensor
 
 from higoc.goal_models import GoalModel
 from higoc.nets import tune_allocator
+from higoc.plan_kernels import FusedObjective
 
 # objective(z (P, H, zd)) -> (scores (P,), named terms {name: (P,)})
 Objective = Callable[[Tensor], tuple[Tensor, dict[str, Tensor]]]
@@ -30,8 +31,12 @@ class CEMResult:
 
 
 def cem_maximize(objective: Objective, mean: Tensor, std: Tensor, population: int, elites: int,
-                 iterations: int, generator: torch.Generator) -> CEMResult:
-    """Cross-entropy method: sample N(mean, std^2), refit to the elites, keep the best ever seen."""
+                 iterations: int, generator: torch.Generator,
+                 on_best: Callable[[int], None] | None = None) -> CEMResult:
+    """Cross-entropy method: sample N(mean, std^2), refit to the elites, keep the best ever seen.
+
+    on_best(i) is called when row i of the batch just scored is the best so far (the caller may
+    keep what its objective computed for that row)."""
     h, zd = mean.shape
     best_score = -float("inf")
     best_z = mean.clone()
@@ -49,6 +54,8 @@ def cem_maximize(objective: Objective, mean: Tensor, std: Tensor, population: in
             best_score = float(scores[i])
             best_z = z[i].clone()
             best_terms = {k: float(v[i]) for k, v in terms.items()}
+            if on_best is not None:
+                on_best(i)
     return CEMResult(latents=best_z, score=best_score, terms=best_terms, mean=mean)
 
 
@@ -78,11 +85,15 @@ class SubgoalPlanner:
 
     with g_i = D(g_{i-1}, z_i), g_0 = s_0. The prior term uses N(0, I), not CEM's sampling
     distribution. Each plan warm-starts from the previous one shifted by one segment.
+
+    ``objective`` is the readable form of J. With the low level's value (a
+    higoc.plan_kernels.GoalValue) and a GoalModel, the planner evaluates the same J through
+    higoc.plan_kernels.FusedObjective (folded weights, fewer kernels) unless ``fused=False``.
     """
 
     def __init__(self, goal_model: GoalModel, value: ValueFn, horizon: int, population: int, elites: int,
                  iterations: int, init_std: float, prior_weight: float, seed: int,
-                 compute_dtype: str = "float32") -> None:
+                 compute_dtype: str = "float32", fused: bool = True) -> None:
         if compute_dtype not in ("float32", "bfloat16"):
             raise ValueError(f"compute_dtype: must be float32 or bfloat16, got {compute_dtype!r}")
         self.compute_dtype = compute_dtype
@@ -97,11 +108,15 @@ class SubgoalPlanner:
         self.prior_weight = prior_weight
         self.generator = torch.Generator().manual_seed(seed)
         self._warm: Tensor | None = None
+        self.fused = (FusedObjective(goal_model, value, prior_weight)
+                      if fused and FusedObjective.applies(goal_model, value) else None)
+        self._dtype = torch.bfloat16 if compute_dtype == "bfloat16" else torch.float32
 
     def reset(self) -> None:
         self._warm = None
 
     def objective(self, s0_n: Tensor) -> Objective:
+        """J of paper eq. (4) over z (P, H, zd) from s_0, the reference form."""
         h = self.horizon
 
         def score(z: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
@@ -120,6 +135,24 @@ class SubgoalPlanner:
 
         return score
 
+    def _plan_fused(self, fused: FusedObjective, s0_n: Tensor, mean: Tensor, std: Tensor) -> tuple[CEMResult, Tensor]:
+        """CEM on the fused objective; the best sequence's sub-goals come from the batch that
+        scored it, not from decoding it again. -> (result, goals (H, obs))"""
+        batch_goals: list[Tensor] = []  # g_0..g_H (H + 1, P, obs) of the last batch
+        best: list[Tensor] = []
+
+        def score(z: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+            total, terms, goals = fused.evaluate(s0_n, z, self._dtype)
+            batch_goals[:] = [goals]
+            return total, terms
+
+        def keep(i: int) -> None:
+            best[:] = [batch_goals[0][1:, i].clone()]  # (H, obs)
+
+        res = cem_maximize(score, mean, std, self.population, self.elites, self.iterations, self.generator,
+                           on_best=keep)
+        return res, best[0]
+
     @torch.inference_mode()
     def plan(self, s0_n: Tensor) -> Plan:
         zd = self.goal_model.latent_dim
@@ -128,6 +161,10 @@ class SubgoalPlanner:
             # shift by one segment: the old z_2..z_H become z_1..z_{H-1}, a fresh prior mean last
             mean[:-1] = self._warm[1:]
         std = torch.full((self.horizon, zd), self.init_std)
+        if self.fused is not None:
+            res, goals = self._plan_fused(self.fused, s0_n, mean, std)
+            self._warm = res.latents
+            return Plan(latents=res.latents, subgoals_n=goals, score=res.score, terms=res.terms)
         # bf16 matmuls (fp32 weights, autocast) are several times faster on AMX CPUs
         ctx = (torch.autocast("cpu", dtype=torch.bfloat16) if self.compute_dtype == "bfloat16"
                else contextlib.nullcontext())

@@ -1,0 +1,268 @@
+"""Fused inference for the CEM planner (higoc.planner, paper eq. 4): the same objective as
+SubgoalPlanner's reference one, in a few large kernels on weights folded once per weight version.
+
+The reference objective decodes the chain g_i = D(g_{i-1}, z_i) and scores every segment with
+V(x, g) = min_e Q_e(x, pi(x, g, N), g, N) through the nets' general forward passes; on one CPU
+thread that is about 90 small kernels per CEM iteration, and per-kernel overhead, not FLOPs,
+decides the plan's latency. Here, per weight version and compute dtype, once:
+
+- the features [x, g - x, k/N] (k = N throughout a plan) and the map from the goal model's
+  normalisation to the policy's (x_p = a * x + c) are folded into the first layers of the actor
+  and the critics: W [x_p; g_p - x_p; k/N] + b = diag(a)(W_x - W_d) x + diag(a) W_d g
+  + (b + W_k k/N + W_x c);
+- every first layer reads one input buffer, rows (step i, sample p), columns
+  [g_{i-1} | g_i | a | z_i]: z is written in once per batch, each decoded goal is written in
+  twice (as a segment's end and the next one's start) and pi's mean action once; each layer's
+  weight has zeros on the columns it does not read. No per-layer concatenation or cast remains,
+  the decoder's first layer is one call per step and the value needs no feature tensor;
+- the actor's last layer keeps only its mean rows (the value reads tanh(mean) alone), with the
+  tanh fused into the bf16 call.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from higoc.cql import CQLNets
+from higoc.goal_models import GoalModel
+from higoc.nets import MLP, Normalizer
+
+# (weight (out, in), bias (out,), relu) in the compute dtype
+Layer = tuple[Tensor, Tensor, bool]
+
+_FUSED = bool(torch.backends.mkldnn.is_available()) and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+# Measured on one thread (fp32, us): at the planner's 1792-row layers oneDNN's fused linear+relu
+# beats MKL's linear plus a separate relu (399 vs 418 at 1792x128x128); at the chain's 256-row
+# layers MKL wins (26 vs 39 at 256x35x128). bf16 always goes through oneDNN.
+_FP32_FUSED_MIN_ROWS = 1024
+
+
+def _same_normalizer(a: Normalizer, b: Normalizer) -> bool:
+    return torch.equal(a.mean, b.mean) and torch.equal(a.std, b.std)
+
+
+class GoalValue:
+    """V(x, g) = Q(x, pi(x, g, N), g, N) for the planner, in the goal model's normalised space
+    (a higoc.planner.ValueFn).
+
+    The goal model and the policy are trained on the same dataset and share its statistics, but
+    each keeps its own copy; map between them in case they differ. A class, not a closure, so
+    that the planner can recognise it and evaluate the same nets through FusedObjective.
+    """
+
+    def __init__(self, nets: CQLNets, goal_model: GoalModel, goal_period: int) -> None:
+        if not nets.spec.goal_conditioned:
+            raise ValueError("nets: the planner's value needs goal-conditioned nets (spec.goal_conditioned)")
+        self.nets = nets
+        self.goal_model = goal_model
+        self.goal_period = goal_period
+
+    def __call__(self, x_n: Tensor, g_n: Tensor) -> Tensor:
+        nets, gm = self.nets, self.goal_model
+        if not _same_normalizer(nets.normalizer, gm.normalizer):
+            x_n = nets.normalizer(gm.normalizer.denormalize(x_n))
+            g_n = nets.normalizer(gm.normalizer.denormalize(g_n))
+        k = torch.full((x_n.shape[0],), float(self.goal_period))
+        return nets.value_n(x_n, g_n, k)
+
+
+def _linear(x: Tensor, w: Tensor, b: Tensor, relu: bool) -> Tensor:
+    """relu(x W^T + b) (or without relu), inference only; the fastest kernel for the shape."""
+    if _FUSED and (x.dtype == torch.bfloat16 or x.shape[0] >= _FP32_FUSED_MIN_ROWS):
+        return torch.ops.mkldnn._linear_pointwise(x, w, b, "relu" if relu else "none", [], "")
+    y = nn.functional.linear(x, w, b)
+    return torch.relu_(y) if relu else y
+
+
+def _narrow_out(x: Tensor, w: Tensor, b: Tensor, post: str = "none") -> Tensor:
+    """post(x W^T + b) for a layer of 1 or 2 outputs, post "none" or "tanh", as (out, R): in fp32
+    MKL computes W x^T five times faster than x W^T at this shape (15 vs 70 us at 1792x128x2)."""
+    if x.dtype == torch.float32:
+        y = torch.mm(w, x.t()).add_(b.unsqueeze(1))  # (out, R)
+        return torch.tanh_(y) if post == "tanh" else y
+    return torch.ops.mkldnn._linear_pointwise(x, w, b, post, [], "").t()  # (out, R), a view
+
+
+@dataclass(frozen=True)
+class _Folded:
+    """The planner's weights for one weight version and compute dtype; every first layer reads
+    the input buffer's columns [g_{i-1} | g_i | a | z_i] (zeros where it reads nothing)."""
+
+    decoder: list[Layer]
+    actor: list[Layer]  # folded first layer, hidden layers, mean rows of the last
+    critics: list[list[Layer]]  # per member: folded first layer, hidden layers, output layer
+
+
+def _params_key(modules: tuple[nn.Module, ...], dtype: torch.dtype) -> tuple[object, ...]:
+    # _version is bumped by every in-place update (optimiser steps, polyak, load_state_dict,
+    # .copy_ under no_grad); the storage pointer catches a parameter or buffer replaced outright
+    return (dtype, *((t.data_ptr(), t._version) for m in modules for t in (*m.parameters(), *m.buffers())))
+
+
+def _first_layer_fold(w_in_out: Tensor, bias: Tensor, obs_dim: int, scale: Tensor, shift: Tensor,
+                      k_over_n: Tensor) -> tuple[Tensor, Tensor]:
+    """A layer on [x_p, g_p - x_p, k/N] (in, out) -> the same layer on [x, g] (2 obs, out) and its
+    bias, with x_p = scale * x + shift (the goal model's normalisation mapped to the policy's)."""
+    w_x, w_d, w_k = w_in_out[:obs_dim], w_in_out[obs_dim:2 * obs_dim], w_in_out[2 * obs_dim]
+    folded = torch.cat([scale.unsqueeze(1) * (w_x - w_d), scale.unsqueeze(1) * w_d], 0)  # (2 obs, out)
+    return folded, bias + k_over_n * w_k + shift @ w_x
+
+
+class FusedObjective:
+    """SubgoalPlanner's objective (paper eq. 4) for a GoalModel and a GoalValue, on CPU.
+
+    ``evaluate(s0_n, z, dtype)`` returns what the reference objective returns, (P,) totals and
+    the named terms, and the decoded goals, from one fused pass (see the module docstring).
+    Weights are folded on first use and again whenever a parameter or buffer of the goal model
+    or the nets changes.
+    """
+
+    def __init__(self, goal_model: GoalModel, value: GoalValue, prior_weight: float) -> None:
+        self.goal_model = goal_model
+        self.value = value
+        self.prior_weight = prior_weight
+        self._cache: tuple[tuple[object, ...], _Folded] | None = None
+
+    @staticmethod
+    def applies(goal_model: object, value: object) -> bool:
+        """True when the fused path computes exactly the reference objective: the planner's own
+        goal model (decode_n not replaced) and value over CQLNets, every weight on CPU."""
+        if not (isinstance(goal_model, GoalModel) and isinstance(value, GoalValue)):
+            return False
+        if "decode_n" in goal_model.__dict__ or type(goal_model).decode_n is not GoalModel.decode_n:
+            return False
+        if value.goal_model is not goal_model or not isinstance(goal_model.decoder, MLP):
+            return False
+        if type(value.nets).value_n is not CQLNets.value_n:
+            return False
+        mods = (goal_model, value.nets.actor, value.nets.critic, value.nets.normalizer)
+        return all(t.device.type == "cpu" for m in mods for t in (*m.parameters(), *m.buffers()))
+
+    # -- weights ----------------------------------------------------------------------------
+
+    def _weights(self, dtype: torch.dtype) -> _Folded:
+        nets, gm = self.value.nets, self.goal_model
+        key = _params_key((gm.decoder, gm.normalizer, nets.actor, nets.critic, nets.normalizer), dtype)
+        if self._cache is not None and self._cache[0] == key:
+            return self._cache[1]
+        with torch.no_grad(), torch.autocast("cpu", enabled=False):
+            folded = self._fold(dtype)
+        self._cache = (key, folded)
+        return folded
+
+    def _columns(self) -> tuple[int, int, int, int]:
+        """Widths of the input buffer's column blocks: g_{i-1}, g_i, a, z_i."""
+        d = self.goal_model.spec.obs_dim
+        return d, d, self.value.nets.spec.act_dim, self.goal_model.latent_dim
+
+    def _fold(self, dtype: torch.dtype) -> _Folded:
+        nets, gm = self.value.nets, self.goal_model
+        d, _, a_dim, zd = self._columns()
+        if _same_normalizer(nets.normalizer, gm.normalizer):
+            scale, shift = torch.ones(d), torch.zeros(d)
+        else:  # x_p = (x * std_gm + mean_gm - mean_p) / std_p
+            scale = gm.normalizer.std / nets.normalizer.std
+            shift = (gm.normalizer.mean - nets.normalizer.mean) / nets.normalizer.std
+        # k / N as goal_features computes it, in fp32
+        k_over_n = torch.tensor(float(self.value.goal_period)) / nets.spec.goal_period
+
+        def on_buffer(prev: Tensor | None, goal: Tensor | None, act: Tensor | None, z: Tensor | None) -> Tensor:
+            """A first layer's weight (out, in) blocks -> (out, buffer width), zeros elsewhere."""
+            blocks = [prev, goal, act, z]
+            out = next(b for b in blocks if b is not None).shape[0]
+            return torch.cat([b if b is not None else torch.zeros(out, n)
+                              for b, n in zip(blocks, self._columns(), strict=True)], 1)
+
+        def cast(layers: list[tuple[Tensor, Tensor, bool]]) -> list[Layer]:
+            return [(w.detach().to(dtype).contiguous(), b.detach().to(dtype).contiguous(), r) for w, b, r in layers]
+
+        dec = gm.decoder._layers()
+        w1 = dec[0][0].detach()  # (hidden, [obs +] zd) on [g_{i-1},] z
+        w1 = on_buffer(w1[:, :d], None, None, w1[:, d:]) if gm.spec.conditional else on_buffer(None, None, None, w1)
+        decoder = cast([(w1, dec[0][1], dec[0][2]), *dec[1:]])
+
+        act = nets.actor.trunk._layers()
+        w0, b0 = _first_layer_fold(act[0][0].detach().t(), act[0][1].detach(), d, scale, shift, k_over_n)
+        w_last, b_last, _ = act[-1]
+        actor = cast([(on_buffer(w0[:d].t(), w0[d:].t(), None, None), b0, True), *act[1:-1],
+                      (w_last[:a_dim], b_last[:a_dim], False)])  # the mean rows only
+
+        c = nets.critic
+        critics = []
+        for m in range(c.ensemble):
+            ws, bs = _first_layer_fold(c.w_state[m].detach(), c.b0[m, 0].detach(), d, scale, shift, k_over_n)
+            first = (on_buffer(ws[:d].t(), ws[d:].t(), c.w_action[m].detach().t(), None), bs, True)
+            rest = [(w[m].t(), b[m, 0], True) for w, b in zip(c.weights, c.biases, strict=True)]
+            critics.append(cast([first, *rest, (c.w_out[m].t(), c.b_out[m, 0], False)]))
+        return _Folded(decoder=decoder, actor=actor, critics=critics)
+
+    # -- the objective ----------------------------------------------------------------------
+
+    def _decode(self, fw: _Folded, buf: Tensor, s0_n: Tensor) -> Tensor:
+        """g_0..g_H of decode_chain into (H + 1, P, obs) fp32, each g_i also into buf."""
+        h, p, _ = buf.shape
+        d = s0_n.shape[-1]
+        g_all = torch.empty((h + 1, p, d))  # (H + 1, P, obs): g_0 = s_0, then g_1..g_H
+        g_all[0] = s0_n
+        buf[0, :, :d] = s0_n
+        if not self.goal_model.spec.conditional:  # the VAE ignores g_{i-1}: all H goals at once
+            x = buf.view(h * p, -1)  # (H*P, width)
+            for w, b, relu in fw.decoder:
+                x = _linear(x, w, b, relu)
+            g_all[1:] = x.view(h, p, d)
+            buf[:, :, d:2 * d] = g_all[1:]
+            buf[1:, :, :d] = g_all[1:-1]
+            return g_all
+        for i in range(h):
+            x = buf[i]  # (P, width): [g_{i-1}, ., ., z_i]
+            for w, b, relu in fw.decoder:
+                x = _linear(x, w, b, relu)
+            # the CVAE's residual g_i = g_{i-1} + f(g_{i-1}, z_i), in fp32 as the autocast reference keeps it
+            torch.add(g_all[i], x, out=g_all[i + 1])
+            buf[i, :, d:2 * d] = g_all[i + 1]
+            if i + 1 < h:
+                buf[i + 1, :, :d] = g_all[i + 1]
+        return g_all
+
+    def _values(self, fw: _Folded, buf: Tensor) -> Tensor:
+        """V(g_{i-1}, g_i) for i = 1..H from the filled buffer (H, P, width) -> (H, P) fp32."""
+        h, p, width = buf.shape
+        d, _, a_dim, _ = self._columns()
+        rows = buf.view(h * p, width)  # (H*P, width)
+        x = rows
+        for w, b, relu in fw.actor[:-1]:
+            x = _linear(x, w, b, relu)
+        w, b, _ = fw.actor[-1]
+        rows[:, 2 * d:2 * d + a_dim] = _narrow_out(x, w, b, "tanh").t()  # pi's mean action
+        q: Tensor | None = None
+        for layers in fw.critics:
+            x = rows
+            for w, b, relu in layers[:-1]:
+                x = _linear(x, w, b, relu)
+            w, b, _ = layers[-1]
+            q_m = _narrow_out(x, w, b)[0].float()  # (H*P,)
+            q = q_m if q is None else torch.minimum(q, q_m)
+        assert q is not None
+        return q.view(h, p)  # (H, P)
+
+    def evaluate(self, s0_n: Tensor, z: Tensor, dtype: torch.dtype) -> tuple[Tensor, dict[str, Tensor], Tensor]:
+        """The reference objective's (totals (P,), named terms) and the goals g_0..g_H
+        (H + 1, P, obs) fp32, for z (P, H, zd) from s0_n (obs,)."""
+        p, h, zd = z.shape
+        with torch.autocast("cpu", enabled=False):
+            fw = self._weights(dtype)
+            width = sum(self._columns())
+            buf = torch.zeros((h, p, width), dtype=dtype)  # (H, P, [g_{i-1} | g_i | a | z_i])
+            buf[:, :, width - zd:] = z.transpose(0, 1)
+            goals = self._decode(fw, buf, s0_n)
+            v = self._values(fw, buf)  # (H, P)
+        # lambda * sum_i log N(z_i; 0, I)
+        prior = z.reshape(p, h * zd).pow(2).sum(1).mul_(-0.5 * self.prior_weight).sub_(
+            0.5 * self.prior_weight * h * zd * math.log(2 * math.pi))
+        terms = {"first_segment_value": v[0], "later_segment_values": v[1:].sum(0), "latent_prior": prior}
+        total = terms["first_segment_value"] + terms["later_segment_values"] + terms["latent_prior"]
+        return total, terms, goals
