@@ -11,10 +11,13 @@ decides the plan's latency. Here, per weight version and compute dtype, once:
   and the critics: W [x_p; g_p - x_p; k/N] + b = diag(a)(W_x - W_d) x + diag(a) W_d g
   + (b + W_k k/N + W_x c);
 - every first layer reads one input buffer, rows (step i, sample p), columns
-  [g_{i-1} | g_i | a | z_i]: z is written in once per batch, each decoded goal is written in
-  twice (as a segment's end and the next one's start) and pi's mean action once; each layer's
-  weight has zeros on the columns it does not read. No per-layer concatenation or cast remains,
-  the decoder's first layer is one call per step and the value needs no feature tensor;
+  [z_i | g_{i-1} | g_i | a]: z is written in once per batch, each decoded goal twice (as a
+  segment's end and the next one's start) and pi's mean action once. The decoder reads the
+  first two blocks, the actor the middle two, the critics the last three: no per-layer
+  concatenation or cast remains and the value needs no feature tensor. fp32 (MKL) reads those
+  column ranges in place; bf16 (oneDNN, 20 us slower on a strided input at 1792 rows, no
+  slower at K = 80 than at K = 70) reads the whole row against weights with zero columns;
+- bf16 weights are pre-packed into oneDNN's blocked layout once (2-4 us a call);
 - the actor's last layer keeps only its mean rows (the value reads tanh(mean) alone), with the
   tanh fused into the bf16 call.
 """
@@ -31,10 +34,12 @@ from higoc.cql import CQLNets
 from higoc.goal_models import GoalModel
 from higoc.nets import MLP, Normalizer
 
-# (weight (out, in), bias (out,), relu) in the compute dtype
+# (weight (out, in), bias (out,), relu) in the compute dtype; a bf16 weight may be a packed
+# oneDNN tensor, which only torch.ops.mkldnn._linear_pointwise reads
 Layer = tuple[Tensor, Tensor, bool]
 
 _FUSED = bool(torch.backends.mkldnn.is_available()) and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+_PACK = _FUSED and hasattr(torch.ops.mkldnn, "_reorder_linear_weight")
 # Measured on one thread (fp32, us): at the planner's 1792-row layers oneDNN's fused linear+relu
 # beats MKL's linear plus a separate relu (399 vs 418 at 1792x128x128); at the chain's 256-row
 # layers MKL wins (26 vs 39 at 256x35x128). bf16 always goes through oneDNN.
@@ -72,8 +77,9 @@ class GoalValue:
 
 def _linear(x: Tensor, w: Tensor, b: Tensor, relu: bool) -> Tensor:
     """relu(x W^T + b) (or without relu), inference only; the fastest kernel for the shape."""
-    if _FUSED and (x.dtype == torch.bfloat16 or x.shape[0] >= _FP32_FUSED_MIN_ROWS):
-        return torch.ops.mkldnn._linear_pointwise(x, w, b, "relu" if relu else "none", [], "")
+    if x.dtype == torch.bfloat16 or (x.shape[0] >= _FP32_FUSED_MIN_ROWS and x.is_contiguous()):
+        if _FUSED:
+            return torch.ops.mkldnn._linear_pointwise(x, w, b, "relu" if relu else "none", [], "")
     y = nn.functional.linear(x, w, b)
     return torch.relu_(y) if relu else y
 
@@ -81,26 +87,30 @@ def _linear(x: Tensor, w: Tensor, b: Tensor, relu: bool) -> Tensor:
 def _narrow_out(x: Tensor, w: Tensor, b: Tensor, post: str = "none") -> Tensor:
     """post(x W^T + b) for a layer of 1 or 2 outputs, post "none" or "tanh", as (out, R): in fp32
     MKL computes W x^T five times faster than x W^T at this shape (15 vs 70 us at 1792x128x2)."""
-    if x.dtype == torch.float32:
+    if x.dtype == torch.float32 or not _FUSED:
         y = torch.mm(w, x.t()).add_(b.unsqueeze(1))  # (out, R)
-        return torch.tanh_(y) if post == "tanh" else y
+        y = torch.tanh_(y) if post == "tanh" else y
+        return y.to(x.dtype)
     return torch.ops.mkldnn._linear_pointwise(x, w, b, post, [], "").t()  # (out, R), a view
 
 
 @dataclass(frozen=True)
 class _Folded:
-    """The planner's weights for one weight version and compute dtype; every first layer reads
-    the input buffer's columns [g_{i-1} | g_i | a | z_i] (zeros where it reads nothing)."""
+    """The planner's weights for one weight version, compute dtype and batch shape. Each first
+    layer reads the columns ``*_cols`` of the input buffer [z_i | g_{i-1} | g_i | a]."""
 
     decoder: list[Layer]
+    decoder_cols: slice
     actor: list[Layer]  # folded first layer, hidden layers, mean rows of the last
+    actor_cols: slice
     critics: list[list[Layer]]  # per member: folded first layer, hidden layers, output layer
+    critic_cols: slice
 
 
-def _params_key(modules: tuple[nn.Module, ...], dtype: torch.dtype) -> tuple[object, ...]:
+def _params_key(modules: tuple[nn.Module, ...]) -> tuple[object, ...]:
     # _version is bumped by every in-place update (optimiser steps, polyak, load_state_dict,
     # .copy_ under no_grad); the storage pointer catches a parameter or buffer replaced outright
-    return (dtype, *((t.data_ptr(), t._version) for m in modules for t in (*m.parameters(), *m.buffers())))
+    return tuple((t.data_ptr(), t._version) for m in modules for t in (*m.parameters(), *m.buffers()))
 
 
 def _first_layer_fold(w_in_out: Tensor, bias: Tensor, obs_dim: int, scale: Tensor, shift: Tensor,
@@ -144,24 +154,27 @@ class FusedObjective:
 
     # -- weights ----------------------------------------------------------------------------
 
-    def _weights(self, dtype: torch.dtype) -> _Folded:
+    def _columns(self) -> list[int]:
+        """Widths of the input buffer's column blocks: z_i, g_{i-1}, g_i, a."""
+        d = self.goal_model.spec.obs_dim
+        return [self.goal_model.latent_dim, d, d, self.value.nets.spec.act_dim]
+
+    def weights(self, dtype: torch.dtype, population: int, horizon: int) -> _Folded:
+        """The folded weights for the current parameters (checking them costs ~50 us: once per
+        plan, not per CEM iteration, is enough while nothing trains)."""
         nets, gm = self.value.nets, self.goal_model
-        key = _params_key((gm.decoder, gm.normalizer, nets.actor, nets.critic, nets.normalizer), dtype)
+        key = (dtype, population, horizon,
+               *_params_key((gm.decoder, gm.normalizer, nets.actor, nets.critic, nets.normalizer)))
         if self._cache is not None and self._cache[0] == key:
             return self._cache[1]
         with torch.no_grad(), torch.autocast("cpu", enabled=False):
-            folded = self._fold(dtype)
+            folded = self._fold(dtype, population, horizon)
         self._cache = (key, folded)
         return folded
 
-    def _columns(self) -> tuple[int, int, int, int]:
-        """Widths of the input buffer's column blocks: g_{i-1}, g_i, a, z_i."""
-        d = self.goal_model.spec.obs_dim
-        return d, d, self.value.nets.spec.act_dim, self.goal_model.latent_dim
-
-    def _fold(self, dtype: torch.dtype) -> _Folded:
+    def _fold(self, dtype: torch.dtype, population: int, horizon: int) -> _Folded:
         nets, gm = self.value.nets, self.goal_model
-        d, _, a_dim, zd = self._columns()
+        zd, d, _, a_dim = self._columns()
         if _same_normalizer(nets.normalizer, gm.normalizer):
             scale, shift = torch.ones(d), torch.zeros(d)
         else:  # x_p = (x * std_gm + mean_gm - mean_p) / std_p
@@ -169,100 +182,117 @@ class FusedObjective:
             shift = (gm.normalizer.mean - nets.normalizer.mean) / nets.normalizer.std
         # k / N as goal_features computes it, in fp32
         k_over_n = torch.tensor(float(self.value.goal_period)) / nets.spec.goal_period
+        whole_rows = dtype != torch.float32  # see the module docstring
 
-        def on_buffer(prev: Tensor | None, goal: Tensor | None, act: Tensor | None, z: Tensor | None) -> Tensor:
-            """A first layer's weight (out, in) blocks -> (out, buffer width), zeros elsewhere."""
-            blocks = [prev, goal, act, z]
-            out = next(b for b in blocks if b is not None).shape[0]
-            return torch.cat([b if b is not None else torch.zeros(out, n)
-                              for b, n in zip(blocks, self._columns(), strict=True)], 1)
+        def on_buffer(blocks: list[Tensor | None]) -> tuple[Tensor, slice]:
+            """A first layer's weight blocks (out, width of block) over [z, g_prev, g, a] ->
+            its weight over the columns it reads (all of them in bf16, zeros where unread)."""
+            used = [j for j, blk in enumerate(blocks) if blk is not None]
+            lo, hi = (0, len(blocks)) if whole_rows else (used[0], used[-1] + 1)
+            out = next(blk for blk in blocks if blk is not None).shape[0]
+            widths = self._columns()
+            w = torch.cat([blk if blk is not None else torch.zeros(out, widths[j])
+                           for j, blk in enumerate(blocks) if lo <= j < hi], 1)
+            return w, slice(sum(widths[:lo]), sum(widths[:hi]))
 
-        def cast(layers: list[tuple[Tensor, Tensor, bool]]) -> list[Layer]:
-            return [(w.detach().to(dtype).contiguous(), b.detach().to(dtype).contiguous(), r) for w, b, r in layers]
+        def cast(layers: list[tuple[Tensor, Tensor, bool]], rows: int) -> list[Layer]:
+            out = []
+            for w, b, r in layers:
+                w = w.detach().to(dtype).contiguous()
+                if _PACK and dtype == torch.bfloat16:
+                    w = torch.ops.mkldnn._reorder_linear_weight(w, rows)
+                out.append((w, b.detach().to(dtype).contiguous(), r))
+            return out
 
         dec = gm.decoder._layers()
         w1 = dec[0][0].detach()  # (hidden, [obs +] zd) on [g_{i-1},] z
-        w1 = on_buffer(w1[:, :d], None, None, w1[:, d:]) if gm.spec.conditional else on_buffer(None, None, None, w1)
-        decoder = cast([(w1, dec[0][1], dec[0][2]), *dec[1:]])
+        w1, decoder_cols = on_buffer([w1[:, d:], w1[:, :d], None, None] if gm.spec.conditional
+                                     else [w1, None, None, None])
+        dec_rows = population if gm.spec.conditional else population * horizon
+        decoder = cast([(w1, dec[0][1], dec[0][2]), *dec[1:]], dec_rows)
 
+        rows = population * horizon
         act = nets.actor.trunk._layers()
         w0, b0 = _first_layer_fold(act[0][0].detach().t(), act[0][1].detach(), d, scale, shift, k_over_n)
+        w0, actor_cols = on_buffer([None, w0[:d].t(), w0[d:].t(), None])
         w_last, b_last, _ = act[-1]
-        actor = cast([(on_buffer(w0[:d].t(), w0[d:].t(), None, None), b0, True), *act[1:-1],
-                      (w_last[:a_dim], b_last[:a_dim], False)])  # the mean rows only
+        actor = cast([(w0, b0, True), *act[1:-1], (w_last[:a_dim], b_last[:a_dim], False)], rows)  # mean rows only
 
         c = nets.critic
-        critics = []
+        critics, critic_cols = [], slice(0)
         for m in range(c.ensemble):
             ws, bs = _first_layer_fold(c.w_state[m].detach(), c.b0[m, 0].detach(), d, scale, shift, k_over_n)
-            first = (on_buffer(ws[:d].t(), ws[d:].t(), c.w_action[m].detach().t(), None), bs, True)
+            w_first, critic_cols = on_buffer([None, ws[:d].t(), ws[d:].t(), c.w_action[m].detach().t()])
             rest = [(w[m].t(), b[m, 0], True) for w, b in zip(c.weights, c.biases, strict=True)]
-            critics.append(cast([first, *rest, (c.w_out[m].t(), c.b_out[m, 0], False)]))
-        return _Folded(decoder=decoder, actor=actor, critics=critics)
+            critics.append(cast([(w_first, bs, True), *rest, (c.w_out[m].t(), c.b_out[m, 0], False)], rows))
+        return _Folded(decoder=decoder, decoder_cols=decoder_cols, actor=actor, actor_cols=actor_cols,
+                       critics=critics, critic_cols=critic_cols)
 
     # -- the objective ----------------------------------------------------------------------
 
     def _decode(self, fw: _Folded, buf: Tensor, s0_n: Tensor) -> Tensor:
         """g_0..g_H of decode_chain into (H + 1, P, obs) fp32, each g_i also into buf."""
         h, p, _ = buf.shape
-        d = s0_n.shape[-1]
+        zd, d, _, _ = self._columns()
+        prev, goal = slice(zd, zd + d), slice(zd + d, zd + 2 * d)  # buf's g_{i-1} and g_i columns
         g_all = torch.empty((h + 1, p, d))  # (H + 1, P, obs): g_0 = s_0, then g_1..g_H
         g_all[0] = s0_n
-        buf[0, :, :d] = s0_n
+        buf[0, :, prev] = s0_n
         if not self.goal_model.spec.conditional:  # the VAE ignores g_{i-1}: all H goals at once
-            x = buf.view(h * p, -1)  # (H*P, width)
+            x = buf.view(h * p, -1)[:, fw.decoder_cols]  # (H*P, columns read)
             for w, b, relu in fw.decoder:
                 x = _linear(x, w, b, relu)
             g_all[1:] = x.view(h, p, d)
-            buf[:, :, d:2 * d] = g_all[1:]
-            buf[1:, :, :d] = g_all[1:-1]
+            buf[:, :, goal] = g_all[1:]
+            buf[1:, :, prev] = g_all[1:-1]
             return g_all
         for i in range(h):
-            x = buf[i]  # (P, width): [g_{i-1}, ., ., z_i]
+            x = buf[i, :, fw.decoder_cols]  # (P, columns read): [z_i, g_{i-1}]
             for w, b, relu in fw.decoder:
                 x = _linear(x, w, b, relu)
             # the CVAE's residual g_i = g_{i-1} + f(g_{i-1}, z_i), in fp32 as the autocast reference keeps it
             torch.add(g_all[i], x, out=g_all[i + 1])
-            buf[i, :, d:2 * d] = g_all[i + 1]
+            buf[i, :, goal] = g_all[i + 1]
             if i + 1 < h:
-                buf[i + 1, :, :d] = g_all[i + 1]
+                buf[i + 1, :, prev] = g_all[i + 1]
         return g_all
 
     def _values(self, fw: _Folded, buf: Tensor) -> Tensor:
         """V(g_{i-1}, g_i) for i = 1..H from the filled buffer (H, P, width) -> (H, P) fp32."""
         h, p, width = buf.shape
-        d, _, a_dim, _ = self._columns()
+        a_dim = self._columns()[3]
         rows = buf.view(h * p, width)  # (H*P, width)
-        x = rows
+        x = rows[:, fw.actor_cols]
         for w, b, relu in fw.actor[:-1]:
             x = _linear(x, w, b, relu)
         w, b, _ = fw.actor[-1]
-        rows[:, 2 * d:2 * d + a_dim] = _narrow_out(x, w, b, "tanh").t()  # pi's mean action
+        rows[:, width - a_dim:] = _narrow_out(x, w, b, "tanh").t()  # pi's mean action
         q: Tensor | None = None
-        for layers in fw.critics:
-            x = rows
+        for layers in fw.critics:  # member by member: the smaller working set is faster (measured)
+            x = rows[:, fw.critic_cols]
             for w, b, relu in layers[:-1]:
                 x = _linear(x, w, b, relu)
             w, b, _ = layers[-1]
-            q_m = _narrow_out(x, w, b)[0].float()  # (H*P,)
+            q_m = _narrow_out(x, w, b)[0]  # (H*P,)
             q = q_m if q is None else torch.minimum(q, q_m)
         assert q is not None
-        return q.view(h, p)  # (H, P)
+        return q.float().view(h, p)  # (H, P)
 
-    def evaluate(self, s0_n: Tensor, z: Tensor, dtype: torch.dtype) -> tuple[Tensor, dict[str, Tensor], Tensor]:
+    def evaluate(self, s0_n: Tensor, z: Tensor, dtype: torch.dtype,
+                 weights: _Folded | None = None) -> tuple[Tensor, dict[str, Tensor], Tensor]:
         """The reference objective's (totals (P,), named terms) and the goals g_0..g_H
-        (H + 1, P, obs) fp32, for z (P, H, zd) from s0_n (obs,)."""
+        (H + 1, P, obs) fp32, for z (P, H, zd) from s0_n (obs,); ``weights`` from
+        ``self.weights(dtype, P, H)`` of the current parameters, or None to fetch them."""
         p, h, zd = z.shape
         with torch.autocast("cpu", enabled=False):
-            fw = self._weights(dtype)
-            width = sum(self._columns())
-            buf = torch.zeros((h, p, width), dtype=dtype)  # (H, P, [g_{i-1} | g_i | a | z_i])
-            buf[:, :, width - zd:] = z.transpose(0, 1)
+            fw = weights if weights is not None else self.weights(dtype, p, h)
+            buf = torch.zeros((h, p, sum(self._columns())), dtype=dtype)  # (H, P, [z_i | g_{i-1} | g_i | a])
+            buf[:, :, :zd] = z.transpose(0, 1)
             goals = self._decode(fw, buf, s0_n)
             v = self._values(fw, buf)  # (H, P)
-        # lambda * sum_i log N(z_i; 0, I)
-        prior = z.reshape(p, h * zd).pow(2).sum(1).mul_(-0.5 * self.prior_weight).sub_(
-            0.5 * self.prior_weight * h * zd * math.log(2 * math.pi))
+        # lambda * sum_i log N(z_i; 0, I) = -lambda/2 (|z|^2 + H zd log 2 pi), in one rsub
+        prior = torch.rsub(z.reshape(p, h * zd).square().sum(1),
+                           -0.5 * self.prior_weight * h * zd * math.log(2 * math.pi), alpha=0.5 * self.prior_weight)
         terms = {"first_segment_value": v[0], "later_segment_values": v[1:].sum(0), "latent_prior": prior}
         total = terms["first_segment_value"] + terms["later_segment_values"] + terms["latent_prior"]
         return total, terms, goals

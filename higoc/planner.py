@@ -140,9 +140,10 @@ class SubgoalPlanner:
         scored it, not from decoding it again. -> (result, goals (H, obs))"""
         batch_goals: list[Tensor] = []  # g_0..g_H (H + 1, P, obs) of the last batch
         best: list[Tensor] = []
+        weights = fused.weights(self._dtype, self.population, self.horizon)  # parameters are frozen here
 
         def score(z: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
-            total, terms, goals = fused.evaluate(s0_n, z, self._dtype)
+            total, terms, goals = fused.evaluate(s0_n, z, self._dtype, weights)
             batch_goals[:] = [goals]
             return total, terms
 
