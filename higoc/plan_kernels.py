@@ -10,16 +10,17 @@ decides the plan's latency. Here, per weight version and compute dtype, once:
   normalisation to the policy's (x_p = a * x + c) are folded into the first layers of the actor
   and the critics: W [x_p; g_p - x_p; k/N] + b = diag(a)(W_x - W_d) x + diag(a) W_d g
   + (b + W_k k/N + W_x c);
-- every first layer reads one input buffer, rows (step i, sample p), columns
-  [z_i | g_{i-1} | g_i | a]: z is written in once per batch, each decoded goal twice (as a
-  segment's end and the next one's start) and pi's mean action once. The decoder reads the
-  first two blocks, the actor the middle two, the critics the last three: no per-layer
-  concatenation or cast remains and the value needs no feature tensor. fp32 (MKL) reads those
+- every first layer reads one input buffer, rows (i = 0..H, sample p), columns
+  [a_i | g_{i-1} | g_i | z_{i+1}]: row i holds segment i (g_{i-1} -> g_i, its action a_i) and
+  the latent of the next step, so that decoder step i + 1 reads [g_i, z_{i+1}] from row i. z is
+  written in once per batch, each decoded goal once during the chain (then all the segments'
+  starts in one copy) and pi's mean action once. The decoder reads the last two blocks, the
+  actor the middle two, the critics the first three: no per-layer concatenation or cast
+  remains and the value needs no feature tensor. fp32 (MKL) reads those
   column ranges in place; bf16 (oneDNN, 20 us slower on a strided input at 1792 rows, no
   slower at K = 80 than at K = 70) reads the whole row against weights with zero columns;
 - bf16 weights are pre-packed into oneDNN's blocked layout once (2-4 us a call);
-- the actor's last layer keeps only its mean rows (the value reads tanh(mean) alone), with the
-  tanh fused into the bf16 call.
+- the actor's last layer keeps only its mean rows (the value reads tanh(mean) alone).
 """
 
 from __future__ import annotations
@@ -91,13 +92,16 @@ def _narrow_out(x: Tensor, w: Tensor, b: Tensor, post: str = "none") -> Tensor:
         y = torch.mm(w, x.t()).add_(b.unsqueeze(1))  # (out, R)
         y = torch.tanh_(y) if post == "tanh" else y
         return y.to(x.dtype)
-    return torch.ops.mkldnn._linear_pointwise(x, w, b, post, [], "").t()  # (out, R), a view
+    # oneDNN's fused tanh costs more than a separate one on these two columns (41 vs 30 + 3 us);
+    # the tanh goes before the transpose: on the strided view it is 4x slower
+    y = torch.ops.mkldnn._linear_pointwise(x, w, b, "none", [], "")  # (R, out)
+    return (torch.tanh_(y) if post == "tanh" else y).t()  # (out, R), a view
 
 
 @dataclass(frozen=True)
 class _Folded:
     """The planner's weights for one weight version, compute dtype and batch shape. Each first
-    layer reads the columns ``*_cols`` of the input buffer [z_i | g_{i-1} | g_i | a]."""
+    layer reads the columns ``*_cols`` of the input buffer [a_i | g_{i-1} | g_i | z_{i+1}]."""
 
     decoder: list[Layer]
     decoder_cols: slice
@@ -155,9 +159,9 @@ class FusedObjective:
     # -- weights ----------------------------------------------------------------------------
 
     def _columns(self) -> list[int]:
-        """Widths of the input buffer's column blocks: z_i, g_{i-1}, g_i, a."""
+        """Widths of the input buffer's column blocks: a_i, g_{i-1}, g_i, z_{i+1}."""
         d = self.goal_model.spec.obs_dim
-        return [self.goal_model.latent_dim, d, d, self.value.nets.spec.act_dim]
+        return [self.value.nets.spec.act_dim, d, d, self.goal_model.latent_dim]
 
     def weights(self, dtype: torch.dtype, population: int, horizon: int) -> _Folded:
         """The folded weights for the current parameters (checking them costs ~50 us: once per
@@ -174,7 +178,7 @@ class FusedObjective:
 
     def _fold(self, dtype: torch.dtype, population: int, horizon: int) -> _Folded:
         nets, gm = self.value.nets, self.goal_model
-        zd, d, _, a_dim = self._columns()
+        a_dim, d, _, zd = self._columns()
         if _same_normalizer(nets.normalizer, gm.normalizer):
             scale, shift = torch.ones(d), torch.zeros(d)
         else:  # x_p = (x * std_gm + mean_gm - mean_p) / std_p
@@ -185,7 +189,7 @@ class FusedObjective:
         whole_rows = dtype != torch.float32  # see the module docstring
 
         def on_buffer(blocks: list[Tensor | None]) -> tuple[Tensor, slice]:
-            """A first layer's weight blocks (out, width of block) over [z, g_prev, g, a] ->
+            """A first layer's weight blocks (out, width of block) over [a, g_prev, g, z_next] ->
             its weight over the columns it reads (all of them in bf16, zeros where unread)."""
             used = [j for j, blk in enumerate(blocks) if blk is not None]
             lo, hi = (0, len(blocks)) if whole_rows else (used[0], used[-1] + 1)
@@ -206,8 +210,8 @@ class FusedObjective:
 
         dec = gm.decoder._layers()
         w1 = dec[0][0].detach()  # (hidden, [obs +] zd) on [g_{i-1},] z
-        w1, decoder_cols = on_buffer([w1[:, d:], w1[:, :d], None, None] if gm.spec.conditional
-                                     else [w1, None, None, None])
+        w1, decoder_cols = on_buffer([None, None, w1[:, :d], w1[:, d:]] if gm.spec.conditional
+                                     else [None, None, None, w1])
         dec_rows = population if gm.spec.conditional else population * horizon
         decoder = cast([(w1, dec[0][1], dec[0][2]), *dec[1:]], dec_rows)
 
@@ -222,7 +226,7 @@ class FusedObjective:
         critics, critic_cols = [], slice(0)
         for m in range(c.ensemble):
             ws, bs = _first_layer_fold(c.w_state[m].detach(), c.b0[m, 0].detach(), d, scale, shift, k_over_n)
-            w_first, critic_cols = on_buffer([None, ws[:d].t(), ws[d:].t(), c.w_action[m].detach().t()])
+            w_first, critic_cols = on_buffer([c.w_action[m].detach().t(), ws[:d].t(), ws[d:].t(), None])
             rest = [(w[m].t(), b[m, 0], True) for w, b in zip(c.weights, c.biases, strict=True)]
             critics.append(cast([(w_first, bs, True), *rest, (c.w_out[m].t(), c.b_out[m, 0], False)], rows))
         return _Folded(decoder=decoder, decoder_cols=decoder_cols, actor=actor, actor_cols=actor_cols,
@@ -231,42 +235,42 @@ class FusedObjective:
     # -- the objective ----------------------------------------------------------------------
 
     def _decode(self, fw: _Folded, buf: Tensor, s0_n: Tensor) -> Tensor:
-        """g_0..g_H of decode_chain into (H + 1, P, obs) fp32, each g_i also into buf."""
-        h, p, _ = buf.shape
-        zd, d, _, _ = self._columns()
-        prev, goal = slice(zd, zd + d), slice(zd + d, zd + 2 * d)  # buf's g_{i-1} and g_i columns
-        g_all = torch.empty((h + 1, p, d))  # (H + 1, P, obs): g_0 = s_0, then g_1..g_H
+        """g_0..g_H of decode_chain into (H + 1, P, obs) fp32, and into buf's goal columns."""
+        h1, p, _ = buf.shape
+        h = h1 - 1
+        a_dim, d, _, _ = self._columns()
+        prev, goal = slice(a_dim, a_dim + d), slice(a_dim + d, a_dim + 2 * d)  # buf's g_{i-1} and g_i columns
+        g_all = torch.empty((h1, p, d))  # (H + 1, P, obs): g_0 = s_0, then g_1..g_H
         g_all[0] = s0_n
-        buf[0, :, prev] = s0_n
+        buf[0, :, goal] = s0_n
         if not self.goal_model.spec.conditional:  # the VAE ignores g_{i-1}: all H goals at once
-            x = buf.view(h * p, -1)[:, fw.decoder_cols]  # (H*P, columns read)
+            x = buf[:h].view(h * p, -1)[:, fw.decoder_cols]  # (H*P, columns read): z_1..z_H
             for w, b, relu in fw.decoder:
                 x = _linear(x, w, b, relu)
             g_all[1:] = x.view(h, p, d)
-            buf[:, :, goal] = g_all[1:]
-            buf[1:, :, prev] = g_all[1:-1]
-            return g_all
-        for i in range(h):
-            x = buf[i, :, fw.decoder_cols]  # (P, columns read): [z_i, g_{i-1}]
-            for w, b, relu in fw.decoder:
-                x = _linear(x, w, b, relu)
-            # the CVAE's residual g_i = g_{i-1} + f(g_{i-1}, z_i), in fp32 as the autocast reference keeps it
-            torch.add(g_all[i], x, out=g_all[i + 1])
-            buf[i, :, goal] = g_all[i + 1]
-            if i + 1 < h:
-                buf[i + 1, :, prev] = g_all[i + 1]
+            buf[1:, :, goal] = x.view(h, p, d)
+        else:
+            for i in range(h):
+                x = buf[i, :, fw.decoder_cols]  # (P, columns read): [g_i, z_{i+1}]
+                for w, b, relu in fw.decoder:
+                    x = _linear(x, w, b, relu)
+                # the CVAE's residual g_{i+1} = g_i + f(g_i, z_{i+1}), in fp32 as the autocast reference keeps it
+                torch.add(g_all[i], x, out=g_all[i + 1])
+                buf[i + 1, :, goal] = g_all[i + 1]
+        buf[1:, :, prev] = buf[:-1, :, goal]  # every segment's start: g_0..g_{H-1}
         return g_all
 
     def _values(self, fw: _Folded, buf: Tensor) -> Tensor:
-        """V(g_{i-1}, g_i) for i = 1..H from the filled buffer (H, P, width) -> (H, P) fp32."""
-        h, p, width = buf.shape
-        a_dim = self._columns()[3]
-        rows = buf.view(h * p, width)  # (H*P, width)
+        """V(g_{i-1}, g_i) for i = 1..H from the filled buffer (H + 1, P, width) -> (H, P) fp32."""
+        h1, p, width = buf.shape
+        h = h1 - 1
+        a_dim = self._columns()[0]
+        rows = buf[1:].view(h * p, width)  # (H*P, width): segments 1..H
         x = rows[:, fw.actor_cols]
         for w, b, relu in fw.actor[:-1]:
             x = _linear(x, w, b, relu)
         w, b, _ = fw.actor[-1]
-        rows[:, width - a_dim:] = _narrow_out(x, w, b, "tanh").t()  # pi's mean action
+        rows[:, :a_dim] = _narrow_out(x, w, b, "tanh").t()  # pi's mean action
         q: Tensor | None = None
         for layers in fw.critics:  # member by member: the smaller working set is faster (measured)
             x = rows[:, fw.critic_cols]
@@ -286,8 +290,8 @@ class FusedObjective:
         p, h, zd = z.shape
         with torch.autocast("cpu", enabled=False):
             fw = weights if weights is not None else self.weights(dtype, p, h)
-            buf = torch.zeros((h, p, sum(self._columns())), dtype=dtype)  # (H, P, [z_i | g_{i-1} | g_i | a])
-            buf[:, :, :zd] = z.transpose(0, 1)
+            buf = torch.zeros((h + 1, p, sum(self._columns())), dtype=dtype)  # (H + 1, P, [a | g_prev | g | z_next])
+            buf[:h, :, -zd:] = z.transpose(0, 1)
             goals = self._decode(fw, buf, s0_n)
             v = self._values(fw, buf)  # (H, P)
         # lambda * sum_i log N(z_i; 0, I) = -lambda/2 (|z|^2 + H zd log 2 pi), in one rsub

@@ -43,7 +43,7 @@ def cem_maximize(objective: Objective, mean: Tensor, std: Tensor, population: in
     best_terms: dict[str, float] = {}
     for _ in range(iterations):
         eps = torch.randn((population, h, zd), generator=generator)
-        z = mean.unsqueeze(0) + std.unsqueeze(0) * eps  # (P, H, zd)
+        z = torch.addcmul(mean, std, eps)  # (P, H, zd): mean + std * eps in one kernel
         scores, terms = objective(z)
         top = torch.topk(scores, elites).indices
         elite = z[top]  # (elites, H, zd)
