@@ -141,20 +141,23 @@ class FusedObjective:
         self.prior_weight = prior_weight
         self._cache: tuple[tuple[object, ...], _Folded] | None = None
 
-    @staticmethod
-    def applies(goal_model: object, value: object) -> bool:
-        """True when the fused path computes exactly the reference objective: the planner's own
-        goal model (decode_n not replaced) and value over CQLNets, every weight on CPU."""
+    @classmethod
+    def for_planner(cls, goal_model: object, value: object, prior_weight: float) -> FusedObjective | None:
+        """The fused objective where it computes exactly the reference one, else None: the
+        planner's goal model is a GoalModel (decode_n not replaced) and its value a GoalValue
+        over that goal model, every weight on CPU."""
         if not (isinstance(goal_model, GoalModel) and isinstance(value, GoalValue)):
-            return False
+            return None
         if "decode_n" in goal_model.__dict__ or type(goal_model).decode_n is not GoalModel.decode_n:
-            return False
+            return None
         if value.goal_model is not goal_model or not isinstance(goal_model.decoder, MLP):
-            return False
+            return None
         if type(value.nets).value_n is not CQLNets.value_n:
-            return False
+            return None
         mods = (goal_model, value.nets.actor, value.nets.critic, value.nets.normalizer)
-        return all(t.device.type == "cpu" for m in mods for t in (*m.parameters(), *m.buffers()))
+        if not all(t.device.type == "cpu" for m in mods for t in (*m.parameters(), *m.buffers())):
+            return None
+        return cls(goal_model, value, prior_weight)
 
     # -- weights ----------------------------------------------------------------------------
 

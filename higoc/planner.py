@@ -108,8 +108,7 @@ class SubgoalPlanner:
         self.prior_weight = prior_weight
         self.generator = torch.Generator().manual_seed(seed)
         self._warm: Tensor | None = None
-        self.fused = (FusedObjective(goal_model, value, prior_weight)
-                      if fused and FusedObjective.applies(goal_model, value) else None)
+        self.fused = FusedObjective.for_planner(goal_model, value, prior_weight) if fused else None
         self._dtype = torch.bfloat16 if compute_dtype == "bfloat16" else torch.float32
 
     def reset(self) -> None:
@@ -152,6 +151,9 @@ class SubgoalPlanner:
 
         res = cem_maximize(score, mean, std, self.population, self.elites, self.iterations, self.generator,
                            on_best=keep)
+        if not best:  # no finite score: res.latents is the sampling mean, decode it as the reference does
+            _, _, goals = fused.evaluate(s0_n, res.latents.unsqueeze(0), self._dtype)
+            return res, goals[1:, 0]
         return res, best[0]
 
     @torch.inference_mode()
