@@ -1,26 +1,27 @@
 """Fused inference for the CEM planner (higoc.planner, paper eq. 4): the same objective as
-SubgoalPlanner's reference one, in a few large kernels on weights folded once per weight version.
+SubgoalPlanner's reference one, in fewer, larger kernels on weights folded once per weight version.
 
 The reference objective decodes the chain g_i = D(g_{i-1}, z_i) and scores every segment with
 V(x, g) = min_e Q_e(x, pi(x, g, N), g, N) through the nets' general forward passes; on one CPU
 thread that is about 90 small kernels per CEM iteration, and per-kernel overhead, not FLOPs,
-decides the plan's latency. Here, per weight version and compute dtype, once:
+decides a bf16 plan's latency. Here:
 
 - the features [x, g - x, k/N] (k = N throughout a plan) and the map from the goal model's
-  normalisation to the policy's (x_p = a * x + c) are folded into the first layers of the actor
-  and the critics: W [x_p; g_p - x_p; k/N] + b = diag(a)(W_x - W_d) x + diag(a) W_d g
-  + (b + W_k k/N + W_x c);
-- every first layer reads one input buffer, rows (i = 0..H, sample p), columns
-  [a_i | g_{i-1} | g_i | z_{i+1}]: row i holds segment i (g_{i-1} -> g_i, its action a_i) and
-  the latent of the next step, so that decoder step i + 1 reads [g_i, z_{i+1}] from row i. z is
-  written in once per batch, each decoded goal once during the chain (then all the segments'
-  starts in one copy) and pi's mean action once. The decoder reads the last two blocks, the
-  actor the middle two, the critics the first three: no per-layer concatenation or cast
-  remains and the value needs no feature tensor. fp32 (MKL) reads those
-  column ranges in place; bf16 (oneDNN, 20 us slower on a strided input at 1792 rows, no
-  slower at K = 80 than at K = 70) reads the whole row against weights with zero columns;
-- bf16 weights are pre-packed into oneDNN's blocked layout once (2-4 us a call);
-- the actor's last layer keeps only its mean rows (the value reads tanh(mean) alone).
+  normalisation to the policy's (x_p = s * x + c per dimension) are folded into the first layers
+  of the actor and the critics: W [x_p; g_p - x_p; k/N] + b
+  = diag(s)(W_x - W_d) x + diag(s) W_d g + (b + W_k k/N + W_x c), once per weight version;
+- every first layer reads one input buffer of rows (i = 0..H, sample p) and columns
+  [a_i | g_{i-1} | g_i | z_{i+1}]: row i holds segment i (g_{i-1} -> g_i and its action a_i)
+  and the next latent, so decoder step i + 1 reads [g_i, z_{i+1}] from row i. z is written in
+  once per batch, each decoded goal once per step (all the segments' starts in one copy after
+  the chain), pi's mean action once. The decoder reads the last two blocks, the actor the
+  middle two, the critics the first three: no per-layer concatenation or cast is left, and the
+  value has no feature tensor. fp32 (MKL) reads those column ranges in place; bf16 (oneDNN: 20
+  us slower on a strided input at 1792 rows, no slower at K = 80 than at K = 70) reads whole
+  rows against weights with zero columns;
+- bf16 weights are packed into oneDNN's blocked layout once (2-4 us a call);
+- the actor's last layer keeps only its mean rows (the value reads tanh(mean) alone);
+- the best sequence's sub-goals are kept from the batch that scored it (no decode afterwards).
 """
 
 from __future__ import annotations

@@ -32,6 +32,12 @@ def _normalizer(seed: int) -> Normalizer:
                       rng.uniform(0.5, 2.0, OBS).astype(np.float32))
 
 
+def _layer(mlp: torch.nn.Module, i: int) -> torch.nn.Linear:
+    layer = list(mlp.children())[i]
+    assert isinstance(layer, torch.nn.Linear)
+    return layer
+
+
 def _models(kind: str, same_normalizer: bool, hidden_layers: int = 2) -> tuple[CQLNets, GoalModel]:
     torch.manual_seed(0)
     pol = PolicySettings(steps=1, hidden_dim=32, hidden_layers=hidden_layers, batch_size=8, actor_lr=1e-3,
@@ -43,7 +49,7 @@ def _models(kind: str, same_normalizer: bool, hidden_layers: int = 2) -> tuple[C
     gm = make_goal_model(OBS, kind, gms, policy_norm if same_normalizer else _normalizer(2)).eval()
     with torch.no_grad():  # larger output weights: values and residual steps of order one
         nets.critic.w_out.mul_(4.0)
-        gm.decoder[-1].weight.mul_(3.0)
+        _layer(gm.decoder, -1).weight.mul_(3.0)
     return nets, gm
 
 
@@ -135,10 +141,10 @@ def test_weight_cache_follows_in_place_changes() -> None:
     planner = _planner(nets, gm)
     s0, z = torch.randn(OBS), torch.randn(POP, H, LATENT)
     before, _ = _fused(planner, s0, z)
-    changes: list[Callable[[], None]] = [
+    changes: list[Callable[[], object]] = [
         lambda: nets.critic.weights[0].add_(0.05),  # a critic's hidden layer (optimiser-like step)
-        lambda: nets.actor.trunk[0].weight.mul_(1.5),  # the actor's first layer, folded
-        lambda: gm.decoder[0].bias.add_(0.1),  # the decoder
+        lambda: _layer(nets.actor.trunk, 0).weight.mul_(1.5),  # the actor's first layer, folded
+        lambda: _layer(gm.decoder, 0).bias.add_(0.1),  # the decoder
         lambda: gm.normalizer.mean.add_(0.2),  # a normaliser buffer: the folded map between them
         lambda: nets.load_state_dict(_models("cvae", same_normalizer=False, hidden_layers=2)[0].state_dict()),
     ]
@@ -167,5 +173,5 @@ def test_fused_path_only_where_it_computes_the_reference() -> None:
     _, other = _models("vae", same_normalizer=True)
     assert _planner(nets, gm, value=goal_value_fn(nets, other, N)).fused is None
     # a decoder replaced on the instance
-    gm.decode_n = lambda c, z: c  # type: ignore[method-assign]
+    gm.decode_n = lambda c, z: c  # type: ignore[method-assign,assignment]
     assert _planner(nets, gm).fused is None
