@@ -46,6 +46,10 @@ _PACK = _FUSED and hasattr(torch.ops.mkldnn, "_reorder_linear_weight")
 # beats MKL's linear plus a separate relu (399 vs 418 at 1792x128x128); at the chain's 256-row
 # layers MKL wins (26 vs 39 at 256x35x128). bf16 always goes through oneDNN.
 _FP32_FUSED_MIN_ROWS = 1024
+# the resolved overload, called directly: the planner makes 30 of these calls per CEM iteration
+_LINEAR_POINTWISE = torch.ops.mkldnn._linear_pointwise.default if _FUSED else None
+_POST = {True: "relu", False: "none"}
+_NO_SCALARS: list[float] = []
 
 
 def _same_normalizer(a: Normalizer, b: Normalizer) -> bool:
@@ -79,9 +83,9 @@ class GoalValue:
 
 def _linear(x: Tensor, w: Tensor, b: Tensor, relu: bool) -> Tensor:
     """relu(x W^T + b) (or without relu), inference only; the fastest kernel for the shape."""
-    if x.dtype == torch.bfloat16 or (x.shape[0] >= _FP32_FUSED_MIN_ROWS and x.is_contiguous()):
-        if _FUSED:
-            return torch.ops.mkldnn._linear_pointwise(x, w, b, "relu" if relu else "none", [], "")
+    if _LINEAR_POINTWISE is not None and (
+            x.dtype == torch.bfloat16 or (x.shape[0] >= _FP32_FUSED_MIN_ROWS and x.is_contiguous())):
+        return _LINEAR_POINTWISE(x, w, b, _POST[relu], _NO_SCALARS, "")
     y = nn.functional.linear(x, w, b)
     return torch.relu_(y) if relu else y
 
@@ -89,13 +93,13 @@ def _linear(x: Tensor, w: Tensor, b: Tensor, relu: bool) -> Tensor:
 def _narrow_out(x: Tensor, w: Tensor, b: Tensor, post: str = "none") -> Tensor:
     """post(x W^T + b) for a layer of 1 or 2 outputs, post "none" or "tanh", as (out, R): in fp32
     MKL computes W x^T five times faster than x W^T at this shape (15 vs 70 us at 1792x128x2)."""
-    if x.dtype == torch.float32 or not _FUSED:
+    if x.dtype == torch.float32 or _LINEAR_POINTWISE is None:
         y = torch.mm(w, x.t()).add_(b.unsqueeze(1))  # (out, R)
         y = torch.tanh_(y) if post == "tanh" else y
         return y.to(x.dtype)
     # oneDNN's fused tanh costs more than a separate one on these two columns (41 vs 30 + 3 us);
     # the tanh goes before the transpose: on the strided view it is 4x slower
-    y = torch.ops.mkldnn._linear_pointwise(x, w, b, "none", [], "")  # (R, out)
+    y = _LINEAR_POINTWISE(x, w, b, "none", _NO_SCALARS, "")  # (R, out)
     return (torch.tanh_(y) if post == "tanh" else y).t()  # (out, R), a view
 
 
