@@ -116,6 +116,25 @@ class _Folded:
     critic_cols: slice
 
 
+@dataclass(frozen=True)
+class Scratch:
+    """FusedObjective's buffers for one batch shape and their views, made once per plan: the
+    input buffer (H + 1, P, [a_i | g_{i-1} | g_i | z_{i+1}]) and the fp32 goals (H + 1, P, obs)."""
+
+    buf: Tensor
+    goals: Tensor
+    goal_steps: list[Tensor]  # goals[i], (P, obs)
+    latents: Tensor  # (H, P, zd): z_1..z_H in rows 0..H-1
+    goal_cols: list[Tensor]  # buf[i, :, g], (P, obs)
+    all_goal_cols: Tensor  # (H, P, obs): rows 1..H
+    starts: Tensor  # (H, P, obs): the g_{i-1} columns of rows 1..H
+    starts_src: Tensor  # (H, P, obs): the g columns of rows 0..H-1
+    decoder_in: list[Tensor]  # per step, the columns the decoder reads (one entry for the VAE)
+    actor_in: Tensor  # (H*P, read)
+    actions: Tensor  # (H*P, act)
+    critic_in: Tensor  # (H*P, read)
+
+
 def _params_key(modules: tuple[nn.Module, ...]) -> tuple[object, ...]:
     # _version is bumped by every in-place update (optimiser steps, polyak, load_state_dict,
     # .copy_ under no_grad); the storage pointer catches a parameter or buffer replaced outright
@@ -242,69 +261,82 @@ class FusedObjective:
 
     # -- the objective ----------------------------------------------------------------------
 
-    def _decode(self, fw: _Folded, buf: Tensor, s0_n: Tensor) -> Tensor:
-        """g_0..g_H of decode_chain into (H + 1, P, obs) fp32, and into buf's goal columns."""
-        h1, p, _ = buf.shape
-        h = h1 - 1
-        a_dim, d, _, _ = self._columns()
+    def scratch(self, weights: _Folded, population: int, horizon: int) -> Scratch:
+        """Buffers (and their views) for evaluate calls on batches of this shape, reused by each:
+        the goals that evaluate returns then live in them until its next call."""
+        dtype = weights.decoder[0][1].dtype
+        a_dim, d, _, zd = self._columns()
+        h, p = horizon, population
+        buf = torch.zeros((h + 1, p, sum(self._columns())), dtype=dtype)  # (H + 1, P, [a | g_prev | g | z_next])
+        goals = torch.empty((h + 1, p, d))  # (H + 1, P, obs) fp32: g_0 = s_0, then g_1..g_H
         prev, goal = slice(a_dim, a_dim + d), slice(a_dim + d, a_dim + 2 * d)  # buf's g_{i-1} and g_i columns
-        g_all = torch.empty((h1, p, d))  # (H + 1, P, obs): g_0 = s_0, then g_1..g_H
-        g_all[0] = s0_n
-        buf[0, :, goal] = s0_n
-        if not self.goal_model.spec.conditional:  # the VAE ignores g_{i-1}: all H goals at once
-            x = buf[:h].view(h * p, -1)[:, fw.decoder_cols]  # (H*P, columns read): z_1..z_H
+        rows = buf[1:].view(h * p, -1)  # (H*P, width): segments 1..H
+        if self.goal_model.spec.conditional:
+            decoder_in = [buf[i, :, weights.decoder_cols] for i in range(h)]  # (P, read): [g_i, z_{i+1}]
+        else:  # the VAE ignores g_{i-1}: all H goals at once
+            decoder_in = [buf[:h].view(h * p, -1)[:, weights.decoder_cols]]  # (H*P, read): z_1..z_H
+        return Scratch(buf=buf, goals=goals, goal_steps=list(goals.unbind(0)), latents=buf[:h, :, -zd:],
+                       goal_cols=list(buf[:, :, goal].unbind(0)), all_goal_cols=buf[1:, :, goal],
+                       starts=buf[1:, :, prev], starts_src=buf[:-1, :, goal], decoder_in=decoder_in,
+                       actor_in=rows[:, weights.actor_cols], actions=rows[:, :a_dim],
+                       critic_in=rows[:, weights.critic_cols])
+
+    def _decode(self, fw: _Folded, sc: Scratch, s0_n: Tensor) -> None:
+        """g_0..g_H of decode_chain into sc.goals (fp32) and buf's goal columns."""
+        g = sc.goal_steps
+        g[0].copy_(s0_n)
+        sc.goal_cols[0].copy_(s0_n)
+        if not self.goal_model.spec.conditional:
+            x = sc.decoder_in[0]
             for w, b, relu in fw.decoder:
                 x = _linear(x, w, b, relu)
-            g_all[1:] = x.view(h, p, d)
-            buf[1:, :, goal] = x.view(h, p, d)
+            x = x.view(sc.all_goal_cols.shape)  # (H, P, obs)
+            sc.goals[1:].copy_(x)
+            sc.all_goal_cols.copy_(x)
         else:
-            for i in range(h):
-                x = buf[i, :, fw.decoder_cols]  # (P, columns read): [g_i, z_{i+1}]
+            for i, x in enumerate(sc.decoder_in):
                 for w, b, relu in fw.decoder:
                     x = _linear(x, w, b, relu)
                 # the CVAE's residual g_{i+1} = g_i + f(g_i, z_{i+1}), in fp32 as the autocast reference keeps it
-                torch.add(g_all[i], x, out=g_all[i + 1])
-                buf[i + 1, :, goal] = g_all[i + 1]
-        buf[1:, :, prev] = buf[:-1, :, goal]  # every segment's start: g_0..g_{H-1}
-        return g_all
+                torch.add(g[i], x, out=g[i + 1])
+                sc.goal_cols[i + 1].copy_(g[i + 1])
+        sc.starts.copy_(sc.starts_src)  # every segment's start: g_0..g_{H-1}
 
-    def _values(self, fw: _Folded, buf: Tensor) -> Tensor:
-        """V(g_{i-1}, g_i) for i = 1..H from the filled buffer (H + 1, P, width) -> (H, P) fp32."""
-        h1, p, width = buf.shape
-        h = h1 - 1
-        a_dim = self._columns()[0]
-        rows = buf[1:].view(h * p, width)  # (H*P, width): segments 1..H
-        x = rows[:, fw.actor_cols]
+    def _values(self, fw: _Folded, sc: Scratch) -> Tensor:
+        """V(g_{i-1}, g_i) for i = 1..H from the filled buffer -> (H, P) fp32."""
+        x = sc.actor_in
         for w, b, relu in fw.actor[:-1]:
             x = _linear(x, w, b, relu)
         w, b, _ = fw.actor[-1]
-        rows[:, :a_dim] = _narrow_out(x, w, b, "tanh").t()  # pi's mean action
+        sc.actions.copy_(_narrow_out(x, w, b, "tanh").t())  # pi's mean action
         q: Tensor | None = None
         for layers in fw.critics:  # member by member: the smaller working set is faster (measured)
-            x = rows[:, fw.critic_cols]
+            x = sc.critic_in
             for w, b, relu in layers[:-1]:
                 x = _linear(x, w, b, relu)
             w, b, _ = layers[-1]
             q_m = _narrow_out(x, w, b)[0]  # (H*P,)
             q = q_m if q is None else torch.minimum(q, q_m)
         assert q is not None
-        return q.float().view(h, p)  # (H, P)
+        return q.float().view(sc.latents.shape[:2])  # (H, P)
 
-    def evaluate(self, s0_n: Tensor, z: Tensor, dtype: torch.dtype,
-                 weights: _Folded | None = None) -> tuple[Tensor, dict[str, Tensor], Tensor]:
+    def evaluate(self, s0_n: Tensor, z: Tensor, dtype: torch.dtype, weights: _Folded | None = None,
+                 scratch: Scratch | None = None) -> tuple[Tensor, dict[str, Tensor], Tensor]:
         """The reference objective's (totals (P,), named terms) and the goals g_0..g_H
-        (H + 1, P, obs) fp32, for z (P, H, zd) from s0_n (obs,); ``weights`` from
-        ``self.weights(dtype, P, H)`` of the current parameters, or None to fetch them."""
+        (H + 1, P, obs) fp32, for z (P, H, zd) from s0_n (obs,). ``weights`` from
+        ``self.weights(dtype, P, H)`` of the current parameters and ``scratch`` from
+        ``self.scratch(weights, P, H)``, or None for fresh ones."""
         p, h, zd = z.shape
         with torch.autocast("cpu", enabled=False):
             fw = weights if weights is not None else self.weights(dtype, p, h)
-            buf = torch.zeros((h + 1, p, sum(self._columns())), dtype=dtype)  # (H + 1, P, [a | g_prev | g | z_next])
-            buf[:h, :, -zd:] = z.transpose(0, 1)
-            goals = self._decode(fw, buf, s0_n)
-            v = self._values(fw, buf)  # (H, P)
+            sc = scratch if scratch is not None else self.scratch(fw, p, h)
+            sc.latents.copy_(z.transpose(0, 1))
+            self._decode(fw, sc, s0_n)
+            v = self._values(fw, sc)  # (H, P)
         # lambda * sum_i log N(z_i; 0, I) = -lambda/2 (|z|^2 + H zd log 2 pi), in one rsub
-        prior = torch.rsub(z.reshape(p, h * zd).square().sum(1),
-                           -0.5 * self.prior_weight * h * zd * math.log(2 * math.pi), alpha=0.5 * self.prior_weight)
+        z_flat = z.reshape(p, h * zd)
+        prior = torch.rsub(torch.linalg.vecdot(z_flat, z_flat), -0.5 * self.prior_weight * h * zd * math.log(2 * math.pi),
+                           alpha=0.5 * self.prior_weight)
         terms = {"first_segment_value": v[0], "later_segment_values": v[1:].sum(0), "latent_prior": prior}
         total = terms["first_segment_value"] + terms["later_segment_values"] + terms["latent_prior"]
-        return total, terms, goals
+        return total, terms, sc.goals

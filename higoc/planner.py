@@ -140,14 +140,15 @@ class SubgoalPlanner:
         batch_goals: list[Tensor] = []  # g_0..g_H (H + 1, P, obs) of the last batch
         best: list[Tensor] = []
         weights = fused.weights(self._dtype, self.population, self.horizon)  # parameters are frozen here
+        scratch = fused.scratch(weights, self.population, self.horizon)
 
         def score(z: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
-            total, terms, goals = fused.evaluate(s0_n, z, self._dtype, weights)
+            total, terms, goals = fused.evaluate(s0_n, z, self._dtype, weights, scratch)
             batch_goals[:] = [goals]
             return total, terms
 
         def keep(i: int) -> None:
-            best[:] = [batch_goals[0][1:, i].clone()]  # (H, obs)
+            best[:] = [batch_goals[0][1:, i].clone()]  # (H, obs); the scratch is reused by the next batch
 
         res = cem_maximize(score, mean, std, self.population, self.elites, self.iterations, self.generator,
                            on_best=keep)
