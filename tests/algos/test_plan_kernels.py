@@ -175,3 +175,14 @@ def test_fused_path_only_where_it_computes_the_reference() -> None:
     # a decoder replaced on the instance
     gm.decode_n = lambda c, z: c  # type: ignore[method-assign,assignment]
     assert _planner(nets, gm).fused is None
+
+
+@pytest.mark.parametrize("kind", ["cvae", "vae"])
+def test_fused_objective_at_horizon_one(kind: str) -> None:
+    nets, gm = _models(kind, same_normalizer=False)
+    planner = SubgoalPlanner(gm, goal_value_fn(nets, gm, N), 1, 16, elites=4, iterations=2, init_std=1.0,
+                             prior_weight=0.1, seed=0)
+    s0, z = torch.randn(OBS), torch.randn(16, 1, LATENT)
+    ref, _ = _reference(planner, s0, z)
+    fast, _ = _fused(planner, s0, z)
+    assert torch.allclose(fast, ref, atol=1e-4)
