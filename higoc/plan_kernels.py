@@ -34,7 +34,7 @@ from torch import Tensor, nn
 
 from higoc.cql import CQLNets
 from higoc.goal_models import GoalModel
-from higoc.nets import MLP, Normalizer
+from higoc.nets import MLP, EnsembleCritic, Normalizer, TanhGaussianActor
 
 # (weight (out, in), bias (out,), relu) in the compute dtype; a bf16 weight may be a packed
 # oneDNN tensor, which only torch.ops.mkldnn._linear_pointwise reads
@@ -169,14 +169,19 @@ class FusedObjective:
     def for_planner(cls, goal_model: object, value: object, prior_weight: float) -> FusedObjective | None:
         """The fused objective where it computes exactly the reference one, else None: the
         planner's goal model is a GoalModel (decode_n not replaced) and its value a GoalValue
-        over that goal model, every weight on CPU."""
+        over that goal model and the nets' own actor and critic classes, every weight on CPU."""
         if not (isinstance(goal_model, GoalModel) and isinstance(value, GoalValue)):
             return None
         if "decode_n" in goal_model.__dict__ or type(goal_model).decode_n is not GoalModel.decode_n:
             return None
         if value.goal_model is not goal_model or not isinstance(goal_model.decoder, MLP):
             return None
-        if type(value.nets).value_n is not CQLNets.value_n:
+        nets = value.nets
+        if type(nets).value_n is not CQLNets.value_n or type(nets).features_n is not CQLNets.features_n:
+            return None
+        if type(nets.actor) is not TanhGaussianActor or type(nets.critic) is not EnsembleCritic:
+            return None
+        if not isinstance(nets.actor.trunk, MLP):
             return None
         mods = (goal_model, value.nets.actor, value.nets.critic, value.nets.normalizer)
         if not all(t.device.type == "cpu" for m in mods for t in (*m.parameters(), *m.buffers())):
