@@ -14,7 +14,7 @@ from torch import Tensor
 
 from higoc.goal_models import GoalModel
 from higoc.nets import tune_allocator
-from higoc.plan_kernels import FusedObjective
+from higoc.plan_kernels import FusedObjective, Scratch
 
 # objective(z (P, H, zd)) -> (scores (P,), named terms {name: (P,)})
 Objective = Callable[[Tensor], tuple[Tensor, dict[str, Tensor]]]
@@ -108,6 +108,7 @@ class SubgoalPlanner:
         self.prior_weight = prior_weight
         self.generator = torch.Generator().manual_seed(seed)
         self._warm: Tensor | None = None
+        self._scratch: tuple[object, Scratch] | None = None  # (the weights it was made for, buffers)
         self.fused = FusedObjective.for_planner(goal_model, value, prior_weight) if fused else None
         self._dtype = torch.bfloat16 if compute_dtype == "bfloat16" else torch.float32
 
@@ -140,7 +141,9 @@ class SubgoalPlanner:
         batch_goals: list[Tensor] = []  # g_0..g_H (H + 1, P, obs) of the last batch
         best: list[Tensor] = []
         weights = fused.weights(self._dtype, self.population, self.horizon)  # parameters are frozen here
-        scratch = fused.scratch(weights, self.population, self.horizon)
+        if self._scratch is None or self._scratch[0] is not weights:  # kept across plans: warm in cache
+            self._scratch = (weights, fused.scratch(weights, self.population, self.horizon))
+        scratch = self._scratch[1]
 
         def score(z: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
             total, terms, goals = fused.evaluate(s0_n, z, self._dtype, weights, scratch)
