@@ -3,6 +3,8 @@ of the roundabout task's shapes at the standard preset's sizes (one thread unles
 
     .venv/bin/python -m bench.algo_bench [--small] [--threads 1] [--seconds 3]
 
+CEM plans go through the planner's fused objective (higoc.plan_kernels); at H = 7 the
+readable reference objective is timed too (``cem_ms_h7_reference*``), in the same run.
 Prints one line per figure and, last, one JSON object with all of them.
 """
 
@@ -73,14 +75,15 @@ def steps_per_s(algo: str, settings: PolicySettings, seconds: float, warmup: int
 
 
 def plan_ms(horizon: int, policy: PolicySettings, gm: GoalModelSettings, planner: PlannerSettings,
-            repeats: int, dtype: str) -> float:
+            repeats: int, dtype: str, fused: bool = True) -> float:
     torch.manual_seed(0)
     norm = Normalizer(OBS_DIM)
     nets = make_cql_nets(OBS_DIM, ACT_DIM, policy, True, GOAL_PERIOD, norm).eval()
     model = make_goal_model(OBS_DIM, "cvae", gm, norm).eval()
     p = SubgoalPlanner(model, goal_value_fn(nets, model, GOAL_PERIOD), horizon, planner.population,
                        planner.elites, planner.iterations, planner.init_std, prior_weight=0.1, seed=0,
-                       compute_dtype=dtype)
+                       compute_dtype=dtype, fused=fused)
+    assert (p.fused is not None) == fused
     s0 = torch.randn(OBS_DIM)
     with torch.inference_mode():
         for _ in range(3):
@@ -123,6 +126,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             out[key] = round(plan_ms(h, policy, gm, planner, repeats, dtype), 3)
             print(f"{key}: {out[key]} (population {planner.population}, {planner.iterations} iterations)",
                   file=sys.stderr)
+    for dtype in ("float32", "bfloat16"):  # the reference objective, side by side
+        key = "cem_ms_h7_reference" + ("" if dtype == "float32" else "_bf16")
+        out[key] = round(plan_ms(7, policy, gm, planner, repeats, dtype, fused=False), 3)
+        print(f"{key}: {out[key]} (the readable objective, fused=False)", file=sys.stderr)
     print(json.dumps(out))
     return out
 
