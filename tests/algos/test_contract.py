@@ -118,3 +118,25 @@ def test_check_artifact_refuses_broken_files(tmp_path: Path) -> None:
         pipeline.check_artifact("goal_model", tmp_path / "nope.pt")
     with pytest.raises(ValueError, match="kind"):
         pipeline.check_artifact("weights", bad)
+
+
+def test_perturb_scale_script_measures_a_trained_goal_model(dataset_path: Path, tmp_path: Path) -> None:
+    import json
+    import os
+    import subprocess
+    import sys
+
+    cfg = _cfg()
+    gm_path = tmp_path / "goal_model.pt"
+    pipeline.build_goal_model(cfg, dataset_path, gm_path, None)
+    repo = Path(__file__).resolve().parents[2]
+    proc = subprocess.run(
+        [sys.executable, "-m", "bench.perturb_scale", "--dataset", str(dataset_path), "--goal-model", str(gm_path),
+         "--task", TASK, "--goal-period", str(cfg.goal_period), "--pairs", "64"],
+        cwd=repo, env={**os.environ, "PYTHONPATH": str(repo)}, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["pairs"] == 64 and out["perturb_std"] > 0
+    # the perturbation moves goals (eps is never all zero) and every distance is finite
+    assert out["perturbed_median"] > 0 and out["segment_median"] > 0
+    assert all(np.isfinite(v) for v in out.values())

@@ -1,0 +1,67 @@
+"""How far the goal perturbation (paper 4.B.2) moves a goal, against how far a segment moves
+the state: a measurement of one trained goal model, not a speed figure (docs/findings.md).
+
+    .venv/bin/python -m bench.perturb_scale --dataset D.npz --goal-model G.pt [--task roundabout]
+        [--goal-period 4] [--pairs 4096]
+
+Distances are the task's weighted metric d(s, g) over (s_t, s_{t+N}) pairs of the dataset:
+the segment itself d(c, g), the CVAE's reconstruction d(g, D(c, E(g | c))), and the perturbed
+goal d(g, g'), g' = D(c, E(g | c) + eps), eps ~ N(0, sigma_p^2 I). Prints one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    from higoc.data import load_dataset
+    from higoc.pipeline import load_goal_model
+    from higoc.sampler import GoalSampler
+    from higoc.tasks import task_info
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--dataset", type=Path, required=True)
+    ap.add_argument("--goal-model", type=Path, required=True)
+    ap.add_argument("--task", default="roundabout")
+    ap.add_argument("--goal-period", type=int, default=4)
+    ap.add_argument("--pairs", type=int, default=4096)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    ds = load_dataset(args.dataset)
+    gm = load_goal_model(args.goal_model)
+    info = task_info(args.task)
+    pairs = GoalSampler(ds, info.distance_weights, args.goal_period, 1.0, 0.0).sample_goal_pairs(
+        args.pairs, np.random.default_rng(0))
+    c, g = pairs.contexts, pairs.goals
+    w = np.asarray(info.distance_weights, dtype=np.float32)
+
+    def d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return np.sqrt((((a - b) * w) ** 2).sum(-1))
+
+    g_perturbed = gm.perturb(g, c, np.random.default_rng(1))
+    with torch.no_grad():
+        mu, logvar = gm.encode(torch.as_tensor(g), torch.as_tensor(c))
+        kl = 0.5 * (mu.pow(2) + logvar.exp() - 1 - logvar).sum(-1)
+        recon = gm.decode(torch.as_tensor(c), mu).numpy()
+    out = {
+        "pairs": int(len(g)), "perturb_std": gm.spec.perturb_std,
+        "segment_median": float(np.median(d(c, g))),
+        "reconstruction_median": float(np.median(d(g, recon))),
+        "perturbed_median": float(np.median(d(g, g_perturbed))),
+        "perturbed_p90": float(np.percentile(d(g, g_perturbed), 90)),
+        "kl_mean": float(kl.mean()),
+        "encoder_mean_std": float(mu.std(0).mean()),
+    }
+    print(json.dumps(out))
+    return out
+
+
+if __name__ == "__main__":
+    main()
