@@ -364,6 +364,10 @@ class ExperimentConfig(_Frozen):
                 beta=self.beta,
                 goal_model=self.goal_model_key() if (self.goal_noise_prob or 0) > 0 else None,
             )
+            if (self.goal_noise_prob or 0) > 0:
+                # policies trained since loading the goal model leaves torch's generator alone
+                # (higoc.pipeline.load_goal_model) start from other weights: not the old artifacts
+                fields["init"] = "goal-model-load-forks-rng"
         elif self.algo == "iris":
             fields.update(goal_period=self.goal_period)
         return stable_hash(fields)

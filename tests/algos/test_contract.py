@@ -140,3 +140,41 @@ def test_perturb_scale_script_measures_a_trained_goal_model(dataset_path: Path, 
     # the perturbation moves goals (eps is never all zero) and every distance is finite
     assert out["perturbed_median"] > 0 and out["segment_median"] > 0
     assert all(np.isfinite(v) for v in out.values())
+
+
+def test_loading_artifacts_leaves_the_default_generator_alone(dataset_path: Path, tmp_path: Path) -> None:
+    # a higoc policy with eta > 0 loads the goal model before initialising its networks: that
+    # load must not move torch's generator, or eta = 0 and eta > 0 start from other weights
+    cfg = _cfg(**VARIANTS["higoc-cvae"])
+    gm_path = tmp_path / "goal_model.pt"
+    pipeline.build_goal_model(cfg, dataset_path, gm_path, None)
+    pol_path = tmp_path / "policy.pt"
+    pipeline.build_policy(cfg, dataset_path, gm_path, pol_path, None)
+    torch.manual_seed(123)
+    expected = torch.rand(4)
+    torch.manual_seed(123)
+    pipeline.load_goal_model(gm_path)
+    pipeline.load_policy(pol_path)
+    assert torch.equal(torch.rand(4), expected)
+
+
+def test_goal_noise_variants_of_one_seed_start_from_the_same_policy_weights(dataset_path: Path) -> None:
+    # the initial networks of build_policy, for eta = 0 and eta > 0 at one seed: equal
+    from higoc import cql
+
+    captured: list[dict[str, torch.Tensor]] = []
+    original = cql.CQLTrainer.__init__
+
+    def capture(self: cql.CQLTrainer, nets: cql.CQLNets, settings: object, seed: int) -> None:
+        captured.append({k: v.clone() for k, v in nets.state_dict().items()})
+        original(self, nets, settings, seed)  # type: ignore[arg-type]
+
+    gm_path = dataset_path.parent / "goal_model_for_init.pt"
+    pipeline.build_goal_model(_cfg(**VARIANTS["higoc-cvae"]), dataset_path, gm_path, None)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(pipeline, "CQLTrainer", type("T", (cql.CQLTrainer,), {"__init__": capture}))
+        for variant, gm in (("higoc-no-noise", None), ("higoc-cvae", gm_path)):
+            pipeline.build_policy(_cfg(**VARIANTS[variant]), dataset_path, gm, dataset_path.parent / f"{variant}.pt",
+                                  None)
+    assert len(captured) == 2 and captured[0].keys() == captured[1].keys()
+    assert all(torch.equal(captured[0][k], captured[1][k]) for k in captured[0])
