@@ -27,6 +27,7 @@ from higoc.nets import (
     feature_dim,
     goal_features,
     MetricSink,
+    module_from_state,
     polyak_update,
     state_dict_cpu,
     train_loop,
@@ -242,7 +243,4 @@ def cql_checkpoint(nets: CQLNets) -> dict[str, Any]:
 
 
 def cql_from_checkpoint(ckpt: dict[str, Any]) -> CQLNets:
-    nets = CQLNets(CQLSpec(**ckpt["spec"]))
-    nets.load_state_dict(ckpt["state_dict"], strict=True)
-    nets.eval()
-    return nets
+    return module_from_state(lambda: CQLNets(CQLSpec(**ckpt["spec"])), ckpt["state_dict"])

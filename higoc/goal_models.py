@@ -17,7 +17,7 @@ import torch
 from torch import Tensor, nn
 
 from higoc.config import GoalModelSettings
-from higoc.nets import MetricSink, Normalizer, check_finite, mlp, state_dict_cpu, train_loop
+from higoc.nets import MetricSink, Normalizer, check_finite, mlp, module_from_state, state_dict_cpu, train_loop
 
 # Perturbation scale sigma_p (paper 4.B.2): eps ~ N(0, sigma_p^2 I) in latent units. With a
 # prior N(0, I), sigma_p = 1 moves a goal about one prior standard deviation away: far enough
@@ -159,8 +159,4 @@ def goal_model_checkpoint(model: GoalModel) -> dict[str, Any]:
 
 
 def goal_model_from_checkpoint(ckpt: dict[str, Any]) -> GoalModel:
-    spec = GoalModelSpec(**ckpt["spec"])
-    model = GoalModel(spec)
-    model.load_state_dict(ckpt["state_dict"], strict=True)
-    model.eval()
-    return model
+    return module_from_state(lambda: GoalModel(GoalModelSpec(**ckpt["spec"])), ckpt["state_dict"])

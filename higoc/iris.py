@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from higoc.nets import MetricSink, Normalizer, check_finite, mlp, state_dict_cpu, train_loop
+from higoc.nets import MetricSink, Normalizer, check_finite, mlp, module_from_state, state_dict_cpu, train_loop
 
 # Training goals lie 1..MAX_GOAL_SEGMENTS * N steps ahead (capped at the episode's end). At
 # evaluation the proposer hands over a goal H segments ahead; with H <= 8 it stays inside the
@@ -103,7 +103,4 @@ def gcbc_checkpoint(policy: GCBCPolicy) -> dict[str, Any]:
 
 
 def gcbc_from_checkpoint(ckpt: dict[str, Any]) -> GCBCPolicy:
-    policy = GCBCPolicy(GCBCSpec(**ckpt["spec"]))
-    policy.load_state_dict(ckpt["state_dict"], strict=True)
-    policy.eval()
-    return policy
+    return module_from_state(lambda: GCBCPolicy(GCBCSpec(**ckpt["spec"])), ckpt["state_dict"])

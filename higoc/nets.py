@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterable, Mapping
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -85,7 +85,7 @@ def _has_fused_linear() -> bool:
         return False
 
 
-_FUSED_LINEAR = _has_fused_linear()
+HAS_FUSED_LINEAR = _has_fused_linear()  # oneDNN's fused linear(+relu) is available
 
 
 def compute_dtype_now(x: Tensor) -> torch.dtype:
@@ -126,7 +126,7 @@ def linear_act(x: Tensor, weight: Tensor, bias: Tensor | None, relu: bool) -> Te
     which costs as much as the matmul itself at bf16 on AMX. In fp32 MKL's plain linear is
     faster at the planner's small shapes (measured: 24 vs 45 us at 256x43x128).
     """
-    if _FUSED_LINEAR and x.dtype == torch.bfloat16:
+    if HAS_FUSED_LINEAR and x.dtype == torch.bfloat16:
         return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "relu" if relu else "none", [], "")
     y = nn.functional.linear(x, weight, bias)
     return torch.relu_(y) if relu else y
@@ -328,9 +328,7 @@ class EnsembleCritic(nn.Module):
 
     def forward(self, x: Tensor, actions: Tensor) -> Tensor:
         """x (B, state_dim), actions (B, n, act_dim) -> Q (E, B, n)."""
-        e = self.ensemble
-        b, n, a = actions.shape
-        if n == 1:
+        if actions.shape[1] == 1:
             return self._forward_one(x, actions[:, 0])
         if (torch.is_grad_enabled() and x.device.type == "cpu" and not x.requires_grad
                 and not actions.requires_grad):
@@ -440,5 +438,19 @@ def train_loop(steps: int, update: Callable[[int], Mapping[str, Tensor | float]]
     return last
 
 
-def load_state(module: nn.Module, state: Mapping[str, Tensor]) -> None:
+ModuleT = TypeVar("ModuleT", bound=nn.Module)
+
+
+def module_from_state(build: Callable[[], ModuleT], state: Mapping[str, Tensor]) -> ModuleT:
+    """``build()`` with ``state`` loaded (strict), in eval mode: every checkpoint loader's body.
+
+    Building draws initial weights from torch's default generator, which ``state`` then
+    overwrites; the generator is left as it was, or whatever a stage loads before building its
+    own networks would change their initialisation (a higoc policy with eta > 0 loads the goal
+    model first: docs/findings.md, the eta ablation).
+    """
+    with torch.random.fork_rng(devices=[]):
+        module = build()
     module.load_state_dict(dict(state), strict=True)
+    module.eval()
+    return module

@@ -128,15 +128,7 @@ def build_goal_model(cfg: ExperimentConfig, dataset_path: Path, out_path: Path, 
 
 
 def load_goal_model(path: Path) -> GoalModel:
-    """The goal model of a checkpoint; torch's default generator is left as it was.
-
-    Building the modules draws initial weights (then overwritten) from that generator. Before
-    this was forked, a higoc policy with eta > 0, which loads the goal model first, started
-    from other initial weights than the same seed with eta = 0, and the eta ablation compared
-    initialisations as much as goal noise (docs/findings.md).
-    """
-    with torch.random.fork_rng(devices=[]):
-        return goal_model_from_checkpoint(_load_torch(path, "goal_model"))
+    return goal_model_from_checkpoint(_load_torch(path, "goal_model"))
 
 
 # -- stage 3: policy -------------------------------------------------------------------------
@@ -199,11 +191,9 @@ def build_policy(cfg: ExperimentConfig, dataset_path: Path, goal_model_path: Pat
 
 
 def load_policy(path: Path) -> tuple[str, CQLNets, GCBCPolicy | None]:
-    """The policy of a checkpoint; like load_goal_model, torch's default generator is left as it was."""
     ckpt = _load_torch(path, "policy")
-    with torch.random.fork_rng(devices=[]):
-        gcbc = gcbc_from_checkpoint(ckpt["gcbc"]) if "gcbc" in ckpt else None
-        return str(ckpt["algo"]), cql_from_checkpoint(ckpt["cql"]), gcbc
+    gcbc = gcbc_from_checkpoint(ckpt["gcbc"]) if "gcbc" in ckpt else None
+    return str(ckpt["algo"]), cql_from_checkpoint(ckpt["cql"]), gcbc
 
 
 # -- stage 4: evaluation ---------------------------------------------------------------------
