@@ -34,20 +34,21 @@ from torch import Tensor, nn
 
 from higoc.cql import CQLNets
 from higoc.goal_models import GoalModel
-from higoc.nets import MLP, EnsembleCritic, Normalizer, TanhGaussianActor
+from higoc.nets import HAS_FUSED_LINEAR, MLP, EnsembleCritic, Normalizer, TanhGaussianActor
 
 # (weight (out, in), bias (out,), relu) in the compute dtype; a bf16 weight may be a packed
 # oneDNN tensor, which only torch.ops.mkldnn._linear_pointwise reads
 Layer = tuple[Tensor, Tensor, bool]
 
-_FUSED = bool(torch.backends.mkldnn.is_available()) and hasattr(torch.ops.mkldnn, "_linear_pointwise")
-_PACK = _FUSED and hasattr(torch.ops.mkldnn, "_reorder_linear_weight")
+_PACK = HAS_FUSED_LINEAR and hasattr(torch.ops.mkldnn, "_reorder_linear_weight")
 # Measured on one thread (fp32, us): at the planner's 1792-row layers oneDNN's fused linear+relu
 # beats MKL's linear plus a separate relu (399 vs 418 at 1792x128x128); at the chain's 256-row
 # layers MKL wins (26 vs 39 at 256x35x128). bf16 always goes through oneDNN.
 _FP32_FUSED_MIN_ROWS = 1024
-# the resolved overload, called directly: the planner makes 30 of these calls per CEM iteration
-_LINEAR_POINTWISE = torch.ops.mkldnn._linear_pointwise.default if _FUSED else None
+# the resolved overload, called directly and not through nets.linear_act: the planner makes
+# 30 of these calls per CEM iteration, and the detour costs 0.1-0.25 ms a bf16 plan at H = 7
+# (measured, 9.3 against 9.1 ms)
+_LINEAR_POINTWISE = torch.ops.mkldnn._linear_pointwise.default if HAS_FUSED_LINEAR else None
 _POST = {True: "relu", False: "none"}
 _NO_SCALARS: list[float] = []
 
