@@ -359,14 +359,14 @@ class ExperimentConfig(_Frozen):
         }
         if self.algo == "higoc":
             # the goal model perturbs training goals (eta > 0); with eta = 0 it is unused
+            noisy = (self.goal_noise_prob or 0) > 0
             fields.update(
                 goal_period=self.goal_period, goal_noise_prob=self.goal_noise_prob,
-                beta=self.beta,
-                goal_model=self.goal_model_key() if (self.goal_noise_prob or 0) > 0 else None,
+                beta=self.beta, goal_model=self.goal_model_key() if noisy else None,
             )
-            if (self.goal_noise_prob or 0) > 0:
+            if noisy:
                 # policies trained since loading the goal model leaves torch's generator alone
-                # (higoc.pipeline.load_goal_model) start from other weights: not the old artifacts
+                # (higoc.nets.module_from_state) start from other weights: not the old artifacts
                 fields["init"] = "goal-model-load-forks-rng"
         elif self.algo == "iris":
             fields.update(goal_period=self.goal_period)
