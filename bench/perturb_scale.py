@@ -22,6 +22,7 @@ import torch
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     from higoc.data import load_dataset
+    from higoc.goal_models import goal_model_loss
     from higoc.pipeline import load_goal_model
     from higoc.sampler import GoalSampler
     from higoc.tasks import task_info
@@ -37,26 +38,24 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ds = load_dataset(args.dataset)
     gm = load_goal_model(args.goal_model)
     info = task_info(args.task)
-    pairs = GoalSampler(ds, info.distance_weights, args.goal_period, 1.0, 0.0).sample_goal_pairs(
-        args.pairs, np.random.default_rng(0))
+    sampler = GoalSampler(ds, info.distance_weights, args.goal_period, 1.0, 0.0)
+    pairs = sampler.sample_goal_pairs(args.pairs, np.random.default_rng(0))
     c, g = pairs.contexts, pairs.goals
-    w = np.asarray(info.distance_weights, dtype=np.float32)
-
-    def d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        return np.sqrt((((a - b) * w) ** 2).sum(-1))
+    d = sampler.distance
 
     g_perturbed = gm.perturb(g, c, np.random.default_rng(1))
     with torch.no_grad():
-        mu, logvar = gm.encode(torch.as_tensor(g), torch.as_tensor(c))
-        kl = 0.5 * (mu.pow(2) + logvar.exp() - 1 - logvar).sum(-1)
-        recon = gm.decode(torch.as_tensor(c), mu).numpy()
+        c_t, g_t = torch.as_tensor(c), torch.as_tensor(g)
+        mu, _ = gm.encode(g_t, c_t)
+        recon = gm.decode(c_t, mu).numpy()
+        _, terms = goal_model_loss(gm, gm.normalizer(c_t), gm.normalizer(g_t), 1.0, torch.Generator().manual_seed(0))
     out = {
         "pairs": int(len(g)), "perturb_std": gm.spec.perturb_std,
         "segment_median": float(np.median(d(c, g))),
         "reconstruction_median": float(np.median(d(g, recon))),
         "perturbed_median": float(np.median(d(g, g_perturbed))),
         "perturbed_p90": float(np.percentile(d(g, g_perturbed), 90)),
-        "kl_mean": float(kl.mean()),
+        "kl_mean": float(terms["goal_model/kl"]),
         "encoder_mean_std": float(mu.std(0).mean()),
     }
     print(json.dumps(out))

@@ -3,6 +3,10 @@ fit a few steps, save, load, act; same actions after load. Plus divergence and a
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -121,11 +125,6 @@ def test_check_artifact_refuses_broken_files(tmp_path: Path) -> None:
 
 
 def test_perturb_scale_script_measures_a_trained_goal_model(dataset_path: Path, tmp_path: Path) -> None:
-    import json
-    import os
-    import subprocess
-    import sys
-
     cfg = _cfg()
     gm_path = tmp_path / "goal_model.pt"
     pipeline.build_goal_model(cfg, dataset_path, gm_path, None)
