@@ -1,0 +1,380 @@
+/* The CQL critic over many actions per state, forward and backward, on AMX-bf16 tiles.
+ *
+ * Built and loaded by higoc/native.py (gcc, ctypes); the Python side is
+ * higoc.critic_amx.AmxManyActions, which stands in for higoc.nets.EnsembleManyActions (oneDNN)
+ * in bf16 where the CPU has AMX.
+ *
+ * One member of the ensemble is an MLP over rows X (R, K0): layer 0 is X W0 (the bias of layer
+ * 0 rides in a column of ones in X), layers i = 1..L-1 are H_{i-1} W_i + b_i, each followed by
+ * relu, and q = H_{L-1} w_out + b_out. The backward pass is the chain rule for that MLP:
+ *
+ *   G_{L-1} = (g_q w_out^T) * [P_{L-1} > 0]          dw_out = H_{L-1}^T g_q
+ *   dW_i = H_{i-1}^T G_i,  db_i = 1^T G_i            G_{i-1} = (G_i W_i^T) * [H_{i-1} > 0]
+ *   dW_0 = X^T G_0
+ *
+ * Why by hand: at CQL's sizes (B (3n + 1) = 7,936 rows, 256 hidden) every activation is 4 MB
+ * a member in bf16, and the library path spends most of its time moving them between DRAM and
+ * the cores (BENCHMARKS.md). Here the rows go in blocks of RB: a block's activations and
+ * gradients stay in L2 from the forward recompute to the weight gradients, and nothing of size
+ * (R, hidden) is ever written to memory. The backward pass recomputes the forward of its block
+ * instead of reading it back (one more forward, about a third more FLOPs, against no traffic).
+ *
+ * Layouts (bf16 as uint16_t, fp32 accumulation in the tiles):
+ *   row-major      M[r][j]
+ *   "vnni" (AMX's B operand) of a (K, N) matrix: V[k / 2][2 n + k % 2] = M[k][n]
+ * The weight gradients reduce over rows, so they need one operand with rows contiguous: the
+ * transposed activations H^T. They come from a second, transposed forward of the block
+ * (H_i^T = relu(W_i^T H_{i-1}^T)), which AMX does at the cost of a matmul instead of a
+ * transpose. Its input (X^T in vnni pairs) and the A operand of dW_0 (X^T) are gathered from
+ * the block's rows.
+ *
+ * Every dimension is a multiple of 32 (the caller pads): R, K0 and H.
+ */
+#define _GNU_SOURCE /* syscall */
+#include <immintrin.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/syscall.h>
+#include <unistd.h>
+
+#define RB 128 /* rows per block: a block's buffers are about 0.5 MB at H = 256 */
+
+typedef uint16_t bf16;
+
+typedef struct {
+    uint8_t palette;
+    uint8_t start_row;
+    uint8_t reserved[14];
+    uint16_t colsb[16];
+    uint8_t rows[16];
+} tile_config;
+
+/* Tiles 0-3: a 32 x 32 fp32 block of C; 4-5: two 16 x 32 bf16 row strips of A; 6-7: two
+ * 32 x 16 bf16 column strips of B (vnni). */
+static void tiles_on(void) {
+    tile_config cfg;
+    memset(&cfg, 0, sizeof cfg);
+    cfg.palette = 1;
+    for (int t = 0; t < 8; t++) {
+        cfg.rows[t] = 16;
+        cfg.colsb[t] = 64;
+    }
+    _tile_loadconfig(&cfg);
+}
+
+/* Ask Linux for the AMX tile state (ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA). 0 on success. */
+int higoc_amx_init(void) {
+    return (int)syscall(SYS_arch_prctl, 0x1023, 18);
+}
+
+/* C (M, N) fp32 (+)= A (M, K) row-major bf16 . B (K, N) as vnni; all multiples of 32.
+ * Strides in elements: lda of A, ldb of B's vnni rows, ldc of C. */
+static void gemm(int M, int N, int K, const bf16 *A, int lda, const bf16 *B, int ldb, float *C, int ldc,
+                 int accumulate) {
+    for (int i = 0; i < M; i += 32) {
+        for (int j = 0; j < N; j += 32) {
+            float *c = C + (size_t)i * ldc + j;
+            if (accumulate) {
+                _tile_loadd(0, c, ldc * 4);
+                _tile_loadd(1, c + 16, ldc * 4);
+                _tile_loadd(2, c + (size_t)16 * ldc, ldc * 4);
+                _tile_loadd(3, c + (size_t)16 * ldc + 16, ldc * 4);
+            } else {
+                _tile_zero(0);
+                _tile_zero(1);
+                _tile_zero(2);
+                _tile_zero(3);
+            }
+            for (int k = 0; k < K; k += 32) {
+                const bf16 *a = A + (size_t)i * lda + k;
+                const bf16 *b = B + (size_t)(k / 2) * ldb + 2 * j;
+                _tile_loadd(4, a, lda * 2);
+                _tile_loadd(5, a + (size_t)16 * lda, lda * 2);
+                _tile_loadd(6, b, ldb * 2);
+                _tile_loadd(7, b + 32, ldb * 2);
+                _tile_dpbf16ps(0, 4, 6);
+                _tile_dpbf16ps(1, 4, 7);
+                _tile_dpbf16ps(2, 5, 6);
+                _tile_dpbf16ps(3, 5, 7);
+            }
+            _tile_stored(0, c, ldc * 4);
+            _tile_stored(1, c + 16, ldc * 4);
+            _tile_stored(2, c + (size_t)16 * ldc, ldc * 4);
+            _tile_stored(3, c + (size_t)16 * ldc + 16, ldc * 4);
+        }
+    }
+}
+
+static inline __m256i to_bf16(__m512 v) { return (__m256i)_mm512_cvtneps_pbh(v); }
+
+static inline __m512i to_bf16x2(__m512 lo, __m512 hi) {
+    return _mm512_inserti64x4(_mm512_castsi256_si512(to_bf16(lo)), to_bf16(hi), 1);
+}
+
+/* out[2 t + s] = (s ? b : a)[t] for t < n (n a multiple of 32): two rows into one vnni row. */
+static void interleave(const bf16 *a, const bf16 *b, bf16 *out, int n) {
+    const __m512i lo = _mm512_set_epi16(47, 15, 46, 14, 45, 13, 44, 12, 43, 11, 42, 10, 41, 9, 40, 8, 39, 7, 38, 6,
+                                        37, 5, 36, 4, 35, 3, 34, 2, 33, 1, 32, 0);
+    const __m512i hi = _mm512_set_epi16(63, 31, 62, 30, 61, 29, 60, 28, 59, 27, 58, 26, 57, 25, 56, 24, 55, 23,
+                                        54, 22, 53, 21, 52, 20, 51, 19, 50, 18, 49, 17, 48, 16);
+    for (int t = 0; t < n; t += 32) {
+        __m512i va = _mm512_loadu_si512(a + t), vb = _mm512_loadu_si512(b + t);
+        _mm512_storeu_si512(out + 2 * t, _mm512_permutex2var_epi16(va, lo, vb));
+        _mm512_storeu_si512(out + 2 * t + 32, _mm512_permutex2var_epi16(va, hi, vb));
+    }
+}
+
+/* Rows of vnni from row-major bf16 M (rows, n): V[r / 2] = interleave(M[r], M[r + 1]). */
+static void rows_to_vnni(const bf16 *M, int rows, int n, bf16 *V) {
+    for (int r = 0; r < rows; r += 2) interleave(M + (size_t)r * n, M + (size_t)(r + 1) * n, V + (size_t)r * n, n);
+}
+
+/* The block's rows X (rb, K0) as the two operands that reduce over rows: XT = X^T (K0, rb) and
+ * XV = vnni of X^T (K0 / 2, 2 rb), which is X read as 32-bit pairs, transposed. */
+static void transpose_rows(const bf16 *X, int rb, int K0, bf16 *XT, bf16 *XV) {
+    const int k2 = K0 / 2;
+    const __m512i idx = _mm512_mullo_epi32(_mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0),
+                                           _mm512_set1_epi32(k2));
+    for (int r = 0; r < rb; r += 16) {
+        const int *base = (const int *)(X + (size_t)r * K0);
+        for (int c = 0; c < k2; c++) {
+            __m512i v = _mm512_i32gather_epi32(idx, base + c, 4); /* X32[r .. r + 15][c] */
+            _mm512_storeu_si512(XV + (size_t)c * 2 * rb + 2 * r, v);
+            _mm256_storeu_si256((__m256i *)(XT + (size_t)(2 * c) * rb + r), _mm512_cvtepi32_epi16(v));
+            _mm256_storeu_si256((__m256i *)(XT + (size_t)(2 * c + 1) * rb + r),
+                                _mm512_cvtepi32_epi16(_mm512_srli_epi32(v, 16)));
+        }
+    }
+}
+
+/* H = relu(P + bias) as bf16, P (rows, n) fp32 row-major; bias may be NULL. */
+static void relu_rows(const float *P, const float *bias, int rows, int n, bf16 *H) {
+    const __m512 zero = _mm512_setzero_ps();
+    for (int r = 0; r < rows; r++) {
+        const float *p = P + (size_t)r * n;
+        bf16 *h = H + (size_t)r * n;
+        for (int j = 0; j < n; j += 32) {
+            __m512 a = _mm512_loadu_ps(p + j), b = _mm512_loadu_ps(p + j + 16);
+            if (bias) {
+                a = _mm512_add_ps(a, _mm512_loadu_ps(bias + j));
+                b = _mm512_add_ps(b, _mm512_loadu_ps(bias + j + 16));
+            }
+            _mm512_storeu_si512(h + j, to_bf16x2(_mm512_max_ps(a, zero), _mm512_max_ps(b, zero)));
+        }
+    }
+}
+
+/* Transposed layer output: HT = relu(PT + bias[row]) as bf16, PT (n, cols) fp32. */
+static void relu_cols(const float *PT, const float *bias, int n, int cols, bf16 *HT) {
+    const __m512 zero = _mm512_setzero_ps();
+    for (int j = 0; j < n; j++) {
+        const __m512 bj = _mm512_set1_ps(bias ? bias[j] : 0.0f);
+        const float *p = PT + (size_t)j * cols;
+        bf16 *h = HT + (size_t)j * cols;
+        for (int r = 0; r < cols; r += 32) {
+            __m512 a = _mm512_max_ps(_mm512_add_ps(_mm512_loadu_ps(p + r), bj), zero);
+            __m512 b = _mm512_max_ps(_mm512_add_ps(_mm512_loadu_ps(p + r + 16), bj), zero);
+            _mm512_storeu_si512(h + r, to_bf16x2(a, b));
+        }
+    }
+}
+
+/* q[r] = b_out + relu(P[r] + bias) . w_out, in fp32. */
+static void output_rows(const float *P, const float *bias, const float *w_out, float b_out, int rows, int n,
+                        float *q) {
+    const __m512 zero = _mm512_setzero_ps();
+    for (int r = 0; r < rows; r++) {
+        const float *p = P + (size_t)r * n;
+        __m512 acc = zero;
+        for (int j = 0; j < n; j += 16) {
+            __m512 a = _mm512_loadu_ps(p + j);
+            if (bias) a = _mm512_add_ps(a, _mm512_loadu_ps(bias + j));
+            acc = _mm512_fmadd_ps(_mm512_max_ps(a, zero), _mm512_loadu_ps(w_out + j), acc);
+        }
+        q[r] = b_out + _mm512_reduce_add_ps(acc);
+    }
+}
+
+/* Output layer, backward: G[r] = g_q[r] w_out * [P[r] + bias > 0] (bf16, row-major), with
+ * dw_out += g_q[r] relu(P[r] + bias) and db += G[r] in fp32. bias and db may be NULL. */
+static void output_rows_backward(const float *P, const float *bias, const float *w_out, const float *gq, int rows,
+                                 int n, bf16 *G, float *dw_out, float *db) {
+    const __m512 zero = _mm512_setzero_ps();
+    for (int r = 0; r < rows; r++) {
+        const float *p = P + (size_t)r * n;
+        const __m512 g = _mm512_set1_ps(gq[r]);
+        bf16 *o = G + (size_t)r * n;
+        for (int j = 0; j < n; j += 32) {
+            __m512 v[2];
+            for (int s = 0; s < 2; s++) {
+                __m512 a = _mm512_loadu_ps(p + j + 16 * s);
+                if (bias) a = _mm512_add_ps(a, _mm512_loadu_ps(bias + j + 16 * s));
+                __mmask16 on = _mm512_cmp_ps_mask(a, zero, _CMP_GT_OQ);
+                __m512 w = _mm512_loadu_ps(w_out + j + 16 * s);
+                v[s] = _mm512_maskz_mul_ps(on, g, w);
+                float *dw = dw_out + j + 16 * s;
+                _mm512_storeu_ps(dw, _mm512_fmadd_ps(g, _mm512_max_ps(a, zero), _mm512_loadu_ps(dw)));
+                if (db) _mm512_storeu_ps(db + j + 16 * s, _mm512_add_ps(_mm512_loadu_ps(db + j + 16 * s), v[s]));
+            }
+            _mm512_storeu_si512(o + j, to_bf16x2(v[0], v[1]));
+        }
+    }
+}
+
+/* Hidden layer, backward: G[r] = P[r] * [H[r] > 0] (bf16, row-major), db += G[r] in fp32 (db may
+ * be NULL). P = G_next W^T (rows, n) fp32, H the layer's bf16 output. */
+static void hidden_rows_backward(const float *P, const bf16 *H, int rows, int n, bf16 *G, float *db) {
+    const __m512i zero = _mm512_setzero_si512();
+    for (int r = 0; r < rows; r++) {
+        const float *p = P + (size_t)r * n;
+        const bf16 *h = H + (size_t)r * n;
+        bf16 *o = G + (size_t)r * n;
+        for (int j = 0; j < n; j += 32) {
+            /* bf16 relu outputs are >= 0: nonzero bits mean positive */
+            __mmask32 on = _mm512_cmpneq_epi16_mask(_mm512_loadu_si512(h + j), zero);
+            __m512 a = _mm512_maskz_mov_ps((__mmask16)on, _mm512_loadu_ps(p + j));
+            __m512 b = _mm512_maskz_mov_ps((__mmask16)(on >> 16), _mm512_loadu_ps(p + j + 16));
+            if (db) {
+                _mm512_storeu_ps(db + j, _mm512_add_ps(_mm512_loadu_ps(db + j), a));
+                _mm512_storeu_ps(db + j + 16, _mm512_add_ps(_mm512_loadu_ps(db + j + 16), b));
+            }
+            _mm512_storeu_si512(o + j, to_bf16x2(a, b));
+        }
+    }
+}
+
+/* One member's weights and gradients. Weights bf16 except biases and w_out (fp32).
+ *   w0v   (K0 / 2, 2H)      layer 0, vnni                 w0t (H, K0)     layer 0 transposed
+ *   wv    (L-1, H / 2, 2H)  layers 1.., vnni              wt  (L-1, H, H) layers 1.. transposed
+ *   wtv   (L-1, H / 2, 2H)  layers 1.. transposed, vnni   b   (L-1, H)    w_out (H)
+ */
+typedef struct {
+    const bf16 *w0v, *w0t, *wv, *wt, *wtv;
+    const float *b, *w_out;
+    float b_out;
+    const float *gq; /* (R,) backward only */
+    float *q;        /* (R,) forward only */
+    float *dw0, *dw, *db, *dw_out; /* (K0, H), (L-1, H, H), (L-1, H), (H): backward, zeroed here */
+} member_args;
+
+typedef struct {
+    const bf16 *x; /* X (R, K0) row-major */
+    int R, K0, H, L;
+    int backward;
+    member_args m;
+} job;
+
+static void *run_member(void *arg) {
+    const job *jb = (const job *)arg;
+    const member_args *m = &jb->m;
+    const int R = jb->R, K0 = jb->K0, H = jb->H, L = jb->L;
+    const size_t HH = (size_t)H * H, HB = (size_t)H * RB;
+    int nh = L > 1 ? L - 1 : 1;
+    /* P (RB, H) | PT (H, RB) fp32; Hrow[L-1], HT[L-1], VT[L-1] (vnni of H^T); G, Gv (RB * H);
+     * XT, XV (K0 * RB) bf16 */
+    float *P = aligned_alloc(64, HB * 4), *PT = aligned_alloc(64, HB * 4);
+    const size_t XB = (size_t)K0 * RB;
+    bf16 *buf = aligned_alloc(64, HB * 2 * (3 * nh + 2) + XB * 2 * 2);
+    bf16 *Hrow = buf, *HT = buf + HB * nh, *VT = buf + 2 * HB * nh, *G = buf + 3 * HB * nh, *Gv = G + HB;
+    bf16 *XT = Gv + HB, *XV = XT + XB;
+    tiles_on();
+    if (jb->backward) {
+        memset(m->dw0, 0, sizeof(float) * K0 * H);
+        if (L > 1) {
+            memset(m->dw, 0, sizeof(float) * HH * (L - 1));
+            memset(m->db, 0, sizeof(float) * H * (L - 1));
+        }
+        memset(m->dw_out, 0, sizeof(float) * H);
+    }
+    for (int r0 = 0; r0 < R; r0 += RB) {
+        const int rb = R - r0 < RB ? R - r0 : RB;
+        /* forward, rows */
+        gemm(rb, H, K0, jb->x + (size_t)r0 * K0, K0, m->w0v, 2 * H, P, H, 0);
+        for (int i = 1; i <= L; i++) {
+            const float *bias = i >= 2 ? m->b + (size_t)(i - 2) * H : NULL; /* bias of layer i - 1 */
+            if (i == L) {
+                if (jb->backward)
+                    output_rows_backward(P, bias, m->w_out, m->gq + r0, rb, H, G, m->dw_out,
+                                         L > 1 ? m->db + (size_t)(L - 2) * H : NULL);
+                else
+                    output_rows(P, bias, m->w_out, m->b_out, rb, H, m->q + r0);
+                break;
+            }
+            relu_rows(P, bias, rb, H, Hrow + HB * (i - 1));
+            gemm(rb, H, H, Hrow + HB * (i - 1), H, m->wv + (size_t)(i - 1) * HH, 2 * H, P, H, 0);
+        }
+        if (!jb->backward) continue;
+        transpose_rows(jb->x + (size_t)r0 * K0, rb, K0, XT, XV);
+        /* forward, transposed: H_i^T for i < L - 1, the row-reducing operands of dW_{i+1} */
+        for (int i = 0; i < L - 1; i++) {
+            if (i == 0)
+                gemm(H, rb, K0, m->w0t, K0, XV, 2 * rb, PT, rb, 0);
+            else
+                gemm(H, rb, H, m->wt + (size_t)(i - 1) * HH, H, VT + HB * (i - 1), 2 * rb, PT, rb, 0);
+            relu_cols(PT, i >= 1 ? m->b + (size_t)(i - 1) * H : NULL, H, rb, HT + HB * i);
+            if (i + 1 < L - 1) rows_to_vnni(HT + HB * i, H, rb, VT + HB * i);
+        }
+        /* backward: G holds G_i row-major, Gv its vnni over rows */
+        for (int i = L - 1; i >= 1; i--) {
+            rows_to_vnni(G, rb, H, Gv);
+            gemm(H, H, rb, HT + HB * (i - 1), rb, Gv, 2 * H, m->dw + (size_t)(i - 1) * HH, H, 1);
+            gemm(rb, H, H, G, H, m->wtv + (size_t)(i - 1) * HH, 2 * H, P, H, 0);
+            hidden_rows_backward(P, Hrow + HB * (i - 1), rb, H, G, i >= 2 ? m->db + (size_t)(i - 2) * H : NULL);
+        }
+        rows_to_vnni(G, rb, H, Gv);
+        gemm(K0, H, rb, XT, rb, Gv, 2 * H, m->dw0, H, 1);
+    }
+    _tile_release();
+    free(P);
+    free(PT);
+    free(buf);
+    return NULL;
+}
+
+/* E members, on min(threads, E) threads.
+ * Arrays are stacked over members with the per-member sizes given above member_args. */
+static int run(int backward, const bf16 *x, int R, int K0, int H, int L, int E,
+               const bf16 *w0v, const bf16 *w0t, const bf16 *wv, const bf16 *wt, const bf16 *wtv, const float *b,
+               const float *w_out, const float *b_out, const float *gq, float *q, float *dw0, float *dw, float *db,
+               float *dw_out, int threads) {
+    if (R % 32 || K0 % 32 || H % 32 || L < 1 || E < 1 || E > 64) return -1;
+    job jobs[64];
+    const size_t HH = (size_t)H * H, KH = (size_t)K0 * H, nh = L > 1 ? (size_t)(L - 1) : 0;
+    for (int e = 0; e < E; e++) {
+        job *jb = &jobs[e];
+        jb->x = x, jb->R = R, jb->K0 = K0, jb->H = H, jb->L = L;
+        jb->backward = backward;
+        member_args *m = &jb->m;
+        m->w0v = w0v + KH * e, m->w0t = w0t + KH * e;
+        m->wv = wv + HH * nh * e, m->wt = wt + HH * nh * e, m->wtv = wtv + HH * nh * e;
+        m->b = b + (size_t)H * nh * e, m->w_out = w_out + (size_t)H * e, m->b_out = b_out[e];
+        m->gq = gq ? gq + (size_t)R * e : NULL;
+        m->q = q ? q + (size_t)R * e : NULL;
+        m->dw0 = dw0 ? dw0 + KH * e : NULL;
+        m->dw = dw ? dw + HH * nh * e : NULL;
+        m->db = db ? db + (size_t)H * nh * e : NULL;
+        m->dw_out = dw_out ? dw_out + (size_t)H * e : NULL;
+    }
+    const int T = threads < 1 ? 1 : (threads > E ? E : threads);
+    /* OpenMP here is torch's own libgomp (same soname, loaded first), so the members run on the
+     * threads of torch's intra-op pool instead of competing with them for the cores */
+#pragma omp parallel for num_threads(T) schedule(static)
+    for (int e = 0; e < E; e++) run_member(&jobs[e]);
+    return 0;
+}
+
+int higoc_critic_forward(const bf16 *x, int R, int K0, int H, int L, int E, const bf16 *w0v, const bf16 *wv,
+                         const float *b, const float *w_out, const float *b_out, float *q, int threads) {
+    return run(0, x, R, K0, H, L, E, w0v, w0v, wv, wv, wv, b, w_out, b_out, NULL, q, NULL, NULL, NULL,
+               NULL, threads);
+}
+
+int higoc_critic_backward(const bf16 *x, int R, int K0, int H, int L, int E,
+                          const bf16 *w0v, const bf16 *w0t, const bf16 *wv, const bf16 *wt, const bf16 *wtv,
+                          const float *b, const float *w_out, const float *gq, float *dw0, float *dw, float *db,
+                          float *dw_out, int threads) {
+    static const float no_b_out[64];
+    return run(1, x, R, K0, H, L, E, w0v, w0t, wv, wt, wtv, b, w_out, no_b_out, gq, NULL, dw0, dw, db,
+               dw_out, threads);
+}

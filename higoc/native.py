@@ -1,0 +1,95 @@
+"""C kernels shipped as source beside this module, compiled on first use with the machine's C
+compiler and loaded through ctypes.
+
+A kernel is only used where it can run: the CPU has the instructions it needs (read from
+/proc/cpuinfo), a compiler is there, the build succeeds and the kernel's init call says yes.
+Anything else leaves ``load`` returning None with the reason in ``why_not``, and callers keep
+their PyTorch path. ``HIGOC_NATIVE=0`` turns every kernel off (the A side of an A/B run).
+
+The shared object lands in ``$HIGOC_NATIVE_CACHE`` (default ``~/.cache/higoc/native``), named
+by a hash of the source and the flags, so a changed source is rebuilt and concurrent workers
+never see a half-written file (each builds to a temp name and renames it into place).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+FLAGS = ["-O3", "-std=c11", "-fPIC", "-shared", "-Wall", "-Wextra", "-Werror", "-mfma", "-mavx512f", "-mavx512bw",
+         "-mavx512vl", "-mavx512dq", "-mavx512bf16", "-mamx-tile", "-mamx-bf16", "-fopenmp"]
+_CPU_FLAGS = {"critic_amx": ("avx512f", "avx512bw", "avx512vl", "avx512_bf16", "amx_tile", "amx_bf16")}
+
+_loaded: dict[str, ctypes.CDLL | None] = {}
+why_not: dict[str, str] = {}
+
+
+def _cpu_flags() -> set[str]:
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return set()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            return set(line.split(":", 1)[1].split())
+    return set()
+
+
+def cache_dir() -> Path:
+    env = os.environ.get("HIGOC_NATIVE_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "higoc" / "native"
+
+
+def build(name: str) -> Path:
+    """Compile higoc/<name>.c (if not already built) and return the shared object's path.
+    Raises RuntimeError with the compiler's output when the build fails."""
+    source = HERE / f"{name}.c"
+    cc = os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
+    if cc is None:
+        raise RuntimeError("no C compiler (gcc or cc) on PATH")
+    digest = hashlib.sha256(source.read_bytes() + " ".join([cc, *FLAGS]).encode()).hexdigest()[:16]
+    out = cache_dir() / f"{name}-{digest}.so"
+    if out.exists():
+        return out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
+    os.close(fd)
+    try:
+        proc = subprocess.run([cc, *FLAGS, "-o", tmp, str(source)], capture_output=True, text=True, timeout=300)
+        if proc.returncode != 0:
+            raise RuntimeError(f"{cc} failed on {source.name}: {proc.stderr.strip()[-2000:]}")
+        os.replace(tmp, out)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return out
+
+
+def load(name: str) -> ctypes.CDLL | None:
+    """The kernel library ``name`` (built if need be), or None where it cannot run here."""
+    if name in _loaded:
+        return _loaded[name]
+    lib: ctypes.CDLL | None = None
+    missing = sorted(set(_CPU_FLAGS.get(name, ())) - _cpu_flags())
+    if os.environ.get("HIGOC_NATIVE", "1") == "0":
+        why_not[name] = "HIGOC_NATIVE=0"
+    elif missing:
+        why_not[name] = f"the CPU lacks {', '.join(missing)}"
+    else:
+        try:
+            lib = ctypes.CDLL(str(build(name)))
+            init = getattr(lib, "higoc_amx_init", None)
+            if init is not None and init() != 0:
+                why_not[name] = "Linux refused the AMX tile state (arch_prctl ARCH_REQ_XCOMP_PERM)"
+                lib = None
+        except (RuntimeError, OSError, subprocess.SubprocessError) as exc:
+            why_not[name] = str(exc)
+            lib = None
+    _loaded[name] = lib
+    return lib
