@@ -28,7 +28,7 @@
  * transpose. Its input (X^T in vnni pairs) and the A operand of dW_0 (X^T) are gathered from
  * the block's rows.
  *
- * Every dimension is a multiple of 32 (the caller pads): R, K0 and H.
+ * The hidden width H is a multiple of 32; rows and the first layer's inputs are padded here.
  */
 #define _GNU_SOURCE /* syscall */
 #include <immintrin.h>
@@ -244,137 +244,183 @@ static void hidden_rows_backward(const float *P, const bf16 *H, int rows, int n,
     }
 }
 
-/* One member's weights and gradients. Weights bf16 except biases and w_out (fp32).
- *   w0v   (K0 / 2, 2H)      layer 0, vnni                 w0t (H, K0)     layer 0 transposed
- *   wv    (L-1, H / 2, 2H)  layers 1.., vnni              wt  (L-1, H, H) layers 1.. transposed
- *   wtv   (L-1, H / 2, 2H)  layers 1.. transposed, vnni   b   (L-1, H)    w_out (H)
- */
+/* One call: the rows, the fp32 master parameters, and where results go. Row r scores action r
+ * against state r / n. Every pointer to per-member data is stacked over the E members. */
 typedef struct {
-    const bf16 *w0v, *w0t, *wv, *wt, *wtv;
-    const float *b, *w_out;
-    float b_out;
-    const float *gq; /* (R,) backward only */
-    float *q;        /* (R,) forward only */
-    float *dw0, *dw, *db, *dw_out; /* (K0, H), (L-1, H, H), (L-1, H), (H): backward, zeroed here */
-} member_args;
+    int R, n, ds, da, H, L, E, threads;
+    const bf16 *xs;   /* (R / n, ds) state features */
+    const bf16 *acts; /* (R, da) actions */
+    const float *w_state, *w_action, *b0; /* (E, ds, H), (E, da, H), (E, 1, H) */
+    const float *const *w, *const *b;     /* L - 1 of each: (E, H, H), (E, 1, H) */
+    const float *w_out, *b_out;           /* (E, H, 1), (E, 1, 1) */
+    bf16 *packed;                         /* E * higoc_critic_packed_size(): forward fills, backward reads */
+    float *q;                             /* (E, R), forward */
+    const float *gq;                      /* (E, R), backward */
+    float *dw_state, *dw_action, *db0;    /* backward, same shapes as the parameters */
+    float *const *dw, *const *db;
+    float *dw_out;
+} critic_call;
 
-typedef struct {
-    const bf16 *x; /* X (R, K0) row-major */
-    int R, K0, H, L;
-    int backward;
-    member_args m;
-} job;
+static int k0_of(int ds, int da) { return (ds + da + 1 + 31) / 32 * 32; }
 
-static void *run_member(void *arg) {
-    const job *jb = (const job *)arg;
-    const member_args *m = &jb->m;
-    const int R = jb->R, K0 = jb->K0, H = jb->H, L = jb->L;
-    const size_t HH = (size_t)H * H, HB = (size_t)H * RB;
-    int nh = L > 1 ? L - 1 : 1;
-    /* P (RB, H) | PT (H, RB) fp32; Hrow[L-1], HT[L-1], VT[L-1] (vnni of H^T); G, Gv (RB * H);
-     * XT, XV (K0 * RB) bf16 */
+/* bf16 elements of one member's packed weights: W0 | vnni(W0) | W0^T | scratch, each (K0, H),
+ * then per hidden layer W | vnni(W) | W^T | vnni(W^T), each (H, H). */
+long higoc_critic_packed_size(int ds, int da, int H, int L) {
+    return 4L * k0_of(ds, da) * H + 4L * (L - 1) * H * H;
+}
+
+static bf16 f2bf(float f) { /* round to nearest even, as the tiles' inputs */
+    return (bf16)_mm_extract_epi16((__m128i)_mm_cvtneps_pbh(_mm_set_ss(f)), 0);
+}
+
+static void to_bf16_rows(const float *src, size_t count, bf16 *dst) {
+    size_t i = 0;
+    for (; i + 32 <= count; i += 32)
+        _mm512_storeu_si512(dst + i, to_bf16x2(_mm512_loadu_ps(src + i), _mm512_loadu_ps(src + i + 16)));
+    for (; i < count; i++) dst[i] = f2bf(src[i]);
+}
+
+/* The member's weights in the layouts the matmuls read (see higoc_critic_packed_size). */
+static void pack_member(const critic_call *c, int m, bf16 *out) {
+    const int K0 = k0_of(c->ds, c->da), H = c->H;
+    const size_t KH = (size_t)K0 * H, HH = (size_t)H * H;
+    bf16 *w0 = out;
+    memset(w0, 0, KH * 2);
+    to_bf16_rows(c->w_state + (size_t)m * c->ds * H, (size_t)c->ds * H, w0);
+    to_bf16_rows(c->w_action + (size_t)m * c->da * H, (size_t)c->da * H, w0 + (size_t)c->ds * H);
+    to_bf16_rows(c->b0 + (size_t)m * H, H, w0 + (size_t)(c->ds + c->da) * H); /* the ones column's row */
+    rows_to_vnni(w0, K0, H, w0 + KH);
+    transpose_rows(w0, K0, H, w0 + 2 * KH, w0 + 3 * KH);
+    for (int i = 0; i < c->L - 1; i++) {
+        bf16 *wi = out + 4 * KH + 4 * HH * i;
+        to_bf16_rows(c->w[i] + (size_t)m * HH, HH, wi);
+        rows_to_vnni(wi, H, H, wi + HH);
+        transpose_rows(wi, H, H, wi + 2 * HH, wi + 3 * HH);
+    }
+}
+
+/* Rows r0 .. r0 + rows - 1 as X (rb, K0): [x_state(r / n), a_r, 1, 0 ...], zero rows past R. */
+static void build_rows(const critic_call *c, int r0, int rows, int rb, int K0, bf16 *X) {
+    memset(X, 0, (size_t)rb * K0 * 2);
+    for (int r = 0; r < rows; r++) {
+        bf16 *x = X + (size_t)r * K0;
+        memcpy(x, c->xs + (size_t)((r0 + r) / c->n) * c->ds, (size_t)c->ds * 2);
+        memcpy(x + c->ds, c->acts + (size_t)(r0 + r) * c->da, (size_t)c->da * 2);
+        x[c->ds + c->da] = 0x3F80; /* 1.0 */
+    }
+}
+
+static void run_member(const critic_call *c, int m, int backward) {
+    const int R = c->R, K0 = k0_of(c->ds, c->da), H = c->H, L = c->L;
+    const size_t HH = (size_t)H * H, HB = (size_t)H * RB, KH = (size_t)K0 * H, XB = (size_t)K0 * RB;
+    const int nh = L > 1 ? L - 1 : 1;
+    const bf16 *pk = c->packed + (size_t)higoc_critic_packed_size(c->ds, c->da, H, L) * m;
+    const bf16 *w0v = pk + KH, *w0t = pk + 2 * KH;
+#define WV(i) (pk + 4 * KH + 4 * HH * (i) + HH)      /* vnni of hidden layer i + 1 */
+#define WT(i) (pk + 4 * KH + 4 * HH * (i) + 2 * HH)  /* its transpose */
+#define WTV(i) (pk + 4 * KH + 4 * HH * (i) + 3 * HH) /* vnni of its transpose */
+#define BIAS(i) (c->b[i] + (size_t)m * H)            /* bias of hidden layer i + 1 */
+    /* P (RB, H) | PT (H, RB) fp32; Hrow, HT, VT (vnni of H^T) for L - 1 layers, G, Gv (RB, H) bf16;
+     * X, XT, XV (RB, K0) bf16; dW0 (K0, H), q and gq of a block fp32 */
     float *P = aligned_alloc(64, HB * 4), *PT = aligned_alloc(64, HB * 4);
-    const size_t XB = (size_t)K0 * RB;
-    bf16 *buf = aligned_alloc(64, HB * 2 * (3 * nh + 2) + XB * 2 * 2);
+    float *dw0 = aligned_alloc(64, KH * 4), *qb = aligned_alloc(64, RB * 4 * 2), *gb = qb + RB;
+    bf16 *buf = aligned_alloc(64, HB * 2 * (3 * nh + 2) + XB * 2 * 3);
     bf16 *Hrow = buf, *HT = buf + HB * nh, *VT = buf + 2 * HB * nh, *G = buf + 3 * HB * nh, *Gv = G + HB;
-    bf16 *XT = Gv + HB, *XV = XT + XB;
+    bf16 *X = Gv + HB, *XT = X + XB, *XV = XT + XB;
+    float *dwo = c->dw_out + (size_t)m * H;
+    float *db_last = L > 1 ? c->db[L - 2] + (size_t)m * H : NULL;
     tiles_on();
-    if (jb->backward) {
-        memset(m->dw0, 0, sizeof(float) * K0 * H);
-        if (L > 1) {
-            memset(m->dw, 0, sizeof(float) * HH * (L - 1));
-            memset(m->db, 0, sizeof(float) * H * (L - 1));
+    if (backward) {
+        memset(dw0, 0, KH * 4);
+        for (int i = 0; i < L - 1; i++) {
+            memset(c->dw[i] + (size_t)m * HH, 0, HH * 4);
+            memset(c->db[i] + (size_t)m * H, 0, (size_t)H * 4);
         }
-        memset(m->dw_out, 0, sizeof(float) * H);
+        memset(dwo, 0, (size_t)H * 4);
     }
     for (int r0 = 0; r0 < R; r0 += RB) {
-        const int rb = R - r0 < RB ? R - r0 : RB;
+        const int rows = R - r0 < RB ? R - r0 : RB, rb = (rows + 31) / 32 * 32;
+        build_rows(c, r0, rows, rb, K0, X);
         /* forward, rows */
-        gemm(rb, H, K0, jb->x + (size_t)r0 * K0, K0, m->w0v, 2 * H, P, H, 0);
+        gemm(rb, H, K0, X, K0, w0v, 2 * H, P, H, 0);
         for (int i = 1; i <= L; i++) {
-            const float *bias = i >= 2 ? m->b + (size_t)(i - 2) * H : NULL; /* bias of layer i - 1 */
+            const float *bias = i >= 2 ? BIAS(i - 2) : NULL; /* bias of layer i - 1 */
             if (i == L) {
-                if (jb->backward)
-                    output_rows_backward(P, bias, m->w_out, m->gq + r0, rb, H, G, m->dw_out,
-                                         L > 1 ? m->db + (size_t)(L - 2) * H : NULL);
-                else
-                    output_rows(P, bias, m->w_out, m->b_out, rb, H, m->q + r0);
+                if (backward) {
+                    memset(gb, 0, RB * 4);
+                    memcpy(gb, c->gq + (size_t)m * R + r0, (size_t)rows * 4);
+                    output_rows_backward(P, bias, c->w_out + (size_t)m * H, gb, rb, H, G, dwo, db_last);
+                } else {
+                    output_rows(P, bias, c->w_out + (size_t)m * H, c->b_out[m], rb, H, qb);
+                    memcpy(c->q + (size_t)m * R + r0, qb, (size_t)rows * 4);
+                }
                 break;
             }
             relu_rows(P, bias, rb, H, Hrow + HB * (i - 1));
-            gemm(rb, H, H, Hrow + HB * (i - 1), H, m->wv + (size_t)(i - 1) * HH, 2 * H, P, H, 0);
+            gemm(rb, H, H, Hrow + HB * (i - 1), H, WV(i - 1), 2 * H, P, H, 0);
         }
-        if (!jb->backward) continue;
-        transpose_rows(jb->x + (size_t)r0 * K0, rb, K0, XT, XV);
+        if (!backward) continue;
+        transpose_rows(X, rb, K0, XT, XV);
         /* forward, transposed: H_i^T for i < L - 1, the row-reducing operands of dW_{i+1} */
         for (int i = 0; i < L - 1; i++) {
             if (i == 0)
-                gemm(H, rb, K0, m->w0t, K0, XV, 2 * rb, PT, rb, 0);
+                gemm(H, rb, K0, w0t, K0, XV, 2 * rb, PT, rb, 0);
             else
-                gemm(H, rb, H, m->wt + (size_t)(i - 1) * HH, H, VT + HB * (i - 1), 2 * rb, PT, rb, 0);
-            relu_cols(PT, i >= 1 ? m->b + (size_t)(i - 1) * H : NULL, H, rb, HT + HB * i);
+                gemm(H, rb, H, WT(i - 1), H, VT + HB * (i - 1), 2 * rb, PT, rb, 0);
+            relu_cols(PT, i >= 1 ? BIAS(i - 1) : NULL, H, rb, HT + HB * i);
             if (i + 1 < L - 1) rows_to_vnni(HT + HB * i, H, rb, VT + HB * i);
         }
         /* backward: G holds G_i row-major, Gv its vnni over rows */
         for (int i = L - 1; i >= 1; i--) {
             rows_to_vnni(G, rb, H, Gv);
-            gemm(H, H, rb, HT + HB * (i - 1), rb, Gv, 2 * H, m->dw + (size_t)(i - 1) * HH, H, 1);
-            gemm(rb, H, H, G, H, m->wtv + (size_t)(i - 1) * HH, 2 * H, P, H, 0);
-            hidden_rows_backward(P, Hrow + HB * (i - 1), rb, H, G, i >= 2 ? m->db + (size_t)(i - 2) * H : NULL);
+            gemm(H, H, rb, HT + HB * (i - 1), rb, Gv, 2 * H, c->dw[i - 1] + (size_t)m * HH, H, 1);
+            gemm(rb, H, H, G, H, WTV(i - 1), 2 * H, P, H, 0);
+            hidden_rows_backward(P, Hrow + HB * (i - 1), rb, H, G, i >= 2 ? c->db[i - 2] + (size_t)m * H : NULL);
         }
         rows_to_vnni(G, rb, H, Gv);
-        gemm(K0, H, rb, XT, rb, Gv, 2 * H, m->dw0, H, 1);
+        gemm(K0, H, rb, XT, rb, Gv, 2 * H, dw0, H, 1);
     }
     _tile_release();
+    if (backward) {
+        memcpy(c->dw_state + (size_t)m * c->ds * H, dw0, (size_t)c->ds * H * 4);
+        memcpy(c->dw_action + (size_t)m * c->da * H, dw0 + (size_t)c->ds * H, (size_t)c->da * H * 4);
+        memcpy(c->db0 + (size_t)m * H, dw0 + (size_t)(c->ds + c->da) * H, (size_t)H * 4);
+    }
+#undef WV
+#undef WT
+#undef WTV
+#undef BIAS
     free(P);
     free(PT);
+    free(dw0);
+    free(qb);
     free(buf);
-    return NULL;
 }
 
-/* E members, on min(threads, E) threads.
- * Arrays are stacked over members with the per-member sizes given above member_args. */
-static int run(int backward, const bf16 *x, int R, int K0, int H, int L, int E,
-               const bf16 *w0v, const bf16 *w0t, const bf16 *wv, const bf16 *wt, const bf16 *wtv, const float *b,
-               const float *w_out, const float *b_out, const float *gq, float *q, float *dw0, float *dw, float *db,
-               float *dw_out, int threads) {
-    if (R % 32 || K0 % 32 || H % 32 || L < 1 || E < 1 || E > 64) return -1;
-    job jobs[64];
-    const size_t HH = (size_t)H * H, KH = (size_t)K0 * H, nh = L > 1 ? (size_t)(L - 1) : 0;
-    for (int e = 0; e < E; e++) {
-        job *jb = &jobs[e];
-        jb->x = x, jb->R = R, jb->K0 = K0, jb->H = H, jb->L = L;
-        jb->backward = backward;
-        member_args *m = &jb->m;
-        m->w0v = w0v + KH * e, m->w0t = w0t + KH * e;
-        m->wv = wv + HH * nh * e, m->wt = wt + HH * nh * e, m->wtv = wtv + HH * nh * e;
-        m->b = b + (size_t)H * nh * e, m->w_out = w_out + (size_t)H * e, m->b_out = b_out[e];
-        m->gq = gq ? gq + (size_t)R * e : NULL;
-        m->q = q ? q + (size_t)R * e : NULL;
-        m->dw0 = dw0 ? dw0 + KH * e : NULL;
-        m->dw = dw ? dw + HH * nh * e : NULL;
-        m->db = db ? db + (size_t)H * nh * e : NULL;
-        m->dw_out = dw_out ? dw_out + (size_t)H * e : NULL;
-    }
-    const int T = threads < 1 ? 1 : (threads > E ? E : threads);
-    /* OpenMP here is torch's own libgomp (same soname, loaded first), so the members run on the
-     * threads of torch's intra-op pool instead of competing with them for the cores */
+static int valid(const critic_call *c) {
+    return c->H % 32 == 0 && c->H > 0 && c->L >= 1 && c->E >= 1 && c->n >= 1 && c->R >= 1 && c->R % c->n == 0 &&
+           c->ds >= 0 && c->da >= 0;
+}
+
+/* Each member on its own thread of min(threads, E). OpenMP here is torch's own libgomp (same
+ * soname, loaded first), so they run on torch's intra-op pool instead of competing with it. */
+int higoc_critic_forward(const critic_call *c) {
+    if (!valid(c)) return -1;
+    const int T = c->threads < 1 ? 1 : (c->threads > c->E ? c->E : c->threads);
+    const long size = higoc_critic_packed_size(c->ds, c->da, c->H, c->L);
 #pragma omp parallel for num_threads(T) schedule(static)
-    for (int e = 0; e < E; e++) run_member(&jobs[e]);
+    for (int m = 0; m < c->E; m++) {
+        pack_member(c, m, c->packed + size * m);
+        run_member(c, m, 0);
+    }
     return 0;
 }
 
-int higoc_critic_forward(const bf16 *x, int R, int K0, int H, int L, int E, const bf16 *w0v, const bf16 *wv,
-                         const float *b, const float *w_out, const float *b_out, float *q, int threads) {
-    return run(0, x, R, K0, H, L, E, w0v, w0v, wv, wv, wv, b, w_out, b_out, NULL, q, NULL, NULL, NULL,
-               NULL, threads);
-}
-
-int higoc_critic_backward(const bf16 *x, int R, int K0, int H, int L, int E,
-                          const bf16 *w0v, const bf16 *w0t, const bf16 *wv, const bf16 *wt, const bf16 *wtv,
-                          const float *b, const float *w_out, const float *gq, float *dw0, float *dw, float *db,
-                          float *dw_out, int threads) {
-    static const float no_b_out[64];
-    return run(1, x, R, K0, H, L, E, w0v, w0t, wv, wt, wtv, b, w_out, no_b_out, gq, NULL, dw0, dw, db,
-               dw_out, threads);
+/* Needs the forward's c->packed, for the same parameters. */
+int higoc_critic_backward(const critic_call *c) {
+    if (!valid(c)) return -1;
+    const int T = c->threads < 1 ? 1 : (c->threads > c->E ? c->E : c->threads);
+#pragma omp parallel for num_threads(T) schedule(static)
+    for (int m = 0; m < c->E; m++) run_member(c, m, 1);
+    return 0;
 }

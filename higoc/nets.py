@@ -355,19 +355,17 @@ class EnsembleCritic(nn.Module):
         sampled actions): rows [x, a] (B*n, ds + da) through EnsembleManyActions. -> (E, B, n)"""
         b, n, _ = actions.shape
         dtype = compute_dtype_now(x)
-        # bf16 on a CPU with AMX: the kernel of higoc/critic_amx.c, on rows padded to 32 columns
-        amx = dtype == torch.bfloat16 and critic_amx.available(self.b0.shape[-1], self.ensemble)
-        fn = critic_amx.AmxManyActions if amx else EnsembleManyActions
+        hidden = [t for pair in zip(self.weights, self.biases, strict=True) for t in pair]
+        if dtype == torch.bfloat16 and critic_amx.available(self.b0.shape[-1], self.ensemble):
+            # bf16 on a CPU with AMX: higoc/critic_amx.c assembles the rows itself
+            q = critic_amx.AmxManyActions.apply(x, actions.reshape(b * n, -1), self.w_state, self.w_action, self.b0,
+                                                self.w_out, self.b_out, *hidden)
+            return q.view(self.ensemble, b, n)
         with torch.autocast("cpu", enabled=False):
-            cols = [x.unsqueeze(1).expand(b, n, x.shape[-1]).to(dtype), actions.to(dtype),
-                    torch.ones((b, n, 1), dtype=dtype)]
-            pad = -(x.shape[-1] + actions.shape[-1] + 1) % 32
-            if amx and pad:
-                cols.append(torch.zeros((b, n, pad), dtype=dtype))
-            xa1 = torch.cat(cols, dim=-1)
-            hidden = [t for pair in zip(self.weights, self.biases, strict=True) for t in pair]
-            q = fn.apply(xa1.reshape(b * n, -1), x.shape[-1], self.w_state, self.w_action, self.b0, self.w_out,
-                         self.b_out, *hidden)  # (E, B*n)
+            ones = torch.ones((b, n, 1), dtype=dtype)
+            xa1 = torch.cat([x.unsqueeze(1).expand(b, n, x.shape[-1]).to(dtype), actions.to(dtype), ones], dim=-1)
+            q = EnsembleManyActions.apply(xa1.reshape(b * n, -1), x.shape[-1], self.w_state, self.w_action,
+                                          self.b0, self.w_out, self.b_out, *hidden)  # (E, B*n)
         return q.view(self.ensemble, b, n)
 
     def _forward_one(self, x: Tensor, action: Tensor) -> Tensor:

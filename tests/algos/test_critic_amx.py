@@ -32,7 +32,10 @@ def _rows(x: Tensor, a: Tensor, dtype: torch.dtype) -> Tensor:
 def _run(fn: type[torch.autograd.Function], c: EnsembleCritic, x: Tensor, a: Tensor, gq: Tensor,
          dtype: torch.dtype) -> tuple[Tensor, list[Tensor]]:
     hidden = [t for pair in zip(c.weights, c.biases, strict=True) for t in pair]
-    q = fn.apply(_rows(x, a, dtype), x.shape[-1], c.w_state, c.w_action, c.b0, c.w_out, c.b_out, *hidden)
+    if fn is AmxManyActions:
+        q = fn.apply(x, a.reshape(-1, a.shape[-1]), c.w_state, c.w_action, c.b0, c.w_out, c.b_out, *hidden)
+    else:
+        q = fn.apply(_rows(x, a, dtype), x.shape[-1], c.w_state, c.w_action, c.b0, c.w_out, c.b_out, *hidden)
     grads = torch.autograd.grad((q * gq.reshape(q.shape)).sum(), list(c.parameters()))
     return q.detach(), [g.detach() for g in grads]
 
@@ -67,17 +70,23 @@ def test_kernel_matches_autograd(hidden_layers: int, hidden_dim: int, state_dim:
 
 
 @needs_amx
-def test_the_comparison_catches_a_wrong_layout(monkeypatch: pytest.MonkeyPatch) -> None:
-    # the tolerance above can fail: weights packed for AMX without the pair interleave (a
-    # plain reshape, the likeliest slip) give values and gradients far from autograd's
+@pytest.mark.parametrize("slip", ["rows paired with the wrong states", "a hidden weight transposed"])
+def test_the_comparison_catches_a_slip(slip: str) -> None:
+    # the tolerance above can fail: the kernel fed what a slip in the row assembly or the
+    # weight layout would feed it gives values and gradients far from autograd's
     c = EnsembleCritic(16, 2, 64, 2)
     x, a = torch.randn(6, 16), torch.rand(6, 31, 2) * 2 - 1
     gq = torch.randn(2, 6 * 31)
     q32, g32 = _run(EnsembleManyActions, c, x, a, gq, torch.float32)
-    monkeypatch.setattr(critic_amx, "_vnni", lambda w: w.reshape(*w.shape[:-2], w.shape[-2] // 2, -1).contiguous())
-    qk, gk = _run(AmxManyActions, c, x, a, gq, torch.bfloat16)
-    assert _rel(qk, q32) > 0.1
-    assert max(_rel(g, r) for g, r in zip(gk, g32, strict=True)) > 0.3
+    w, bias = c.weights[0], c.biases[0]
+    if slip == "a hidden weight transposed":
+        w = w.detach().transpose(1, 2).contiguous().requires_grad_(True)
+    else:
+        x = x.flip(0)
+    q = AmxManyActions.apply(x, a.reshape(-1, 2), c.w_state, c.w_action, c.b0, c.w_out, c.b_out, w, bias)
+    grads = torch.autograd.grad((q * gq).sum(), [c.w_state, c.w_action, c.b0, c.w_out])
+    assert _rel(q.detach(), q32) > 0.05
+    assert max(_rel(g, r) for g, r in zip(grads, g32[:4], strict=True)) > 0.1
 
 
 @needs_amx
