@@ -21,7 +21,8 @@
  *
  * Layouts (bf16 as uint16_t, fp32 accumulation in the tiles):
  *   row-major      M[r][j]
- *   "vnni" (AMX's B operand) of a (K, N) matrix: V[k / 2][2 n + k % 2] = M[k][n]
+ *   "vnni" (AMX's B operand) of a (K, N) matrix: V[k / 2][2 n + k % 2] = M[k][n], pairs of rows
+ *                  interleaved, stored tile by tile (vnni_at)
  * The weight gradients reduce over rows, so they need one operand with rows contiguous: the
  * transposed activations H^T. They come from a second, transposed forward of the block
  * (H_i^T = relu(W_i^T H_{i-1}^T)), which AMX does at the cost of a matmul instead of a
@@ -68,10 +69,11 @@ int higoc_amx_init(void) {
     return (int)syscall(SYS_arch_prctl, 0x1023, 18);
 }
 
-/* C (M, N) fp32 (+)= A (M, K) row-major bf16 . B (K, N) as vnni; all multiples of 32.
- * Strides in elements: lda of A, ldb of B's vnni rows, ldc of C. */
-static void gemm(int M, int N, int K, const bf16 *A, int lda, const bf16 *B, int ldb, float *C, int ldc,
-                 int accumulate) {
+/* C (M, N) fp32 (+)= A (M, K) row-major bf16 . B (K, N) in blocked vnni (see vnni_at); all
+ * multiples of 32. Strides in elements: lda of A, ldc of C. Blocked B: each tile's 1 KB is
+ * contiguous, which the tile loads stream from L2 about a third faster than strided rows. */
+static void gemm(int M, int N, int K, const bf16 *A, int lda, const bf16 *B, float *C, int ldc, int accumulate) {
+    const int KB = K / 32;
     for (int i = 0; i < M; i += 32) {
         for (int j = 0; j < N; j += 32) {
             float *c = C + (size_t)i * ldc + j;
@@ -86,13 +88,13 @@ static void gemm(int M, int N, int K, const bf16 *A, int lda, const bf16 *B, int
                 _tile_zero(2);
                 _tile_zero(3);
             }
-            for (int k = 0; k < K; k += 32) {
-                const bf16 *a = A + (size_t)i * lda + k;
-                const bf16 *b = B + (size_t)(k / 2) * ldb + 2 * j;
+            const bf16 *b0 = B + (size_t)(j / 16) * KB * 512, *b1 = b0 + (size_t)KB * 512;
+            for (int kb = 0; kb < KB; kb++) {
+                const bf16 *a = A + (size_t)i * lda + 32 * kb;
                 _tile_loadd(4, a, lda * 2);
                 _tile_loadd(5, a + (size_t)16 * lda, lda * 2);
-                _tile_loadd(6, b, ldb * 2);
-                _tile_loadd(7, b + 32, ldb * 2);
+                _tile_loadd(6, b0 + (size_t)kb * 512, 64);
+                _tile_loadd(7, b1 + (size_t)kb * 512, 64);
                 _tile_dpbf16ps(0, 4, 6);
                 _tile_dpbf16ps(1, 4, 7);
                 _tile_dpbf16ps(2, 5, 6);
@@ -106,32 +108,38 @@ static void gemm(int M, int N, int K, const bf16 *A, int lda, const bf16 *B, int
     }
 }
 
+/* Blocked vnni of a (K, N) matrix M: tile (kb, jb) = rows 32 kb.., columns 16 jb.. is 16 lines
+ * of 32 values, line p holding M[32 kb + 2p][16 jb + t], M[32 kb + 2p + 1][16 jb + t] for
+ * t < 16, at this offset; the pair (2p, 2p + 1) of rows k = 32 kb + 2p is vnni row k / 2. */
+static inline size_t vnni_at(int K, int k2, int jb) {
+    return ((size_t)jb * (K / 32) + k2 / 16) * 512 + (size_t)(k2 % 16) * 32;
+}
+
 static inline __m256i to_bf16(__m512 v) { return (__m256i)_mm512_cvtneps_pbh(v); }
 
 static inline __m512i to_bf16x2(__m512 lo, __m512 hi) {
     return _mm512_inserti64x4(_mm512_castsi256_si512(to_bf16(lo)), to_bf16(hi), 1);
 }
 
-/* out[2 t + s] = (s ? b : a)[t] for t < n (n a multiple of 32): two rows into one vnni row. */
-static void interleave(const bf16 *a, const bf16 *b, bf16 *out, int n) {
+/* Blocked vnni V of row-major bf16 M (K, N), both multiples of 32. */
+static void rows_to_vnni(const bf16 *M, int K, int N, bf16 *V) {
     const __m512i lo = _mm512_set_epi16(47, 15, 46, 14, 45, 13, 44, 12, 43, 11, 42, 10, 41, 9, 40, 8, 39, 7, 38, 6,
                                         37, 5, 36, 4, 35, 3, 34, 2, 33, 1, 32, 0);
     const __m512i hi = _mm512_set_epi16(63, 31, 62, 30, 61, 29, 60, 28, 59, 27, 58, 26, 57, 25, 56, 24, 55, 23,
                                         54, 22, 53, 21, 52, 20, 51, 19, 50, 18, 49, 17, 48, 16);
-    for (int t = 0; t < n; t += 32) {
-        __m512i va = _mm512_loadu_si512(a + t), vb = _mm512_loadu_si512(b + t);
-        _mm512_storeu_si512(out + 2 * t, _mm512_permutex2var_epi16(va, lo, vb));
-        _mm512_storeu_si512(out + 2 * t + 32, _mm512_permutex2var_epi16(va, hi, vb));
+    for (int r = 0; r < K; r += 2) {
+        const bf16 *a = M + (size_t)r * N, *b = a + N;
+        for (int t = 0; t < N; t += 32) {
+            __m512i va = _mm512_loadu_si512(a + t), vb = _mm512_loadu_si512(b + t);
+            _mm512_storeu_si512(V + vnni_at(K, r / 2, t / 16), _mm512_permutex2var_epi16(va, lo, vb));
+            _mm512_storeu_si512(V + vnni_at(K, r / 2, t / 16 + 1), _mm512_permutex2var_epi16(va, hi, vb));
+        }
     }
 }
 
-/* Rows of vnni from row-major bf16 M (rows, n): V[r / 2] = interleave(M[r], M[r + 1]). */
-static void rows_to_vnni(const bf16 *M, int rows, int n, bf16 *V) {
-    for (int r = 0; r < rows; r += 2) interleave(M + (size_t)r * n, M + (size_t)(r + 1) * n, V + (size_t)r * n, n);
-}
-
-/* The block's rows X (rb, K0) as the two operands that reduce over rows: XT = X^T (K0, rb) and
- * XV = vnni of X^T (K0 / 2, 2 rb), which is X read as 32-bit pairs, transposed. */
+/* The block's rows X (rb, K0) as the two operands that reduce over rows: XT = X^T (K0, rb)
+ * row-major and XV = blocked vnni of X^T, whose vnni rows are X read as 32-bit pairs,
+ * transposed. rb a multiple of 16, K0 of 32. */
 static void transpose_rows(const bf16 *X, int rb, int K0, bf16 *XT, bf16 *XV) {
     const int k2 = K0 / 2;
     const __m512i idx = _mm512_mullo_epi32(_mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0),
@@ -140,7 +148,7 @@ static void transpose_rows(const bf16 *X, int rb, int K0, bf16 *XT, bf16 *XV) {
         const int *base = (const int *)(X + (size_t)r * K0);
         for (int c = 0; c < k2; c++) {
             __m512i v = _mm512_i32gather_epi32(idx, base + c, 4); /* X32[r .. r + 15][c] */
-            _mm512_storeu_si512(XV + (size_t)c * 2 * rb + 2 * r, v);
+            _mm512_storeu_si512(XV + vnni_at(K0, c, r / 16), v);
             _mm256_storeu_si256((__m256i *)(XT + (size_t)(2 * c) * rb + r), _mm512_cvtepi32_epi16(v));
             _mm256_storeu_si256((__m256i *)(XT + (size_t)(2 * c + 1) * rb + r),
                                 _mm512_cvtepi32_epi16(_mm512_srli_epi32(v, 16)));
@@ -342,7 +350,7 @@ static void run_member(const critic_call *c, int m, int backward) {
         const int rows = R - r0 < RB ? R - r0 : RB, rb = (rows + 31) / 32 * 32;
         build_rows(c, r0, rows, rb, K0, X);
         /* forward, rows */
-        gemm(rb, H, K0, X, K0, w0v, 2 * H, P, H, 0);
+        gemm(rb, H, K0, X, K0, w0v, P, H, 0);
         for (int i = 1; i <= L; i++) {
             const float *bias = i >= 2 ? BIAS(i - 2) : NULL; /* bias of layer i - 1 */
             if (i == L) {
@@ -357,28 +365,28 @@ static void run_member(const critic_call *c, int m, int backward) {
                 break;
             }
             relu_rows(P, bias, rb, H, Hrow + HB * (i - 1));
-            gemm(rb, H, H, Hrow + HB * (i - 1), H, WV(i - 1), 2 * H, P, H, 0);
+            gemm(rb, H, H, Hrow + HB * (i - 1), H, WV(i - 1), P, H, 0);
         }
         if (!backward) continue;
         transpose_rows(X, rb, K0, XT, XV);
         /* forward, transposed: H_i^T for i < L - 1, the row-reducing operands of dW_{i+1} */
         for (int i = 0; i < L - 1; i++) {
             if (i == 0)
-                gemm(H, rb, K0, w0t, K0, XV, 2 * rb, PT, rb, 0);
+                gemm(H, rb, K0, w0t, K0, XV, PT, rb, 0);
             else
-                gemm(H, rb, H, WT(i - 1), H, VT + HB * (i - 1), 2 * rb, PT, rb, 0);
+                gemm(H, rb, H, WT(i - 1), H, VT + HB * (i - 1), PT, rb, 0);
             relu_cols(PT, i >= 1 ? BIAS(i - 1) : NULL, H, rb, HT + HB * i);
             if (i + 1 < L - 1) rows_to_vnni(HT + HB * i, H, rb, VT + HB * i);
         }
         /* backward: G holds G_i row-major, Gv its vnni over rows */
         for (int i = L - 1; i >= 1; i--) {
             rows_to_vnni(G, rb, H, Gv);
-            gemm(H, H, rb, HT + HB * (i - 1), rb, Gv, 2 * H, c->dw[i - 1] + (size_t)m * HH, H, 1);
-            gemm(rb, H, H, G, H, WTV(i - 1), 2 * H, P, H, 0);
+            gemm(H, H, rb, HT + HB * (i - 1), rb, Gv, c->dw[i - 1] + (size_t)m * HH, H, 1);
+            gemm(rb, H, H, G, H, WTV(i - 1), P, H, 0);
             hidden_rows_backward(P, Hrow + HB * (i - 1), rb, H, G, i >= 2 ? c->db[i - 2] + (size_t)m * H : NULL);
         }
         rows_to_vnni(G, rb, H, Gv);
-        gemm(K0, H, rb, XT, rb, Gv, 2 * H, dw0, H, 1);
+        gemm(K0, H, rb, XT, rb, Gv, dw0, H, 1);
     }
     _tile_release();
     if (backward) {
