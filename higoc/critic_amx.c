@@ -204,40 +204,37 @@ static void output_rows(const float *P, const float *bias, const float *w_out, f
     }
 }
 
-/* Output layer, backward: G[r] = g_q[r] w_out * [P[r] + bias > 0] (bf16, row-major), with
- * dw_out += g_q[r] relu(P[r] + bias) and db += G[r] in fp32. bias and db may be NULL. */
-static void output_rows_backward(const float *P, const float *bias, const float *w_out, const float *gq, int rows,
-                                 int n, bf16 *G, float *dw_out, float *db) {
+/* Output layer, backward: G[r] = g_q[r] w_out * [P[r] + bias > 0], into G (bf16) and/or Gf
+ * (fp32; may be P itself), with dw_out += g_q[r] relu(P[r] + bias) and db += G[r] in fp32.
+ * bias, db, G and Gf may be NULL. Columns outer, so the sums stay in registers. */
+static void output_rows_backward(float *P, const float *bias, const float *w_out, const float *gq, int rows,
+                                 int n, bf16 *G, float *Gf, float *dw_out, float *db) {
     const __m512 zero = _mm512_setzero_ps();
-    for (int r = 0; r < rows; r++) {
-        const float *p = P + (size_t)r * n;
-        const __m512 g = _mm512_set1_ps(gq[r]);
-        bf16 *o = G + (size_t)r * n;
-        for (int j = 0; j < n; j += 32) {
-            __m512 v[2];
-            for (int s = 0; s < 2; s++) {
-                __m512 a = _mm512_loadu_ps(p + j + 16 * s);
-                if (bias) a = _mm512_add_ps(a, _mm512_loadu_ps(bias + j + 16 * s));
-                __mmask16 on = _mm512_cmp_ps_mask(a, zero, _CMP_GT_OQ);
-                __m512 w = _mm512_loadu_ps(w_out + j + 16 * s);
-                v[s] = _mm512_maskz_mul_ps(on, g, w);
-                float *dw = dw_out + j + 16 * s;
-                _mm512_storeu_ps(dw, _mm512_fmadd_ps(g, _mm512_max_ps(a, zero), _mm512_loadu_ps(dw)));
-                if (db) _mm512_storeu_ps(db + j + 16 * s, _mm512_add_ps(_mm512_loadu_ps(db + j + 16 * s), v[s]));
-            }
-            _mm512_storeu_si512(o + j, to_bf16x2(v[0], v[1]));
+    for (int j = 0; j < n; j += 16) {
+        const __m512 w = _mm512_loadu_ps(w_out + j), b = bias ? _mm512_loadu_ps(bias + j) : zero;
+        __m512 dw = zero, dbs = zero;
+        for (int r = 0; r < rows; r++) {
+            const __m512 g = _mm512_set1_ps(gq[r]);
+            __m512 a = _mm512_add_ps(_mm512_loadu_ps(P + (size_t)r * n + j), b);
+            __m512 v = _mm512_maskz_mul_ps(_mm512_cmp_ps_mask(a, zero, _CMP_GT_OQ), g, w);
+            dw = _mm512_fmadd_ps(g, _mm512_max_ps(a, zero), dw);
+            dbs = _mm512_add_ps(dbs, v);
+            if (G) _mm256_storeu_si256((__m256i *)(G + (size_t)r * n + j), to_bf16(v));
+            if (Gf) _mm512_storeu_ps(Gf + (size_t)r * n + j, v);
         }
+        _mm512_storeu_ps(dw_out + j, _mm512_add_ps(_mm512_loadu_ps(dw_out + j), dw));
+        if (db) _mm512_storeu_ps(db + j, _mm512_add_ps(_mm512_loadu_ps(db + j), dbs));
     }
 }
 
 /* Hidden layer, backward: G[r] = P[r] * [H[r] > 0] (bf16, row-major), db += G[r] in fp32 (db may
- * be NULL). P = G_next W^T (rows, n) fp32, H the layer's bf16 output. */
-static void hidden_rows_backward(const float *P, const bf16 *H, int rows, int n, bf16 *G, float *db) {
+ * be NULL); without G, P itself is masked in place. P = G_next W^T (rows, n) fp32, H the
+ * layer's bf16 output. */
+static void hidden_rows_backward(float *P, const bf16 *H, int rows, int n, bf16 *G, float *db) {
     const __m512i zero = _mm512_setzero_si512();
     for (int r = 0; r < rows; r++) {
-        const float *p = P + (size_t)r * n;
+        float *p = P + (size_t)r * n;
         const bf16 *h = H + (size_t)r * n;
-        bf16 *o = G + (size_t)r * n;
         for (int j = 0; j < n; j += 32) {
             /* bf16 relu outputs are >= 0: nonzero bits mean positive */
             __mmask32 on = _mm512_cmpneq_epi16_mask(_mm512_loadu_si512(h + j), zero);
@@ -247,167 +244,216 @@ static void hidden_rows_backward(const float *P, const bf16 *H, int rows, int n,
                 _mm512_storeu_ps(db + j, _mm512_add_ps(_mm512_loadu_ps(db + j), a));
                 _mm512_storeu_ps(db + j + 16, _mm512_add_ps(_mm512_loadu_ps(db + j + 16), b));
             }
-            _mm512_storeu_si512(o + j, to_bf16x2(a, b));
+            if (G) {
+                _mm512_storeu_si512(G + (size_t)r * n + j, to_bf16x2(a, b));
+            } else {
+                _mm512_storeu_ps(p + j, a);
+                _mm512_storeu_ps(p + j + 16, b);
+            }
         }
     }
 }
 
 /* One call: the rows, the fp32 master parameters, and where results go. Row r scores action r
- * against state r / n. Every pointer to per-member data is stacked over the E members. */
+ * against state r / n. Layer 0 comes in two parts: S = x W_state + b0 per state, computed by the
+ * caller (it is B rows, not R), and the action part a W_action, done here in fp32. Every
+ * pointer to per-member data is stacked over the E members. */
 typedef struct {
-    int R, n, ds, da, H, L, E, threads;
-    const bf16 *xs;   /* (R / n, ds) state features */
-    const bf16 *acts; /* (R, da) actions */
-    const float *w_state, *w_action, *b0; /* (E, ds, H), (E, da, H), (E, 1, H) */
-    const float *const *w, *const *b;     /* L - 1 of each: (E, H, H), (E, 1, H) */
-    const float *w_out, *b_out;           /* (E, H, 1), (E, 1, 1) */
-    bf16 *packed;                         /* E * higoc_critic_packed_size(): forward fills, backward reads */
-    float *q;                             /* (E, R), forward */
-    const float *gq;                      /* (E, R), backward */
-    float *dw_state, *dw_action, *db0;    /* backward, same shapes as the parameters */
+    int R, n, B, da, H, L, E, threads;
+    const float *S;                   /* (E, B, H) */
+    const float *acts;                /* (R, da) */
+    const float *w_action;            /* (E, da, H) */
+    const float *const *w, *const *b; /* L - 1 of each: (E, H, H), (E, 1, H) */
+    const float *w_out, *b_out;       /* (E, H, 1), (E, 1, 1) */
+    bf16 *packed;                     /* E * higoc_critic_packed_size(): forward fills, backward reads */
+    float *q;                         /* (E, R), forward */
+    const float *gq;                  /* (E, R), backward */
+    float *dS, *dw_action;            /* (E, B, H), (E, da, H): backward */
     float *const *dw, *const *db;
     float *dw_out;
 } critic_call;
 
-static int k0_of(int ds, int da) { return (ds + da + 1 + 31) / 32 * 32; }
-
-/* bf16 elements of one member's packed weights: W0 | vnni(W0) | W0^T | scratch, each (K0, H),
- * then per hidden layer W | vnni(W) | W^T | vnni(W^T), each (H, H). */
-long higoc_critic_packed_size(int ds, int da, int H, int L) {
-    return 4L * k0_of(ds, da) * H + 4L * (L - 1) * H * H;
-}
-
-static bf16 f2bf(float f) { /* round to nearest even, as the tiles' inputs */
-    return (bf16)_mm_extract_epi16((__m128i)_mm_cvtneps_pbh(_mm_set_ss(f)), 0);
-}
+/* bf16 elements of one member's packed weights: per hidden layer after the first,
+ * W | vnni(W) | W^T | vnni(W^T), each (H, H). */
+long higoc_critic_packed_size(int H, int L) { return 4L * (L - 1) * H * H; }
 
 static void to_bf16_rows(const float *src, size_t count, bf16 *dst) {
-    size_t i = 0;
-    for (; i + 32 <= count; i += 32)
+    for (size_t i = 0; i < count; i += 32) /* count: a multiple of H, so of 32 */
         _mm512_storeu_si512(dst + i, to_bf16x2(_mm512_loadu_ps(src + i), _mm512_loadu_ps(src + i + 16)));
-    for (; i < count; i++) dst[i] = f2bf(src[i]);
 }
 
-/* The member's weights in the layouts the matmuls read (see higoc_critic_packed_size). */
 static void pack_member(const critic_call *c, int m, bf16 *out) {
-    const int K0 = k0_of(c->ds, c->da), H = c->H;
-    const size_t KH = (size_t)K0 * H, HH = (size_t)H * H;
-    bf16 *w0 = out;
-    memset(w0, 0, KH * 2);
-    to_bf16_rows(c->w_state + (size_t)m * c->ds * H, (size_t)c->ds * H, w0);
-    to_bf16_rows(c->w_action + (size_t)m * c->da * H, (size_t)c->da * H, w0 + (size_t)c->ds * H);
-    to_bf16_rows(c->b0 + (size_t)m * H, H, w0 + (size_t)(c->ds + c->da) * H); /* the ones column's row */
-    rows_to_vnni(w0, K0, H, w0 + KH);
-    transpose_rows(w0, K0, H, w0 + 2 * KH, w0 + 3 * KH);
+    const size_t HH = (size_t)c->H * c->H;
     for (int i = 0; i < c->L - 1; i++) {
-        bf16 *wi = out + 4 * KH + 4 * HH * i;
+        bf16 *wi = out + 4 * HH * i;
         to_bf16_rows(c->w[i] + (size_t)m * HH, HH, wi);
-        rows_to_vnni(wi, H, H, wi + HH);
-        transpose_rows(wi, H, H, wi + 2 * HH, wi + 3 * HH);
+        rows_to_vnni(wi, c->H, c->H, wi + HH);
+        transpose_rows(wi, c->H, c->H, wi + 2 * HH, wi + 3 * HH);
     }
 }
 
-/* Rows r0 .. r0 + rows - 1 as X (rb, K0): [x_state(r / n), a_r, 1, 0 ...], zero rows past R. */
-static void build_rows(const critic_call *c, int r0, int rows, int rb, int K0, bf16 *X) {
-    memset(X, 0, (size_t)rb * K0 * 2);
+#define MAX_DA 16 /* actions of up to this many dimensions go through the fast loops below */
+
+/* Layer 0, rows r0 .. r0 + rows - 1 (zero rows past the last, up to rb): S[r / n] + a_r W_action
+ * in fp32, into P as it is (when layer 0 is the last) or into H as relu'd bf16. (Rows outer: the
+ * stores run in order; columns outer, with W_action in registers, measured no faster.) */
+static void layer0_rows(const critic_call *c, int m, int r0, int rows, int rb, float *restrict P,
+                        bf16 *restrict Hout) {
+    const int H = c->H, da = c->da;
+    const float *S = c->S + (size_t)m * c->B * H, *wa = c->w_action + (size_t)m * da * H;
+    const __m512 zero = _mm512_setzero_ps();
+    for (int r = 0; r < rb; r++) {
+        if (r >= rows) {
+            if (P) memset(P + (size_t)r * H, 0, (size_t)H * 4);
+            if (Hout) memset(Hout + (size_t)r * H, 0, (size_t)H * 2);
+            continue;
+        }
+        const float *s = S + (size_t)((r0 + r) / c->n) * H, *a = c->acts + (size_t)(r0 + r) * da;
+        for (int j = 0; j < H; j += 16) {
+            __m512 v = _mm512_loadu_ps(s + j);
+            for (int d = 0; d < da; d++) v = _mm512_fmadd_ps(_mm512_set1_ps(a[d]), _mm512_loadu_ps(wa + (size_t)d * H + j), v);
+            if (P) _mm512_storeu_ps(P + (size_t)r * H + j, v);
+            if (Hout) _mm256_storeu_si256((__m256i *)(Hout + (size_t)r * H + j), to_bf16(_mm512_max_ps(v, zero)));
+        }
+    }
+}
+
+/* The same, transposed and relu'd: HT[j][r] (H, rb) bf16, from ST = S^T (H, B) of the member and
+ * the block's actions transposed, aT (da, rb). Sixteen consecutive rows see at most sixteen
+ * consecutive states, so each lane's S value is a permute of one load. */
+static void layer0_cols(const critic_call *c, int m, int r0, int rows, int rb, const float *ST, const float *aT,
+                        bf16 *restrict HT) {
+    const int H = c->H, da = c->da, B = c->B;
+    const float *wa = c->w_action + (size_t)m * da * H;
+    const __m512 zero = _mm512_setzero_ps();
+    for (int r = 0; r < rb; r += 16) {
+        int st[16];
+        for (int t = 0; t < 16; t++) {
+            int row = r0 + r + t < r0 + rows ? r0 + r + t : r0 + rows - 1; /* padding: any real row */
+            st[t] = row / c->n;
+        }
+        const int base = st[0];
+        const __m512i idx = _mm512_sub_epi32(_mm512_loadu_si512(st), _mm512_set1_epi32(base));
+        const __mmask16 in = (__mmask16)(B - base >= 16 ? 0xFFFF : (1u << (B - base)) - 1);
+        __m512 a[MAX_DA];
+        for (int d = 0; d < da; d++) a[d] = _mm512_loadu_ps(aT + (size_t)d * rb + r);
+        for (int j = 0; j < H; j++) {
+            __m512 v = _mm512_permutexvar_ps(idx, _mm512_maskz_loadu_ps(in, ST + (size_t)j * B + base));
+            for (int d = 0; d < da; d++) v = _mm512_fmadd_ps(a[d], _mm512_set1_ps(wa[(size_t)d * H + j]), v);
+            _mm256_storeu_si256((__m256i *)(HT + (size_t)j * rb + r), to_bf16(_mm512_max_ps(v, zero)));
+        }
+    }
+}
+
+/* Layer 0, backward, from G0 (rows, H) fp32: dS[r / n] += G0[r], dW_action += a_r^T G0[r]. */
+static void layer0_backward(const critic_call *c, int m, int r0, int rows, const float *G0) {
+    const int H = c->H, da = c->da;
+    float *dS = c->dS + (size_t)m * c->B * H, *dwa = c->dw_action + (size_t)m * da * H;
     for (int r = 0; r < rows; r++) {
-        bf16 *x = X + (size_t)r * K0;
-        memcpy(x, c->xs + (size_t)((r0 + r) / c->n) * c->ds, (size_t)c->ds * 2);
-        memcpy(x + c->ds, c->acts + (size_t)(r0 + r) * c->da, (size_t)c->da * 2);
-        x[c->ds + c->da] = 0x3F80; /* 1.0 */
+        const float *g = G0 + (size_t)r * H, *a = c->acts + (size_t)(r0 + r) * da;
+        float *ds = dS + (size_t)((r0 + r) / c->n) * H;
+        for (int j = 0; j < H; j += 16) {
+            __m512 v = _mm512_loadu_ps(g + j);
+            _mm512_storeu_ps(ds + j, _mm512_add_ps(_mm512_loadu_ps(ds + j), v));
+            for (int d = 0; d < da; d++) {
+                float *w = dwa + (size_t)d * H + j;
+                _mm512_storeu_ps(w, _mm512_fmadd_ps(_mm512_set1_ps(a[d]), v, _mm512_loadu_ps(w)));
+            }
+        }
     }
 }
 
 static void run_member(const critic_call *c, int m, int backward) {
-    const int R = c->R, K0 = k0_of(c->ds, c->da), H = c->H, L = c->L;
-    const size_t HH = (size_t)H * H, HB = (size_t)H * RB, KH = (size_t)K0 * H, XB = (size_t)K0 * RB;
+    const int R = c->R, H = c->H, L = c->L, B = c->B, da = c->da;
+    const size_t HH = (size_t)H * H, HB = (size_t)H * RB;
     const int nh = L > 1 ? L - 1 : 1;
-    const bf16 *pk = c->packed + (size_t)higoc_critic_packed_size(c->ds, c->da, H, L) * m;
-    const bf16 *w0v = pk + KH, *w0t = pk + 2 * KH;
-#define WV(i) (pk + 4 * KH + 4 * HH * (i) + HH)      /* vnni of hidden layer i + 1 */
-#define WT(i) (pk + 4 * KH + 4 * HH * (i) + 2 * HH)  /* its transpose */
-#define WTV(i) (pk + 4 * KH + 4 * HH * (i) + 3 * HH) /* vnni of its transpose */
-#define BIAS(i) (c->b[i] + (size_t)m * H)            /* bias of hidden layer i + 1 */
-    /* P (RB, H) | PT (H, RB) fp32; Hrow, HT, VT (vnni of H^T) for L - 1 layers, G, Gv (RB, H) bf16;
-     * X, XT, XV (RB, K0) bf16; dW0 (K0, H), q and gq of a block fp32 */
+    const bf16 *pk = c->packed + (size_t)higoc_critic_packed_size(H, L) * m;
+#define WV(i) (pk + 4 * HH * (i) + HH)      /* vnni of hidden layer i + 1 */
+#define WT(i) (pk + 4 * HH * (i) + 2 * HH)  /* its transpose */
+#define WTV(i) (pk + 4 * HH * (i) + 3 * HH) /* vnni of its transpose */
+#define BIAS(i) (c->b[i] + (size_t)m * H)   /* bias of hidden layer i + 1 */
+    /* P (RB, H) | PT (H, RB) fp32; Hrow, HT, VT (vnni of H^T) for L - 1 layers, G, Gv (RB, H)
+     * bf16; q, gq and aT of a block, S^T (H, B) fp32 */
     float *P = aligned_alloc(64, HB * 4), *PT = aligned_alloc(64, HB * 4);
-    float *dw0 = aligned_alloc(64, KH * 4), *qb = aligned_alloc(64, RB * 4 * 2), *gb = qb + RB;
-    bf16 *buf = aligned_alloc(64, HB * 2 * (3 * nh + 2) + XB * 2 * 3);
+    float *qb = aligned_alloc(64, (size_t)RB * 4 * (2 + da)), *gb = qb + RB, *aT = gb + RB;
+    float *ST = backward && L > 1 ? aligned_alloc(64, ((size_t)H * B * 4 + 63) / 64 * 64) : NULL;
+    bf16 *buf = aligned_alloc(64, HB * 2 * (3 * nh + 2));
     bf16 *Hrow = buf, *HT = buf + HB * nh, *VT = buf + 2 * HB * nh, *G = buf + 3 * HB * nh, *Gv = G + HB;
-    bf16 *X = Gv + HB, *XT = X + XB, *XV = XT + XB;
     float *dwo = c->dw_out + (size_t)m * H;
     float *db_last = L > 1 ? c->db[L - 2] + (size_t)m * H : NULL;
     tiles_on();
     if (backward) {
-        memset(dw0, 0, KH * 4);
+        memset(c->dS + (size_t)m * B * H, 0, (size_t)B * H * 4);
+        memset(c->dw_action + (size_t)m * da * H, 0, (size_t)da * H * 4);
         for (int i = 0; i < L - 1; i++) {
             memset(c->dw[i] + (size_t)m * HH, 0, HH * 4);
             memset(c->db[i] + (size_t)m * H, 0, (size_t)H * 4);
         }
         memset(dwo, 0, (size_t)H * 4);
+        if (ST) {
+            const float *S = c->S + (size_t)m * B * H;
+            for (int st = 0; st < B; st++)
+                for (int j = 0; j < H; j++) ST[(size_t)j * B + st] = S[(size_t)st * H + j];
+        }
     }
     for (int r0 = 0; r0 < R; r0 += RB) {
         const int rows = R - r0 < RB ? R - r0 : RB, rb = (rows + 31) / 32 * 32;
-        build_rows(c, r0, rows, rb, K0, X);
         /* forward, rows */
-        gemm(rb, H, K0, X, K0, w0v, P, H, 0);
-        for (int i = 1; i <= L; i++) {
-            const float *bias = i >= 2 ? BIAS(i - 2) : NULL; /* bias of layer i - 1 */
-            if (i == L) {
-                if (backward) {
-                    memset(gb, 0, RB * 4);
-                    memcpy(gb, c->gq + (size_t)m * R + r0, (size_t)rows * 4);
-                    output_rows_backward(P, bias, c->w_out + (size_t)m * H, gb, rb, H, G, dwo, db_last);
-                } else {
-                    output_rows(P, bias, c->w_out + (size_t)m * H, c->b_out[m], rb, H, qb);
-                    memcpy(c->q + (size_t)m * R + r0, qb, (size_t)rows * 4);
-                }
-                break;
-            }
-            relu_rows(P, bias, rb, H, Hrow + HB * (i - 1));
+        layer0_rows(c, m, r0, rows, rb, L > 1 ? NULL : P, L > 1 ? Hrow : NULL); /* H_0, or P_0 if last */
+        for (int i = 1; i < L; i++) { /* hidden layer i: P = H_{i-1} W_i, then H_i unless it is the last */
             gemm(rb, H, H, Hrow + HB * (i - 1), H, WV(i - 1), P, H, 0);
+            if (i < L - 1) relu_rows(P, BIAS(i - 1), rb, H, Hrow + HB * i);
+        }
+        const float *bias = L > 1 ? BIAS(L - 2) : NULL; /* the last layer's, P holding its pre-bias sum */
+        if (backward) {
+            memset(gb, 0, RB * 4);
+            memcpy(gb, c->gq + (size_t)m * R + r0, (size_t)rows * 4);
+            output_rows_backward(P, bias, c->w_out + (size_t)m * H, gb, rb, H, L > 1 ? G : NULL, L > 1 ? NULL : P,
+                                 dwo, db_last);
+        } else {
+            output_rows(P, bias, c->w_out + (size_t)m * H, c->b_out[m], rows, H, qb);
+            memcpy(c->q + (size_t)m * R + r0, qb, (size_t)rows * 4);
         }
         if (!backward) continue;
-        transpose_rows(X, rb, K0, XT, XV);
         /* forward, transposed: H_i^T for i < L - 1, the row-reducing operands of dW_{i+1} */
+        if (L > 1) {
+            for (int d = 0; d < da; d++)
+                for (int r = 0; r < rb; r++) aT[(size_t)d * rb + r] = r < rows ? c->acts[(size_t)(r0 + r) * da + d] : 0.0f;
+        }
         for (int i = 0; i < L - 1; i++) {
-            if (i == 0)
-                gemm(H, rb, K0, w0t, K0, XV, PT, rb, 0);
-            else
+            if (i == 0) {
+                layer0_cols(c, m, r0, rows, rb, ST, aT, HT);
+            } else {
                 gemm(H, rb, H, WT(i - 1), H, VT + HB * (i - 1), PT, rb, 0);
-            relu_cols(PT, i >= 1 ? BIAS(i - 1) : NULL, H, rb, HT + HB * i);
+                relu_cols(PT, BIAS(i - 1), H, rb, HT + HB * i);
+            }
             if (i + 1 < L - 1) rows_to_vnni(HT + HB * i, H, rb, VT + HB * i);
         }
-        /* backward: G holds G_i row-major, Gv its vnni over rows */
+        /* backward: G holds G_i row-major, Gv its vnni over rows; G_0 ends in P, fp32 */
         for (int i = L - 1; i >= 1; i--) {
             rows_to_vnni(G, rb, H, Gv);
             gemm(H, H, rb, HT + HB * (i - 1), rb, Gv, c->dw[i - 1] + (size_t)m * HH, H, 1);
             gemm(rb, H, H, G, H, WTV(i - 1), P, H, 0);
-            hidden_rows_backward(P, Hrow + HB * (i - 1), rb, H, G, i >= 2 ? c->db[i - 2] + (size_t)m * H : NULL);
+            hidden_rows_backward(P, Hrow + HB * (i - 1), rb, H, i >= 2 ? G : NULL,
+                                 i >= 2 ? c->db[i - 2] + (size_t)m * H : NULL);
         }
-        rows_to_vnni(G, rb, H, Gv);
-        gemm(K0, H, rb, XT, rb, Gv, dw0, H, 1);
+        layer0_backward(c, m, r0, rows, P);
     }
     _tile_release();
-    if (backward) {
-        memcpy(c->dw_state + (size_t)m * c->ds * H, dw0, (size_t)c->ds * H * 4);
-        memcpy(c->dw_action + (size_t)m * c->da * H, dw0 + (size_t)c->ds * H, (size_t)c->da * H * 4);
-        memcpy(c->db0 + (size_t)m * H, dw0 + (size_t)(c->ds + c->da) * H, (size_t)H * 4);
-    }
 #undef WV
 #undef WT
 #undef WTV
 #undef BIAS
     free(P);
     free(PT);
-    free(dw0);
     free(qb);
+    free(ST);
     free(buf);
 }
 
 static int valid(const critic_call *c) {
-    return c->H % 32 == 0 && c->H > 0 && c->L >= 1 && c->E >= 1 && c->n >= 1 && c->R >= 1 && c->R % c->n == 0 &&
-           c->ds >= 0 && c->da >= 0;
+    return c->H % 32 == 0 && c->H > 0 && c->L >= 1 && c->E >= 1 && c->n >= 1 && c->R >= 1 && c->R == c->B * c->n &&
+           c->da >= 0 && c->da <= MAX_DA;
 }
 
 /* Each member on its own thread of min(threads, E). OpenMP here is torch's own libgomp (same
@@ -415,7 +461,7 @@ static int valid(const critic_call *c) {
 int higoc_critic_forward(const critic_call *c) {
     if (!valid(c)) return -1;
     const int T = c->threads < 1 ? 1 : (c->threads > c->E ? c->E : c->threads);
-    const long size = higoc_critic_packed_size(c->ds, c->da, c->H, c->L);
+    const long size = higoc_critic_packed_size(c->H, c->L);
 #pragma omp parallel for num_threads(T) schedule(static)
     for (int m = 0; m < c->E; m++) {
         pack_member(c, m, c->packed + size * m);

@@ -356,10 +356,12 @@ class EnsembleCritic(nn.Module):
         b, n, _ = actions.shape
         dtype = compute_dtype_now(x)
         hidden = [t for pair in zip(self.weights, self.biases, strict=True) for t in pair]
-        if dtype == torch.bfloat16 and critic_amx.available(self.b0.shape[-1], self.ensemble):
-            # bf16 on a CPU with AMX: higoc/critic_amx.c assembles the rows itself
-            q = critic_amx.AmxManyActions.apply(x, actions.reshape(b * n, -1), self.w_state, self.w_action, self.b0,
-                                                self.w_out, self.b_out, *hidden)
+        if dtype == torch.bfloat16 and critic_amx.available(self.b0.shape[-1], self.ensemble, actions.shape[-1]):
+            # bf16 on a CPU with AMX: higoc/critic_amx.c, given layer 0's state part (B rows, fp32)
+            with torch.autocast("cpu", enabled=False):
+                s = torch.baddbmm(self.b0, x.float().unsqueeze(0).expand(self.ensemble, *x.shape), self.w_state)
+                q = critic_amx.AmxManyActions.apply(s, actions.reshape(b * n, -1), self.w_action, self.w_out,
+                                                    self.b_out, *hidden)
             return q.view(self.ensemble, b, n)
         with torch.autocast("cpu", enabled=False):
             ones = torch.ones((b, n, 1), dtype=dtype)

@@ -33,7 +33,8 @@ def _run(fn: type[torch.autograd.Function], c: EnsembleCritic, x: Tensor, a: Ten
          dtype: torch.dtype) -> tuple[Tensor, list[Tensor]]:
     hidden = [t for pair in zip(c.weights, c.biases, strict=True) for t in pair]
     if fn is AmxManyActions:
-        q = fn.apply(x, a.reshape(-1, a.shape[-1]), c.w_state, c.w_action, c.b0, c.w_out, c.b_out, *hidden)
+        s = torch.baddbmm(c.b0, x.unsqueeze(0).expand(2, *x.shape), c.w_state)
+        q = fn.apply(s, a.reshape(-1, a.shape[-1]), c.w_action, c.w_out, c.b_out, *hidden)
     else:
         q = fn.apply(_rows(x, a, dtype), x.shape[-1], c.w_state, c.w_action, c.b0, c.w_out, c.b_out, *hidden)
     grads = torch.autograd.grad((q * gq.reshape(q.shape)).sum(), list(c.parameters()))
@@ -83,7 +84,8 @@ def test_the_comparison_catches_a_slip(slip: str) -> None:
         w = w.detach().transpose(1, 2).contiguous().requires_grad_(True)
     else:
         x = x.flip(0)
-    q = AmxManyActions.apply(x, a.reshape(-1, 2), c.w_state, c.w_action, c.b0, c.w_out, c.b_out, w, bias)
+    s = torch.baddbmm(c.b0, x.unsqueeze(0).expand(2, *x.shape), c.w_state)
+    q = AmxManyActions.apply(s, a.reshape(-1, 2), c.w_action, c.w_out, c.b_out, w, bias)
     grads = torch.autograd.grad((q * gq).sum(), [c.w_state, c.w_action, c.b0, c.w_out])
     assert _rel(q.detach(), q32) > 0.05
     assert max(_rel(g, r) for g, r in zip(grads, g32[:4], strict=True)) > 0.1
