@@ -14,7 +14,9 @@ Each rate is also given per CPU second (``*_steps_per_cpu_s``, ``cql_speedup_vs_
 with --threads 1 that is the work per step, which load from other processes barely changes.
 
 Ours is measured goal-conditioned (the HiGoC low level, the figure the target is set on:
-critic input 2 * obs_dim + 1) and flat (d3rlpy's own input), each in float32 and bfloat16.
+critic input 2 * obs_dim + 1) and flat (d3rlpy's own input), each in float32 and bfloat16, and,
+where the AMX kernel of the critic runs (higoc/critic_amx.c), goal-conditioned bf16 once more
+with it turned off (``higoc_onednn_*``), the path of machines without it.
 Prints one line per figure and, last, one JSON object.
 """
 
@@ -114,7 +116,19 @@ class SampledBatches:
 
 
 def our_steps_per_s(obs_dim: int, act_dim: int, goal_conditioned: bool, compute_dtype: str, steps: int,
-                    warmup: int, seconds: float, seed: int = 0) -> dict[str, Any]:
+                    warmup: int, seconds: float, seed: int = 0, kernel: bool = True) -> dict[str, Any]:
+    """Our CQL's steps/s; kernel=False runs bf16's critic on oneDNN instead of higoc/critic_amx.c."""
+    from higoc import critic_amx
+
+    before = critic_amx.use_kernel(kernel)
+    try:
+        return _our_steps_per_s(obs_dim, act_dim, goal_conditioned, compute_dtype, steps, warmup, seconds, seed)
+    finally:
+        critic_amx.use_kernel(before)
+
+
+def _our_steps_per_s(obs_dim: int, act_dim: int, goal_conditioned: bool, compute_dtype: str, steps: int,
+                     warmup: int, seconds: float, seed: int) -> dict[str, Any]:
     import torch
 
     from higoc.config import PolicySettings
@@ -179,10 +193,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         out["d3rlpy"] = f"not available: {D3RLPY_VENV} absent (bash bench/setup_d3rlpy.sh builds it)"
         print(f"d3rlpy side skipped: {out['d3rlpy']}", file=sys.stderr)
 
-    variants = [("higoc", True, "bfloat16"), ("higoc", True, "float32"),
-                ("cql", False, "bfloat16"), ("cql", False, "float32")]
+    from higoc import critic_amx
+
+    kernel = critic_amx.why_not()
+    out["critic_kernel"] = "higoc/critic_amx.c (AMX)" if kernel is None else f"oneDNN (the AMX kernel: {kernel})"
+    # (name, goal-conditioned, dtype, AMX kernel); the kernel-off variant only where it is on
+    variants = [("higoc", True, "bfloat16", True), ("higoc", True, "float32", True),
+                ("cql", False, "bfloat16", True), ("cql", False, "float32", True)]
+    if kernel is None:
+        variants.append(("higoc_onednn", True, "bfloat16", False))
     if args.small:
-        variants = variants[:2]
+        variants = variants[:2] + variants[4:]
     best: dict[str, float] = {}
     per_round: dict[str, list[float]] = {}
 
@@ -200,8 +221,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             ref = d3rlpy_steps_per_s(python, obs_dim, act_dim, args.threads, ref_steps, warmup, args.seconds)
             out["d3rlpy_version"] = ref["d3rlpy_version"]
             record("d3rlpy_cql_", ref)
-        for algo, gc, dtype in variants:
-            r = our_steps_per_s(obs_dim, act_dim, gc, dtype, our_steps, warmup, args.seconds)
+        for algo, gc, dtype, use in variants:
+            r = our_steps_per_s(obs_dim, act_dim, gc, dtype, our_steps, warmup, args.seconds, kernel=use)
             record(f"{algo}_{'bf16' if dtype == 'bfloat16' else 'fp32'}_", r)
 
     for key, value in best.items():
@@ -220,6 +241,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         # even when other processes load the cores (wall-clock rates then swing with the load)
         out["cql_speedup_vs_d3rlpy_cpu"] = round(
             out["higoc_bf16_steps_per_cpu_s"] / out["d3rlpy_cql_steps_per_cpu_s"], 2)
+        if "higoc_onednn_bf16_steps_per_s" in out:
+            out["cql_onednn_speedup_vs_d3rlpy"] = round(out["higoc_onednn_bf16_steps_per_s"] / ref_rate, 2)
         print(f"speedup vs d3rlpy (goal-conditioned, bf16): {out['cql_speedup_vs_d3rlpy']}x", file=sys.stderr)
     print(json.dumps(out))
     return out

@@ -292,7 +292,7 @@ static void pack_member(const critic_call *c, int m, bf16 *out) {
     }
 }
 
-#define MAX_DA 16 /* actions of up to this many dimensions go through the fast loops below */
+#define MAX_DA 16 /* the most action dimensions taken (MAX_ACTION_DIM of critic_amx.py) */
 
 /* Layer 0, rows r0 .. r0 + rows - 1 (zero rows past the last, up to rb): S[r / n] + a_r W_action
  * in fp32, into P as it is (when layer 0 is the last) or into H as relu'd bf16. (Rows outer: the

@@ -35,6 +35,7 @@ class _Call(ctypes.Structure):
 
 _lib: ctypes.CDLL | None = None
 _tried = False
+_enabled = True
 
 
 def _library() -> ctypes.CDLL | None:
@@ -58,7 +59,16 @@ MAX_ACTION_DIM = 16  # MAX_DA of the C file
 def available(hidden_dim: int, ensemble: int, action_dim: int) -> bool:
     """Whether the kernel runs here for a critic of this width (a multiple of 32) and actions of
     this many dimensions."""
-    return hidden_dim % 32 == 0 and ensemble >= 1 and action_dim <= MAX_ACTION_DIM and _library() is not None
+    return (_enabled and hidden_dim % 32 == 0 and ensemble >= 1 and action_dim <= MAX_ACTION_DIM
+            and _library() is not None)
+
+
+def use_kernel(enabled: bool) -> bool:
+    """Turn the kernel on or off in this process (benchmarks' A/B within one run); returns the
+    previous setting. HIGOC_NATIVE=0 turns it off for good."""
+    global _enabled
+    before, _enabled = _enabled, enabled
+    return before
 
 
 def why_not() -> str | None:

@@ -122,10 +122,21 @@ def test_critic_dispatch_follows_what_runs_here() -> None:
         assert "EnsembleManyActions" in name and critic_amx.why_not()
     fn32 = c(x, a).grad_fn
     assert fn32 is not None and "EnsembleManyActions" in type(fn32.next_functions[0][0]).__name__
-    c_odd = EnsembleCritic(8, 2, 48, 2)  # a width the kernel does not take
-    with torch.autocast("cpu", dtype=torch.bfloat16):
-        fn48 = c_odd(x, a).grad_fn
-    assert fn48 is not None and "EnsembleManyActions" in type(fn48.next_functions[0][0]).__name__
+    def path(critic: EnsembleCritic, actions: Tensor) -> str:
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            f = critic(x, actions).grad_fn
+        assert f is not None
+        return type(f.next_functions[0][0]).__name__
+
+    assert "EnsembleManyActions" in path(EnsembleCritic(8, 2, 48, 2), a)  # a width it does not take
+    wide = torch.rand(3, 31, critic_amx.MAX_ACTION_DIM + 1)  # more action dimensions than it takes
+    assert "EnsembleManyActions" in path(EnsembleCritic(8, wide.shape[-1], 64, 2), wide)
+    before = critic_amx.use_kernel(False)  # switched off in this process (benchmarks' A/B)
+    try:
+        assert "EnsembleManyActions" in path(c, a)
+    finally:
+        critic_amx.use_kernel(before)
+    assert ("AmxManyActions" if HERE_HAS_AMX else "EnsembleManyActions") in path(c, a)
 
 
 def test_builder_caches_by_source_and_reports_failures(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -44,6 +44,11 @@ def test_small_run_writes_results(tmp_path: Path) -> None:
         assert entry["status"] == ("ok" if script_exists else "not available"), (name, entry)
     cql = results["measurements"]["cql_compare"]["result"]
     assert cql["higoc_bf16_steps_per_s"] > 0 and cql["hidden"] == "2x256" and cql["batch_size"] == 256
+    # which critic path the bf16 figure ran, and where the AMX kernel runs, the other path too
+    if cql["critic_kernel"].startswith("higoc/critic_amx.c"):
+        assert cql["higoc_onednn_bf16_steps_per_s"] > 0
+    else:
+        assert cql["critic_kernel"].startswith("oneDNN") and "higoc_onednn_bf16_steps_per_s" not in cql
     if d3rlpy_python() is None:
         # the tiny run does not build d3rlpy's venv (the full `make bench` does): it must say so
         assert "not available" in cql["d3rlpy"] and "d3rlpy" in proc.stdout
