@@ -39,7 +39,9 @@
 #include <sys/syscall.h>
 #include <unistd.h>
 
+#ifndef RB
 #define RB 128 /* rows per block: a block's buffers are about 0.5 MB at H = 256 */
+#endif
 
 typedef uint16_t bf16;
 
@@ -363,7 +365,8 @@ static void layer0_backward(const critic_call *c, int m, int r0, int rows, const
     }
 }
 
-static void run_member(const critic_call *c, int m, int backward) {
+/* 0, or -2 when its scratch memory could not be had (nothing written then). */
+static int run_member(const critic_call *c, int m, int backward) {
     const int R = c->R, H = c->H, L = c->L, B = c->B, da = c->da;
     const size_t HH = (size_t)H * H, HB = (size_t)H * RB;
     const int nh = L > 1 ? L - 1 : 1;
@@ -374,13 +377,21 @@ static void run_member(const critic_call *c, int m, int backward) {
 #define BIAS(i) (c->b[i] + (size_t)m * H)   /* bias of hidden layer i + 1 */
     /* P (RB, H) | PT (H, RB) fp32; Hrow, HT, VT (vnni of H^T) for L - 1 layers, G, Gv (RB, H)
      * bf16; q, gq and aT of a block, S^T (H, B) fp32 */
-    float *P = aligned_alloc(64, HB * 4), *PT = aligned_alloc(64, HB * 4);
+    float *P = aligned_alloc(64, HB * 4), *PT = L > 2 && backward ? aligned_alloc(64, HB * 4) : NULL;
     float *qb = aligned_alloc(64, (size_t)RB * 4 * (2 + da)), *gb = qb + RB, *aT = gb + RB;
     float *ST = backward && L > 1 ? aligned_alloc(64, ((size_t)H * B * 4 + 63) / 64 * 64) : NULL;
     bf16 *buf = aligned_alloc(64, HB * 2 * (3 * nh + 2));
+    if (!P || (L > 2 && backward && !PT) || !qb || (backward && L > 1 && !ST) || !buf) {
+        free(P);
+        free(PT);
+        free(qb);
+        free(ST);
+        free(buf);
+        return -2;
+    }
     bf16 *Hrow = buf, *HT = buf + HB * nh, *VT = buf + 2 * HB * nh, *G = buf + 3 * HB * nh, *Gv = G + HB;
-    float *dwo = c->dw_out + (size_t)m * H;
-    float *db_last = L > 1 ? c->db[L - 2] + (size_t)m * H : NULL;
+    float *dwo = backward ? c->dw_out + (size_t)m * H : NULL;
+    float *db_last = backward && L > 1 ? c->db[L - 2] + (size_t)m * H : NULL;
     tiles_on();
     if (backward) {
         memset(c->dS + (size_t)m * B * H, 0, (size_t)B * H * 4);
@@ -449,6 +460,7 @@ static void run_member(const critic_call *c, int m, int backward) {
     free(qb);
     free(ST);
     free(buf);
+    return 0;
 }
 
 static int valid(const critic_call *c) {
@@ -456,25 +468,32 @@ static int valid(const critic_call *c) {
            c->da >= 0 && c->da <= MAX_DA;
 }
 
-/* Each member on its own thread of min(threads, E). OpenMP here is torch's own libgomp (same
+/* Each member on its own thread of min(threads, E); 0, -1 for a call it does not take, -2 out
+ * of memory. OpenMP here is torch's own libgomp (same
  * soname, loaded first), so they run on torch's intra-op pool instead of competing with it. */
 int higoc_critic_forward(const critic_call *c) {
     if (!valid(c)) return -1;
     const int T = c->threads < 1 ? 1 : (c->threads > c->E ? c->E : c->threads);
     const long size = higoc_critic_packed_size(c->H, c->L);
-#pragma omp parallel for num_threads(T) schedule(static)
+    int rc = 0;
+#pragma omp parallel for num_threads(T) schedule(static) reduction(min : rc)
     for (int m = 0; m < c->E; m++) {
         pack_member(c, m, c->packed + size * m);
-        run_member(c, m, 0);
+        const int r = run_member(c, m, 0);
+        if (r < rc) rc = r;
     }
-    return 0;
+    return rc;
 }
 
 /* Needs the forward's c->packed, for the same parameters. */
 int higoc_critic_backward(const critic_call *c) {
     if (!valid(c)) return -1;
     const int T = c->threads < 1 ? 1 : (c->threads > c->E ? c->E : c->threads);
-#pragma omp parallel for num_threads(T) schedule(static)
-    for (int m = 0; m < c->E; m++) run_member(c, m, 1);
-    return 0;
+    int rc = 0;
+#pragma omp parallel for num_threads(T) schedule(static) reduction(min : rc)
+    for (int m = 0; m < c->E; m++) {
+        const int r = run_member(c, m, 1);
+        if (r < rc) rc = r;
+    }
+    return rc;
 }
