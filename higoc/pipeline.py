@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from higoc import critic_amx
 from higoc.agents import FlatAgent, HierarchicalAgent, IrisAgent, goal_value_fn
 from higoc.atomic import write_atomic, write_json_atomic
 from higoc.config import ExperimentConfig
@@ -142,6 +143,15 @@ def _flat_batch(b: TransitionBatch) -> TrainBatch:
     return TrainBatch.from_numpy(b.observations, b.actions, b.next_observations, b.rewards, b.dones)
 
 
+def critic_path(compute_dtype: str, hidden_dim: int, act_dim: int) -> str:
+    """Which code computes the CQL critic over its sampled actions in training, recorded in the
+    policy checkpoint: bf16 results from the AMX kernel and from oneDNN agree in distribution,
+    not bit for bit, and a sweep on mixed machines may hold both."""
+    if compute_dtype == "bfloat16" and critic_amx.available(hidden_dim, 2, act_dim):
+        return "bfloat16, higoc/critic_amx.c"
+    return f"{compute_dtype}, pytorch"
+
+
 def build_policy(cfg: ExperimentConfig, dataset_path: Path, goal_model_path: Path | None, out_path: Path,
                  on_metric: MetricSink | None = None, progress: bool = False) -> None:
     """Alg. 1 second loop (higoc), flat CQL (cql), or flat CQL on r_env + GCBC (iris)."""
@@ -154,7 +164,8 @@ def build_policy(cfg: ExperimentConfig, dataset_path: Path, goal_model_path: Pat
     normalizer = Normalizer.from_data(ds.observations)
     rng = np.random.default_rng(cfg.seed)
     ckpt: dict[str, Any] = {"kind": "policy", "format": CHECKPOINT_FORMAT, "algo": cfg.algo,
-                            "task": cfg.task, "policy_key": cfg.policy_key()}
+                            "task": cfg.task, "policy_key": cfg.policy_key(),
+                            "critic_path": critic_path(settings.compute_dtype, settings.hidden_dim, act_dim)}
     if cfg.algo == "higoc":
         assert cfg.goal_period is not None
         perturb = None

@@ -77,8 +77,10 @@ def test_fit_save_load_act(variant: str, dataset_path: Path, tmp_path: Path) -> 
     steps = sorted({s for n, s, _ in metrics if n == "critic/td_loss"})
     assert steps == [5, 10, 12]  # every metrics_every steps and at the end
     assert all(np.isfinite(v) for _, _, v in metrics)
-    # weights_only loading is the contract
-    torch.load(pol_path, weights_only=True)
+    # weights_only loading is the contract; the checkpoint says which code trained its critic
+    ckpt = torch.load(pol_path, weights_only=True)
+    assert ckpt["critic_path"] == pipeline.critic_path(cfg.policy.compute_dtype, cfg.policy.hidden_dim, 2)
+    assert ckpt["critic_path"].startswith(cfg.policy.compute_dtype)
 
     obs = np.random.default_rng(0).normal(size=(9, 6)).astype(np.float32)
     a1 = _rollout_actions(pipeline.load_agent(cfg, gm_path, pol_path), obs)

@@ -139,6 +139,15 @@ def test_critic_dispatch_follows_what_runs_here() -> None:
     assert ("AmxManyActions" if HERE_HAS_AMX else "EnsembleManyActions") in path(c, a)
 
 
+def test_policy_checkpoints_name_the_critic_path() -> None:
+    from higoc.pipeline import critic_path
+
+    assert critic_path("float32", 128, 2) == "float32, pytorch"
+    expected = "bfloat16, higoc/critic_amx.c" if HERE_HAS_AMX else "bfloat16, pytorch"
+    assert critic_path("bfloat16", 128, 2) == expected
+    assert critic_path("bfloat16", 100, 2) == "bfloat16, pytorch"  # a width the kernel does not take
+
+
 def test_builder_caches_by_source_and_reports_failures(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     if native.shutil.which("gcc") is None and native.shutil.which("cc") is None:
         with pytest.raises(RuntimeError, match="no C compiler"):
