@@ -148,6 +148,16 @@ def test_policy_checkpoints_name_the_critic_path() -> None:
     assert critic_path("bfloat16", 100, 2) == "bfloat16, pytorch"  # a width the kernel does not take
 
 
+def test_kernel_source_compiles_without_warnings(tmp_path: Path) -> None:
+    cc = native.shutil.which("gcc") or native.shutil.which("cc")
+    if cc is None:  # then nothing can have built the kernel here
+        assert not HERE_HAS_AMX
+        return
+    proc = native.subprocess.run([cc, *native.FLAGS, "-Werror", "-o", str(tmp_path / "k.so"),
+                                  str(native.HERE / "critic_amx.c")], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+
+
 def test_builder_caches_by_source_and_reports_failures(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     if native.shutil.which("gcc") is None and native.shutil.which("cc") is None:
         with pytest.raises(RuntimeError, match="no C compiler"):
