@@ -15,7 +15,7 @@ with --threads 1 that is the work per step, which load from other processes bare
 
 Ours is measured goal-conditioned (the HiGoC low level, the figure the target is set on:
 critic input 2 * obs_dim + 1) and flat (d3rlpy's own input), each in float32 and bfloat16, and,
-where the AMX kernel of the critic runs (higoc/critic_amx.c), goal-conditioned bf16 once more
+where the AMX kernel of the critic runs (higoc/amx.c), goal-conditioned bf16 once more
 with it turned off (``higoc_onednn_*``), the path of machines without it.
 Prints one line per figure and, last, one JSON object.
 """
@@ -117,14 +117,14 @@ class SampledBatches:
 
 def our_steps_per_s(obs_dim: int, act_dim: int, goal_conditioned: bool, compute_dtype: str, steps: int,
                     warmup: int, seconds: float, seed: int = 0, kernel: bool = True) -> dict[str, Any]:
-    """Our CQL's steps/s; kernel=False runs bf16's critic on oneDNN instead of higoc/critic_amx.c."""
-    from higoc import critic_amx
+    """Our CQL's steps/s; kernel=False runs bf16's critic on oneDNN instead of higoc/amx.c."""
+    from higoc import amx
 
-    before = critic_amx.use_kernel(kernel)
+    before = amx.use_kernel(kernel)
     try:
         return _our_steps_per_s(obs_dim, act_dim, goal_conditioned, compute_dtype, steps, warmup, seconds, seed)
     finally:
-        critic_amx.use_kernel(before)
+        amx.use_kernel(before)
 
 
 def _our_steps_per_s(obs_dim: int, act_dim: int, goal_conditioned: bool, compute_dtype: str, steps: int,
@@ -193,10 +193,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         out["d3rlpy"] = f"not available: {D3RLPY_VENV} absent (bash bench/setup_d3rlpy.sh builds it)"
         print(f"d3rlpy side skipped: {out['d3rlpy']}", file=sys.stderr)
 
-    from higoc import critic_amx
+    from higoc import amx
 
-    kernel = critic_amx.why_not()
-    out["critic_kernel"] = "higoc/critic_amx.c (AMX)" if kernel is None else f"oneDNN (the AMX kernel: {kernel})"
+    kernel = amx.why_not()
+    out["critic_kernel"] = "higoc/amx.c (AMX)" if kernel is None else f"oneDNN (the AMX kernel: {kernel})"
     # (name, goal-conditioned, dtype, AMX kernel); the kernel-off variant only where it is on
     variants = [("higoc", True, "bfloat16", True), ("higoc", True, "float32", True),
                 ("cql", False, "bfloat16", True), ("cql", False, "float32", True)]

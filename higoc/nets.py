@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from higoc import critic_amx
+from higoc import amx
 from higoc.errors import Diverged as Diverged  # re-exported: raised by check_finite
 
 
@@ -356,11 +356,11 @@ class EnsembleCritic(nn.Module):
         b, n, _ = actions.shape
         dtype = compute_dtype_now(x)
         hidden = [t for pair in zip(self.weights, self.biases, strict=True) for t in pair]
-        if dtype == torch.bfloat16 and critic_amx.available(self.b0.shape[-1], self.ensemble, actions.shape[-1]):
-            # bf16 on a CPU with AMX: higoc/critic_amx.c, given layer 0's state part (B rows, fp32)
+        if dtype == torch.bfloat16 and amx.available(self.b0.shape[-1], self.ensemble, actions.shape[-1]):
+            # bf16 on a CPU with AMX: higoc/amx.c, given layer 0's state part (B rows, fp32)
             with torch.autocast("cpu", enabled=False):
                 s = torch.baddbmm(self.b0, x.float().unsqueeze(0).expand(self.ensemble, *x.shape), self.w_state)
-                q = critic_amx.AmxManyActions.apply(s, actions.reshape(b * n, -1), self.w_action, self.w_out,
+                q = amx.AmxManyActions.apply(s, actions.reshape(b * n, -1), self.w_action, self.w_out,
                                                     self.b_out, *hidden)
             return q.view(self.ensemble, b, n)
         with torch.autocast("cpu", enabled=False):

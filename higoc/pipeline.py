@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from higoc import critic_amx
+from higoc import amx
 from higoc.agents import FlatAgent, HierarchicalAgent, IrisAgent, goal_value_fn
 from higoc.atomic import write_atomic, write_json_atomic
 from higoc.config import ExperimentConfig
@@ -147,8 +147,8 @@ def critic_path(compute_dtype: str, hidden_dim: int, act_dim: int) -> str:
     """Which code computes the CQL critic over its sampled actions in training, recorded in the
     policy checkpoint: bf16 results from the AMX kernel and from oneDNN agree in distribution,
     not bit for bit, and a sweep on mixed machines may hold both."""
-    if compute_dtype == "bfloat16" and critic_amx.available(hidden_dim, 2, act_dim):
-        return "bfloat16, higoc/critic_amx.c"
+    if compute_dtype == "bfloat16" and amx.available(hidden_dim, 2, act_dim):
+        return "bfloat16, higoc/amx.c"
     return f"{compute_dtype}, pytorch"
 
 

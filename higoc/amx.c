@@ -1,7 +1,7 @@
 /* The CQL critic over many actions per state, forward and backward, on AMX-bf16 tiles.
  *
  * Built and loaded by higoc/native.py (gcc, ctypes); the Python side is
- * higoc.critic_amx.AmxManyActions, which stands in for higoc.nets.EnsembleManyActions (oneDNN)
+ * higoc.amx.AmxManyActions, which stands in for higoc.nets.EnsembleManyActions (oneDNN)
  * in bf16 where the CPU has AMX.
  *
  * One member of the ensemble is an MLP over rows X (R, K0): layer 0 is X W0 (the bias of layer
@@ -294,7 +294,7 @@ static void pack_member(const critic_call *c, int m, bf16 *out) {
     }
 }
 
-#define MAX_DA 16 /* the most action dimensions taken (MAX_ACTION_DIM of critic_amx.py) */
+#define MAX_DA 16 /* the most action dimensions taken (MAX_ACTION_DIM of amx.py) */
 
 /* Layer 0, rows r0 .. r0 + rows - 1 (zero rows past the last, up to rb): S[r / n] + a_r W_action
  * in fp32, into P as it is (when layer 0 is the last) or into H as relu'd bf16. (Rows outer: the

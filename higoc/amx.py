@@ -1,4 +1,4 @@
-"""The many-action critic of CQL in bf16 on AMX tiles (higoc/critic_amx.c), as an autograd
+"""The many-action critic of CQL in bf16 on AMX tiles (higoc/amx.c), as an autograd
 Function with the signature of higoc.nets.EnsembleManyActions, which it stands in for where
 ``available()``: the forward Q_e(s, a) of every member over the B(3n + 1) rows and, in
 backward, every parameter's gradient, in one pass over the rows that keeps each block of
@@ -9,7 +9,7 @@ actions (row r: action r at state r // n); the kernel does the action part of la
 packs the fp32 master weights into its bf16 layouts (in the forward, for the backward to reuse)
 and writes the gradients into the parameters' shapes, so that nothing of the rows' size is
 built here. The mathematics is the C file's, checked
-against autograd in tests/algos/test_critic_amx.py.
+against autograd in tests/algos/test_amx.py.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ _P, _I = ctypes.c_void_p, ctypes.c_int
 
 
 class _Call(ctypes.Structure):
-    """critic_call of higoc/critic_amx.c."""
+    """critic_call of higoc/amx.c."""
 
     _fields_ = [(name, _I) for name in ("R", "n", "B", "da", "H", "L", "E", "threads")] + [
         (name, _P) for name in ("S", "acts", "w_action", "w", "b", "w_out", "b_out", "packed", "q", "gq", "dS",
@@ -42,7 +42,7 @@ def _library() -> ctypes.CDLL | None:
     global _lib, _tried
     if not _tried:
         _tried = True
-        lib = native.load("critic_amx")
+        lib = native.load("amx")
         if lib is not None:
             for f in (lib.higoc_critic_forward, lib.higoc_critic_backward):
                 f.argtypes = [ctypes.POINTER(_Call)]
@@ -74,7 +74,7 @@ def use_kernel(enabled: bool) -> bool:
 def why_not() -> str | None:
     """Why the kernel is not in use on this machine (None when it is)."""
     _library()
-    return native.why_not.get("critic_amx")
+    return native.why_not.get("amx")
 
 
 def _ptr(t: Tensor) -> int:
@@ -101,7 +101,7 @@ def _call(S: Tensor, acts: Tensor, params: tuple[Tensor, ...] | list[Tensor], pa
 
 
 class AmxManyActions(torch.autograd.Function):
-    """Q_e(s, a) over rows (state r // n, action r) for every member e, by higoc/critic_amx.c.
+    """Q_e(s, a) over rows (state r // n, action r) for every member e, by higoc/amx.c.
 
     forward(S (E, B, h) = x W_state + b0, the state part of layer 0 with its bias, fp32;
     actions (B * n, da); w_action (E, da, h), w_out (E, h, 1), b_out (E, 1, 1), then
@@ -115,7 +115,7 @@ class AmxManyActions(torch.autograd.Function):
     def forward(ctx: Any, S: Tensor, actions: Tensor, w_action: Tensor, w_out: Tensor, b_out: Tensor,
                 *hidden: Tensor) -> Tensor:
         lib = _library()
-        assert lib is not None, "AmxManyActions used where critic_amx is not available"
+        assert lib is not None, "AmxManyActions used where amx is not available"
         e, b, h = S.shape
         rows = actions.shape[0]
         if rows % b:

@@ -1,4 +1,4 @@
-"""The AMX kernel of CQL's many-action critic (higoc/critic_amx.c) computes what autograd
+"""The AMX kernel of CQL's many-action critic (higoc/amx.c) computes what autograd
 computes, deterministically and on any thread count; where it cannot run, the critic says why
 and keeps its PyTorch path; the builder rebuilds a changed source and reports a failed build."""
 
@@ -10,11 +10,11 @@ import pytest
 import torch
 from torch import Tensor
 
-from higoc import critic_amx, native
-from higoc.critic_amx import AmxManyActions
+from higoc import amx, native
+from higoc.amx import AmxManyActions
 from higoc.nets import EnsembleCritic, EnsembleManyActions
 
-HERE_HAS_AMX = critic_amx.why_not() is None
+HERE_HAS_AMX = amx.why_not() is None
 
 
 @pytest.fixture(autouse=True)
@@ -45,7 +45,7 @@ def _rel(g: Tensor, ref: Tensor) -> float:
     return float((g - ref).norm() / ref.norm().clamp_min(1e-6))
 
 
-needs_amx = pytest.mark.skipif(not HERE_HAS_AMX, reason=f"critic_amx cannot run here: {critic_amx.why_not()}")
+needs_amx = pytest.mark.skipif(not HERE_HAS_AMX, reason=f"amx cannot run here: {amx.why_not()}")
 
 
 @needs_amx
@@ -119,7 +119,7 @@ def test_critic_dispatch_follows_what_runs_here() -> None:
     if HERE_HAS_AMX:
         assert "AmxManyActions" in name
     else:
-        assert "EnsembleManyActions" in name and critic_amx.why_not()
+        assert "EnsembleManyActions" in name and amx.why_not()
     fn32 = c(x, a).grad_fn
     assert fn32 is not None and "EnsembleManyActions" in type(fn32.next_functions[0][0]).__name__
     def path(critic: EnsembleCritic, actions: Tensor) -> str:
@@ -129,13 +129,13 @@ def test_critic_dispatch_follows_what_runs_here() -> None:
         return type(f.next_functions[0][0]).__name__
 
     assert "EnsembleManyActions" in path(EnsembleCritic(8, 2, 48, 2), a)  # a width it does not take
-    wide = torch.rand(3, 31, critic_amx.MAX_ACTION_DIM + 1)  # more action dimensions than it takes
+    wide = torch.rand(3, 31, amx.MAX_ACTION_DIM + 1)  # more action dimensions than it takes
     assert "EnsembleManyActions" in path(EnsembleCritic(8, wide.shape[-1], 64, 2), wide)
-    before = critic_amx.use_kernel(False)  # switched off in this process (benchmarks' A/B)
+    before = amx.use_kernel(False)  # switched off in this process (benchmarks' A/B)
     try:
         assert "EnsembleManyActions" in path(c, a)
     finally:
-        critic_amx.use_kernel(before)
+        amx.use_kernel(before)
     assert ("AmxManyActions" if HERE_HAS_AMX else "EnsembleManyActions") in path(c, a)
 
 
@@ -143,7 +143,7 @@ def test_policy_checkpoints_name_the_critic_path() -> None:
     from higoc.pipeline import critic_path
 
     assert critic_path("float32", 128, 2) == "float32, pytorch"
-    expected = "bfloat16, higoc/critic_amx.c" if HERE_HAS_AMX else "bfloat16, pytorch"
+    expected = "bfloat16, higoc/amx.c" if HERE_HAS_AMX else "bfloat16, pytorch"
     assert critic_path("bfloat16", 128, 2) == expected
     assert critic_path("bfloat16", 100, 2) == "bfloat16, pytorch"  # a width the kernel does not take
 
@@ -154,14 +154,14 @@ def test_kernel_source_compiles_without_warnings(tmp_path: Path) -> None:
         assert not HERE_HAS_AMX
         return
     proc = native.subprocess.run([cc, *native.FLAGS, "-Werror", "-o", str(tmp_path / "k.so"),
-                                  str(native.HERE / "critic_amx.c")], capture_output=True, text=True)
+                                  str(native.HERE / "amx.c")], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
 
 
 def test_builder_caches_by_source_and_reports_failures(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     if native.shutil.which("gcc") is None and native.shutil.which("cc") is None:
         with pytest.raises(RuntimeError, match="no C compiler"):
-            native.build("critic_amx")
+            native.build("amx")
         return
     monkeypatch.setenv("HIGOC_NATIVE_CACHE", str(tmp_path / "cache"))
     monkeypatch.setattr(native, "HERE", tmp_path)
