@@ -497,3 +497,94 @@ int higoc_critic_backward(const critic_call *c) {
     }
     return rc;
 }
+
+/* ---- A plain Linear/ReLU stack, forward only, for the planner's sequential decoder steps ----
+ *
+ * At the planner's 256 rows a oneDNN call costs about 18 us before any arithmetic and a decoder
+ * step is three of them; here a step is one call, the rows in one block kept in L1/L2. */
+
+static int up32(int n) { return (n + 31) / 32 * 32; }
+
+/* Blocked vnni of W^T for a Linear weight W (out, in), fp32 row-major, zero-padded to
+ * (up32(in), up32(out)): dst holds up32(in) * up32(out) bf16. 0, or -2 out of memory. */
+int higoc_pack_linear(const float *w, int out, int in, bf16 *dst) {
+    const int K = up32(in), N = up32(out);
+    bf16 *t = aligned_alloc(64, (size_t)K * N * 2);
+    if (!t) return -2;
+    memset(t, 0, (size_t)K * N * 2);
+    for (int k = 0; k < in; k++)
+        for (int n = 0; n < out; n++)
+            t[(size_t)k * N + n] = (bf16)_mm_extract_epi16((__m128i)_mm_cvtneps_pbh(_mm_set_ss(w[(size_t)n * in + k])), 0);
+    rows_to_vnni(t, K, N, dst);
+    free(t);
+    return 0;
+}
+
+typedef struct {
+    int rows, L;
+    const bf16 *x;        /* (rows, dims[0]), row stride x_stride elements */
+    int x_stride;
+    const int *dims;      /* L + 1 widths: input, hidden ..., output */
+    const bf16 *const *w; /* per layer, from higoc_pack_linear */
+    const float *const *b; /* per layer, up32(dims[i + 1]) fp32, zero past dims[i + 1] */
+    const int *relu;      /* per layer; every layer but the last must have it */
+    float *out;           /* (rows, dims[L]) fp32, row stride out_stride */
+    int out_stride;
+} mlp_call;
+
+/* out = the stack's output, fp32, on the calling thread. 0, -1 for a call it does not take,
+ * -2 out of memory. */
+int higoc_mlp_forward(const mlp_call *c) {
+    if (c->rows < 1 || c->L < 1) return -1;
+    int wmax = 0;
+    for (int i = 0; i <= c->L; i++) {
+        if (c->dims[i] < 1) return -1;
+        if (i < c->L - 1 && !c->relu[i]) return -1;
+        wmax = up32(c->dims[i]) > wmax ? up32(c->dims[i]) : wmax;
+    }
+    const size_t cells = (size_t)RB * wmax;
+    bf16 *A = aligned_alloc(64, cells * 2 * 2);
+    float *P = aligned_alloc(64, cells * 4);
+    if (!A || !P) {
+        free(A);
+        free(P);
+        return -2;
+    }
+    bf16 *A2 = A + cells;
+    const __m512 zero = _mm512_setzero_ps();
+    tiles_on();
+    for (int r0 = 0; r0 < c->rows; r0 += RB) {
+        const int rows = c->rows - r0 < RB ? c->rows - r0 : RB, rb = up32(rows);
+        const int K0 = up32(c->dims[0]);
+        memset(A, 0, (size_t)rb * K0 * 2);
+        for (int r = 0; r < rows; r++)
+            memcpy(A + (size_t)r * K0, c->x + (size_t)(r0 + r) * c->x_stride, (size_t)c->dims[0] * 2);
+        bf16 *in = A, *next = A2;
+        for (int i = 0; i < c->L; i++) {
+            const int K = up32(c->dims[i]), N = up32(c->dims[i + 1]);
+            gemm(rb, N, K, in, K, c->w[i], P, N, 0);
+            if (i < c->L - 1) {
+                relu_rows(P, c->b[i], rb, N, next);
+                bf16 *t = in;
+                in = next;
+                next = t;
+                continue;
+            }
+            const int n = c->dims[i + 1];
+            for (int r = 0; r < rows; r++) {
+                float *o = c->out + (size_t)(r0 + r) * c->out_stride;
+                const float *p = P + (size_t)r * N;
+                for (int j = 0; j < n; j += 16) {
+                    const __mmask16 k = (__mmask16)(n - j >= 16 ? 0xFFFF : (1u << (n - j)) - 1);
+                    __m512 v = _mm512_add_ps(_mm512_loadu_ps(p + j), _mm512_loadu_ps(c->b[i] + j));
+                    if (c->relu[i]) v = _mm512_max_ps(v, zero);
+                    _mm512_mask_storeu_ps(o + j, k, v);
+                }
+            }
+        }
+    }
+    _tile_release();
+    free(A);
+    free(P);
+    return 0;
+}

@@ -33,6 +33,13 @@ class _Call(ctypes.Structure):
                                 "dw_action", "dw", "db", "dw_out")]
 
 
+class _MLPCall(ctypes.Structure):
+    """mlp_call of higoc/amx.c."""
+
+    _fields_ = [("rows", _I), ("L", _I), ("x", _P), ("x_stride", _I), ("dims", _P), ("w", _P), ("b", _P),
+                ("relu", _P), ("out", _P), ("out_stride", _I)]
+
+
 _lib: ctypes.CDLL | None = None
 _tried = False
 _enabled = True
@@ -49,6 +56,10 @@ def _library() -> ctypes.CDLL | None:
                 f.restype = _I
             lib.higoc_critic_packed_size.argtypes = [_I, _I]
             lib.higoc_critic_packed_size.restype = ctypes.c_long
+            lib.higoc_pack_linear.argtypes = [_P, _I, _I, _P]
+            lib.higoc_pack_linear.restype = _I
+            lib.higoc_mlp_forward.argtypes = [ctypes.POINTER(_MLPCall)]
+            lib.higoc_mlp_forward.restype = _I
         _lib = lib
     return _lib
 
@@ -161,3 +172,73 @@ class AmxManyActions(torch.autograd.Function):
         for w_grad, b_grad in zip(dw, db, strict=True):
             hidden += [w_grad, b_grad]
         return (dS, None, dwa, dwo, gq.sum(1).view(e, 1, 1), *hidden)
+
+
+def mlp_available() -> bool:
+    """Whether higoc_mlp_forward runs here (PackedMLP)."""
+    return _enabled and _library() is not None
+
+
+def _up32(n: int) -> int:
+    return -(-n // 32) * 32
+
+
+class PackedMLP:
+    """A Linear/ReLU stack's weights packed once for higoc_mlp_forward (bf16, AMX layout): for
+    the planner, whose decoder runs the same weights 35 times a plan at 256 rows.
+
+    layers: (weight (out, in), bias (out,), relu) per layer, fp32; every layer but the last with
+    relu. ``bind(x, out)`` returns the call for those buffers, to be run many times.
+    """
+
+    def __init__(self, layers: list[tuple[Tensor, Tensor, bool]]) -> None:
+        lib = _library()
+        assert lib is not None, "PackedMLP used where the AMX kernels are not available"
+        if any(not relu for _, _, relu in layers[:-1]):
+            raise ValueError("layers: every layer but the last needs its relu")
+        self.dims = [int(layers[0][0].shape[1])] + [int(w.shape[0]) for w, _, _ in layers]
+        self.weights: list[Tensor] = []
+        self.biases: list[Tensor] = []
+        with torch.no_grad():
+            for w, b, _ in layers:
+                out, inp = w.shape
+                packed = torch.empty(_up32(inp) * _up32(out), dtype=torch.bfloat16)
+                src = w.detach().float().contiguous()  # held: a temporary's memory would be freed before the call
+                if lib.higoc_pack_linear(_ptr(src), out, inp, _ptr(packed)) != 0:
+                    raise MemoryError("higoc_pack_linear: out of memory")
+                bias = torch.zeros(_up32(out))
+                bias[:out] = b.detach().float()
+                self.weights.append(packed)
+                self.biases.append(bias)
+        self._dims = (ctypes.c_int * len(self.dims))(*self.dims)
+        self._w, self._b = _ptrs(self.weights), _ptrs(self.biases)
+        self._relu = (ctypes.c_int * len(layers))(*[int(r) for _, _, r in layers])
+
+    def bind(self, x: Tensor, out: Tensor) -> MLPCall:
+        """The call computing the stack on x (rows, in) bf16 into out (rows, out) fp32, both with
+        contiguous rows (any row stride): views into the caller's buffers, which it keeps."""
+        if x.dtype != torch.bfloat16 or x.dim() != 2 or x.stride(1) != 1 or x.shape[1] != self.dims[0]:
+            raise ValueError(f"x: (rows, {self.dims[0]}) bf16 with contiguous rows, got {tuple(x.shape)} {x.dtype}")
+        if out.dtype != torch.float32 or out.shape != (x.shape[0], self.dims[-1]) or out.stride(1) != 1:
+            raise ValueError(f"out: ({x.shape[0]}, {self.dims[-1]}) fp32 with contiguous rows, got {tuple(out.shape)}")
+        call = _MLPCall(rows=x.shape[0], L=len(self.weights), x=_ptr(x), x_stride=x.stride(0),
+                        dims=ctypes.addressof(self._dims), w=ctypes.addressof(self._w), b=ctypes.addressof(self._b),
+                        relu=ctypes.addressof(self._relu), out=_ptr(out), out_stride=out.stride(0))
+        return MLPCall(self, call, (x, out))
+
+
+class MLPCall:
+    """One bound higoc_mlp_forward call (PackedMLP.bind); calling it runs the stack."""
+
+    def __init__(self, packed: PackedMLP, call: _MLPCall, buffers: tuple[Tensor, Tensor]) -> None:
+        self._keep = (packed, buffers)
+        self._call = call
+        self._ref = ctypes.byref(call)
+        lib = _library()
+        assert lib is not None
+        self._fn = lib.higoc_mlp_forward
+
+    def __call__(self) -> None:
+        rc = self._fn(self._ref)
+        if rc != 0:
+            raise RuntimeError(f"higoc_mlp_forward returned {rc}")

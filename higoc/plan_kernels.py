@@ -20,6 +20,11 @@ decides a bf16 plan's latency. Here:
   us slower on a strided input at 1792 rows, no slower at K = 80 than at K = 70) reads whole
   rows against weights with zero columns;
 - bf16 weights are packed into oneDNN's blocked layout once (2-4 us a call);
+- in bf16 on a CPU with AMX, each MLP of a plan (the CVAE decoder at every chain step, the
+  actor and each critic at every CEM iteration) is one call of higoc/amx.c's MLP forward
+  (higoc.amx.PackedMLP) bound once per plan to the buffer's columns, instead of one oneDNN
+  call per layer (about 18 us each before any arithmetic): H = 7 plans in about 5 ms instead
+  of 10 (BENCHMARKS.md);
 - the actor's last layer keeps only its mean rows (the value reads tanh(mean) alone);
 - the best sequence's sub-goals are kept from the batch that scored it (no decode afterwards).
 """
@@ -33,6 +38,7 @@ import torch
 from torch import Tensor, nn
 
 from higoc.cql import CQLNets
+from higoc import amx
 from higoc.goal_models import GoalModel
 from higoc.nets import HAS_FUSED_LINEAR, MLP, EnsembleCritic, Normalizer, TanhGaussianActor
 
@@ -111,10 +117,12 @@ class _Folded:
 
     decoder: list[Layer]
     decoder_cols: slice
+    decoder_amx: amx.PackedMLP | None  # the CVAE decoder for higoc/amx.c (bf16, AMX), else None
     actor: list[Layer]  # folded first layer, hidden layers, mean rows of the last
     actor_cols: slice
     critics: list[list[Layer]]  # per member: folded first layer, hidden layers, output layer
     critic_cols: slice
+    values_amx: tuple[amx.PackedMLP, list[amx.PackedMLP]] | None  # actor and critics for higoc/amx.c
 
 
 @dataclass(frozen=True)
@@ -131,9 +139,14 @@ class Scratch:
     starts: Tensor  # (H, P, obs): the g_{i-1} columns of rows 1..H
     starts_src: Tensor  # (H, P, obs): the g columns of rows 0..H-1
     decoder_in: list[Tensor]  # per step, the columns the decoder reads (one entry for the VAE)
+    decoder_calls: list[amx.MLPCall] | None  # per step, the decoder on decoder_in[i] into decoder_out
+    decoder_out: Tensor | None  # (P, obs) fp32
     actor_in: Tensor  # (H*P, read)
     actions: Tensor  # (H*P, act)
     critic_in: Tensor  # (H*P, read)
+    values_calls: tuple[amx.MLPCall, list[amx.MLPCall]] | None  # actor into actor_out, critics into critic_out
+    actor_out: Tensor | None  # (H*P, act) fp32, the mean before tanh
+    critic_out: Tensor | None  # (E, H*P, 1) fp32
 
 
 def _params_key(modules: tuple[nn.Module, ...]) -> tuple[object, ...]:
@@ -247,6 +260,10 @@ class FusedObjective:
                                      else [None, None, None, w1])
         dec_rows = population if gm.spec.conditional else population * horizon
         decoder = cast([(w1, dec[0][1], dec[0][2]), *dec[1:]], dec_rows)
+        # the CVAE's chain is H sequential steps at P rows, where oneDNN's cost per call dominates:
+        # one higoc/amx.c call a step instead of one oneDNN call a layer
+        decoder_amx = (amx.PackedMLP([(w1, dec[0][1], dec[0][2]), *dec[1:]])
+                       if dtype == torch.bfloat16 and gm.spec.conditional and amx.mlp_available() else None)
 
         rows = population * horizon
         act = nets.actor.trunk._layers()
@@ -255,14 +272,21 @@ class FusedObjective:
         w_last, b_last, _ = act[-1]
         actor = cast([(w0, b0, True), *act[1:-1], (w_last[:a_dim], b_last[:a_dim], False)], rows)  # mean rows only
 
+        actor_fp32 = [(w0, b0, True), *act[1:-1], (w_last[:a_dim], b_last[:a_dim], False)]
         c = nets.critic
-        critics, critic_cols = [], slice(0)
+        critics, critic_cols, critics_fp32 = [], slice(0), []
         for m in range(c.ensemble):
             ws, bs = _first_layer_fold(c.w_state[m].detach(), c.b0[m, 0].detach(), d, scale, shift, k_over_n)
             w_first, critic_cols = on_buffer([c.w_action[m].detach().t(), ws[:d].t(), ws[d:].t(), None])
             rest = [(w[m].t(), b[m, 0], True) for w, b in zip(c.weights, c.biases, strict=True)]
-            critics.append(cast([(w_first, bs, True), *rest, (c.w_out[m].t(), c.b_out[m, 0], False)], rows))
-        return _Folded(decoder=decoder, decoder_cols=decoder_cols, actor=actor, actor_cols=actor_cols,
+            critics_fp32.append([(w_first, bs, True), *rest, (c.w_out[m].t(), c.b_out[m, 0], False)])
+            critics.append(cast(critics_fp32[-1], rows))
+        # the values' MLPs at H*P rows: one higoc/amx.c call each instead of one oneDNN call a layer
+        values_amx = None
+        if dtype == torch.bfloat16 and amx.mlp_available():
+            values_amx = (amx.PackedMLP(actor_fp32), [amx.PackedMLP(layers) for layers in critics_fp32])
+        return _Folded(decoder=decoder, decoder_cols=decoder_cols, decoder_amx=decoder_amx, actor=actor,
+                       actor_cols=actor_cols, values_amx=values_amx,
                        critics=critics, critic_cols=critic_cols)
 
     # -- the objective ----------------------------------------------------------------------
@@ -281,11 +305,24 @@ class FusedObjective:
             decoder_in = [buf[i, :, weights.decoder_cols] for i in range(h)]  # (P, read): [g_i, z_{i+1}]
         else:  # the VAE ignores g_{i-1}: all H goals at once
             decoder_in = [buf[:h].view(h * p, -1)[:, weights.decoder_cols]]  # (H*P, read): z_1..z_H
+        decoder_out = torch.empty((p, d)) if weights.decoder_amx is not None else None
+        decoder_calls = None
+        if weights.decoder_amx is not None and decoder_out is not None:
+            decoder_calls = [weights.decoder_amx.bind(x, decoder_out) for x in decoder_in]
+        actor_in, critic_in = rows[:, weights.actor_cols], rows[:, weights.critic_cols]
+        values_calls, actor_out, critic_out = None, None, None
+        if weights.values_amx is not None:
+            actor_amx, critics_amx = weights.values_amx
+            actor_out = torch.empty((h * p, a_dim))
+            critic_out = torch.empty((len(critics_amx), h * p, 1))
+            values_calls = (actor_amx.bind(actor_in, actor_out),
+                            [m.bind(critic_in, critic_out[i]) for i, m in enumerate(critics_amx)])
         return Scratch(buf=buf, goals=goals, goal_steps=list(goals.unbind(0)), latents=buf[:h, :, -zd:],
                        goal_cols=list(buf[:, :, goal].unbind(0)), all_goal_cols=buf[1:, :, goal],
                        starts=buf[1:, :, prev], starts_src=buf[:-1, :, goal], decoder_in=decoder_in,
-                       actor_in=rows[:, weights.actor_cols], actions=rows[:, :a_dim],
-                       critic_in=rows[:, weights.critic_cols])
+                       decoder_calls=decoder_calls, decoder_out=decoder_out,
+                       actor_in=actor_in, actions=rows[:, :a_dim], critic_in=critic_in,
+                       values_calls=values_calls, actor_out=actor_out, critic_out=critic_out)
 
     def _decode(self, fw: _Folded, sc: Scratch, s0_n: Tensor) -> None:
         """g_0..g_H of decode_chain into sc.goals (fp32) and buf's goal columns."""
@@ -299,6 +336,11 @@ class FusedObjective:
             x = x.view(sc.all_goal_cols.shape)  # (H, P, obs)
             sc.goals[1:].copy_(x)
             sc.all_goal_cols.copy_(x)
+        elif sc.decoder_calls is not None and sc.decoder_out is not None:
+            for i, call in enumerate(sc.decoder_calls):
+                call()  # the decoder on [g_i, z_{i+1}] into decoder_out, fp32
+                torch.add(g[i], sc.decoder_out, out=g[i + 1])
+                sc.goal_cols[i + 1].copy_(g[i + 1])
         else:
             for i, x in enumerate(sc.decoder_in):
                 for w, b, relu in fw.decoder:
@@ -310,6 +352,13 @@ class FusedObjective:
 
     def _values(self, fw: _Folded, sc: Scratch) -> Tensor:
         """V(g_{i-1}, g_i) for i = 1..H from the filled buffer -> (H, P) fp32."""
+        if sc.values_calls is not None and sc.actor_out is not None and sc.critic_out is not None:
+            actor_call, critic_calls = sc.values_calls
+            actor_call()
+            sc.actions.copy_(torch.tanh_(sc.actor_out))  # pi's mean action
+            for call in critic_calls:
+                call()
+            return sc.critic_out.amin(0).view(sc.latents.shape[:2])  # (H, P)
         x = sc.actor_in
         for w, b, relu in fw.actor[:-1]:
             x = _linear(x, w, b, relu)

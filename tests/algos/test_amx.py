@@ -139,6 +139,33 @@ def test_critic_dispatch_follows_what_runs_here() -> None:
     assert ("AmxManyActions" if HERE_HAS_AMX else "EnsembleManyActions") in path(c, a)
 
 
+@needs_amx
+def test_packed_mlp_matches_torch_on_strided_views() -> None:
+    # the planner's MLP forward (PackedMLP): weights that are transposed views (as the critic's
+    # are), an input that is a column range of a wider buffer, an output with a row stride, and
+    # a row count that is not a multiple of 32; within bf16 of the fp32 stack
+    torch.manual_seed(3)
+    w = [torch.randn(23, 64).t() * 0.2, torch.randn(64, 64).t() * 0.2, torch.randn(64, 3).t() * 0.2]
+    b = [torch.randn(64) * 0.1, torch.randn(64) * 0.1, torch.randn(3) * 0.1]
+    layers = [(w[0], b[0], True), (w[1], b[1], True), (w[2], b[2], False)]
+    packed = amx.PackedMLP(layers)
+    buf = torch.randn(37, 40).to(torch.bfloat16)
+    x = buf[:, 5:28]
+    out_buf = torch.full((37, 8), float("nan"))
+    out = out_buf[:, 2:5]
+    packed.bind(x, out)()
+    h = x.float()
+    for (wi, bi, relu) in layers:
+        h = h @ wi.t() + bi
+        h = torch.relu(h) if relu else h
+    assert _rel(out, h) < 0.02
+    assert torch.isnan(out_buf[:, :2]).all() and torch.isnan(out_buf[:, 5:]).all()  # nothing else written
+    with pytest.raises(ValueError, match="x:"):
+        packed.bind(buf[:, :22], out)
+    with pytest.raises(ValueError, match="every layer but the last"):
+        amx.PackedMLP([(w[0], b[0], False), (w[1], b[1], True)])
+
+
 def test_policy_checkpoints_name_the_critic_path() -> None:
     from higoc.pipeline import critic_path
 

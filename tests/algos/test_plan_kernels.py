@@ -10,6 +10,7 @@ import pytest
 import torch
 from torch import Tensor
 
+from higoc import amx
 from higoc.agents import goal_value_fn
 from higoc.config import GoalModelSettings, PolicySettings
 from higoc.cql import CQLNets, make_cql_nets
@@ -186,3 +187,18 @@ def test_fused_objective_at_horizon_one(kind: str) -> None:
     ref, _ = _reference(planner, s0, z)
     fast, _ = _fused(planner, s0, z)
     assert torch.allclose(fast, ref, atol=1e-4)
+
+
+@pytest.mark.parametrize("kind", ["cvae", "vae"])
+def test_bf16_plans_run_the_amx_kernels_where_they_run(kind: str) -> None:
+    # bf16: the CVAE's decoder steps and the values through higoc/amx.c where it runs (the tests
+    # above check the objective against the reference whichever path runs); fp32 never
+    nets, gm = _models(kind, False)
+    fused = _planner(nets, gm, "bfloat16").fused
+    assert fused is not None
+    here = amx.mlp_available()
+    bf16 = fused.weights(torch.bfloat16, POP, H)
+    assert (bf16.decoder_amx is not None) == (here and kind == "cvae")
+    assert (bf16.values_amx is not None) == here
+    fp32 = fused.weights(torch.float32, POP, H)
+    assert fp32.decoder_amx is None and fp32.values_amx is None
