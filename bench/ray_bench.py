@@ -5,9 +5,11 @@
     .venv/bin/python -m bench.ray_bench --demo      # adds the demo (about 10 min on 2 cores)
 
 Throughput: N equal CQL runs (distinct seeds, one dataset built beforehand and not timed)
-through the real dispatcher and pipeline on a local Ray with num_cpus=1, then num_cpus=2;
-the ratio of their wall times is the speed-up from the second worker. Prints one JSON object
-on its last line.
+through the real dispatcher and pipeline on a local Ray with num_cpus=1 and num_cpus=2; the
+ratio of their wall times is the speed-up from the second worker. With --rounds 2 (the
+default) the phases run in the order 1, 2, 2, 1 workers and each count's best wall time is
+its figure, so that a drift in the machine's speed (seen: a third between phases minutes
+apart) weighs on both sides. Prints one JSON object on its last line.
 """
 
 from __future__ import annotations
@@ -91,7 +93,7 @@ def _ray_cpu_seconds() -> float:
     return total
 
 
-def throughput(num_cpus: int, runs: int, steps: int, root: Path) -> tuple[float, float]:
+def throughput(num_cpus: int, runs: int, steps: int, root: Path, tag: str = "") -> tuple[float, float]:
     """Wall time of `runs` equal runs on a local Ray with `num_cpus` CPUs (dataset pre-built),
     and the cores Ray's processes got meanwhile (CPU seconds / wall seconds)."""
     from service.queue import RunQueue
@@ -99,13 +101,13 @@ def throughput(num_cpus: int, runs: int, steps: int, root: Path) -> tuple[float,
     from workers import ray_runtime
     from workers.dispatcher import Dispatcher, DispatcherSettings
 
-    work = root / f"cpus{num_cpus}"
+    work = root / f"cpus{num_cpus}{tag}"
     work.mkdir(parents=True)
     url = f"sqlite:///{work / 'higoc.db'}"
     upgrade(url)
     engine = make_engine(url)
     queue = RunQueue(engine)
-    ray_runtime.connect(num_cpus=num_cpus, temp_dir=root / f"r{num_cpus}")
+    ray_runtime.connect(num_cpus=num_cpus, temp_dir=root / f"r{num_cpus}{tag}")
     try:
         settings = DispatcherSettings(lease_s=120.0, poll_s=0.05, reclaim_every_s=5.0)
         dispatcher = Dispatcher(queue, work / "artifacts", settings)
@@ -144,7 +146,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--demo", action="store_true", help="also time `higoc demo` (about 10 min)")
     parser.add_argument("--runs", type=int, default=None, help="runs per throughput measurement")
     parser.add_argument("--steps", type=int, default=None, help="policy gradient steps per run")
+    parser.add_argument("--rounds", type=int, default=None,
+                        help="1: one phase per worker count; 2 (default, 1 with --small): 1, 2, 2, 1 workers")
     args = parser.parse_args(argv)
+    rounds = args.rounds or (1 if args.small else 2)
+    if rounds not in (1, 2):
+        parser.error("--rounds: 1 or 2")
     runs = args.runs or (4 if args.small else 8)
     steps = args.steps or (150 if args.small else 600)
 
@@ -155,11 +162,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     # On a shared machine the numbers say little unless the load is known: with the kernel's
     # autogroup scheduling every process of this session (all Ray workers included) shares one
     # group's CPU time, so other sessions' load caps what a second worker can add.
-    out: dict[str, Any] = {"runs": runs, "policy_steps": steps, "cpus_on_machine": os.cpu_count(),
+    out: dict[str, Any] = {"runs": runs, "policy_steps": steps, "rounds": rounds, "cpus_on_machine": os.cpu_count(),
                            "load_avg_1min_start": round(os.getloadavg()[0], 2)}
     try:
-        one, cores_one = throughput(1, runs, steps, root)
-        two, cores_two = throughput(2, runs, steps, root)
+        order = [1, 2] if rounds == 1 else [1, 2, 2, 1]
+        phases: dict[int, list[tuple[float, float]]] = {1: [], 2: []}
+        for i, workers in enumerate(order):
+            phases[workers].append(throughput(workers, runs, steps, root, tag=f"-{i}"))
+        (one, cores_one), (two, cores_two) = min(phases[1]), min(phases[2])
+        out.update(walls_s_1_worker=[round(w, 2) for w, _ in phases[1]],
+                   walls_s_2_workers=[round(w, 2) for w, _ in phases[2]])
         out.update(wall_s_1_worker=round(one, 2), wall_s_2_workers=round(two, 2),
                    cores_used_1_worker=round(cores_one, 2), cores_used_2_workers=round(cores_two, 2),
                    runs_per_min_1_worker=round(60 * runs / one, 2),

@@ -60,8 +60,8 @@ MEASUREMENTS: tuple[Measurement, ...] = (
     # the tiny run uses one thread: it checks the script, and 2 threads on busy cores crawl
     Measurement("cql_compare", "our CQL vs d3rlpy 2.8.1 at d3rlpy's defaults, 2 threads, one script run (issue 6)",
                 ("--threads", "2", "--build-d3rlpy", "--seconds", "6"), ("--threads", "1"), 300.0),
-    Measurement("ray_bench", "sweep throughput with 2 Ray workers vs 1 on equal runs (issue 5)",
-                (), ("--runs", "2", "--steps", "20"), 240.0),
+    Measurement("ray_bench", "sweep throughput with 2 Ray workers vs 1 on equal runs, phases 1, 2, 2, 1 (issue 5)",
+                (), ("--runs", "2", "--steps", "20"), 600.0),
 )
 
 TARGETS: tuple[Target, ...] = (
