@@ -70,8 +70,7 @@ MAX_ACTION_DIM = 16  # MAX_DA of the C file
 def available(hidden_dim: int, ensemble: int, action_dim: int) -> bool:
     """Whether the kernel runs here for a critic of this width (a multiple of 32) and actions of
     this many dimensions."""
-    return (_enabled and hidden_dim % 32 == 0 and ensemble >= 1 and action_dim <= MAX_ACTION_DIM
-            and _library() is not None)
+    return hidden_dim % 32 == 0 and ensemble >= 1 and action_dim <= MAX_ACTION_DIM and mlp_available()
 
 
 def use_kernel(enabled: bool) -> bool:

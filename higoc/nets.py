@@ -350,18 +350,23 @@ class EnsembleCritic(nn.Module):
         q = torch.baddbmm(self.b_out, h, self.w_out)  # (E, B*n, 1)
         return q.view(e, b, n).float()
 
+    def runs_amx(self, dtype: torch.dtype, action_dim: int) -> bool:
+        """Whether training in ``dtype`` scores CQL's sampled actions with higoc/amx.c here (bf16,
+        a CPU with AMX, a width and action size the kernel takes) rather than with PyTorch."""
+        return dtype == torch.bfloat16 and amx.available(self.b0.shape[-1], self.ensemble, action_dim)
+
     def _forward_many_by_hand(self, x: Tensor, actions: Tensor) -> Tensor:
         """forward for many actions per state when only the parameters need gradients (CQL's
-        sampled actions): rows [x, a] (B*n, ds + da) through EnsembleManyActions. -> (E, B, n)"""
+        sampled actions): through higoc/amx.c where runs_amx, given layer 0's state part (B rows,
+        fp32), else rows [x, a, 1] (B*n, ds + da + 1) through EnsembleManyActions. -> (E, B, n)"""
         b, n, _ = actions.shape
         dtype = compute_dtype_now(x)
         hidden = [t for pair in zip(self.weights, self.biases, strict=True) for t in pair]
-        if dtype == torch.bfloat16 and amx.available(self.b0.shape[-1], self.ensemble, actions.shape[-1]):
-            # bf16 on a CPU with AMX: higoc/amx.c, given layer 0's state part (B rows, fp32)
+        if self.runs_amx(dtype, actions.shape[-1]):
             with torch.autocast("cpu", enabled=False):
                 s = torch.baddbmm(self.b0, x.float().unsqueeze(0).expand(self.ensemble, *x.shape), self.w_state)
-                q = amx.AmxManyActions.apply(s, actions.reshape(b * n, -1), self.w_action, self.w_out,
-                                                    self.b_out, *hidden)
+                q = amx.AmxManyActions.apply(s, actions.reshape(b * n, -1), self.w_action, self.w_out, self.b_out,
+                                             *hidden)
             return q.view(self.ensemble, b, n)
         with torch.autocast("cpu", enabled=False):
             ones = torch.ones((b, n, 1), dtype=dtype)

@@ -17,7 +17,6 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from higoc import amx
 from higoc.agents import FlatAgent, HierarchicalAgent, IrisAgent, goal_value_fn
 from higoc.atomic import write_atomic, write_json_atomic
 from higoc.config import ExperimentConfig
@@ -30,7 +29,7 @@ from higoc.goal_models import (
     make_goal_model,
 )
 from higoc.iris import MAX_GOAL_SEGMENTS, FutureGoalSampler, GCBCPolicy, GCBCSpec, fit_gcbc, gcbc_checkpoint, gcbc_from_checkpoint
-from higoc.nets import Diverged, MetricSink, Normalizer
+from higoc.nets import Diverged, EnsembleCritic, MetricSink, Normalizer
 from higoc.planner import SubgoalPlanner
 
 if TYPE_CHECKING:
@@ -143,13 +142,12 @@ def _flat_batch(b: TransitionBatch) -> TrainBatch:
     return TrainBatch.from_numpy(b.observations, b.actions, b.next_observations, b.rewards, b.dones)
 
 
-def critic_path(compute_dtype: str, hidden_dim: int, act_dim: int) -> str:
+def critic_path(compute_dtype: str, critic: EnsembleCritic, act_dim: int) -> str:
     """Which code computes the CQL critic over its sampled actions in training, recorded in the
     policy checkpoint: bf16 results from the AMX kernel and from oneDNN agree in distribution,
     not bit for bit, and a sweep on mixed machines may hold both."""
-    if compute_dtype == "bfloat16" and amx.available(hidden_dim, 2, act_dim):
-        return "bfloat16, higoc/amx.c"
-    return f"{compute_dtype}, pytorch"
+    dtype = torch.bfloat16 if compute_dtype == "bfloat16" else torch.float32
+    return f"{compute_dtype}, {'higoc/amx.c' if critic.runs_amx(dtype, act_dim) else 'pytorch'}"
 
 
 def build_policy(cfg: ExperimentConfig, dataset_path: Path, goal_model_path: Path | None, out_path: Path,
@@ -164,8 +162,7 @@ def build_policy(cfg: ExperimentConfig, dataset_path: Path, goal_model_path: Pat
     normalizer = Normalizer.from_data(ds.observations)
     rng = np.random.default_rng(cfg.seed)
     ckpt: dict[str, Any] = {"kind": "policy", "format": CHECKPOINT_FORMAT, "algo": cfg.algo,
-                            "task": cfg.task, "policy_key": cfg.policy_key(),
-                            "critic_path": critic_path(settings.compute_dtype, settings.hidden_dim, act_dim)}
+                            "task": cfg.task, "policy_key": cfg.policy_key()}
     if cfg.algo == "higoc":
         assert cfg.goal_period is not None
         perturb = None
@@ -198,6 +195,7 @@ def build_policy(cfg: ExperimentConfig, dataset_path: Path, goal_model_path: Pat
             ckpt["gcbc"] = gcbc_checkpoint(gcbc)
     else:
         raise ValueError(f"algo: unknown {cfg.algo!r}")
+    ckpt["critic_path"] = critic_path(settings.compute_dtype, nets.critic, act_dim)
     _save_torch_atomic(ckpt, Path(out_path))
 
 

@@ -169,10 +169,11 @@ def test_packed_mlp_matches_torch_on_strided_views() -> None:
 def test_policy_checkpoints_name_the_critic_path() -> None:
     from higoc.pipeline import critic_path
 
-    assert critic_path("float32", 128, 2) == "float32, pytorch"
+    assert critic_path("float32", EnsembleCritic(8, 2, 128, 2), 2) == "float32, pytorch"
     expected = "bfloat16, higoc/amx.c" if HERE_HAS_AMX else "bfloat16, pytorch"
-    assert critic_path("bfloat16", 128, 2) == expected
-    assert critic_path("bfloat16", 100, 2) == "bfloat16, pytorch"  # a width the kernel does not take
+    assert critic_path("bfloat16", EnsembleCritic(8, 2, 128, 2), 2) == expected
+    # a width the kernel does not take
+    assert critic_path("bfloat16", EnsembleCritic(8, 2, 100, 2), 2) == "bfloat16, pytorch"
 
 
 def test_kernel_source_compiles_without_warnings(tmp_path: Path) -> None:

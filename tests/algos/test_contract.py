@@ -79,7 +79,8 @@ def test_fit_save_load_act(variant: str, dataset_path: Path, tmp_path: Path) -> 
     assert all(np.isfinite(v) for _, _, v in metrics)
     # weights_only loading is the contract; the checkpoint says which code trained its critic
     ckpt = torch.load(pol_path, weights_only=True)
-    assert ckpt["critic_path"] == pipeline.critic_path(cfg.policy.compute_dtype, cfg.policy.hidden_dim, 2)
+    critic = pipeline.load_policy(pol_path)[1].critic
+    assert ckpt["critic_path"] == pipeline.critic_path(cfg.policy.compute_dtype, critic, 2)
     assert ckpt["critic_path"].startswith(cfg.policy.compute_dtype)
 
     obs = np.random.default_rng(0).normal(size=(9, 6)).astype(np.float32)
