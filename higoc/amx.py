@@ -231,6 +231,7 @@ class MLPCall:
 
     def __init__(self, packed: PackedMLP, call: _MLPCall, buffers: tuple[Tensor, Tensor]) -> None:
         self._keep = (packed, buffers)
+        self.out = buffers[1]  # what each call writes
         self._call = call
         self._ref = ctypes.byref(call)
         lib = _library()

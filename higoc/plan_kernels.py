@@ -139,14 +139,11 @@ class Scratch:
     starts: Tensor  # (H, P, obs): the g_{i-1} columns of rows 1..H
     starts_src: Tensor  # (H, P, obs): the g columns of rows 0..H-1
     decoder_in: list[Tensor]  # per step, the columns the decoder reads (one entry for the VAE)
-    decoder_calls: list[amx.MLPCall] | None  # per step, the decoder on decoder_in[i] into decoder_out
-    decoder_out: Tensor | None  # (P, obs) fp32
+    decoder_calls: list[amx.MLPCall] | None  # per step, the decoder on decoder_in[i]; all into one (P, obs) fp32
     actor_in: Tensor  # (H*P, read)
     actions: Tensor  # (H*P, act)
     critic_in: Tensor  # (H*P, read)
-    values_calls: tuple[amx.MLPCall, list[amx.MLPCall]] | None  # actor into actor_out, critics into critic_out
-    actor_out: Tensor | None  # (H*P, act) fp32, the mean before tanh
-    critic_out: Tensor | None  # (E, H*P, 1) fp32
+    values_calls: tuple[amx.MLPCall, list[amx.MLPCall]] | None  # actor (the mean before tanh), critics: fp32 outs
 
 
 def _params_key(modules: tuple[nn.Module, ...]) -> tuple[object, ...]:
@@ -262,8 +259,9 @@ class FusedObjective:
         decoder = cast([(w1, dec[0][1], dec[0][2]), *dec[1:]], dec_rows)
         # the CVAE's chain is H sequential steps at P rows, where oneDNN's cost per call dominates:
         # one higoc/amx.c call a step instead of one oneDNN call a layer
+        use_amx = dtype == torch.bfloat16 and amx.mlp_available()
         decoder_amx = (amx.PackedMLP([(w1, dec[0][1], dec[0][2]), *dec[1:]])
-                       if dtype == torch.bfloat16 and gm.spec.conditional and amx.mlp_available() else None)
+                       if use_amx and gm.spec.conditional else None)
 
         rows = population * horizon
         act = nets.actor.trunk._layers()
@@ -283,7 +281,7 @@ class FusedObjective:
             critics.append(cast(critics_fp32[-1], rows))
         # the values' MLPs at H*P rows: one higoc/amx.c call each instead of one oneDNN call a layer
         values_amx = None
-        if dtype == torch.bfloat16 and amx.mlp_available():
+        if use_amx:
             values_amx = (amx.PackedMLP(actor_fp32), [amx.PackedMLP(layers) for layers in critics_fp32])
         return _Folded(decoder=decoder, decoder_cols=decoder_cols, decoder_amx=decoder_amx, actor=actor,
                        actor_cols=actor_cols, values_amx=values_amx,
@@ -305,24 +303,22 @@ class FusedObjective:
             decoder_in = [buf[i, :, weights.decoder_cols] for i in range(h)]  # (P, read): [g_i, z_{i+1}]
         else:  # the VAE ignores g_{i-1}: all H goals at once
             decoder_in = [buf[:h].view(h * p, -1)[:, weights.decoder_cols]]  # (H*P, read): z_1..z_H
-        decoder_out = torch.empty((p, d)) if weights.decoder_amx is not None else None
         decoder_calls = None
-        if weights.decoder_amx is not None and decoder_out is not None:
+        if weights.decoder_amx is not None:
+            decoder_out = torch.empty((p, d))
             decoder_calls = [weights.decoder_amx.bind(x, decoder_out) for x in decoder_in]
         actor_in, critic_in = rows[:, weights.actor_cols], rows[:, weights.critic_cols]
-        values_calls, actor_out, critic_out = None, None, None
+        values_calls = None
         if weights.values_amx is not None:
             actor_amx, critics_amx = weights.values_amx
-            actor_out = torch.empty((h * p, a_dim))
-            critic_out = torch.empty((len(critics_amx), h * p, 1))
-            values_calls = (actor_amx.bind(actor_in, actor_out),
-                            [m.bind(critic_in, critic_out[i]) for i, m in enumerate(critics_amx)])
+            values_calls = (actor_amx.bind(actor_in, torch.empty((h * p, a_dim))),
+                            [m.bind(critic_in, torch.empty((h * p, 1))) for m in critics_amx])
         return Scratch(buf=buf, goals=goals, goal_steps=list(goals.unbind(0)), latents=buf[:h, :, -zd:],
                        goal_cols=list(buf[:, :, goal].unbind(0)), all_goal_cols=buf[1:, :, goal],
                        starts=buf[1:, :, prev], starts_src=buf[:-1, :, goal], decoder_in=decoder_in,
-                       decoder_calls=decoder_calls, decoder_out=decoder_out,
+                       decoder_calls=decoder_calls,
                        actor_in=actor_in, actions=rows[:, :a_dim], critic_in=critic_in,
-                       values_calls=values_calls, actor_out=actor_out, critic_out=critic_out)
+                       values_calls=values_calls)
 
     def _decode(self, fw: _Folded, sc: Scratch, s0_n: Tensor) -> None:
         """g_0..g_H of decode_chain into sc.goals (fp32) and buf's goal columns."""
@@ -336,10 +332,10 @@ class FusedObjective:
             x = x.view(sc.all_goal_cols.shape)  # (H, P, obs)
             sc.goals[1:].copy_(x)
             sc.all_goal_cols.copy_(x)
-        elif sc.decoder_calls is not None and sc.decoder_out is not None:
+        elif sc.decoder_calls is not None:
             for i, call in enumerate(sc.decoder_calls):
-                call()  # the decoder on [g_i, z_{i+1}] into decoder_out, fp32
-                torch.add(g[i], sc.decoder_out, out=g[i + 1])
+                call()  # the decoder on [g_i, z_{i+1}] into call.out, fp32
+                torch.add(g[i], call.out, out=g[i + 1])
                 sc.goal_cols[i + 1].copy_(g[i + 1])
         else:
             for i, x in enumerate(sc.decoder_in):
@@ -352,13 +348,17 @@ class FusedObjective:
 
     def _values(self, fw: _Folded, sc: Scratch) -> Tensor:
         """V(g_{i-1}, g_i) for i = 1..H from the filled buffer -> (H, P) fp32."""
-        if sc.values_calls is not None and sc.actor_out is not None and sc.critic_out is not None:
+        if sc.values_calls is not None:
             actor_call, critic_calls = sc.values_calls
             actor_call()
-            sc.actions.copy_(torch.tanh_(sc.actor_out))  # pi's mean action
+            sc.actions.copy_(torch.tanh_(actor_call.out))  # pi's mean action
+            q_amx: Tensor | None = None
             for call in critic_calls:
                 call()
-            return sc.critic_out.amin(0).view(sc.latents.shape[:2])  # (H, P)
+                # a copy first: the returned terms outlive the next call's writes into call.out
+                q_amx = call.out.clone() if q_amx is None else torch.minimum(q_amx, call.out)
+            assert q_amx is not None
+            return q_amx.view(sc.latents.shape[:2])  # (H, P)
         x = sc.actor_in
         for w, b, relu in fw.actor[:-1]:
             x = _linear(x, w, b, relu)
