@@ -1,5 +1,5 @@
 """Agents that the evaluation protocol runs (higoc.evaluation.Agent: reset(obs), act(obs)):
-the HiGoC hierarchical agent (Alg. 2), flat CQL, and IRIS. Deterministic at evaluation.
+the HiGoC hierarchical agent (Alg. 2), flat CQL, IRIS and behaviour cloning. Deterministic at evaluation.
 """
 
 from __future__ import annotations
@@ -10,6 +10,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from higoc.bc import BCPolicy
 from higoc.cql import CQLNets
 from higoc.goal_models import GoalModel
 from higoc.iris import GCBCPolicy
@@ -33,6 +34,20 @@ class FlatAgent:
     @torch.inference_mode()
     def act(self, obs: np.ndarray) -> np.ndarray:
         return self.nets.act_mean(_obs_tensor(obs))[0].numpy().astype(np.float32)
+
+
+class BCAgent:
+    """Behaviour cloning: a = tanh(f(s))."""
+
+    def __init__(self, policy: BCPolicy) -> None:
+        self.policy = policy
+
+    def reset(self, obs: np.ndarray) -> None:
+        pass
+
+    @torch.inference_mode()
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        return self.policy.act(_obs_tensor(obs))[0].numpy().astype(np.float32)
 
 
 class HierarchicalAgent:

@@ -35,11 +35,13 @@ TASKS: dict[str, TaskKind] = {
 }
 
 Quality = Literal["expert", "medium"]
-Algo = Literal["higoc", "cql", "iris"]
+Algo = Literal["higoc", "cql", "iris", "bc"]
 GoalModelKind = Literal["cvae", "vae"]
 Preset = Literal["smoke", "standard", "paper"]
 
-ALGOS: tuple[str, ...] = ("higoc", "cql", "iris")
+ALGOS: tuple[str, ...] = ("higoc", "cql", "iris", "bc")
+# the algorithms with a goal model (a CVAE/VAE stage) and a sub-goal planner at evaluation
+GOAL_MODEL_ALGOS: frozenset[str] = frozenset({"higoc", "iris"})
 
 # Which of the top-level knobs mean something for each algorithm. A sweep that puts one of
 # the others on a grid axis is refused; a base config that sets one has it dropped for the
@@ -51,6 +53,9 @@ HIERARCHICAL_FIELDS: tuple[str, ...] = (
     "beta",
     "prior_weight",
     "goal_model",
+    "future_goal_prob",
+    "perturb_scale",
+    "crash_penalty",
 )
 RELEVANT_FIELDS: dict[str, frozenset[str]] = {
     "higoc": frozenset(HIERARCHICAL_FIELDS),
@@ -58,6 +63,7 @@ RELEVANT_FIELDS: dict[str, frozenset[str]] = {
     # noise, no latent prior term in its candidate scoring.
     "iris": frozenset({"horizon", "goal_period", "goal_model"}),
     "cql": frozenset(),
+    "bc": frozenset(),
 }
 
 # Defaults of the hierarchical knobs, applied only where the algorithm uses them.
@@ -68,7 +74,16 @@ HIERARCHICAL_DEFAULTS: dict[str, Any] = {
     "beta": 1.0,
     "prior_weight": 0.1,
     "goal_model": "cvae",
+    "future_goal_prob": 0.2,
+    "perturb_scale": 1.0,
+    "crash_penalty": 0.0,
 }
+
+
+# The version of the code that produces each stage's artifact, hashed into its key: bumped with
+# every change of a stage's numerics (collection, training, planning, evaluation), so an
+# artifact made by older code is never reused for a config that would now give other results.
+STAGE_VERSIONS: dict[str, int] = {"dataset": 2, "goal_model": 2, "policy": 2, "evaluation": 2}
 
 
 class _Frozen(BaseModel):
@@ -112,6 +127,20 @@ class PolicySettings(_Frozen):
     metrics_every: int = Field(ge=1, description="learning-curve period in gradient steps")
     compute_dtype: Literal["float32", "bfloat16"] = Field(
         "float32", description="matmul precision; master weights stay float32"
+    )
+    backup_entropy: bool = Field(
+        False,
+        description="include the entropy bonus -alpha log pi(a'|s') in the critic's TD target "
+        "(SAC's soft backup); off, Q and the planner's V(x, g) estimate the reward alone",
+    )
+    eval_every: int = Field(
+        0, ge=0, description="gradient steps between learning-curve evaluations (curve/...); 0: none"
+    )
+    eval_episodes: int = Field(
+        5, ge=1, description="episodes of each learning-curve evaluation (the evaluation protocol, fewer episodes)"
+    )
+    initial_temperature: float = Field(
+        1.0, gt=0, description="SAC entropy temperature alpha at step 0 (tuned towards -act_dim entropy)"
     )
 
 
@@ -174,6 +203,9 @@ def _preset(
     metrics_every: int,
     reference_episodes: int,
     batch_size: int = 256,
+    eval_every: int = 0,
+    curve_episodes: int = 5,
+    compute_dtype: str = "float32",
 ) -> dict[str, dict[str, Any]]:
     return {
         "data": {"episodes": episodes, "seed": 0, "reference_episodes": reference_episodes},
@@ -192,7 +224,9 @@ def _preset(
             "hidden_dim": hidden,
             "hidden_layers": layers,
             "metrics_every": metrics_every,
-            "compute_dtype": "float32",
+            "compute_dtype": compute_dtype,
+            "eval_every": eval_every,
+            "eval_episodes": curve_episodes,
         },
         "planner": {
             "population": population,
@@ -210,23 +244,31 @@ for _kind in ("driving", "maze"):
         eval_episodes=2, population=32, elites=4, iterations=2, metrics_every=10, reference_episodes=3,
         batch_size=64,
     )
-# standard: 2x128 networks (about 4x cheaper per step than 3x256 on these CPUs) so a policy
-# trains in about 3 minutes single-threaded; measured stage times are in BENCHMARKS.md.
+# standard: a real study on a 2-core machine. 2x128 networks in bf16 (the learning check in
+# BENCHMARKS.md: bf16 scores as fp32), 10,000 gradient steps (docs/results.md, "Budgets": the
+# curves of every learner flatten by then on roundabout medium data; at 3,000 steps the flat
+# critic's Q was a third of its way up), learning curves every 2,000 steps on 10 episodes,
+# and 100 evaluation episodes (one episode's normalized score has a std of about 50 on medium
+# roundabout data, so a 3-seed cell's standard error over its 300 episodes is about 3).
 PRESETS[("standard", "driving")] = _preset(
-    episodes=100, gm_steps=2000, pol_steps=3000, hidden=128, layers=2, latent=8,
-    eval_episodes=20, population=256, elites=25, iterations=5, metrics_every=250, reference_episodes=50,
+    episodes=100, gm_steps=2000, pol_steps=10_000, hidden=128, layers=2, latent=8,
+    eval_episodes=100, population=256, elites=25, iterations=5, metrics_every=500, reference_episodes=50,
+    eval_every=2000, curve_episodes=10, compute_dtype="bfloat16",
 )
 PRESETS[("standard", "maze")] = _preset(
-    episodes=100, gm_steps=2000, pol_steps=5000, hidden=128, layers=2, latent=4,
-    eval_episodes=20, population=256, elites=25, iterations=5, metrics_every=250, reference_episodes=50,
+    episodes=100, gm_steps=2000, pol_steps=10_000, hidden=128, layers=2, latent=4,
+    eval_episodes=100, population=256, elites=25, iterations=5, metrics_every=500, reference_episodes=50,
+    eval_every=2000, curve_episodes=10, compute_dtype="bfloat16",
 )
 PRESETS[("paper", "driving")] = _preset(
     episodes=1000, gm_steps=50_000, pol_steps=500_000, hidden=256, layers=3, latent=16,
     eval_episodes=100, population=512, elites=50, iterations=5, metrics_every=5000, reference_episodes=100,
+    eval_every=50_000, curve_episodes=10,
 )
 PRESETS[("paper", "maze")] = _preset(
     episodes=1000, gm_steps=50_000, pol_steps=1_000_000, hidden=256, layers=3, latent=8,
     eval_episodes=100, population=512, elites=50, iterations=5, metrics_every=5000, reference_episodes=100,
+    eval_every=50_000, curve_episodes=10,
 )
 
 
@@ -252,6 +294,19 @@ class ExperimentConfig(_Frozen):
         None, ge=0, description="lambda: weight of log p(z) in the planner objective (higoc)"
     )
     goal_model: GoalModelKind | None = Field(None, description="cvae | vae (higoc, iris)")
+    future_goal_prob: float | None = Field(
+        None, ge=0, le=1,
+        description="relabelling mixture (higoc): probability that a training goal is a uniformly "
+        "later state of the trajectory instead of exactly s_{t+k} (1 = the paper's 'random future state')",
+    )
+    perturb_scale: float | None = Field(
+        None, ge=0, description="sigma_p (higoc): std of the latent noise eps of a perturbed goal D(E(g) + eps, c)"
+    )
+    crash_penalty: float | None = Field(
+        None, ge=0,
+        description="extra TDM charge (higoc) on a transition that ends its episode in a crash: "
+        "r_TDM = -(d(s', g) + crash_penalty); 0 charges the distance alone",
+    )
     preset: Preset = Field("standard", description="budget: smoke | standard | paper")
     seed: int = Field(0, ge=0, description="training and evaluation seed")
 
@@ -314,6 +369,20 @@ class ExperimentConfig(_Frozen):
     def task_kind(self) -> TaskKind:
         return TASKS[self.task]
 
+    @property
+    def uses_goal_model(self) -> bool:
+        """A goal-model stage, and a sub-goal planner at evaluation (higoc, iris)."""
+        return self.algo in GOAL_MODEL_ALGOS
+
+    @property
+    def policy_reads_goal_model(self) -> bool:
+        """The policy stage loads the goal model: to perturb training goals (higoc, eta > 0)
+        or to evaluate its learning curve with the planner (policy.eval_every > 0)."""
+        assert self.policy is not None
+        if not self.uses_goal_model:
+            return False
+        return (self.algo == "higoc" and (self.goal_noise_prob or 0) > 0) or self.policy.eval_every > 0
+
     def to_dict(self) -> dict[str, Any]:
         return self.model_dump(mode="json")
 
@@ -336,17 +405,17 @@ class ExperimentConfig(_Frozen):
     def dataset_key(self) -> str:
         assert self.data is not None
         return stable_hash(
-            {"stage": "dataset", "task": self.task, "quality": self.quality,
+            {"stage": "dataset", "version": STAGE_VERSIONS["dataset"], "task": self.task, "quality": self.quality,
              "data": self.data.model_dump(mode="json")}
         )
 
     def goal_model_key(self) -> str | None:
-        """None for algorithms without a goal model (cql)."""
-        if self.algo == "cql":
+        """None for algorithms without a goal model (cql, bc)."""
+        if not self.uses_goal_model:
             return None
         assert self.goal_model_train is not None
         return stable_hash(
-            {"stage": "goal_model", "dataset": self.dataset_key(),
+            {"stage": "goal_model", "version": STAGE_VERSIONS["goal_model"], "dataset": self.dataset_key(),
              "goal_period": self.goal_period, "goal_model": self.goal_model,
              "train": self.goal_model_train.model_dump(mode="json"), "seed": self.seed}
         )
@@ -354,15 +423,20 @@ class ExperimentConfig(_Frozen):
     def policy_key(self) -> str:
         assert self.policy is not None
         fields: dict[str, Any] = {
-            "stage": "policy", "algo": self.algo, "dataset": self.dataset_key(),
+            "stage": "policy", "version": STAGE_VERSIONS["policy"], "algo": self.algo, "dataset": self.dataset_key(),
             "policy": self.policy.model_dump(mode="json"), "seed": self.seed,
         }
+        if self.policy_reads_goal_model and not fields.get("goal_model"):
+            # the learning curve is evaluated through the goal model's planner
+            fields["curve_goal_model"] = self.goal_model_key()
         if self.algo == "higoc":
             # the goal model perturbs training goals (eta > 0); with eta = 0 it is unused
             noisy = (self.goal_noise_prob or 0) > 0
             fields.update(
                 goal_period=self.goal_period, goal_noise_prob=self.goal_noise_prob,
                 beta=self.beta, goal_model=self.goal_model_key() if noisy else None,
+                future_goal_prob=self.future_goal_prob, crash_penalty=self.crash_penalty,
+                perturb_scale=self.perturb_scale if noisy else None,
             )
             if noisy:
                 # policies trained since loading the goal model leaves torch's generator alone
@@ -375,10 +449,10 @@ class ExperimentConfig(_Frozen):
     def evaluation_key(self) -> str:
         assert self.planner is not None and self.evaluation is not None
         return stable_hash(
-            {"stage": "evaluation", "policy": self.policy_key(),
+            {"stage": "evaluation", "version": STAGE_VERSIONS["evaluation"], "policy": self.policy_key(),
              "goal_model": self.goal_model_key(), "horizon": self.horizon,
              "prior_weight": self.prior_weight,
-             "planner": self.planner.model_dump(mode="json") if self.algo != "cql" else None,
+             "planner": self.planner.model_dump(mode="json") if self.uses_goal_model else None,
              "evaluation": self.evaluation.model_dump(mode="json"), "seed": self.seed}
         )
 

@@ -81,7 +81,7 @@ class CQLNets(nn.Module):
         self.critic = EnsembleCritic(fd, spec.act_dim, spec.hidden_dim, spec.hidden_layers)
         self.target_critic = copy.deepcopy(self.critic)
         self.target_critic.requires_grad_(False)
-        self.log_alpha = nn.Parameter(torch.zeros(()))
+        self.log_alpha = nn.Parameter(torch.zeros(()))  # set from PolicySettings.initial_temperature
 
     def features(self, obs: Tensor, goals: Tensor | None, steps_left: Tensor | None) -> Tensor:
         """Raw observation/goal -> network input (normalised inside)."""
@@ -106,7 +106,10 @@ def make_cql_nets(obs_dim: int, act_dim: int, settings: PolicySettings, goal_con
                   goal_period: int, normalizer: Normalizer) -> CQLNets:
     spec = CQLSpec(obs_dim, act_dim, settings.hidden_dim, settings.hidden_layers, goal_conditioned,
                    goal_period if goal_conditioned else 1)
-    return CQLNets(spec, normalizer)
+    nets = CQLNets(spec, normalizer)
+    with torch.no_grad():
+        nets.log_alpha.fill_(math.log(settings.initial_temperature))
+    return nets
 
 
 def _autocast(dtype: str) -> contextlib.AbstractContextManager[Any]:
@@ -139,7 +142,8 @@ def critic_loss(batch: TrainBatch, nets: CQLNets, settings: PolicySettings,
         a_next, logp_next = nets.actor.sample(x_next, n + 1, generator)  # (B, n+1, act), (B, n+1)
         a_pi, logp_pi = nets.actor.sample(x, n, generator)  # (B, n, act), (B, n)
         q_targ = nets.target_critic(x_next, a_next[:, :1]).min(0).values.squeeze(-1)  # (B,)
-        y = batch.rewards + settings.discount * (1.0 - batch.dones) * (q_targ - alpha * logp_next[:, 0])
+        soft = alpha * logp_next[:, 0] if settings.backup_entropy else 0.0
+        y = batch.rewards + settings.discount * (1.0 - batch.dones) * (q_targ - soft)
     a_rand = torch.rand((b, n, act_dim), generator=generator) * 2.0 - 1.0  # (B, n, act)
     # every action scored at s in one ensemble call; the state part of layer 1 is shared
     a_all = torch.cat([batch.actions.unsqueeze(1), a_rand, a_pi, a_next[:, 1:]], dim=1)  # (B, 3n+1, act)
@@ -227,12 +231,14 @@ class CQLTrainer:
         return {**metrics, **a_metrics, **t_metrics}
 
     def fit(self, batches: Callable[[int], TrainBatch], steps: int, on_metric: MetricSink | None = None,
-            progress: bool = False, desc: str = "policy") -> dict[str, float]:
+            progress: bool = False, desc: str = "policy",
+            after_step: Callable[[int], None] | None = None) -> dict[str, float]:
         """Run ``steps`` updates, batches(step) giving each one's batch; metrics every
-        settings.metrics_every steps (and at the end) through on_metric."""
+        settings.metrics_every steps (and at the end) through on_metric; after_step(step)
+        after each update."""
         self.nets.train()
         last = train_loop(steps, lambda step: self.update(batches(step), step),
-                          self.settings.metrics_every, on_metric, progress, desc)
+                          self.settings.metrics_every, on_metric, progress, desc, after_step)
         self.nets.eval()
         return last
 

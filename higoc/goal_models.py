@@ -91,15 +91,18 @@ class GoalModel(nn.Module):
         return -0.5 * (z.pow(2).sum(-1) + z.shape[-1] * math.log(2 * math.pi))
 
     @torch.inference_mode()
-    def perturb(self, goals: np.ndarray, contexts: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """Paper 4.B.2 / Alg. 1: g' = D(E(g | c) + eps, c), eps ~ N(0, perturb_std^2 I).
+    def perturb(self, goals: np.ndarray, contexts: np.ndarray, rng: np.random.Generator,
+                scale: float | None = None) -> np.ndarray:
+        """Paper 4.B.2 / Alg. 1: g' = D(E(g | c) + eps, c), eps ~ N(0, sigma_p^2 I), sigma_p =
+        ``scale`` (the config's perturb_scale) or the spec's perturb_std.
 
-        The GoalSampler's perturbation hook: numpy in (B, obs_dim), numpy out.
+        The GoalSampler's perturbation hook (with ``scale`` bound): numpy in (B, obs_dim), numpy out.
         """
+        sigma = self.spec.perturb_std if scale is None else float(scale)
         g = torch.as_tensor(goals, dtype=torch.float32)
         c = torch.as_tensor(contexts, dtype=torch.float32)
         mu, _ = self.encode(g, c)
-        eps = torch.as_tensor(rng.standard_normal(mu.shape), dtype=torch.float32) * self.spec.perturb_std
+        eps = torch.as_tensor(rng.standard_normal(mu.shape), dtype=torch.float32) * sigma
         return self.decode(c, mu + eps).numpy().astype(np.float32)
 
 

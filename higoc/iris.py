@@ -13,7 +13,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from higoc.nets import MetricSink, Normalizer, check_finite, mlp, module_from_state, state_dict_cpu, train_loop
+from higoc.bc import imitation_update
+from higoc.nets import MetricSink, Normalizer, mlp, module_from_state, state_dict_cpu, train_loop
 
 # Training goals lie 1..MAX_GOAL_SEGMENTS * N steps ahead (capped at the episode's end). At
 # evaluation the proposer hands over a goal H segments ahead; with H <= 8 it stays inside the
@@ -79,21 +80,14 @@ class FutureGoalSampler:
 def fit_gcbc(policy: GCBCPolicy, sample: Callable[[int, np.random.Generator], tuple[np.ndarray, np.ndarray, np.ndarray]],
              steps: int, batch_size: int, lr: float, seed: int,
              on_metric: MetricSink | None = None, metrics_every: int = 100,
-             progress: bool = False) -> dict[str, float]:
-    rng = np.random.default_rng(seed)
-    opt = torch.optim.Adam(policy.parameters(), lr=lr)
-
-    def update(step: int) -> dict[str, Tensor]:
+             progress: bool = False, after_step: Callable[[int], None] | None = None) -> dict[str, float]:
+    def loss_of(rng: np.random.Generator) -> tuple[Tensor, dict[str, Tensor]]:
         obs, act, goals = sample(batch_size, rng)
-        loss, metrics = gcbc_loss(policy, torch.as_tensor(obs), torch.as_tensor(goals), torch.as_tensor(act))
-        check_finite(loss, step)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        return metrics
+        return gcbc_loss(policy, torch.as_tensor(obs), torch.as_tensor(goals), torch.as_tensor(act))
 
     policy.train()
-    last = train_loop(steps, update, metrics_every, on_metric, progress, "gcbc")
+    last = train_loop(steps, imitation_update(policy, loss_of, lr, seed), metrics_every, on_metric, progress,
+                      "gcbc", after_step)
     policy.eval()
     return last
 

@@ -431,10 +431,11 @@ MetricSink = Callable[[str, int, float], None]  # (name, step, value)
 
 def train_loop(steps: int, update: Callable[[int], Mapping[str, Tensor | float]],
                metrics_every: int, on_metric: MetricSink | None, progress: bool,
-               desc: str) -> dict[str, float]:
+               desc: str, after_step: Callable[[int], None] | None = None) -> dict[str, float]:
     """Run ``update(step)`` for step 1..steps (one optimiser step each). Every
     ``metrics_every`` steps and at the last one, that step's metrics go to ``on_metric``;
-    returns the last ones reported. The one loop of every learner here."""
+    ``after_step(step)`` follows every update (the pipeline's learning-curve evaluations).
+    Returns the last metrics reported. The one loop of every learner here."""
     last: dict[str, float] = {}
     it: Iterable[int] = range(1, steps + 1)
     if progress:
@@ -448,6 +449,8 @@ def train_loop(steps: int, update: Callable[[int], Mapping[str, Tensor | float]]
             if on_metric is not None:
                 for k, v in last.items():
                     on_metric(k, step, v)
+        if after_step is not None:
+            after_step(step)
     return last
 
 

@@ -8,16 +8,19 @@ for every algo: higoc (goal model + goal-conditioned CQL + CEM), cql (flat), iri
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
-from higoc.agents import FlatAgent, HierarchicalAgent, IrisAgent, goal_value_fn
+from higoc.agents import BCAgent, FlatAgent, HierarchicalAgent, IrisAgent, goal_value_fn
+from higoc.bc import BCPolicy, BCSpec, bc_checkpoint, bc_from_checkpoint, fit_bc
 from higoc.atomic import write_atomic, write_json_atomic
 from higoc.config import ExperimentConfig
 from higoc.cql import CQLNets, CQLTrainer, TrainBatch, cql_checkpoint, cql_from_checkpoint, make_cql_nets
@@ -92,7 +95,9 @@ def _sampler(cfg: ExperimentConfig, dataset: Dataset, perturb: PerturbFn | None 
     info = task_info(cfg.task)
     return GoalSampler(dataset, info.distance_weights, goal_period=cfg.goal_period or 1, beta=cfg.beta or 0.0,
                        goal_noise_prob=(cfg.goal_noise_prob or 0.0) if perturb is not None else 0.0,
-                       perturb=perturb)
+                       perturb=perturb,
+                       future_goal_prob=0.2 if cfg.future_goal_prob is None else cfg.future_goal_prob,
+                       crash_penalty=cfg.crash_penalty or 0.0)
 
 
 # -- stage 1: dataset ------------------------------------------------------------------------
@@ -150,9 +155,51 @@ def critic_path(compute_dtype: str, critic: EnsembleCritic, act_dim: int) -> str
     return f"{compute_dtype}, {'higoc/amx.c' if critic.runs_amx(dtype, act_dim) else 'pytorch'}"
 
 
+class _Curve:
+    """The learning curve of a policy stage (policy.eval_every > 0): every eval_every gradient
+    steps, the evaluation protocol on policy.eval_episodes episodes with the agent as it is
+    now, reported as curve/normalized_score, curve/collision_rate, curve/success_rate and
+    curve/mean_return at that step. Evaluation seeds are the run's (the same episodes at every
+    point); torch's generator is forked around it, so training draws what it would without."""
+
+    def __init__(self, cfg: ExperimentConfig, dataset: Dataset, sink: MetricSink,
+                 agent: Callable[[], Agent], modules: list[torch.nn.Module]) -> None:
+        assert cfg.policy is not None
+        self.cfg = cfg
+        self.every = cfg.policy.eval_every
+        self.episodes = cfg.policy.eval_episodes
+        self.random_return = dataset.meta.random_return
+        self.expert_return = dataset.meta.expert_return
+        self.sink = sink
+        self.agent = agent
+        self.modules = modules
+
+    def __call__(self, step: int) -> None:
+        if self.every <= 0 or step % self.every != 0:
+            return
+        from higoc.evaluation import evaluate
+
+        for m in self.modules:
+            m.eval()
+        try:
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(self.cfg.seed)
+                res = evaluate(self.agent(), self.cfg.task, self.episodes, self.cfg.seed, self.random_return,
+                               self.expert_return)
+        finally:
+            for m in self.modules:
+                m.train()
+        for name, value in res.metrics().items():
+            self.sink("curve/" + name.split("/", 1)[1], step, float(value))
+
+
 def build_policy(cfg: ExperimentConfig, dataset_path: Path, goal_model_path: Path | None, out_path: Path,
                  on_metric: MetricSink | None = None, progress: bool = False) -> None:
-    """Alg. 1 second loop (higoc), flat CQL (cql), or flat CQL on r_env + GCBC (iris)."""
+    """Alg. 1 second loop (higoc), flat CQL (cql), flat CQL on r_env + GCBC (iris), or BC (bc).
+
+    ``goal_model_path`` is read where cfg.policy_reads_goal_model: the goal perturbation
+    (higoc, eta > 0) and the learning curve's planner (policy.eval_every > 0).
+    """
     assert cfg.policy is not None
     settings = cfg.policy
     sink = on_metric or _no_metric
@@ -163,35 +210,65 @@ def build_policy(cfg: ExperimentConfig, dataset_path: Path, goal_model_path: Pat
     rng = np.random.default_rng(cfg.seed)
     ckpt: dict[str, Any] = {"kind": "policy", "format": CHECKPOINT_FORMAT, "algo": cfg.algo,
                             "task": cfg.task, "policy_key": cfg.policy_key()}
+    gm: GoalModel | None = None
+    if cfg.policy_reads_goal_model:
+        if goal_model_path is None:
+            raise ValueError(f"goal_model_path: algo {cfg.algo!r} with this config needs the goal model")
+        gm = load_goal_model(goal_model_path)
+
+    def curve(agent: Callable[[], Agent], modules: list[torch.nn.Module]) -> _Curve:
+        return _Curve(cfg, ds, sink, agent, modules)
+
+    if cfg.algo == "bc":
+        bc = BCPolicy(BCSpec(obs_dim, act_dim, settings.hidden_dim, settings.hidden_layers), normalizer)
+        sampler = _sampler(cfg, ds)
+
+        def flat_pairs(n: int, r: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+            b = sampler.sample_transitions(n, r)
+            return b.observations, b.actions
+
+        fit_bc(bc, flat_pairs, settings.steps, settings.batch_size, settings.actor_lr, seed=cfg.seed,
+               on_metric=sink, metrics_every=settings.metrics_every, progress=progress,
+               after_step=curve(lambda: BCAgent(bc), [bc]))
+        ckpt["bc"] = bc_checkpoint(bc)
+        _save_torch_atomic(ckpt, Path(out_path))
+        return
     if cfg.algo == "higoc":
         assert cfg.goal_period is not None
         perturb = None
         if (cfg.goal_noise_prob or 0) > 0:
-            if goal_model_path is None:
-                raise ValueError("goal_model_path: higoc with goal_noise_prob > 0 needs the goal model")
-            perturb = load_goal_model(goal_model_path).perturb
+            assert gm is not None
+            perturb = functools.partial(gm.perturb, scale=cfg.perturb_scale)
         sampler = _sampler(cfg, ds, perturb)
         nets = make_cql_nets(obs_dim, act_dim, settings, goal_conditioned=True, goal_period=cfg.goal_period,
                              normalizer=normalizer)
+        hooks = curve(lambda: _higoc_agent(cfg, nets, gm), [nets]) if gm is not None else None
         CQLTrainer(nets, settings, seed=cfg.seed).fit(
             lambda _s: _goal_batch(sampler.sample(settings.batch_size, rng)), settings.steps, sink, progress,
-            desc="goal-conditioned CQL")
+            desc="goal-conditioned CQL", after_step=hooks)
         ckpt["cql"] = cql_checkpoint(nets)
     elif cfg.algo in ("cql", "iris"):
         sampler = _sampler(cfg, ds)
         nets = make_cql_nets(obs_dim, act_dim, settings, goal_conditioned=False, goal_period=1,
                              normalizer=normalizer)
+        # IRIS's curve follows its low level (GCBC), trained after the task value
+        hooks = curve(lambda: FlatAgent(nets), [nets]) if cfg.algo == "cql" else None
         CQLTrainer(nets, settings, seed=cfg.seed).fit(
             lambda _s: _flat_batch(sampler.sample_transitions(settings.batch_size, rng)), settings.steps, sink,
-            progress, desc="CQL" if cfg.algo == "cql" else "IRIS task value (CQL)")
+            progress, desc="CQL" if cfg.algo == "cql" else "IRIS task value (CQL)", after_step=hooks)
         ckpt["cql"] = cql_checkpoint(nets)
         if cfg.algo == "iris":
             assert cfg.goal_period is not None
             future = FutureGoalSampler(ds.observations, ds.next_observations, ds.actions, ds.episode_starts,
                                        max_offset=MAX_GOAL_SEGMENTS * cfg.goal_period)
             gcbc = GCBCPolicy(GCBCSpec(obs_dim, act_dim, settings.hidden_dim, settings.hidden_layers), normalizer)
+            iris_hooks = None
+            if gm is not None:
+                iris_gm = gm
+                iris_hooks = curve(lambda: _iris_agent(cfg, iris_gm, nets, gcbc), [gcbc])
             fit_gcbc(gcbc, future.sample, settings.steps, settings.batch_size, settings.actor_lr, seed=cfg.seed,
-                     on_metric=sink, metrics_every=settings.metrics_every, progress=progress)
+                     on_metric=sink, metrics_every=settings.metrics_every, progress=progress,
+                     after_step=iris_hooks)
             ckpt["gcbc"] = gcbc_checkpoint(gcbc)
     else:
         raise ValueError(f"algo: unknown {cfg.algo!r}")
@@ -199,33 +276,64 @@ def build_policy(cfg: ExperimentConfig, dataset_path: Path, goal_model_path: Pat
     _save_torch_atomic(ckpt, Path(out_path))
 
 
-def load_policy(path: Path) -> tuple[str, CQLNets, GCBCPolicy | None]:
+@dataclass(frozen=True)
+class LoadedPolicy:
+    """A policy artifact's networks: ``cql`` for higoc, cql and iris (its task value), ``gcbc``
+    for iris, ``bc`` for bc."""
+
+    algo: str
+    cql: CQLNets | None = None
+    gcbc: GCBCPolicy | None = None
+    bc: BCPolicy | None = None
+
+
+def load_policy(path: Path) -> LoadedPolicy:
     ckpt = _load_torch(path, "policy")
-    gcbc = gcbc_from_checkpoint(ckpt["gcbc"]) if "gcbc" in ckpt else None
-    return str(ckpt["algo"]), cql_from_checkpoint(ckpt["cql"]), gcbc
+    return LoadedPolicy(
+        algo=str(ckpt["algo"]),
+        cql=cql_from_checkpoint(ckpt["cql"]) if "cql" in ckpt else None,
+        gcbc=gcbc_from_checkpoint(ckpt["gcbc"]) if "gcbc" in ckpt else None,
+        bc=bc_from_checkpoint(ckpt["bc"]) if "bc" in ckpt else None,
+    )
 
 
 # -- stage 4: evaluation ---------------------------------------------------------------------
 
-def load_agent(cfg: ExperimentConfig, goal_model_path: Path | None, policy_path: Path) -> Agent:
-    """The evaluation agent of cfg.algo from its artifacts (deterministic actions)."""
-    algo, nets, gcbc = load_policy(policy_path)
-    if algo != cfg.algo:
-        raise ArtifactError(f"policy artifact {policy_path}: trained for algo {algo!r}, config says {cfg.algo!r}")
-    if algo == "cql":
-        return FlatAgent(nets)
-    if goal_model_path is None:
-        raise ValueError(f"goal_model_path: algo {algo!r} needs its goal model at evaluation")
+def _higoc_agent(cfg: ExperimentConfig, nets: CQLNets, gm: GoalModel) -> HierarchicalAgent:
     assert cfg.planner is not None and cfg.goal_period is not None and cfg.horizon is not None
-    gm = load_goal_model(goal_model_path)
-    if algo == "iris":
-        assert gcbc is not None
-        return IrisAgent(gm, nets, gcbc, cfg.horizon, cfg.goal_period, cfg.planner.population, seed=cfg.seed)
     p = cfg.planner
     planner = SubgoalPlanner(gm, goal_value_fn(nets, gm, cfg.goal_period), cfg.horizon, p.population, p.elites,
                              p.iterations, p.init_std, cfg.prior_weight or 0.0, seed=cfg.seed,
                              compute_dtype=cfg.policy.compute_dtype if cfg.policy is not None else "float32")
     return HierarchicalAgent(nets, gm, planner, cfg.goal_period)
+
+
+def _iris_agent(cfg: ExperimentConfig, gm: GoalModel, nets: CQLNets, gcbc: GCBCPolicy) -> IrisAgent:
+    assert cfg.planner is not None and cfg.goal_period is not None and cfg.horizon is not None
+    return IrisAgent(gm, nets, gcbc, cfg.horizon, cfg.goal_period, cfg.planner.population, seed=cfg.seed)
+
+
+def load_agent(cfg: ExperimentConfig, goal_model_path: Path | None, policy_path: Path) -> Agent:
+    """The evaluation agent of cfg.algo from its artifacts (deterministic actions)."""
+    pol = load_policy(policy_path)
+    if pol.algo != cfg.algo:
+        raise ArtifactError(f"policy artifact {policy_path}: trained for algo {pol.algo!r}, config says {cfg.algo!r}")
+    if pol.algo == "bc":
+        if pol.bc is None:
+            raise ArtifactError(f"policy artifact {policy_path}: no bc network")
+        return BCAgent(pol.bc)
+    if pol.cql is None:
+        raise ArtifactError(f"policy artifact {policy_path}: no cql networks")
+    if pol.algo == "cql":
+        return FlatAgent(pol.cql)
+    if goal_model_path is None:
+        raise ValueError(f"goal_model_path: algo {pol.algo!r} needs its goal model at evaluation")
+    gm = load_goal_model(goal_model_path)
+    if pol.algo == "iris":
+        if pol.gcbc is None:
+            raise ArtifactError(f"policy artifact {policy_path}: no gcbc network")
+        return _iris_agent(cfg, gm, pol.cql, pol.gcbc)
+    return _higoc_agent(cfg, pol.cql, gm)
 
 
 def run_evaluation(cfg: ExperimentConfig, dataset_path: Path, goal_model_path: Path | None, policy_path: Path,
@@ -335,7 +443,7 @@ def run_local(cfg: ExperimentConfig, workdir: Path, progress: bool = True) -> di
         stage("goal_model", lambda p: build_goal_model(cfg, ds_path, p, sink_for("goal_model"), progress))
     pol_path = paths["policy"]
     assert pol_path is not None
-    policy_gm = gm_path if (cfg.algo == "higoc" and (cfg.goal_noise_prob or 0) > 0) else None
+    policy_gm = gm_path if cfg.policy_reads_goal_model else None
     stage("policy", lambda p: build_policy(cfg, ds_path, policy_gm, p, sink_for("policy"), progress))
 
     def evaluate_into(p: Path) -> None:

@@ -60,8 +60,8 @@ class GoalSampler:
 
     Reads: ``dataset`` (observations, actions, rewards, next_observations, terminals,
     episode_starts), the task's ``distance_weights`` (d(s, g) = ||w * (s - g)||_2),
-    ``goal_period`` N, ``beta``, ``goal_noise_prob`` eta, ``future_goal_prob`` and the
-    optional ``perturb`` hook. All randomness comes from the Generator passed to each call.
+    ``goal_period`` N, ``beta``, ``goal_noise_prob`` eta, ``future_goal_prob``,
+    ``crash_penalty`` (with the dataset's collisions) and the optional ``perturb`` hook. All randomness comes from the Generator passed to each call.
 
     Notation: the dataset's row t holds (s_t, a_t, r_t, s_{t+1}); the state reached k steps
     after row t is s_{t+k} = next_observations[t + k - 1]. For each sample:
@@ -88,6 +88,11 @@ class GoalSampler:
        maze goal reached): the TDM term is charged there against the terminal state, so an
        early crash cannot dodge the goal penalty. The TDM reward is computed against the
        perturbed goal, so values at goals the data never reached go down.
+       For a goal relabelled from the data that charge is 0: every goal of a crashing
+       trajectory lies at or before its crash, and the goals at the crash are the crash state
+       itself. ``crash_penalty`` (default 0) adds a fixed charge on the transition that ends
+       its episode in a crash: r_TDM = -(d(s_{t+1}, g) + crash_penalty). (The env reward
+       already charges a crash on the driving tasks: the per-step reward, 0.83-1, stops.)
     """
 
     def __init__(
@@ -99,6 +104,7 @@ class GoalSampler:
         goal_noise_prob: float,
         perturb: PerturbFn | None = None,
         future_goal_prob: float = 0.2,
+        crash_penalty: float = 0.0,
     ) -> None:
         obs_dim = dataset.observations.shape[1]
         w = np.asarray(distance_weights, dtype=np.float32)
@@ -112,6 +118,8 @@ class GoalSampler:
             raise ValueError(f"goal_noise_prob: must be in [0, 1], got {goal_noise_prob}")
         if not 0.0 <= future_goal_prob <= 1.0:
             raise ValueError(f"future_goal_prob: must be in [0, 1], got {future_goal_prob}")
+        if crash_penalty < 0:
+            raise ValueError(f"crash_penalty: must be >= 0, got {crash_penalty}")
         if goal_noise_prob > 0 and perturb is None:
             raise ValueError("perturb: a perturbation hook is required when goal_noise_prob > 0")
         self.dataset = dataset
@@ -121,6 +129,7 @@ class GoalSampler:
         self.goal_noise_prob = float(goal_noise_prob)
         self.future_goal_prob = float(future_goal_prob)
         self.perturb = perturb
+        self.crash_penalty = float(crash_penalty)
 
         starts = dataset.episode_starts
         lengths = np.diff(starts)  # (E,)
@@ -129,6 +138,8 @@ class GoalSampler:
         self.row_start = np.repeat(starts[:-1], lengths).astype(np.int64)  # (T,)
         self.row_end = np.repeat(starts[1:], lengths).astype(np.int64)  # (T,)
         self._dones_env = dataset.terminals.astype(np.float32)
+        # rows where the episode ends in a crash (a terminal row with the collision flag)
+        self._crash_end = (dataset.terminals & dataset.collisions).astype(np.float32)
         # per row: its trajectory ends in a terminal state (absorbing), not a time-out
         self._row_terminates = np.repeat(dataset.terminals[starts[1:] - 1], lengths)  # (T,)
         # rows from which s_{t+N} exists in the same trajectory (for goal pairs)
@@ -171,7 +182,8 @@ class GoalSampler:
                 goals[perturbed] = new
         next_obs = ds.next_observations[t]
         dones = np.maximum((k == 1).astype(np.float32), self._dones_env[t])  # (B,)
-        tdm = np.where(dones > 0, -self.distance(next_obs, goals), 0.0).astype(np.float32)
+        charge = self.distance(next_obs, goals) + self.crash_penalty * self._crash_end[t]
+        tdm = np.where(dones > 0, -charge, 0.0).astype(np.float32)
         env_r = ds.rewards[t].astype(np.float32)
         return GoalBatch(
             observations=ds.observations[t],

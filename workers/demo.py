@@ -21,6 +21,14 @@ import httpx
 
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT_SWEEP = "examples/demo-sweep.json"
+
+SMOKE_NOTE = (
+    "\nThese tables come from a smoke-sized run (30 episodes of data, 1,000 gradient steps, 10\n"
+    "evaluation episodes, 2 seeds): the spread over episodes alone is +-15 points a cell and no\n"
+    "learner has converged, so they show that the service works, not how the methods compare.\n"
+    "For numbers that mean something (the standard preset: 10,000 steps, 100 evaluation\n"
+    "episodes, 3 or more seeds) and what they say about the paper's claims, see docs/results.md."
+)
 TERMINAL = ("succeeded", "failed", "cancelled")
 STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
 
@@ -186,6 +194,7 @@ def _drive(
                 params={"rows": "quality,horizon", "cols": "label", "metric": metric, "format": "markdown"},
             )
             print(f"\n## {title} (mean ± std over seeds)\n\n{table.text.rstrip()}", file=out, flush=True)
+        print(SMOKE_NOTE, file=out, flush=True)
         failed = [
             r for r in c.get("/runs", params={"sweep_id": sweep_id, "status": "failed", "limit": 1000})
             .json()["items"]

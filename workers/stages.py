@@ -80,8 +80,9 @@ class StagePlan:
 def plan_run(cfg: ExperimentConfig) -> StagePlan:
     """The stage chain of a config, with exactly the dependencies its stage keys hash.
 
-    The policy reads the goal model only where its key includes it (HiGoC with eta > 0), so
-    HiGoC-no-noise and IRIS policies train beside their goal model, not after it.
+    The policy reads the goal model only where its key includes it (HiGoC with eta > 0, or a
+    learning curve evaluated through the planner), so otherwise HiGoC-no-noise and IRIS
+    policies train beside their goal model, not after it.
     """
     stages: list[tuple[str, str]] = [("dataset", cfg.dataset_key())]
     inputs: dict[str, tuple[str, ...]] = {"dataset": ()}
@@ -89,9 +90,8 @@ def plan_run(cfg: ExperimentConfig) -> StagePlan:
     if gm_key is not None:
         stages.append(("goal_model", gm_key))
         inputs["goal_model"] = ("dataset",)
-    policy_uses_goal_model = cfg.algo == "higoc" and (cfg.goal_noise_prob or 0) > 0
     stages.append(("policy", cfg.policy_key()))
-    inputs["policy"] = ("dataset", "goal_model") if policy_uses_goal_model else ("dataset",)
+    inputs["policy"] = ("dataset", "goal_model") if cfg.policy_reads_goal_model else ("dataset",)
     stages.append(("evaluation", cfg.evaluation_key()))
     inputs["evaluation"] = ("dataset", "goal_model", "policy") if gm_key else ("dataset", "policy")
     return StagePlan(tuple(stages), inputs)

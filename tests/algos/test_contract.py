@@ -27,6 +27,9 @@ VARIANTS = {
     "higoc-no-noise": {"algo": "higoc", "goal_noise_prob": 0.0},
     "cql": {"algo": "cql"},
     "iris": {"algo": "iris"},
+    "bc": {"algo": "bc"},
+    "higoc-curve": {"algo": "higoc", "policy": {"steps": 12, "metrics_every": 5, "eval_every": 6,
+                                                "eval_episodes": 1}},
 }
 
 
@@ -67,21 +70,27 @@ def test_fit_save_load_act(variant: str, dataset_path: Path, tmp_path: Path) -> 
         pipeline.check_artifact("goal_model", gm_path)
         assert {n for n, _, _ in metrics} >= {"goal_model/loss", "goal_model/kl", "goal_model/recon"}
     pol_path = tmp_path / "policy.pt"
-    uses_gm = cfg.algo == "higoc" and (cfg.goal_noise_prob or 0) > 0
-    pipeline.build_policy(cfg, dataset_path, gm_path if uses_gm else None, pol_path, sink)
+    pipeline.build_policy(cfg, dataset_path, gm_path if cfg.policy_reads_goal_model else None, pol_path, sink)
     pipeline.check_artifact("policy", pol_path)
     names = {n for n, _, _ in metrics}
-    assert {"critic/td_loss", "critic/cql_gap", "actor/entropy", "actor/alpha"} <= names
+    first = "bc/loss" if cfg.algo == "bc" else "critic/td_loss"
+    if cfg.algo == "bc":
+        assert "critic/td_loss" not in names
+    else:
+        assert {"critic/td_loss", "critic/cql_gap", "actor/entropy", "actor/alpha"} <= names
     if cfg.algo == "iris":
         assert "gcbc/loss" in names
-    steps = sorted({s for n, s, _ in metrics if n == "critic/td_loss"})
+    steps = sorted({s for n, s, _ in metrics if n == first})
     assert steps == [5, 10, 12]  # every metrics_every steps and at the end
     assert all(np.isfinite(v) for _, _, v in metrics)
+    curve_steps = sorted({s for n, s, _ in metrics if n == "curve/normalized_score"})
+    assert curve_steps == ([6, 12] if cfg.policy.eval_every else [])  # type: ignore[union-attr]
     # weights_only loading is the contract; the checkpoint says which code trained its critic
     ckpt = torch.load(pol_path, weights_only=True)
-    critic = pipeline.load_policy(pol_path)[1].critic
-    assert ckpt["critic_path"] == pipeline.critic_path(cfg.policy.compute_dtype, critic, 2)
-    assert ckpt["critic_path"].startswith(cfg.policy.compute_dtype)
+    if cfg.algo != "bc":
+        critic = pipeline.load_policy(pol_path).cql.critic  # type: ignore[union-attr]
+        assert ckpt["critic_path"] == pipeline.critic_path(cfg.policy.compute_dtype, critic, 2)  # type: ignore[union-attr]
+        assert ckpt["critic_path"].startswith(cfg.policy.compute_dtype)  # type: ignore[union-attr]
 
     obs = np.random.default_rng(0).normal(size=(9, 6)).astype(np.float32)
     a1 = _rollout_actions(pipeline.load_agent(cfg, gm_path, pol_path), obs)

@@ -3,6 +3,7 @@ episodes and beats the random policy by a wide margin (fixed seeds)."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -37,3 +38,24 @@ def test_higoc_learns_pointmaze_umaze(tmp_path: Path) -> None:
     # a second run finds every artifact usable and builds nothing
     again = pipeline.run_local(cfg, tmp_path, progress=False)
     assert again["built"] == [] and again["normalized_score"] == result["normalized_score"]
+
+
+@pytest.mark.slow
+def test_bc_clones_the_pointmaze_expert_and_records_its_learning_curve(tmp_path: Path) -> None:
+    cfg = ExperimentConfig.model_validate({
+        "task": "pointmaze-umaze", "algo": "bc", "quality": "expert", "preset": "smoke", "seed": 0,
+        "data": {"episodes": 20, "reference_episodes": 5},
+        "policy": {"steps": 1500, "hidden_dim": 64, "hidden_layers": 2, "batch_size": 128, "metrics_every": 250,
+                   "eval_every": 500, "eval_episodes": 3},
+        "evaluation": {"episodes": 10},
+    })
+    result = pipeline.run_local(cfg, tmp_path, progress=False)
+    assert result["built"] == ["dataset", "policy", "evaluation"]  # no goal model for BC
+    # the expert reaches the goal every time; its clone nearly as often, far above random (0)
+    assert result["success_rate"] >= 0.8, result
+    assert result["normalized_score"] >= 60.0, result
+    lines = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    curve = sorted(m["step"] for m in lines if m["name"] == "curve/success_rate")
+    assert curve == [500, 1000, 1500]
+    losses = [m["value"] for m in lines if m["name"] == "bc/loss"]
+    assert losses[-1] < 0.5 * losses[0]

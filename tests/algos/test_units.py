@@ -191,3 +191,23 @@ def test_ensemble_critic_single_action_path_matches_batched_path() -> None:
     both = c(x, a)  # batched path (n = 2)
     for j in range(2):
         assert torch.allclose(c(x, a[:, j:j + 1])[..., 0], both[..., j], atol=1e-5)
+
+
+@pytest.mark.parametrize("backup_entropy", [False, True])
+def test_entropy_enters_the_td_target_only_with_backup_entropy(backup_entropy: bool) -> None:
+    from higoc.cql import critic_loss
+
+    rng = np.random.default_rng(0)
+    batch = _toy_batch(rng, 64)
+    targets = []
+    for temperature in (0.01, 10.0):
+        settings = _policy_settings(backup_entropy=backup_entropy, initial_temperature=temperature)
+        torch.manual_seed(0)
+        nets = make_cql_nets(1, 1, settings, goal_conditioned=False, goal_period=1, normalizer=Normalizer(1))
+        assert float(nets.log_alpha.detach().exp()) == pytest.approx(temperature)
+        _, metrics = critic_loss(batch, nets, settings, torch.Generator().manual_seed(0))
+        targets.append(float(metrics["critic/target"]))
+    if backup_entropy:
+        assert abs(targets[1] - targets[0]) > 0.1  # -alpha log pi(a'|s') moves the target
+    else:
+        assert targets[1] == targets[0]  # the reward's own value: alpha does not enter

@@ -114,3 +114,40 @@ def test_bad_arguments_are_named(synthetic: Dataset) -> None:
         GoalSampler(synthetic, W, 0, 1.0, 0.0)
     with pytest.raises(ValueError, match="goal_noise_prob"):
         GoalSampler(synthetic, W, 4, 1.0, 1.5, perturb=lambda g, c, r: g)
+    with pytest.raises(ValueError, match="crash_penalty"):
+        GoalSampler(synthetic, W, 4, 1.0, 0.0, crash_penalty=-1.0)
+    with pytest.raises(ValueError, match="future_goal_prob"):
+        GoalSampler(synthetic, W, 4, 1.0, 0.0, future_goal_prob=1.5)
+
+
+@pytest.mark.parametrize("future_goal_prob", [0.0, 0.5, 1.0])
+def test_future_goal_prob_sets_the_relabelling_mixture(synthetic: Dataset, future_goal_prob: float) -> None:
+    s = GoalSampler(synthetic, W, goal_period=4, beta=1.0, goal_noise_prob=0.0, future_goal_prob=future_goal_prob)
+    b = s.sample(20_000, np.random.default_rng(5))
+    ends = synthetic.episode_starts[_episode_of(synthetic, b.indices) + 1]
+    k_state = np.minimum(b.indices + b.steps_left, ends) - 1
+    beyond = b.goal_indices > k_state  # strictly later than the state k steps ahead
+    # a later draw is uniform over the n = end - k_state candidates, the k-step state among
+    # them, so it lies beyond it with probability (n - 1) / n
+    n = ends - k_state
+    expected = future_goal_prob * np.mean((n - 1) / n)
+    assert abs(beyond.mean() - expected) < 0.015
+    if future_goal_prob == 0.0:
+        assert not beyond.any()
+    assert np.all(b.goal_indices < ends)
+
+
+def test_crash_penalty_charges_only_the_crash_transition(synthetic: Dataset) -> None:
+    base = GoalSampler(synthetic, W, goal_period=4, beta=2.0, goal_noise_prob=0.0)
+    charged = GoalSampler(synthetic, W, goal_period=4, beta=2.0, goal_noise_prob=0.0, crash_penalty=3.0)
+    b0 = base.sample(20_000, np.random.default_rng(6))
+    b1 = charged.sample(20_000, np.random.default_rng(6))
+    np.testing.assert_array_equal(b0.indices, b1.indices)
+    crash_rows = synthetic.terminals[b1.indices] & synthetic.collisions[b1.indices]
+    assert crash_rows.any()
+    # with relabelled goals the distance charge at a crash is 0 (the goal is the crash state) ...
+    np.testing.assert_array_equal(b0.tdm_rewards[crash_rows], 0.0)
+    # ... and crash_penalty adds its fixed charge there, scaled by beta in the reward
+    np.testing.assert_allclose(b1.tdm_rewards[crash_rows], -3.0)
+    np.testing.assert_allclose(b1.rewards[crash_rows] - b0.rewards[crash_rows], -6.0)
+    np.testing.assert_array_equal(b1.tdm_rewards[~crash_rows], b0.tdm_rewards[~crash_rows])

@@ -20,7 +20,7 @@ from workers_support import REPO
 TINY_SWEEP = {
     "name": "tiny-demo",
     "base": {"task": "roundabout", "preset": "smoke"},
-    "grid": [{"algo": "higoc", "horizon": [1, 3], "seed": 0}, {"algo": "cql", "seed": 0}],
+    "grid": [{"algo": "higoc", "horizon": [1, 3], "seed": 0}, {"algo": "cql", "seed": 0}, {"algo": "bc", "seed": 0}],
 }
 
 
@@ -41,10 +41,11 @@ def test_demo_on_a_fresh_directory_then_again_reusing_everything(short_tmp: Path
     first = run_demo(cwd, sweep)
     assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
     out = first.stdout
-    assert "submitted sweep 1 (tiny.json): 3 runs" in out
-    assert "succeeded   3" in out and "## Normalized score" in out and "## Collision rate" in out
+    assert "submitted sweep 1 (tiny.json): 4 runs" in out
+    assert "succeeded   4" in out and "## Normalized score" in out and "## Collision rate" in out
     assert "| higoc" in out or "higoc |" in out  # the label column
     assert "stopped the service" in out and "higoc serve" in out
+    assert "smoke-sized run" in out and "docs/results.md" in out  # the demo does not pass for a study
     assert str((cwd / "var" / "artifacts").resolve()) in out
     assert f"database:  {(cwd / 'var' / 'higoc.db').resolve()} (SQLite)" in out
     db = cwd / "var" / "higoc.db"
@@ -52,16 +53,16 @@ def test_demo_on_a_fresh_directory_then_again_reusing_everything(short_tmp: Path
     engine = create_engine(f"sqlite:///{db}")
     with engine.connect() as conn:
         artifacts_before = conn.execute(text("select count(*) from artifacts")).scalar()
-    assert artifacts_before == 1 + 1 + 2 + 3  # dataset, goal model (higoc), 2 policies, 3 evaluations
+    assert artifacts_before == 1 + 1 + 3 + 4  # dataset, goal model (higoc), 3 policies, 4 evaluations
 
     second = run_demo(cwd, sweep)
     assert second.returncode == 0, second.stdout[-3000:] + second.stderr[-3000:]
-    assert "submitted sweep 2 (tiny.json): 3 runs" in second.stdout
+    assert "submitted sweep 2 (tiny.json): 4 runs" in second.stdout
     with engine.connect() as conn:
         assert conn.execute(text("select count(*) from artifacts")).scalar() == artifacts_before
         extras = [json.loads(e) if isinstance(e, str) else e for (e,) in conn.execute(
             text("select r.extra from results r join runs u on u.id = r.run_id where u.sweep_id = 2"))]
-    assert len(extras) == 3 and all("evaluation" in e["reused"] for e in extras)
+    assert len(extras) == 4 and all("evaluation" in e["reused"] for e in extras)
     engine.dispose()
     # nothing of the service is left running: its Ray lived under cwd/var/ray
     leftover = subprocess.run(["pgrep", "-f", str(cwd / "var" / "ray")], capture_output=True, text=True)

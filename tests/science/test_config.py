@@ -1,0 +1,92 @@
+"""The experiment config's knobs of the relabelling, the critic's backup, the learning curve
+and the BC baseline: each is validated, hashed into exactly the stage keys it changes, and
+refused where it means nothing."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytest
+from pydantic import ValidationError
+
+from higoc import config
+from higoc.config import ExperimentConfig
+
+
+def _cfg(**kw: Any) -> ExperimentConfig:
+    return ExperimentConfig.model_validate({"task": "roundabout", "preset": "smoke", **kw})
+
+
+@pytest.mark.parametrize("field,value", [("future_goal_prob", 1.0), ("crash_penalty", 2.0)])
+def test_relabelling_fields_are_hashed_into_the_higoc_policy(field: str, value: float) -> None:
+    base, changed = _cfg(algo="higoc"), _cfg(algo="higoc", **{field: value})
+    assert getattr(base, field) == config.HIERARCHICAL_DEFAULTS[field]
+    assert changed.policy_key() != base.policy_key()
+    assert changed.evaluation_key() != base.evaluation_key()
+    assert changed.dataset_key() == base.dataset_key() and changed.goal_model_key() == base.goal_model_key()
+    for algo in ("cql", "iris", "bc"):
+        with pytest.raises(ValidationError, match=f"means nothing for algo '{algo}'"):
+            _cfg(algo=algo, **{field: value})
+
+
+def test_perturb_scale_changes_the_policy_only_with_goal_noise() -> None:
+    assert _cfg(perturb_scale=3.0).policy_key() != _cfg().policy_key()
+    assert (_cfg(goal_noise_prob=0.0, perturb_scale=3.0).policy_key()
+            == _cfg(goal_noise_prob=0.0).policy_key())
+    with pytest.raises(ValidationError, match="perturb_scale"):
+        _cfg(perturb_scale=-1.0)
+    with pytest.raises(ValidationError, match="future_goal_prob"):
+        _cfg(future_goal_prob=1.5)
+
+
+@pytest.mark.parametrize("override", [{"backup_entropy": True}, {"initial_temperature": 0.1},
+                                      {"eval_every": 100}, {"eval_episodes": 9}])
+@pytest.mark.parametrize("algo", ["higoc", "cql", "iris", "bc"])
+def test_policy_settings_are_hashed_for_every_algo(algo: str, override: dict[str, Any]) -> None:
+    assert _cfg(algo=algo, policy=override).policy_key() != _cfg(algo=algo).policy_key()
+
+
+def test_defaults_of_the_backup_and_the_curve() -> None:
+    pol = _cfg().policy
+    assert pol is not None and pol.backup_entropy is False and pol.initial_temperature == 1.0
+    assert pol.eval_every == 0
+    with pytest.raises(ValidationError, match="initial_temperature"):
+        _cfg(policy={"initial_temperature": 0.0})
+    # the standard and paper presets record learning curves
+    for preset in ("standard", "paper"):
+        std = ExperimentConfig(task="roundabout", preset=preset).policy
+        assert std is not None and std.eval_every > 0
+
+
+def test_a_learning_curve_makes_the_policy_read_the_goal_model() -> None:
+    assert not _cfg(goal_noise_prob=0.0).policy_reads_goal_model
+    curve = _cfg(goal_noise_prob=0.0, policy={"eval_every": 10})
+    assert curve.policy_reads_goal_model
+    # the planner behind the curve is the goal model's: another goal model, another curve
+    assert curve.policy_key() != _cfg(goal_noise_prob=0.0, goal_model="vae", policy={"eval_every": 10}).policy_key()
+    assert _cfg(algo="iris", policy={"eval_every": 10}).policy_reads_goal_model
+    assert not _cfg(algo="cql", policy={"eval_every": 10}).policy_reads_goal_model
+
+
+def test_bc_has_no_goal_model_planner_or_hierarchical_knobs() -> None:
+    bc = _cfg(algo="bc")
+    assert bc.label == "bc" and bc.goal_model_key() is None and bc.horizon is None
+    assert _cfg(algo="bc", planner={"population": 64}).evaluation_key() == bc.evaluation_key()
+    with pytest.raises(ValidationError, match="means nothing for algo 'bc'"):
+        _cfg(algo="bc", horizon=3)
+    assert bc.policy_key() != _cfg(algo="cql").policy_key()
+
+
+@pytest.mark.parametrize("stage,changed", [
+    ("dataset", {"dataset", "goal_model", "policy", "evaluation"}),
+    ("goal_model", {"goal_model", "policy", "evaluation"}),  # eta > 0: the policy reads it
+    ("policy", {"policy", "evaluation"}),
+    ("evaluation", {"evaluation"}),
+])
+def test_a_stage_version_bump_changes_that_stage_and_what_reads_it(
+        stage: str, changed: set[str], monkeypatch: pytest.MonkeyPatch) -> None:
+    cfg = _cfg()
+    before = cfg.stage_keys()
+    monkeypatch.setitem(config.STAGE_VERSIONS, stage, config.STAGE_VERSIONS[stage] + 1)
+    after = cfg.stage_keys()
+    assert {k for k in before if before[k] != after[k]} == changed
