@@ -14,6 +14,8 @@ Driving (highway-env, continuous acceleration + steering at 10 Hz, a 0.1 s step 
   mapped to [0, 1], times on-road), with the speed term re-based to the roundabout's speeds
   (8 -> 0 .. 16 m/s -> 1) because highway-env's speed index is always 0 below 20 m/s.
   Success: the ego reached its exit road without a crash.
+  Both driving tasks end on a collision: with a vehicle, or leaving the road (on_road false),
+  which counts as a collision; otherwise at the time limit.
 - ``intersection``: intersection-v0's 4-way crossing, denser (15 vehicles at start, spawn
   probability 0.8 per step) and with continuous actions, standing in for the paper's whole-town
   map. Ego enters from the south and turns left (destination "o1"), crossing the priority
@@ -348,11 +350,17 @@ class DrivingTask(Task):
         a = self._check_action(action)
         obs, reward, terminated, truncated, info = self.env.step(a)
         self._t += 1
-        self._stayed_on_road = self._stayed_on_road and bool(self.env.vehicle.on_road)
+        on_road = bool(self.env.vehicle.on_road)
+        self._stayed_on_road = self._stayed_on_road and on_road
+        # leaving the road is a collision (with the kerb, the island, the verge) and ends the
+        # episode: in highway-env the off-road plane is open, reward 0 but nothing to hit, and
+        # offline critics valued those states, never seen in the data, above the road
+        crashed = bool(info.get("crashed", False)) or not on_road
+        terminated = bool(terminated) or crashed
         truncated = bool(truncated) or self._t >= self.info.max_episode_steps
         return Step(
-            obs=self._flat(obs), reward=float(reward), terminated=bool(terminated),
-            truncated=truncated and not terminated, crashed=bool(info.get("crashed", False)),
+            obs=self._flat(obs), reward=float(reward), terminated=terminated,
+            truncated=truncated and not terminated, crashed=crashed,
             success=self._success(),
         )
 

@@ -1,0 +1,182 @@
+"""The evidence behind docs/results.md, from a running service: per cell the standard error
+over evaluation episodes, the paper's claims as paired per-seed differences with a
+hierarchical bootstrap interval (service.compare), and learning curves as PNG pictures.
+
+    .venv/bin/python -m bench.study_report --sweeps 1 2 3 [--url http://127.0.0.1:8000]
+        [--figures docs/figures] [--claims claims.json]
+
+A cell is (task, quality, label, horizon); its episodes' scores are normalized with the
+dataset's own references (read from the dataset artifact the run used). A claim is
+{"claim": text, "a": {field: value, ...}, "b": {...}}: the cells whose runs match each filter,
+paired by seed. Prints Markdown; the last line is one JSON object with every number.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+from service.compare import episode_standard_error, paired_difference
+
+CELL_FIELDS = ("task", "quality", "label", "horizon")
+
+# The paper's claims (its section on Table I and the CVAE ablation), as pairs of filters
+DEFAULT_CLAIMS: list[dict[str, Any]] = [
+    {"claim": "HiGoC beats CQL (medium)", "a": {"label": "HiGoC-0.4s", "horizon": 3, "quality": "medium"},
+     "b": {"label": "CQL", "quality": "medium"}},
+    {"claim": "HiGoC beats CQL (expert)", "a": {"label": "HiGoC-0.4s", "horizon": 3, "quality": "expert"},
+     "b": {"label": "CQL", "quality": "expert"}},
+    {"claim": "HiGoC beats IRIS (medium, H = 3)", "a": {"label": "HiGoC-0.4s", "horizon": 3, "quality": "medium"},
+     "b": {"label": "IRIS", "horizon": 3, "quality": "medium"}},
+    {"claim": "HiGoC beats IRIS (expert, H = 3)", "a": {"label": "HiGoC-0.4s", "horizon": 3, "quality": "expert"},
+     "b": {"label": "IRIS", "horizon": 3, "quality": "expert"}},
+    {"claim": "a longer look-ahead helps (medium, H = 7 vs 1)",
+     "a": {"label": "HiGoC-0.4s", "horizon": 7, "quality": "medium"},
+     "b": {"label": "HiGoC-0.4s", "horizon": 1, "quality": "medium"}},
+    {"claim": "goal noise helps (medium, H = 3)", "a": {"label": "HiGoC-0.4s", "horizon": 3, "quality": "medium"},
+     "b": {"label": "HiGoC-no-noise", "horizon": 3, "quality": "medium"}},
+    {"claim": "goal noise helps (expert, H = 3)", "a": {"label": "HiGoC-0.4s", "horizon": 3, "quality": "expert"},
+     "b": {"label": "HiGoC-no-noise", "horizon": 3, "quality": "expert"}},
+    {"claim": "the CVAE beats a VAE (medium, H = 3)",
+     "a": {"label": "HiGoC-0.4s", "horizon": 3, "quality": "medium", "task": "roundabout"},
+     "b": {"label": "HiGoC-VAE", "horizon": 3, "quality": "medium"}},
+]
+
+
+def _get(client: httpx.Client, path: str, **params: Any) -> Any:
+    r = client.get(path, params=params)
+    r.raise_for_status()
+    return r.json()
+
+
+def fetch_runs(client: httpx.Client, sweeps: list[int]) -> list[dict[str, Any]]:
+    """Every succeeded run of the sweeps, whole (config, result, curve, artifacts)."""
+    runs = []
+    for sid in sweeps:
+        items = _get(client, "/runs", sweep_id=sid, status="succeeded", limit=1000)["items"]
+        runs += [_get(client, f"/runs/{r['id']}") for r in items]
+    return runs
+
+
+def _references(run: dict[str, Any], cache: dict[str, tuple[float, float]]) -> tuple[float, float]:
+    from higoc.data import load_dataset
+
+    path = next(a["path"] for a in run["artifacts"] if a["kind"] == "dataset")
+    if path not in cache:
+        meta = load_dataset(path).meta
+        cache[path] = (float(meta.random_return), float(meta.expert_return))
+    return cache[path]
+
+
+def episode_scores(run: dict[str, Any], cache: dict[str, tuple[float, float]]) -> list[float]:
+    rr, er = _references(run, cache)
+    return [100.0 * (r - rr) / (er - rr) for r in run["result"]["returns"]]
+
+
+def _matches(run: dict[str, Any], flt: dict[str, Any]) -> bool:
+    return all(run.get(k) == v for k, v in flt.items())
+
+
+def cells(runs: list[dict[str, Any]], cache: dict[str, tuple[float, float]]) -> dict[tuple[Any, ...], dict[int, list[float]]]:
+    out: dict[tuple[Any, ...], dict[int, list[float]]] = defaultdict(dict)
+    for run in runs:
+        out[tuple(run[f] for f in CELL_FIELDS)][int(run["seed"])] = episode_scores(run, cache)
+    return out
+
+
+def plot_curves(runs: list[dict[str, Any]], out_dir: Path) -> list[str]:
+    """curve/normalized_score against gradient steps: per (task, quality), one line per label
+    (mean over seeds, a band of one std). A policy shared by several horizons is drawn once."""
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    import matplotlib.pyplot as plt
+
+    groups: dict[tuple[str, str], dict[str, dict[int, list[tuple[int, float]]]]] = defaultdict(lambda: defaultdict(dict))
+    for run in runs:
+        points = run["curve"].get("curve/normalized_score") or []
+        if points:
+            pts = [(int(p["step"]), float(p["value"])) for p in points] if isinstance(points[0], dict) else \
+                [(int(s), float(v)) for s, v in points]
+            groups[(run["task"], run["quality"])][run["label"]].setdefault(int(run["seed"]), pts)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    for (task, quality), labels in sorted(groups.items()):
+        fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=110)
+        for label, seeds in sorted(labels.items()):
+            steps = sorted(set.intersection(*(set(s for s, _ in pts) for pts in seeds.values())))
+            if not steps:
+                continue
+            vals = np.array([[dict(pts)[s] for s in steps] for pts in seeds.values()])  # (seeds, steps)
+            mean, std = vals.mean(0), vals.std(0, ddof=1) if len(vals) > 1 else np.zeros(len(steps))
+            ax.plot(steps, mean, marker="o", label=f"{label} (n={len(vals)})")
+            ax.fill_between(steps, mean - std, mean + std, alpha=0.15)
+        ax.set_xlabel("gradient steps")
+        ax.set_ylabel("normalized score (curve episodes)")
+        ax.set_title(f"{task}, {quality} data: learning curves, mean ± std over seeds")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+        name = f"curves-{task}-{quality}.png"
+        fig.tight_layout()
+        fig.savefig(out_dir / name)
+        plt.close(fig)
+        written.append(str(out_dir / name))
+    return written
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--url", default=os.environ.get("HIGOC_URL", "http://127.0.0.1:8000"))
+    ap.add_argument("--sweeps", type=int, nargs="+", required=True)
+    ap.add_argument("--figures", type=Path, default=None)
+    ap.add_argument("--claims", type=Path, default=None, help="JSON list of claims (default: the paper's)")
+    ap.add_argument("--reps", type=int, default=10_000)
+    args = ap.parse_args(argv)
+    claims = json.loads(args.claims.read_text()) if args.claims else DEFAULT_CLAIMS
+    with httpx.Client(base_url=args.url.rstrip("/") + "/api/v1", timeout=60.0) as client:
+        runs = fetch_runs(client, args.sweeps)
+    cache: dict[str, tuple[float, float]] = {}
+    table = cells(runs, cache)
+    report: dict[str, Any] = {"runs": len(runs), "cells": [], "claims": []}
+    print("| task | quality | label | H | seeds | episodes | mean NS | SE over episodes |")
+    print("|---|---|---|---|---:|---:|---:|---:|")
+    for key, per_seed in sorted(table.items(), key=lambda kv: tuple(str(x) for x in kv[0])):
+        eps = sum(len(v) for v in per_seed.values())
+        mean = float(np.mean([np.mean(v) for v in per_seed.values()]))
+        se = episode_standard_error(per_seed)
+        report["cells"].append({**dict(zip(CELL_FIELDS, key, strict=True)), "seeds": len(per_seed),
+                                "episodes": eps, "mean": mean, "episode_se": se})
+        h = "-" if key[3] is None else key[3]
+        print(f"| {key[0]} | {key[1]} | {key[2]} | {h} | {len(per_seed)} | {eps} | {mean:.1f} | {se:.1f} |")
+    print()
+    print("| claim | a - b (paired, per seed) | 95 % interval | P(a > b) over seeds | verdict |")
+    print("|---|---|---|---:|---|")
+    for c in claims:
+        a = {int(r["seed"]): episode_scores(r, cache) for r in runs if _matches(r, c["a"])}
+        b = {int(r["seed"]): episode_scores(r, cache) for r in runs if _matches(r, c["b"])}
+        try:
+            d = paired_difference(a, b, reps=args.reps)
+        except ValueError as exc:
+            print(f"| {c['claim']} | - | - | - | cannot tell ({exc}) |")
+            report["claims"].append({"claim": c["claim"], "error": str(exc)})
+            continue
+        seeds = ", ".join(f"{x:+.1f}" for x in d.per_seed)
+        print(f"| {c['claim']} | {d.mean:+.1f} ({seeds}) | [{d.low:+.1f}, {d.high:+.1f}] | "
+              f"{d.prob_improvement:.2f} | {d.verdict} (n = {d.seeds}) |")
+        report["claims"].append({"claim": c["claim"], "mean": d.mean, "low": d.low, "high": d.high,
+                                 "per_seed": d.per_seed, "verdict": d.verdict, "seeds": d.seeds})
+    if args.figures is not None:
+        report["figures"] = plot_curves(runs, args.figures)
+        for f in report["figures"]:
+            print(f"\n![learning curves]({f})")
+    print(json.dumps(report))
+    return report
+
+
+if __name__ == "__main__":
+    main()
