@@ -44,12 +44,11 @@ def bc_loss(policy: BCPolicy, obs: Tensor, actions: Tensor) -> tuple[Tensor, dic
     return loss, {"bc/loss": loss.detach()}
 
 
-Update = Callable[[int], dict[str, Tensor]]
-
-
-def imitation_update(module: nn.Module, loss_of: Callable[[np.random.Generator], tuple[Tensor, dict[str, Tensor]]],
-                     lr: float, seed: int) -> Update:
-    """One Adam step on ``loss_of(rng)`` per call: the update of BC and of IRIS's GCBC."""
+def fit_imitation(module: nn.Module, loss_of: Callable[[np.random.Generator], tuple[Tensor, dict[str, Tensor]]],
+                  steps: int, lr: float, seed: int, on_metric: MetricSink | None, metrics_every: int,
+                  progress: bool, desc: str, after_step: Callable[[int], None] | None) -> dict[str, float]:
+    """``steps`` Adam steps on ``loss_of(rng)`` (rng seeded from ``seed``): the training of BC
+    and of IRIS's GCBC. Returns the last metrics reported."""
     rng = np.random.default_rng(seed)
     opt = torch.optim.Adam(module.parameters(), lr=lr)
 
@@ -61,24 +60,23 @@ def imitation_update(module: nn.Module, loss_of: Callable[[np.random.Generator],
         opt.step()
         return metrics
 
-    return update
+    module.train()
+    last = train_loop(steps, update, metrics_every, on_metric, progress, desc, after_step)
+    module.eval()
+    return last
 
 
 def fit_bc(policy: BCPolicy, sample: Callable[[int, np.random.Generator], tuple[np.ndarray, np.ndarray]],
            steps: int, batch_size: int, lr: float, seed: int, on_metric: MetricSink | None = None,
            metrics_every: int = 100, progress: bool = False,
            after_step: Callable[[int], None] | None = None) -> dict[str, float]:
-    """``steps`` Adam steps of bc_loss on batches ``sample(batch_size, rng)`` = (obs, actions)."""
+    """bc_loss on batches ``sample(batch_size, rng)`` = (obs, actions)."""
 
     def loss_of(rng: np.random.Generator) -> tuple[Tensor, dict[str, Tensor]]:
         obs, act = sample(batch_size, rng)
         return bc_loss(policy, torch.as_tensor(obs), torch.as_tensor(act))
 
-    policy.train()
-    last = train_loop(steps, imitation_update(policy, loss_of, lr, seed), metrics_every, on_metric, progress,
-                      "bc", after_step)
-    policy.eval()
-    return last
+    return fit_imitation(policy, loss_of, steps, lr, seed, on_metric, metrics_every, progress, "bc", after_step)
 
 
 def bc_checkpoint(policy: BCPolicy) -> dict[str, Any]:

@@ -13,8 +13,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from higoc.bc import imitation_update
-from higoc.nets import MetricSink, Normalizer, mlp, module_from_state, state_dict_cpu, train_loop
+from higoc.bc import fit_imitation
+from higoc.nets import MetricSink, Normalizer, mlp, module_from_state, state_dict_cpu
 
 # Training goals lie 1..MAX_GOAL_SEGMENTS * N steps ahead (capped at the episode's end). At
 # evaluation the proposer hands over a goal H segments ahead; with H <= 8 it stays inside the
@@ -85,11 +85,7 @@ def fit_gcbc(policy: GCBCPolicy, sample: Callable[[int, np.random.Generator], tu
         obs, act, goals = sample(batch_size, rng)
         return gcbc_loss(policy, torch.as_tensor(obs), torch.as_tensor(goals), torch.as_tensor(act))
 
-    policy.train()
-    last = train_loop(steps, imitation_update(policy, loss_of, lr, seed), metrics_every, on_metric, progress,
-                      "gcbc", after_step)
-    policy.eval()
-    return last
+    return fit_imitation(policy, loss_of, steps, lr, seed, on_metric, metrics_every, progress, "gcbc", after_step)
 
 
 def gcbc_checkpoint(policy: GCBCPolicy) -> dict[str, Any]:

@@ -16,10 +16,12 @@ Driving (highway-env, continuous acceleration + steering at 10 Hz, a 0.1 s step 
   Success: the ego reached its exit road without a crash.
   Both driving tasks end on a collision: with a vehicle, or leaving the road (on_road false),
   which counts as a collision; otherwise at the time limit.
-- ``intersection``: intersection-v0's 4-way crossing, denser (15 vehicles at start, spawn
-  probability 0.8 per step) and with continuous actions, standing in for the paper's whole-town
-  map. Ego enters from the south and turns left (destination "o1"), crossing the priority
-  road; 20 s episodes. 8 vehicles observed: 56 dims. Reward per step in [0, 1]: 1 once
+- ``intersection``: intersection-v0's 4-way crossing with continuous actions, standing in for
+  the paper's whole-town map: 10 vehicles at start, spawn probability 0.3 per step (the
+  configuration the behaviour policies were measured on, below and in higoc.behaviour). Ego
+  enters from the south and drives straight across (destination "o2"), crossing both
+  directions of the other road; 20 s episodes. A denser scene with a left turn is a harder
+  stand-in; it needs its behaviour policies re-measured (expert > medium > random) first. 8 vehicles observed: 56 dims. Reward per step in [0, 1]: 1 once
   arrived (25 m down the exit road, sticky), else 0.5 * speed (0-9 m/s mapped to 0-1), 0 when
   crashed or off-road. Only a crash terminates (arrival keeps paying, so arriving early
   returns more than dawdling). Success: arrived.
