@@ -14,8 +14,10 @@ Driving (highway-env, continuous acceleration + steering at 10 Hz, a 0.1 s step 
   mapped to [0, 1], times on-road), with the speed term re-based to the roundabout's speeds
   (8 -> 0 .. 16 m/s -> 1) because highway-env's speed index is always 0 below 20 m/s.
   Success: the ego reached its exit road without a crash.
-  Both driving tasks end on a collision: with a vehicle, or leaving the road (on_road false),
-  which counts as a collision; otherwise at the time limit.
+  Both driving tasks end on a collision: with a vehicle, or leaving the road (the ego's centre
+  more than OFF_ROAD_MARGIN = 1 m beyond its nearest lane's edge), which counts as a
+  collision; otherwise at the time limit. The reward's on-road term stays highway-env's own
+  (0 as soon as the centre is past the edge).
 - ``intersection``: intersection-v0's 4-way crossing with continuous actions, standing in for
   the paper's whole-town map: 10 vehicles at start, spawn probability 0.3 per step (the
   configuration the behaviour policies were measured on, below and in higoc.behaviour). Ego
@@ -332,6 +334,9 @@ def _driving_config(name: str) -> dict[str, Any]:
     }
 
 
+OFF_ROAD_MARGIN = 1.0  # m beyond the lane's edge at which a driving episode ends (a collision)
+
+
 class DrivingTask(Task):
     """A highway-env scene behind the Task interface (``env`` is the raw highway-env env)."""
 
@@ -352,12 +357,15 @@ class DrivingTask(Task):
         a = self._check_action(action)
         obs, reward, terminated, truncated, info = self.env.step(a)
         self._t += 1
-        on_road = bool(self.env.vehicle.on_road)
-        self._stayed_on_road = self._stayed_on_road and on_road
+        ego = self.env.vehicle
+        self._stayed_on_road = self._stayed_on_road and bool(ego.on_road)
         # leaving the road is a collision (with the kerb, the island, the verge) and ends the
         # episode: in highway-env the off-road plane is open, reward 0 but nothing to hit, and
-        # offline critics valued those states, never seen in the data, above the road
-        crashed = bool(info.get("crashed", False)) or not on_road
+        # offline critics valued those states, never seen in the data, above the road. Off the
+        # road means the ego's centre OFF_ROAD_MARGIN beyond its nearest lane's edge (the car
+        # wholly over the edge line); the behaviour policies' wobbles stay within 0.4 m of it
+        left_road = not ego.lane.on_lane(ego.position, margin=OFF_ROAD_MARGIN)
+        crashed = bool(info.get("crashed", False)) or left_road
         terminated = bool(terminated) or crashed
         truncated = bool(truncated) or self._t >= self.info.max_episode_steps
         return Step(

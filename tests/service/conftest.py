@@ -28,7 +28,7 @@ from service.sweeps import expand
 
 TOKEN = "test-token-7f3a"
 PG_ENV = "HIGOC_TEST_POSTGRES_URL"
-# the API server's limits in these tests (table1 needs 170 runs)
+# the API server's limits in these tests (table1 needs 180 runs)
 MAX_RUNS = 200
 MAX_BODY = 64 * 1024
 

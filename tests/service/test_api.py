@@ -46,18 +46,19 @@ def test_table1_expands_to_the_papers_cells(api: httpx.Client) -> None:
     resp = api.post("/sweeps", json=body)
     assert resp.status_code == 201, resp.text
     out = resp.json()
-    assert out["runs"] == 170 and len(set(out["run_ids"])) == 170
+    assert out["runs"] == 180 and len(set(out["run_ids"])) == 180
     runs = _runs(api, out["id"])
-    assert len(runs) == 170
+    assert len(runs) == 180
     per_label = Counter(r["label"] for r in runs)
-    assert per_label == {"HiGoC-0.4s": 40, "HiGoC-2.0s": 40, "HiGoC-no-noise": 40, "IRIS": 40, "CQL": 10}
+    assert per_label == {"HiGoC-0.4s": 40, "HiGoC-2.0s": 40, "HiGoC-no-noise": 40, "IRIS": 40, "CQL": 10, "BC": 10}
     cells = {(r["label"], r["quality"], r["horizon"], r["seed"]) for r in runs}
     for label in ("HiGoC-0.4s", "HiGoC-2.0s", "HiGoC-no-noise", "IRIS"):
         for q in ("medium", "expert"):
             for h in (1, 3, 5, 7):
                 assert {(label, q, h, s) for s in range(5)} <= cells
-    assert {(r["quality"], r["seed"]) for r in runs if r["label"] == "CQL"} == {
-        (q, s) for q in ("medium", "expert") for s in range(5)}
+    for flat in ("CQL", "BC"):
+        assert {(r["quality"], r["seed"]) for r in runs if r["label"] == flat} == {
+            (q, s) for q in ("medium", "expert") for s in range(5)}
     by = {r["label"]: r for r in runs}
     assert by["HiGoC-0.4s"]["goal_period"] == 4 and by["HiGoC-2.0s"]["goal_period"] == 20
     assert by["HiGoC-no-noise"]["goal_noise_prob"] == 0.0
@@ -66,19 +67,20 @@ def test_table1_expands_to_the_papers_cells(api: httpx.Client) -> None:
     assert by["IRIS"]["algo"] == "iris" and by["IRIS"]["goal_noise_prob"] is None
     # the stored config is the resolved one: groups complete from the preset
     detail = api.get(f"/runs/{by['CQL']['id']}").json()
-    assert detail["config"]["policy"]["steps"] == 3000 and detail["config"]["horizon"] is None
+    assert detail["config"]["policy"]["steps"] == 10_000 and detail["config"]["horizon"] is None
+    assert detail["config"]["policy"]["eval_every"] > 0  # the standard preset records learning curves
     summary = api.get(f"/sweeps/{out['id']}").json()
-    assert summary["runs"] == 170 and summary["counts"]["queued"] == 170
+    assert summary["runs"] == 180 and summary["counts"]["queued"] == 180
 
 
 def test_shared_examples_accepted(api: httpx.Client) -> None:
     # table2 puts goal_period in base beside a CQL entry; it is dropped for CQL cells
-    for name, n in (("table2.json", 50), ("table3.json", 45)):
+    for name, n in (("table2.json", 60), ("table3.json", 60)):  # each with its BC floor
         resp = api.post("/sweeps", json=json.loads((EXAMPLES / name).read_text()))
         assert resp.status_code == 201, resp.text
         assert resp.json()["runs"] == n
         runs = _runs(api, resp.json()["id"])
-        assert all(r["goal_period"] is None for r in runs if r["algo"] == "cql")
+        assert all(r["goal_period"] is None for r in runs if r["algo"] in ("cql", "bc"))
 
 
 def test_union_grid_dotted_axes_and_merging(api: httpx.Client) -> None:
