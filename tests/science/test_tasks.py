@@ -85,3 +85,29 @@ def test_driving_distance_is_ego_position_and_speed() -> None:
         assert step.obs.shape == (35,) and 0.0 <= step.reward <= 1.0
     finally:
         task.close()
+
+
+@pytest.mark.parametrize("name", ["roundabout", "intersection"])
+def test_leaving_the_road_ends_the_episode_as_a_collision(name: str) -> None:
+    from higoc.tasks import OFF_ROAD_MARGIN
+
+    task = make_task(name)
+    try:
+        task.reset(0)
+        beyond: list[float] = []
+        for _ in range(task.info.max_episode_steps):
+            step = task.step(np.array([0.5, 1.0]))  # speed up, full lock: off the road sideways
+            ego = task.env.vehicle
+            lon, lat = ego.lane.local_coordinates(ego.position)
+            beyond.append(abs(lat) - ego.lane.width_at(lon) / 2)
+            if step.terminated or step.truncated:
+                break
+        # it ends early, as a collision, once the centre is past the edge by the margin ...
+        assert step.terminated and step.crashed and not step.truncated and not step.success
+        assert len(beyond) < task.info.max_episode_steps
+        assert not ego.crashed  # no vehicle was hit: the road was left
+        assert beyond[-1] > OFF_ROAD_MARGIN
+        # ... and not before: every earlier step was within it
+        assert all(b <= OFF_ROAD_MARGIN for b in beyond[:-1])
+    finally:
+        task.close()
