@@ -3,7 +3,7 @@ over evaluation episodes, the paper's claims as paired per-seed differences with
 hierarchical bootstrap interval (service.compare), and learning curves as PNG pictures.
 
     .venv/bin/python -m bench.study_report --sweeps 1 2 3 [--url http://127.0.0.1:8000]
-        [--figures docs/figures] [--claims claims.json]
+        [--figures docs/figures] [--claims examples/sweeps/results-claims.json]
 
 A cell is (task, quality, label, horizon); its episodes' scores are normalized with the
 dataset's own references (read from the dataset artifact the run used). A claim is
@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
@@ -27,27 +28,9 @@ from service.compare import episode_standard_error, paired_difference
 
 CELL_FIELDS = ("task", "quality", "label", "horizon")
 
-# The paper's claims (its section on Table I and the CVAE ablation), as pairs of filters
-DEFAULT_CLAIMS: list[dict[str, Any]] = [
-    {"claim": "HiGoC beats CQL (medium)", "a": {"label": "HiGoC-0.4s", "horizon": 3, "quality": "medium"},
-     "b": {"label": "CQL", "quality": "medium"}},
-    {"claim": "HiGoC beats CQL (expert)", "a": {"label": "HiGoC-0.4s", "horizon": 3, "quality": "expert"},
-     "b": {"label": "CQL", "quality": "expert"}},
-    {"claim": "HiGoC beats IRIS (medium, H = 3)", "a": {"label": "HiGoC-0.4s", "horizon": 3, "quality": "medium"},
-     "b": {"label": "IRIS", "horizon": 3, "quality": "medium"}},
-    {"claim": "HiGoC beats IRIS (expert, H = 3)", "a": {"label": "HiGoC-0.4s", "horizon": 3, "quality": "expert"},
-     "b": {"label": "IRIS", "horizon": 3, "quality": "expert"}},
-    {"claim": "a longer look-ahead helps (medium, H = 7 vs 1)",
-     "a": {"label": "HiGoC-0.4s", "horizon": 7, "quality": "medium"},
-     "b": {"label": "HiGoC-0.4s", "horizon": 1, "quality": "medium"}},
-    {"claim": "goal noise helps (medium, H = 3)", "a": {"label": "HiGoC-0.4s", "horizon": 3, "quality": "medium"},
-     "b": {"label": "HiGoC-no-noise", "horizon": 3, "quality": "medium"}},
-    {"claim": "goal noise helps (expert, H = 3)", "a": {"label": "HiGoC-0.4s", "horizon": 3, "quality": "expert"},
-     "b": {"label": "HiGoC-no-noise", "horizon": 3, "quality": "expert"}},
-    {"claim": "the CVAE beats a VAE (medium, H = 3)",
-     "a": {"label": "HiGoC-0.4s", "horizon": 3, "quality": "medium", "task": "roundabout"},
-     "b": {"label": "HiGoC-VAE", "horizon": 3, "quality": "medium"}},
-]
+ROOT = Path(__file__).resolve().parent.parent
+# the paper's claims, the BC floor, the ablations and the budget check, as pairs of filters
+DEFAULT_CLAIMS = ROOT / "examples" / "sweeps" / "results-claims.json"
 
 
 def _get(client: httpx.Client, path: str, **params: Any) -> Any:
@@ -65,14 +48,15 @@ def fetch_runs(client: httpx.Client, sweeps: list[int]) -> list[dict[str, Any]]:
     return runs
 
 
-def _references(run: dict[str, Any], cache: dict[str, tuple[float, float]]) -> tuple[float, float]:
-    from higoc.data import load_dataset
+def dataset_paths(client: httpx.Client) -> dict[str, str]:
+    """Dataset artifact key -> its file (GET /artifacts)."""
+    return {a["key"]: a["path"] for a in _get(client, "/artifacts", kind="dataset", limit=1000)["items"]}
 
-    path = next(a["path"] for a in run["artifacts"] if a["kind"] == "dataset")
-    if path not in cache:
-        meta = load_dataset(path).meta
-        cache[path] = (float(meta.random_return), float(meta.expert_return))
-    return cache[path]
+
+def _references(run: dict[str, Any], cache: dict[str, tuple[float, float]]) -> tuple[float, float]:
+    """(random, expert) reference returns of the run's dataset; cache maps dataset key -> them."""
+    key = next(a["key"] for a in run["artifacts"] if a["kind"] == "dataset")
+    return cache[key]
 
 
 def episode_scores(run: dict[str, Any], cache: dict[str, tuple[float, float]]) -> list[float]:
@@ -129,18 +113,47 @@ def plot_curves(runs: list[dict[str, Any]], out_dir: Path) -> list[str]:
     return written
 
 
+BUILT = re.compile(r"built (\w+) (\w+) in ([\d.]+) s for run\(s\) ([\d,]+)")
+
+
+def stage_times(log: Path, runs: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
+    """Wall seconds of each stage build in a `higoc serve` log, by stage and the building run's
+    (task, algo, policy steps): {"policy roundabout higoc 10000": {"n", "mean", "min", "max"}}."""
+    by_id = {int(r["id"]): r for r in runs}
+    times: dict[str, list[float]] = defaultdict(list)
+    for line in log.read_text(encoding="utf-8", errors="replace").splitlines():
+        m = BUILT.search(line)
+        if not m:
+            continue
+        run = by_id.get(int(m.group(4).split(",")[0]))
+        if run is None:
+            continue
+        what = m.group(1) if m.group(1) == "dataset" else f"{m.group(1)} {run['algo']}"
+        if m.group(1) == "policy":
+            what += f" {run['config']['policy']['steps']} steps"
+        times[f"{what} ({run['task']})"].append(float(m.group(3)))
+    return {k: {"n": len(v), "mean": float(np.mean(v)), "min": min(v), "max": max(v)} for k, v in sorted(times.items())}
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--url", default=os.environ.get("HIGOC_URL", "http://127.0.0.1:8000"))
     ap.add_argument("--sweeps", type=int, nargs="+", required=True)
     ap.add_argument("--figures", type=Path, default=None)
-    ap.add_argument("--claims", type=Path, default=None, help="JSON list of claims (default: the paper's)")
+    ap.add_argument("--claims", type=Path, default=DEFAULT_CLAIMS, help="JSON list of claims")
     ap.add_argument("--reps", type=int, default=10_000)
+    ap.add_argument("--serve-log", type=Path, default=None, help="a `higoc serve` log: stage wall times")
     args = ap.parse_args(argv)
-    claims = json.loads(args.claims.read_text()) if args.claims else DEFAULT_CLAIMS
+    claims = json.loads(args.claims.read_text())
+    from higoc.data import load_dataset
+
     with httpx.Client(base_url=args.url.rstrip("/") + "/api/v1", timeout=60.0) as client:
         runs = fetch_runs(client, args.sweeps)
+        paths = dataset_paths(client)
     cache: dict[str, tuple[float, float]] = {}
+    for key, path in paths.items():
+        meta = load_dataset(path).meta
+        cache[key] = (float(meta.random_return), float(meta.expert_return))
     table = cells(runs, cache)
     report: dict[str, Any] = {"runs": len(runs), "cells": [], "claims": []}
     print("| task | quality | label | H | seeds | episodes | mean NS | SE over episodes |")
@@ -170,6 +183,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
               f"{d.prob_improvement:.2f} | {d.verdict} (n = {d.seeds}) |")
         report["claims"].append({"claim": c["claim"], "mean": d.mean, "low": d.low, "high": d.high,
                                  "per_seed": d.per_seed, "verdict": d.verdict, "seeds": d.seeds})
+    if args.serve_log is not None:
+        report["stage_times"] = stage_times(args.serve_log, runs)
+        print("\n| stage (building run) | builds | mean s | min s | max s |")
+        print("|---|---:|---:|---:|---:|")
+        for k, v in report["stage_times"].items():
+            print(f"| {k} | {v['n']} | {v['mean']:.0f} | {v['min']:.0f} | {v['max']:.0f} |")
     if args.figures is not None:
         report["figures"] = plot_curves(runs, args.figures)
         for f in report["figures"]:

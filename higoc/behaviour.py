@@ -47,6 +47,12 @@ seeds 0..49, behaviour seed 0; 2-core dev machine):
 
 (roundabout success = reached the exit branch on-road within the 11 s episode; the random
 policy's intersection "arrivals" are straight-ahead drives, the ego's route being straight.)
+
+Since driving episodes end when the ego leaves the road (higoc.tasks, OFF_ROAD_MARGIN), the
+random driver no longer scores by crossing the island: on roundabout the references of the
+standard dataset (seed 0; docs/results.md) are expert 91.0 and random 13.6 over 50 episodes,
+and the medium behaviour returns 75.7 with collision rate 0.38 and success 0.34 over its 100
+episodes. The driving rows above were measured before that change; the mazes are unaffected.
 """
 
 from __future__ import annotations
