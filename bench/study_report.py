@@ -75,6 +75,30 @@ def cells(runs: list[dict[str, Any]], cache: dict[str, tuple[float, float]]) -> 
     return out
 
 
+def curve_points(run: dict[str, Any]) -> list[tuple[int, float]]:
+    """The run's curve/normalized_score as (step, value) pairs ([] without a curve)."""
+    points = run["curve"].get("curve/normalized_score") or []
+    if points and isinstance(points[0], dict):
+        return [(int(p["step"]), float(p["value"])) for p in points]
+    return [(int(st), float(v)) for st, v in points]
+
+
+def curve_table(runs: list[dict[str, Any]]) -> dict[str, dict[int, tuple[float, float, int]]]:
+    """(task quality label) -> step -> (mean, std, seeds) of curve/normalized_score; a policy
+    shared by several horizons counts once per seed."""
+    seen: dict[str, dict[int, dict[int, float]]] = defaultdict(lambda: defaultdict(dict))
+    for run in runs:
+        for st, v in curve_points(run):
+            seen[f"{run['task']} {run['quality']} {run['label']}"][st][int(run["seed"])] = v
+    out: dict[str, dict[int, tuple[float, float, int]]] = {}
+    for key, steps in sorted(seen.items()):
+        out[key] = {}
+        for st, by_seed in sorted(steps.items()):
+            vals = np.array(list(by_seed.values()))
+            out[key][st] = (float(vals.mean()), float(vals.std(ddof=1)) if vals.size > 1 else 0.0, int(vals.size))
+    return out
+
+
 def plot_curves(runs: list[dict[str, Any]], out_dir: Path) -> list[str]:
     """curve/normalized_score against gradient steps: per (task, quality), one line per label
     (mean over seeds, a band of one std). A policy shared by several horizons is drawn once."""
@@ -83,10 +107,8 @@ def plot_curves(runs: list[dict[str, Any]], out_dir: Path) -> list[str]:
 
     groups: dict[tuple[str, str], dict[str, dict[int, list[tuple[int, float]]]]] = defaultdict(lambda: defaultdict(dict))
     for run in runs:
-        points = run["curve"].get("curve/normalized_score") or []
-        if points:
-            pts = [(int(p["step"]), float(p["value"])) for p in points] if isinstance(points[0], dict) else \
-                [(int(s), float(v)) for s, v in points]
+        pts = curve_points(run)
+        if pts:
             groups[(run["task"], run["quality"])][run["label"]].setdefault(int(run["seed"]), pts)
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
@@ -183,6 +205,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
               f"{d.prob_improvement:.2f} | {d.verdict} (n = {d.seeds}) |")
         report["claims"].append({"claim": c["claim"], "mean": d.mean, "low": d.low, "high": d.high,
                                  "per_seed": d.per_seed, "verdict": d.verdict, "seeds": d.seeds})
+    curves = curve_table(runs)
+    report["curves"] = {k: {str(st): v for st, v in c.items()} for k, c in curves.items()}
+    all_steps = sorted({st for c in curves.values() for st in c})
+    print("\n| learning curve (mean over seeds) | " + " | ".join(str(st) for st in all_steps) + " |")
+    print("|---|" + "---:|" * len(all_steps))
+    for key, c in curves.items():
+        print(f"| {key} | " + " | ".join(f"{c[st][0]:.1f}" if st in c else "" for st in all_steps) + " |")
     if args.serve_log is not None:
         report["stage_times"] = stage_times(args.serve_log, runs)
         print("\n| stage (building run) | builds | mean s | min s | max s |")
