@@ -85,7 +85,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 build_goal_model(cfg, args.dataset, gm)
             pol = Path(tmp) / "policy.pt"
             build_policy(cfg, args.dataset, gm if cfg.policy_reads_goal_model else None, pol)
-            out["train_s"] = round(time.perf_counter() - t0, 1)
+            out["train_s"] = round(time.perf_counter() - t0, 3)
             agent = load_agent(cfg, gm, pol)
             out.update(what=f"{args.algo} {args.steps} steps {' '.join(args.set)}".strip(),
                        **rollout(agent, task, args.episodes, args.seed))

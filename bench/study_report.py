@@ -113,20 +113,22 @@ def plot_curves(runs: list[dict[str, Any]], out_dir: Path) -> list[str]:
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
     for (task, quality), labels in sorted(groups.items()):
-        fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=110)
-        for label, seeds in sorted(labels.items()):
+        fig, ax = plt.subplots(figsize=(7.2, 4.6), dpi=110)
+        colors = plt.get_cmap("tab20").colors
+        for i, (label, seeds) in enumerate(sorted(labels.items())):
             steps = sorted(set.intersection(*(set(s for s, _ in pts) for pts in seeds.values())))
             if not steps:
                 continue
             vals = np.array([[dict(pts)[s] for s in steps] for pts in seeds.values()])  # (seeds, steps)
             mean, std = vals.mean(0), vals.std(0, ddof=1) if len(vals) > 1 else np.zeros(len(steps))
-            ax.plot(steps, mean, marker="o", label=f"{label} (n={len(vals)})")
-            ax.fill_between(steps, mean - std, mean + std, alpha=0.15)
+            color = colors[(2 * i) % 20 + (2 * i) // 20 % 2]  # the dark shades first, one a label
+            ax.plot(steps, mean, marker="o", color=color, label=f"{label} (n={len(vals)})")
+            ax.fill_between(steps, mean - std, mean + std, color=color, alpha=0.12)
         ax.set_xlabel("gradient steps")
         ax.set_ylabel("normalized score (curve episodes)")
         ax.set_title(f"{task}, {quality} data: learning curves, mean ± std over seeds")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
         name = f"curves-{task}-{quality}.png"
         fig.tight_layout()
         fig.savefig(out_dir / name)
