@@ -22,7 +22,7 @@ import torch
 from higoc.agents import BCAgent, FlatAgent, HierarchicalAgent, IrisAgent, goal_value_fn
 from higoc.bc import BCPolicy, BCSpec, bc_checkpoint, bc_from_checkpoint, fit_bc
 from higoc.atomic import write_atomic, write_json_atomic
-from higoc.config import ExperimentConfig
+from higoc.config import HIERARCHICAL_DEFAULTS, ExperimentConfig
 from higoc.cql import CQLNets, CQLTrainer, TrainBatch, cql_checkpoint, cql_from_checkpoint, make_cql_nets
 from higoc.goal_models import (
     GoalModel,
@@ -96,7 +96,8 @@ def _sampler(cfg: ExperimentConfig, dataset: Dataset, perturb: PerturbFn | None 
     return GoalSampler(dataset, info.distance_weights, goal_period=cfg.goal_period or 1, beta=cfg.beta or 0.0,
                        goal_noise_prob=(cfg.goal_noise_prob or 0.0) if perturb is not None else 0.0,
                        perturb=perturb,
-                       future_goal_prob=0.2 if cfg.future_goal_prob is None else cfg.future_goal_prob,
+                       future_goal_prob=HIERARCHICAL_DEFAULTS["future_goal_prob"] if cfg.future_goal_prob is None
+                       else cfg.future_goal_prob,
                        crash_penalty=cfg.crash_penalty or 0.0)
 
 
