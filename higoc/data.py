@@ -59,6 +59,9 @@ class DatasetMeta:
     behaviour_success_rate: float
     reference_episodes: int = 0
     transitions: int = 0
+    # the code that computed the observations (higoc.tasks.observation_impl for driving):
+    # "numpy" or "highway-env" (equal arrays); "gymnasium-robotics" for mazes; "" if not recorded
+    observation: str = ""
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -309,6 +312,7 @@ def collect_dataset(
         behaviour_collision_rate=float(np.mean(crashes)),
         behaviour_success_rate=float(np.mean(successes)),
         reference_episodes=reference_episodes, transitions=len(obs_l),
+        observation=env.observation,
     )
     ds = Dataset(
         observations=np.asarray(obs_l, dtype=np.float32).reshape(-1, info.obs_dim),

@@ -178,6 +178,7 @@ class Task:
 
     info: TaskInfo
     env: Any  # the underlying environment (highway-env scene, unwrapped PointMaze)
+    observation: str  # the code that computes observations (see observation_impl)
 
     def __init__(self, info: TaskInfo) -> None:
         self.info = info
@@ -239,7 +240,32 @@ def _highway_classes() -> dict[str, type]:
     from highway_env.envs.roundabout_env import RoundaboutEnv
     from highway_env.vehicle.behavior import IDMVehicle
 
-    class RoundaboutContinuous(RoundaboutEnv):
+    from higoc import highway_fast
+
+    class ObservedWith:
+        """Runs highway-env's own code or higoc.highway_fast's equal replacements, as
+        ``config["higoc_observation"]`` says ("highway-env" or "numpy")."""
+
+        config: dict[str, Any]
+        road: Any
+
+        def _fast(self) -> bool:
+            return self.config.get("higoc_observation") == "numpy"
+
+        def define_spaces(self) -> None:
+            super().define_spaces()  # type: ignore[misc]
+            if self._fast():
+                fast = highway_fast.classes()
+                self.observation_type = fast["ArrayKinematics"](self, **self.config["observation"])
+                if self.config["action"].get("type") == "ContinuousAction":
+                    self.action_type = fast["EgoContinuousAction"](self, **self.config["action"])
+
+        def _make_road(self, *args: Any, **kwargs: Any) -> None:
+            super()._make_road(*args, **kwargs)  # type: ignore[misc]
+            if self._fast():
+                highway_fast.LaneLookup(self.road.network).install()
+
+    class RoundaboutContinuous(ObservedWith, RoundaboutEnv):
         """roundabout-v0 with a reward that works for continuous actions."""
 
         def _rewards(self, action: Any) -> dict[str, float]:
@@ -258,7 +284,9 @@ def _highway_classes() -> dict[str, type]:
         """IntersectionEnv writes jam distance and comfort limits onto its vehicle class;
         a subclass keeps that from leaking into other scenes in the same process."""
 
-    class IntersectionDense(IntersectionEnv):
+    IntersectionIDMMemo = highway_fast.memoised_prediction(IntersectionIDM)
+
+    class IntersectionDense(ObservedWith, IntersectionEnv):
         """intersection-v0's crossing, denser, continuous actions, crash-only termination."""
 
         def _is_terminated(self) -> bool:
@@ -292,6 +320,7 @@ def _highway_classes() -> dict[str, type]:
         "roundabout": RoundaboutContinuous,
         "intersection": IntersectionDense,
         "intersection_idm": IntersectionIDM,
+        "intersection_idm_memo": IntersectionIDMMemo,
     }
     return _HIGHWAY_CLASSES
 
@@ -336,14 +365,31 @@ def _driving_config(name: str) -> dict[str, Any]:
 
 OFF_ROAD_MARGIN = 1.0  # m beyond the lane's edge at which a driving episode ends (a collision)
 
+OBSERVATIONS = ("numpy", "highway-env")  # how a driving task computes its kinematics observation
+
+
+def observation_impl(choice: str | None = None) -> str:
+    """The driving observation's implementation: ``choice``, else ``$HIGOC_OBSERVATION``, else
+    "numpy". "highway-env" runs highway-env's own code; "numpy" its equal replacements in
+    higoc.highway_fast (the observation without pandas, the lane lookup, the right-of-way
+    check's predictions): the same episodes, about 3.5x faster."""
+    impl = choice if choice is not None else os.environ.get("HIGOC_OBSERVATION", "numpy")
+    if impl not in OBSERVATIONS:
+        raise TaskError(f"observation: must be one of {', '.join(OBSERVATIONS)}, got {impl!r}")
+    return impl
+
 
 class DrivingTask(Task):
     """A highway-env scene behind the Task interface (``env`` is the raw highway-env env)."""
 
-    def __init__(self, name: str) -> None:
+    def __init__(self, name: str, observation: str | None = None) -> None:
         super().__init__(task_info(name))
+        self.observation = observation_impl(observation)
         classes = _highway_classes()
-        self.env = classes[name](config=_driving_config(name))
+        config = {**_driving_config(name), "higoc_observation": self.observation}
+        if name == "intersection" and self.observation == "numpy":
+            config["other_vehicles_type"] = "higoc.tasks._IntersectionIDMMemoPath"
+        self.env = classes[name](config=config)
         self.env.unwrapped.enable_auto_render = False
         self._stayed_on_road = True
 
@@ -396,6 +442,8 @@ def __getattr__(attr: str) -> Any:
     # highway-env resolves `other_vehicles_type` by dotted path; expose the lazily built class
     if attr == "_IntersectionIDMPath":
         return _highway_classes()["intersection_idm"]
+    if attr == "_IntersectionIDMMemoPath":
+        return _highway_classes()["intersection_idm_memo"]
     raise AttributeError(attr)
 
 
@@ -408,6 +456,7 @@ class MazeTask(Task):
 
     def __init__(self, name: str) -> None:
         super().__init__(task_info(name))
+        self.observation = "gymnasium-robotics"
         import gymnasium as gym
 
         with warnings.catch_warnings():
@@ -489,10 +538,11 @@ class MazeTask(Task):
         self.env.close()
 
 
-def make_task(name: str) -> Task:
-    """Build a fresh task by name (one of higoc.config.TASKS)."""
+def make_task(name: str, observation: str | None = None) -> Task:
+    """Build a fresh task by name (one of higoc.config.TASKS). ``observation`` picks a driving
+    task's observation code (see `observation_impl`); mazes have one."""
     info = task_info(name)
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
     if info.kind == "driving":
-        return DrivingTask(name)
+        return DrivingTask(name, observation)
     return MazeTask(name)
