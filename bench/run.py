@@ -51,8 +51,9 @@ class Target:
 SMALL_TIMEOUT_S = 120.0
 
 MEASUREMENTS: tuple[Measurement, ...] = (
-    Measurement("env_bench", "env steps/s raw and through our wrappers; roundabout collection time (issue 3)",
-                (), (), 600.0),
+    Measurement("env_bench", "env steps/s bare and through our Task, highway-env's observation code against "
+                "higoc.highway_fast's; under the expert; evaluation against the bare simulator; collection time",
+                (), (), 900.0),
     Measurement("service_bench", "sweep acceptance over HTTP and ablation table time (service)",
                 (), (), 120.0),
     Measurement("algo_bench", "gradient steps/s per algo, CEM plan latency at H = 1, 3, 5, 7 (issue 4), 1 thread",
@@ -75,6 +76,14 @@ TARGETS: tuple[Target, ...] = (
            ">=", 1.8, "x", "sweep throughput, 2 Ray workers over 1"),
     Target("env_wrapper_overhead_pct", "env_bench", ("wrapper_overhead_max_pct",), "<=", 10.0, "%",
            "our task wrappers' slowdown over the raw env, worst task"),
+    Target("roundabout_expert_speedup", "env_bench", ("roundabout_expert_speedup",), ">=", 2.5, "x",
+           "roundabout Task end to end under the expert, numpy observation code over highway-env's"),
+    Target("intersection_expert_speedup", "env_bench", ("intersection_expert_speedup",), ">=", 2.5, "x",
+           "intersection Task end to end under the expert, numpy observation code over highway-env's"),
+    Target("eval_overhead_bc_pct", "env_bench", ("eval_overhead_bc_pct",), "<=", 20.0, "%",
+           "roundabout evaluation of a flat (BC) agent over the bare simulator's time, same episodes"),
+    Target("eval_overhead_higoc_pct", "env_bench", ("eval_overhead_higoc_pct",), "<=", 20.0, "%",
+           "roundabout evaluation of HiGoC (H = 3, N = 4, CEM 256 x 5) over the bare simulator's time"),
 )
 
 # headline figures copied to the top level of results.json: (key there, source, keys in source)
@@ -88,6 +97,8 @@ HEADLINE: tuple[tuple[str, str, tuple[str, ...]], ...] = (
     ("ray_2_vs_1_workers", "ray_bench", ("ray_2_vs_1_workers", "speedup_2_vs_1", "throughput_ratio")),
     ("env_wrapper_overhead_max_pct", "env_bench", ("wrapper_overhead_max_pct",)),
     ("collect_roundabout_s", "env_bench", ("collect_roundabout_s",)),
+    ("roundabout_expert_speedup", "env_bench", ("roundabout_expert_speedup",)),
+    ("intersection_expert_speedup", "env_bench", ("intersection_expert_speedup",)),
 )
 
 
@@ -98,6 +109,12 @@ def derive(name: str, result: dict[str, Any]) -> None:
         overheads = [t["overhead_pct"] for t in tasks.values() if isinstance(t, dict) and "overhead_pct" in t]
         if overheads:
             result["wrapper_overhead_max_pct"] = round(max(overheads), 2)
+        for name_, b in (result.get("behaviour") or {}).items():
+            if isinstance(b, dict) and "speedup" in b:
+                result[f"{name_}_expert_speedup"] = round(float(b["speedup"]), 2)
+        for algo, e in (result.get("evaluation") or {}).items():
+            if isinstance(e, dict) and "overhead_pct" in e:
+                result[f"eval_overhead_{algo}_pct"] = round(float(e["overhead_pct"]), 1)
         collect = result.get("collect_roundabout") or {}
         if "seconds" in collect:
             result["collect_roundabout_s"] = round(float(collect["seconds"]), 1)

@@ -220,6 +220,7 @@ class LaneLookup:
 
         self.network = network
         self.original = network.get_closest_lane_index
+        self._nodes = len(network.graph)  # our scenes build the network whole, then never change it
         self.indexes: list[tuple[str, str, int]] = []
         self.lanes: list[Any] = []
         boxes: list[tuple[float, float, float, float, float]] = []  # lo_x, lo_y, hi_x, hi_y, slack
@@ -256,8 +257,8 @@ class LaneLookup:
         return np.sqrt(dx * dx + dy * dy) - self._slack
 
     def closest(self, position: np.ndarray, heading: float | None = None) -> tuple[str, str, int]:
-        if len(self.lanes) != sum(len(ls) for to in self.network.graph.values() for ls in to.values()):
-            return self.original(position, heading)  # lanes added since
+        if len(self.network.graph) != self._nodes:  # roads added since it was built
+            return self.original(position, heading)
         if not (math.isfinite(position[0]) and math.isfinite(position[1])):
             return self.original(position, heading)
         bounds = self.lower_bounds(position)

@@ -75,3 +75,19 @@ def test_judge_ratios_and_verdicts() -> None:
     assert rows["cql_speedup_vs_d3rlpy"]["met"] is True and rows["cql_speedup_vs_d3rlpy"]["ratio"] == 1.2
     assert rows["cem_ms_h7"]["met"] is False and rows["cem_ms_h7"]["ratio"] == 1.25
     assert rows["ray_2_vs_1_workers"]["value"] is None and "not available" in rows["ray_2_vs_1_workers"]["note"]
+
+
+def test_env_bench_figures_are_derived_for_the_targets() -> None:
+    from bench.run import derive
+
+    result = {"tasks": {"roundabout": {"overhead_pct": 3.0}, "pointmaze-large": {"overhead_pct": 7.5}},
+              "behaviour": {"roundabout": {"speedup": 6.123}, "intersection": {"speedup": 4.5}},
+              "evaluation": {"episodes": 3, "higoc": {"overhead_pct": 150.04}, "bc": {"overhead_pct": 31.0}},
+              "collect_roundabout": {"seconds": 12.34, "episodes": 5}}
+    derive("env_bench", result)
+    assert result["wrapper_overhead_max_pct"] == 7.5
+    assert result["roundabout_expert_speedup"] == 6.12 and result["intersection_expert_speedup"] == 4.5
+    assert result["eval_overhead_higoc_pct"] == 150.0 and result["eval_overhead_bc_pct"] == 31.0
+    assert result["collect_roundabout_s"] == 12.3
+    env_targets = {t.figure for t in TARGETS if t.source == "env_bench"}
+    assert env_targets <= set(result) | {"env_wrapper_overhead_pct"}
