@@ -377,11 +377,13 @@ class ExperimentConfig(_Frozen):
     @property
     def policy_reads_goal_model(self) -> bool:
         """The policy stage loads the goal model: to perturb training goals (higoc, eta > 0)
-        or to evaluate its learning curve with the planner (policy.eval_every > 0)."""
+        or to evaluate its learning curve with the planner (0 < policy.eval_every <= policy.steps;
+        a curve point past the last step is never reached)."""
         assert self.policy is not None
         if not self.uses_goal_model:
             return False
-        return (self.algo == "higoc" and (self.goal_noise_prob or 0) > 0) or self.policy.eval_every > 0
+        curve = 0 < self.policy.eval_every <= self.policy.steps
+        return (self.algo == "higoc" and (self.goal_noise_prob or 0) > 0) or curve
 
     def to_dict(self) -> dict[str, Any]:
         return self.model_dump(mode="json")

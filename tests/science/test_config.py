@@ -66,6 +66,13 @@ def test_a_learning_curve_makes_the_policy_read_the_goal_model() -> None:
     assert curve.policy_key() != _cfg(goal_noise_prob=0.0, goal_model="vae", policy={"eval_every": 10}).policy_key()
     assert _cfg(algo="iris", policy={"eval_every": 10}).policy_reads_goal_model
     assert not _cfg(algo="cql", policy={"eval_every": 10}).policy_reads_goal_model
+    # a curve point past the last step is never evaluated: no goal model to wait for
+    late = _cfg(algo="iris", policy={"eval_every": 50, "steps": 40})
+    assert not late.policy_reads_goal_model
+    vae = {"algo": "iris", "goal_model": "vae"}
+    assert late.policy_key() == _cfg(**vae, policy={"eval_every": 50, "steps": 40}).policy_key()
+    assert _cfg(algo="iris", policy={"eval_every": 40, "steps": 40}).policy_key() != \
+        _cfg(**vae, policy={"eval_every": 40, "steps": 40}).policy_key()
 
 
 def test_bc_has_no_goal_model_planner_or_hierarchical_knobs() -> None:
