@@ -1,8 +1,8 @@
 """Benchmark of the task layer, side by side in one run:
 
-- per task, random actions, same resets: the bare simulator's steps/s (highway-env's `env.step`
-  with its own observation code, and with higoc.highway_fast's), and our Task end to end with
-  each; the Task wrapper's overhead over the bare simulator (the same code under it);
+- per task, random actions, same resets: the bare simulator's steps/s (the time in its own
+  `env.step`: highway-env with its own observation code, and with higoc.highway_fast's) and our
+  Task's around it, in the same episodes; the Task wrapper's overhead over the bare simulator;
 - driving under the expert behaviour policy: the Task end to end with each observation code, the
   policy's own time included (what dataset collection runs);
 - roundabout evaluation of trained agents (a short-trained HiGoC at H = 3, N = 4, and a flat
@@ -35,35 +35,46 @@ from higoc.behaviour import make_behaviour  # noqa: E402
 from higoc.config import TASKS  # noqa: E402
 from higoc.data import collect_dataset, save_dataset  # noqa: E402
 from higoc.evaluation import episode_seed  # noqa: E402
-from higoc.tasks import OBSERVATIONS, MazeTask, Step, Task, make_task  # noqa: E402
+from higoc.tasks import OBSERVATIONS, Step, Task, make_task  # noqa: E402
 
 
-def _raw_steps(task: Task, actions: np.ndarray, seed: int) -> tuple[int, float]:
-    """Steps of the underlying env (highway-env / unwrapped PointMaze), same resets."""
-    env = task.env
-    maze = isinstance(task, MazeTask)
-    options: dict[str, Any] = task._options if maze else {}  # type: ignore[attr-defined]
-    n, t = 0, 0.0
-    episode = 0
-    env.reset(seed=seed, options=dict(options)) if maze else env.reset(seed=seed)
-    steps_in_episode = 0
-    for a in actions:
-        start = time.perf_counter()
-        _, _, terminated, truncated, _ = env.step(a)
-        t += time.perf_counter() - start
-        n += 1
-        steps_in_episode += 1
-        if terminated or truncated or steps_in_episode >= task.info.max_episode_steps:
-            episode += 1
-            env.reset(seed=seed + episode, options=dict(options)) if maze else env.reset(seed=seed + episode)
-            steps_in_episode = 0
-    return n, t
+class _TimedTask(Task):
+    """A Task that adds up the time spent in its simulator's ``env.step``."""
+
+    def __init__(self, inner: Task) -> None:
+        super().__init__(inner.info)
+        self.inner = inner
+        self.env = inner.env
+        self.observation = inner.observation
+        self.sim_s = 0.0
+        step = inner.env.step
+
+        def timed(action: Any) -> Any:
+            t0 = time.perf_counter()
+            try:
+                return step(action)
+            finally:
+                self.sim_s += time.perf_counter() - t0
+
+        inner.env.step = timed
+
+    def reset(self, seed: int) -> np.ndarray:
+        return self.inner.reset(seed)
+
+    def step(self, action: np.ndarray) -> Step:
+        return self.inner.step(action)
+
+    def close(self) -> None:
+        self.inner.close()
 
 
-def _task_steps(task: Task, actions: np.ndarray, seed: int) -> tuple[int, float]:
+def _steps(task: _TimedTask, actions: np.ndarray, seed: int) -> tuple[int, float, float]:
+    """Step the Task through ``actions`` (a new episode, seed + 1, whenever one ends): (steps,
+    seconds in Task.step, seconds of those in the simulator's own env.step)."""
     n, t = 0, 0.0
     episode = 0
     task.reset(seed)
+    sim0 = task.sim_s
     for a in actions:
         start = time.perf_counter()
         step = task.step(a)
@@ -72,24 +83,25 @@ def _task_steps(task: Task, actions: np.ndarray, seed: int) -> tuple[int, float]
         if step.terminated or step.truncated:
             episode += 1
             task.reset(seed + episode)
-    return n, t
+    return n, t, task.sim_s - sim0
 
 
 def bench_task(name: str, steps: int, repeats: int = 3) -> dict[str, float]:
-    """Best-of-``repeats`` steps/s, bare and through the Task, for each observation code of a
-    driving task (alternating, to cancel drift); ``overhead_pct`` is the Task's over the bare
-    simulator with the default code."""
+    """Best-of-``repeats`` steps/s of the bare simulator (its env.step alone) and of our Task
+    around it, measured in the same episodes, for each observation code of a driving task
+    (alternating, to cancel drift); ``overhead_pct`` is the Task's over the bare simulator with
+    the default code. The action sequences and resets are the same for every code, and so
+    (tests/science/test_highway_fast.py) are the episodes."""
     impls = OBSERVATIONS if TASKS[name] == "driving" else ("",)
-    tasks = {impl: make_task(name, impl or None) for impl in impls}
+    tasks = {impl: _TimedTask(make_task(name, impl or None)) for impl in impls}
     best: dict[str, float] = {}
     try:
         actions = np.random.default_rng(0).uniform(-1, 1, (steps, 2)).astype(np.float32)
         for _ in range(repeats):
             for impl, task in tasks.items():
                 tag = f"_{impl.replace('-', '_')}" if impl else ""
-                n, t = _raw_steps(task, actions, 0)
-                best[f"raw{tag}_steps_per_s"] = max(best.get(f"raw{tag}_steps_per_s", 0.0), n / t)
-                n, t = _task_steps(task, actions, 0)
+                n, t, sim = _steps(task, actions, 0)
+                best[f"raw{tag}_steps_per_s"] = max(best.get(f"raw{tag}_steps_per_s", 0.0), n / sim)
                 best[f"task{tag}_steps_per_s"] = max(best.get(f"task{tag}_steps_per_s", 0.0), n / t)
     finally:
         for task in tasks.values():
@@ -126,36 +138,6 @@ def bench_behaviour(name: str, quality: str, episodes: int) -> dict[str, float]:
         out["steps"] = n
     out["speedup"] = out["numpy_steps_per_s"] / out["highway_env_steps_per_s"]
     return out
-
-
-class _TimedTask(Task):
-    """A Task that adds up the time spent in its simulator's ``env.step``."""
-
-    def __init__(self, inner: Task) -> None:
-        super().__init__(inner.info)
-        self.inner = inner
-        self.env = inner.env
-        self.observation = inner.observation
-        self.sim_s = 0.0
-        step = inner.env.step
-
-        def timed(action: Any) -> Any:
-            t0 = time.perf_counter()
-            try:
-                return step(action)
-            finally:
-                self.sim_s += time.perf_counter() - t0
-
-        inner.env.step = timed
-
-    def reset(self, seed: int) -> np.ndarray:
-        return self.inner.reset(seed)
-
-    def step(self, action: np.ndarray) -> Step:
-        return self.inner.step(action)
-
-    def close(self) -> None:
-        self.inner.close()
 
 
 def bench_evaluation(episodes: int, data_episodes: int, steps: int) -> dict[str, Any]:
