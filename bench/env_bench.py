@@ -6,7 +6,8 @@
 - driving under the expert behaviour policy: the Task end to end with each observation code, the
   policy's own time included (what dataset collection runs);
 - roundabout evaluation of trained agents (a short-trained HiGoC at H = 3, N = 4, and a flat
-  BC agent): evaluation wall time against the bare simulator's time for the same episodes;
+  BC agent): evaluation wall time against the bare simulator's time (its steps and resets)
+  for the same episodes;
 - the time to collect a roundabout expert dataset.
 
     .venv/bin/python -m bench.env_bench            # full
@@ -39,15 +40,16 @@ from higoc.tasks import OBSERVATIONS, Step, Task, make_task  # noqa: E402
 
 
 class _TimedTask(Task):
-    """A Task that adds up the time spent in its simulator's ``env.step``."""
+    """A Task that adds up the time spent in its simulator's ``env.step`` (``sim_s``) and
+    ``env.reset`` (``reset_s``)."""
 
     def __init__(self, inner: Task) -> None:
         super().__init__(inner.info)
         self.inner = inner
         self.env = inner.env
         self.observation = inner.observation
-        self.sim_s = 0.0
-        step = inner.env.step
+        self.sim_s = self.reset_s = 0.0
+        step, reset = inner.env.step, inner.env.reset
 
         def timed(action: Any) -> Any:
             t0 = time.perf_counter()
@@ -56,7 +58,15 @@ class _TimedTask(Task):
             finally:
                 self.sim_s += time.perf_counter() - t0
 
+        def timed_reset(*args: Any, **kwargs: Any) -> Any:
+            t0 = time.perf_counter()
+            try:
+                return reset(*args, **kwargs)
+            finally:
+                self.reset_s += time.perf_counter() - t0
+
         inner.env.step = timed
+        inner.env.reset = timed_reset
 
     def reset(self, seed: int) -> np.ndarray:
         return self.inner.reset(seed)
@@ -168,9 +178,10 @@ def bench_evaluation(episodes: int, data_episodes: int, steps: int) -> dict[str,
                 res = evaluate(agent, task, episodes, 0, 0.0, 1.0)
             finally:
                 task.close()
+            sim_s = task.sim_s + task.reset_s  # the bare simulator's own steps and resets
             out[algo] = {
-                "env_steps": res.env_steps, "eval_s": res.wall_time_s, "simulator_s": task.sim_s,
-                "overhead_pct": 100.0 * (res.wall_time_s / task.sim_s - 1.0),
+                "env_steps": res.env_steps, "eval_s": res.wall_time_s, "simulator_s": sim_s,
+                "simulator_reset_s": task.reset_s, "overhead_pct": 100.0 * (res.wall_time_s / sim_s - 1.0),
                 "eval_steps_per_s": res.env_steps / res.wall_time_s,
             }
     return out
@@ -181,10 +192,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--small", action="store_true", help="short run (CI smoke)")
+    parser.add_argument("--parts", default="tasks,behaviour,evaluation,collect",
+                        help="comma-separated subset of tasks, behaviour, evaluation, collect")
     args = parser.parse_args(argv)
+    parts = set(args.parts.split(","))
     torch.set_num_threads(1)
     results: dict[str, Any] = {"small": args.small, "tasks": {}, "behaviour": {}}
     for name, kind in TASKS.items():
+        if "tasks" not in parts:
+            break
         steps = (300 if args.small else 2000) if kind == "driving" else (3000 if args.small else 50_000)
         res = bench_task(name, steps)
         results["tasks"][name] = res
@@ -196,17 +212,20 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         else:
             print(f"{name:18s} bare {res['raw_steps_per_s']:9.0f} steps/s  task {res['task_steps_per_s']:9.0f} "
                   f"steps/s  wrapper {res['overhead_pct']:5.1f} %", flush=True)
-    for name in (n for n, k in TASKS.items() if k == "driving"):
+    for name in (n for n, k in TASKS.items() if k == "driving" and "behaviour" in parts):
         res = bench_behaviour(name, "expert", 2 if args.small else 20)
         results["behaviour"][name] = res
         print(f"{name:18s} under the expert: highway-env {res['highway_env_steps_per_s']:6.0f}  numpy "
               f"{res['numpy_steps_per_s']:6.0f} steps/s  ({res['speedup']:.2f}x, {res['steps']} steps)", flush=True)
-    ev = bench_evaluation(*((3, 5, 200) if args.small else (30, 30, 2000)))
+    ev = bench_evaluation(*((3, 5, 200) if args.small else (30, 30, 2000))) if "evaluation" in parts else {}
     results["evaluation"] = ev
-    for algo in ("higoc", "bc"):
+    for algo in ("higoc", "bc") if ev else ():
         e = ev[algo]
         print(f"roundabout eval {algo:5s}: {e['env_steps']} steps in {e['eval_s']:.2f} s, simulator "
               f"{e['simulator_s']:.2f} s (+{e['overhead_pct']:.0f} %), {e['eval_steps_per_s']:.0f} steps/s", flush=True)
+    if "collect" not in parts:
+        print(json.dumps(results))
+        return results
     episodes = 5 if args.small else 300
     start = time.perf_counter()
     ds = collect_dataset("roundabout", "expert", episodes=episodes, seed=0, reference_episodes=1)
