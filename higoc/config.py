@@ -86,6 +86,17 @@ HIERARCHICAL_DEFAULTS: dict[str, Any] = {
 STAGE_VERSIONS: dict[str, int] = {"dataset": 2, "goal_model": 2, "policy": 2, "evaluation": 2}
 
 
+# Upper bounds on sizes and budgets: far beyond any study here (the paper trains 500K-1M
+# steps), low enough that a typo cannot queue a run that never ends or allocates without limit.
+MAX_STEPS = 10_000_000
+MAX_WIDTH = 8192  # hidden units, latent dims, batch rows, CEM population
+# evaluation episode i of seed s resets with seed s * 1000 + i (higoc.evaluation.episode_seed):
+# at most 1000 episodes keep the seeds' episodes apart, and s < 10**6 keeps them below the
+# reference episodes' range (higoc.data.REFERENCE_SEED_OFFSET * 1000)
+MAX_EVAL_EPISODES = 1000
+MAX_SEED = 999_999
+
+
 class _Frozen(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -93,20 +104,20 @@ class _Frozen(BaseModel):
 class DataSettings(_Frozen):
     """Dataset collection (stage 1)."""
 
-    episodes: int = Field(ge=1, description="episodes the behaviour policy records")
-    seed: int = Field(0, ge=0, description="collection seed; shared by every training seed")
+    episodes: int = Field(ge=1, le=99_999, description="episodes the behaviour policy records")
+    seed: int = Field(0, ge=0, le=11_999, description="collection seed; shared by every training seed")
     reference_episodes: int = Field(
-        ge=1, description="episodes of the random and expert policies for the normalized score"
+        ge=1, le=MAX_EVAL_EPISODES, description="episodes of the random and expert policies for the normalized score"
     )
 
 
 class GoalModelSettings(_Frozen):
     """CVAE / VAE goal model training (paper 4.A, Alg. 1 first loop)."""
 
-    steps: int = Field(ge=1, description="gradient steps C")
-    latent_dim: int = Field(ge=1, description="dimension of z")
-    hidden_dim: int = Field(ge=1, description="width of encoder and decoder MLPs")
-    batch_size: int = Field(ge=1)
+    steps: int = Field(ge=1, le=MAX_STEPS, description="gradient steps C")
+    latent_dim: int = Field(ge=1, le=MAX_WIDTH, description="dimension of z")
+    hidden_dim: int = Field(ge=1, le=MAX_WIDTH, description="width of encoder and decoder MLPs")
+    batch_size: int = Field(ge=1, le=MAX_WIDTH)
     lr: float = Field(gt=0)
     kl_weight: float = Field(ge=0, description="weight of the KL term of the ELBO")
 
@@ -114,17 +125,17 @@ class GoalModelSettings(_Frozen):
 class PolicySettings(_Frozen):
     """Goal-conditioned CQL low level (paper 4.B, Alg. 1 second loop) or a baseline's policy."""
 
-    steps: int = Field(ge=1, description="gradient steps M")
-    hidden_dim: int = Field(ge=1)
-    hidden_layers: int = Field(ge=1)
-    batch_size: int = Field(ge=1)
+    steps: int = Field(ge=1, le=MAX_STEPS, description="gradient steps M")
+    hidden_dim: int = Field(ge=1, le=MAX_WIDTH)
+    hidden_layers: int = Field(ge=1, le=16)
+    batch_size: int = Field(ge=1, le=MAX_WIDTH)
     actor_lr: float = Field(gt=0)
     critic_lr: float = Field(gt=0)
     discount: float = Field(gt=0, le=1)
     tau: float = Field(gt=0, le=1, description="soft target update rate")
     cql_alpha: float = Field(ge=0, description="weight of the CQL regulariser")
-    n_action_samples: int = Field(ge=1, description="sampled actions per state in CQL's logsumexp")
-    metrics_every: int = Field(ge=1, description="learning-curve period in gradient steps")
+    n_action_samples: int = Field(ge=1, le=1024, description="sampled actions per state in CQL's logsumexp")
+    metrics_every: int = Field(ge=1, le=MAX_STEPS, description="learning-curve period in gradient steps")
     compute_dtype: Literal["float32", "bfloat16"] = Field(
         "float32", description="matmul precision; master weights stay float32"
     )
@@ -134,10 +145,10 @@ class PolicySettings(_Frozen):
         "(SAC's soft backup); off, Q and the planner's V(x, g) estimate the reward alone",
     )
     eval_every: int = Field(
-        0, ge=0, description="gradient steps between learning-curve evaluations (curve/...); 0: none"
+        0, ge=0, le=MAX_STEPS, description="gradient steps between learning-curve evaluations (curve/...); 0: none"
     )
     eval_episodes: int = Field(
-        5, ge=1, description="episodes of each learning-curve evaluation (the evaluation protocol, fewer episodes)"
+        5, ge=1, le=MAX_EVAL_EPISODES, description="episodes of each learning-curve evaluation (the evaluation protocol, fewer episodes)"
     )
     initial_temperature: float = Field(
         1.0, gt=0, description="SAC entropy temperature alpha at step 0 (tuned towards -act_dim entropy)"
@@ -147,9 +158,9 @@ class PolicySettings(_Frozen):
 class PlannerSettings(_Frozen):
     """CEM over latent sequences (paper eq. 4-5)."""
 
-    population: int = Field(ge=2)
+    population: int = Field(ge=2, le=MAX_WIDTH)
     elites: int = Field(ge=1)
-    iterations: int = Field(ge=1)
+    iterations: int = Field(ge=1, le=1000)
     init_std: float = Field(gt=0)
 
     @model_validator(mode="after")
@@ -162,7 +173,7 @@ class PlannerSettings(_Frozen):
 class EvalSettings(_Frozen):
     """Evaluation protocol (paper 5.A.4)."""
 
-    episodes: int = Field(ge=1)
+    episodes: int = Field(ge=1, le=MAX_EVAL_EPISODES)
 
 
 GROUPS: dict[str, type[_Frozen]] = {
@@ -284,8 +295,8 @@ class ExperimentConfig(_Frozen):
     quality: Quality = Field("expert", description="dataset quality: expert or medium behaviour")
     algo: Algo = Field("higoc", description="higoc | cql | iris")
     label: str = Field("", max_length=200, description="free text; a table column. Default: algo")
-    horizon: int | None = Field(None, ge=1, description="look-ahead H in segments (higoc, iris)")
-    goal_period: int | None = Field(None, ge=1, description="N: low-level steps per sub-goal")
+    horizon: int | None = Field(None, ge=1, le=100, description="look-ahead H in segments (higoc, iris)")
+    goal_period: int | None = Field(None, ge=1, le=10_000, description="N: low-level steps per sub-goal")
     goal_noise_prob: float | None = Field(
         None, ge=0, le=1, description="eta: probability a training goal is perturbed (higoc)"
     )
@@ -308,7 +319,7 @@ class ExperimentConfig(_Frozen):
         "r_TDM = -(d(s', g) + crash_penalty); 0 charges the distance alone",
     )
     preset: Preset = Field("standard", description="budget: smoke | standard | paper")
-    seed: int = Field(0, ge=0, description="training and evaluation seed")
+    seed: int = Field(0, ge=0, le=MAX_SEED, description="training and evaluation seed")
 
     data: DataSettings | None = None
     goal_model_train: GoalModelSettings | None = None

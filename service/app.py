@@ -13,6 +13,9 @@ from contextlib import asynccontextmanager
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException, Path, Query, Request, status
+from fastapi.exception_handlers import http_exception_handler
+from fastapi.exceptions import RequestValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy import Engine
@@ -22,6 +25,7 @@ from service.errors import Conflict, InvalidTransition, NotFound, RequestInvalid
 from service.queue import RunQueue
 from service.schemas import (
     ArtifactKind,
+    MAX_NESTING,
     ArtifactPage,
     CancelOut,
     Health,
@@ -41,7 +45,7 @@ from service.store import make_engine, upgrade
 from service.sweeps import expand
 
 API_PREFIX = "/api/v1"
-MAX_ID = 2**53
+MAX_ID = 2**31 - 1  # ids, offsets and id filters: PostgreSQL's INTEGER columns
 Scope = MutableMapping[str, Any]
 Message = MutableMapping[str, Any]
 ASGIApp = Callable[[Scope, Callable[[], Awaitable[Message]], Callable[[Message], Awaitable[None]]], Awaitable[None]]
@@ -312,10 +316,36 @@ def _error_handlers(app: FastAPI) -> None:
         assert isinstance(exc, RequestInvalid)
         return JSONResponse({"detail": exc.errors}, status_code=422)
 
+    async def unparsable(request: Request, exc: Exception) -> JSONResponse:
+        # FastAPI's default echoes each offending input back: a lone surrogate cannot be
+        # encoded, a deep object overflows the encoder. The field and the rule are enough.
+        assert isinstance(exc, RequestValidationError)
+        detail = [{"loc": [_printable(p) for p in e.get("loc", ())], "msg": _printable(e.get("msg", "")),
+                   "type": _printable(e.get("type", ""))} for e in exc.errors()]
+        return JSONResponse({"detail": detail}, status_code=422)
+
+    async def http_error(request: Request, exc: Exception) -> Response:
+        assert isinstance(exc, StarletteHTTPException)
+        if exc.status_code == 400 and isinstance(exc.__cause__, RecursionError):
+            # FastAPI's "error parsing the body": json.loads past the recursion limit
+            return JSONResponse({"detail": [{"loc": ["body"], "msg": "the JSON body nests too deep to parse "
+                                 f"(a sweep nests at most {MAX_NESTING} levels)", "type": "json_too_deep"}]},
+                                status_code=422)
+        return await http_exception_handler(request, exc)
+
     app.add_exception_handler(NotFound, not_found)
     app.add_exception_handler(InvalidTransition, conflict)
     app.add_exception_handler(Conflict, conflict)
     app.add_exception_handler(RequestInvalid, invalid)
+    app.add_exception_handler(RequestValidationError, unparsable)
+    app.add_exception_handler(StarletteHTTPException, http_error)
+
+
+def _printable(value: object) -> str | int:
+    """A location part or message as JSON can carry it: lone surrogates escaped."""
+    if isinstance(value, int) and not isinstance(value, bool):
+        return value
+    return str(value).encode("utf-8", "backslashreplace").decode("utf-8")
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:

@@ -5,12 +5,43 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 RunStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 ArtifactKind = Literal["dataset", "goal_model", "policy", "evaluation"]
 Scalar = str | int | float | bool | None
 AxisValue = Scalar | dict[str, Any] | list[Scalar | dict[str, Any]]
+
+
+# A config nests 3 levels (a grid entry's group value 4); anything far deeper is refused before
+# pydantic's serializer or copy.deepcopy meet their recursion limits.
+MAX_NESTING = 16
+
+
+def check_plain_json(value: Any, max_depth: int = MAX_NESTING) -> None:
+    """Raise ValueError when ``value`` holds more than ``max_depth`` levels of objects or arrays, or a
+    string in it (a key or a value) holds a lone UTF-16 surrogate, which JSON can carry as
+    an escape but UTF-8 cannot encode. Iterative, so any depth is safe to inspect."""
+    stack: list[tuple[Any, int]] = [(value, 0)]
+    while stack:
+        v, depth = stack.pop()
+        if isinstance(v, str):
+            _check_text(v)
+        elif isinstance(v, dict | list):
+            if depth >= max_depth:
+                raise ValueError(f"nests more than {max_depth} levels of objects and arrays")
+            items = v.items() if isinstance(v, dict) else enumerate(v)
+            for k, item in items:
+                if isinstance(k, str):
+                    _check_text(k)
+                stack.append((item, depth + 1))
+
+
+def _check_text(text: str) -> None:
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        raise ValueError("must not contain lone UTF-16 surrogates (\\ud800-\\udfff)") from None
 
 
 class SweepRequest(BaseModel):
@@ -22,6 +53,12 @@ class SweepRequest(BaseModel):
     name: str = Field(min_length=1, max_length=200, pattern=r"^[^\x00-\x1f]*$")
     base: dict[str, Any] = Field(default_factory=dict)
     grid: dict[str, AxisValue] | list[dict[str, AxisValue]] = Field(default_factory=dict)
+
+    @field_validator("name", "base", "grid", mode="before")
+    @classmethod
+    def _plain_json(cls, value: Any) -> Any:
+        check_plain_json(value)
+        return value
 
 
 class SweepCreated(BaseModel):
