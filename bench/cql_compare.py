@@ -131,7 +131,7 @@ def _our_steps_per_s(obs_dim: int, act_dim: int, goal_conditioned: bool, compute
                      warmup: int, seconds: float, seed: int) -> dict[str, Any]:
     import torch
 
-    from higoc.config import PolicySettings
+    from higoc.config import MAX_STEPS, PolicySettings
     from higoc.cql import CQLTrainer, make_cql_nets
     from higoc.nets import Normalizer
 
@@ -139,7 +139,7 @@ def _our_steps_per_s(obs_dim: int, act_dim: int, goal_conditioned: bool, compute
     settings = PolicySettings(
         steps=steps, hidden_dim=HIDDEN_DIM, hidden_layers=HIDDEN_LAYERS, batch_size=BATCH_SIZE,
         actor_lr=1e-4, critic_lr=3e-4, discount=0.99, tau=0.005, cql_alpha=5.0,
-        n_action_samples=N_ACTION_SAMPLES, metrics_every=10**9, compute_dtype=compute_dtype,  # type: ignore[arg-type]
+        n_action_samples=N_ACTION_SAMPLES, metrics_every=MAX_STEPS, compute_dtype=compute_dtype,  # type: ignore[arg-type]
     )
     nets = make_cql_nets(obs_dim, act_dim, settings, goal_conditioned, GOAL_PERIOD, Normalizer(obs_dim))
     trainer = CQLTrainer(nets, settings, seed=seed)
