@@ -8,6 +8,7 @@ a typed schema. Bad input is a 4xx naming the field and the rule, never a 500.
 from __future__ import annotations
 
 import hmac
+import ipaddress
 from collections.abc import AsyncIterator, Awaitable, Callable, MutableMapping
 from contextlib import asynccontextmanager
 from typing import Annotated, Any, Literal
@@ -113,6 +114,71 @@ class BodyLimit:
             return await receive()
 
         await self.app(scope, replay, send)
+
+
+def _host_is_loopback(host: str) -> bool:
+    """``host`` (a Host header or a URL's host, maybe with a port) names this machine only."""
+    host = host.strip().lower()
+    if host.startswith("["):  # [::1]:8000
+        host = host[1:].split("]", 1)[0]
+    elif host.count(":") == 1:  # 127.0.0.1:8000, localhost:8000
+        host = host.split(":", 1)[0]
+    if host in ("localhost", "localhost."):
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+class LoopbackGuard:
+    """Without HIGOC_API_TOKEN the service is open, so it answers this machine only, whoever
+    started it (``higoc api``, or uvicorn on the factory directly):
+
+    - bound beyond loopback: every request is refused (403);
+    - a Host header that is not a loopback name (DNS rebinding: a page on evil.example whose
+      name resolves to 127.0.0.1 would otherwise read every GET): 403;
+    - a write (POST, PUT, PATCH, DELETE) a browser sends from another site (its Origin, or
+      Sec-Fetch-Site: cross-site; a plain HTML form can POST a cancel): 403.
+
+    With a token, writes need it and the service may listen anywhere; this guard stands aside.
+    """
+
+    WRITES = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+
+    def __init__(self, app: ASGIApp, token_set: bool) -> None:
+        self.app = app
+        self.token_set = token_set
+
+    async def __call__(self, scope: Scope, receive: Any, send: Any) -> None:
+        if self.token_set or scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        why = self._refusal(scope)
+        if why is None:
+            await self.app(scope, receive, send)
+            return
+        resp = JSONResponse({"detail": why}, status_code=403)
+        await resp(scope, receive, send)
+
+    def _refusal(self, scope: Scope) -> str | None:
+        server = scope.get("server")
+        if server is not None and not _host_is_loopback(str(server[0])):
+            return ("this service has no HIGOC_API_TOKEN and answers on loopback only; "
+                    "set a token to listen on " + str(server[0]))
+        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}
+        host = headers.get("host")
+        if host is not None and not _host_is_loopback(host):
+            return f"Host {host!r} is not this machine (without HIGOC_API_TOKEN only loopback names are served)"
+        if scope["method"] in self.WRITES:
+            origin = headers.get("origin")
+            if origin is not None and origin != "null":
+                origin_host = origin.split("://", 1)[-1].split("/", 1)[0]
+                if not _host_is_loopback(origin_host):
+                    return f"cross-site request from {origin!r} refused (set HIGOC_API_TOKEN for remote clients)"
+            elif origin == "null" or headers.get("sec-fetch-site") == "cross-site":
+                return "cross-site request refused (set HIGOC_API_TOKEN for remote clients)"
+        return None
 
 
 def _engine(request: Request) -> Engine:
@@ -378,4 +444,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_api_route("/healthz", healthz, methods=["GET"], include_in_schema=False)
     _error_handlers(app)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    app.add_middleware(LoopbackGuard, token_set=settings.token is not None)
     return app

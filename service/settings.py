@@ -42,3 +42,19 @@ class Settings(BaseSettings):
     @property
     def token(self) -> str | None:
         return self.api_token.get_secret_value() if self.api_token is not None else None
+
+    @property
+    def database_shown(self) -> str:
+        """The database URL as logs and messages show it: the password hidden."""
+        return redact_url(self.database_url)
+
+
+def redact_url(url: str) -> str:
+    """``url`` with any password replaced by ``***`` (SQLAlchemy's own rendering)."""
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import ArgumentError
+
+    try:
+        return make_url(url).render_as_string(hide_password=True)
+    except ArgumentError:
+        return "<unparsable database URL>"

@@ -79,7 +79,7 @@ def run_dispatcher(
     log.info(
         "Ray: %s, %d CPU(s); database %s; artifacts %s",
         conn.address or f"local ({conn.gcs_address})", conn.num_cpus,
-        settings.database_url, settings.artifacts.resolve(),
+        settings.database_shown, settings.artifacts.resolve(),
     )
     dispatcher = make_dispatcher(
         settings.database_url, settings.artifacts, lease_s, max_runs, pipeline, retry_base_s
@@ -128,7 +128,7 @@ def run_serve(
     worker.start()
     log.info(
         "serving http://%s:%d (docs at /docs); Ray %s with %d CPU(s); database %s; artifacts %s",
-        host, port, conn.address or "local", conn.num_cpus, settings.database_url,
+        host, port, conn.address or "local", conn.num_cpus, settings.database_shown,
         settings.artifacts.resolve(),
     )
     server = uvicorn.Server(

@@ -10,6 +10,7 @@ import threading
 import time
 import uuid
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -44,11 +45,11 @@ class Server:
         return httpx.Client(base_url=self.url + "/api/v1", headers=headers, timeout=30.0)
 
 
-@pytest.fixture(scope="session")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
-    db = tmp_path_factory.mktemp("api") / "higoc.db"
+@contextmanager
+def running_api(db: Path, token: str | None) -> Iterator[Server]:
+    """A real uvicorn on 127.0.0.1 (a free port) serving create_app over SQLite at ``db``."""
     db_url = f"sqlite:///{db}"
-    settings = Settings(database_url=db_url, api_token=TOKEN, max_runs=MAX_RUNS,
+    settings = Settings(database_url=db_url, api_token=token, max_runs=MAX_RUNS,
                         max_body_bytes=MAX_BODY, artifacts=db.parent / "artifacts")
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -64,11 +65,24 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
             raise RuntimeError("uvicorn did not start")
         time.sleep(0.02)
     try:
-        yield Server(f"http://127.0.0.1:{port}", db_url, TOKEN)
+        yield Server(f"http://127.0.0.1:{port}", db_url, token or "")
     finally:
         srv.should_exit = True
         thread.join(timeout=10)
         sock.close()
+
+
+@pytest.fixture(scope="session")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    with running_api(tmp_path_factory.mktemp("api") / "higoc.db", TOKEN) as srv:
+        yield srv
+
+
+@pytest.fixture(scope="session")
+def open_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    """The API without HIGOC_API_TOKEN: open, so loopback only."""
+    with running_api(tmp_path_factory.mktemp("open-api") / "higoc.db", None) as srv:
+        yield srv
 
 
 @pytest.fixture()

@@ -77,3 +77,12 @@ def test_api_refuses_public_address_without_token(monkeypatch: pytest.MonkeyPatc
     assert not (tmp_path / "x.db").exists()  # refused before touching anything
     assert is_loopback("127.0.0.1") and is_loopback("::1") and is_loopback("localhost")
     assert not is_loopback("0.0.0.0") and not is_loopback("10.1.2.3") and not is_loopback("::")
+
+
+def test_database_url_is_shown_without_its_password() -> None:
+    from service.settings import Settings, redact_url
+
+    url = "postgresql+psycopg://higoc:s3cret-pw@127.0.0.1:5432/higoc"
+    shown = Settings(database_url=url).database_shown
+    assert "s3cret-pw" not in shown and shown == "postgresql+psycopg://higoc:***@127.0.0.1:5432/higoc"
+    assert redact_url("sqlite:///./var/higoc.db") == "sqlite:///./var/higoc.db"

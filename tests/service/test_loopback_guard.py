@@ -1,0 +1,91 @@
+"""Without HIGOC_API_TOKEN the API answers this machine only: other Host names (DNS
+rebinding), writes a browser sends from another site, and a bind beyond loopback are refused,
+whoever started the server. A real uvicorn on 127.0.0.1 without a token."""
+
+from __future__ import annotations
+
+import asyncio
+from typing import Any
+
+import httpx
+import pytest
+
+from service.app import LoopbackGuard
+
+from .conftest import Server
+
+SWEEP = {"name": "guard", "base": {"task": "roundabout", "preset": "smoke"}, "grid": {"seed": [0]}}
+
+
+def _client(server: Server) -> httpx.Client:
+    return httpx.Client(base_url=server.url + "/api/v1", timeout=30.0)
+
+
+def test_loopback_clients_read_and_write_without_a_token(open_server: Server) -> None:
+    with _client(open_server) as c:
+        assert c.get("/queue").status_code == 200
+        assert c.get("/queue", headers={"Host": "localhost:8000"}).status_code == 200
+        created = c.post("/sweeps", json=SWEEP)
+        assert created.status_code == 201, created.text
+        same_site = c.post(f"/runs/{created.json()['run_ids'][0]}/cancel",
+                           headers={"Origin": open_server.url, "Sec-Fetch-Site": "same-origin"})
+        assert same_site.status_code == 200, same_site.text
+
+
+@pytest.mark.parametrize("host", ["evil.example", "evil.example:8000", "10.0.0.5:8000", "127.0.0.1.evil.example"])
+def test_other_host_names_are_refused(open_server: Server, host: str) -> None:
+    with _client(open_server) as c:
+        resp = c.get("/sweeps", headers={"Host": host})
+        assert resp.status_code == 403 and "not this machine" in resp.text
+
+
+@pytest.mark.parametrize("headers", [
+    {"Origin": "http://evil.example"},
+    {"Origin": "null"},
+    {"Sec-Fetch-Site": "cross-site"},
+    {"Origin": "https://127.0.0.1.evil.example", "Content-Type": "application/x-www-form-urlencoded"},
+])
+def test_cross_site_writes_are_refused_and_change_nothing(open_server: Server, headers: dict[str, str]) -> None:
+    with _client(open_server) as c:
+        run_id = c.post("/sweeps", json={**SWEEP, "name": "guard-2"}).json()["run_ids"][0]
+        resp = c.post(f"/runs/{run_id}/cancel", headers=headers)
+        assert resp.status_code == 403 and "cross-site" in resp.text
+        assert c.get(f"/runs/{run_id}").json()["status"] == "queued"
+        assert c.post("/sweeps", json={**SWEEP, "name": "guard-3"}, headers=headers).status_code == 403
+
+
+def test_a_token_lifts_the_guard(server: Server) -> None:
+    with server.client() as c:
+        assert c.get("/queue", headers={"Host": "higoc.lab.example"}).status_code == 200
+
+
+def test_a_bind_beyond_loopback_without_a_token_is_refused() -> None:
+    """uvicorn --factory service.app:create_app --host 0.0.0.0 skips the CLI's check; the app
+    refuses every request. (A scope, not a socket: the tests never listen beyond loopback.)"""
+    calls: list[Any] = []
+
+    async def app(scope: Any, receive: Any, send: Any) -> None:
+        calls.append(scope)
+
+    sent: list[dict[str, Any]] = []
+
+    async def send(message: dict[str, Any]) -> None:
+        sent.append(message)
+
+    async def receive() -> dict[str, Any]:
+        return {"type": "http.request", "body": b""}
+
+    def request(server: tuple[str, int], token_set: bool) -> int:
+        sent.clear()
+        scope = {"type": "http", "method": "GET", "path": "/api/v1/queue", "headers": [(b"host", b"127.0.0.1")],
+                 "server": server, "query_string": b""}
+        asyncio.run(LoopbackGuard(app, token_set)(scope, receive, send))
+        return int(sent[0]["status"]) if sent else 200
+
+    assert request(("0.0.0.0", 8000), token_set=False) == 403
+    assert b"loopback only" in sent[1]["body"]
+    assert request(("192.168.1.20", 8000), token_set=False) == 403
+    assert request(("127.0.0.1", 8000), token_set=False) == 200
+    assert request(("::1", 8000), token_set=False) == 200
+    assert request(("0.0.0.0", 8000), token_set=True) == 200
+    assert len(calls) == 3
