@@ -219,6 +219,21 @@ def _require_token(
 
 
 AuthDep = Depends(_require_token)
+READS = frozenset({"GET", "HEAD", "OPTIONS"})
+
+
+def _writes_need_the_token(request: Request, settings: SettingsDep) -> None:
+    """App-wide: every route but reads needs the token, so a route added later starts closed.
+    (The routes that write also declare AuthDep, which puts the bearer scheme in /docs.)"""
+    if settings.token is None or request.method in READS:
+        return
+    scheme, _, given = request.headers.get("authorization", "").partition(" ")
+    if scheme.lower() != "bearer" or not hmac.compare_digest(given.strip().encode(), settings.token.encode()):
+        raise HTTPException(
+            status.HTTP_401_UNAUTHORIZED,
+            detail="missing or wrong bearer token (Authorization: Bearer <HIGOC_API_TOKEN>)",
+            headers={"WWW-Authenticate": "Bearer"},
+        )
 ERRORS: dict[int | str, dict[str, Any]] = {
     404: {"description": "unknown id"}, 409: {"description": "invalid transition"},
 }
@@ -434,7 +449,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             engine.dispose()
 
     app = FastAPI(
-        title="higoc", version="0.1.0", lifespan=lifespan,
+        title="higoc", version="0.1.0", lifespan=lifespan, dependencies=[Depends(_writes_need_the_token)],
         description="Experiment service for HiGoC (hierarchical planning through goal-conditioned "
         "offline RL): sweeps, a durable run queue, results and ablation tables.",
     )

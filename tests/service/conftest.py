@@ -9,7 +9,7 @@ import socket
 import threading
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +18,7 @@ from typing import Any
 import httpx
 import pytest
 import uvicorn
+from fastapi import FastAPI
 from sqlalchemy import Engine, create_engine, text
 
 from service.app import create_app
@@ -46,8 +47,9 @@ class Server:
 
 
 @contextmanager
-def running_api(db: Path, token: str | None) -> Iterator[Server]:
-    """A real uvicorn on 127.0.0.1 (a free port) serving create_app over SQLite at ``db``."""
+def running_api(db: Path, token: str | None, hook: Callable[[FastAPI], None] | None = None) -> Iterator[Server]:
+    """A real uvicorn on 127.0.0.1 (a free port) serving create_app over SQLite at ``db``;
+    ``hook`` may add to the app first."""
     db_url = f"sqlite:///{db}"
     settings = Settings(database_url=db_url, api_token=token, max_runs=MAX_RUNS,
                         max_body_bytes=MAX_BODY, artifacts=db.parent / "artifacts")
@@ -55,7 +57,10 @@ def running_api(db: Path, token: str | None) -> Iterator[Server]:
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
-    config = uvicorn.Config(create_app(settings), log_level="warning", lifespan="on")
+    app = create_app(settings)
+    if hook is not None:
+        hook(app)
+    config = uvicorn.Config(app, log_level="warning", lifespan="on")
     srv = uvicorn.Server(config)
     thread = threading.Thread(target=srv.run, kwargs={"sockets": [sock]}, daemon=True)
     thread.start()

@@ -89,3 +89,23 @@ def test_a_bind_beyond_loopback_without_a_token_is_refused() -> None:
     assert request(("::1", 8000), token_set=False) == 200
     assert request(("0.0.0.0", 8000), token_set=True) == 200
     assert len(calls) == 3
+
+
+def test_a_route_added_later_needs_the_token_to_write(tmp_path: Any) -> None:
+    from .conftest import TOKEN, running_api
+
+    def hook(app: Any) -> None:
+        @app.post("/api/v1/new-write")
+        def new_write() -> dict[str, str]:
+            return {"ok": "yes"}
+
+        @app.get("/api/v1/new-read")
+        def new_read() -> dict[str, str]:
+            return {"ok": "yes"}
+
+    with running_api(tmp_path / "higoc.db", TOKEN, hook) as srv:
+        with srv.client(token=None) as anon, srv.client() as auth, srv.client(token="wrong") as wrong:
+            assert anon.post("/new-write").status_code == 401
+            assert wrong.post("/new-write").status_code == 401
+            assert auth.post("/new-write").json() == {"ok": "yes"}
+            assert anon.get("/new-read").status_code == 200
