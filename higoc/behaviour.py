@@ -31,10 +31,10 @@ seeds 0..49, behaviour seed 0; 2-core dev machine):
     task               quality   mean return   collision rate   success rate
     roundabout         expert        92.04          0.08            0.62
     roundabout         medium        75.43          0.36            0.42
-    roundabout         random        30.31          0.44            0.00
+    roundabout         random        17.16          0.98            0.00
     intersection       expert       113.48          0.04            0.80
-    intersection       medium        72.76          0.40            0.52
-    intersection       random        38.68          0.52            0.18
+    intersection       medium        73.97          0.30            0.54
+    intersection       random         9.19          1.00            0.00
     pointmaze-umaze    expert      -119.52          0               1.00
     pointmaze-umaze    medium      -139.54          0               1.00
     pointmaze-umaze    random      -300.00          0               0.00
@@ -45,14 +45,12 @@ seeds 0..49, behaviour seed 0; 2-core dev machine):
     pointmaze-large    medium      -439.36          0               1.00
     pointmaze-large    random      -800.00          0               0.00
 
-(roundabout success = reached the exit branch on-road within the 11 s episode; the random
-policy's intersection "arrivals" are straight-ahead drives, the ego's route being straight.)
-
-Since driving episodes end when the ego leaves the road (higoc.tasks, OFF_ROAD_MARGIN), the
-random driver no longer scores by crossing the island: on roundabout the references of the
-standard dataset (seed 0; docs/results.md) are expert 91.0 and random 13.6 over 50 episodes,
-and the medium behaviour returns 75.7 with collision rate 0.38 and success 0.34 over its 100
-episodes. The driving rows above were measured before that change; the mazes are unaffected.
+(roundabout success = reached the exit branch on-road within the 11 s episode.) Driving
+episodes end when the ego leaves the road (higoc.tasks, OFF_ROAD_MARGIN; not after arriving
+at the intersection), so the random driver no longer scores by crossing the island or
+driving straight across the verge: it leaves the road in nearly every episode. Measured
+2026-12-15 with that rule; the standard roundabout dataset's references (seed 0;
+docs/results.md) are expert 91.0 and random 13.6 over 50 episodes.
 """
 
 from __future__ import annotations
@@ -68,8 +66,8 @@ QUALITIES: tuple[str, ...] = ("expert", "medium", "random")
 
 # (mean return, collision rate, success rate) over 50 episodes: the table above, as data
 MEASURED: dict[str, dict[str, tuple[float, float, float]]] = {
-    "roundabout": {"expert": (92.04, 0.08, 0.62), "medium": (75.43, 0.36, 0.42), "random": (30.31, 0.44, 0.00)},
-    "intersection": {"expert": (113.48, 0.04, 0.80), "medium": (72.76, 0.40, 0.52), "random": (38.68, 0.52, 0.18)},
+    "roundabout": {"expert": (92.04, 0.08, 0.62), "medium": (75.43, 0.36, 0.42), "random": (17.16, 0.98, 0.00)},
+    "intersection": {"expert": (113.48, 0.04, 0.80), "medium": (73.97, 0.30, 0.54), "random": (9.19, 1.00, 0.00)},
     "pointmaze-umaze": {"expert": (-119.52, 0.0, 1.0), "medium": (-139.54, 0.0, 1.0), "random": (-300.0, 0.0, 0.0)},
     "pointmaze-medium": {"expert": (-194.32, 0.0, 1.0), "medium": (-246.64, 0.0, 1.0), "random": (-600.0, 0.0, 0.0)},
     "pointmaze-large": {"expert": (-334.30, 0.0, 1.0), "medium": (-439.36, 0.0, 1.0), "random": (-800.0, 0.0, 0.0)},

@@ -84,6 +84,11 @@ HIERARCHICAL_DEFAULTS: dict[str, Any] = {
 # every change of a stage's numerics (collection, training, planning, evaluation), so an
 # artifact made by older code is never reused for a config that would now give other results.
 STAGE_VERSIONS: dict[str, int] = {"dataset": 2, "goal_model": 2, "policy": 2, "evaluation": 2}
+# A task whose episodes changed (its rules, not the code's speed) after artifacts were built
+# on it: hashed into its dataset key, so its own artifacts rebuild and every other task's stay.
+# intersection 1: after arriving, driving on past the exit road's end no longer counts as
+# leaving the road (higoc.tasks.DrivingTask.step).
+TASK_VERSIONS: dict[str, int] = {"intersection": 1}
 
 
 # Upper bounds on sizes and budgets: far beyond any study here (the paper trains 500K-1M
@@ -417,10 +422,11 @@ class ExperimentConfig(_Frozen):
 
     def dataset_key(self) -> str:
         assert self.data is not None
-        return stable_hash(
-            {"stage": "dataset", "version": STAGE_VERSIONS["dataset"], "task": self.task, "quality": self.quality,
-             "data": self.data.model_dump(mode="json")}
-        )
+        fields: dict[str, Any] = {"stage": "dataset", "version": STAGE_VERSIONS["dataset"], "task": self.task,
+                                  "quality": self.quality, "data": self.data.model_dump(mode="json")}
+        if self.task in TASK_VERSIONS:
+            fields["task_version"] = TASK_VERSIONS[self.task]
+        return stable_hash(fields)
 
     def goal_model_key(self) -> str | None:
         """None for algorithms without a goal model (cql, bc)."""

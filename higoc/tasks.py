@@ -409,8 +409,11 @@ class DrivingTask(Task):
         # episode: in highway-env the off-road plane is open, reward 0 but nothing to hit, and
         # offline critics valued those states, never seen in the data, above the road. Off the
         # road means the ego's centre OFF_ROAD_MARGIN beyond its nearest lane's edge (the car
-        # wholly over the edge line); the behaviour policies' wobbles stay within 0.4 m of it
-        left_road = not ego.lane.on_lane(ego.position, margin=OFF_ROAD_MARGIN)
+        # wholly over the edge line); the behaviour policies' wobbles stay within 0.4 m of it.
+        # Not once the intersection's ego has arrived: arrival is an absorbing success, and
+        # past the exit road's end (100 m on) the nearest lane is the oncoming entry lane,
+        # beside which the ego would count as off the road
+        left_road = not self._arrived() and not ego.lane.on_lane(ego.position, margin=OFF_ROAD_MARGIN)
         crashed = bool(info.get("crashed", False)) or left_road
         terminated = bool(terminated) or crashed
         truncated = bool(truncated) or self._t >= self.info.max_episode_steps
@@ -419,6 +422,10 @@ class DrivingTask(Task):
             truncated=truncated and not terminated, crashed=crashed,
             success=self._success(),
         )
+
+    def _arrived(self) -> bool:
+        """The intersection's ego has arrived (sticky; higoc's IntersectionDense)."""
+        return self.info.name == "intersection" and bool(getattr(self.env, "arrived", False))
 
     def _success(self) -> bool:
         ego = self.env.vehicle

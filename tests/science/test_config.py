@@ -97,3 +97,16 @@ def test_a_stage_version_bump_changes_that_stage_and_what_reads_it(
     monkeypatch.setitem(config.STAGE_VERSIONS, stage, config.STAGE_VERSIONS[stage] + 1)
     after = cfg.stage_keys()
     assert {k for k in before if before[k] != after[k]} == changed
+
+
+def test_a_task_version_rebuilds_that_task_s_artifacts_only(monkeypatch: pytest.MonkeyPatch) -> None:
+    from higoc import config
+
+    inter, rb = _cfg(task="intersection"), _cfg(task="roundabout")
+    before = (inter.dataset_key(), inter.policy_key(), rb.dataset_key(), rb.policy_key())
+    monkeypatch.setitem(config.TASK_VERSIONS, "intersection", config.TASK_VERSIONS["intersection"] + 1)
+    after = (inter.dataset_key(), inter.policy_key(), rb.dataset_key(), rb.policy_key())
+    assert after[0] != before[0] and after[1] != before[1]  # the intersection's chain rebuilds
+    assert after[2:] == before[2:]  # the roundabout's artifacts stay valid
+    monkeypatch.delitem(config.TASK_VERSIONS, "intersection")
+    assert inter.dataset_key() not in (before[0], after[0])

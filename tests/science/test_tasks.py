@@ -111,3 +111,32 @@ def test_leaving_the_road_ends_the_episode_as_a_collision(name: str) -> None:
         assert all(b <= OFF_ROAD_MARGIN for b in beyond[:-1])
     finally:
         task.close()
+
+
+def test_driving_on_after_arriving_at_the_intersection_is_not_leaving_the_road() -> None:
+    """Past the exit road's end (100 m on) the nearest lane is the oncoming entry lane, beside
+    which the ego would count as off the road; arrival is absorbing, so the episode runs on."""
+    from higoc.behaviour import make_behaviour
+    from higoc.tasks import OFF_ROAD_MARGIN
+
+    task = make_task("intersection")
+    try:
+        agent = make_behaviour(task, "expert", 0)
+        obs = task.reset(0)
+        agent.reset(obs)
+        arrived_at, past_end = None, False
+        for t in range(task.info.max_episode_steps):
+            step = task.step(np.asarray(agent.act(obs), dtype=np.float32))
+            obs = step.obs
+            ego = task.env.vehicle
+            if step.success and arrived_at is None:
+                arrived_at = t
+            past_end = past_end or not ego.lane.on_lane(ego.position, margin=OFF_ROAD_MARGIN)
+            if step.terminated or step.truncated:
+                break
+        assert arrived_at is not None and arrived_at < t
+        assert past_end, "the episode should have driven the ego past the exit road's end"
+        assert step.truncated and not step.terminated and not step.crashed and step.success
+        assert t == task.info.max_episode_steps - 1
+    finally:
+        task.close()
