@@ -117,7 +117,9 @@ class BodyLimit:
 
 
 def _host_is_loopback(host: str) -> bool:
-    """``host`` (a Host header or a URL's host, maybe with a port) names this machine only."""
+    """``host`` (a Host header or a URL's host, maybe with a port) names this machine only.
+    Names are never resolved, unlike the CLI's `is_loopback`: a rebinding name resolves to
+    127.0.0.1 by design."""
     host = host.strip().lower()
     if host.startswith("["):  # [::1]:8000
         host = host[1:].split("]", 1)[0]
@@ -206,10 +208,14 @@ def _require_token(
     settings: SettingsDep,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
 ) -> None:
+    _check_token(settings, credentials.credentials if credentials is not None else "")
+
+
+def _check_token(settings: Settings, given: str) -> None:
+    """401 unless ``given`` is the service's token (or the service has none)."""
     token = settings.token
     if token is None:
         return
-    given = credentials.credentials if credentials is not None else ""
     if not hmac.compare_digest(given.encode(), token.encode()):
         raise HTTPException(
             status.HTTP_401_UNAUTHORIZED,
@@ -225,15 +231,10 @@ READS = frozenset({"GET", "HEAD", "OPTIONS"})
 def _writes_need_the_token(request: Request, settings: SettingsDep) -> None:
     """App-wide: every route but reads needs the token, so a route added later starts closed.
     (The routes that write also declare AuthDep, which puts the bearer scheme in /docs.)"""
-    if settings.token is None or request.method in READS:
+    if request.method in READS:
         return
     scheme, _, given = request.headers.get("authorization", "").partition(" ")
-    if scheme.lower() != "bearer" or not hmac.compare_digest(given.strip().encode(), settings.token.encode()):
-        raise HTTPException(
-            status.HTTP_401_UNAUTHORIZED,
-            detail="missing or wrong bearer token (Authorization: Bearer <HIGOC_API_TOKEN>)",
-            headers={"WWW-Authenticate": "Bearer"},
-        )
+    _check_token(settings, given.strip() if scheme.lower() == "bearer" else "")
 ERRORS: dict[int | str, dict[str, Any]] = {
     404: {"description": "unknown id"}, 409: {"description": "invalid transition"},
 }
