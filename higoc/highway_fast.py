@@ -13,9 +13,10 @@ by side and compares every vehicle and observation, bit for bit):
    those whose distance is provably larger (a lower bound from each lane's bounding box).
 3. `Vehicle.predict_trajectory_constant_speed` (the ego's path in the intersection's
    right-of-way check) starts with `copy.deepcopy(self)`, which copies the vehicle's road with
-   every lane and vehicle on it: `EgoVehicle` copies the vehicle's own state only.
+   every lane and vehicle on it: `LightCopyVehicle` copies the vehicle's own state only.
 4. The right-of-way check asks every vehicle for the same prediction once per other vehicle:
-   `memoised_prediction` answers repeats from the last one made in the same state.
+   `MemoisedPrediction` answers repeats from the last one made in the same state (the ego,
+   `EgoVehicle`, and the other vehicles, `memoised_prediction`).
 
 higoc.tasks chooses them (``observation="numpy"``, the default) or highway-env's own code
 (``"highway-env"``) per task, and each dataset records which one it was collected with.
@@ -122,25 +123,15 @@ def classes() -> dict[str, type]:
             }
             return [values[f] for f in self.features]
 
-    class EgoVehicle(Vehicle):
+    class LightCopyVehicle(Vehicle):
         """highway-env's `Vehicle` whose constant-steering path prediction copies only the
         vehicle's own state (position, impact, action), not its road. The prediction steps the
         copy, which reads only the static lane network, now shared: equal positions and
-        headings. Repeated questions in one state are answered from the last answer."""
-
-        _predicted: tuple[tuple[Any, ...], Any] | None = None
+        headings."""
 
         def predict_trajectory_constant_speed(self, times: np.ndarray) -> Any:
             if self.road is not None and self.road.record_history:
                 return super().predict_trajectory_constant_speed(times)  # history is shared
-            key = (
-                self.position.tobytes(), float(self.heading), float(self.speed), self.prediction_type,
-                float(self.action["steering"]), bool(self.crashed),
-                None if self.impact is None else np.asarray(self.impact).tobytes(),
-                np.asarray(times).tobytes(),
-            )
-            if self._predicted is not None and self._predicted[0] == key:
-                return self._predicted[1]
             if self.prediction_type == "zero_steering":
                 action = {"acceleration": 0.0, "steering": 0.0}
             elif self.prediction_type == "constant_steering":
@@ -157,8 +148,21 @@ def classes() -> dict[str, type]:
                 v.step(t)
                 positions.append(v.position.copy())
                 headings.append(v.heading)
-            self._predicted = (key, (positions, headings))
             return positions, headings
+
+    class EgoVehicle(MemoisedPrediction, LightCopyVehicle):
+        """The ego: a `LightCopyVehicle` whose repeated questions in one state are answered
+        from the last answer. The key holds every field its prediction reads."""
+
+        def _prediction_key(self, times: np.ndarray) -> tuple[Any, ...] | None:
+            if self.road is not None and self.road.record_history:
+                return None
+            return (
+                self.position.tobytes(), float(self.heading), float(self.speed), self.prediction_type,
+                float(self.action["steering"]), bool(self.crashed),
+                None if self.impact is None else np.asarray(self.impact).tobytes(),
+                np.asarray(times).tobytes(),
+            )
 
     class EgoContinuousAction(ContinuousAction):
         """`ContinuousAction` whose ego is an `EgoVehicle`."""
@@ -168,7 +172,8 @@ def classes() -> dict[str, type]:
             return EgoVehicle if not self.dynamical else super().vehicle_class
 
     _CLASSES.update(
-        ArrayKinematics=ArrayKinematics, EgoVehicle=EgoVehicle, EgoContinuousAction=EgoContinuousAction,
+        ArrayKinematics=ArrayKinematics, LightCopyVehicle=LightCopyVehicle, EgoVehicle=EgoVehicle,
+        EgoContinuousAction=EgoContinuousAction,
     )
     return _CLASSES
 
@@ -176,24 +181,36 @@ def classes() -> dict[str, type]:
 _CLASSES: dict[str, type] = {}
 
 
+class MemoisedPrediction:
+    """Mixin: `predict_trajectory_constant_speed` answers a repeat from the last answer made in
+    the same state, as ``_prediction_key`` names it (None: always predict afresh)."""
+
+    _predicted: tuple[tuple[Any, ...], Any] | None = None
+
+    def _prediction_key(self, times: np.ndarray) -> tuple[Any, ...] | None:
+        raise NotImplementedError
+
+    def predict_trajectory_constant_speed(self, times: np.ndarray) -> Any:
+        key = self._prediction_key(times)
+        if key is not None and self._predicted is not None and self._predicted[0] == key:
+            return self._predicted[1]
+        out = super().predict_trajectory_constant_speed(times)  # type: ignore[misc]
+        if key is not None:
+            self._predicted = (key, out)
+        return out
+
+
 def memoised_prediction(base: type) -> type:
     """A subclass of the `ControlledVehicle` class ``base`` whose route prediction is kept for
     the state it was made in. `ControlledVehicle.predict_trajectory_constant_speed` reads only
     the fields in the key and the static lane network, so a repeat gets an equal answer."""
 
-    class Memoised(base):
-        _predicted: tuple[tuple[Any, ...], Any] | None = None
-
-        def predict_trajectory_constant_speed(self, times: np.ndarray) -> Any:
-            key = (
+    class Memoised(MemoisedPrediction, base):
+        def _prediction_key(self, times: np.ndarray) -> tuple[Any, ...]:
+            return (
                 self.position.tobytes(), float(self.speed), self.lane_index,
                 tuple(self.route or ()), np.asarray(times).tobytes(),
             )
-            if self._predicted is not None and self._predicted[0] == key:
-                return self._predicted[1]
-            out = super().predict_trajectory_constant_speed(times)
-            self._predicted = (key, out)
-            return out
 
     Memoised.__name__ = Memoised.__qualname__ = f"{base.__name__}Memo"
     return Memoised

@@ -372,7 +372,7 @@ def observation_impl(choice: str | None = None) -> str:
     """The driving observation's implementation: ``choice``, else ``$HIGOC_OBSERVATION``, else
     "numpy". "highway-env" runs highway-env's own code; "numpy" its equal replacements in
     higoc.highway_fast (the observation without pandas, the lane lookup, the right-of-way
-    check's predictions): the same episodes, about 3.5x faster."""
+    check's predictions): the same episodes, 5-9x faster (BENCHMARKS.md)."""
     impl = choice if choice is not None else os.environ.get("HIGOC_OBSERVATION", "numpy")
     if impl not in OBSERVATIONS:
         raise TaskError(f"observation: must be one of {', '.join(OBSERVATIONS)}, got {impl!r}")
