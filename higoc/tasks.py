@@ -328,10 +328,12 @@ def _highway_classes() -> dict[str, type]:
 _HIGHWAY_CLASSES: dict[str, type] = {}
 
 
-def _driving_config(name: str) -> dict[str, Any]:
+def _driving_config(name: str, observation: str) -> dict[str, Any]:
+    """highway-env's config of the scene, run with ``observation``'s code (observation_impl)."""
     continuous = {"type": "ContinuousAction", "longitudinal": True, "lateral": True}
     if name == "roundabout":
         return {
+            "higoc_observation": observation,
             "observation": {
                 "type": "Kinematics", "vehicles_count": _ROUNDABOUT_VEHICLES,
                 "features": list(_DRIVING_FEATURES), "absolute": False, "normalize": True,
@@ -359,7 +361,9 @@ def _driving_config(name: str) -> dict[str, Any]:
         "initial_vehicle_count": 10,
         "spawn_probability": 0.3,
         "normalize_reward": True,
-        "other_vehicles_type": "higoc.tasks._IntersectionIDMPath",
+        "other_vehicles_type": "higoc.tasks._IntersectionIDMMemoPath" if observation == "numpy"
+        else "higoc.tasks._IntersectionIDMPath",
+        "higoc_observation": observation,
     }
 
 
@@ -386,10 +390,7 @@ class DrivingTask(Task):
         super().__init__(task_info(name))
         self.observation = observation_impl(observation)
         classes = _highway_classes()
-        config = {**_driving_config(name), "higoc_observation": self.observation}
-        if name == "intersection" and self.observation == "numpy":
-            config["other_vehicles_type"] = "higoc.tasks._IntersectionIDMMemoPath"
-        self.env = classes[name](config=config)
+        self.env = classes[name](config=_driving_config(name, self.observation))
         self.env.unwrapped.enable_auto_render = False
         self._stayed_on_road = True
 
