@@ -5,7 +5,11 @@ IMMEDIATE on SQLite, row locks with SKIP LOCKED on PostgreSQL). Completion and f
 compare-and-set on (id, lease owner, status = running): a worker whose lease was taken over
 is told so (False / None) and nothing it sends is written. Runs are never deleted.
 
-Lease owners must be unique per claimer process (e.g. "host:pid:uuid"): the CAS trusts them.
+Lease owners must be unique per claimer process (e.g. "host:pid:uuid"). The CAS fences by
+owner and, where the caller passes it, by attempt: a result of an earlier attempt of the same
+owner is dropped too. Every time a lease is set or compared is the database's clock
+(`db_now`), never the claimer's own, so dispatchers on hosts with skewed clocks cannot take
+each other's runs.
 """
 
 from __future__ import annotations
@@ -15,10 +19,10 @@ import math
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from datetime import datetime, timedelta
+from datetime import UTC, datetime, timedelta
 from typing import Any, cast
 
-from sqlalchemy import ColumnElement, CursorResult, Engine, and_, func, insert, or_, select, update
+from sqlalchemy import ColumnElement, CursorResult, Engine, and_, func, insert, or_, select, text, update
 from sqlalchemy.engine import Result as SqlResult
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -37,6 +41,36 @@ from service.store import (
 )
 
 MAX_RETRY_DELAY_S = 3600.0
+MAX_ERROR_CHARS = 65_536  # a run's error history keeps its newest this many characters
+
+
+def db_now(s: Session) -> datetime:
+    """The database server's clock (UTC): the one clock every claimer's leases compare to.
+
+    PostgreSQL's now() (the transaction's start, which is this short transaction); SQLite's
+    'now' is the clock of the host that holds the file, the only host its claimers can run on.
+    """
+    if s.get_bind().dialect.name == "postgresql":
+        value = s.scalar(text("SELECT now()"))
+    else:
+        # SQLite's clock has millisecond resolution: rounded up, so that a time this host's
+        # processes wrote a moment ago (a new run's run_after) is never later than "now"
+        raw = s.scalar(text("SELECT strftime('%Y-%m-%d %H:%M:%f', 'now')"))
+        value = datetime.fromisoformat(str(raw)) + timedelta(microseconds=999)
+    if not isinstance(value, datetime):
+        raise RuntimeError(f"database clock: unexpected value {value!r}")
+    return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
+
+
+def error_history(previous: str | None, attempt: int, error: str) -> str:
+    """The error text kept on a run: every attempt's error, newest last, cut from the front
+    beyond MAX_ERROR_CHARS (an earlier attempt's failure is often the telling one)."""
+    if not previous:
+        return error[-MAX_ERROR_CHARS:]
+    joined = f"{previous}\n\n[attempt {attempt}] {error}"
+    if len(joined) <= MAX_ERROR_CHARS:
+        return joined
+    return "[earlier errors cut]\n" + joined[-MAX_ERROR_CHARS:]
 
 
 def _rowcount(result: SqlResult[Any]) -> int:
@@ -44,15 +78,17 @@ def _rowcount(result: SqlResult[Any]) -> int:
     return cast("CursorResult[Any]", result).rowcount
 
 
-def _leased_to(run_id: int, owner: str) -> tuple[ColumnElement[bool], ...]:
-    """The compare of every compare-and-set: the run is running under ``owner``'s lease."""
-    return (Run.id == run_id, Run.lease_owner == owner, Run.status == "running")
+def _leased_to(run_id: int, owner: str, attempt: int | None = None) -> tuple[ColumnElement[bool], ...]:
+    """The compare of every compare-and-set: the run is running under ``owner``'s lease (on
+    ``attempt``, when given)."""
+    cond = (Run.id == run_id, Run.lease_owner == owner, Run.status == "running")
+    return cond if attempt is None else (*cond, Run.attempts == attempt)
 
 
-def _cas(s: Session, run_id: int, owner: str, **values: Any) -> int:
+def _cas(s: Session, run_id: int, owner: str, attempt: int | None = None, **values: Any) -> int:
     """UPDATE the run with ``values`` only while ``owner`` holds its lease; rows changed."""
     return _rowcount(s.execute(
-        update(Run).where(*_leased_to(run_id, owner)).values(**values)
+        update(Run).where(*_leased_to(run_id, owner, attempt)).values(**values)
         .execution_options(synchronize_session=False)
     ))
 
@@ -151,20 +187,10 @@ class RunQueue:
         if limit < 1 or lease_seconds <= 0:
             raise ValueError("claim: limit must be >= 1 and lease_seconds > 0")
         self.reclaim_expired()  # exhausted expired leases become failed, not claimable
-        now = utcnow()
-        expires = now + timedelta(seconds=lease_seconds)
-        claimable = or_(
-            and_(Run.status == "queued", Run.run_after <= now, Run.cancel_requested.is_(False)),
-            and_(
-                Run.status == "running",
-                Run.lease_expires_at < now,
-                Run.cancel_requested.is_(False),
-                Run.attempts < Run.max_attempts,
-            ),
-        )
-        if sweep_id is not None:
-            claimable = and_(claimable, Run.sweep_id == sweep_id)
         with self._tx() as s:
+            now = db_now(s)
+            expires = now + timedelta(seconds=lease_seconds)
+            claimable = self._claimable(now, sweep_id)
             ids = list(
                 s.scalars(
                     select(Run.id).where(claimable).order_by(Run.id).limit(limit)
@@ -189,18 +215,31 @@ class RunQueue:
             key=lambda c: c.id,
         )
 
-    def renew(self, run_id: int, owner: str, lease_seconds: float) -> bool:
+    @staticmethod
+    def _claimable(now: datetime, sweep_id: int | None) -> ColumnElement[bool]:
+        claimable = or_(
+            and_(Run.status == "queued", Run.run_after <= now, Run.cancel_requested.is_(False)),
+            and_(
+                Run.status == "running",
+                Run.lease_expires_at < now,
+                Run.cancel_requested.is_(False),
+                Run.attempts < Run.max_attempts,
+            ),
+        )
+        return claimable if sweep_id is None else and_(claimable, Run.sweep_id == sweep_id)
+
+    def renew(self, run_id: int, owner: str, lease_seconds: float, attempt: int | None = None) -> bool:
         """Extend our lease; False if the run is no longer running under ``owner``."""
-        now = utcnow()
         with self._tx() as s:
-            n = _cas(s, run_id, owner, lease_expires_at=now + timedelta(seconds=lease_seconds))
+            now = db_now(s)
+            n = _cas(s, run_id, owner, attempt, lease_expires_at=now + timedelta(seconds=lease_seconds))
         return n == 1
 
     def reclaim_expired(self) -> int:
         """Expired leases: back to queued (claimable now), or failed when attempts are used up,
         or cancelled when a cancel was requested. Returns how many runs changed."""
-        now = utcnow()
         with self._tx() as s:
+            now = db_now(s)
             # SKIP LOCKED: rows a claimer holds right now are its business; never wait on them
             expired = s.execute(
                 select(Run.id, Run.cancel_requested, Run.attempts, Run.max_attempts, Run.error)
@@ -226,18 +265,20 @@ class RunQueue:
 
     # -- reporting back ------------------------------------------------------------------
 
-    def _held(self, s: Session, run_id: int, owner: str) -> bool:
+    def _held(self, s: Session, run_id: int, owner: str, attempt: int | None = None) -> bool:
         held = s.scalar(
             select(Run.id)
-            .where(*_leased_to(run_id, owner))
+            .where(*_leased_to(run_id, owner, attempt))
             .with_for_update()
         )
         return held is not None
 
-    def add_metrics(self, run_id: int, owner: str, metrics: Sequence[Metric]) -> bool:
+    def add_metrics(
+        self, run_id: int, owner: str, metrics: Sequence[Metric], attempt: int | None = None
+    ) -> bool:
         """Append learning-curve points while running; False (nothing written) if stale."""
         with self._tx() as s:
-            if not self._held(s, run_id, owner):
+            if not self._held(s, run_id, owner, attempt):
                 return False
             self._insert_metrics(s, run_id, metrics)
         return True
@@ -253,15 +294,20 @@ class RunQueue:
             )
 
     def complete(
-        self, run_id: int, owner: str, result: RunResult, metrics: Sequence[Metric] = ()
+        self, run_id: int, owner: str, result: RunResult, metrics: Sequence[Metric] = (),
+        attempt: int | None = None,
     ) -> bool:
-        """CAS running -> succeeded on (id, owner); writes the result and final metrics.
-        False means the lease was lost and nothing was written. ValueError (before anything
-        is written) for a result with NaN or inf."""
+        """CAS running -> succeeded on (id, owner[, attempt]); writes the result and final
+        metrics. False means the lease was lost and nothing was written. ValueError (before
+        anything is written) for a result with NaN or inf.
+
+        A cancel requested while the run was running does not undo a result that arrives
+        before the dispatcher acts on it: the run ends succeeded with its cancel flag set
+        (service/README.md, "Cancelling")."""
         _check_result(result)
-        now = utcnow()
         with self._tx() as s:
-            n = _cas(s, run_id, owner, status="succeeded", lease_expires_at=None, finished_at=now)
+            now = db_now(s)
+            n = _cas(s, run_id, owner, attempt, status="succeeded", lease_expires_at=None, finished_at=now)
             if n != 1:
                 return False
             s.execute(
@@ -277,21 +323,24 @@ class RunQueue:
 
     def fail(
         self, run_id: int, owner: str, error: str, retry_delay_s: float = 5.0,
-        retryable: bool = True,
+        retryable: bool = True, attempt: int | None = None,
     ) -> str | None:
         """An application failure: 'queued' again after a backoff while attempts remain and
-        the error is ``retryable``, else 'failed' (the error is kept either way); 'cancelled'
-        if a cancel was pending. None if the lease is no longer ours (nothing written)."""
-        now = utcnow()
+        the error is ``retryable``, else 'failed'; 'cancelled' if a cancel was pending. The
+        error is appended to the run's earlier attempts' errors (`error_history`). None if
+        the lease is no longer ours (nothing written)."""
         with self._tx() as s:
+            now = db_now(s)
             run = s.execute(
-                select(Run.attempts, Run.max_attempts, Run.cancel_requested)
-                .where(*_leased_to(run_id, owner))
+                select(Run.attempts, Run.max_attempts, Run.cancel_requested, Run.error)
+                .where(*_leased_to(run_id, owner, attempt))
                 .with_for_update()
             ).one_or_none()
             if run is None:
                 return None
-            values: dict[str, Any] = {"error": error, "lease_expires_at": None}
+            values: dict[str, Any] = {
+                "error": error_history(run.error, run.attempts, error), "lease_expires_at": None,
+            }
             if run.cancel_requested:
                 values.update(status="cancelled", finished_at=now)
             elif run.attempts >= run.max_attempts or not retryable:
@@ -312,8 +361,8 @@ class RunQueue:
     def request_cancel(self, run_id: int) -> str:
         """queued -> cancelled at once; running -> cancel flag for its dispatcher (status stays
         'running' until it calls mark_cancelled); finished -> InvalidTransition."""
-        now = utcnow()
         with self._tx() as s:
+            now = db_now(s)
             status = s.scalar(select(Run.status).where(Run.id == run_id).with_for_update())
             if status is None:
                 raise NotFound("run", run_id)
@@ -340,17 +389,17 @@ class RunQueue:
                 )
             )
 
-    def mark_cancelled(self, run_id: int, owner: str) -> bool:
-        now = utcnow()
+    def mark_cancelled(self, run_id: int, owner: str, attempt: int | None = None) -> bool:
         with self._tx() as s:
-            n = _cas(s, run_id, owner, status="cancelled", lease_expires_at=None, finished_at=now)
+            now = db_now(s)
+            n = _cas(s, run_id, owner, attempt, status="cancelled", lease_expires_at=None, finished_at=now)
         return n == 1
 
     def requeue_sweep(self, sweep_id: int) -> list[int]:
         """Failed and cancelled runs of a sweep back to queued with fresh attempts; succeeded,
         queued and running runs are left alone. Returns the requeued ids."""
-        now = utcnow()
         with self._tx() as s:
+            now = db_now(s)
             ids = list(
                 s.scalars(
                     select(Run.id)

@@ -212,7 +212,9 @@ def test_run_lifecycle_visible_through_api(api: httpx.Client, server_queue: RunQ
     assert run["result"]["normalized_score"] == 55.0 and run["result"]["returns"] == [11.0, 13.0]
     assert run["curve"] == {"actor/entropy": [[10, 1.2]], "critic/td_loss": [[10, 0.9], [20, 0.5]]}
     failed = api.get(f"/runs/{bad}").json()
-    assert failed["status"] == "failed" and failed["error"] == "RuntimeError: diverged at step 7"
+    assert failed["status"] == "failed" and failed["attempts"] == 3
+    assert failed["error"] == "\n\n".join(
+        ["RuntimeError: diverged at step 7"] + [f"[attempt {n}] RuntimeError: diverged at step 7" for n in (2, 3)])
     assert failed["result"] is None
     counts = api.get(f"/sweeps/{sweep_id}").json()["counts"]
     assert counts == {"queued": 0, "running": 0, "succeeded": 1, "failed": 1, "cancelled": 1}

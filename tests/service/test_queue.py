@@ -112,7 +112,8 @@ def test_fail_backs_off_then_fails_with_error_kept(engine: Engine, queue: RunQue
     assert again.attempts == 2
     assert queue.fail(rid, "w", "Diverged: at step 17") == "failed"
     run = _run(engine, rid)
-    assert run.status == "failed" and run.error == "Diverged: at step 17"
+    # the errors of both attempts are kept, newest last
+    assert run.status == "failed" and run.error == "first error\n\n[attempt 2] Diverged: at step 17"
     assert queue.claim("w", 60) == []
     assert retry_delay(5.0, 1) == 5.0 and retry_delay(5.0, 3) == 20.0
     assert retry_delay(5.0, 30) == 3600.0
@@ -247,3 +248,67 @@ def test_non_finite_values_never_reach_the_store(engine: Engine, queue: RunQueue
     assert queue.complete(rid, "w", RESULT)
     with Session(engine) as s:
         assert list(s.scalars(select(MetricRow.value))) == [0.5]
+
+
+def _expire(engine: Engine, run_id: int) -> None:
+    with Session(engine) as s, s.begin():
+        s.execute(update(Run).where(Run.id == run_id).values(lease_expires_at=utcnow() - timedelta(seconds=5)))
+
+
+def test_a_result_of_an_earlier_attempt_is_dropped(engine: Engine, queue: RunQueue) -> None:
+    # the same owner claims the run again after its lease ran out (a paused dispatcher that
+    # came back): what it sends for the first attempt must not land on the second
+    (rid,) = add_runs(engine, 1)
+    (first,) = queue.claim("w1", 60)
+    _expire(engine, rid)
+    (second,) = queue.claim("w1", 60)
+    assert (first.attempts, second.attempts) == (1, 2)
+    assert not queue.renew(rid, "w1", 60, attempt=first.attempts)
+    assert not queue.complete(rid, "w1", RESULT, attempt=first.attempts)
+    assert queue.fail(rid, "w1", "late failure", attempt=first.attempts) is None
+    assert _run(engine, rid).status == "running"
+    assert queue.complete(rid, "w1", RESULT, attempt=second.attempts)
+    with Session(engine) as s:
+        assert s.scalar(select(func.count()).select_from(Result).where(Result.run_id == rid)) == 1
+
+
+def test_every_attempts_error_is_kept(engine: Engine, queue: RunQueue) -> None:
+    (rid,) = add_runs(engine, 1, max_attempts=3)
+    for i in range(3):
+        (c,) = queue.claim("w1", 60)
+        assert c.attempts == i + 1
+        queue.fail(rid, "w1", f"error of try {i + 1}", retry_delay_s=0.0, attempt=c.attempts)
+    run = _run(engine, rid)
+    assert run.status == "failed"
+    error = run.error or ""
+    assert error.startswith("error of try 1")
+    assert "[attempt 2] error of try 2" in error and error.endswith("[attempt 3] error of try 3")
+
+
+def test_leases_follow_the_database_clock_not_the_claimers(db_url: str, engine: Engine, queue: RunQueue) -> None:
+    # a dispatcher on a host whose clock runs 10 minutes ahead must neither reclaim nor claim
+    # a run whose lease, by the database's clock, is good for another minute
+    import json
+    import subprocess
+    import sys
+    import textwrap
+    from pathlib import Path
+
+    (rid,) = add_runs(engine, 1)
+    queue.claim("w1", 60)
+    code = textwrap.dedent(f"""
+        import json
+        from datetime import timedelta
+        import service.queue as q, service.store as st
+        real = st.utcnow
+        q.utcnow = st.utcnow = lambda: real() + timedelta(minutes=10)
+        queue = q.RunQueue(st.make_engine({db_url!r}))
+        print(json.dumps([queue.reclaim_expired(), [c.id for c in queue.claim("skewed", 60, limit=5)]]))
+    """)
+    repo = Path(__file__).resolve().parents[2]
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=repo, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout.strip().splitlines()[-1]) == [0, []]
+    run = _run(engine, rid)
+    assert run.status == "running" and run.lease_owner == "w1" and run.attempts == 1
+    assert queue.renew(rid, "w1", 60)
