@@ -27,6 +27,7 @@ from sqlalchemy import (
     UniqueConstraint,
     create_engine,
     event,
+    text,
 )
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
@@ -219,6 +220,9 @@ def alembic_config(url: str) -> Any:
     return cfg
 
 
+MIGRATION_LOCK_KEY = 0x6869676F63  # "higoc": the advisory lock every schema upgrade takes
+
+
 def upgrade(url: str, revision: str = "head") -> None:
     """Apply migrations up to ``revision`` (alembic upgrade head)."""
     from alembic import command
@@ -227,6 +231,11 @@ def upgrade(url: str, revision: str = "head") -> None:
     engine = make_engine(url)
     try:
         with write_engine(engine).begin() as conn:
+            if conn.dialect.name == "postgresql":
+                # the API and each dispatcher upgrade at start: on a fresh database they would
+                # race to create the same tables. The lock is held to this transaction's end;
+                # SQLite's BEGIN IMMEDIATE already serialises them.
+                conn.execute(text("SELECT pg_advisory_xact_lock(:key)"), {"key": MIGRATION_LOCK_KEY})
             cfg.attributes["connection"] = conn
             command.upgrade(cfg, revision)
     finally:

@@ -64,3 +64,29 @@ def test_db_upgrade_command(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> 
     assert result.exit_code == 0, result.output
     assert "revision 0001" in result.output
     assert _tables(f"sqlite:///{db}") == TABLES
+
+
+def test_concurrent_upgrades_of_a_fresh_database_both_succeed(db_url: str) -> None:
+    # the API and every dispatcher upgrade at start; on a fresh database they must not race
+    # to create the same tables (PostgreSQL: an advisory lock; SQLite: BEGIN IMMEDIATE)
+    import threading
+
+    downgrade(db_url, "base")
+    assert _tables(db_url) == set()
+    errors: list[BaseException] = []
+    start = threading.Barrier(4)
+
+    def go() -> None:
+        try:
+            start.wait()
+            upgrade(db_url)
+        except BaseException as exc:  # noqa: BLE001 - the test reports any failure
+            errors.append(exc)
+
+    threads = [threading.Thread(target=go) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    assert errors == []
+    assert _tables(db_url) == TABLES and current_revision(db_url) == "0001"
