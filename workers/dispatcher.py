@@ -2,10 +2,18 @@
 
 It only does concurrency: every change to a run goes through service.queue.RunQueue (claim,
 renew, complete, fail, cancel), never SQL of its own. Ray tasks return their results here;
-they never open the database. Attempts are counted in the store; Ray's own retries cover
-crashed worker processes only. A dispatcher that dies leaves leases that expire, and the next
-dispatcher (or another one beside it) takes the runs over; a stale completion is dropped by
-the queue's compare-and-set, so no run gets two results.
+they never open the database. Attempts are counted in the store alone: Ray does not retry a
+stage behind its back (`ray_max_retries` 0), so a crashed worker process costs the runs that
+waited on it one attempt each, and their error says so. A dispatcher that dies leaves leases
+that expire, and the next dispatcher (or another one beside it) takes the runs over; a stale
+completion is dropped by the queue's compare-and-set (owner and attempt), so no run gets two
+results.
+
+Bounded, whatever fails: every loop turn renews the leases first, and each phase after it
+(reclaim, claim, cancellations, results) fails alone, so a database error in one does not
+cost healthy runs their leases. A stage that runs past its time bound (`stage_time_bound_s`,
+from its budget) is cancelled and its runs fail with a retryable error. A result whose
+`complete` call fails stays held (and renewed) and is sent again on the next turn.
 
 Learning curves: a run's curve is the metrics of every stage of its chain (goal_model/...,
 critic/..., actor/..., eval/...), stored with its result in one `complete` call. A shared or
@@ -29,7 +37,15 @@ from typing import Any
 from higoc.config import ExperimentConfig
 from higoc.errors import Diverged
 from service.queue import ClaimedRun, Metric, RunQueue, RunResult, retry_delay
-from workers.stages import StageBuild, StageCache, StageHandle, StageOutput, StagePlan, plan_run
+from workers.stages import (
+    StageBuild,
+    StageCache,
+    StageHandle,
+    StageOutput,
+    StagePlan,
+    plan_run,
+    stage_time_bound_s,
+)
 from workers.tasks import RESULT_FIELDS, STAGE_KINDS, Pipeline, RealPipeline
 
 import ray
@@ -47,11 +63,16 @@ class DispatcherSettings:
     retry_base_s: float = 5.0  # backoff of application failures; the queue doubles it per attempt
     runs_per_cpu: int = 2  # runs held per cluster CPU, so CPUs stay busy while runs share a stage
     max_runs: int | None = None  # fixed cap on runs held, overriding runs_per_cpu
-    ray_max_retries: int = 3  # Ray's retries of a crashed worker process, per stage task
+    # Ray's retries of a crashed worker process, per stage task; 0: the store counts every try
+    ray_max_retries: int = 0
+    stage_time_scale: float = 10.0  # a stage's bound: this times its budget's estimate ...
+    stage_time_min_s: float = 600.0  # ... and never less than this
 
     def __post_init__(self) -> None:
         if self.lease_s <= 0 or self.poll_s <= 0:
             raise ValueError("lease_s and poll_s: must be > 0")
+        if self.stage_time_scale < 0 or self.stage_time_min_s <= 0:
+            raise ValueError("stage_time_scale: must be >= 0; stage_time_min_s: must be > 0")
         if self.max_runs is not None and self.max_runs < 1:
             raise ValueError(f"max_runs: must be >= 1, got {self.max_runs}")
 
@@ -94,7 +115,10 @@ class Dispatcher:
         self.settings = settings or DispatcherSettings()
         self.owner = owner or default_owner()
         self.cache = StageCache(
-            queue, artifacts_root, pipeline or RealPipeline(), self.settings.ray_max_retries
+            queue, artifacts_root, pipeline or RealPipeline(), self.settings.ray_max_retries,
+            time_bound=lambda kind, cfg: stage_time_bound_s(
+                kind, cfg, self.settings.stage_time_scale, self.settings.stage_time_min_s
+            ),
         )
         self.live: dict[int, LiveRun] = {}
         self.counts = {"completed": 0, "failed": 0, "cancelled": 0, "stale": 0, "lost": 0}
@@ -125,18 +149,28 @@ class Dispatcher:
         )
 
     def step(self, stop: threading.Event | None = None) -> None:
-        """One iteration: reclaim, claim, honour cancellations, renew, collect results."""
+        """One iteration: renew, reclaim, claim, honour cancellations, bound stage times,
+        collect results. Each phase fails alone (logged), so the renewals of the runs held
+        never wait on, or are skipped by, another phase's database error; the first error
+        is raised once the turn is over."""
+        failure: BaseException | None = None
+        for phase in (self._renew, self._reclaim, lambda: self._claim(stop), self._cancellations,
+                      self._overdue, lambda: self._collect(stop), self._complete_ready):
+            try:
+                phase()
+            except Exception as exc:
+                log.exception("dispatcher phase %s failed", getattr(phase, "__name__", "claim/collect"))
+                failure = failure or exc
+        if failure is not None:
+            raise failure
+
+    def _reclaim(self) -> None:
         now = time.monotonic()
         if now - self._last_reclaim >= self.settings.reclaim_every_s:
             self._last_reclaim = now
             n = self.queue.reclaim_expired()
             if n:
                 log.info("reclaimed %d run(s) with expired leases", n)
-        if stop is None or not stop.is_set():
-            self._claim()
-        self._cancellations()
-        self._renew()
-        self._collect(stop)
 
     def capacity(self) -> int:
         if self.settings.max_runs is not None:
@@ -148,7 +182,9 @@ class Dispatcher:
             self._capacity_at = now
         return self._capacity
 
-    def _claim(self) -> None:
+    def _claim(self, stop: threading.Event | None = None) -> None:
+        if stop is not None and stop.is_set():
+            return
         free = self.capacity() - len(self.live)
         if free <= 0:
             return
@@ -196,7 +232,8 @@ class Dispatcher:
             run = self.live.get(run_id)
             if run is not None:
                 self._release(run)
-            if self.queue.mark_cancelled(run_id, self.owner):
+            attempt = run.claim.attempts if run is not None else None
+            if self.queue.mark_cancelled(run_id, self.owner, attempt):
                 self.counts["cancelled"] += 1
                 log.info("run %d cancelled", run_id)
 
@@ -206,7 +243,7 @@ class Dispatcher:
         for run in list(self.live.values()):
             if now - run.renewed_at < every:
                 continue
-            if self.queue.renew(run.id, self.owner, self.settings.lease_s):
+            if self.queue.renew(run.id, self.owner, self.settings.lease_s, run.claim.attempts):
                 run.renewed_at = now
             else:
                 # the lease expired and someone else may hold the run: stop working on it
@@ -221,6 +258,22 @@ class Dispatcher:
             handle = run.handles.get(kind)
             if isinstance(handle, StageBuild):
                 self.cache.release(handle.kind, handle.key, run.id)
+
+    def _overdue(self) -> None:
+        """Cancel the builds past their time bound; their runs fail, to be retried."""
+        for build in self.cache.overdue():
+            users = [self.live[u] for u in sorted(build.users) if u in self.live]
+            self.cache.cancel(build)
+            log.warning(
+                "build %s %s ran past its bound of %.0f s: cancelled", build.kind, build.key,
+                build.bound_s,
+            )
+            for run in users:
+                self._fail(
+                    run, f"stage {build.kind} {build.key} ran past its time bound of "
+                    f"{build.bound_s:.0f} s (DispatcherSettings.stage_time_scale x its budget's "
+                    "estimate): cancelled",
+                )
 
     # -- results -------------------------------------------------------------------------
 
@@ -258,11 +311,14 @@ class Dispatcher:
             for run in users:
                 run.outputs[build.kind] = outcome
                 run.handles[build.kind] = outcome
+
+    def _complete_ready(self) -> None:
         for run in [r for r in self.live.values() if r.done()]:
             self._complete(run)
 
     def _complete(self, run: LiveRun) -> None:
-        self.live.pop(run.id, None)
+        """Send the run's result. It stays held (and renewed) until the store has answered,
+        so a failed call is sent again next turn rather than left to expire as "worker lost"."""
         evaluation = run.outputs["evaluation"]
         result = evaluation.result or {}
         metrics: list[Metric] = []
@@ -280,7 +336,13 @@ class Dispatcher:
             returns=[float(r) for r in result["returns"]],
             extra=_jsonable(extra),
         )
-        if self.queue.complete(run.id, self.owner, run_result, metrics):
+        try:
+            done = self.queue.complete(run.id, self.owner, run_result, metrics, run.claim.attempts)
+        except Exception:
+            log.exception("run %d: could not store its result; trying again next turn", run.id)
+            return
+        self.live.pop(run.id, None)
+        if done:
             self.counts["completed"] += 1
             log.info(
                 "run %d succeeded: normalized_score %.1f, collision_rate %.2f",
@@ -293,13 +355,18 @@ class Dispatcher:
 
     def _fail(self, run: LiveRun, error: str, retryable: bool = True) -> None:
         self._release(run)
-        self._fail_run_claim(run.claim, error, retryable)
+        try:
+            self._fail_run_claim(run.claim, error, retryable)
+        except Exception:
+            # not held any more, so not renewed: the lease expires and the run is retried
+            # (or failed as "worker lost" on its last attempt)
+            log.exception("run %d: could not record its failure; its lease will expire", run.id)
 
     def _fail_run_claim(self, claim: ClaimedRun, error: str, retryable: bool = True) -> None:
         delay = retry_delay(self.settings.retry_base_s, claim.attempts)
         status = self.queue.fail(
             claim.id, self.owner, error, retry_delay_s=self.settings.retry_base_s,
-            retryable=retryable,
+            retryable=retryable, attempt=claim.attempts,
         )
         if status is None:
             self.counts["stale"] += 1

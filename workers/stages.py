@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import logging
 import os
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -64,6 +66,8 @@ class StageBuild:
     ref: Any  # ray.ObjectRef
     builder_run_id: int
     users: set[int] = field(default_factory=set)
+    bound_s: float = float("inf")  # wall-clock bound of the Ray task (stage_time_bound_s)
+    deadline: float = float("inf")  # time.monotonic() past which it is cancelled
 
 
 StageHandle = StageOutput | StageBuild
@@ -97,6 +101,39 @@ def plan_run(cfg: ExperimentConfig) -> StagePlan:
     return StagePlan(tuple(stages), inputs)
 
 
+# Pessimistic per-unit costs of the stages on one core of the 2-core machine, 2-8x the
+# measured ones (BENCHMARKS.md, "Standard preset at 10,000 bf16 steps": collection 0.7 ms an
+# env step, goal model 3 ms a step, policies 12-14 ms a step with their curves, HiGoC's
+# evaluation 1.2 ms an agent step), and a bound on any task's episode length (800 steps).
+_MAX_EPISODE_STEPS = 1000
+_ENV_STEP_S = 0.002  # one simulator step of a behaviour policy (dataset collection)
+_GOAL_MODEL_STEP_S = 0.01
+_POLICY_STEP_S = 0.03
+_AGENT_STEP_S = 0.01  # one step of a learned agent, the CEM planner included (evaluation)
+
+
+def stage_time_bound_s(kind: str, cfg: ExperimentConfig, scale: float, min_s: float) -> float:
+    """How long a stage may run before it counts as hung: ``scale`` times an estimate from
+    its budget (episodes, gradient steps, evaluation episodes), and at least ``min_s``."""
+    episode_steps = _MAX_EPISODE_STEPS * _AGENT_STEP_S
+    # a validated config has every group resolved from its preset
+    assert cfg.data and cfg.goal_model_train and cfg.policy and cfg.evaluation
+    if kind == "dataset":
+        d = cfg.data
+        estimate = (d.episodes + 2 * d.reference_episodes) * _MAX_EPISODE_STEPS * _ENV_STEP_S
+    elif kind == "goal_model":
+        estimate = cfg.goal_model_train.steps * _GOAL_MODEL_STEP_S
+    elif kind == "policy":
+        p = cfg.policy
+        curve_points = p.steps // p.eval_every if p.eval_every > 0 else 0
+        estimate = p.steps * _POLICY_STEP_S + curve_points * p.eval_episodes * episode_steps
+    elif kind == "evaluation":
+        estimate = cfg.evaluation.episodes * episode_steps
+    else:
+        raise ValueError(f"stage kind: unknown {kind!r}")
+    return max(min_s, scale * estimate)
+
+
 class StageCache:
     """Shares and reuses stage artifacts; the dispatcher's only way to start a Ray task."""
 
@@ -105,12 +142,14 @@ class StageCache:
         store: ArtifactStore,
         artifacts_root: str | Path,
         pipeline: Pipeline,
-        max_retries: int = 3,
+        max_retries: int = 0,
+        time_bound: Callable[[str, ExperimentConfig], float] | None = None,
     ) -> None:
         self.store = store
         self.root = Path(artifacts_root).resolve()
         self.pipeline = pipeline
         self.max_retries = max_retries
+        self.time_bound = time_bound
         self.in_flight: dict[tuple[str, str], StageBuild] = {}
         # (kind, key) -> (path, size, mtime_ns) of a file that passed the check: a changed or
         # deleted file no longer matches and is checked (or rebuilt) again
@@ -188,7 +227,13 @@ class StageCache:
             self.pipeline, kind, key, cfg, str(path),
             args.get("dataset"), args.get("goal_model"), args.get("policy"),
         )
-        build = StageBuild(kind, key, str(path), ref, run_id, {run_id})
+        bound = (
+            float("inf") if self.time_bound is None
+            else self.time_bound(kind, ExperimentConfig.model_validate(cfg))
+        )
+        build = StageBuild(
+            kind, key, str(path), ref, run_id, {run_id}, bound, time.monotonic() + bound
+        )
         self.in_flight[(kind, key)] = build
         self.builds_submitted[kind] += 1
         log.info("build %s %s for run %d", kind, key, run_id)
@@ -205,11 +250,20 @@ class StageCache:
         build.users.discard(run_id)
         if build.users:
             return False
-        del self.in_flight[(kind, key)]
-        # force: a task deep in a torch loop or a C call never sees a KeyboardInterrupt
-        ray.cancel(build.ref, force=True, recursive=True)
+        self.cancel(build)
         log.info("cancelled build %s %s (no run waits on it)", kind, key)
         return True
+
+    def cancel(self, build: StageBuild) -> None:
+        """Stop the build's Ray task, whoever waits on it."""
+        self.in_flight.pop((build.kind, build.key), None)
+        # force: a task deep in a torch loop or a C call never sees a KeyboardInterrupt
+        ray.cancel(build.ref, force=True, recursive=True)
+
+    def overdue(self) -> list[StageBuild]:
+        """Builds in flight past their deadline (hung, or far slower than their budget)."""
+        now = time.monotonic()
+        return [b for b in self.in_flight.values() if now > b.deadline]
 
     def build_for(self, ref: Any) -> StageBuild | None:
         for build in self.in_flight.values():
@@ -221,18 +275,30 @@ class StageCache:
         return [b.ref for b in self.in_flight.values()]
 
     def finish(self, build: StageBuild) -> StageOutput | BaseException:
-        """Collect a finished build: record it in the store, or return the task's error."""
+        """Collect a finished build: record it in the store, or return the error.
+
+        The build leaves the in-flight map whatever happens, so an error here (the task's,
+        or the store's while recording: database locked, connection lost, the file gone)
+        comes back to the runs that wait on it, which fail and are retried; none is left
+        waiting on a build that no longer exists.
+        """
         self.in_flight.pop((build.kind, build.key), None)
         try:
             out: dict[str, Any] = ray.get(build.ref)
         except Exception as exc:  # RayTaskError, WorkerCrashedError, TaskCancelledError, ...
             return exc
+        try:
+            return self._record(build, out)
+        except Exception as exc:
+            return exc
+
+    def _record(self, build: StageBuild, out: dict[str, Any]) -> StageOutput:
+        st = os.stat(out["path"])
         self.store.record_artifact(
             build.kind, build.key, out["path"], int(out["size_bytes"]), build.builder_run_id
         )
         for run_id in sorted(build.users):
             self.store.mark_artifact_used(build.kind, build.key, run_id)
-        st = os.stat(out["path"])
         self._checked[(build.kind, build.key)] = (out["path"], st.st_size, st.st_mtime_ns)
         summary = out.get("summary") or {}
         result = summary.get("result") if build.kind == "evaluation" else None

@@ -196,4 +196,4 @@ def _run_stage(
 # num_cpus, max_retries and the name are set per submission with .options(); Ray retries
 # only crashed worker processes (retry_exceptions=False): application errors come back to
 # the dispatcher, which counts attempts in the store.
-run_stage = ray.remote(num_cpus=1, max_retries=3, retry_exceptions=False)(_run_stage)
+run_stage = ray.remote(num_cpus=1, max_retries=0, retry_exceptions=False)(_run_stage)

@@ -117,6 +117,14 @@ def test_docker_compose_file_is_valid_and_runs_real_commands() -> None:
     for name in ("api", "dispatcher", "ray-head", "ray-worker"):
         assert any(str(v).startswith("higoc-var:") for v in services[name]["volumes"]), name
     assert services["postgres"]["profiles"] == ["postgres"]
+    # the API is given the store, never the Ray token; the Ray side is
+    assert "RAY_AUTH_TOKEN" not in services["api"]["environment"]
+    assert services["api"]["environment"]["HIGOC_ARTIFACTS"] == "/var/higoc/artifacts"
+    assert services["dispatcher"]["environment"]["RAY_AUTH_TOKEN"] == "ray-token"
+    # and no service runs as root
+    dockerfile = (REPO / "Dockerfile").read_text()
+    user_lines = [ln.split()[1] for ln in dockerfile.splitlines() if ln.startswith("USER ")]
+    assert user_lines and user_lines[-1] not in ("root", "0")
 
 
 def test_serve_refuses_a_public_address_without_a_token(tmp_path: Path) -> None:

@@ -1,6 +1,6 @@
 """The dispatcher and stage cache on the session's real local Ray and a real SQLite store,
 with fast stand-in stages (worker_fakes.FakePipeline): sharing, reuse, rebuilds, retries,
-cancellation and a Ray worker killed mid-task."""
+cancellation (a Ray worker killed mid-task: tests/workers/test_faults.py)."""
 
 from __future__ import annotations
 
@@ -128,19 +128,6 @@ def test_cancel_stops_own_tasks_not_shared_ones(store: Store) -> None:
         d.step()
     assert {r.status for r in store.runs(ids).values()} == {"cancelled"}
     assert store.results(ids) == {ids[0]: [], ids[1]: []}
-
-
-def test_killed_ray_worker_is_retried_by_ray(store: Store) -> None:
-    ids = store.add_sweep([smoke(label="crash-once", seed=5)])
-    d = make(store)
-    pid_file = store.markers / "crash-5.pid"
-    wait_for(lambda: (d.step(), pid_file.exists())[1], 60, "the policy task to report its pid")
-    os.kill(int(pid_file.read_text()), signal.SIGKILL)
-    runs = drain(d, store, ids)
-    run = runs[ids[0]]
-    assert run.status == "succeeded"
-    assert run.attempts == 1  # Ray's retry, not the store's
-    assert builds(store)["policy"] == 2
 
 
 def test_table1_trains_one_policy_per_policy_key(store: Store) -> None:

@@ -17,24 +17,13 @@ import psutil
 import pytest
 
 from worker_fakes import worker_pid
-from workers_support import Store, free_port, smoke, start_dispatcher, wait_for
+from workers_support import FAKE_ARGS, Store, free_port, smoke, start_dispatcher, stop, wait_for
 
-FAKE = ["--pipeline", "worker_fakes:fake_pipeline", "--retry-base", "0.2"]
+FAKE = FAKE_ARGS
 
 
 def statuses(store: Store, ids: list[int]) -> list[str]:
     return [r.status for r in store.runs(ids).values()]
-
-
-def stop(proc: subprocess.Popen[Any], sig: int = signal.SIGTERM, timeout: float = 30.0) -> int:
-    if proc.poll() is None:
-        proc.send_signal(sig)
-    try:
-        return proc.wait(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
-        raise
 
 
 def test_local_ray_listens_on_loopback_only(ray_session: Any, short_tmp: Path) -> None:

@@ -4,6 +4,7 @@ reliably across test directories): a store wrapper, drivers of a dispatcher, sub
 from __future__ import annotations
 
 import os
+import signal
 import sys
 import threading
 import time
@@ -131,3 +132,22 @@ def start_dispatcher(store: Store, log_name: str, args: list[str], **env: str) -
         cwd=str(store.root), env=dispatcher_env(store, **env), stdout=log, stderr=subprocess.STDOUT,
         start_new_session=True,
     )
+
+
+# `higoc dispatcher` arguments that run the fast stand-in stages
+FAKE_ARGS = ["--pipeline", "worker_fakes:fake_pipeline", "--retry-base", "0.2"]
+
+
+def stop(proc: Any, sig: int = signal.SIGTERM, timeout: float = 30.0) -> int:
+    """Signal a dispatcher subprocess and wait for its exit code (SIGKILL to its group if it
+    does not stop in time)."""
+    import subprocess
+
+    if proc.poll() is None:
+        proc.send_signal(sig)
+    try:
+        return int(proc.wait(timeout=timeout))
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+        raise

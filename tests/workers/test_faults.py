@@ -1,0 +1,191 @@
+"""Faults injected into a real dispatcher on the session's real local Ray and a real SQLite
+store (fast stand-in stages): the database failing at the worst moments, a stage that hangs,
+a loop phase that keeps failing, a dispatcher stopped past its lease and then continued.
+
+The database faults come from a RunQueue over the same file whose chosen calls raise
+SQLAlchemy's OperationalError, as a locked SQLite or a restarted PostgreSQL does."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from typing import Any
+
+import pytest
+import ray
+from sqlalchemy.exc import OperationalError
+
+from workers_support import FAKE_ARGS, FAST, Store, drain, smoke, start_dispatcher, stop, wait_for
+from service.queue import RunQueue
+from worker_fakes import FakePipeline
+from workers.dispatcher import Dispatcher, DispatcherSettings
+
+pytestmark = pytest.mark.usefixtures("ray_session")
+
+
+class FlakyQueue(RunQueue):
+    """The real queue, whose methods named in `fail` raise for their first n calls (n < 0:
+    every call)."""
+
+    def __init__(self, queue: RunQueue, fail: dict[str, int]) -> None:
+        super().__init__(queue._engine)
+        self.failing = dict(fail)
+        self.raised: dict[str, int] = {name: 0 for name in fail}
+
+    def _maybe_fail(self, name: str) -> None:
+        left = self.failing.get(name, 0)
+        if left != 0:
+            self.failing[name] = left - 1 if left > 0 else left
+            self.raised[name] += 1
+            raise OperationalError(f"injected: {name}", {}, Exception("database is locked"))
+
+    def record_artifact(self, *args: Any, **kwargs: Any) -> Any:
+        self._maybe_fail("record_artifact")
+        return super().record_artifact(*args, **kwargs)
+
+    def complete(self, *args: Any, **kwargs: Any) -> bool:
+        self._maybe_fail("complete")
+        return super().complete(*args, **kwargs)
+
+    def cancel_requested(self, owner: str) -> list[int]:
+        self._maybe_fail("cancel_requested")
+        return super().cancel_requested(owner)
+
+
+def make(store: Store, queue: RunQueue | None = None, delay_s: float = 0.2, **settings: Any) -> Dispatcher:
+    s = DispatcherSettings(**{**FAST.__dict__, **settings})
+    return Dispatcher(queue or store.queue, store.artifacts, s,
+                      pipeline=FakePipeline(str(store.markers), delay_s))
+
+
+def step_through_errors(d: Dispatcher, store: Store, ids: list[int], timeout_s: float = 90.0) -> dict[int, Any]:
+    """Step like Dispatcher.run does: a failing turn is logged and the loop goes on."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            d.step()
+        except OperationalError:
+            time.sleep(0.05)
+        runs = store.runs(ids)
+        if all(r.status in ("succeeded", "failed", "cancelled") for r in runs.values()):
+            return runs
+    raise AssertionError(f"runs not finished: {[(r.id, r.status) for r in store.runs(ids).values()]}")
+
+
+def test_database_failing_while_a_build_is_recorded_retries_its_runs(store: Store) -> None:
+    # two runs share one dataset; recording it fails once: both must be retried and finish,
+    # none left running on a build that is no longer in flight
+    ids = store.add_sweep([smoke(horizon=1, seed=4), smoke(horizon=3, seed=4)])
+    queue = FlakyQueue(store.queue, {"record_artifact": 1})
+    runs = drain(make(store, queue), store, ids)
+    assert queue.raised["record_artifact"] == 1
+    assert {r.status for r in runs.values()} == {"succeeded"}
+    assert sorted(r.attempts for r in runs.values()) == [2, 2]
+    assert all("injected: record_artifact" in (r.error or "") for r in runs.values())
+    assert {i: len(r) for i, r in store.results(ids).items()} == {i: 1 for i in ids}
+
+
+def test_a_result_that_cannot_be_stored_is_kept_and_sent_again(store: Store) -> None:
+    ids = store.add_sweep([smoke(seed=6)], max_attempts=1)
+    queue = FlakyQueue(store.queue, {"complete": 2})
+    d = make(store, queue)
+    runs = step_through_errors(d, store, ids)
+    assert queue.raised["complete"] == 2
+    run = runs[ids[0]]
+    # one attempt, so before the fix a lost result ended the run "failed: worker lost"
+    assert run.status == "succeeded" and run.attempts == 1 and run.error is None
+    assert len(store.results(ids)[ids[0]]) == 1
+    assert d.live == {}
+
+
+def test_a_failing_loop_phase_does_not_cost_healthy_runs_their_leases(store: Store) -> None:
+    # every turn's cancellation check fails; the stage takes 2.5 leases' time to finish
+    ids = store.add_sweep([smoke(seed=8)])
+    queue = FlakyQueue(store.queue, {"cancel_requested": -1})
+    d = make(store, queue, delay_s=5.0, lease_s=2.0)
+    runs = step_through_errors(d, store, ids)
+    assert queue.raised["cancel_requested"] > 10
+    run = runs[ids[0]]
+    assert run.status == "succeeded" and run.attempts == 1  # never lost its lease
+
+
+def test_a_hung_stage_is_cancelled_past_its_bound_and_the_run_retried(store: Store) -> None:
+    ids = store.add_sweep([smoke(label="hang", seed=9)], max_attempts=2)
+    d = make(store, stage_time_scale=0.0, stage_time_min_s=3.0)
+    started = time.monotonic()
+    runs = drain(d, store, ids, timeout_s=60)
+    run = runs[ids[0]]
+    assert run.status == "failed" and run.attempts == 2
+    assert (run.error or "").count("ran past its time bound of 3 s") == 2
+    assert time.monotonic() - started < 45  # two bounded tries and a backoff, not 600 s of sleep
+    pid = int((store.markers / "hang-9.pid").read_text())
+    wait_for(lambda: not _alive(pid), 30, "the hung task's worker process to be killed")
+    assert d.cache.in_flight == {}
+
+
+def test_the_bound_comes_from_the_budget() -> None:
+    from higoc.config import ExperimentConfig
+    from workers.stages import stage_time_bound_s
+
+    small = ExperimentConfig.model_validate({"task": "roundabout", "preset": "standard", "algo": "cql"})
+    big = ExperimentConfig.model_validate(
+        {"task": "roundabout", "preset": "standard", "algo": "cql", "policy": {"steps": 1_000_000}})
+    assert stage_time_bound_s("policy", small, 10.0, 600.0) < stage_time_bound_s("policy", big, 10.0, 600.0)
+    assert stage_time_bound_s("policy", big, 10.0, 600.0) >= 10 * 1_000_000 * 0.01
+    assert stage_time_bound_s("dataset", small, 0.0, 600.0) == 600.0
+
+
+def test_a_crashed_worker_costs_its_run_one_attempt_in_the_store(store: Store) -> None:
+    # Ray does not retry behind the store's back: the crash is an attempt, and its error kept
+    ids = store.add_sweep([smoke(label="crash-once", seed=5)])
+    d = make(store)
+    pid_file = store.markers / "crash-5.pid"
+    wait_for(lambda: (d.step(), pid_file.exists())[1], 60, "the policy task to report its pid")
+    os.kill(int(pid_file.read_text()), signal.SIGKILL)
+    runs = drain(d, store, ids)
+    run = runs[ids[0]]
+    assert run.status == "succeeded" and run.attempts == 2
+    assert "stage policy" in (run.error or "")
+
+
+def test_a_dispatcher_stopped_past_its_lease_and_continued_finishes_nothing_twice(
+    ray_session: Any, store: Store
+) -> None:
+    ids = store.add_sweep([smoke(horizon=h, seed=s) for h in (1, 3) for s in (0, 1)])
+    address = ray_session.gcs_address
+    first = start_dispatcher(store, "d1.log", [*FAKE_ARGS, "--lease", "3"], RAY_ADDRESS=address,
+                             HIGOC_FAKE_DELAY="1.5")
+    second = None
+    try:
+        wait_for(lambda: any(r.status == "running" for r in store.runs(ids).values()), 90,
+                 "the first dispatcher to hold runs")
+        os.kill(first.pid, signal.SIGSTOP)  # a VM paused, a process swapped out
+        second = start_dispatcher(store, "d2.log", [*FAKE_ARGS, "--lease", "3"], RAY_ADDRESS=address,
+                                  HIGOC_FAKE_DELAY="0.1")
+        wait_for(lambda: {r.status for r in store.runs(ids).values()} == {"succeeded"}, 120,
+                 "the second dispatcher to finish every run")
+        os.kill(first.pid, signal.SIGCONT)  # it wakes up with stale leases and late results
+        time.sleep(8)
+    finally:
+        os.kill(first.pid, signal.SIGCONT)
+        code_first = stop(first)
+        if second is not None:
+            assert stop(second) == 0, (store.root / "d2.log").read_text()[-3000:]
+    assert code_first == 0, (store.root / "d1.log").read_text()[-3000:]
+    assert {i: len(r) for i, r in store.results(ids).items()} == {i: 1 for i in ids}
+    runs = store.runs(ids)
+    assert all(r.status == "succeeded" for r in runs.values())
+    assert any(r.attempts >= 2 for r in runs.values())  # taken over while the first slept
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split()[2] != "Z"
+    except OSError:
+        return False
