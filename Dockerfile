@@ -29,6 +29,11 @@ RUN pip install -e . "ray[client]"
 # the one shared volume: database (SQLite default) and artifacts
 ENV HIGOC_DATABASE_URL=sqlite:////var/higoc/higoc.db \
     HIGOC_ARTIFACTS=/var/higoc/artifacts
+
+# no service runs as root: the code stays root-owned (read-only to them), the volume is theirs
+RUN useradd --create-home --uid 10001 higoc \
+    && mkdir -p /var/higoc/artifacts && chown -R higoc:higoc /var/higoc
+USER higoc
 VOLUME /var/higoc
 
 CMD ["higoc", "--help"]

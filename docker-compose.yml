@@ -8,14 +8,17 @@
 
 version: "3.8"
 
+x-store-env: &store-env
+  HIGOC_DATABASE_URL: "${HIGOC_DATABASE_URL:-sqlite:////var/higoc/higoc.db}"
+  HIGOC_ARTIFACTS: /var/higoc/artifacts
+
 x-higoc: &higoc
   build: .
   image: higoc:latest
   volumes:
     - higoc-var:/var/higoc
   environment: &higoc-env
-    HIGOC_DATABASE_URL: "${HIGOC_DATABASE_URL:-sqlite:////var/higoc/higoc.db}"
-    HIGOC_ARTIFACTS: /var/higoc/artifacts
+    <<: *store-env
     # containers talk over the compose network: Ray must not be loopback-only here
     RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER: "1"
     RAY_AUTH_MODE: token
@@ -25,8 +28,9 @@ services:
   api:
     <<: *higoc
     command: ["higoc", "api", "--host", "0.0.0.0", "--port", "8000"]
+    # the API never talks to Ray: it gets the store's settings, not the Ray token
     environment:
-      <<: *higoc-env
+      <<: *store-env
       HIGOC_API_TOKEN: "${HIGOC_API_TOKEN:?set HIGOC_API_TOKEN, the API listens beyond loopback}"
     ports:
       - "127.0.0.1:${HIGOC_PORT:-8000}:8000"
