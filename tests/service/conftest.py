@@ -47,10 +47,13 @@ class Server:
 
 
 @contextmanager
-def running_api(db: Path, token: str | None, hook: Callable[[FastAPI], None] | None = None) -> Iterator[Server]:
-    """A real uvicorn on 127.0.0.1 (a free port) serving create_app over SQLite at ``db``;
-    ``hook`` may add to the app first."""
-    db_url = f"sqlite:///{db}"
+def running_api(
+    db: Path, token: str | None, hook: Callable[[FastAPI], None] | None = None,
+    db_url: str | None = None,
+) -> Iterator[Server]:
+    """A real uvicorn on 127.0.0.1 (a free port) serving create_app over SQLite at ``db``
+    (or over ``db_url``, artifacts beside ``db``); ``hook`` may add to the app first."""
+    db_url = db_url or f"sqlite:///{db}"
     settings = Settings(database_url=db_url, api_token=token, max_runs=MAX_RUNS,
                         max_body_bytes=MAX_BODY, artifacts=db.parent / "artifacts")
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -77,9 +80,16 @@ def running_api(db: Path, token: str | None, hook: Callable[[FastAPI], None] | N
         sock.close()
 
 
-@pytest.fixture(scope="session")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
-    with running_api(tmp_path_factory.mktemp("api") / "higoc.db", TOKEN) as srv:
+@pytest.fixture(scope="session", params=["sqlite", "postgresql"])
+def server(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    """The API with a token, over a SQLite file and (when configured) over PostgreSQL: every
+    API test runs against both stores."""
+    db = tmp_path_factory.mktemp("api") / "higoc.db"
+    if request.param == "sqlite":
+        with running_api(db, TOKEN) as srv:
+            yield srv
+        return
+    with pg_schema(f"api_{uuid.uuid4().hex[:10]}") as url, running_api(db, TOKEN, db_url=url) as srv:
         yield srv
 
 
@@ -120,20 +130,15 @@ def _pg_schema_url(base: str, schema: str) -> str:
     return f"{base}{sep}options=-csearch_path%3D{schema}"
 
 
-@pytest.fixture(params=["sqlite", "postgresql"])
-def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
-    """A migrated, empty store: a new SQLite file, or a new schema on the PostgreSQL server."""
-    if request.param == "sqlite":
-        url = f"sqlite:///{tmp_path / 'store.db'}"
-        upgrade(url)
-        yield url
-        return
+@contextmanager
+def pg_schema(schema: str) -> Iterator[str]:
+    """A migrated, empty store in a new schema on the PostgreSQL server (dropped afterwards);
+    the test is skipped when no server is configured, and fails under CI."""
     base = os.environ.get(PG_ENV)
     if not base:
         if os.environ.get("CI"):
             pytest.fail(f"{PG_ENV} is not set under CI: .ci/run must start PostgreSQL")
         pytest.skip(f"{PG_ENV} is not set: PostgreSQL store tests need a server (.ci/run starts one)")
-    schema = f"t_{uuid.uuid4().hex[:12]}"
     admin = create_engine(base)
     with admin.begin() as conn:
         conn.execute(text(f"CREATE SCHEMA {schema}"))
@@ -145,6 +150,18 @@ def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
         with admin.begin() as conn:
             conn.execute(text(f"DROP SCHEMA {schema} CASCADE"))
         admin.dispose()
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
+    """A migrated, empty store: a new SQLite file, or a new schema on the PostgreSQL server."""
+    if request.param == "sqlite":
+        url = f"sqlite:///{tmp_path / 'store.db'}"
+        upgrade(url)
+        yield url
+        return
+    with pg_schema(f"t_{uuid.uuid4().hex[:12]}") as url:
+        yield url
 
 
 @pytest.fixture()
