@@ -189,3 +189,71 @@ def _alive(pid: int) -> bool:
             return f.read().split()[2] != "Z"
     except OSError:
         return False
+
+
+def test_two_dispatchers_on_one_sweep_run_every_run_once_with_valid_artifacts(store: Store) -> None:
+    import json
+    import threading
+    from pathlib import Path
+
+    ids = store.add_sweep([smoke(horizon=h, seed=s) for h in (1, 3, 5) for s in (0, 1, 2)])
+    first, second = make(store, delay_s=0.3), make(store, delay_s=0.3)
+    stops = []
+    for d in (first, second):
+        stop_event = threading.Event()
+        thread = threading.Thread(target=d.run, args=(stop_event,), daemon=True)
+        thread.start()
+        stops.append((stop_event, thread))
+    try:
+        wait_for(lambda: {r.status for r in store.runs(ids).values()} == {"succeeded"}, 120,
+                 "both dispatchers to finish the sweep")
+    finally:
+        for stop_event, thread in stops:
+            stop_event.set()
+            thread.join(30)
+    assert {i: len(r) for i, r in store.results(ids).items()} == {i: 1 for i in ids}
+    assert first.counts["completed"] > 0 and second.counts["completed"] > 0  # both worked
+    assert first.counts["completed"] + second.counts["completed"] == len(ids)
+    from sqlalchemy import select
+    from sqlalchemy.orm import Session
+
+    from service.store import Artifact
+
+    with Session(store.engine()) as s:
+        artifacts = list(s.scalars(select(Artifact)))
+    assert artifacts
+    for a in artifacts:
+        assert json.loads(Path(a.path).read_text())  # every recorded artifact is whole
+        assert Path(a.path).stat().st_size == a.size_bytes
+
+
+def test_a_process_killed_mid_write_leaves_no_artifact_under_its_name(store: Store, tmp_path: Any) -> None:
+    # higoc.atomic writes a temporary name and renames: a kill -9 half-way leaves no file under
+    # the artifact's name, so nothing partial is recorded or reused; the stage is rebuilt
+    import subprocess
+    import sys
+    import textwrap
+
+    from workers.stages import StageCache
+
+    cache = StageCache(store.queue, store.artifacts, FakePipeline(str(store.markers)))
+    target = cache.artifact_path("dataset", "k" * 32)
+    code = textwrap.dedent(f"""
+        import time
+        from higoc.atomic import write_atomic
+        def slow(fh):
+            fh.write(b"x" * 1_000_000)
+            fh.flush()
+            print("half", flush=True)
+            time.sleep(60)
+            fh.write(b"y")
+        write_atomic({str(target)!r}, slow)
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout is not None and proc.stdout.readline().strip() == "half"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(30)
+    assert not target.exists()
+    leftovers = list(target.parent.iterdir())
+    assert leftovers and all(p.name != target.name for p in leftovers)  # the half-written temp
+    assert cache.lookup("dataset", "k" * 32) is None
