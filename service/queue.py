@@ -389,6 +389,29 @@ class RunQueue:
                 )
             )
 
+    def release(self, run_id: int, owner: str, attempt: int | None = None) -> str | None:
+        """Give a run back unfinished (its dispatcher is stopping): 'queued', claimable at
+        once and with this attempt not counted, or 'cancelled' if a cancel was pending.
+        None if the lease is no longer ours (nothing written)."""
+        with self._tx() as s:
+            now = db_now(s)
+            run = s.execute(
+                select(Run.cancel_requested).where(*_leased_to(run_id, owner, attempt)).with_for_update()
+            ).one_or_none()
+            if run is None:
+                return None
+            values: dict[str, Any] = (
+                {"status": "cancelled", "lease_expires_at": None, "finished_at": now}
+                if run.cancel_requested else
+                {"status": "queued", "lease_owner": None, "lease_expires_at": None, "run_after": now,
+                 "attempts": Run.attempts - 1}
+            )
+            s.execute(
+                update(Run).where(Run.id == run_id).values(**values)
+                .execution_options(synchronize_session=False)
+            )
+        return str(values["status"])
+
     def mark_cancelled(self, run_id: int, owner: str, attempt: int | None = None) -> bool:
         with self._tx() as s:
             now = db_now(s)

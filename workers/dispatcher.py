@@ -129,10 +129,12 @@ class Dispatcher:
     # -- the loop ------------------------------------------------------------------------
 
     def run(self, stop: threading.Event) -> None:
-        """Work until `stop` is set; then stop claiming and return, cancelling nothing.
+        """Work until `stop` is set; then give back the runs held and return.
 
-        What is in flight is left to its leases: they expire and another dispatcher (or
-        this one, restarted) takes the runs over.
+        A stop (SIGTERM: a deploy, a restart) cancels the builds in flight and gives each
+        run back to the queue unfinished (`RunQueue.release`): claimable at once, its
+        attempt not counted. A dispatcher that dies instead leaves its leases to expire, and
+        another dispatcher (or this one, restarted) takes the runs over.
         """
         log.info("dispatcher %s started", self.owner)
         while not stop.is_set():
@@ -143,10 +145,20 @@ class Dispatcher:
                 # leases of what runs survive a few seconds' pause
                 log.exception("dispatcher step failed; retrying")
                 stop.wait(min(5.0, self.settings.lease_s / 6))
-        log.info(
-            "dispatcher %s stopping with %d run(s) in flight; their leases will expire",
-            self.owner, len(self.live),
-        )
+        log.info("dispatcher %s stopping; giving back %d run(s) in flight", self.owner, len(self.live))
+        self.give_back()
+
+    def give_back(self) -> None:
+        """Cancel the builds of every run held and return the runs to the queue unfinished;
+        what cannot be given back (a database error) is left to its lease."""
+        for run in list(self.live.values()):
+            try:
+                self._release(run)
+                status = self.queue.release(run.id, self.owner, run.claim.attempts)
+            except Exception:
+                log.exception("run %d: could not give it back; its lease will expire", run.id)
+                continue
+            log.info("run %d given back: %s", run.id, status or "lease already lost")
 
     def step(self, stop: threading.Event | None = None) -> None:
         """One iteration: renew, reclaim, claim, honour cancellations, bound stage times,
@@ -190,6 +202,9 @@ class Dispatcher:
             return
         for claim in self.queue.claim(self.owner, self.settings.lease_s, limit=free):
             self._start(claim)
+            # a start may check artifacts it reuses (the first check imports torch, ~3 s; a
+            # 25 MB dataset then takes 0.15 s): renew what is due between starts
+            self._renew()
 
     def _start(self, claim: ClaimedRun) -> None:
         try:

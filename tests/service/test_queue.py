@@ -312,3 +312,16 @@ def test_leases_follow_the_database_clock_not_the_claimers(db_url: str, engine: 
     run = _run(engine, rid)
     assert run.status == "running" and run.lease_owner == "w1" and run.attempts == 1
     assert queue.renew(rid, "w1", 60)
+
+
+def test_release_gives_a_run_back_unfinished(engine: Engine, queue: RunQueue) -> None:
+    a, b = add_runs(engine, 2)
+    claimed = {c.id: c for c in queue.claim("w1", 600, limit=2)}
+    assert queue.release(a, "other") is None  # not its lease: nothing written
+    assert queue.release(a, "w1", attempt=claimed[a].attempts + 1) is None  # not this attempt
+    assert queue.release(a, "w1", attempt=claimed[a].attempts) == "queued"
+    run = _run(engine, a)
+    assert run.status == "queued" and run.attempts == 0 and run.lease_owner is None
+    queue.request_cancel(b)
+    assert queue.release(b, "w1") == "cancelled"
+    assert [c.id for c in queue.claim("w2", 60, limit=5)] == [a]  # at once, no lease to wait out

@@ -257,3 +257,31 @@ def test_a_process_killed_mid_write_leaves_no_artifact_under_its_name(store: Sto
     leftovers = list(target.parent.iterdir())
     assert leftovers and all(p.name != target.name for p in leftovers)  # the half-written temp
     assert cache.lookup("dataset", "k" * 32) is None
+
+
+def test_a_stopped_dispatcher_gives_its_runs_back_without_charging_an_attempt(
+    ray_session: Any, store: Store
+) -> None:
+    # a deploy or restart (SIGTERM) must not cost a run an attempt, nor make it wait out a lease
+    ids = store.add_sweep([smoke(seed=s) for s in (0, 1)], max_attempts=1)
+    address = ray_session.gcs_address
+    first = start_dispatcher(store, "d1.log", [*FAKE_ARGS, "--lease", "600"], RAY_ADDRESS=address,
+                             HIGOC_FAKE_DELAY="60")
+    try:
+        wait_for(lambda: all(r.status == "running" for r in store.runs(ids).values()), 90,
+                 "the first dispatcher to hold both runs")
+    finally:
+        code = stop(first)
+    assert code == 0, (store.root / "d1.log").read_text()[-3000:]
+    runs = store.runs(ids)
+    assert {r.status for r in runs.values()} == {"queued"}  # at once, not after a 600 s lease
+    assert {r.attempts for r in runs.values()} == {0}
+    assert "given back: queued" in (store.root / "d1.log").read_text()
+    second = start_dispatcher(store, "d2.log", [*FAKE_ARGS, "--lease", "5"], RAY_ADDRESS=address,
+                              HIGOC_FAKE_DELAY="0.1")
+    try:
+        wait_for(lambda: {r.status for r in store.runs(ids).values()} == {"succeeded"}, 90,
+                 "the second dispatcher to finish them")
+    finally:
+        assert stop(second) == 0
+    assert {r.attempts for r in store.runs(ids).values()} == {1}  # max_attempts 1 was enough
