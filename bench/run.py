@@ -63,6 +63,10 @@ MEASUREMENTS: tuple[Measurement, ...] = (
                 ("--threads", "2", "--build-d3rlpy", "--seconds", "6"), ("--threads", "1"), 300.0),
     Measurement("ray_bench", "sweep throughput with 2 Ray workers vs 1 on equal runs, phases 1, 2, 2, 1 (issue 5)",
                 (), ("--runs", "2", "--steps", "20"), 600.0),
+    Measurement("soak", "8 claimers over 500 runs (SQLite, PostgreSQL), 20 kill -9s of a dispatcher mid-sweep, "
+                "1,000+ generated and hostile requests (issue 14)", (),
+                # the tiny run leaves out the kill trials (a Ray start and 3 sweeps: ~60 s)
+                ("--parts", "claimers,requests"), 1200.0),
 )
 
 TARGETS: tuple[Target, ...] = (
@@ -84,6 +88,14 @@ TARGETS: tuple[Target, ...] = (
            "roundabout evaluation of a flat (BC) agent over the bare simulator's time, same episodes"),
     Target("eval_overhead_higoc_pct", "env_bench", ("eval_overhead_higoc_pct",), "<=", 20.0, "%",
            "roundabout evaluation of HiGoC (H = 3, N = 4, CEM 256 x 5) over the bare simulator's time"),
+    Target("soak_runs_claimed_twice", "soak", ("runs_claimed_twice",), "<=", 0, "runs",
+           "concurrent claimer processes, SQLite and PostgreSQL together"),
+    Target("soak_runs_lost", "soak", ("runs_lost",), "<=", 0, "runs",
+           "dispatcher kill -9s mid-sweep: runs that did not end succeeded"),
+    Target("soak_results_duplicated", "soak", ("results_duplicated",), "<=", 0, "runs",
+           "dispatcher kill -9s mid-sweep: runs with more than one result"),
+    Target("soak_5xx", "soak", ("status_5xx",), "<=", 0, "responses",
+           "generated (schemathesis) and hostile requests answered 5xx"),
 )
 
 # headline figures copied to the top level of results.json: (key there, source, keys in source)
@@ -119,6 +131,16 @@ def derive(name: str, result: dict[str, Any]) -> None:
         if "seconds" in collect:
             result["collect_roundabout_s"] = round(float(collect["seconds"]), 1)
             result["collect_roundabout_episodes"] = collect.get("episodes")
+    if name == "soak":
+        claimers = [v for k, v in result.items() if k.startswith("claimers_") and isinstance(v, dict)]
+        if claimers:
+            result["runs_claimed_twice"] = sum(c["claimed_twice"] + c["never_claimed"] for c in claimers)
+        kills = result.get("kills") or {}
+        for key in ("runs_lost", "results_duplicated"):
+            if key in kills:
+                result[key] = kills[key]
+        if "status_5xx" in (result.get("requests") or {}):
+            result["status_5xx"] = result["requests"]["status_5xx"]
 
 
 def machine_info() -> dict[str, Any]:
@@ -301,8 +323,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             print(f"  {row['figure']:<24} {row['note']}  (target {row['target']})")
         else:
             verdict = "met" if row["met"] else "MISSED"
+            ratio = "-" if row["ratio"] is None else f"{row['ratio']:.2f}"
             print(f"  {row['figure']:<24} {row['value']:>10.3f}  target {row['target']:<8} "
-                  f"ratio {row['ratio']:.2f}  {verdict}")
+                  f"ratio {ratio}  {verdict}")
     cql = measurements.get("cql_compare", {}).get("result", {})
     if cql and "d3rlpy" in cql:
         print(f"  note: {cql['d3rlpy']}")

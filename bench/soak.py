@@ -1,0 +1,388 @@
+"""Soak of the queue, the dispatcher and the API: bounded in count and time, loopback only.
+
+    .venv/bin/python -m bench.soak [--small] [--parts claimers,kills,requests]
+                                   [--postgres URL] [--runs 500] [--claimers 8]
+                                   [--kills 20] [--requests 1000]
+
+- claimers: `--claimers` processes claim and complete `--runs` runs of one sweep as fast as
+  they can, on a SQLite file and (with --postgres, or HIGOC_TEST_POSTGRES_URL) on a fresh
+  PostgreSQL schema. Every run must be claimed exactly once and end with one result.
+- kills: `--kills` trials; each starts a dispatcher subprocess on a 6-run sweep of fast
+  stand-in stages (tests/workers/worker_fakes.py) over one local Ray, kill -9s its process
+  group at a random moment (0-4 s after its first claim), then lets a second dispatcher
+  finish. Counted: runs lost (not succeeded)
+  and results duplicated (a run with more than one result). Both must be 0.
+- requests: schemathesis-generated requests from the service's own OpenAPI spec against the
+  real uvicorn (as tests/service/test_schemathesis.py, with more examples), plus the hostile
+  bodies of issue 14 (nesting 300 deep, lone surrogates, 64-bit integers). 5xx must be 0.
+
+The last line printed is one JSON object with the counts and times of each part.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import random
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from collections import Counter
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+WORKERS_TESTS = ROOT / "tests" / "workers"
+
+
+# -- claimers ------------------------------------------------------------------------------
+
+
+def _claimer(url: str, owner: str, out: Any, start: Any) -> None:
+    from service.queue import RunQueue, RunResult
+    from service.store import make_engine
+
+    queue = RunQueue(make_engine(url))
+    result = RunResult(1.0, 1.0, 0.0, 0.0, 1, [1.0])
+    claimed: list[int] = []
+    errors = 0
+    start.wait()
+    idle = 0
+    while idle < 20:
+        try:
+            got = queue.claim(owner, 300, limit=random.randint(1, 4))
+        except Exception:  # noqa: BLE001 - a locked database counts, then we go on
+            errors += 1
+            time.sleep(0.01)
+            continue
+        if not got:
+            idle += 1
+            time.sleep(0.02)
+            continue
+        idle = 0
+        for c in got:
+            claimed.append(c.id)
+            for _ in range(50):
+                try:
+                    assert queue.complete(c.id, owner, result, attempt=c.attempts)
+                    break
+                except AssertionError:
+                    raise
+                except Exception:  # noqa: BLE001
+                    errors += 1
+                    time.sleep(0.01)
+    out.put((owner, claimed, errors))
+
+
+def _fresh_pg(base: str) -> tuple[str, Any]:
+    from sqlalchemy import create_engine, text
+
+    schema = f"soak_{uuid.uuid4().hex[:10]}"
+    admin = create_engine(base)
+    with admin.begin() as conn:
+        conn.execute(text(f"CREATE SCHEMA {schema}"))
+    sep = "&" if "?" in base else "?"
+
+    def drop() -> None:
+        with admin.begin() as conn:
+            conn.execute(text(f"DROP SCHEMA {schema} CASCADE"))
+        admin.dispose()
+
+    return f"{base}{sep}options=-csearch_path%3D{schema}", drop
+
+
+def _add_runs(url: str, n: int) -> list[int]:
+    from service.records import create_sweep
+    from service.store import make_engine
+    from service.sweeps import expand
+
+    engine = make_engine(url)
+    cells = expand({"task": "roundabout", "preset": "smoke"}, {"seed": list(range(n))}, n)
+    _, ids, _ = create_sweep(engine, "soak", {"n": n, "uid": uuid.uuid4().hex}, cells, None, 3)
+    engine.dispose()
+    return list(ids)
+
+
+def _count_results(url: str, ids: list[int]) -> tuple[Counter[int], Counter[str]]:
+    from sqlalchemy import select
+    from sqlalchemy.orm import Session
+
+    from service.store import Result, Run, make_engine
+
+    engine = make_engine(url)
+    with Session(engine) as s:
+        per_run = Counter(s.scalars(select(Result.run_id).where(Result.run_id.in_(ids))))
+        statuses = Counter(s.scalars(select(Run.status).where(Run.id.in_(ids))))
+    engine.dispose()
+    return per_run, statuses
+
+
+def soak_claimers(url: str, runs: int, claimers: int) -> dict[str, Any]:
+    from service.store import upgrade
+
+    upgrade(url)
+    ids = _add_runs(url, runs)
+    ctx = mp.get_context("spawn")
+    out, start = ctx.Queue(), ctx.Event()
+    procs = [ctx.Process(target=_claimer, args=(url, f"soak-{i}-{uuid.uuid4().hex[:6]}", out, start))
+             for i in range(claimers)]
+    for p in procs:
+        p.start()
+    time.sleep(2.0)  # every process imported and connected before the race starts
+    t0 = time.monotonic()
+    start.set()
+    got = [out.get(timeout=600) for _ in procs]
+    wall = time.monotonic() - t0
+    for p in procs:
+        p.join(60)
+    claims = Counter(i for _, claimed, _ in got for i in claimed)
+    per_run, statuses = _count_results(url, ids)
+    return {
+        "runs": runs, "claimers": claimers, "wall_s": round(wall, 2),
+        "claimed_twice": sum(1 for i in ids if claims[i] > 1),
+        "never_claimed": sum(1 for i in ids if claims[i] == 0),
+        "results_per_run_max": max(per_run.values(), default=0),
+        "succeeded": statuses.get("succeeded", 0),
+        "db_errors_retried": sum(e for _, _, e in got),
+        "per_claimer": sorted(len(c) for _, c, _ in got),
+    }
+
+
+# -- kill -9 of the dispatcher -------------------------------------------------------------
+
+
+def _dispatcher(url: str, root: Path, log: str, ray_address: str, delay: str) -> subprocess.Popen[bytes]:
+    env = dict(os.environ)
+    env.update(
+        HIGOC_DATABASE_URL=url, HIGOC_ARTIFACTS=str(root / "artifacts"),
+        HIGOC_FAKE_MARKERS=str(root / "markers"), HIGOC_FAKE_DELAY=delay,
+        PYTHONPATH=os.pathsep.join([str(WORKERS_TESTS), str(ROOT)]), PYTHONUNBUFFERED="1",
+        RAY_ADDRESS=ray_address, RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0",
+    )
+    return subprocess.Popen(
+        [sys.executable, "-m", "workers.cli", "dispatcher", "--pipeline", "worker_fakes:fake_pipeline",
+         "--retry-base", "0.2", "--lease", "3"],
+        cwd=str(root), env=env, stdout=open(root / log, "wb"), stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
+
+
+def soak_kills(trials: int, seed: int = 0) -> dict[str, Any]:
+    from service.store import upgrade
+    from workers import ray_runtime
+
+    rng = random.Random(seed)
+    base = Path(tempfile.mkdtemp(prefix="hgsoak-", dir="/tmp"))
+    conn = ray_runtime.connect(num_cpus=2, temp_dir=base / "ray")
+    lost = duplicated = runs_total = 0
+    kill_at: list[float] = []
+    held_at_kill: list[int] = []
+    done_at_kill: list[int] = []
+    t_all = time.monotonic()
+    try:
+        for trial in range(trials):
+            root = base / f"t{trial}"
+            root.mkdir()
+            url = f"sqlite:///{root / 'higoc.db'}"
+            upgrade(url)
+            from service.records import create_sweep
+            from service.store import make_engine
+            from service.sweeps import expand
+
+            engine = make_engine(url)
+            cells = [c for h in (1, 3, 5) for s in (0, 1) for c in expand(
+                {"task": "roundabout", "preset": "smoke", "horizon": h, "seed": s + 10 * trial}, {}, 1)]
+            _, ids, _ = create_sweep(engine, f"kill-{trial}", {"trial": trial}, cells, None, 5)
+            engine.dispose()
+            ids = list(ids)
+            first = _dispatcher(url, root, "d1.log", conn.gcs_address, "0.5")
+            # a random moment of the sweep: after the first claim, before or after results
+            deadline = time.monotonic() + 120
+            while _count_results(url, ids)[1].get("running", 0) == 0 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            at = rng.uniform(0.0, 4.0)
+            time.sleep(at)
+            _, statuses = _count_results(url, ids)
+            os.killpg(first.pid, signal.SIGKILL)
+            first.wait(30)
+            kill_at.append(round(at, 2))
+            held_at_kill.append(statuses.get("running", 0))
+            done_at_kill.append(statuses.get("succeeded", 0))
+            second = _dispatcher(url, root, "d2.log", conn.gcs_address, "0.1")
+            deadline = time.monotonic() + 120
+            while time.monotonic() < deadline:
+                _, statuses = _count_results(url, ids)
+                if statuses.get("succeeded", 0) == len(ids):
+                    break
+                time.sleep(0.5)
+            second.send_signal(signal.SIGTERM)
+            try:
+                second.wait(30)
+            except subprocess.TimeoutExpired:
+                os.killpg(second.pid, signal.SIGKILL)
+            per_run, statuses = _count_results(url, ids)
+            runs_total += len(ids)
+            lost += len(ids) - statuses.get("succeeded", 0)
+            duplicated += sum(1 for i in ids if per_run[i] > 1)
+    finally:
+        ray_runtime.shutdown()
+    return {
+        "trials": trials, "runs": runs_total, "runs_lost": lost, "results_duplicated": duplicated,
+        "kill_after_first_claim_s": kill_at, "runs_running_at_kill": held_at_kill,
+        "runs_succeeded_at_kill": done_at_kill,
+        "wall_s": round(time.monotonic() - t_all, 1),
+    }
+
+
+# -- generated and hostile requests --------------------------------------------------------
+
+
+def soak_requests(requests: int) -> dict[str, Any]:
+    import socket
+    import threading
+
+    import httpx
+    import uvicorn
+
+    from service.app import create_app
+    from service.settings import Settings
+
+    token = "soak-token"
+    tmp = Path(tempfile.mkdtemp(prefix="hgreq-"))
+    settings = Settings(database_url=f"sqlite:///{tmp / 'higoc.db'}", artifacts=tmp / "artifacts", api_token=token)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = int(s.getsockname()[1])
+    server = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1", port=port, log_level="error"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    while not server.started:
+        time.sleep(0.05)
+    base = f"http://127.0.0.1:{port}"
+    statuses: Counter[int] = Counter()
+    failures: list[str] = []
+    t0 = time.monotonic()
+    try:
+        generated = _schemathesis_requests(base, token, requests, statuses, failures)
+        hostile = _hostile_requests(base, token, statuses, failures)
+    finally:
+        server.should_exit = True
+        thread.join(10)
+    return {
+        "generated": generated, "hostile": hostile,
+        "status_5xx": sum(n for code, n in statuses.items() if code >= 500),
+        "statuses": {str(k): v for k, v in sorted(statuses.items())},
+        "first_5xx": failures[:3], "wall_s": round(time.monotonic() - t0, 1),
+    }
+
+
+def _schemathesis_requests(base: str, token: str, requests: int, statuses: Counter[int],
+                           failures: list[str]) -> int:
+    import schemathesis
+    from hypothesis import HealthCheck, given, settings
+
+    from service.app import create_app
+    from service.settings import Settings
+
+    schema = schemathesis.openapi.from_dict(
+        create_app(Settings(database_url="sqlite:///:memory:", api_token=token)).openapi())
+    operations = [op.ok() for op in schema.get_all_operations()]
+    per_op = max(1, -(-requests * 13 // (10 * len(operations))))  # some operations give fewer
+    sent = 0
+    for op in operations:
+        @given(case=op.as_strategy())
+        @settings(max_examples=per_op, deadline=None, database=None, derandomize=True,
+                  suppress_health_check=list(HealthCheck))
+        def call(case: Any) -> None:
+            nonlocal sent
+            response = case.call(base_url=base, headers={"Authorization": f"Bearer {token}"}, timeout=30)
+            sent += 1
+            statuses[response.status_code] += 1
+            if response.status_code >= 500:
+                failures.append(f"{case.method} {case.formatted_path} -> {response.status_code}")
+
+        call()
+    return sent
+
+
+def _hostile_requests(base: str, token: str, statuses: Counter[int], failures: list[str]) -> int:
+    import httpx
+
+    def nest(depth: int) -> str:  # written out: json.dumps itself recurses too deep
+        return '{"a": ' * depth + "1" + "}" * depth
+
+    bodies: list[bytes] = []
+    for depth in (17, 64, 260, 300, 1000, 10_000):
+        bodies.append(f'{{"name": "deep", "base": {{"task": "roundabout", "x": {nest(depth)}}}, '
+                      f'"grid": {{"seed": [0]}}}}'.encode())
+        bodies.append(f'{{"name": "deep", "base": {{"task": "roundabout"}}, '
+                      f'"grid": {{"seed": [0], "label": [{nest(depth)}]}}}}'.encode())
+    for text in ('"\\ud800"', '"a\\udfffb"', '"\\u0000"'):
+        bodies.append(f'{{"name": {text}, "base": {{"task": "roundabout"}}, "grid": {{"seed": [0]}}}}'.encode())
+        bodies.append(f'{{"name": "s", "base": {{"task": "roundabout", "label": {text}}}, '
+                      f'"grid": {{"seed": [0]}}}}'.encode())
+    for big in (2**31, 2**53 - 1, 2**63, 2**64 + 1, -(2**63) - 1, 10**400):
+        bodies.append(f'{{"name": "big", "base": {{"task": "roundabout"}}, "grid": {{"policy.steps": [{big}]}}}}'.encode())
+        bodies.append(f'{{"name": "big", "base": {{"task": "roundabout", "seed": {big}}}, "grid": {{}}}}'.encode())
+    sent = 0
+    headers = {"Authorization": f"Bearer {token}", "Content-Type": "application/json"}
+    with httpx.Client(base_url=base, timeout=30) as c:
+        for body in bodies:
+            r = c.post("/api/v1/sweeps", content=body, headers=headers)
+            sent += 1
+            statuses[r.status_code] += 1
+            if r.status_code >= 500:
+                failures.append(f"POST /sweeps {body[:80]!r} -> {r.status_code}")
+        for big in (2**31, 2**63, 10**30):
+            for path in (f"/api/v1/runs/{big}", f"/api/v1/sweeps/{big}", f"/api/v1/runs?sweep_id={big}",
+                         f"/api/v1/runs?offset={big}"):
+                r = c.get(path, headers=headers)
+                sent += 1
+                statuses[r.status_code] += 1
+                if r.status_code >= 500:
+                    failures.append(f"GET {path} -> {r.status_code}")
+    return sent
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--small", action="store_true", help="100 runs, 4 claimers, 3 kills, 200 requests")
+    ap.add_argument("--parts", default="claimers,kills,requests")
+    ap.add_argument("--postgres", default=os.environ.get("HIGOC_TEST_POSTGRES_URL"))
+    ap.add_argument("--runs", type=int, default=500)
+    ap.add_argument("--claimers", type=int, default=8)
+    ap.add_argument("--kills", type=int, default=20)
+    ap.add_argument("--requests", type=int, default=1000)
+    args = ap.parse_args(argv)
+    if args.small:
+        args.runs, args.claimers, args.kills, args.requests = 100, 4, 3, 200
+    parts = set(args.parts.split(","))
+    out: dict[str, Any] = {}
+    if "claimers" in parts:
+        tmp = Path(tempfile.mkdtemp(prefix="hgclaim-"))
+        out["claimers_sqlite"] = soak_claimers(f"sqlite:///{tmp / 'higoc.db'}", args.runs, args.claimers)
+        if args.postgres:
+            url, drop = _fresh_pg(args.postgres)
+            try:
+                out["claimers_postgresql"] = soak_claimers(url, args.runs, args.claimers)
+            finally:
+                drop()
+        else:
+            out["claimers_postgresql"] = "not run: no --postgres URL (HIGOC_TEST_POSTGRES_URL)"
+    if "kills" in parts:
+        out["kills"] = soak_kills(args.kills)
+    if "requests" in parts:
+        out["requests"] = soak_requests(args.requests)
+    print(json.dumps(out))
+    return out
+
+
+if __name__ == "__main__":
+    main()
