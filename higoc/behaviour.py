@@ -67,6 +67,8 @@ QUALITIES: tuple[str, ...] = ("expert", "medium", "random")
 # (mean return, collision rate, success rate) over 50 episodes: the table above, as data
 MEASURED: dict[str, dict[str, tuple[float, float, float]]] = {
     "roundabout": {"expert": (92.04, 0.08, 0.62), "medium": (75.43, 0.36, 0.42), "random": (17.16, 0.98, 0.00)},
+    # the same scene, seeds and behaviour policies: the same episodes as "roundabout"
+    "roundabout-lane": {"expert": (92.04, 0.08, 0.62), "medium": (75.43, 0.36, 0.42), "random": (17.16, 0.98, 0.00)},
     "intersection": {"expert": (113.48, 0.04, 0.80), "medium": (73.97, 0.30, 0.54), "random": (9.19, 1.00, 0.00)},
     "pointmaze-umaze": {"expert": (-119.52, 0.0, 1.0), "medium": (-139.54, 0.0, 1.0), "random": (-300.0, 0.0, 0.0)},
     "pointmaze-medium": {"expert": (-194.32, 0.0, 1.0), "medium": (-246.64, 0.0, 1.0), "random": (-600.0, 0.0, 0.0)},
@@ -134,7 +136,7 @@ class ShadowIDMAgent(_Noisy):
         self.target_speed = target_speed
         self.times = np.arange(0.25, horizon_s + 1e-9, 0.25)
         self.shadow: Any = None  # highway_env IDMVehicle, built at each reset
-        self.destination = "nxs" if task.info.name == "roundabout" else "o2"
+        self.destination = "nxs" if task.info.scene == "roundabout" else "o2"
 
     def reset(self, obs: np.ndarray) -> None:
         from highway_env.vehicle.behavior import IDMVehicle
@@ -167,7 +169,7 @@ class ShadowIDMAgent(_Noisy):
             shadow.act()
             acc = float(shadow.action["acceleration"])
             steer = float(shadow.action["steering"])
-            committed = self.task.info.name == "intersection" and ego.lane_index[0][:2] in ("ir", "il")
+            committed = self.task.info.scene == "intersection" and ego.lane_index[0][:2] in ("ir", "il")
             # inside the crossing box (or past it) stopping only blocks it: commit, and leave
             # leaders to IDM; the gap is accepted or refused before the stop line
             if not committed and self._conflict(shadow, road.vehicles, idx):
@@ -286,10 +288,10 @@ def make_behaviour(task: Task, quality: str, seed: int) -> ShadowIDMAgent | Maze
         return RandomAgent(task.info.act_dim, rng)
     if isinstance(task, DrivingTask):
         # the crossing box is ~28 m from the stop line: a gap must last that long
-        horizon = 5.0 if task.info.name == "intersection" else 3.0
+        horizon = 5.0 if task.info.scene == "intersection" else 3.0
         if quality == "expert":
             return ShadowIDMAgent(task, rng, horizon_s=horizon)
-        if task.info.name == "intersection":
+        if task.info.scene == "intersection":
             # careless there means lucky as often as not (the expert loses time waiting for
             # gaps): the medium driver hesitates instead (brakes on a quarter of its steps)
             return ShadowIDMAgent(

@@ -28,6 +28,7 @@ TaskKind = Literal["driving", "maze"]
 
 TASKS: dict[str, TaskKind] = {
     "roundabout": "driving",
+    "roundabout-lane": "driving",  # the roundabout with the ego's lane-relative features
     "intersection": "driving",
     "pointmaze-umaze": "maze",
     "pointmaze-medium": "maze",

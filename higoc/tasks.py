@@ -75,6 +75,12 @@ class TaskInfo:
     step_period_s: float  # seconds of simulated time per env step
     max_episode_steps: int
     distance_weights: tuple[float, ...]  # len obs_dim; d(s, g) = ||w * (s - g)||_2
+    scene: str = ""  # the simulator scene it runs (a variant shares its scene); "" = name
+    lane_features: bool = False  # the ego's lane-relative features appended (LANE_FEATURES)
+
+    def __post_init__(self) -> None:
+        if not self.scene:
+            object.__setattr__(self, "scene", self.name)
 
 
 @dataclass
@@ -98,16 +104,23 @@ class TaskError(ValueError):
 
 _DRIVING_FEATURES = ("presence", "x", "y", "vx", "vy", "cos_h", "sin_h")
 _N_FEAT = len(_DRIVING_FEATURES)
+# appended after the vehicle rows by the "-lane" variants: the ego's lateral offset from its
+# lane's centre (by the lane's half width, clipped to [-2, 2]), the sine of its heading
+# against the lane's, and the sine of the lane's heading 10 m ahead against the ego's (the
+# bend to come). In the plain scenes a policy must infer all three from x, y scaled by 100 m.
+LANE_FEATURES = ("lat_off", "sin_heading_off", "sin_bend_10m")
+_LANE_AHEAD_M = 10.0
 _ROUNDABOUT_VEHICLES = 5
 _INTERSECTION_VEHICLES = 8
 _POLICY_HZ = 10
 
 
-def _driving_weights(vehicles: int, speed_range: float) -> tuple[float, ...]:
+def _driving_weights(vehicles: int, speed_range: float, extra: int = 0) -> tuple[float, ...]:
     """Weights on the ego row's x, y (normalised by 100 m) and vx, vy (by ``speed_range``)
     such that d = 1 means 10 m off in position or 5 m/s off in velocity: the same order as
-    the per-step env reward (0..1), so beta = 1 weighs goal reaching and driving alike."""
-    w = np.zeros(vehicles * _N_FEAT)
+    the per-step env reward (0..1), so beta = 1 weighs goal reaching and driving alike.
+    ``extra`` appended features (LANE_FEATURES) weigh 0."""
+    w = np.zeros(vehicles * _N_FEAT + extra)
     w[1:3] = 100.0 / 10.0
     w[3:5] = speed_range / 5.0
     return tuple(float(v) for v in w)
@@ -138,6 +151,14 @@ _INFOS: dict[str, TaskInfo] = {
         name="roundabout", kind="driving", obs_dim=_ROUNDABOUT_VEHICLES * _N_FEAT, act_dim=2,
         step_period_s=1.0 / _POLICY_HZ, max_episode_steps=11 * _POLICY_HZ,
         distance_weights=_driving_weights(_ROUNDABOUT_VEHICLES, 15.0),
+    ),
+    # the same scene, episodes and behaviour policies as "roundabout", with LANE_FEATURES
+    "roundabout-lane": TaskInfo(
+        name="roundabout-lane", kind="driving",
+        obs_dim=_ROUNDABOUT_VEHICLES * _N_FEAT + len(LANE_FEATURES), act_dim=2,
+        step_period_s=1.0 / _POLICY_HZ, max_episode_steps=11 * _POLICY_HZ,
+        distance_weights=_driving_weights(_ROUNDABOUT_VEHICLES, 15.0, len(LANE_FEATURES)),
+        scene="roundabout", lane_features=True,
     ),
     "intersection": TaskInfo(
         name="intersection", kind="driving", obs_dim=_INTERSECTION_VEHICLES * _N_FEAT,
@@ -383,6 +404,20 @@ def observation_impl(choice: str | None = None) -> str:
     return impl
 
 
+def lane_features(ego: Any) -> np.ndarray:
+    """LANE_FEATURES of the ego against its current lane (highway-env's closest lane by
+    position and heading, as its on-road test uses)."""
+    lane = ego.lane
+    longitudinal, lateral = lane.local_coordinates(ego.position)
+    half_width = lane.width_at(longitudinal) / 2.0
+    heading_off = ego.heading - lane.heading_at(longitudinal)
+    bend = lane.heading_at(longitudinal + _LANE_AHEAD_M) - ego.heading
+    return np.array(
+        [np.clip(lateral / half_width, -2.0, 2.0), math.sin(heading_off), math.sin(bend)],
+        dtype=np.float32,
+    )
+
+
 class DrivingTask(Task):
     """A highway-env scene behind the Task interface (``env`` is the raw highway-env env)."""
 
@@ -390,7 +425,7 @@ class DrivingTask(Task):
         super().__init__(task_info(name))
         self.observation = observation_impl(observation)
         classes = _highway_classes()
-        self.env = classes[name](config=_driving_config(name, self.observation))
+        self.env = classes[self.info.scene](config=_driving_config(self.info.scene, self.observation))
         self.env.unwrapped.enable_auto_render = False
         self._stayed_on_road = True
 
@@ -426,21 +461,23 @@ class DrivingTask(Task):
 
     def _arrived(self) -> bool:
         """The intersection's ego has arrived (sticky; higoc's IntersectionDense)."""
-        return self.info.name == "intersection" and bool(getattr(self.env, "arrived", False))
+        return self.info.scene == "intersection" and bool(getattr(self.env, "arrived", False))
 
     def _success(self) -> bool:
         ego = self.env.vehicle
         if ego.crashed:
             return False
-        if self.info.name == "roundabout":
+        if self.info.scene == "roundabout":
             # on the exit branch, having stayed on the road all along (random driving can
             # cross the roundabout's centre off-road and land near the exit)
             return self._stayed_on_road and ego.lane_index[0] in ("nx", "nxs")
         return bool(self.env.has_arrived(ego))
 
-    @staticmethod
-    def _flat(obs: np.ndarray) -> np.ndarray:
-        return np.asarray(obs, dtype=np.float32).reshape(-1)  # (vehicles * features,)
+    def _flat(self, obs: np.ndarray) -> np.ndarray:
+        flat = np.asarray(obs, dtype=np.float32).reshape(-1)  # (vehicles * features,)
+        if not self.info.lane_features:
+            return flat
+        return np.concatenate([flat, lane_features(self.env.vehicle)])
 
     def close(self) -> None:
         self.env.close()

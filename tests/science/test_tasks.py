@@ -140,3 +140,40 @@ def test_driving_on_after_arriving_at_the_intersection_is_not_leaving_the_road()
         assert t == task.info.max_episode_steps - 1
     finally:
         task.close()
+
+
+def test_the_lane_variant_is_the_same_roundabout_with_the_egos_lane_features() -> None:
+    # same scene, same seeds, same behaviour: identical episodes, three features more
+    from higoc.behaviour import make_behaviour
+    from higoc.tasks import LANE_FEATURES
+
+    plain, lane = make_task("roundabout"), make_task("roundabout-lane")
+    assert lane.info.obs_dim == plain.info.obs_dim + len(LANE_FEATURES)
+    assert lane.info.distance_weights[: plain.info.obs_dim] == plain.info.distance_weights
+    assert lane.info.distance_weights[plain.info.obs_dim:] == (0.0,) * len(LANE_FEATURES)
+    try:
+        pa, pb = make_behaviour(plain, "medium", 3), make_behaviour(lane, "medium", 3)
+        oa, ob = plain.reset(11), lane.reset(11)
+        pa.reset(oa)
+        pb.reset(ob)
+        extra = []
+        while True:
+            assert np.array_equal(oa, ob[: plain.info.obs_dim])
+            act = np.asarray(pa.act(oa), dtype=np.float32)
+            assert np.array_equal(act, np.asarray(pb.act(ob), dtype=np.float32))
+            sa, sb = plain.step(act), lane.step(act)
+            assert (sa.reward, sa.terminated, sa.truncated) == (sb.reward, sb.terminated, sb.truncated)
+            oa, ob = sa.obs, sb.obs
+            extra.append(ob[plain.info.obs_dim:])
+            if sa.terminated or sa.truncated:
+                break
+        extra_a = np.array(extra)
+        assert len(extra_a) > 20
+        assert np.all(np.abs(extra_a[:, 0]) <= 2.0) and np.all(np.abs(extra_a[:, 1:]) <= 1.0)
+        # a lane-following driver keeps near its lane's centre and heading most of the time
+        assert np.median(np.abs(extra_a[:, 0])) < 0.6 and np.median(np.abs(extra_a[:, 1])) < 0.2
+        # and the bend ahead is not always zero: the features carry the road's shape
+        assert np.abs(extra_a[:, 2]).max() > 0.1
+    finally:
+        plain.close()
+        lane.close()
