@@ -64,8 +64,19 @@ def episode_scores(run: dict[str, Any], cache: dict[str, tuple[float, float]]) -
     return [100.0 * (r - rr) / (er - rr) for r in run["result"]["returns"]]
 
 
+def _field(run: dict[str, Any], name: str) -> Any:
+    """A run's field: a top-level column (label, task, horizon, ...) or a dotted config path
+    (policy.cql_alpha, data.episodes)."""
+    if name in run:
+        return run[name]
+    value: Any = run.get("config", {})
+    for part in name.split("."):
+        value = value.get(part) if isinstance(value, dict) else None
+    return value
+
+
 def _matches(run: dict[str, Any], flt: dict[str, Any]) -> bool:
-    return all(run.get(k) == v for k, v in flt.items())
+    return all(_field(run, k) == v for k, v in flt.items())
 
 
 def cells(runs: list[dict[str, Any]], cache: dict[str, tuple[float, float]]) -> dict[tuple[Any, ...], dict[int, list[float]]]:
