@@ -29,6 +29,7 @@ import torch
 def rollout(agent: Any, task: Any, episodes: int, seed: int) -> dict[str, float | None]:
     """Mean return, length, collision and success rates, off-road steps and speed."""
     from higoc.evaluation import episode_seed
+    from higoc.tasks import OFF_ROAD_MARGIN
 
     rows = []
     for i in range(episodes):
@@ -45,8 +46,14 @@ def rollout(agent: Any, task: Any, episodes: int, seed: int) -> dict[str, float 
             if step.terminated or step.truncated:
                 break
         hit = bool(step.crashed and ego.crashed)  # a vehicle; otherwise the road was left
+        left = bool(step.crashed and not hit)
+        # a real departure has no lane of the whole network within the margin of the ego
+        near_a_lane = left and any(
+            lane.on_lane(ego.position, margin=OFF_ROAD_MARGIN)
+            for tos in task.env.road.network.graph.values() for lanes in tos.values() for lane in lanes
+        )
         rows.append((ret, len(speeds), step.crashed, step.success, off, float(np.mean(speeds)),
-                     hit, bool(step.crashed and not hit)))
+                     hit, left, near_a_lane))
     a = np.asarray(rows, dtype=np.float64)
 
     def mean_step(col: int) -> float | None:
@@ -57,6 +64,7 @@ def rollout(agent: Any, task: Any, episodes: int, seed: int) -> dict[str, float 
             "length": float(a[:, 1].mean()), "collision_rate": float(a[:, 2].mean()),
             "vehicle_collision_rate": float(a[:, 6].mean()), "off_road_rate": float(a[:, 7].mean()),
             "vehicle_collision_step": mean_step(6), "off_road_step": mean_step(7),
+            "off_road_ends_near_another_lane": int(a[:, 8].sum()),
             "success_rate": float(a[:, 3].mean()), "offroad_steps": float(a[:, 4].mean()),
             "speed": float(a[:, 5].mean()), "episodes": episodes}
 
