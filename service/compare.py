@@ -6,6 +6,10 @@ A seed's score is the mean of its episodes. Two variants are paired by seed (sam
 initial weights, same evaluation episodes), so the difference is taken seed by seed. The
 interval resamples seeds with replacement and, within each drawn seed, its episodes with
 replacement (the two levels of noise of an offline-RL result: training and evaluation).
+
+From run-level scores (one metric per run, what the store keeps): the same paired difference
+over seeds, the interquartile mean with rliable's stratified bootstrap (Agarwal et al. 2021,
+"Deep RL at the edge of the statistical precipice"), and a bootstrap interval of a cell's mean.
 """
 
 from __future__ import annotations
@@ -79,3 +83,97 @@ def episode_standard_error(cell: Episodes) -> float:
         raise ValueError("cell: no episodes")
     var = sum((x.var(ddof=1) if x.size > 1 else 0.0) / x.size for x in seeds)
     return math.sqrt(var) / len(seeds)
+
+
+# -- run-level statistics (one score per run): what the API, the CLI and the dashboard give --
+
+
+@dataclass(frozen=True)
+class Interval:
+    """A point estimate and its percentile bootstrap interval at ``level``."""
+
+    point: float
+    low: float | None  # None when there is nothing to resample (a single run)
+    high: float | None
+    n: int
+    level: float
+
+
+def _percentile(draws: np.ndarray, level: float) -> tuple[float, float]:
+    tail = (1.0 - level) / 2.0
+    low, high = np.quantile(draws, [tail, 1.0 - tail])
+    return float(low), float(high)
+
+
+def paired_seed_difference(a: Mapping[int, float], b: Mapping[int, float], reps: int = 10_000,
+                           seed: int = 0, level: float = 0.95) -> PairedDifference:
+    """a - b over the seeds both have, from one score per seed and side (a run's metric):
+    the mean of the per-seed differences, a percentile bootstrap interval that resamples
+    seeds with replacement, and P(improvement) = share of seeds where a beats b. The same
+    as ``paired_difference`` with one episode per seed, vectorised."""
+    common = sorted(set(a) & set(b))
+    if not common:
+        raise ValueError("a and b: no seed in common to pair")
+    per_seed = np.array([float(a[s]) - float(b[s]) for s in common])  # (seeds,)
+    n = per_seed.size
+    rng = np.random.default_rng(seed)
+    draws = per_seed[rng.integers(0, n, size=(reps, n))].mean(axis=1)  # (reps,)
+    low, high = _percentile(draws, level)
+    return PairedDifference(
+        mean=float(per_seed.mean()), low=low, high=high, seeds=n,
+        per_seed=tuple(float(d) for d in per_seed), prob_improvement=float(np.mean(per_seed > 0)),
+    )
+
+
+def _trimmed_mean_sorted(x: np.ndarray) -> np.ndarray:
+    """IQM along the last axis of an already sorted array: drop int(n/4) from each end, as
+    scipy.stats.trim_mean(x, 0.25) (rliable's IQM)."""
+    n = x.shape[-1]
+    k = int(0.25 * n)
+    return np.asarray(x[..., k:n - k].mean(axis=-1))
+
+
+def iqm(scores: Sequence[float]) -> float:
+    """Interquartile mean (Agarwal et al. 2021, rliable): the mean of the middle 50 % of the
+    scores, int(n/4) dropped from each end of the sorted scores (all kept below 4)."""
+    x = np.sort(np.asarray(scores, dtype=np.float64))
+    if x.size == 0:
+        raise ValueError("scores: empty")
+    return float(_trimmed_mean_sorted(x))
+
+
+def stratified_bootstrap_iqm(strata: Sequence[Sequence[float]], reps: int = 10_000, seed: int = 0,
+                             level: float = 0.95) -> Interval:
+    """IQM over all runs of all strata (tasks, or cells: runs that differ only by seed) with
+    rliable's stratified bootstrap: each draw resamples the runs of every stratum with
+    replacement, within that stratum, so each stratum keeps its size; the interval is the
+    percentile interval of the draws' IQMs."""
+    groups = [np.asarray(s, dtype=np.float64) for s in strata if len(s) > 0]
+    if not groups:
+        raise ValueError("strata: no scores")
+    point = iqm(np.concatenate(groups).tolist())
+    total = sum(g.size for g in groups)
+    if all(g.size == 1 for g in groups):
+        return Interval(point, None, None, total, level)
+    rng = np.random.default_rng(seed)
+    draws = np.concatenate(
+        [g[rng.integers(0, g.size, size=(reps, g.size))] for g in groups], axis=1
+    )  # (reps, total runs)
+    draws.sort(axis=1)
+    low, high = _percentile(_trimmed_mean_sorted(draws), level)
+    return Interval(point, low, high, total, level)
+
+
+def bootstrap_mean(values: Sequence[float], reps: int = 2_000, seed: int = 0,
+                   level: float = 0.95) -> Interval:
+    """The mean over seeds and its percentile bootstrap interval (seeds resampled with
+    replacement); no interval for a single seed."""
+    x = np.asarray(values, dtype=np.float64)
+    if x.size == 0:
+        raise ValueError("values: empty")
+    if x.size == 1:
+        return Interval(float(x[0]), None, None, 1, level)
+    rng = np.random.default_rng(seed)
+    draws = x[rng.integers(0, x.size, size=(reps, x.size))].mean(axis=1)  # (reps,)
+    low, high = _percentile(draws, level)
+    return Interval(float(x.mean()), low, high, int(x.size), level)

@@ -346,6 +346,33 @@ class RunQueue:
             n = _cas(s, run_id, owner, status="cancelled", lease_expires_at=None, finished_at=now)
         return n == 1
 
+    def cancel_sweep(self, sweep_id: int) -> tuple[list[int], list[int]]:
+        """Cancel what of a sweep has not finished: queued runs become cancelled at once,
+        running ones get the cancel flag for their dispatcher (as ``request_cancel``);
+        finished runs are left as they are. Returns (cancelled ids, flagged ids)."""
+        now = utcnow()
+        with self._tx() as s:
+            rows = list(s.execute(
+                select(Run.id, Run.status)
+                .where(Run.sweep_id == sweep_id, Run.status.in_(("queued", "running")))
+                .order_by(Run.id).with_for_update()
+            ).tuples())
+            queued = [rid for rid, st in rows if st == "queued"]
+            running = [rid for rid, st in rows if st == "running"]
+            if queued:
+                s.execute(
+                    update(Run).where(Run.sweep_id == sweep_id, Run.status == "queued")
+                    .values(status="cancelled", finished_at=now, cancel_requested=True)
+                    .execution_options(synchronize_session=False)
+                )
+            if running:
+                s.execute(
+                    update(Run).where(Run.sweep_id == sweep_id, Run.status == "running")
+                    .values(cancel_requested=True)
+                    .execution_options(synchronize_session=False)
+                )
+        return queued, running
+
     def requeue_sweep(self, sweep_id: int) -> list[int]:
         """Failed and cancelled runs of a sweep back to queued with fresh attempts; succeeded,
         queued and running runs are left alone. Returns the requeued ids."""

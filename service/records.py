@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from datetime import datetime
 from typing import Any, cast
 
@@ -27,6 +27,7 @@ from service.store import (
     write_engine,
 )
 from service.sweeps import Cell
+from service.tables import TABLE_FIELDS, config_value
 
 
 def request_hash(request: Mapping[str, Any]) -> str:
@@ -173,14 +174,17 @@ def run_detail(engine: Engine, run_id: int) -> dict[str, Any]:
         ):
             curve.setdefault(name, []).append([step, value])
         used = list(s.execute(
-            select(Artifact.kind, Artifact.key).join(ArtifactUse, ArtifactUse.artifact_id == Artifact.id)
+            select(Artifact.kind, Artifact.key, Artifact.built_by_run_id)
+            .join(ArtifactUse, ArtifactUse.artifact_id == Artifact.id)
             .where(ArtifactUse.run_id == run_id).order_by(Artifact.kind)
         ).tuples())
         return {
             **_run_brief(run), "config": run.config, "lease_owner": run.lease_owner,
             "lease_expires_at": run.lease_expires_at, "run_after": run.run_after,
             "result": _result_dict(res), "curve": curve,
-            "artifacts": [{"kind": k, "key": key} for k, key in used],
+            # reused: built by another run (of this sweep or an earlier one), not this one
+            "artifacts": [{"kind": k, "key": key, "built_by_run_id": by, "reused": by != run_id}
+                          for k, key, by in used],
         }
 
 
@@ -190,37 +194,121 @@ def sweep_exists(engine: Engine, sweep_id: int) -> None:
             raise NotFound("sweep", sweep_id)
 
 
-def table_rows(engine: Engine, sweep_id: int, metric: str) -> list[dict[str, Any]]:
-    """One mapping per run of the sweep: its config columns and ``metric`` (None unless the
-    run succeeded with a result)."""
+def table_rows(
+    engine: Engine, sweep_id: int, metric: str, fields: Sequence[str] = ()
+) -> list[dict[str, Any]]:
+    """One mapping per run of the sweep: its config columns, ``fields`` that are not columns
+    (read from the stored config; dotted ones from inside a group), ``id``, ``group_key`` and
+    ``metric`` (None unless the run succeeded with a result)."""
     sweep_exists(engine, sweep_id)
     cols = [getattr(Run, c) for c in RUN_CONFIG_COLUMNS]
+    from_config = [f for f in fields if f not in RUN_CONFIG_COLUMNS]
+    extra = [Run.config] if from_config else []
     with Session(engine) as s:
         rows = s.execute(
-            select(*cols, getattr(Result, metric).label("_metric"), Run.status)
+            select(Run.id, Run.group_key, *cols, *extra, getattr(Result, metric).label("_metric"), Run.status)
             .outerjoin(Result, Result.run_id == Run.id)
             .where(Run.sweep_id == sweep_id).order_by(Run.id)
         ).all()
     out = []
     for r in rows:
         d = {c: getattr(r, c) for c in RUN_CONFIG_COLUMNS}
+        for f in from_config:
+            d[f] = config_value(r.config, f)
+        d["id"] = r.id
+        d["group_key"] = r.group_key
         d[metric] = r._metric if r.status == "succeeded" else None
         out.append(d)
     return out
 
 
-def queue_stats(engine: Engine) -> dict[str, Any]:
+def metric_names(engine: Engine, sweep_id: int) -> list[str]:
+    """The learning-curve names the sweep's runs logged, sorted."""
+    with Session(engine) as s:
+        return sorted(s.scalars(
+            select(MetricRow.name).join(Run, Run.id == MetricRow.run_id)
+            .where(Run.sweep_id == sweep_id).distinct()
+        ))
+
+
+def curve_points(engine: Engine, sweep_id: int, name: str) -> dict[int, list[tuple[int, float]]]:
+    """run id -> its (step, value) points of curve ``name``, in step order."""
+    out: dict[int, list[tuple[int, float]]] = {}
+    with Session(engine) as s:
+        for run_id, step, value in s.execute(
+            select(MetricRow.run_id, MetricRow.step, MetricRow.value)
+            .join(Run, Run.id == MetricRow.run_id)
+            .where(Run.sweep_id == sweep_id, MetricRow.name == name)
+            .order_by(MetricRow.run_id, MetricRow.step, MetricRow.id)
+        ):
+            out.setdefault(int(run_id), []).append((int(step), float(value)))
+    return out
+
+
+RESULT_METRICS: tuple[str, ...] = ("normalized_score", "mean_return", "collision_rate", "success_rate", "episodes")
+
+
+def export_rows(engine: Engine, sweep_id: int) -> list[dict[str, Any]]:
+    """One flat mapping per run of the sweep: id, status, attempts, error, every config field
+    (groups flattened with dots), the result's metrics and the last value of each learning
+    curve (``final:<name>``). Missing values are None."""
+    sweep_exists(engine, sweep_id)
+    with Session(engine) as s:
+        runs = s.execute(
+            select(Run.id, Run.status, Run.attempts, Run.error, Run.config,
+                   *[getattr(Result, m) for m in RESULT_METRICS])
+            .outerjoin(Result, Result.run_id == Run.id)
+            .where(Run.sweep_id == sweep_id).order_by(Run.id)
+        ).all()
+        last_step = (
+            select(MetricRow.run_id, MetricRow.name, func.max(MetricRow.step).label("step"))
+            .join(Run, Run.id == MetricRow.run_id).where(Run.sweep_id == sweep_id)
+            .group_by(MetricRow.run_id, MetricRow.name).subquery()
+        )
+        finals: dict[int, dict[str, float]] = {}
+        for run_id, name, value in s.execute(
+            select(MetricRow.run_id, MetricRow.name, MetricRow.value)
+            .join(last_step, (last_step.c.run_id == MetricRow.run_id) & (last_step.c.name == MetricRow.name)
+                  & (last_step.c.step == MetricRow.step))
+            .order_by(MetricRow.id)
+        ):
+            finals.setdefault(int(run_id), {})[f"final:{name}"] = float(value)  # the last write wins
+    out = []
+    for r in runs:
+        row: dict[str, Any] = {"run_id": r.id, "status": r.status, "attempts": r.attempts, "error": r.error}
+        row.update({f: config_value(r.config, f) for f in TABLE_FIELDS})
+        row.update({m: getattr(r, m) for m in RESULT_METRICS})
+        row.update(finals.get(r.id, {}))
+        out.append(row)
+    return out
+
+
+def queue_stats(engine: Engine, leases_shown: int = 100) -> dict[str, Any]:
+    """Counts by status, the oldest queued run's age, and the leases held (running runs,
+    soonest expiry first; at most ``leases_shown`` of them listed)."""
     now = utcnow()
     with Session(engine) as s:
         counts = _status_counts(s)
-        oldest: datetime | None = s.scalar(
-            select(func.min(Run.created_at)).where(Run.status == "queued")
-        )
+        oldest_row = s.execute(
+            select(Run.id, Run.created_at).where(Run.status == "queued").order_by(Run.created_at, Run.id).limit(1)
+        ).first()
+        leases = [
+            {"run_id": rid, "sweep_id": sid, "owner": owner, "expires_at": exp, "attempts": att,
+             "cancel_requested": cr}
+            for rid, sid, owner, exp, att, cr in s.execute(
+                select(Run.id, Run.sweep_id, Run.lease_owner, Run.lease_expires_at, Run.attempts,
+                       Run.cancel_requested)
+                .where(Run.status == "running").order_by(Run.lease_expires_at, Run.id).limit(leases_shown)
+            )
+        ]
+    oldest: datetime | None = None if oldest_row is None else oldest_row[1]
     if oldest is not None and oldest.tzinfo is None:
         oldest = oldest.replace(tzinfo=now.tzinfo)
     return {
         "counts": counts,
         "oldest_queued_age_s": None if oldest is None else max((now - oldest).total_seconds(), 0.0),
+        "oldest_queued_run_id": None if oldest_row is None else oldest_row[0],
+        "leases_held": counts["running"], "leases": leases,
     }
 
 

@@ -143,6 +143,8 @@ class ResultOut(BaseModel):
 class ArtifactRef(BaseModel):
     kind: str
     key: str
+    built_by_run_id: int | None
+    reused: bool = Field(description="built by another run and reused by this one")
 
 
 class RunDetail(RunBrief):
@@ -168,6 +170,12 @@ class RetryOut(BaseModel):
     requeued: list[int]
 
 
+class SweepCancelOut(BaseModel):
+    sweep_id: int
+    cancelled: list[int] = Field(description="queued runs, cancelled at once")
+    flagged: list[int] = Field(description="running runs, flagged for their dispatcher to stop")
+
+
 class CellOut(BaseModel):
     mean: float
     std: float | None = Field(description="sample std (ddof=1); null when n = 1")
@@ -182,6 +190,71 @@ class TableOut(BaseModel):
     col_values: list[list[Scalar]]
     cells: list[list[CellOut | None]]
     std: str
+    interval: Literal["std", "ci"] = "std"
+    intervals: list[list[tuple[float, float] | None]] | None = Field(
+        None, description="with interval=ci: [low, high], the 95 % percentile bootstrap interval of "
+        "each cell's mean over seeds (null for n = 1 and for missing cells)",
+    )
+
+
+class CurveGroup(BaseModel):
+    key: list[Scalar]
+    label: str
+    runs: int
+    steps: list[int]
+    mean: list[float]
+    std: list[float | None] = Field(description="sample std over seeds (ddof=1) at each step; null when n = 1")
+    n: list[int]
+
+
+class CurvesOut(BaseModel):
+    metric: str | None = Field(description="the curve shown; null when the sweep logged none")
+    group_by: list[str]
+    names: list[str] = Field(description="every curve the sweep's runs logged")
+    groups: list[CurveGroup]
+
+
+class IqmOut(BaseModel):
+    value: str
+    iqm: float = Field(description="interquartile mean over the side's runs (rliable)")
+    low: float | None = Field(description="stratified bootstrap interval; null with one run per stratum")
+    high: float | None
+    runs: int
+    strata: int = Field(description="cells (runs that differ only by seed) resampled within")
+    mean: float
+
+
+class SeedDifference(BaseModel):
+    seed: int
+    difference: float
+
+
+class DifferenceOut(BaseModel):
+    mean: float = Field(description="mean over common seeds of a - b")
+    low: float
+    high: float
+    seeds: int
+    per_seed: list[SeedDifference]
+    prob_improvement: float = Field(description="share of common seeds where a beats b")
+    verdict: Literal["holds", "does not hold", "cannot tell"]
+
+
+class CompareOut(BaseModel):
+    field: str
+    metric: str
+    level: float
+    reps: int
+    a: IqmOut
+    b: IqmOut
+    difference: DifferenceOut
+
+
+class IqmPage(BaseModel):
+    field: str
+    metric: str
+    level: float
+    reps: int
+    items: list[IqmOut]
 
 
 class ArtifactOut(BaseModel):
@@ -202,9 +275,21 @@ class ArtifactPage(BaseModel):
     offset: int
 
 
+class LeaseOut(BaseModel):
+    run_id: int
+    sweep_id: int | None
+    owner: str | None
+    expires_at: datetime | None
+    attempts: int
+    cancel_requested: bool
+
+
 class QueueOut(BaseModel):
     counts: StatusCounts
     oldest_queued_age_s: float | None
+    oldest_queued_run_id: int | None
+    leases_held: int
+    leases: list[LeaseOut] = Field(description="running runs' leases, soonest expiry first (100 at most)")
 
 
 class Health(BaseModel):

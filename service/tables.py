@@ -4,7 +4,11 @@ Each cell is mean ± one sample standard deviation (ddof = 1, as the paper's err
 n, over the succeeded runs whose row and column fields match. With n = 1 the std is undefined
 and reported as missing (null / empty / "-"), never 0. Cells without any result are missing,
 never zero. Pure: takes rows of (config fields, metric value), renders JSON, CSV, Markdown or
-LaTeX (booktabs).
+LaTeX (booktabs). With ``interval="ci"`` each cell also gets a 95 % percentile bootstrap
+interval of its mean over seeds, which the text formats show in place of the std.
+
+Rows and columns may be any config field: the top-level ones (indexed columns of ``runs``,
+or read from the stored config) and group fields named with a dot (``policy.steps``).
 """
 
 from __future__ import annotations
@@ -17,9 +21,33 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from higoc.config import GROUPS, ExperimentConfig
+from service.compare import bootstrap_mean
 from service.store import RUN_CONFIG_COLUMNS
 
-TABLE_FIELDS: tuple[str, ...] = RUN_CONFIG_COLUMNS
+
+def _config_fields() -> tuple[str, ...]:
+    top = tuple(n for n in ExperimentConfig.model_fields if n not in GROUPS)
+    return top + tuple(f"{g}.{f}" for g, model in GROUPS.items() for f in model.model_fields)
+
+
+# every field a table (or a curve plot, or a comparison) can group by
+TABLE_FIELDS: tuple[str, ...] = _config_fields()
+INTERVALS: tuple[str, ...] = ("std", "ci")
+CI_LEVEL = 0.95
+CI_REPS = 2_000
+CI_NOTE = "mean [95 % percentile bootstrap interval over seeds]; no interval when n = 1"
+
+
+def config_value(config: Mapping[str, Any], field: str) -> Any:
+    """``field`` of a stored (resolved) config; dotted names reach into a group. None when
+    the run's config has no such value (a group its algo does not use)."""
+    node: Any = config
+    for part in field.split("."):
+        if not isinstance(node, Mapping):
+            return None
+        node = node.get(part)
+    return node
 METRICS: tuple[str, ...] = ("normalized_score", "mean_return", "collision_rate", "success_rate")
 FORMATS: tuple[str, ...] = ("json", "csv", "markdown", "latex")
 STD_NOTE = "mean ± sample std (ddof=1) over seeds; std missing when n = 1"
@@ -35,6 +63,8 @@ class CellStats:
     mean: float
     std: float | None
     n: int
+    low: float | None = None  # bootstrap interval of the mean, when asked for (interval="ci")
+    high: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {"mean": self.mean, "std": self.std, "n": self.n}
@@ -48,6 +78,7 @@ class Table:
     row_keys: list[Key]
     col_keys: list[Key]
     cells: dict[tuple[Key, Key], CellStats]
+    interval: str = "std"
 
     def cell(self, r: Key, c: Key) -> CellStats | None:
         return self.cells.get((r, c))
@@ -73,15 +104,19 @@ def _ordered_keys(keys: list[Key]) -> list[Key]:
     return sorted(unique, key=lambda k: tuple(orders[i].index(v) for i, v in enumerate(k)))
 
 
-def stats(values: Sequence[float]) -> CellStats:
+def stats(values: Sequence[float], interval: str = "std") -> CellStats:
     n = len(values)
     mean = math.fsum(values) / n
     std = statistics.stdev(values) if n > 1 else None
+    if interval == "ci":
+        ci = bootstrap_mean(values, reps=CI_REPS, level=CI_LEVEL)
+        return CellStats(mean, std, n, ci.low, ci.high)
     return CellStats(mean, std, n)
 
 
 def build_table(
-    runs: Iterable[Mapping[str, Any]], metric: str, rows: Sequence[str], cols: Sequence[str]
+    runs: Iterable[Mapping[str, Any]], metric: str, rows: Sequence[str], cols: Sequence[str],
+    interval: str = "std",
 ) -> Table:
     """``runs``: one mapping per run of the sweep with its config fields and ``metric``
     (None when the run has no result). Every run's row/col values appear in the table, so
@@ -99,7 +134,7 @@ def build_table(
             groups.setdefault((r, c), []).append(float(value))
     return Table(
         metric, tuple(rows), tuple(cols), _ordered_keys(row_keys), _ordered_keys(col_keys),
-        {k: stats(v) for k, v in groups.items()},
+        {k: stats(v, interval) for k, v in groups.items()}, interval,
     )
 
 
@@ -127,6 +162,11 @@ def to_json(t: Table) -> dict[str, Any]:
             for r in t.row_keys
         ],
         "std": "sample (ddof=1); null when n = 1",
+        "interval": t.interval,
+        "intervals": None if t.interval != "ci" else [
+            [None if (s := t.cell(r, c)) is None or s.low is None else [s.low, s.high] for c in t.col_keys]
+            for r in t.row_keys
+        ],
     }
 
 
@@ -134,15 +174,18 @@ def to_csv(t: Table) -> str:
     """Long format: one line per (row, column) pair; missing cells have empty mean/std, n 0."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow([*t.rows, *t.cols, f"{t.metric}_mean", f"{t.metric}_std", "n"])
+    ci = t.interval == "ci"
+    extra = [f"{t.metric}_low", f"{t.metric}_high"] if ci else []
+    w.writerow([*t.rows, *t.cols, f"{t.metric}_mean", f"{t.metric}_std", "n", *extra])
     for r in t.row_keys:
         for c in t.col_keys:
             s = t.cell(r, c)
             row_vals = ["" if v is None else v for v in (*r, *c)]
             if s is None:
-                w.writerow([*row_vals, "", "", 0])
+                w.writerow([*row_vals, "", "", 0, *(["", ""] if ci else [])])
             else:
-                w.writerow([*row_vals, repr(s.mean), "" if s.std is None else repr(s.std), s.n])
+                bounds = ["" if s.low is None else repr(s.low), "" if s.high is None else repr(s.high)] if ci else []
+                w.writerow([*row_vals, repr(s.mean), "" if s.std is None else repr(s.std), s.n, *bounds])
     return buf.getvalue()
 
 
@@ -158,13 +201,15 @@ def to_markdown(t: Table, digits: int) -> str:
             s = t.cell(r, c)
             if s is None:
                 cells.append("-")
-            elif s.std is None:
-                cells.append(f"{_fmt(s.mean, digits)} (n=1)")
+            elif t.interval == "ci" and s.low is not None and s.high is not None:
+                cells.append(f"{_fmt(s.mean, digits)} [{_fmt(s.low, digits)}, {_fmt(s.high, digits)}] (n={s.n})")
+            elif s.std is None or t.interval == "ci":
+                cells.append(f"{_fmt(s.mean, digits)} (n={s.n})")
             else:
                 cells.append(f"{_fmt(s.mean, digits)} ± {_fmt(s.std, digits)} (n={s.n})")
         lines.append("| " + " | ".join([*(_label(v) for v in r), *cells]) + " |")
     lines.append("")
-    lines.append(f"{t.metric}: {STD_NOTE}.")
+    lines.append(f"{t.metric}: {CI_NOTE if t.interval == 'ci' else STD_NOTE}.")
     return "\n".join(lines) + "\n"
 
 
@@ -184,7 +229,7 @@ def to_latex(t: Table, digits: int) -> str:
     head = [latex_escape(f.replace("_", " ")) for f in t.rows]
     head += [latex_escape(_col_title(c)) for c in t.col_keys]
     lines = [
-        "% " + latex_escape(t.metric) + ": " + STD_NOTE.replace("±", "$\\pm$"),
+        "% " + latex_escape(t.metric) + ": " + (CI_NOTE if t.interval == "ci" else STD_NOTE.replace("±", "$\\pm$")),
         f"\\begin{{tabular}}{{{spec}}}",
         "\\toprule",
         " & ".join(head) + " \\\\",
@@ -196,7 +241,9 @@ def to_latex(t: Table, digits: int) -> str:
             s = t.cell(r, c)
             if s is None:
                 cells.append("-")
-            elif s.std is None:
+            elif t.interval == "ci" and s.low is not None and s.high is not None:
+                cells.append(f"${_fmt(s.mean, digits)}$ [${_fmt(s.low, digits)}, {_fmt(s.high, digits)}$]")
+            elif s.std is None or t.interval == "ci":
                 cells.append(f"${_fmt(s.mean, digits)}$")
             else:
                 cells.append(f"${_fmt(s.mean, digits)} \\pm {_fmt(s.std, digits)}$")

@@ -167,3 +167,51 @@ def add_runs(engine: Engine, n: int, name: str = "t", max_attempts: int = 3, **b
     _, ids, _ = create_sweep(engine, name, {"name": name, "n": n, "uid": uuid.uuid4().hex}, cells,
                              None, max_attempts=max_attempts)
     return ids
+
+
+# -- a small finished sweep, its results written through the queue as a dispatcher would ----
+
+# (label, horizon, policy.steps, seed) -> normalized score; CQL at 40 steps seed 2 is cancelled
+# (a missing entry), so that cell has n = 2.
+FINISHED_SCORES: dict[tuple[str, int | None, int, int], float] = {
+    **{("HiGoC", 1, 30, s): 60.0 + 10 * s for s in range(3)},  # 60, 70, 80
+    **{("HiGoC", 3, 30, s): 70.0 + 11 * s for s in range(3)},  # 70, 81, 92: h3 - h1 = 10, 11, 12
+    **{("CQL", None, 20, s): 40.0 + 10 * s for s in range(3)},  # 40, 50, 60
+    **{("CQL", None, 40, s): 45.0 + 10 * s for s in range(2)},  # 45, 55
+}
+CURVE_STEPS = (10, 20, 30)
+
+
+def finished_sweep_body(name: str) -> dict[str, Any]:
+    return {
+        "name": name,
+        "base": {"task": "roundabout", "preset": "smoke", "quality": "medium"},
+        "grid": [
+            {"algo": "higoc", "label": "HiGoC", "horizon": [1, 3], "seed": [0, 1, 2]},
+            {"algo": "cql", "label": "CQL", "policy.steps": [20, 40], "seed": [0, 1, 2]},
+        ],
+    }
+
+
+def finish_sweep(client: httpx.Client, queue: RunQueue, name: str) -> int:
+    """Submit the sweep above over HTTP, then claim and complete each run with its score and
+    two learning curves (curve/normalized_score rising to the score, critic/loss falling)."""
+    resp = client.post("/sweeps", json=finished_sweep_body(name))
+    assert resp.status_code == 201, resp.text
+    sweep_id = int(resp.json()["id"])
+    owner = f"finisher-{uuid.uuid4().hex}"
+    from service.queue import Metric, RunResult
+
+    for c in queue.claim(owner, 600, limit=100, sweep_id=sweep_id):
+        key = (c.config["label"], c.config["horizon"], c.config["policy"]["steps"], c.config["seed"])
+        if key not in FINISHED_SCORES:
+            queue.request_cancel(c.id)
+            assert queue.mark_cancelled(c.id, owner)
+            continue
+        score = FINISHED_SCORES[key]
+        curve = [Metric(st, "curve/normalized_score", score * st / CURVE_STEPS[-1]) for st in CURVE_STEPS]
+        curve += [Metric(st, "critic/loss", 10.0 / st + c.config["seed"]) for st in CURVE_STEPS]
+        result = RunResult(score, score / 2, 0.1, 0.0, 4, [score / 2] * 4,
+                           extra={"reused": ["dataset"] if c.config["seed"] else []})
+        assert queue.complete(c.id, owner, result, curve)
+    return sweep_id

@@ -248,7 +248,11 @@ def test_artifacts_listed(api: httpx.Client, server_queue: RunQueue) -> None:
     (art,) = [a for a in items if a["key"] == key]
     assert art["built_by_run_id"] == r1 and art["used_by"] == [r1, r2] and art["size_bytes"] == 1234
     assert api.get("/artifacts", params={"kind": "weights"}).status_code == 422
-    assert api.get(f"/runs/{r2}").json()["artifacts"] == [{"kind": "goal_model", "key": key}]
+    # r1 built the goal model, r2 reused it
+    assert api.get(f"/runs/{r1}").json()["artifacts"] == [
+        {"kind": "goal_model", "key": key, "built_by_run_id": r1, "reused": False}]
+    assert api.get(f"/runs/{r2}").json()["artifacts"] == [
+        {"kind": "goal_model", "key": key, "built_by_run_id": r1, "reused": True}]
 
 
 def test_openapi_served(server: Server) -> None:

@@ -5,7 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.compare import episode_standard_error, paired_difference
+from service.compare import (
+    bootstrap_mean,
+    episode_standard_error,
+    iqm,
+    paired_difference,
+    paired_seed_difference,
+    stratified_bootstrap_iqm,
+)
 
 
 def _cell(means: list[float], episodes: int, std: float, seed: int) -> dict[int, list[float]]:
@@ -45,3 +52,41 @@ def test_episode_standard_error_shrinks_with_episodes_and_seeds() -> None:
     assert three == pytest.approx(30.0 / np.sqrt(300), rel=0.2)
     with pytest.raises(ValueError, match="no episodes"):
         episode_standard_error({})
+
+
+def test_iqm_is_the_mean_of_the_middle_half() -> None:
+    assert iqm([3.0, 1.0, 2.0]) == 2.0  # under 4 scores nothing is trimmed
+    assert iqm([1.0, 2.0, 3.0, 100.0]) == 2.5  # one from each end of 4
+    # 10 scores: int(2.5) = 2 dropped from each end, as scipy.stats.trim_mean(x, 0.25)
+    assert iqm([float(x) for x in [9, 0, 8, 1, 7, 2, 6, 3, 5, 1000]]) == np.mean([2, 3, 5, 6, 7, 8])
+    with pytest.raises(ValueError):
+        iqm([])
+
+
+def test_stratified_bootstrap_keeps_each_stratum_whole() -> None:
+    # resampled within strata, every draw holds three 0s and three 100s: the IQM never moves;
+    # a bootstrap over the pooled runs would draw e.g. six 0s and widen the interval
+    est = stratified_bootstrap_iqm([[0.0, 0.0, 0.0], [100.0, 100.0, 100.0]], reps=500)
+    assert est.point == 50.0 and est.low == 50.0 and est.high == 50.0 and est.n == 6
+    wide = stratified_bootstrap_iqm([[0.0, 0.0, 0.0, 100.0, 100.0, 100.0]], reps=500)
+    assert wide.low is not None and wide.high is not None and wide.low < 50.0 < wide.high
+    single = stratified_bootstrap_iqm([[1.0], [3.0]])
+    assert single.point == 2.0 and single.low is None
+
+
+def test_seed_level_difference_agrees_with_the_episode_version() -> None:
+    a = {0: 10.0, 1: 14.0, 2: 9.0, 3: 20.0, 5: 1.0}
+    b = {0: 8.0, 1: 10.0, 2: 10.0, 3: 12.0}
+    d = paired_seed_difference(a, b, reps=4000)
+    e = paired_difference({s: [v] for s, v in a.items()}, {s: [v] for s, v in b.items()}, reps=4000)
+    assert d.seeds == 4 and d.per_seed == (2.0, 4.0, -1.0, 8.0) and d.mean == e.mean == 3.25
+    assert d.prob_improvement == 0.75
+    assert min(d.per_seed) <= d.low < d.mean < d.high <= max(d.per_seed)
+    assert abs(d.low - e.low) < 1.0 and abs(d.high - e.high) < 1.0
+
+
+def test_bootstrap_mean_interval() -> None:
+    ci = bootstrap_mean([80.0, 90.0, 100.0], reps=2000)
+    assert ci.point == 90.0 and ci.low is not None and ci.high is not None
+    assert 80.0 <= ci.low < 90.0 < ci.high <= 100.0
+    assert bootstrap_mean([5.0]).low is None
