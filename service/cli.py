@@ -1,4 +1,5 @@
-"""Service commands of the `higoc` script: api, db upgrade, sweep submit/show, table.
+"""Service commands of the `higoc` script: api, db upgrade, sweep submit/show/list/cancel/retry,
+runs list/show/cancel, table, compare, export and plot.
 
 Client commands talk to the REST API at HIGOC_URL (default http://127.0.0.1:8000) with
 HIGOC_API_TOKEN; `api` and `db` open the database themselves. Heavy imports stay inside the
@@ -19,7 +20,8 @@ import typer
 DEFAULT_URL = "http://127.0.0.1:8000"
 
 db_app = typer.Typer(no_args_is_help=True, help="Database schema (alembic migrations).")
-sweep_app = typer.Typer(no_args_is_help=True, help="Submit and inspect sweeps over the REST API.")
+sweep_app = typer.Typer(no_args_is_help=True, help="Submit, list, cancel and retry sweeps over the REST API.")
+runs_app = typer.Typer(no_args_is_help=True, help="List, show and cancel runs over the REST API.")
 
 
 def is_loopback(host: str) -> bool:
@@ -124,14 +126,244 @@ def table(
     metric: Annotated[str, typer.Option(help="normalized_score | mean_return | collision_rate | success_rate")] = "normalized_score",
     format: Annotated[str, typer.Option("--format", help="json | csv | markdown | latex")] = "markdown",
     digits: Annotated[int | None, typer.Option(help="decimals")] = None,
+    interval: Annotated[str, typer.Option(help="std | ci (95 % bootstrap interval of the mean over seeds)")] = "std",
 ) -> None:
-    """An ablation table of a sweep: mean ± sample std (ddof=1) and n over seeds."""
-    params: dict[str, Any] = {"rows": rows, "cols": cols, "metric": metric, "format": format}
+    """An ablation table of a sweep: mean ± sample std (ddof=1) and n over seeds. Rows and
+    columns: any config field, group fields as policy.steps."""
+    params: dict[str, Any] = {"rows": rows, "cols": cols, "metric": metric, "format": format, "interval": interval}
     if digits is not None:
         params["digits"] = digits
     with _client() as c:
         resp = _check(c.get(f"/sweeps/{sweep_id}/table", params=params))
     typer.echo(json.dumps(resp.json(), indent=1) if format == "json" else resp.text.rstrip("\n"))
+
+
+@sweep_app.command("list")
+def sweep_list(
+    limit: Annotated[int, typer.Option(min=1, max=1000)] = 100,
+    offset: Annotated[int, typer.Option(min=0)] = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="the API's JSON")] = False,
+) -> None:
+    """Sweeps, oldest first: id, name, created, runs by status."""
+    with _client() as c:
+        out = _check(c.get("/sweeps", params={"limit": limit, "offset": offset})).json()
+    if as_json:
+        typer.echo(json.dumps(out, indent=1))
+        return
+    typer.echo(f"{'id':>5}  {'created (UTC)':<19}  {'runs':>5}  {'queued':>6} {'running':>7} {'succeeded':>9} "
+               f"{'failed':>6} {'cancelled':>9}  name")
+    for sw in out["items"]:
+        k = sw["counts"]
+        typer.echo(f"{sw['id']:>5}  {sw['created_at'][:19].replace('T', ' '):<19}  {sw['runs']:>5}  {k['queued']:>6} "
+                   f"{k['running']:>7} {k['succeeded']:>9} {k['failed']:>6} {k['cancelled']:>9}  {sw['name']}")
+    typer.echo(f"{len(out['items'])} of {out['total']} sweeps")
+
+
+@sweep_app.command("cancel")
+def sweep_cancel(sweep_id: int) -> None:
+    """Cancel a sweep's unfinished runs: queued ones at once, running ones flagged."""
+    with _client() as c:
+        out = _check(c.post(f"/sweeps/{sweep_id}/cancel")).json()
+    typer.echo(f"sweep {sweep_id}: {len(out['cancelled'])} queued runs cancelled, "
+               f"{len(out['flagged'])} running runs flagged to stop")
+
+
+@sweep_app.command("retry")
+def sweep_retry(sweep_id: int) -> None:
+    """Queue a sweep's failed and cancelled runs again (succeeded ones are kept)."""
+    with _client() as c:
+        out = _check(c.post(f"/sweeps/{sweep_id}/retry")).json()
+    ids = out["requeued"]
+    typer.echo(f"sweep {sweep_id}: {len(ids)} runs queued again" + (f" ({_id_list(ids)})" if ids else ""))
+
+
+def _id_list(ids: list[int], shown: int = 20) -> str:
+    text = ", ".join(str(i) for i in ids[:shown])
+    return text + (f", ... ({len(ids) - shown} more)" if len(ids) > shown else "")
+
+
+RUN_FILTERS = ("task", "quality", "algo", "label", "horizon", "goal_period", "goal_noise_prob", "beta",
+               "prior_weight", "goal_model", "preset", "seed")
+
+
+@runs_app.command("list")
+def runs_list(
+    sweep: Annotated[int | None, typer.Option("--sweep", help="sweep id")] = None,
+    status: Annotated[str | None, typer.Option(help="queued | running | succeeded | failed | cancelled")] = None,
+    where: Annotated[list[str] | None, typer.Option(
+        "--where", help="FIELD=VALUE on a top-level config field (task, label, horizon, seed, ...); repeatable")] = None,
+    limit: Annotated[int, typer.Option(min=1, max=1000)] = 100,
+    offset: Annotated[int, typer.Option(min=0)] = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="the API's JSON")] = False,
+) -> None:
+    """Runs, oldest first, with the API's filters (GET /runs)."""
+    params: dict[str, Any] = {"limit": limit, "offset": offset}
+    if sweep is not None:
+        params["sweep_id"] = sweep
+    if status is not None:
+        params["status"] = status
+    for item in where or []:
+        field, sep, value = item.partition("=")
+        if not sep or field not in RUN_FILTERS:
+            _fail(f"--where {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(RUN_FILTERS)}")
+        params[field] = value
+    with _client() as c:
+        out = _check(c.get("/runs", params=params)).json()
+    if as_json:
+        typer.echo(json.dumps(out, indent=1))
+        return
+    typer.echo(f"{'id':>6} {'sweep':>5}  {'status':<9} {'tries':>5}  {'task':<12} {'quality':<7} {'label':<14} "
+               f"{'H':>3} {'N':>3} {'seed':>5}")
+    for r in out["items"]:
+        tries = f"{r['attempts']}/{r['max_attempts']}"
+        typer.echo(f"{r['id']:>6} {r['sweep_id'] if r['sweep_id'] is not None else '-':>5}  {r['status']:<9} "
+                   f"{tries:>5}  {r['task']:<12} {r['quality']:<7} {r['label']:<14} {_dash(r['horizon']):>3} "
+                   f"{_dash(r['goal_period']):>3} {r['seed']:>5}")
+    typer.echo(f"{len(out['items'])} of {out['total']} runs")
+
+
+def _dash(value: Any) -> str:
+    return "-" if value is None else str(value)
+
+
+@runs_app.command("show")
+def runs_show(
+    run_id: int, as_json: Annotated[bool, typer.Option("--json", help="the API's JSON, curves included")] = False,
+) -> None:
+    """A run: status and attempts, error, result, artifacts (built or reused), resolved config."""
+    with _client() as c:
+        out = _check(c.get(f"/runs/{run_id}")).json()
+    if as_json:
+        typer.echo(json.dumps(out, indent=1))
+        return
+    typer.echo(f"run {out['id']} (sweep {_dash(out['sweep_id'])}): {out['status']}, attempt "
+               f"{out['attempts']} of {out['max_attempts']}" + (", cancel requested" if out["cancel_requested"] else ""))
+    if out["error"]:
+        typer.echo("error:\n  " + out["error"].rstrip().replace("\n", "\n  "))
+    res = out["result"]
+    if res is not None:
+        typer.echo(f"result: normalized_score {res['normalized_score']:.2f}, mean_return {res['mean_return']:.2f}, "
+                   f"collision_rate {res['collision_rate']:.3f}, success_rate {res['success_rate']:.3f} "
+                   f"({res['episodes']} episodes)")
+    for a in out["artifacts"]:
+        how = f"reused (built by run {a['built_by_run_id']})" if a["reused"] else "built by this run"
+        typer.echo(f"artifact {a['kind']:<11} {a['key']}  {how}")
+    for name, points in sorted(out["curve"].items()):
+        typer.echo(f"curve {name}: {len(points)} points, last {points[-1][1]:.4g} at step {points[-1][0]}")
+    typer.echo("config:")
+    typer.echo(json.dumps(out["config"], indent=1, sort_keys=True))
+
+
+@runs_app.command("cancel")
+def runs_cancel(run_id: int) -> None:
+    """Cancel a run: a queued one at once, a running one when its dispatcher sees the flag."""
+    with _client() as c:
+        out = _check(c.post(f"/runs/{run_id}/cancel")).json()
+    typer.echo(f"run {run_id}: {out['status']}" + (" (cancel requested)" if out["status"] == "running" else ""))
+
+
+def compare(
+    sweep_id: int,
+    a: Annotated[str | None, typer.Argument(help="a value of FIELD ('-' for none); omit A and B for IQMs")] = None,
+    b: Annotated[str | None, typer.Argument(help="the value A is compared against")] = None,
+    field: Annotated[str, typer.Option(help="config field whose values are compared (policy.steps too)")] = "label",
+    metric: Annotated[str, typer.Option(help="normalized_score | mean_return | collision_rate | success_rate")] = "normalized_score",
+    reps: Annotated[int, typer.Option(min=100, max=100_000, help="bootstrap resamples")] = 10_000,
+    level: Annotated[float, typer.Option(min=0.5, max=0.999, help="interval coverage")] = 0.95,
+    as_json: Annotated[bool, typer.Option("--json", help="the API's JSON")] = False,
+) -> None:
+    """A - B on a metric, paired by seed, with a bootstrap interval, P(improvement) and each
+    side's IQM (stratified bootstrap); without A and B, the IQM of every value of FIELD."""
+    params: dict[str, Any] = {"field": field, "metric": metric, "reps": reps, "level": level}
+    pct = f"{100 * level:g} %"
+    if (a is None) != (b is None):
+        _fail("give both A and B, or neither (for the IQM of every value)")
+    with _client() as c:
+        if a is None:
+            out = _check(c.get(f"/sweeps/{sweep_id}/iqm", params=params)).json()
+        else:
+            out = _check(c.get(f"/sweeps/{sweep_id}/compare", params={**params, "a": a, "b": b})).json()
+    if as_json:
+        typer.echo(json.dumps(out, indent=1))
+        return
+    sides = out["items"] if a is None else [out["a"], out["b"]]
+    typer.echo(f"{field:<16} {'IQM':>9}  {pct + ' interval (stratified bootstrap)':<34} {'mean':>9} {'runs':>5} {'cells':>5}")
+    for side in sides:
+        iv = "-" if side["low"] is None else f"[{side['low']:.2f}, {side['high']:.2f}]"
+        typer.echo(f"{side['value']:<16} {side['iqm']:>9.2f}  {iv:<34} {side['mean']:>9.2f} {side['runs']:>5} {side['strata']:>5}")
+    if a is not None:
+        d = out["difference"]
+        seeds = ", ".join(f"{x['seed']}: {x['difference']:+.2f}" for x in d["per_seed"])
+        typer.echo(f"{a} - {b} on {metric}, paired over {d['seeds']} seeds: {d['mean']:+.2f}, "
+                   f"{pct} interval [{d['low']:+.2f}, {d['high']:+.2f}]; P(improvement) {d['prob_improvement']:.2f}; "
+                   f"{d['verdict']}")
+        typer.echo(f"per seed: {seeds}")
+
+
+def export(
+    sweep_id: int,
+    out: Annotated[Path, typer.Option("--out", "-o", help="FILE.csv or FILE.parquet")],
+    format: Annotated[str | None, typer.Option("--format", help="csv | parquet (default: from --out's suffix)")] = None,
+) -> None:
+    """One line per run of a sweep (every config field, status, every metric) for pandas."""
+    fmt = format or out.suffix.lower().lstrip(".")
+    if fmt not in ("csv", "parquet"):
+        _fail(f"--format: csv or parquet, not {fmt!r}")
+    if fmt == "parquet":
+        try:
+            import pandas as pd
+            import pyarrow  # noqa: F401
+        except ImportError:
+            _fail("Parquet needs pandas and pyarrow (pip install pyarrow); write a .csv instead")
+    with _client() as c:
+        resp = _check(c.get(f"/sweeps/{sweep_id}/export", params={"format": "csv"}))
+    if fmt == "csv":
+        out.write_text(resp.text, encoding="utf-8")
+    else:
+        import io
+
+        pd.read_csv(io.StringIO(resp.text)).to_parquet(out, index=False)
+    lines = max(resp.text.count("\n") - 1, 0)
+    typer.echo(f"wrote {lines} runs to {out}")
+
+
+def plot(
+    sweep_id: int,
+    out: Annotated[Path, typer.Option("--out", "-o", help="FILE.png, FILE.svg or FILE.pdf")],
+    kind: Annotated[str, typer.Option(help="curves (learning curves) | bars (a table's metric)")] = "curves",
+    group_by: Annotated[str, typer.Option(help="config field(s) that make the lines or bars (policy.steps too)")] = "label",
+    metric: Annotated[str | None, typer.Option(
+        help="curves: a logged curve (default curve/normalized_score); bars: normalized_score | mean_return | "
+             "collision_rate | success_rate")] = None,
+    rows: Annotated[str, typer.Option(help="bars: the table's rows, one group of bars each")] = "quality",
+    interval: Annotated[str, typer.Option(help="bars: error bars std | ci")] = "std",
+    title: Annotated[str | None, typer.Option(help="title (default: what is drawn)")] = None,
+) -> None:
+    """A paper-ready picture of a sweep: learning curves grouped by a field (mean and a ± std
+    band over seeds) or a table's metric as bars with error bars."""
+    from service import plots
+
+    try:
+        plots._format(out)
+    except ValueError as exc:
+        _fail(str(exc))
+    if kind not in ("curves", "bars"):
+        _fail(f"--kind: curves or bars, not {kind!r}")
+    with _client() as c:
+        if kind == "curves":
+            params = {"group_by": group_by, **({"metric": metric} if metric else {})}
+            data = _check(c.get(f"/sweeps/{sweep_id}/curves", params=params)).json()
+        else:
+            params = {"rows": rows, "cols": group_by, "metric": metric or "normalized_score", "interval": interval}
+            data = _check(c.get(f"/sweeps/{sweep_id}/table", params=params)).json()
+    try:
+        if kind == "curves":
+            plots.plot_curves(data, out, title)
+        else:
+            plots.plot_bars(data, out, title)
+    except ValueError as exc:
+        _fail(str(exc))
+    typer.echo(f"wrote {out} ({out.stat().st_size} bytes)")
 
 
 def api(
@@ -156,5 +388,9 @@ def register(app: typer.Typer) -> None:
     """Add this layer's commands to the top-level app (workers/cli.py)."""
     app.command("api")(api)
     app.command("table")(table)
+    app.command("compare")(compare)
+    app.command("export")(export)
+    app.command("plot")(plot)
     app.add_typer(db_app, name="db")
     app.add_typer(sweep_app, name="sweep")
+    app.add_typer(runs_app, name="runs")
