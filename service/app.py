@@ -21,7 +21,7 @@ from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy import Engine
 
-from service import analysis, records, tables
+from service import analysis, dashboard, records, tables
 from service.errors import Conflict, InvalidTransition, NotFound, RequestInvalid
 from service.queue import RunQueue
 from service.schemas import (
@@ -559,6 +559,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for router in (sweeps, runs, misc):
         app.include_router(router, prefix=API_PREFIX)
     app.add_api_route("/healthz", healthz, methods=["GET"], include_in_schema=False)
+    app.include_router(dashboard.router)
+    app.add_api_route("/", dashboard.root, methods=["GET"], include_in_schema=False)
     _error_handlers(app)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     app.add_middleware(LoopbackGuard, token_set=settings.token is not None)

@@ -188,6 +188,12 @@ def run_detail(engine: Engine, run_id: int) -> dict[str, Any]:
         }
 
 
+def run_exists(engine: Engine, run_id: int) -> None:
+    with Session(engine) as s:
+        if s.get(Run, run_id) is None:
+            raise NotFound("run", run_id)
+
+
 def sweep_exists(engine: Engine, sweep_id: int) -> None:
     with Session(engine) as s:
         if s.get(Sweep, sweep_id) is None:

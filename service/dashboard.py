@@ -1,0 +1,117 @@
+"""The web dashboard, served by the API process itself under /ui (same port, no torch, no Ray).
+
+Pages are small HTML shells; their script (static/dashboard.js) reads the JSON API the CLI
+uses, so a page shows exactly the numbers GET /api/v1/... returns. Charts are drawn by
+plotly.js, served from the installed `plotly` package's own file: nothing is fetched from
+the internet. Reads are open; the page's write buttons (cancel, retry) send the bearer token
+the user types into the page, same-origin, so LoopbackGuard and the token check both apply.
+"""
+
+from __future__ import annotations
+
+import html
+import importlib.util
+import json
+from functools import cache
+from pathlib import Path
+from typing import Annotated
+
+from fastapi import APIRouter, HTTPException, Path as PathParam, Request
+from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse
+from sqlalchemy import Engine
+
+from service import records, tables
+
+HERE = Path(__file__).resolve().parent
+STATIC = HERE / "static"
+PAGE = HERE / "templates" / "page.html"
+MAX_ID = 2**31 - 1
+IdPath = Annotated[int, PathParam(ge=1, le=MAX_ID)]
+
+# The pages run only our own script and plotly's; nothing inline, nothing from elsewhere, and no
+# framing by another site (a framed page could be clicked into a cancel).
+SECURITY_HEADERS = {
+    "Content-Security-Policy": "default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; "
+                               "img-src 'self' data:; connect-src 'self'; frame-ancestors 'none'; "
+                               "base-uri 'none'; form-action 'none'",
+    "X-Frame-Options": "DENY",
+    "X-Content-Type-Options": "nosniff",
+    "Referrer-Policy": "no-referrer",
+    "Cache-Control": "no-store",
+}
+
+router = APIRouter(prefix="/ui", include_in_schema=False)
+
+
+@cache
+def plotly_js() -> Path:
+    """plotly.min.js inside the installed plotly package (found without importing plotly)."""
+    spec = importlib.util.find_spec("plotly")
+    if spec is None or not spec.submodule_search_locations:
+        raise RuntimeError("the dashboard needs the plotly package (pip install plotly)")
+    path = Path(next(iter(spec.submodule_search_locations))) / "package_data" / "plotly.min.js"
+    if not path.is_file():
+        raise RuntimeError(f"{path}: plotly.min.js missing from the installed plotly package")
+    return path
+
+
+@cache
+def _template() -> str:
+    return PAGE.read_text(encoding="utf-8")
+
+
+def render(page: str, title: str, ident: int | None = None) -> HTMLResponse:
+    """The page shell: which page, which id, and the fields a table can use (as JSON data,
+    not script). The token is never part of a page."""
+    data = {"page": page, "id": ident, "fields": list(tables.TABLE_FIELDS), "metrics": list(tables.METRICS)}
+    body = (
+        _template()
+        .replace("{{title}}", html.escape(title))
+        .replace("{{page}}", html.escape(page))
+        .replace("{{data}}", html.escape(json.dumps(data), quote=False))
+    )
+    return HTMLResponse(body, headers=SECURITY_HEADERS)
+
+
+def _engine(request: Request) -> Engine:
+    engine: Engine = request.app.state.engine
+    return engine
+
+
+@router.get("", response_class=HTMLResponse)
+def sweeps_page() -> HTMLResponse:
+    return render("sweeps", "sweeps")
+
+
+@router.get("/sweeps/{sweep_id}", response_class=HTMLResponse)
+def sweep_page(sweep_id: IdPath, request: Request) -> HTMLResponse:
+    records.sweep_exists(_engine(request), sweep_id)
+    return render("sweep", f"sweep {sweep_id}", sweep_id)
+
+
+@router.get("/runs/{run_id}", response_class=HTMLResponse)
+def run_page(run_id: IdPath, request: Request) -> HTMLResponse:
+    records.run_exists(_engine(request), run_id)
+    return render("run", f"run {run_id}", run_id)
+
+
+@router.get("/queue", response_class=HTMLResponse)
+def queue_page() -> HTMLResponse:
+    return render("queue", "queue")
+
+
+STATIC_FILES = {"dashboard.js": "text/javascript", "dashboard.css": "text/css"}
+
+
+@router.get("/static/{name}")
+def static_file(name: str) -> FileResponse:
+    if name == "plotly.min.js":
+        return FileResponse(plotly_js(), media_type="text/javascript",
+                            headers={"Cache-Control": "public, max-age=86400"})
+    if name not in STATIC_FILES:
+        raise HTTPException(404, f"no static file {name!r}")
+    return FileResponse(STATIC / name, media_type=STATIC_FILES[name], headers={"Cache-Control": "no-cache"})
+
+
+def root() -> RedirectResponse:
+    return RedirectResponse("/ui", status_code=307)

@@ -1,0 +1,290 @@
+"""The dashboard as a person uses it: the real uvicorn serves it, a real headless Chromium
+(Debian's chromium package, driven by Playwright; no browser is downloaded) opens its pages,
+and what the pages show is checked against the API's JSON: the ablation table cell by cell,
+the charts drawn, the comparison, the run and queue pages, and the write buttons' token."""
+
+from __future__ import annotations
+
+import io
+import os
+import shutil
+import subprocess
+import sys
+import uuid
+from collections.abc import Iterator
+from typing import Any
+
+import httpx
+import pytest
+
+from service.queue import RunQueue
+from service.store import make_engine
+
+from .conftest import TOKEN, Server, finish_sweep
+
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+PLOTLY_BLUE = (31, 119, 180)  # the first trace's colour
+
+
+def chromium_path() -> str:
+    path = os.environ.get("HIGOC_CHROMIUM") or shutil.which("chromium") or shutil.which("chromium-browser")
+    if path is None:
+        if os.environ.get("CI"):
+            pytest.fail("chromium is not installed under CI: .ci/run (make browser) must install it")
+        pytest.skip("chromium is not installed (make browser: apt-get install chromium)")
+    return path
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    exe = chromium_path()
+    playwright = pytest.importorskip("playwright.sync_api")
+    with playwright.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=exe, headless=True, args=CHROMIUM_ARGS)  # a fresh profile
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+@pytest.fixture()
+def page(browser: Any) -> Iterator[Any]:
+    context = browser.new_context(viewport={"width": 1280, "height": 900})
+    pg = context.new_page()
+    errors: list[str] = []
+    pg.on("pageerror", lambda e: errors.append(str(e)))
+    pg.on("dialog", lambda d: d.accept())
+    try:
+        yield pg
+    finally:
+        context.close()
+    assert not errors, errors  # no script error on any page
+
+
+def _finished(server: Server) -> int:
+    engine = make_engine(server.db_url)
+    try:
+        with server.client() as c:
+            return finish_sweep(c, RunQueue(engine), f"dash-{uuid.uuid4().hex[:6]}")
+    finally:
+        engine.dispose()
+
+
+@pytest.fixture(scope="module")
+def finished(server: Server) -> int:
+    return _finished(server)
+
+
+def _open(page: Any, url: str) -> None:
+    page.goto(url)
+    page.wait_for_selector("body[data-ready='1']", timeout=20_000)
+
+
+def _page_table(page: Any) -> dict[str, Any]:
+    """The ablation table as the page shows it: headers, row labels and each cell's numbers."""
+    return page.evaluate("""() => {
+      const t = document.getElementById('ablation');
+      const num = (s) => s === '' ? null : Number(s);
+      return {
+        head: [...t.querySelectorAll('thead th')].map((th) => th.textContent),
+        rows: [...t.querySelectorAll('tbody tr')].map((tr) => ({
+          labels: [...tr.querySelectorAll('th')].map((th) => th.textContent),
+          cells: [...tr.querySelectorAll('td')].map((td) => td.dataset.missing ? null : {
+            mean: Number(td.dataset.mean), std: num(td.dataset.std), n: Number(td.dataset.n),
+            low: num(td.dataset.low), high: num(td.dataset.high), text: td.textContent}),
+        })),
+      };
+    }""")
+
+
+def _label(v: Any) -> str:
+    return "-" if v is None else str(v)
+
+
+def _assert_same_table(shown: dict[str, Any], js: dict[str, Any]) -> None:
+    assert shown["head"] == [*js["rows"], *(", ".join(_label(v) for v in c) for c in js["col_values"])]
+    assert [r["labels"] for r in shown["rows"]] == [[_label(v) for v in r] for r in js["row_values"]]
+    for i, row in enumerate(shown["rows"]):
+        for j, cell in enumerate(row["cells"]):
+            want = js["cells"][i][j]
+            if want is None:
+                assert cell is None, (i, j, cell)
+                continue
+            assert cell is not None, (i, j)
+            assert (cell["mean"], cell["std"], cell["n"]) == (want["mean"], want["std"], want["n"]), (i, j)
+            iv = js["intervals"][i][j] if js.get("intervals") else None
+            assert (cell["low"], cell["high"]) == ((iv[0], iv[1]) if iv else (None, None)), (i, j)
+
+
+def test_the_api_process_loads_no_torch_ray_or_plotting_library() -> None:
+    code = (
+        "import sys, tempfile\n"
+        "from fastapi.testclient import TestClient\n"
+        "from service.app import create_app\n"
+        "from service.settings import Settings\n"
+        "d = tempfile.mkdtemp()\n"
+        "with TestClient(create_app(Settings(database_url=f'sqlite:///{d}/x.db')), base_url='http://127.0.0.1') as c:\n"
+        "    assert c.get('/ui').status_code == 200, c.get('/ui').text\n"
+        "    js = c.get('/ui/static/plotly.min.js')\n"
+        "    assert js.status_code == 200 and len(js.content) > 1_000_000, len(js.content)\n"
+        "print(sorted(m for m in ('torch', 'ray', 'matplotlib', 'plotly', 'pandas') if m in sys.modules))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "[]"
+
+
+def test_pages_send_no_script_from_elsewhere_and_refuse_framing(server: Server, finished: int) -> None:
+    resp = httpx.get(f"{server.url}/ui/sweeps/{finished}")
+    assert resp.status_code == 200 and resp.headers["content-type"].startswith("text/html")
+    csp = resp.headers["content-security-policy"]
+    assert "script-src 'self'" in csp and "frame-ancestors 'none'" in csp and resp.headers["x-frame-options"] == "DENY"
+    assert "http://" not in resp.text and "https://" not in resp.text  # every asset is served from here
+    assert TOKEN not in resp.text
+    assert httpx.get(f"{server.url}/ui/sweeps/987654").status_code == 404
+    assert httpx.get(f"{server.url}/ui/static/../app.py").status_code == 404
+    assert httpx.get(f"{server.url}/", follow_redirects=False).headers["location"] == "/ui"
+
+
+def test_sweep_page_table_equals_the_api_and_the_charts_draw(page: Any, server: Server, finished: int) -> None:
+    _open(page, f"{server.url}/ui/sweeps/{finished}")
+    api = server.client(token=None)
+    default = api.get(f"/sweeps/{finished}/table", params={"rows": "quality,horizon", "cols": "label"}).json()
+    _assert_same_table(_page_table(page), default)
+    shown = _page_table(page)
+    assert shown["rows"][0]["cells"][0]["text"] == "70.0 ± 10.0 (n=3)" and shown["rows"][0]["cells"][1] is None
+
+    # a budget ablation: rows over a group field, and intervals in place of the std
+    page.fill("#rows", "policy.steps")
+    page.select_option("#interval", "ci")
+    page.wait_for_function("() => document.querySelector('#ablation th').textContent === 'policy.steps' "
+                           "&& document.querySelector('#ablation td[data-low]:not([data-low=\"\"])')")
+    ci = api.get(f"/sweeps/{finished}/table", params={"rows": "policy.steps", "cols": "label", "interval": "ci"}).json()
+    _assert_same_table(_page_table(page), ci)
+    page.fill("#rows", "policy.nope")
+    page.click("#show-table")
+    page.wait_for_selector("#table-error")
+    assert "unknown field 'policy.nope'" in page.text_content("#table-error")
+
+    # the learning-curve charts: plotly drew a line per group and a band, in the SVG and on screen
+    page.wait_for_selector("#chart-score[data-drawn]")
+    page.wait_for_selector("#chart-loss[data-drawn]")
+    assert page.get_attribute("#chart-score", "data-drawn") == "4"  # 2 groups x (band + mean line)
+    lines = page.eval_on_selector_all("#chart-score .scatterlayer path.js-line",
+                                      "ps => ps.map((p) => p.getAttribute('d') || '')")
+    assert len(lines) >= 2 and all(d.startswith("M") and "L" in d for d in lines[:2])
+    legend = page.text_content("#chart-score .legend")
+    assert "HiGoC (n=6)" in legend and "CQL (n=5)" in legend
+    assert page.text_content("#chart-loss .gtitle") == "critic/loss by label"
+    from PIL import Image
+
+    shot = Image.open(io.BytesIO(page.locator("#chart-score").screenshot())).convert("RGB")
+    blue = sum(1 for px in shot.getdata() if all(abs(a - b) < 30 for a, b in zip(px, PLOTLY_BLUE, strict=True)))
+    assert blue > 200, blue  # the first group's line is on screen
+
+    # the comparison the page shows is the API's
+    page.wait_for_selector("#cmp-verdict")
+    cmp = api.get(f"/sweeps/{finished}/compare", params={"a": "HiGoC", "b": "CQL"}).json()
+    assert page.text_content("#cmp-verdict") == cmp["difference"]["verdict"] == "holds"
+    assert page.text_content("#cmp-prob") == f"{cmp['difference']['prob_improvement']:.2f}"
+    page.fill("#cmp-field", "horizon")
+    page.dispatch_event("#cmp-field", "change")
+    page.wait_for_function("() => document.querySelector('#cmp-a').value === '1'")
+    page.select_option("#cmp-a", "3")
+    page.select_option("#cmp-b", "1")
+    page.click("#compare")
+    page.wait_for_function("() => document.querySelector('#cmp-mean') && document.querySelector('#cmp-mean').textContent === '+11.0'")
+    assert page.text_content("#cmp-verdict") == "holds"
+    assert len(page.query_selector_all("#run-list tbody tr")) == 12
+    api.close()
+
+
+def test_sweeps_queue_and_run_pages_show_what_the_api_says(page: Any, server: Server, finished: int,
+                                                          server_queue: RunQueue) -> None:
+    api = server.client(token=None)
+    _open(page, f"{server.url}/ui")
+    sw = api.get(f"/sweeps/{finished}").json()
+    row = page.locator(f"tr[data-sweep='{finished}']")
+    assert row.locator("td").nth(1).text_content() == sw["name"]
+    assert [row.locator(f"td[data-status='{s}']").text_content() for s in sw["counts"]] == [
+        str(n) for n in sw["counts"].values()]
+
+    # a run that failed with its error kept, and one that reused another run's artifact
+    body = {"name": f"dash-run-{uuid.uuid4().hex[:6]}", "base": {"task": "roundabout", "preset": "smoke"},
+            "grid": {"seed": [0, 1]}}
+    ids = server.client().post("/sweeps", json=body).json()["run_ids"]
+    owner = f"dash-{uuid.uuid4().hex}"
+    claimed = {c.id: c for c in server_queue.claim(owner, 600, limit=2, sweep_id=api.get(f"/runs/{ids[0]}").json()["sweep_id"])}
+    assert set(claimed) == set(ids)
+    key = uuid.uuid4().hex
+    server_queue.record_artifact("dataset", key, "/tmp/d.npz", 100, ids[0])
+    server_queue.mark_artifact_used("dataset", key, ids[0])
+    server_queue.mark_artifact_used("dataset", key, ids[1])
+    assert server_queue.fail(ids[0], owner, "Traceback: stage policy failed\nValueError: boom", retryable=False) == "failed"
+
+    _open(page, f"{server.url}/ui/queue")
+    q = api.get("/queue").json()
+    assert [page.text_content(f"#queue-counts td[data-status='{s}']") for s in q["counts"]] == [
+        str(n) for n in q["counts"].values()]
+    assert page.text_content("h2").startswith(f"leases held: {q['leases_held']}")
+    assert page.locator(f"#leases a[href='/ui/runs/{ids[1]}']").count() == 1
+
+    _open(page, f"{server.url}/ui/runs/{ids[0]}")
+    assert "ValueError: boom" in page.text_content("#run-error")
+    assert page.text_content("#run-info .status") == "failed"
+    assert page.get_attribute("#run-artifacts td[data-reused]", "data-reused") == "0"
+    assert page.locator("button", has_text="cancel run").count() == 0  # finished: nothing to cancel
+    import json
+
+    assert json.loads(page.text_content("#run-config")) == api.get(f"/runs/{ids[0]}").json()["config"]
+    _open(page, f"{server.url}/ui/runs/{ids[1]}")
+    assert page.get_attribute("#run-artifacts td[data-reused]", "data-reused") == "1"
+    assert page.text_content("#run-artifacts a") == f"run {ids[0]}"
+
+    _open(page, f"{server.url}/ui/runs/1")  # a finished run of the sweep: its result and curves
+    result = api.get("/runs/1").json()["result"]
+    if result is not None:
+        assert float(page.get_attribute("#run-result td[data-normalized_score]", "data-normalized_score")) == result["normalized_score"]
+    api.close()
+
+
+def test_write_buttons_need_the_token_typed_into_the_page(page: Any, server: Server) -> None:
+    body = {"name": f"dash-cancel-{uuid.uuid4().hex[:6]}", "base": {"task": "roundabout", "preset": "smoke"},
+            "grid": {"seed": [0, 1]}}
+    sweep_id = server.client().post("/sweeps", json=body).json()["id"]
+    _open(page, f"{server.url}/ui/sweeps/{sweep_id}")
+    page.click("button:has-text('cancel sweep')")
+    page.wait_for_selector("#notice .bad")
+    assert "needs its token" in page.text_content("#notice")
+    api = server.client(token=None)
+    assert api.get(f"/sweeps/{sweep_id}").json()["counts"]["queued"] == 2  # nothing changed
+
+    page.fill("#token", TOKEN)
+    page.click("#token-save")
+    assert page.text_content("#token-state") == "token set"
+    page.click("button:has-text('cancel sweep')")
+    page.wait_for_function("() => [...document.querySelectorAll('#notice div')].some((d) => d.textContent.includes('2 queued runs cancelled'))")
+    assert api.get(f"/sweeps/{sweep_id}").json()["counts"]["cancelled"] == 2
+    page.click("button:has-text('retry failed and cancelled')")
+    page.wait_for_function("() => [...document.querySelectorAll('#notice div')].some((d) => d.textContent.includes('2 runs queued again'))")
+    assert api.get(f"/sweeps/{sweep_id}").json()["counts"]["queued"] == 2
+    # the token lives in this tab's sessionStorage: never in the URL or the page
+    assert TOKEN not in page.url and TOKEN not in page.content()
+    api.close()
+
+
+def test_an_open_service_takes_the_pages_writes_from_loopback(page: Any, open_server: Server) -> None:
+    """Without a token the page's same-origin POST carries a loopback Origin, which LoopbackGuard
+    lets through; a cross-site Origin is refused (tests/service/test_loopback_guard.py)."""
+    body = {"name": f"dash-open-{uuid.uuid4().hex[:6]}", "base": {"task": "roundabout", "preset": "smoke"},
+            "grid": {"seed": [0]}}
+    with open_server.client(token=None) as api:
+        sweep_id = api.post("/sweeps", json=body).json()["id"]
+        _open(page, f"{open_server.url}/ui/sweeps/{sweep_id}")
+        assert page.text_content("#token-state") == "read-only"
+        page.click("button:has-text('cancel sweep')")
+        page.wait_for_function("() => [...document.querySelectorAll('#notice div')].some((d) => d.textContent.includes('1 queued runs cancelled'))")
+        assert api.get(f"/sweeps/{sweep_id}").json()["counts"]["cancelled"] == 1
+        evil = api.post(f"/sweeps/{sweep_id}/retry", headers={"Origin": "http://evil.example"})
+        assert evil.status_code == 403
