@@ -10,7 +10,7 @@ export SDL_VIDEODRIVER := dummy
 export MUJOCO_GL := egl
 export PYTHONUNBUFFERED := 1
 
-.PHONY: venv test typecheck demo serve bench clean-venv
+.PHONY: venv browser test typecheck demo serve bench clean-venv
 
 venv: $(STAMP)
 
@@ -21,7 +21,18 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $(STAMP)
 
-test: venv typecheck
+# Debian's chromium for the dashboard tests (driven by Playwright through executable_path, so
+# no browser is downloaded). Installed when missing and we are root; otherwise those tests skip
+# (and fail under CI).
+browser:
+	@command -v chromium >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ]; then \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; \
+	  else \
+	    echo "chromium is missing: sudo apt-get install chromium (the dashboard tests skip without it)" >&2; \
+	  fi; }
+
+test: venv browser typecheck
 	$(VENV)/bin/pytest -q -ra
 
 typecheck: venv
