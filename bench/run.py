@@ -56,6 +56,9 @@ MEASUREMENTS: tuple[Measurement, ...] = (
                 (), (), 900.0),
     Measurement("service_bench", "sweep acceptance over HTTP and ablation table time (service)",
                 (), (), 120.0),
+    Measurement("dashboard_bench", "the dashboard's sweep page over a 5,000-run sweep: its HTML, each JSON request "
+                "it makes on load, and the page in headless chromium until table and charts are drawn (issue 13)",
+                ("--browser",), (), 300.0),
     Measurement("algo_bench", "gradient steps/s per algo, CEM plan latency at H = 1, 3, 5, 7 (issue 4), 1 thread",
                 ("--threads", "1"), ("--threads", "1"), 180.0),
     # the tiny run uses one thread: it checks the script, and 2 threads on busy cores crawl
@@ -66,6 +69,10 @@ MEASUREMENTS: tuple[Measurement, ...] = (
 )
 
 TARGETS: tuple[Target, ...] = (
+    Target("dashboard_sweep_page_s", "dashboard_bench", ("html_s",), "<=", 1.0, "s",
+           "the sweep page answers under a 5,000-run sweep (its HTML)"),
+    Target("dashboard_table_s", "dashboard_bench", ("table_s",), "<=", 1.0, "s",
+           "that sweep's ablation table JSON, what the page shows first"),
     Target("cql_speedup_vs_d3rlpy", "cql_compare", ("cql_speedup_vs_d3rlpy",), ">=", 5.0, "x",
            "goal-conditioned CQL steps/s over d3rlpy CQL's at identical sizes"),
     Target("cem_ms_h7", "algo_bench", ("cem_ms_h7",), "<=", 10.0, "ms",
@@ -88,6 +95,7 @@ TARGETS: tuple[Target, ...] = (
 
 # headline figures copied to the top level of results.json: (key there, source, keys in source)
 HEADLINE: tuple[tuple[str, str, tuple[str, ...]], ...] = (
+    ("dashboard_page_requests_s", "dashboard_bench", ("page_requests_s",)),
     ("cql_steps_per_s", "cql_compare", ("cql_steps_per_s",)),
     ("d3rlpy_cql_steps_per_s", "cql_compare", ("d3rlpy_cql_steps_per_s",)),
     ("cql_speedup_vs_d3rlpy", "cql_compare", ("cql_speedup_vs_d3rlpy",)),

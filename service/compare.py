@@ -125,21 +125,28 @@ def paired_seed_difference(a: Mapping[int, float], b: Mapping[int, float], reps:
     )
 
 
-def _trimmed_mean_sorted(x: np.ndarray) -> np.ndarray:
-    """IQM along the last axis of an already sorted array: drop int(n/4) from each end, as
-    scipy.stats.trim_mean(x, 0.25) (rliable's IQM)."""
+def _trimmed_mean(x: np.ndarray) -> np.ndarray:
+    """IQM along the last axis: drop int(n/4) from each end of the ordered values, as
+    scipy.stats.trim_mean(x, 0.25) (rliable's IQM). A partition around the two cut ranks
+    finds the middle values in linear time; their order inside does not matter to a mean."""
     n = x.shape[-1]
     k = int(0.25 * n)
-    return np.asarray(x[..., k:n - k].mean(axis=-1))
+    if k == 0:
+        return np.asarray(x.mean(axis=-1))
+    part = np.partition(x, [k, n - k - 1], axis=-1)
+    return np.asarray(part[..., k:n - k].mean(axis=-1))
 
 
 def iqm(scores: Sequence[float]) -> float:
     """Interquartile mean (Agarwal et al. 2021, rliable): the mean of the middle 50 % of the
     scores, int(n/4) dropped from each end of the sorted scores (all kept below 4)."""
-    x = np.sort(np.asarray(scores, dtype=np.float64))
+    x = np.asarray(scores, dtype=np.float64)
     if x.size == 0:
         raise ValueError("scores: empty")
-    return float(_trimmed_mean_sorted(x))
+    return float(_trimmed_mean(x))
+
+
+_DRAW_ELEMENTS = 1 << 21  # bootstrap values held at once (16 MiB of float64)
 
 
 def stratified_bootstrap_iqm(strata: Sequence[Sequence[float]], reps: int = 10_000, seed: int = 0,
@@ -156,11 +163,15 @@ def stratified_bootstrap_iqm(strata: Sequence[Sequence[float]], reps: int = 10_0
     if all(g.size == 1 for g in groups):
         return Interval(point, None, None, total, level)
     rng = np.random.default_rng(seed)
-    draws = np.concatenate(
-        [g[rng.integers(0, g.size, size=(reps, g.size))] for g in groups], axis=1
-    )  # (reps, total runs)
-    draws.sort(axis=1)
-    low, high = _percentile(_trimmed_mean_sorted(draws), level)
+    iqms = np.empty(reps)
+    chunk = max(1, _DRAW_ELEMENTS // total)  # draws per block: memory stays bounded for big sweeps
+    for start in range(0, reps, chunk):
+        m = min(chunk, reps - start)
+        draws = np.concatenate(
+            [g[rng.integers(0, g.size, size=(m, g.size))] for g in groups], axis=1
+        )  # (m, total runs): each stratum resampled within itself
+        iqms[start:start + m] = _trimmed_mean(draws)
+    low, high = _percentile(iqms, level)
     return Interval(point, low, high, total, level)
 
 

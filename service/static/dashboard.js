@@ -11,6 +11,7 @@ const STATUSES = ["queued", "running", "succeeded", "failed", "cancelled"];
 const DIGITS = { normalized_score: 1, mean_return: 1, collision_rate: 3, success_rate: 3 };
 const COLORS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf"];
 const REFRESH_MS = 3000;
+const PAGE_REPS = 2000;  // bootstrap resamples on the page, so that it answers fast under big sweeps (the CLI and API default to 10,000)
 
 // -- small DOM helpers ---------------------------------------------------------------------
 
@@ -317,7 +318,7 @@ async function sweepPage(main, id) {
   let valuesOf = null;
   async function loadValues() {
     let page;
-    try { page = await get(`/sweeps/${id}/iqm`, { field: cmpField.value, metric: cmpMetric.value, reps: 2000 }); } catch (err) {
+    try { page = await get(`/sweeps/${id}/iqm`, { field: cmpField.value, metric: cmpMetric.value, reps: PAGE_REPS }); } catch (err) {
       clear(iqmBox).append(el("p", { class: "error-text" }, err.message)); return;
     }
     const values = page.items.map((x) => x.value);
@@ -341,7 +342,7 @@ async function sweepPage(main, id) {
     if (!cmpA.value || !cmpB.value) { cmpOut.append(el("p", { class: "muted" }, "pick two values with results")); return; }
     let r;
     try {
-      r = await get(`/sweeps/${id}/compare`, { field: cmpField.value, a: cmpA.value, b: cmpB.value, metric: cmpMetric.value, reps: 10000 });
+      r = await get(`/sweeps/${id}/compare`, { field: cmpField.value, a: cmpA.value, b: cmpB.value, metric: cmpMetric.value, reps: PAGE_REPS });
     } catch (err) { cmpOut.append(el("p", { class: "error-text", id: "compare-error" }, err.message)); return; }
     const x = r.difference, d = DIGITS[r.metric] ?? 2;
     const sign = (v) => (v >= 0 ? "+" : "") + fmt(v, d);

@@ -21,3 +21,14 @@ def test_service_bench_small(capsys: pytest.CaptureFixture[str]) -> None:
     assert last == out
     assert last["sweep_runs"] == 20 and last["table_results"] == 40
     assert last["sweep_1000_accept_s"] > 0 and last["table_10000_s"] > 0
+
+
+def test_dashboard_bench_small(capsys: pytest.CaptureFixture[str]) -> None:
+    from bench import dashboard_bench
+
+    out = dashboard_bench.main(["--small"])
+    last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert last == out
+    assert last["runs"] == 100 and last["results_in_table"] == 98  # 2 % left queued
+    assert last["metric_rows"] == 98 * 3 * 2 and last["html_s"] > 0 and last["table_s"] > 0
+    assert last["page_requests_s"] >= last["table_s"] + last["compare_s"]
