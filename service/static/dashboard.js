@@ -384,7 +384,9 @@ async function sweepPage(main, id) {
 
   renderHeader(info);
   let last = JSON.stringify(info.counts);
-  await Promise.all([loadTable(), loadCurves(), loadValues().then(runCompare), loadRuns()]);
+  // the table and the curves first: the bootstrap behind the comparison is the slowest request
+  await Promise.all([loadTable(), loadCurves(), loadRuns()]);
+  await loadValues().then(runCompare);
   every(async () => {
     const sw = await get(`/sweeps/${id}`);
     const now = JSON.stringify(sw.counts);
