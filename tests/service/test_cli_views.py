@@ -112,6 +112,13 @@ def test_table_over_a_group_field_and_export(cli_env: None, finished: int, tmp_p
     assert frame.shape[0] == 12 and frame["normalized_score"].notna().sum() == 11
     bad = CliRunner().invoke(app, ["export", str(finished), "--out", str(tmp_path / "x.xlsx")])
     assert bad.exit_code == 1 and "csv or parquet" in bad.output
+    parquet = CliRunner().invoke(app, ["export", str(finished), "--out", str(tmp_path / "runs.parquet")])
+    try:
+        import pyarrow  # noqa: F401
+    except ImportError:  # not a dependency: the command says what it needs
+        assert parquet.exit_code == 1 and "Parquet needs pandas and pyarrow" in parquet.output
+    else:
+        assert parquet.exit_code == 0 and pd.read_parquet(tmp_path / "runs.parquet").shape[0] == 12
 
 
 def _png_size(path: Path) -> tuple[int, int]:

@@ -288,3 +288,22 @@ def test_an_open_service_takes_the_pages_writes_from_loopback(page: Any, open_se
         assert api.get(f"/sweeps/{sweep_id}").json()["counts"]["cancelled"] == 1
         evil = api.post(f"/sweeps/{sweep_id}/retry", headers={"Origin": "http://evil.example"})
         assert evil.status_code == 403
+
+
+def test_a_sweep_page_follows_its_runs_live(page: Any, server: Server, server_queue: RunQueue) -> None:
+    body = {"name": f"dash-live-{uuid.uuid4().hex[:6]}", "base": {"task": "roundabout", "preset": "smoke"},
+            "grid": {"seed": [0, 1]}}
+    sweep_id = server.client().post("/sweeps", json=body).json()["id"]
+    _open(page, f"{server.url}/ui/sweeps/{sweep_id}")
+    assert page.text_content("#counts td[data-status='queued']") == "2"
+    assert page.locator("#ablation td[data-missing]").count() == 1  # no result yet: missing, not 0
+    from service.queue import RunResult
+
+    owner = f"live-{uuid.uuid4().hex}"
+    for c in server_queue.claim(owner, 600, limit=2, sweep_id=sweep_id):
+        assert server_queue.complete(c.id, owner, RunResult(40.0 + 10 * c.config["seed"], 1.0, 0.0, 0.0, 2, [1.0, 1.0]))
+    # the page polls every 3 s and redraws once the counts change, without a reload
+    page.wait_for_function("() => document.querySelector(\"#counts td[data-status='succeeded']\").textContent === '2'",
+                           timeout=15_000)
+    page.wait_for_selector("#ablation td[data-mean]", timeout=15_000)
+    assert page.text_content("#ablation td[data-mean]") == "45.0 ± 7.1 (n=2)"
