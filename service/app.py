@@ -145,7 +145,10 @@ class LoopbackGuard:
     - a Host header that is not a loopback name (DNS rebinding: a page on evil.example whose
       name resolves to 127.0.0.1 would otherwise read every GET): 403;
     - a write (POST, PUT, PATCH, DELETE) a browser sends from another site (its Origin, or
-      Sec-Fetch-Site: cross-site; a plain HTML form can POST a cancel): 403.
+      Sec-Fetch-Site: cross-site; a plain HTML form can POST a cancel): 403;
+    - a write from another origin of this machine (an Origin whose host:port is not the Host
+      header's, or Sec-Fetch-Site: same-site): 403, so that only the dashboard's own pages
+      can press its cancel and retry buttons.
 
     With a token, writes need it and the service may listen anywhere; this guard stands aside.
     """
@@ -182,8 +185,14 @@ class LoopbackGuard:
                 origin_host = origin.split("://", 1)[-1].split("/", 1)[0]
                 if not _host_is_loopback(origin_host):
                     return f"cross-site request from {origin!r} refused (set HIGOC_API_TOKEN for remote clients)"
+                if host is not None and origin_host.lower() != host.strip().lower():
+                    # another port of this machine is another web app (a notebook, a dev
+                    # server): its pages may not press the dashboard's buttons either
+                    return f"cross-origin request from {origin!r} refused: only this service's own pages may write"
             elif origin == "null" or headers.get("sec-fetch-site") == "cross-site":
                 return "cross-site request refused (set HIGOC_API_TOKEN for remote clients)"
+            if headers.get("sec-fetch-site") in ("cross-site", "same-site"):
+                return "cross-origin request refused: only this service's own pages may write"
         return None
 
 

@@ -54,6 +54,21 @@ def test_cross_site_writes_are_refused_and_change_nothing(open_server: Server, h
         assert c.post("/sweeps", json={**SWEEP, "name": "guard-3"}, headers=headers).status_code == 403
 
 
+def test_writes_from_another_local_origin_are_refused(open_server: Server) -> None:
+    """A page of another web app on this machine (another port) cannot press the dashboard's
+    buttons: its Origin is loopback but not this service's."""
+    port = int(open_server.url.rsplit(":", 1)[1])
+    with _client(open_server) as c:
+        run_id = c.post("/sweeps", json={**SWEEP, "name": "guard-origin"}).json()["run_ids"][0]
+        for headers in ({"Origin": f"http://127.0.0.1:{port + 1}"}, {"Origin": f"http://localhost:{port}"},
+                        {"Sec-Fetch-Site": "same-site"}):
+            resp = c.post(f"/runs/{run_id}/cancel", headers=headers)
+            assert resp.status_code == 403 and "cross-origin" in resp.text, headers
+        assert c.get(f"/runs/{run_id}").json()["status"] == "queued"
+        ok = c.post(f"/runs/{run_id}/cancel", headers={"Origin": f"http://127.0.0.1:{port}"})
+        assert ok.status_code == 200, ok.text
+
+
 def test_a_token_lifts_the_guard(server: Server) -> None:
     with server.client() as c:
         assert c.get("/queue", headers={"Host": "higoc.lab.example"}).status_code == 200
