@@ -128,8 +128,9 @@ def table(
     digits: Annotated[int | None, typer.Option(help="decimals")] = None,
     interval: Annotated[str, typer.Option(help="std | ci (95 % bootstrap interval of the mean over seeds)")] = "std",
 ) -> None:
-    """An ablation table of a sweep: mean ± sample std (ddof=1) and n over seeds. Rows and
-    columns: any config field, group fields as policy.steps."""
+    """An ablation table of a sweep: mean ± sample std (ddof=1) and n over seeds.
+
+    Rows and columns: any config field, group fields as policy.steps."""
     params: dict[str, Any] = {"rows": rows, "cols": cols, "metric": metric, "format": format, "interval": interval}
     if digits is not None:
         params["digits"] = digits
@@ -272,8 +273,10 @@ def compare(
     level: Annotated[float, typer.Option(min=0.5, max=0.999, help="interval coverage")] = 0.95,
     as_json: Annotated[bool, typer.Option("--json", help="the API's JSON")] = False,
 ) -> None:
-    """A - B on a metric, paired by seed, with a bootstrap interval, P(improvement) and each
-    side's IQM (stratified bootstrap); without A and B, the IQM of every value of FIELD."""
+    """A - B paired by seed: bootstrap interval, P(improvement), IQMs; or the IQM per value.
+
+    With A and B: the mean per-seed difference, its bootstrap interval, P(improvement) and each
+    side's IQM (stratified bootstrap). Without them: the IQM of every value of FIELD."""
     params: dict[str, Any] = {"field": field, "metric": metric, "reps": reps, "level": level}
     pct = f"{100 * level:g} %"
     if (a is None) != (b is None):
@@ -339,8 +342,10 @@ def plot(
     interval: Annotated[str, typer.Option(help="bars: error bars std | ci")] = "std",
     title: Annotated[str | None, typer.Option(help="title (default: what is drawn)")] = None,
 ) -> None:
-    """A paper-ready picture of a sweep: learning curves grouped by a field (mean and a ± std
-    band over seeds) or a table's metric as bars with error bars."""
+    """A paper-ready picture of a sweep (PNG, SVG or PDF): learning curves or bars.
+
+    Curves: grouped by a field, mean and a ± std band over seeds. Bars: a table's metric with
+    error bars (std, or the bootstrap interval with --interval ci)."""
     from service import plots
 
     try:
