@@ -229,9 +229,11 @@ def test_sweeps_queue_and_run_pages_show_what_the_api_says(page: Any, server: Se
         str(n) for n in q["counts"].values()]
     assert page.text_content("h2").startswith(f"leases held: {q['leases_held']}")
     assert page.locator(f"#leases a[href='/ui/runs/{ids[1]}']").count() == 1
+    assert "null" not in page.text_content("#main") and "undefined" not in page.text_content("#main")
 
     _open(page, f"{server.url}/ui/runs/{ids[0]}")
     assert "ValueError: boom" in page.text_content("#run-error")
+    assert "null" not in page.text_content("#run-info") and "undefined" not in page.text_content("#main")
     assert page.text_content("#run-info .status") == "failed"
     assert page.get_attribute("#run-artifacts td[data-reused]", "data-reused") == "0"
     assert page.locator("button", has_text="cancel run").count() == 0  # finished: nothing to cancel
