@@ -171,6 +171,23 @@ def test_requeue_sweep_spares_succeeded(engine: Engine, queue: RunQueue) -> None
     assert queue.counts()["succeeded"] == 1
 
 
+def test_cancel_sweep_stops_what_has_not_finished(engine: Engine, queue: RunQueue) -> None:
+    done, running, waiting, other = add_runs(engine, 3) + add_runs(engine, 1, name="other")
+    sweep_id = _run(engine, done).sweep_id
+    assert sweep_id is not None
+    queue.claim("w", 60, limit=2, sweep_id=sweep_id)
+    assert queue.complete(done, "w", RESULT)
+    assert queue.cancel_sweep(sweep_id) == ([waiting], [running])
+    assert [_run(engine, r).status for r in (done, running, waiting, other)] == [
+        "succeeded", "running", "cancelled", "queued"]  # another sweep's run is untouched
+    assert _run(engine, running).cancel_requested and not _run(engine, done).cancel_requested
+    assert queue.cancel_requested("w") == [running]
+    assert queue.cancel_sweep(sweep_id) == ([], [running])  # nothing new to cancel
+    assert queue.mark_cancelled(running, "w")
+    assert queue.cancel_sweep(sweep_id) == ([], [])
+    assert queue.cancel_sweep(10**9) == ([], [])
+
+
 def test_artifacts_upsert_and_use(engine: Engine, queue: RunQueue) -> None:
     r1, r2 = add_runs(engine, 2)
     assert queue.find_artifact("dataset", "abc") is None

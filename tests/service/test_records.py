@@ -52,3 +52,34 @@ def test_filters_detail_table_and_stats(engine: Engine, queue: RunQueue) -> None
     assert records.queue_stats(engine)["oldest_queued_age_s"] is None
     items, n = records.list_sweeps(engine, 10, 0)
     assert n == 1 and items[0]["counts"]["succeeded"] == 10
+
+
+def test_sweep_views_queries(engine: Engine, queue: RunQueue) -> None:
+    """The curves, export, group-field table and leases queries, on each database."""
+    cells = expand({"task": "roundabout", "preset": "smoke"},
+                   [{"algo": "cql", "policy.steps": [20, 40], "seed": [0, 1]}], 100)
+    sweep_id, ids, _ = records.create_sweep(engine, "v", {"name": "v"}, cells, None)
+    claimed = queue.claim("w", 60, limit=3, sweep_id=sweep_id)
+    for i, c in enumerate(claimed[:2]):
+        assert queue.complete(c.id, "w", RunResult(10.0 * (i + 1), 0.0, 0.0, 0.0, 1, [0.0]),
+                              [Metric(2, "critic/loss", 1.0), Metric(4, "critic/loss", 0.5 + i),
+                               Metric(4, "curve/normalized_score", 7.0)])
+    assert records.metric_names(engine, sweep_id) == ["critic/loss", "curve/normalized_score"]
+    points = records.curve_points(engine, sweep_id, "critic/loss")
+    assert points == {ids[0]: [(2, 1.0), (4, 0.5)], ids[1]: [(2, 1.0), (4, 1.5)]}
+
+    rows = records.table_rows(engine, sweep_id, "normalized_score", ["policy.steps"])
+    assert [(r["id"], r["policy.steps"], r["normalized_score"]) for r in rows] == [
+        (ids[0], 20, 10.0), (ids[1], 20, 20.0), (ids[2], 40, None), (ids[3], 40, None)]
+    assert rows[0]["group_key"] == rows[1]["group_key"] != rows[2]["group_key"]  # cells differ by steps
+
+    export = records.export_rows(engine, sweep_id)
+    assert [e["status"] for e in export] == ["succeeded", "succeeded", "running", "queued"]
+    assert export[1]["final:critic/loss"] == 1.5 and export[1]["final:curve/normalized_score"] == 7.0
+    assert export[1]["policy.steps"] == 20 and export[3]["normalized_score"] is None
+    assert "final:critic/loss" not in export[3]
+
+    stats = records.queue_stats(engine)
+    (lease,) = [x for x in stats["leases"] if x["run_id"] == ids[2]]
+    assert lease["owner"] == "w" and lease["attempts"] == 1 and stats["leases_held"] >= 1
+    assert stats["oldest_queued_run_id"] == ids[3]
