@@ -134,7 +134,7 @@ def run_demo(
               file=out, flush=True)
     print(
         "\nTo keep the service up and explore: `make serve` (or `.venv/bin/higoc serve`), then open "
-        "http://127.0.0.1:8000/docs\n"
+        "the dashboard at http://127.0.0.1:8000/ui (API docs at /docs)\n"
         f"  database:  {describe_database(settings.database_url)}\n"
         f"  artifacts: {settings.artifacts.resolve()}\n"
         f"  service log of this demo: {log_path}",

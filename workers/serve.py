@@ -127,7 +127,7 @@ def run_serve(
     worker = threading.Thread(target=dispatcher.run, args=(stop,), name="dispatcher", daemon=True)
     worker.start()
     log.info(
-        "serving http://%s:%d (docs at /docs); Ray %s with %d CPU(s); database %s; artifacts %s",
+        "serving http://%s:%d (dashboard at /ui, API docs at /docs); Ray %s with %d CPU(s); database %s; artifacts %s",
         host, port, conn.address or "local", conn.num_cpus, settings.database_shown,
         settings.artifacts.resolve(),
     )
