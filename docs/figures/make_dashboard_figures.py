@@ -1,10 +1,13 @@
-"""Draw the README's dashboard screenshot and `higoc plot` figure from a demo sweep.
+"""Draw the README's dashboard screenshot and `higoc plot` figure.
 
     .venv/bin/python docs/figures/make_dashboard_figures.py [--out docs/figures]
+        [--db var/study/higoc.db --sweep 7]
 
-The demo sweep's numbers are made up (written straight into a temporary store through the
-queue, as a dispatcher would): they show what the pages and plots look like, not a result.
-A real uvicorn on 127.0.0.1 serves them; Debian's chromium takes the screenshot.
+With --db, a copy of that SQLite store (the results study's, docs/results.md) is served and
+its sweep drawn: real numbers. Without it, a demo sweep whose numbers are made up (written
+straight into a temporary store through the queue, as a dispatcher would) shows what the
+pages and plots look like, not a result. A real uvicorn on 127.0.0.1 serves them; Debian's
+chromium takes the screenshot.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import sys
 import tempfile
 import uuid
 from pathlib import Path
+from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
@@ -64,7 +68,11 @@ def demo_sweep(client: object, queue: RunQueue) -> int:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, default=Path(__file__).resolve().parent)
+    p.add_argument("--db", type=Path, default=None, help="a SQLite store to draw (copied first)")
+    p.add_argument("--sweep", type=int, default=None, help="with --db: the sweep to draw")
     args = p.parse_args()
+    if (args.db is None) != (args.sweep is None):
+        p.error("--db and --sweep: give both or neither")
     from playwright.sync_api import sync_playwright
     from typer.testing import CliRunner
 
@@ -73,27 +81,45 @@ def main() -> None:
     exe = shutil.which("chromium")
     if exe is None:
         raise SystemExit("chromium is not installed (make browser)")
-    with tempfile.TemporaryDirectory() as tmp, running_api(Path(tmp) / "demo.db", TOKEN) as srv:
-        engine = make_engine(srv.db_url)
+    with tempfile.TemporaryDirectory() as tmp:
+        db = Path(tmp) / "demo.db"
+        if args.db is not None:
+            import sqlite3
+
+            with sqlite3.connect(args.db) as src, sqlite3.connect(db) as dst:
+                src.backup(dst)  # a consistent copy while a study may still be writing
+        with running_api(db, TOKEN) as srv:
+            _draw(args, srv, app, CliRunner, sync_playwright, exe)
+
+
+def _draw(args: argparse.Namespace, srv: Any, app: Any, runner: Any, sync_playwright: Any, exe: str) -> None:
+    engine = make_engine(srv.db_url)
+    if args.sweep is not None:
+        sweep_id = args.sweep
+        # a study's table as bars: what a paper's figure shows
+        plot_args = ["--kind", "bars", "--rows", "quality", "--group-by", "label", "--title",
+                     f"sweep {sweep_id}: normalized score, mean ± std over seeds (and look-aheads H)"]
+    else:
         with srv.client(TOKEN) as c:
             sweep_id = demo_sweep(c, RunQueue(engine))
-        os.environ.update(HIGOC_URL=srv.url, HIGOC_API_TOKEN=TOKEN)
-        plot = CliRunner().invoke(app, ["plot", str(sweep_id), "--out", str(args.out / "curves.png"),
-                                        "--group-by", "label"])
-        print(plot.output.strip())
-        with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=exe, args=[
-                "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                "--disable-background-networking", "--disable-component-update", "--disable-sync"])
-            page = browser.new_page(viewport={"width": 1280, "height": 1120})
-            page.goto(f"{srv.url}/ui/sweeps/{sweep_id}")
-            page.wait_for_selector("#chart-loss[data-drawn]")
-            page.wait_for_selector("#cmp-verdict")
-            page.wait_for_timeout(500)
-            page.screenshot(path=str(args.out / "dashboard.png"))
-            browser.close()
-        engine.dispose()
-    print(f"wrote {args.out / 'dashboard.png'}")
+        plot_args = ["--group-by", "label"]
+    os.environ.update(HIGOC_URL=srv.url, HIGOC_API_TOKEN=TOKEN)
+    picture = args.out / ("table1-bars.png" if args.sweep is not None else "curves.png")
+    plot = runner().invoke(app, ["plot", str(sweep_id), "--out", str(picture), *plot_args])
+    print(plot.output.strip())
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=exe, args=[
+            "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+            "--disable-background-networking", "--disable-component-update", "--disable-sync"])
+        page = browser.new_page(viewport={"width": 1280, "height": 1120})
+        page.goto(f"{srv.url}/ui/sweeps/{sweep_id}")
+        page.wait_for_selector("#chart-loss[data-drawn]")
+        page.wait_for_selector("#cmp-verdict")
+        page.wait_for_timeout(500)
+        page.screenshot(path=str(args.out / "dashboard.png"))
+        browser.close()
+    engine.dispose()
+    print(f"wrote {args.out / 'dashboard.png'} and {picture}")
 
 
 if __name__ == "__main__":
