@@ -119,7 +119,9 @@ def test_a_hung_stage_is_cancelled_past_its_bound_and_the_run_retried(store: Sto
     assert run.status == "failed" and run.attempts == 2
     assert (run.error or "").count("ran past its time bound of 3 s") == 2
     assert time.monotonic() - started < 45  # two bounded tries and a backoff, not 600 s of sleep
-    pid = int((store.markers / "hang-9.pid").read_text())
+    pid_file = store.markers / "hang-9.pid"
+    wait_for(lambda: pid_file.exists() and pid_file.read_text().strip() != "", 30, "the hung task's pid")
+    pid = int(pid_file.read_text())
     wait_for(lambda: not _alive(pid), 30, "the hung task's worker process to be killed")
     assert d.cache.in_flight == {}
 
@@ -141,7 +143,9 @@ def test_a_crashed_worker_costs_its_run_one_attempt_in_the_store(store: Store) -
     ids = store.add_sweep([smoke(label="crash-once", seed=5)])
     d = make(store)
     pid_file = store.markers / "crash-5.pid"
-    wait_for(lambda: (d.step(), pid_file.exists())[1], 60, "the policy task to report its pid")
+    # the file appears before its content: wait for the pid itself
+    wait_for(lambda: (d.step(), pid_file.exists() and pid_file.read_text().strip() != "")[1], 60,
+             "the policy task to report its pid")
     os.kill(int(pid_file.read_text()), signal.SIGKILL)
     runs = drain(d, store, ids)
     run = runs[ids[0]]
