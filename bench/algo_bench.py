@@ -3,7 +3,7 @@ of the roundabout task's shapes at the standard preset's sizes (one thread unles
 
     .venv/bin/python -m bench.algo_bench [--small] [--threads 1] [--seconds 3]
 
-CEM plans go through the planner's fused objective (higoc.plan_kernels); at H = 7 the
+CEM plans go through the planner's fused objective (higoc.kernels.fused_planner); at H = 7 the
 readable reference objective is timed too (``cem_ms_h7_reference*``), in the same run.
 Prints one line per figure and, last, one JSON object with all of them.
 """
@@ -19,13 +19,13 @@ from typing import Any
 
 import torch
 
-from higoc.agents import goal_value_fn
+from higoc.planning.agents import goal_value_fn
 from higoc.config import PRESETS, GoalModelSettings, PlannerSettings, PolicySettings
-from higoc.cql import CQLTrainer, TrainBatch, make_cql_nets
-from higoc.goal_models import make_goal_model
-from higoc.iris import GCBCPolicy, GCBCSpec, gcbc_loss
-from higoc.nets import Normalizer
-from higoc.planner import SubgoalPlanner
+from higoc.algos.cql import CQLTrainer, TrainBatch, make_cql_nets
+from higoc.algos.goal_models import make_goal_model
+from higoc.algos.iris import GCBCPolicy, GCBCSpec, gcbc_loss
+from higoc.algos.nets import Normalizer
+from higoc.planning.planner import SubgoalPlanner
 
 OBS_DIM, ACT_DIM, GOAL_PERIOD = 35, 2, 4  # roundabout: 5 vehicles x 7 features, N = 4
 

@@ -15,7 +15,7 @@ with --threads 1 that is the work per step, which load from other processes bare
 
 Ours is measured goal-conditioned (the HiGoC low level, the figure the target is set on:
 critic input 2 * obs_dim + 1) and flat (d3rlpy's own input), each in float32 and bfloat16, and,
-where the AMX kernel of the critic runs (higoc/amx.c), goal-conditioned bf16 once more
+where the AMX kernel of the critic runs (higoc/kernels/amx.c), goal-conditioned bf16 once more
 with it turned off (``higoc_onednn_*``), the path of machines without it.
 Prints one line per figure and, last, one JSON object.
 """
@@ -72,14 +72,14 @@ def d3rlpy_steps_per_s(python: Path, obs_dim: int, act_dim: int, threads: int, s
 
 
 class SampledBatches:
-    """Minibatches as training draws them: higoc.sampler.GoalSampler (goal relabelling, TDM
+    """Minibatches as training draws them: higoc.data.sampler.GoalSampler (goal relabelling, TDM
     reward) or its flat transitions, over a synthetic dataset of ~110-step episodes with
     roundabout's dims, then TrainBatch.from_numpy, as higoc.pipeline does."""
 
     def __init__(self, obs_dim: int, act_dim: int, goal_conditioned: bool, size: int, seed: int) -> None:
-        from higoc.data import FORMAT_VERSION, Dataset, DatasetMeta
-        from higoc.sampler import GoalSampler
-        from higoc.tasks import task_info
+        from higoc.data.datasets import FORMAT_VERSION, Dataset, DatasetMeta
+        from higoc.data.sampler import GoalSampler
+        from higoc.envs.tasks import task_info
 
         rng = np.random.default_rng(seed)
         episodes = max(1, size // 110)
@@ -105,7 +105,7 @@ class SampledBatches:
         self.goal_conditioned = goal_conditioned
 
     def __call__(self, batch_size: int) -> Any:
-        from higoc.cql import TrainBatch
+        from higoc.algos.cql import TrainBatch
 
         if self.goal_conditioned:
             b = self.sampler.sample(batch_size, self.rng)
@@ -117,8 +117,8 @@ class SampledBatches:
 
 def our_steps_per_s(obs_dim: int, act_dim: int, goal_conditioned: bool, compute_dtype: str, steps: int,
                     warmup: int, seconds: float, seed: int = 0, kernel: bool = True) -> dict[str, Any]:
-    """Our CQL's steps/s; kernel=False runs bf16's critic on oneDNN instead of higoc/amx.c."""
-    from higoc import amx
+    """Our CQL's steps/s; kernel=False runs bf16's critic on oneDNN instead of higoc/kernels/amx.c."""
+    from higoc.kernels import amx
 
     before = amx.use_kernel(kernel)
     try:
@@ -132,8 +132,8 @@ def _our_steps_per_s(obs_dim: int, act_dim: int, goal_conditioned: bool, compute
     import torch
 
     from higoc.config import MAX_STEPS, PolicySettings
-    from higoc.cql import CQLTrainer, make_cql_nets
-    from higoc.nets import Normalizer
+    from higoc.algos.cql import CQLTrainer, make_cql_nets
+    from higoc.algos.nets import Normalizer
 
     torch.manual_seed(seed)
     settings = PolicySettings(
@@ -171,7 +171,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     import torch
 
-    from higoc.tasks import task_info
+    from higoc.envs.tasks import task_info
 
     torch.set_num_threads(args.threads)
     info = task_info("roundabout")
@@ -193,10 +193,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         out["d3rlpy"] = f"not available: {D3RLPY_VENV} absent (bash bench/setup_d3rlpy.sh builds it)"
         print(f"d3rlpy side skipped: {out['d3rlpy']}", file=sys.stderr)
 
-    from higoc import amx
+    from higoc.kernels import amx
 
     kernel = amx.why_not()
-    out["critic_kernel"] = "higoc/amx.c (AMX)" if kernel is None else f"oneDNN (the AMX kernel: {kernel})"
+    out["critic_kernel"] = "higoc/kernels/amx.c (AMX)" if kernel is None else f"oneDNN (the AMX kernel: {kernel})"
     # (name, goal-conditioned, dtype, AMX kernel); the kernel-off variant only where it is on
     variants = [("higoc", True, "bfloat16", True), ("higoc", True, "float32", True),
                 ("cql", False, "bfloat16", True), ("cql", False, "float32", True)]

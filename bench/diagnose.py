@@ -24,7 +24,7 @@ import torch
 
 def rollout(agent: Any, task: Any, episodes: int, seed: int) -> dict[str, float]:
     """Mean return, length, collision and success rates, off-road steps and speed."""
-    from higoc.evaluation import episode_seed
+    from higoc.envs.evaluation import episode_seed
 
     rows = []
     for i in range(episodes):
@@ -49,11 +49,11 @@ def rollout(agent: Any, task: Any, episodes: int, seed: int) -> dict[str, float]
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    from higoc.behaviour import make_behaviour
+    from higoc.envs.behaviour import make_behaviour
     from higoc.config import ExperimentConfig, set_dotted
-    from higoc.data import load_dataset
+    from higoc.data.datasets import load_dataset
     from higoc.pipeline import build_goal_model, build_policy, load_agent
-    from higoc.tasks import make_task
+    from higoc.envs.tasks import make_task
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dataset", type=Path, required=True)

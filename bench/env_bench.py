@@ -1,7 +1,7 @@
 """Benchmark of the task layer, side by side in one run:
 
 - per task, random actions, same resets: the bare simulator's steps/s (the time in its own
-  `env.step`: highway-env with its own observation code, and with higoc.highway_fast's) and our
+  `env.step`: highway-env with its own observation code, and with higoc.envs.highway_fast's) and our
   Task's around it, in the same episodes; the Task wrapper's overhead over the bare simulator;
 - driving under the expert behaviour policy: the Task end to end with each observation code, the
   policy's own time included (what dataset collection runs);
@@ -32,11 +32,11 @@ import numpy as np
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from higoc.behaviour import make_behaviour  # noqa: E402
+from higoc.envs.behaviour import make_behaviour  # noqa: E402
 from higoc.config import TASKS  # noqa: E402
-from higoc.data import collect_dataset, save_dataset  # noqa: E402
-from higoc.evaluation import episode_seed  # noqa: E402
-from higoc.tasks import OBSERVATIONS, Step, Task, make_task  # noqa: E402
+from higoc.data.datasets import collect_dataset, save_dataset  # noqa: E402
+from higoc.envs.evaluation import episode_seed  # noqa: E402
+from higoc.envs.tasks import OBSERVATIONS, Step, Task, make_task  # noqa: E402
 
 
 class _TimedTask(Task):
@@ -154,7 +154,7 @@ def bench_evaluation(episodes: int, data_episodes: int, steps: int) -> dict[str,
     """Train HiGoC (H = 3, N = 4) and BC briefly on roundabout medium data, then evaluate each:
     wall time of `evaluate` against the simulator's time inside it (the same episodes)."""
     from higoc.config import ExperimentConfig
-    from higoc.evaluation import evaluate
+    from higoc.envs.evaluation import evaluate
     from higoc.pipeline import build_goal_model, build_policy, load_agent
 
     out: dict[str, Any] = {"episodes": episodes, "train_steps": steps}

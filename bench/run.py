@@ -52,7 +52,7 @@ SMALL_TIMEOUT_S = 120.0
 
 MEASUREMENTS: tuple[Measurement, ...] = (
     Measurement("env_bench", "env steps/s bare and through our Task, highway-env's observation code against "
-                "higoc.highway_fast's; under the expert; evaluation against the bare simulator; collection time",
+                "higoc.envs.highway_fast's; under the expert; evaluation against the bare simulator; collection time",
                 (), (), 900.0),
     Measurement("service_bench", "sweep acceptance over HTTP and ablation table time (service)",
                 (), (), 120.0),

@@ -169,7 +169,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--serve-log", type=Path, default=None, help="a `higoc serve` log: stage wall times")
     args = ap.parse_args(argv)
     claims = json.loads(args.claims.read_text())
-    from higoc.data import load_dataset
+    from higoc.data.datasets import load_dataset
 
     with httpx.Client(base_url=args.url.rstrip("/") + "/api/v1", timeout=60.0) as client:
         runs = fetch_runs(client, args.sweeps)

@@ -22,7 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validat
 
 # --------------------------------------------------------------------------------------
 # Task registry: names only, so configs validate without highway-env or gymnasium-robotics.
-# higoc.tasks maps each name to its environment.
+# higoc.envs.tasks maps each name to its environment.
 
 TaskKind = Literal["driving", "maze"]
 
@@ -87,7 +87,7 @@ STAGE_VERSIONS: dict[str, int] = {"dataset": 2, "goal_model": 2, "policy": 2, "e
 # A task whose episodes changed (its rules, not the code's speed) after artifacts were built
 # on it: hashed into its dataset key, so its own artifacts rebuild and every other task's stay.
 # intersection 1: after arriving, driving on past the exit road's end no longer counts as
-# leaving the road (higoc.tasks.DrivingTask.step).
+# leaving the road (higoc.envs.tasks.DrivingTask.step).
 TASK_VERSIONS: dict[str, int] = {"intersection": 1}
 
 
@@ -95,9 +95,9 @@ TASK_VERSIONS: dict[str, int] = {"intersection": 1}
 # steps), low enough that a typo cannot queue a run that never ends or allocates without limit.
 MAX_STEPS = 10_000_000
 MAX_WIDTH = 8192  # hidden units, latent dims, batch rows, CEM population
-# evaluation episode i of seed s resets with seed s * 1000 + i (higoc.evaluation.episode_seed):
+# evaluation episode i of seed s resets with seed s * 1000 + i (higoc.envs.evaluation.episode_seed):
 # at most 1000 episodes keep the seeds' episodes apart, and s < 10**6 keeps them below the
-# reference episodes' range (higoc.data.REFERENCE_SEED_OFFSET * 1000)
+# reference episodes' range (higoc.data.datasets.REFERENCE_SEED_OFFSET * 1000)
 MAX_EVAL_EPISODES = 1000
 MAX_SEED = 999_999
 
@@ -459,7 +459,7 @@ class ExperimentConfig(_Frozen):
             )
             if noisy:
                 # policies trained since loading the goal model leaves torch's generator alone
-                # (higoc.nets.module_from_state) start from other weights: not the old artifacts
+                # (higoc.algos.nets.module_from_state) start from other weights: not the old artifacts
                 fields["init"] = "goal-model-load-forks-rng"
         elif self.algo == "iris":
             fields.update(goal_period=self.goal_period)

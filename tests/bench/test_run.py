@@ -45,7 +45,7 @@ def test_small_run_writes_results(tmp_path: Path) -> None:
     cql = results["measurements"]["cql_compare"]["result"]
     assert cql["higoc_bf16_steps_per_s"] > 0 and cql["hidden"] == "2x256" and cql["batch_size"] == 256
     # which critic path the bf16 figure ran, and where the AMX kernel runs, the other path too
-    if cql["critic_kernel"].startswith("higoc/amx.c"):
+    if cql["critic_kernel"].startswith("higoc/kernels/amx.c"):
         assert cql["higoc_onednn_bf16_steps_per_s"] > 0
     else:
         assert cql["critic_kernel"].startswith("oneDNN") and "higoc_onednn_bf16_steps_per_s" not in cql

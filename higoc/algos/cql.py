@@ -1,0 +1,252 @@
+"""Goal-conditioned CQL with a SAC-style actor (paper 4.B, Alg. 1 second loop), and flat CQL as
+the same code with goals switched off. The HiGoC low level, and the task value of IRIS.
+
+Losses are pure functions of (batch, nets); ``CQLTrainer.update`` is the only place that steps
+optimisers. Twin critics are one batched ensemble (higoc.algos.nets.EnsembleCritic).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from higoc.config import PolicySettings
+from higoc.algos.nets import (
+    EnsembleCritic,
+    Normalizer,
+    TanhGaussianActor,
+    check_finite,
+    feature_dim,
+    goal_features,
+    MetricSink,
+    module_from_state,
+    polyak_update,
+    state_dict_cpu,
+    train_loop,
+    tune_allocator,
+)
+
+
+
+@dataclass(frozen=True)
+class TrainBatch:
+    """One minibatch as tensors. goals / steps_left are None for flat CQL."""
+
+    observations: Tensor  # (B, obs_dim) raw
+    actions: Tensor  # (B, act_dim) in [-1, 1]
+    next_observations: Tensor  # (B, obs_dim) raw
+    rewards: Tensor  # (B,) r_env + beta * r_TDM (goal-conditioned) or r_env (flat)
+    dones: Tensor  # (B,) 1.0 where the target must not bootstrap
+    goals: Tensor | None = None  # (B, obs_dim) raw
+    steps_left: Tensor | None = None  # (B,) k in 1..N
+
+    @staticmethod
+    def from_numpy(observations: np.ndarray, actions: np.ndarray, next_observations: np.ndarray,
+                   rewards: np.ndarray, dones: np.ndarray, goals: np.ndarray | None = None,
+                   steps_left: np.ndarray | None = None) -> TrainBatch:
+        def f(x: np.ndarray) -> Tensor:
+            return torch.as_tensor(np.asarray(x, dtype=np.float32))
+
+        return TrainBatch(f(observations), f(actions), f(next_observations), f(rewards), f(dones),
+                          None if goals is None else f(goals), None if steps_left is None else f(steps_left))
+
+
+@dataclass(frozen=True)
+class CQLSpec:
+    obs_dim: int
+    act_dim: int
+    hidden_dim: int
+    hidden_layers: int
+    goal_conditioned: bool
+    goal_period: int  # N; k enters as k / N (1 for flat)
+
+
+class CQLNets(nn.Module):
+    """Actor, twin critics, their target and the entropy temperature of one learner."""
+
+    def __init__(self, spec: CQLSpec, normalizer: Normalizer | None = None) -> None:
+        super().__init__()
+        self.spec = spec
+        fd = feature_dim(spec.obs_dim, spec.goal_conditioned)
+        self.normalizer = normalizer if normalizer is not None else Normalizer(spec.obs_dim)
+        self.actor = TanhGaussianActor(fd, spec.act_dim, spec.hidden_dim, spec.hidden_layers)
+        self.critic = EnsembleCritic(fd, spec.act_dim, spec.hidden_dim, spec.hidden_layers)
+        self.target_critic = copy.deepcopy(self.critic)
+        self.target_critic.requires_grad_(False)
+        self.log_alpha = nn.Parameter(torch.zeros(()))  # set from PolicySettings.initial_temperature
+
+    def features(self, obs: Tensor, goals: Tensor | None, steps_left: Tensor | None) -> Tensor:
+        """Raw observation/goal -> network input (normalised inside)."""
+        g_n = None if goals is None else self.normalizer(goals)
+        return goal_features(self.normalizer(obs), g_n, steps_left, self.spec.goal_period)
+
+    def features_n(self, obs_n: Tensor, goals_n: Tensor | None, steps_left: Tensor | None) -> Tensor:
+        return goal_features(obs_n, goals_n, steps_left, self.spec.goal_period)
+
+    def act_mean(self, obs: Tensor, goals: Tensor | None = None, steps_left: Tensor | None = None) -> Tensor:
+        """Deterministic (evaluation) action: tanh of the actor's mean, (B, act_dim)."""
+        return self.actor.mean_action(self.features(obs, goals, steps_left))
+
+    def value_n(self, obs_n: Tensor, goals_n: Tensor | None, steps_left: Tensor | None) -> Tensor:
+        """V(x, g) = min_e Q_e(x, pi(x, g, k), g, k) with pi's mean action (DESIGN.md), (B,)."""
+        x = self.features_n(obs_n, goals_n, steps_left)
+        a = self.actor.mean_action(x).unsqueeze(1)  # (B, 1, act_dim)
+        return self.critic(x, a).min(0).values.squeeze(-1)  # (E, B, 1) -> (B,)
+
+
+def make_cql_nets(obs_dim: int, act_dim: int, settings: PolicySettings, goal_conditioned: bool,
+                  goal_period: int, normalizer: Normalizer) -> CQLNets:
+    spec = CQLSpec(obs_dim, act_dim, settings.hidden_dim, settings.hidden_layers, goal_conditioned,
+                   goal_period if goal_conditioned else 1)
+    nets = CQLNets(spec, normalizer)
+    with torch.no_grad():
+        nets.log_alpha.fill_(math.log(settings.initial_temperature))
+    return nets
+
+
+def _autocast(dtype: str) -> contextlib.AbstractContextManager[Any]:
+    if dtype == "bfloat16":
+        return torch.autocast("cpu", dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+def critic_loss(batch: TrainBatch, nets: CQLNets, settings: PolicySettings,
+                generator: torch.Generator | None) -> tuple[Tensor, dict[str, Tensor]]:
+    """Conservative policy evaluation J(theta) of Alg. 1 (CQL(H), Kumar et al. 2020, eq. 4).
+
+    TD part: 1/2 E[(Q_e(s, a, g, k) - y)^2], y = r_g + gamma (1 - done)
+    (min_e Qbar_e(s', a', g, k - 1) - alpha log pi(a' | s', g, k - 1)), a' ~ pi, with the
+    relabelled reward r_g = r_env + beta r_TDM of paper eq. (5) (goals switched off: r_env).
+    Conservative part: cql_alpha * E[ logsumexp_a Q(s, a) - Q(s, a_data) ], the logsumexp
+    estimated by importance sampling over n uniform actions and n policy actions at s and s'.
+    """
+    n = settings.n_action_samples
+    act_dim = nets.spec.act_dim
+    b = batch.observations.shape[0]
+    gc = nets.spec.goal_conditioned
+    k = batch.steps_left
+    next_k = None if k is None else (k - 1.0).clamp_min(1.0)  # masked by done where k == 1
+    x = nets.features(batch.observations, batch.goals, k)
+    x_next = nets.features(batch.next_observations, batch.goals if gc else None, next_k)
+    alpha = nets.log_alpha.exp().detach()
+
+    with torch.no_grad():
+        a_next, logp_next = nets.actor.sample(x_next, n + 1, generator)  # (B, n+1, act), (B, n+1)
+        a_pi, logp_pi = nets.actor.sample(x, n, generator)  # (B, n, act), (B, n)
+        q_targ = nets.target_critic(x_next, a_next[:, :1]).min(0).values.squeeze(-1)  # (B,)
+        soft = alpha * logp_next[:, 0] if settings.backup_entropy else 0.0
+        y = batch.rewards + settings.discount * (1.0 - batch.dones) * (q_targ - soft)
+    a_rand = torch.rand((b, n, act_dim), generator=generator) * 2.0 - 1.0  # (B, n, act)
+    # every action scored at s in one ensemble call; the state part of layer 1 is shared
+    a_all = torch.cat([batch.actions.unsqueeze(1), a_rand, a_pi, a_next[:, 1:]], dim=1)  # (B, 3n+1, act)
+    q_all = nets.critic(x, a_all)  # (E, B, 3n+1)
+    q_data = q_all[:, :, 0]  # (E, B)
+    td = 0.5 * (q_data - y.unsqueeze(0)).pow(2).mean()
+    log_uniform = -act_dim * math.log(2.0)  # density of U[-1, 1]^act_dim
+    is_terms = torch.cat([
+        q_all[:, :, 1:n + 1] - log_uniform,
+        q_all[:, :, n + 1:2 * n + 1] - logp_pi.unsqueeze(0),
+        q_all[:, :, 2 * n + 1:] - logp_next[:, 1:].unsqueeze(0),
+    ], dim=2)  # (E, B, 3n)
+    lse = torch.logsumexp(is_terms, dim=2) - math.log(3 * n)  # (E, B)
+    gap = (lse - q_data).mean()
+    loss = td + settings.cql_alpha * gap
+    return loss, {"critic/loss": loss.detach(), "critic/td_loss": td.detach(), "critic/cql_gap": gap.detach(),
+                  "critic/q_data": q_data.mean().detach(), "critic/q_random": q_all[:, :, 1:n + 1].mean().detach(),
+                  "critic/target": y.mean().detach()}
+
+
+def actor_loss(batch: TrainBatch, nets: CQLNets,
+               generator: torch.Generator | None) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
+    """SAC-style policy improvement of Alg. 1: maximise E[min_e Q(s, a, g) - alpha log pi(a|s, g)].
+
+    Returns (loss, log-probs of the sampled actions for the temperature loss, metrics).
+    """
+    x = nets.features(batch.observations, batch.goals, batch.steps_left)
+    a, logp = nets.actor.sample(x, 1, generator)  # (B, 1, act), (B, 1)
+    q = nets.critic(x, a).min(0).values.squeeze(-1)  # (B,)
+    logp = logp.squeeze(-1)
+    alpha = nets.log_alpha.exp().detach()
+    loss = (alpha * logp - q).mean()
+    return loss, logp.detach(), {"actor/loss": loss.detach(), "actor/entropy": -logp.mean().detach(),
+                                 "actor/q": q.mean().detach()}
+
+
+def temperature_loss(log_alpha: Tensor, logp: Tensor, target_entropy: float) -> tuple[Tensor, dict[str, Tensor]]:
+    """Automatic entropy temperature (SAC): -log_alpha * (log pi + target_entropy), target -act_dim."""
+    loss = -(log_alpha * (logp + target_entropy)).mean()
+    return loss, {"actor/alpha": log_alpha.exp().detach(), "actor/alpha_loss": loss.detach()}
+
+
+class CQLTrainer:
+    """Owns the optimisers of one CQLNets; ``update(batch, step)`` is one gradient step."""
+
+    def __init__(self, nets: CQLNets, settings: PolicySettings, seed: int) -> None:
+        self.nets = nets
+        self.settings = settings
+        self.generator = torch.Generator().manual_seed(seed)
+        tune_allocator()  # a step frees and reallocates multi-MB activations: keep them on the heap
+        # foreach, not fused: fused Adam does not bump the parameters' version counters, which
+        # the nets' inference weight caches (higoc.algos.nets.inference_weights) rely on
+        self.critic_opt = torch.optim.Adam(nets.critic.parameters(), lr=settings.critic_lr, foreach=True)
+        self.actor_opt = torch.optim.Adam(nets.actor.parameters(), lr=settings.actor_lr, foreach=True)
+        self.alpha_opt = torch.optim.Adam([nets.log_alpha], lr=settings.actor_lr)
+        self.target_entropy = -float(nets.spec.act_dim)
+        self._critic_params = list(nets.critic.parameters())
+        self._actor_params = list(nets.actor.parameters())
+
+    def update(self, batch: TrainBatch, step: int) -> dict[str, Tensor]:
+        """Critic step, actor step (against the updated critic), temperature step, polyak."""
+        nets, s = self.nets, self.settings
+        with _autocast(s.compute_dtype):
+            c_loss, metrics = critic_loss(batch, nets, s, self.generator)
+        check_finite(c_loss, step)
+        grads = torch.autograd.grad(c_loss, self._critic_params)
+        for p, g in zip(self._critic_params, grads, strict=True):
+            p.grad = g
+        self.critic_opt.step()
+
+        with _autocast(s.compute_dtype):
+            a_loss, logp, a_metrics = actor_loss(batch, nets, self.generator)
+        check_finite(a_loss, step)
+        # gradients for the actor only: the critic is read, not trained, by this loss
+        grads = torch.autograd.grad(a_loss, self._actor_params)
+        for p, g in zip(self._actor_params, grads, strict=True):
+            p.grad = g
+        self.actor_opt.step()
+
+        t_loss, t_metrics = temperature_loss(nets.log_alpha, logp, self.target_entropy)
+        self.alpha_opt.zero_grad(set_to_none=True)
+        t_loss.backward()
+        self.alpha_opt.step()
+        polyak_update(nets.target_critic, nets.critic, s.tau)
+        return {**metrics, **a_metrics, **t_metrics}
+
+    def fit(self, batches: Callable[[int], TrainBatch], steps: int, on_metric: MetricSink | None = None,
+            progress: bool = False, desc: str = "policy",
+            after_step: Callable[[int], None] | None = None) -> dict[str, float]:
+        """Run ``steps`` updates, batches(step) giving each one's batch; metrics every
+        settings.metrics_every steps (and at the end) through on_metric; after_step(step)
+        after each update."""
+        self.nets.train()
+        last = train_loop(steps, lambda step: self.update(batches(step), step),
+                          self.settings.metrics_every, on_metric, progress, desc, after_step)
+        self.nets.eval()
+        return last
+
+
+def cql_checkpoint(nets: CQLNets) -> dict[str, Any]:
+    return {"spec": asdict(nets.spec),
+            "state_dict": state_dict_cpu(nets)}
+
+
+def cql_from_checkpoint(ckpt: dict[str, Any]) -> CQLNets:
+    return module_from_state(lambda: CQLNets(CQLSpec(**ckpt["spec"])), ckpt["state_dict"])

@@ -1,0 +1,1 @@
+"""Offline data: datasets collected by behaviour policies, and goal-conditioned relabelling."""

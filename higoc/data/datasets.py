@@ -1,0 +1,329 @@
+"""Offline datasets: collected from a behaviour policy on a task, saved as one versioned .npz.
+
+Stage 1 of the pipeline (dataset -> goal model -> policy -> evaluation). The file holds the
+arrays below plus a JSON metadata string; it is written atomically and loaded without
+pickle, and every check a loader can make is made, so a corrupt or foreign file fails with a
+message naming what is wrong.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import zipfile
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from higoc.atomic import write_atomic
+from higoc.envs.behaviour import make_behaviour
+from higoc.envs.evaluation import EvalResult, evaluate
+from higoc.envs.tasks import Task, make_task, task_info
+
+FORMAT_VERSION = 1
+FORMAT_NAME = "higoc-dataset"
+
+# Reset seeds, three disjoint ranges, so no evaluation episode replays a training episode:
+# evaluation (higoc.envs.evaluation.episode_seed): seed * 1000 + i, below 10^9 for seeds < 10^6;
+# reference scores: evaluations under seed REFERENCE_SEED_OFFSET + data seed, i.e. from 10^9;
+# collection: COLLECTION_SEED_BASE + data seed * 100_000 + i, from 3 * 10^9 (< 2^32).
+REFERENCE_SEED_OFFSET = 1_000_000
+COLLECTION_SEED_BASE = 3_000_000_000
+
+
+def collection_seed(seed: int, episode: int) -> int:
+    """Reset seed of collected episode ``episode`` under data seed ``seed``."""
+    if not 0 <= seed < 12_000 or not 0 <= episode < 100_000:
+        raise ValueError(f"seed: collection needs 0 <= seed < 12000 and < 100000 episodes, got {seed}, {episode}")
+    return COLLECTION_SEED_BASE + seed * 100_000 + episode
+
+
+class DatasetError(ValueError):
+    """A dataset file that cannot be used; the message names the file and the problem."""
+
+
+@dataclass
+class DatasetMeta:
+    task: str
+    quality: str
+    behaviour: str  # which controller, in words
+    episodes: int
+    seed: int
+    format_version: int
+    random_return: float  # mean return of the uniform-random policy (reference_episodes)
+    expert_return: float  # mean return of the expert behaviour policy (reference_episodes)
+    behaviour_return: float  # mean return of the episodes in this dataset
+    behaviour_collision_rate: float
+    behaviour_success_rate: float
+    reference_episodes: int = 0
+    transitions: int = 0
+    # the code that computed the observations (higoc.envs.tasks.observation_impl for driving):
+    # "numpy" or "highway-env" (equal arrays); "gymnasium-robotics" for mazes; "" if not recorded
+    observation: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+_ARRAYS: dict[str, tuple[type, int]] = {
+    # name: (dtype, ndim); T = transitions, E = episodes
+    "observations": (np.float32, 2),
+    "actions": (np.float32, 2),
+    "rewards": (np.float32, 1),
+    "next_observations": (np.float32, 2),
+    "terminals": (np.bool_, 1),
+    "timeouts": (np.bool_, 1),
+    "collisions": (np.bool_, 1),
+    "episode_starts": (np.int64, 1),
+}
+
+
+@dataclass
+class Dataset:
+    observations: np.ndarray  # (T, obs_dim) float32
+    actions: np.ndarray  # (T, act_dim) float32
+    rewards: np.ndarray  # (T,) float32
+    next_observations: np.ndarray  # (T, obs_dim) float32
+    terminals: np.ndarray  # (T,) bool: the MDP ended at this step (crash, maze goal)
+    timeouts: np.ndarray  # (T,) bool: time limit at this step
+    collisions: np.ndarray  # (T,) bool: crashed at this step
+    episode_starts: np.ndarray  # (E + 1,) int64 offsets; episode e = [starts[e], starts[e+1])
+    meta: DatasetMeta
+
+    @property
+    def num_transitions(self) -> int:
+        return int(self.observations.shape[0])
+
+    @property
+    def num_episodes(self) -> int:
+        return int(self.episode_starts.shape[0] - 1)
+
+    def episode_returns(self) -> np.ndarray:
+        """(E,) sum of rewards per episode."""
+        return np.add.reduceat(self.rewards.astype(np.float64), self.episode_starts[:-1])
+
+    def validate(self, where: str = "dataset") -> None:
+        """Raise DatasetError if shapes, dtypes or episode boundaries are inconsistent."""
+        _validate_arrays({f.name: getattr(self, f.name) for f in fields(self) if f.name != "meta"}, where)
+
+
+def _validate_arrays(arrays: dict[str, np.ndarray], where: str) -> None:
+    for name, (dtype, ndim) in _ARRAYS.items():
+        if name not in arrays:
+            raise DatasetError(f"{where}: missing array {name!r}")
+        a = arrays[name]
+        if a.dtype != dtype:
+            raise DatasetError(f"{where}: {name} has dtype {a.dtype}, expected {np.dtype(dtype)}")
+        if a.ndim != ndim:
+            raise DatasetError(f"{where}: {name} has {a.ndim} dimensions, expected {ndim}")
+    T = arrays["observations"].shape[0]
+    for name in ("actions", "rewards", "next_observations", "terminals", "timeouts", "collisions"):
+        if arrays[name].shape[0] != T:
+            raise DatasetError(
+                f"{where}: {name} has {arrays[name].shape[0]} rows, observations has {T}"
+            )
+    if arrays["next_observations"].shape[1] != arrays["observations"].shape[1]:
+        raise DatasetError(f"{where}: next_observations and observations differ in width")
+    starts = arrays["episode_starts"]
+    if starts.shape[0] < 2 or starts[0] != 0 or starts[-1] != T or np.any(np.diff(starts) <= 0):
+        raise DatasetError(
+            f"{where}: episode_starts must rise strictly from 0 to the number of transitions ({T})"
+        )
+    ends = starts[1:] - 1
+    done = arrays["terminals"] | arrays["timeouts"]
+    if not np.all(done[ends]):
+        raise DatasetError(f"{where}: an episode's last step is neither terminal nor a timeout")
+    inner = np.ones(T, dtype=bool)
+    inner[ends] = False
+    if np.any(arrays["terminals"][inner]):
+        raise DatasetError(f"{where}: a terminal step inside an episode")
+    for name in ("observations", "actions", "rewards", "next_observations"):
+        if not np.all(np.isfinite(arrays[name])):
+            raise DatasetError(f"{where}: {name} has non-finite values")
+
+
+def save_dataset(ds: Dataset, path: str | os.PathLike[str]) -> None:
+    """Write ``ds`` to ``path`` (.npz) atomically: a temp file in the same folder, then rename."""
+    ds.validate()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    header = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "meta": ds.meta.to_dict()}
+    arrays = {f.name: getattr(ds, f.name) for f in fields(ds) if f.name != "meta"}
+    write_atomic(path, lambda fh: np.savez(fh, header=np.array(json.dumps(header)), **arrays))
+
+
+def load_dataset(path: str | os.PathLike[str]) -> Dataset:
+    """Load and check a dataset file; DatasetError names the file and what is wrong."""
+    where = str(path)
+    try:
+        npz = np.load(path, allow_pickle=False)
+    except FileNotFoundError:
+        raise DatasetError(f"{where}: no such file") from None
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
+        raise DatasetError(f"{where}: not a readable .npz dataset file ({exc})") from None
+    if not isinstance(npz, np.lib.npyio.NpzFile):
+        raise DatasetError(f"{where}: a single .npy array, not a higoc dataset (.npz)")
+    try:
+        with npz:
+            if "header" not in npz.files:
+                raise DatasetError(f"{where}: no 'header' entry; not a higoc dataset file")
+            try:
+                header = json.loads(str(npz["header"]))
+            except (ValueError, TypeError) as exc:
+                raise DatasetError(f"{where}: header is not valid JSON ({exc})") from None
+            if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
+                raise DatasetError(f"{where}: header does not name format {FORMAT_NAME!r}")
+            version = header.get("format_version")
+            if version != FORMAT_VERSION:
+                raise DatasetError(
+                    f"{where}: format_version {version!r}, this higoc reads version {FORMAT_VERSION}"
+                )
+            arrays = {}
+            for name in _ARRAYS:
+                if name not in npz.files:
+                    raise DatasetError(f"{where}: missing array {name!r}")
+                arrays[name] = npz[name]
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as exc:
+        if isinstance(exc, DatasetError):
+            raise
+        raise DatasetError(f"{where}: corrupt or truncated file ({exc})") from None
+    try:
+        meta = DatasetMeta(**header["meta"])
+    except (KeyError, TypeError) as exc:
+        raise DatasetError(f"{where}: metadata incomplete or unknown fields ({exc})") from None
+    _validate_arrays(arrays, where)
+    try:
+        info = task_info(meta.task)
+    except ValueError as exc:
+        raise DatasetError(f"{where}: {exc}") from None
+    if arrays["observations"].shape[1] != info.obs_dim or arrays["actions"].shape[1] != info.act_dim:
+        raise DatasetError(
+            f"{where}: observations/actions are {arrays['observations'].shape[1]}/"
+            f"{arrays['actions'].shape[1]} wide, task {meta.task} has {info.obs_dim}/{info.act_dim}"
+        )
+    if arrays["episode_starts"].shape[0] - 1 != meta.episodes:
+        raise DatasetError(
+            f"{where}: {arrays['episode_starts'].shape[0] - 1} episodes stored, metadata says {meta.episodes}"
+        )
+    return Dataset(**arrays, meta=meta)
+
+
+_BEHAVIOUR_NAMES = {
+    ("driving", "expert"): "shadow IDM with conflict-check gap acceptance",
+    ("driving", "medium"): "shadow IDM, 1 s conflict check, action noise 0.3, 10% random",
+    ("maze", "expert"): "BFS waypoint follower, PD control",
+    ("maze", "medium"): "BFS waypoint follower, noise 0.5, 25% random, detours",
+    ("driving", "random"): "uniform random actions",
+    ("maze", "random"): "uniform random actions",
+}
+
+
+def reference_returns(task: str | Task, episodes: int, seed: int) -> tuple[EvalResult, EvalResult]:
+    """(random, expert) evaluations on the same reset seeds (offset from collection's)."""
+    env = make_task(task) if isinstance(task, str) else task
+    try:
+        ref_seed = REFERENCE_SEED_OFFSET + int(seed)
+        random_res = evaluate(make_behaviour(env, "random", ref_seed), env, episodes, ref_seed, 0.0, 1.0)
+        expert_res = evaluate(make_behaviour(env, "expert", ref_seed), env, episodes, ref_seed, 0.0, 1.0)
+    finally:
+        if isinstance(task, str):
+            env.close()
+    return random_res, expert_res
+
+
+def collect_dataset(
+    task: str,
+    quality: str,
+    episodes: int,
+    seed: int,
+    reference_episodes: int,
+    progress: bool = False,
+) -> Dataset:
+    """Run the ``quality`` behaviour policy for ``episodes`` episodes on ``task``.
+
+    Episode i resets with seed ``collection_seed(seed, i)``, a range disjoint from the
+    evaluation's and the reference scores' (see COLLECTION_SEED_BASE); the behaviour's own
+    noise comes from ``seed``. The reference scores are the random and expert policies' mean
+    returns over ``reference_episodes`` episodes. Same arguments, same dataset.
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes: must be >= 1, got {episodes}")
+    if reference_episodes < 1:
+        raise ValueError(f"reference_episodes: must be >= 1, got {reference_episodes}")
+    info = task_info(task)
+    env = make_task(task)
+    try:
+        agent = make_behaviour(env, quality, seed)
+
+        obs_l: list[np.ndarray] = []
+        act_l: list[np.ndarray] = []
+        rew_l: list[float] = []
+        next_l: list[np.ndarray] = []
+        term_l: list[bool] = []
+        tout_l: list[bool] = []
+        coll_l: list[bool] = []
+        starts = [0]
+        returns: list[float] = []
+        crashes: list[bool] = []
+        successes: list[bool] = []
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=episodes, desc=f"collect {task} {quality}", unit="ep")
+        for i in range(episodes):
+            obs = env.reset(collection_seed(seed, i))
+            agent.reset(obs)
+            ret, crashed = 0.0, False
+            while True:
+                action = np.clip(np.asarray(agent.act(obs), dtype=np.float32), -1.0, 1.0)
+                step = env.step(action)
+                obs_l.append(obs)
+                act_l.append(action)
+                rew_l.append(step.reward)
+                next_l.append(step.obs)
+                term_l.append(step.terminated)
+                tout_l.append(step.truncated)
+                coll_l.append(step.crashed)
+                ret += step.reward
+                crashed = crashed or step.crashed
+                obs = step.obs
+                if step.terminated or step.truncated:
+                    break
+            starts.append(len(obs_l))
+            returns.append(ret)
+            crashes.append(crashed)
+            successes.append(step.success)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(ret=f"{np.mean(returns):.2f}", crash=f"{np.mean(crashes):.2f}")
+        if bar is not None:
+            bar.close()
+        random_res, expert_res = reference_returns(env, reference_episodes, seed)
+    finally:
+        env.close()
+    meta = DatasetMeta(
+        task=task, quality=quality, behaviour=_BEHAVIOUR_NAMES[(info.kind, quality)],
+        episodes=episodes, seed=seed, format_version=FORMAT_VERSION,
+        random_return=random_res.mean_return, expert_return=expert_res.mean_return,
+        behaviour_return=float(np.mean(returns)),
+        behaviour_collision_rate=float(np.mean(crashes)),
+        behaviour_success_rate=float(np.mean(successes)),
+        reference_episodes=reference_episodes, transitions=len(obs_l),
+        observation=env.observation,
+    )
+    ds = Dataset(
+        observations=np.asarray(obs_l, dtype=np.float32).reshape(-1, info.obs_dim),
+        actions=np.asarray(act_l, dtype=np.float32).reshape(-1, info.act_dim),
+        rewards=np.asarray(rew_l, dtype=np.float32),
+        next_observations=np.asarray(next_l, dtype=np.float32).reshape(-1, info.obs_dim),
+        terminals=np.asarray(term_l, dtype=np.bool_),
+        timeouts=np.asarray(tout_l, dtype=np.bool_),
+        collisions=np.asarray(coll_l, dtype=np.bool_),
+        episode_starts=np.asarray(starts, dtype=np.int64),
+        meta=meta,
+    )
+    ds.validate()
+    return ds

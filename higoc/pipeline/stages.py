@@ -1,0 +1,459 @@
+"""The four stages a run goes through (dataset -> goal model -> policy -> evaluation), as the
+workers call them one Ray task each, and `run_local` chaining them for `higoc run`.
+
+Every artifact is written atomically (temp name + os.replace); checkpoints are plain state
+dicts that load with torch.load(weights_only=True). One training path and one evaluation path
+for every algo: higoc (goal model + goal-conditioned CQL + CEM), cql (flat), iris.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+
+from higoc.planning.agents import BCAgent, FlatAgent, HierarchicalAgent, IrisAgent, goal_value_fn
+from higoc.algos.bc import BCPolicy, BCSpec, bc_checkpoint, bc_from_checkpoint, fit_bc
+from higoc.atomic import write_atomic, write_json_atomic
+from higoc.config import HIERARCHICAL_DEFAULTS, ExperimentConfig
+from higoc.algos.cql import CQLNets, CQLTrainer, TrainBatch, cql_checkpoint, cql_from_checkpoint, make_cql_nets
+from higoc.algos.goal_models import (
+    GoalModel,
+    fit_goal_model,
+    goal_model_checkpoint,
+    goal_model_from_checkpoint,
+    make_goal_model,
+)
+from higoc.algos.iris import MAX_GOAL_SEGMENTS, FutureGoalSampler, GCBCPolicy, GCBCSpec, fit_gcbc, gcbc_checkpoint, gcbc_from_checkpoint
+from higoc.algos.nets import Diverged, EnsembleCritic, MetricSink, Normalizer
+from higoc.planning.planner import SubgoalPlanner
+
+if TYPE_CHECKING:
+    from higoc.data.datasets import Dataset
+    from higoc.envs.evaluation import Agent
+    from higoc.data.sampler import GoalBatch, GoalSampler, TransitionBatch
+
+__all__ = [
+    "ArtifactError", "Diverged", "MetricSink", "build_dataset", "build_goal_model", "build_policy",
+    "run_evaluation", "run_local", "check_artifact", "load_agent",
+]
+
+PerturbFn = Callable[[np.ndarray, np.ndarray, np.random.Generator], np.ndarray]
+CHECKPOINT_FORMAT = 1
+ARTIFACT_KINDS = ("dataset", "goal_model", "policy", "evaluation")
+EXTENSIONS = {"dataset": ".npz", "goal_model": ".pt", "policy": ".pt", "evaluation": ".json"}
+
+
+class ArtifactError(ValueError):
+    """An artifact file is missing, truncated, of another format version, or of another kind."""
+
+
+def _no_metric(name: str, step: int, value: float) -> None:
+    pass
+
+
+def _seed_all(seed: int) -> None:
+    # parameter initialisation draws from torch's default generator; sampling has its own
+    torch.manual_seed(seed)
+
+
+def _save_torch_atomic(obj: dict[str, Any], path: Path) -> None:
+    write_atomic(path, lambda fh: torch.save(obj, fh))
+
+
+def _load_torch(path: Path, kind: str) -> dict[str, Any]:
+    try:
+        ckpt = torch.load(Path(path), map_location="cpu", weights_only=True)
+    except FileNotFoundError as exc:
+        raise ArtifactError(f"{kind} artifact {path}: missing") from exc
+    except Exception as exc:  # truncated or not a torch file
+        raise ArtifactError(f"{kind} artifact {path}: unreadable ({exc})") from exc
+    if not isinstance(ckpt, dict) or ckpt.get("kind") != kind:
+        raise ArtifactError(f"{kind} artifact {path}: not a {kind} checkpoint")
+    if ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise ArtifactError(f"{kind} artifact {path}: format {ckpt.get('format')}, expected {CHECKPOINT_FORMAT}")
+    return ckpt
+
+
+def _load_dataset(path: Path) -> Dataset:
+    from higoc.data.datasets import load_dataset
+
+    return load_dataset(path)
+
+
+def _sampler(cfg: ExperimentConfig, dataset: Dataset, perturb: PerturbFn | None = None) -> GoalSampler:
+    from higoc.data.sampler import GoalSampler
+    from higoc.envs.tasks import task_info
+
+    info = task_info(cfg.task)
+    return GoalSampler(dataset, info.distance_weights, goal_period=cfg.goal_period or 1, beta=cfg.beta or 0.0,
+                       goal_noise_prob=(cfg.goal_noise_prob or 0.0) if perturb is not None else 0.0,
+                       perturb=perturb,
+                       future_goal_prob=HIERARCHICAL_DEFAULTS["future_goal_prob"] if cfg.future_goal_prob is None
+                       else cfg.future_goal_prob,
+                       crash_penalty=cfg.crash_penalty or 0.0)
+
+
+# -- stage 1: dataset ------------------------------------------------------------------------
+
+def build_dataset(cfg: ExperimentConfig, out_path: Path, progress: bool = False) -> dict[str, Any]:
+    """Collect cfg.data.episodes of the cfg.quality behaviour policy; returns DatasetMeta as a dict."""
+    from higoc.data.datasets import collect_dataset, save_dataset
+
+    assert cfg.data is not None
+    ds = collect_dataset(cfg.task, cfg.quality, cfg.data.episodes, cfg.data.seed, cfg.data.reference_episodes,
+                         progress=progress)
+    Path(out_path).parent.mkdir(parents=True, exist_ok=True)
+    save_dataset(ds, Path(out_path))
+    return dict(ds.meta.to_dict())
+
+
+# -- stage 2: goal model ---------------------------------------------------------------------
+
+def build_goal_model(cfg: ExperimentConfig, dataset_path: Path, out_path: Path, on_metric: MetricSink | None = None,
+                     progress: bool = False) -> None:
+    """Alg. 1 first loop: the CVAE (or VAE) on (s_t, s_{t+N}) pairs of the dataset."""
+    if cfg.goal_model is None or cfg.goal_period is None:
+        raise ValueError(f"algo: {cfg.algo!r} has no goal model")
+    assert cfg.goal_model_train is not None and cfg.policy is not None
+    _seed_all(cfg.seed)
+    ds = _load_dataset(dataset_path)
+    sampler = _sampler(cfg, ds)
+    model = make_goal_model(ds.observations.shape[1], cfg.goal_model, cfg.goal_model_train,
+                            Normalizer.from_data(ds.observations))
+    fit_goal_model(model, sampler.sample_goal_pairs, cfg.goal_model_train, seed=cfg.seed,
+                   on_metric=on_metric or _no_metric, metrics_every=cfg.policy.metrics_every, progress=progress)
+    _save_torch_atomic(goal_model_checkpoint(model) | {"format": CHECKPOINT_FORMAT}, Path(out_path))
+
+
+def load_goal_model(path: Path) -> GoalModel:
+    return goal_model_from_checkpoint(_load_torch(path, "goal_model"))
+
+
+# -- stage 3: policy -------------------------------------------------------------------------
+
+def _goal_batch(b: GoalBatch) -> TrainBatch:
+    return TrainBatch.from_numpy(b.observations, b.actions, b.next_observations, b.rewards, b.dones,
+                                 b.goals, b.steps_left)
+
+
+def _flat_batch(b: TransitionBatch) -> TrainBatch:
+    return TrainBatch.from_numpy(b.observations, b.actions, b.next_observations, b.rewards, b.dones)
+
+
+def critic_path(compute_dtype: str, critic: EnsembleCritic, act_dim: int) -> str:
+    """Which code computes the CQL critic over its sampled actions in training, recorded in the
+    policy checkpoint: bf16 results from the AMX kernel and from oneDNN agree in distribution,
+    not bit for bit, and a sweep on mixed machines may hold both."""
+    dtype = torch.bfloat16 if compute_dtype == "bfloat16" else torch.float32
+    # the kernel's name as policy checkpoints have recorded it since before it moved to higoc/kernels/
+    return f"{compute_dtype}, {'higoc/amx.c' if critic.runs_amx(dtype, act_dim) else 'pytorch'}"
+
+
+class _Curve:
+    """The learning curve of a policy stage (policy.eval_every > 0): every eval_every gradient
+    steps, the evaluation protocol on policy.eval_episodes episodes with the agent as it is
+    now, reported as curve/normalized_score, curve/collision_rate, curve/success_rate and
+    curve/mean_return at that step. Evaluation seeds are the run's (the same episodes at every
+    point); torch's generator is forked around it, so training draws what it would without."""
+
+    def __init__(self, cfg: ExperimentConfig, dataset: Dataset, sink: MetricSink,
+                 agent: Callable[[], Agent], modules: list[torch.nn.Module]) -> None:
+        assert cfg.policy is not None
+        self.cfg = cfg
+        self.every = cfg.policy.eval_every
+        self.episodes = cfg.policy.eval_episodes
+        self.random_return = dataset.meta.random_return
+        self.expert_return = dataset.meta.expert_return
+        self.sink = sink
+        self.agent = agent
+        self.modules = modules
+
+    def __call__(self, step: int) -> None:
+        if self.every <= 0 or step % self.every != 0:
+            return
+        from higoc.envs.evaluation import evaluate
+
+        for m in self.modules:
+            m.eval()
+        try:
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(self.cfg.seed)
+                res = evaluate(self.agent(), self.cfg.task, self.episodes, self.cfg.seed, self.random_return,
+                               self.expert_return)
+        finally:
+            for m in self.modules:
+                m.train()
+        for name, value in res.metrics().items():
+            self.sink("curve/" + name.split("/", 1)[1], step, float(value))
+
+
+def build_policy(cfg: ExperimentConfig, dataset_path: Path, goal_model_path: Path | None, out_path: Path,
+                 on_metric: MetricSink | None = None, progress: bool = False) -> None:
+    """Alg. 1 second loop (higoc), flat CQL (cql), flat CQL on r_env + GCBC (iris), or BC (bc).
+
+    ``goal_model_path`` is read where cfg.policy_reads_goal_model: the goal perturbation
+    (higoc, eta > 0) and the learning curve's planner (policy.eval_every > 0).
+    """
+    assert cfg.policy is not None
+    settings = cfg.policy
+    sink = on_metric or _no_metric
+    _seed_all(cfg.seed)
+    ds = _load_dataset(dataset_path)
+    obs_dim, act_dim = ds.observations.shape[1], ds.actions.shape[1]
+    normalizer = Normalizer.from_data(ds.observations)
+    rng = np.random.default_rng(cfg.seed)
+    ckpt: dict[str, Any] = {"kind": "policy", "format": CHECKPOINT_FORMAT, "algo": cfg.algo,
+                            "task": cfg.task, "policy_key": cfg.policy_key()}
+    gm: GoalModel | None = None
+    if cfg.policy_reads_goal_model:
+        if goal_model_path is None:
+            raise ValueError(f"goal_model_path: algo {cfg.algo!r} with this config needs the goal model")
+        gm = load_goal_model(goal_model_path)
+
+    def curve(agent: Callable[[], Agent], modules: list[torch.nn.Module]) -> _Curve:
+        return _Curve(cfg, ds, sink, agent, modules)
+
+    if cfg.algo == "bc":
+        bc = BCPolicy(BCSpec(obs_dim, act_dim, settings.hidden_dim, settings.hidden_layers), normalizer)
+        sampler = _sampler(cfg, ds)
+
+        def flat_pairs(n: int, r: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+            b = sampler.sample_transitions(n, r)
+            return b.observations, b.actions
+
+        fit_bc(bc, flat_pairs, settings.steps, settings.batch_size, settings.actor_lr, seed=cfg.seed,
+               on_metric=sink, metrics_every=settings.metrics_every, progress=progress,
+               after_step=curve(lambda: BCAgent(bc), [bc]))
+        ckpt["bc"] = bc_checkpoint(bc)
+        _save_torch_atomic(ckpt, Path(out_path))
+        return
+    if cfg.algo == "higoc":
+        assert cfg.goal_period is not None
+        perturb = None
+        if (cfg.goal_noise_prob or 0) > 0:
+            assert gm is not None
+            perturb = functools.partial(gm.perturb, scale=cfg.perturb_scale)
+        sampler = _sampler(cfg, ds, perturb)
+        nets = make_cql_nets(obs_dim, act_dim, settings, goal_conditioned=True, goal_period=cfg.goal_period,
+                             normalizer=normalizer)
+        hooks = curve(lambda: _higoc_agent(cfg, nets, gm), [nets]) if gm is not None else None
+        CQLTrainer(nets, settings, seed=cfg.seed).fit(
+            lambda _s: _goal_batch(sampler.sample(settings.batch_size, rng)), settings.steps, sink, progress,
+            desc="goal-conditioned CQL", after_step=hooks)
+        ckpt["cql"] = cql_checkpoint(nets)
+    elif cfg.algo in ("cql", "iris"):
+        sampler = _sampler(cfg, ds)
+        nets = make_cql_nets(obs_dim, act_dim, settings, goal_conditioned=False, goal_period=1,
+                             normalizer=normalizer)
+        # IRIS's curve follows its low level (GCBC), trained after the task value
+        hooks = curve(lambda: FlatAgent(nets), [nets]) if cfg.algo == "cql" else None
+        CQLTrainer(nets, settings, seed=cfg.seed).fit(
+            lambda _s: _flat_batch(sampler.sample_transitions(settings.batch_size, rng)), settings.steps, sink,
+            progress, desc="CQL" if cfg.algo == "cql" else "IRIS task value (CQL)", after_step=hooks)
+        ckpt["cql"] = cql_checkpoint(nets)
+        if cfg.algo == "iris":
+            assert cfg.goal_period is not None
+            future = FutureGoalSampler(ds.observations, ds.next_observations, ds.actions, ds.episode_starts,
+                                       max_offset=MAX_GOAL_SEGMENTS * cfg.goal_period)
+            gcbc = GCBCPolicy(GCBCSpec(obs_dim, act_dim, settings.hidden_dim, settings.hidden_layers), normalizer)
+            iris_hooks = None
+            if gm is not None:
+                iris_gm = gm
+                iris_hooks = curve(lambda: _iris_agent(cfg, iris_gm, nets, gcbc), [gcbc])
+            fit_gcbc(gcbc, future.sample, settings.steps, settings.batch_size, settings.actor_lr, seed=cfg.seed,
+                     on_metric=sink, metrics_every=settings.metrics_every, progress=progress,
+                     after_step=iris_hooks)
+            ckpt["gcbc"] = gcbc_checkpoint(gcbc)
+    else:
+        raise ValueError(f"algo: unknown {cfg.algo!r}")
+    ckpt["critic_path"] = critic_path(settings.compute_dtype, nets.critic, act_dim)
+    _save_torch_atomic(ckpt, Path(out_path))
+
+
+@dataclass(frozen=True)
+class LoadedPolicy:
+    """A policy artifact's networks: ``cql`` for higoc, cql and iris (its task value), ``gcbc``
+    for iris, ``bc`` for bc."""
+
+    algo: str
+    cql: CQLNets | None = None
+    gcbc: GCBCPolicy | None = None
+    bc: BCPolicy | None = None
+
+
+def load_policy(path: Path) -> LoadedPolicy:
+    ckpt = _load_torch(path, "policy")
+    return LoadedPolicy(
+        algo=str(ckpt["algo"]),
+        cql=cql_from_checkpoint(ckpt["cql"]) if "cql" in ckpt else None,
+        gcbc=gcbc_from_checkpoint(ckpt["gcbc"]) if "gcbc" in ckpt else None,
+        bc=bc_from_checkpoint(ckpt["bc"]) if "bc" in ckpt else None,
+    )
+
+
+# -- stage 4: evaluation ---------------------------------------------------------------------
+
+def _higoc_agent(cfg: ExperimentConfig, nets: CQLNets, gm: GoalModel) -> HierarchicalAgent:
+    assert cfg.planner is not None and cfg.goal_period is not None and cfg.horizon is not None
+    p = cfg.planner
+    planner = SubgoalPlanner(gm, goal_value_fn(nets, gm, cfg.goal_period), cfg.horizon, p.population, p.elites,
+                             p.iterations, p.init_std, cfg.prior_weight or 0.0, seed=cfg.seed,
+                             compute_dtype=cfg.policy.compute_dtype if cfg.policy is not None else "float32")
+    return HierarchicalAgent(nets, gm, planner, cfg.goal_period)
+
+
+def _iris_agent(cfg: ExperimentConfig, gm: GoalModel, nets: CQLNets, gcbc: GCBCPolicy) -> IrisAgent:
+    assert cfg.planner is not None and cfg.goal_period is not None and cfg.horizon is not None
+    return IrisAgent(gm, nets, gcbc, cfg.horizon, cfg.goal_period, cfg.planner.population, seed=cfg.seed)
+
+
+def load_agent(cfg: ExperimentConfig, goal_model_path: Path | None, policy_path: Path) -> Agent:
+    """The evaluation agent of cfg.algo from its artifacts (deterministic actions)."""
+    pol = load_policy(policy_path)
+    if pol.algo != cfg.algo:
+        raise ArtifactError(f"policy artifact {policy_path}: trained for algo {pol.algo!r}, config says {cfg.algo!r}")
+    if pol.algo == "bc":
+        if pol.bc is None:
+            raise ArtifactError(f"policy artifact {policy_path}: no bc network")
+        return BCAgent(pol.bc)
+    if pol.cql is None:
+        raise ArtifactError(f"policy artifact {policy_path}: no cql networks")
+    if pol.algo == "cql":
+        return FlatAgent(pol.cql)
+    if goal_model_path is None:
+        raise ValueError(f"goal_model_path: algo {pol.algo!r} needs its goal model at evaluation")
+    gm = load_goal_model(goal_model_path)
+    if pol.algo == "iris":
+        if pol.gcbc is None:
+            raise ArtifactError(f"policy artifact {policy_path}: no gcbc network")
+        return _iris_agent(cfg, gm, pol.cql, pol.gcbc)
+    return _higoc_agent(cfg, pol.cql, gm)
+
+
+def run_evaluation(cfg: ExperimentConfig, dataset_path: Path, goal_model_path: Path | None, policy_path: Path,
+                   on_metric: MetricSink | None = None, progress: bool = False) -> dict[str, Any]:
+    """Paper 5.A.4 protocol against the dataset's reference returns; EvalResult.to_dict()."""
+    from higoc.envs.evaluation import evaluate
+
+    assert cfg.evaluation is not None
+    sink = on_metric or _no_metric
+    ds = _load_dataset(dataset_path)
+    agent = load_agent(cfg, goal_model_path, policy_path)
+    torch.manual_seed(cfg.seed)
+    res = evaluate(agent, cfg.task, cfg.evaluation.episodes, cfg.seed, ds.meta.random_return,
+                   ds.meta.expert_return, progress=progress)
+    metrics = dict(res.metrics())
+    if isinstance(agent, HierarchicalAgent):
+        metrics.update(agent.planner_metrics())
+    for name, value in metrics.items():
+        sink(name, res.episodes, float(value))
+    return res.to_dict()
+
+
+# -- checks and the local chain --------------------------------------------------------------
+
+def check_artifact(kind: str, path: Path) -> None:
+    """Raise ArtifactError if the artifact at ``path`` cannot be used."""
+    path = Path(path)
+    if kind not in ARTIFACT_KINDS:
+        raise ValueError(f"kind: unknown artifact kind {kind!r}; known: {', '.join(ARTIFACT_KINDS)}")
+    if not path.is_file():
+        raise ArtifactError(f"{kind} artifact {path}: missing")
+    if kind == "dataset":
+        try:
+            _load_dataset(path)
+        except Exception as exc:
+            raise ArtifactError(f"dataset artifact {path}: {exc}") from exc
+    elif kind == "goal_model":
+        try:
+            goal_model_from_checkpoint(_load_torch(path, kind))
+        except ArtifactError:
+            raise
+        except Exception as exc:
+            raise ArtifactError(f"goal_model artifact {path}: {exc}") from exc
+    elif kind == "policy":
+        try:
+            load_policy(path)
+        except ArtifactError:
+            raise
+        except Exception as exc:
+            raise ArtifactError(f"policy artifact {path}: {exc}") from exc
+    else:
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ArtifactError(f"evaluation artifact {path}: unreadable ({exc})") from exc
+        if not isinstance(data, dict) or not isinstance(data.get("result"), dict):
+            raise ArtifactError(f"evaluation artifact {path}: no 'result' object")
+        missing = [f for f in ("normalized_score", "mean_return", "collision_rate", "success_rate", "episodes")
+                   if f not in data["result"]]
+        if missing:
+            raise ArtifactError(f"evaluation artifact {path}: result lacks {', '.join(missing)}")
+
+
+def _usable(kind: str, path: Path) -> bool:
+    try:
+        check_artifact(kind, path)
+    except ArtifactError:
+        return False
+    return True
+
+
+def run_local(cfg: ExperimentConfig, workdir: Path, progress: bool = True) -> dict[str, Any]:
+    """All stages into ``workdir`` (files named by stage key), skipping those already built.
+
+    Metrics go to workdir/metrics.jsonl. Returns the evaluation result plus the stage keys,
+    which stages were built and each stage's wall time.
+    """
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    keys = cfg.stage_keys()
+    paths = {k: (workdir / f"{k}-{v}{EXTENSIONS[k]}" if v else None) for k, v in keys.items()}
+    metrics_file = workdir / "metrics.jsonl"
+    built: list[str] = []
+    times: dict[str, float] = {}
+
+    def sink_for(stage: str) -> MetricSink:
+        def sink(name: str, step: int, value: float) -> None:
+            with metrics_file.open("a", encoding="utf-8") as f:
+                f.write(json.dumps({"stage": stage, "name": name, "step": step, "value": value}) + "\n")
+        return sink
+
+    def stage(kind: str, build: Callable[[Path], None]) -> None:
+        path = paths[kind]
+        assert path is not None
+        if _usable(kind, path):
+            return
+        t0 = time.perf_counter()
+        build(path)
+        times[kind] = round(time.perf_counter() - t0, 3)
+        built.append(kind)
+
+    stage("dataset", lambda p: (build_dataset(cfg, p, progress=progress), None)[1])
+    ds_path = paths["dataset"]
+    assert ds_path is not None
+    gm_path = paths["goal_model"]
+    if gm_path is not None:
+        stage("goal_model", lambda p: build_goal_model(cfg, ds_path, p, sink_for("goal_model"), progress))
+    pol_path = paths["policy"]
+    assert pol_path is not None
+    policy_gm = gm_path if cfg.policy_reads_goal_model else None
+    stage("policy", lambda p: build_policy(cfg, ds_path, policy_gm, p, sink_for("policy"), progress))
+
+    def evaluate_into(p: Path) -> None:
+        result = run_evaluation(cfg, ds_path, gm_path, pol_path, sink_for("evaluation"), progress)
+        write_json_atomic(p, {"result": result, "config": cfg.to_dict()})
+
+    eval_path = paths["evaluation"]
+    assert eval_path is not None
+    stage("evaluation", evaluate_into)
+    result = json.loads(eval_path.read_text(encoding="utf-8"))["result"]
+    return {**result, "stage_keys": keys, "built": built, "stage_times_s": times, "workdir": str(workdir)}

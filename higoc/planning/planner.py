@@ -1,0 +1,183 @@
+"""The HiGoC high level: CEM over latent sub-goal sequences z_1..z_H (paper eq. 4 with the
+-lambda log p(z) regulariser of 4.A), decoding sub-goals with the goal model and scoring
+them with the low level's goal-conditioned value. Fully batched over the population.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from higoc.algos.goal_models import GoalModel
+from higoc.algos.nets import tune_allocator
+from higoc.kernels.fused_planner import FusedObjective, Scratch
+
+# objective(z (P, H, zd)) -> (scores (P,), named terms {name: (P,)})
+Objective = Callable[[Tensor], tuple[Tensor, dict[str, Tensor]]]
+# value(x_n (R, obs), g_n (R, obs)) -> (R,): V(x, g) = Q(x, pi(x, g, N), g, N)
+ValueFn = Callable[[Tensor, Tensor], Tensor]
+
+
+@dataclass(frozen=True)
+class CEMResult:
+    latents: Tensor  # (H, latent_dim): the best sequence found
+    score: float
+    terms: dict[str, float]  # the objective's named terms for the best sequence
+    mean: Tensor  # (H, latent_dim): the final sampling mean (the next warm start)
+
+
+def cem_maximize(objective: Objective, mean: Tensor, std: Tensor, population: int, elites: int,
+                 iterations: int, generator: torch.Generator,
+                 on_best: Callable[[int], None] | None = None) -> CEMResult:
+    """Cross-entropy method: sample N(mean, std^2), refit to the elites, keep the best ever seen.
+
+    on_best(i) is called when row i of the batch just scored is the best so far (the caller may
+    keep what its objective computed for that row)."""
+    h, zd = mean.shape
+    best_score = -float("inf")
+    best_z = mean.clone()
+    best_terms: dict[str, float] = {}
+    for _ in range(iterations):
+        eps = torch.randn((population, h, zd), generator=generator)
+        z = torch.addcmul(mean, std, eps)  # (P, H, zd): mean + std * eps in one kernel
+        scores, terms = objective(z)
+        top = torch.topk(scores, elites).indices
+        elite = z[top]  # (elites, H, zd)
+        mean = elite.mean(0)
+        std = elite.std(0, unbiased=False).clamp_min(1e-3)
+        i = int(top[0])
+        if float(scores[i]) > best_score:
+            best_score = float(scores[i])
+            best_z = z[i].clone()
+            best_terms = {k: float(v[i]) for k, v in terms.items()}
+            if on_best is not None:
+                on_best(i)
+    return CEMResult(latents=best_z, score=best_score, terms=best_terms, mean=mean)
+
+
+@dataclass(frozen=True)
+class Plan:
+    latents: Tensor  # (H, latent_dim)
+    subgoals_n: Tensor  # (H, obs_dim) normalised g_1..g_H
+    score: float
+    terms: dict[str, float]
+
+
+def decode_chain(goal_model: GoalModel, s0_n: Tensor, z: Tensor) -> Tensor:
+    """g_i = D(g_{i-1}, z_i), g_0 = s_0: z (P, H, zd), s0_n (obs,) -> goals (P, H, obs)."""
+    p, h, _ = z.shape
+    g = s0_n.unsqueeze(0).expand(p, -1)  # (P, obs)
+    out = []
+    for i in range(h):
+        g = goal_model.decode_n(g, z[:, i])
+        out.append(g)
+    return torch.stack(out, dim=1)  # (P, H, obs)
+
+
+class SubgoalPlanner:
+    """CEM planner of paper eq. (4): maximise over z_1..z_H
+
+    J(z) = V(s_0, g_1) + sum_{i=1}^{H-1} V(g_i, g_{i+1}) + lambda * sum_{i=1}^{H} log N(z_i; 0, I),
+
+    with g_i = D(g_{i-1}, z_i), g_0 = s_0. The prior term uses N(0, I), not CEM's sampling
+    distribution. Each plan warm-starts from the previous one shifted by one segment.
+
+    ``objective`` is the readable form of J. With the low level's value (a
+    higoc.kernels.fused_planner.GoalValue) and a GoalModel, the planner evaluates the same J through
+    higoc.kernels.fused_planner.FusedObjective (folded weights, fewer kernels) unless ``fused=False``.
+    """
+
+    def __init__(self, goal_model: GoalModel, value: ValueFn, horizon: int, population: int, elites: int,
+                 iterations: int, init_std: float, prior_weight: float, seed: int,
+                 compute_dtype: str = "float32", fused: bool = True) -> None:
+        if compute_dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"compute_dtype: must be float32 or bfloat16, got {compute_dtype!r}")
+        self.compute_dtype = compute_dtype
+        tune_allocator()  # every iteration allocates (P*H, hidden) activations afresh
+        self.goal_model = goal_model
+        self.value = value
+        self.horizon = horizon
+        self.population = population
+        self.elites = elites
+        self.iterations = iterations
+        self.init_std = init_std
+        self.prior_weight = prior_weight
+        self.generator = torch.Generator().manual_seed(seed)
+        self._warm: Tensor | None = None
+        self._scratch: tuple[object, Scratch] | None = None  # (the weights it was made for, buffers)
+        self.fused = FusedObjective.for_planner(goal_model, value, prior_weight) if fused else None
+        self._dtype = torch.bfloat16 if compute_dtype == "bfloat16" else torch.float32
+
+    def reset(self) -> None:
+        self._warm = None
+
+    def objective(self, s0_n: Tensor) -> Objective:
+        """J of paper eq. (4) over z (P, H, zd) from s_0, the reference form."""
+        h = self.horizon
+
+        def score(z: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+            p = z.shape[0]
+            goals = decode_chain(self.goal_model, s0_n, z)  # (P, H, obs)
+            starts = torch.cat([s0_n.expand(p, 1, -1), goals[:, :-1]], dim=1)  # (P, H, obs): g_0..g_{H-1}
+            # every segment value in one call: rows (P*H, obs)
+            v = self.value(starts.reshape(p * h, -1), goals.reshape(p * h, -1)).float().view(p, h)  # (P, H)
+            terms = {
+                "first_segment_value": v[:, 0],
+                "later_segment_values": v[:, 1:].sum(1),
+                "latent_prior": self.prior_weight * GoalModel.log_prior(z).sum(1),
+            }
+            total = terms["first_segment_value"] + terms["later_segment_values"] + terms["latent_prior"]
+            return total, terms
+
+        return score
+
+    def _plan_fused(self, fused: FusedObjective, s0_n: Tensor, mean: Tensor, std: Tensor) -> tuple[CEMResult, Tensor]:
+        """CEM on the fused objective; the best sequence's sub-goals come from the batch that
+        scored it, not from decoding it again. -> (result, goals (H, obs))"""
+        batch_goals: list[Tensor] = []  # g_0..g_H (H + 1, P, obs) of the last batch
+        best: list[Tensor] = []
+        weights = fused.weights(self._dtype, self.population, self.horizon)  # parameters are frozen here
+        if self._scratch is None or self._scratch[0] is not weights:  # kept across plans: warm in cache
+            self._scratch = (weights, fused.scratch(weights, self.population, self.horizon))
+        scratch = self._scratch[1]
+
+        def score(z: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+            total, terms, goals = fused.evaluate(s0_n, z, self._dtype, weights, scratch)
+            batch_goals[:] = [goals]
+            return total, terms
+
+        def keep(i: int) -> None:
+            best[:] = [batch_goals[0][1:, i].clone()]  # (H, obs); the scratch is reused by the next batch
+
+        res = cem_maximize(score, mean, std, self.population, self.elites, self.iterations, self.generator,
+                           on_best=keep)
+        if not best:  # no finite score: res.latents is the sampling mean, decode it as the reference does
+            _, _, goals = fused.evaluate(s0_n, res.latents.unsqueeze(0), self._dtype)
+            return res, goals[1:, 0]
+        return res, best[0]
+
+    @torch.inference_mode()
+    def plan(self, s0_n: Tensor) -> Plan:
+        zd = self.goal_model.latent_dim
+        mean = torch.zeros(self.horizon, zd)
+        if self._warm is not None:
+            # shift by one segment: the old z_2..z_H become z_1..z_{H-1}, a fresh prior mean last
+            mean[:-1] = self._warm[1:]
+        std = torch.full((self.horizon, zd), self.init_std)
+        if self.fused is not None:
+            res, goals = self._plan_fused(self.fused, s0_n, mean, std)
+            self._warm = res.latents
+            return Plan(latents=res.latents, subgoals_n=goals, score=res.score, terms=res.terms)
+        # bf16 matmuls (fp32 weights, autocast) are several times faster on AMX CPUs
+        ctx = (torch.autocast("cpu", dtype=torch.bfloat16) if self.compute_dtype == "bfloat16"
+               else contextlib.nullcontext())
+        with ctx:
+            res = cem_maximize(self.objective(s0_n), mean, std, self.population, self.elites, self.iterations,
+                               self.generator)
+            goals = decode_chain(self.goal_model, s0_n, res.latents.unsqueeze(0))[0].float()  # (H, obs)
+        self._warm = res.latents
+        return Plan(latents=res.latents, subgoals_n=goals, score=res.score, terms=res.terms)

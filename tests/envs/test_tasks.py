@@ -1,0 +1,142 @@
+"""Every task: flat float32 observations, actions in [-1, 1], same seed -> same episode."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from higoc.config import TASKS
+from higoc.envs.tasks import TaskError, make_task, task_info
+
+
+def _rollout(name: str, seed: int, steps: int) -> tuple[list[np.ndarray], list[float]]:
+    task = make_task(name)
+    rng = np.random.default_rng(123)  # same action sequence for every call
+    try:
+        obs = [task.reset(seed)]
+        rewards = []
+        for _ in range(steps):
+            step = task.step(rng.uniform(-1, 1, task.info.act_dim))
+            obs.append(step.obs)
+            rewards.append(step.reward)
+            if step.terminated or step.truncated:
+                break
+    finally:
+        task.close()
+    return obs, rewards
+
+
+@pytest.mark.parametrize("name", sorted(TASKS))
+def test_same_seed_same_episode(name: str) -> None:
+    steps = 12 if TASKS[name] == "driving" else 60
+    obs_a, rew_a = _rollout(name, 7, steps)
+    obs_b, rew_b = _rollout(name, 7, steps)
+    assert len(obs_a) == len(obs_b) > 1
+    for a, b in zip(obs_a, obs_b):
+        np.testing.assert_array_equal(a, b)
+    assert rew_a == rew_b
+    obs_c, _ = _rollout(name, 8, 1)
+    assert not np.array_equal(obs_a[0], obs_c[0]), "a different seed should give a different start"
+    info = task_info(name)
+    assert obs_a[0].dtype == np.float32 and obs_a[0].shape == (info.obs_dim,)
+    assert len(info.distance_weights) == info.obs_dim
+    assert np.all(np.abs(np.stack(obs_a)) <= 20.0), "observations should be roughly unit scale"
+
+
+def test_maze_fixed_start_goal_and_distance() -> None:
+    task = make_task("pointmaze-umaze")
+    try:
+        a, b = task.reset(0), task.reset(1)
+        # start and goal cells are fixed; only the env's +-0.25 cell noise differs
+        assert task.cell_of(a[:2]) == task.cell_of(b[:2]) == (3, 1)
+        assert task.cell_of(a[4:6]) == task.cell_of(b[4:6]) == (1, 1)
+        s = np.stack([a, b])
+        g = s + np.array([3.0, 4.0, 9.0, 9.0, 9.0, 9.0], dtype=np.float32)
+        np.testing.assert_allclose(task.distance(s, g), [5.0, 5.0], rtol=1e-6)  # xy only
+        with pytest.raises(TaskError, match="action"):
+            task.step(np.zeros(3))
+        with pytest.raises(TaskError, match="action: must be finite"):
+            task.step(np.array([0.0, np.nan]))
+        step = task.step(np.array([5.0, -5.0]))  # clipped into [-1, 1], not an error
+        assert step.obs.shape == (6,) and step.reward == -1.0 and not step.crashed
+    finally:
+        task.close()
+
+
+def test_unknown_task_names_the_known_ones() -> None:
+    with pytest.raises(TaskError, match="known tasks: intersection"):
+        make_task("antmaze-umaze")
+
+
+def test_driving_distance_is_ego_position_and_speed() -> None:
+    task = make_task("roundabout")
+    try:
+        s = task.reset(0)
+        g = s.copy()
+        g[1] += 0.1  # the ego's x, normalised by 100 m: 10 m further
+        assert task.distance(s, g) == pytest.approx(1.0, rel=1e-5)
+        g = s.copy()
+        g[3] += 5.0 / 15.0  # the ego's vx, normalised by 15 m/s: 5 m/s faster
+        assert task.distance(s, g) == pytest.approx(1.0, rel=1e-5)
+        g = s.copy()
+        g[8:] += 0.5  # other vehicles' features do not count
+        assert task.distance(s, g) == 0.0
+        step = task.step(np.zeros(2))
+        assert step.obs.shape == (35,) and 0.0 <= step.reward <= 1.0
+    finally:
+        task.close()
+
+
+@pytest.mark.parametrize("name", ["roundabout", "intersection"])
+def test_leaving_the_road_ends_the_episode_as_a_collision(name: str) -> None:
+    from higoc.envs.tasks import OFF_ROAD_MARGIN
+
+    task = make_task(name)
+    try:
+        task.reset(0)
+        beyond: list[float] = []
+        for _ in range(task.info.max_episode_steps):
+            step = task.step(np.array([0.5, 1.0]))  # speed up, full lock: off the road sideways
+            ego = task.env.vehicle
+            lon, lat = ego.lane.local_coordinates(ego.position)
+            beyond.append(abs(lat) - ego.lane.width_at(lon) / 2)
+            if step.terminated or step.truncated:
+                break
+        # it ends early, as a collision, once the centre is past the edge by the margin ...
+        assert step.terminated and step.crashed and not step.truncated and not step.success
+        assert len(beyond) < task.info.max_episode_steps
+        assert not ego.crashed  # no vehicle was hit: the road was left
+        assert beyond[-1] > OFF_ROAD_MARGIN
+        # ... and not before: every earlier step was within it
+        assert all(b <= OFF_ROAD_MARGIN for b in beyond[:-1])
+    finally:
+        task.close()
+
+
+def test_driving_on_after_arriving_at_the_intersection_is_not_leaving_the_road() -> None:
+    """Past the exit road's end (100 m on) the nearest lane is the oncoming entry lane, beside
+    which the ego would count as off the road; arrival is absorbing, so the episode runs on."""
+    from higoc.envs.behaviour import make_behaviour
+    from higoc.envs.tasks import OFF_ROAD_MARGIN
+
+    task = make_task("intersection")
+    try:
+        agent = make_behaviour(task, "expert", 0)
+        obs = task.reset(0)
+        agent.reset(obs)
+        arrived_at, past_end = None, False
+        for t in range(task.info.max_episode_steps):
+            step = task.step(np.asarray(agent.act(obs), dtype=np.float32))
+            obs = step.obs
+            ego = task.env.vehicle
+            if step.success and arrived_at is None:
+                arrived_at = t
+            past_end = past_end or not ego.lane.on_lane(ego.position, margin=OFF_ROAD_MARGIN)
+            if step.terminated or step.truncated:
+                break
+        assert arrived_at is not None and arrived_at < t
+        assert past_end, "the episode should have driven the ego past the exit road's end"
+        assert step.truncated and not step.terminated and not step.crashed and step.success
+        assert t == task.info.max_episode_steps - 1
+    finally:
+        task.close()
