@@ -10,7 +10,7 @@ export SDL_VIDEODRIVER := dummy
 export MUJOCO_GL := egl
 export PYTHONUNBUFFERED := 1
 
-.PHONY: venv test typecheck demo serve bench clean-venv
+.PHONY: venv test typecheck lint demo serve bench clean-venv
 
 venv: $(STAMP)
 
@@ -21,11 +21,15 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $(STAMP)
 
-test: venv typecheck
+test: venv typecheck lint
 	$(VENV)/bin/pytest -q -ra
 
 typecheck: venv
 	$(VENV)/bin/mypy
+
+# the direction of imports between packages ([tool.importlinter] in pyproject.toml)
+lint: venv
+	$(VENV)/bin/lint-imports
 
 demo: venv
 	$(VENV)/bin/higoc demo

@@ -1,0 +1,28 @@
+"""What importing a layer loads, each in a fresh interpreter: the API process starts without
+torch or Ray, and the config schema without torch (import-linter checks the static imports;
+these check what actually ends up in sys.modules)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _loaded_after(statement: str, prefixes: tuple[str, ...]) -> list[str]:
+    code = (f"import sys, json\n{statement}\n"
+            f"print(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] in {list(prefixes)!r}"
+            f" or m.startswith({prefixes!r}))))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True, capture_output=True, text=True)
+    loaded: list[str] = json.loads(out.stdout.strip().splitlines()[-1])
+    return loaded
+
+
+@pytest.mark.parametrize("statement", ["import service.app", "import service.sweeps", "import higoc.config"])
+def test_the_api_and_the_config_load_neither_torch_nor_ray(statement: str) -> None:
+    assert _loaded_after(statement, ("torch", "ray")) == []
