@@ -21,6 +21,7 @@ import torch
 
 from higoc.planning.agents import goal_value_fn
 from higoc.config import PRESETS, GoalModelSettings, PlannerSettings, PolicySettings
+from higoc import kernels
 from higoc.algos.cql import CQLTrainer, TrainBatch, make_cql_nets
 from higoc.algos.goal_models import make_goal_model
 from higoc.algos.iris import GCBCPolicy, GCBCSpec, gcbc_loss
@@ -57,9 +58,11 @@ def steps_per_s(algo: str, settings: PolicySettings, seconds: float, warmup: int
     gen = torch.Generator().manual_seed(0)
     goal_conditioned = algo == "higoc"
     nets = make_cql_nets(OBS_DIM, ACT_DIM, settings, goal_conditioned, GOAL_PERIOD, Normalizer(OBS_DIM))
+    kernels.install(nets)  # as the pipeline builds it
     trainer = CQLTrainer(nets, settings, seed=0)
     batches = [_batch(settings.batch_size, goal_conditioned, gen) for _ in range(4)]
     gcbc = GCBCPolicy(GCBCSpec(OBS_DIM, ACT_DIM, settings.hidden_dim, settings.hidden_layers))
+    kernels.install(gcbc)
     opt = torch.optim.Adam(gcbc.parameters(), lr=settings.actor_lr)
 
     def step(i: int) -> None:
@@ -80,10 +83,12 @@ def plan_ms(horizon: int, policy: PolicySettings, gm: GoalModelSettings, planner
     norm = Normalizer(OBS_DIM)
     nets = make_cql_nets(OBS_DIM, ACT_DIM, policy, True, GOAL_PERIOD, norm).eval()
     model = make_goal_model(OBS_DIM, "cvae", gm, norm).eval()
-    p = SubgoalPlanner(model, goal_value_fn(nets, model, GOAL_PERIOD), horizon, planner.population,
-                       planner.elites, planner.iterations, planner.init_std, prior_weight=0.1, seed=0,
-                       compute_dtype=dtype, fused=fused)
-    assert (p.fused is not None) == fused
+    kernels.install(nets, model)
+    value = goal_value_fn(nets, model, GOAL_PERIOD)
+    p = SubgoalPlanner(model, value, horizon, planner.population, planner.elites, planner.iterations,
+                       planner.init_std, prior_weight=0.1, seed=0, compute_dtype=dtype,
+                       kernel=kernels.plan_kernel(model, value, 0.1) if fused else None)
+    assert (p.kernel is not None) == fused
     s0 = torch.randn(OBS_DIM)
     with torch.inference_mode():
         for _ in range(3):
@@ -129,7 +134,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for dtype in ("float32", "bfloat16"):  # the reference objective, side by side
         key = "cem_ms_h7_reference" + ("" if dtype == "float32" else "_bf16")
         out[key] = round(plan_ms(7, policy, gm, planner, repeats, dtype, fused=False), 3)
-        print(f"{key}: {out[key]} (the readable objective, fused=False)", file=sys.stderr)
+        print(f"{key}: {out[key]} (the readable objective, no plan kernel)", file=sys.stderr)
     print(json.dumps(out))
     return out
 

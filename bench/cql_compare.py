@@ -132,6 +132,7 @@ def _our_steps_per_s(obs_dim: int, act_dim: int, goal_conditioned: bool, compute
     import torch
 
     from higoc.config import MAX_STEPS, PolicySettings
+    from higoc import kernels
     from higoc.algos.cql import CQLTrainer, make_cql_nets
     from higoc.algos.nets import Normalizer
 
@@ -142,6 +143,7 @@ def _our_steps_per_s(obs_dim: int, act_dim: int, goal_conditioned: bool, compute
         n_action_samples=N_ACTION_SAMPLES, metrics_every=MAX_STEPS, compute_dtype=compute_dtype,  # type: ignore[arg-type]
     )
     nets = make_cql_nets(obs_dim, act_dim, settings, goal_conditioned, GOAL_PERIOD, Normalizer(obs_dim))
+    kernels.install(nets)  # as the pipeline builds it
     trainer = CQLTrainer(nets, settings, seed=seed)
     batches = SampledBatches(obs_dim, act_dim, goal_conditioned, 20_000, seed)
     for i in range(warmup):

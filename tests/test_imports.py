@@ -26,3 +26,11 @@ def _loaded_after(statement: str, prefixes: tuple[str, ...]) -> list[str]:
 @pytest.mark.parametrize("statement", ["import service.app", "import service.sweeps", "import higoc.config"])
 def test_the_api_and_the_config_load_neither_torch_nor_ray(statement: str) -> None:
     assert _loaded_after(statement, ("torch", "ray")) == []
+
+
+def test_the_science_runs_without_loading_the_speed_code() -> None:
+    statement = ("import higoc.algos.cql, higoc.algos.goal_models, higoc.algos.iris, higoc.algos.bc, "
+                 "higoc.planning.planner, higoc.planning.agents, higoc.data.sampler, higoc.envs.evaluation")
+    assert _loaded_after(statement, ("higoc.kernels",)) == []
+    # and the pipeline, which builds the learners and planners, is where it plugs in
+    assert "higoc.kernels" in _loaded_after("import higoc.pipeline", ("higoc.kernels",))

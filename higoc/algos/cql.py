@@ -31,7 +31,6 @@ from higoc.algos.nets import (
     polyak_update,
     state_dict_cpu,
     train_loop,
-    tune_allocator,
 )
 
 
@@ -193,9 +192,8 @@ class CQLTrainer:
         self.nets = nets
         self.settings = settings
         self.generator = torch.Generator().manual_seed(seed)
-        tune_allocator()  # a step frees and reallocates multi-MB activations: keep them on the heap
         # foreach, not fused: fused Adam does not bump the parameters' version counters, which
-        # the nets' inference weight caches (higoc.algos.nets.inference_weights) rely on
+        # the fast paths' inference weight caches (higoc.kernels.onednn.inference_weights) rely on
         self.critic_opt = torch.optim.Adam(nets.critic.parameters(), lr=settings.critic_lr, foreach=True)
         self.actor_opt = torch.optim.Adam(nets.actor.parameters(), lr=settings.actor_lr, foreach=True)
         self.alpha_opt = torch.optim.Adam([nets.log_alpha], lr=settings.actor_lr)

@@ -1,3 +1,62 @@
-"""Code that exists only for speed: the AMX C kernels and their builder, the fused planner
-objective, oneDNN fast paths and the allocator tuning. Each computes what a readable reference
-in higoc.algos or higoc.planning computes, and is tested against it."""
+"""Code that exists only for speed, and where it plugs in.
+
+The AMX C kernels and their builder (amx.c, amx.py, native.py), the oneDNN fast paths of the
+networks (onednn.py), the fused planner objective (fused_planner.py) and the allocator tuning
+(allocator.py). Each computes what a readable reference in higoc.algos or higoc.planning
+computes, and is tested against it. The science never imports this package: the pipeline
+calls `install` on the networks it builds or loads and gives its planner `plan_kernel(...)`,
+once, from what the machine supports; `critic_path` names the choice for the checkpoint.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import torch
+from torch import nn
+
+from higoc.algos.nets import MLP, EnsembleCritic
+from higoc.kernels import amx
+from higoc.kernels.allocator import tune_allocator
+from higoc.kernels.onednn import FastEnsembleCritic, FastMLP
+
+if TYPE_CHECKING:
+    from higoc.planning.planner import PlanKernel
+
+__all__ = ["install", "plan_kernel", "critic_path", "tune_allocator"]
+
+
+def install(*modules: nn.Module) -> None:
+    """Give every MLP and EnsembleCritic inside ``modules`` its fast forward, in place.
+
+    The fast classes subclass the reference ones and hold the same parameters, so state dicts,
+    optimisers and deep copies are unaffected; where a fast path does not apply (autograd
+    through the inputs, another device, a width the AMX kernel does not take) they run the
+    reference code. Also keeps a step's multi-MB activations on the heap (tune_allocator).
+    """
+    tune_allocator()
+    for root in modules:
+        for m in root.modules():
+            if type(m) is MLP:
+                m.__class__ = FastMLP
+            elif type(m) is EnsembleCritic:
+                m.__class__ = FastEnsembleCritic
+
+
+def plan_kernel(goal_model: object, value: object, prior_weight: float) -> PlanKernel | None:
+    """The fused search of SubgoalPlanner's objective (higoc.kernels.fused_planner) where it
+    computes exactly the reference objective for this goal model and value, else None."""
+    from higoc.kernels.fused_planner import FusedObjective
+
+    tune_allocator()  # every CEM iteration allocates (P*H, hidden) activations afresh
+    return FusedObjective.for_planner(goal_model, value, prior_weight)
+
+
+def critic_path(compute_dtype: str, critic: EnsembleCritic, act_dim: int) -> str:
+    """Which code computes the CQL critic over its sampled actions in training, recorded in the
+    policy checkpoint: bf16 results from the AMX kernel and from oneDNN agree in distribution,
+    not bit for bit, and a sweep on mixed machines may hold both."""
+    dtype = torch.bfloat16 if compute_dtype == "bfloat16" else torch.float32
+    runs_amx = isinstance(critic, FastEnsembleCritic) and critic.runs_amx(dtype, act_dim)
+    # the kernel's name as policy checkpoints have recorded it since before it moved to higoc/kernels/
+    return f"{compute_dtype}, {'higoc/amx.c' if runs_amx else 'pytorch'}"

@@ -40,7 +40,9 @@ from torch import Tensor, nn
 from higoc.algos.cql import CQLNets
 from higoc.kernels import amx
 from higoc.algos.goal_models import GoalModel
-from higoc.algos.nets import HAS_FUSED_LINEAR, MLP, EnsembleCritic, Normalizer, TanhGaussianActor
+from higoc.algos.nets import MLP, EnsembleCritic, TanhGaussianActor
+from higoc.kernels.onednn import HAS_FUSED_LINEAR, FastEnsembleCritic, mlp_layers
+from higoc.planning.planner import CEMResult, GoalValue, SubgoalPlanner, cem_maximize, same_normalizer
 
 # (weight (out, in), bias (out,), relu) in the compute dtype; a bf16 weight may be a packed
 # oneDNN tensor, which only torch.ops.mkldnn._linear_pointwise reads
@@ -57,35 +59,6 @@ _FP32_FUSED_MIN_ROWS = 1024
 _LINEAR_POINTWISE = torch.ops.mkldnn._linear_pointwise.default if HAS_FUSED_LINEAR else None
 _POST = {True: "relu", False: "none"}
 _NO_SCALARS: list[float] = []
-
-
-def _same_normalizer(a: Normalizer, b: Normalizer) -> bool:
-    return torch.equal(a.mean, b.mean) and torch.equal(a.std, b.std)
-
-
-class GoalValue:
-    """V(x, g) = Q(x, pi(x, g, N), g, N) for the planner, in the goal model's normalised space
-    (a higoc.planning.planner.ValueFn).
-
-    The goal model and the policy are trained on the same dataset and share its statistics, but
-    each keeps its own copy; map between them in case they differ. A class, not a closure, so
-    that the planner can recognise it and evaluate the same nets through FusedObjective.
-    """
-
-    def __init__(self, nets: CQLNets, goal_model: GoalModel, goal_period: int) -> None:
-        if not nets.spec.goal_conditioned:
-            raise ValueError("nets: the planner's value needs goal-conditioned nets (spec.goal_conditioned)")
-        self.nets = nets
-        self.goal_model = goal_model
-        self.goal_period = goal_period
-
-    def __call__(self, x_n: Tensor, g_n: Tensor) -> Tensor:
-        nets, gm = self.nets, self.goal_model
-        if not _same_normalizer(nets.normalizer, gm.normalizer):
-            x_n = nets.normalizer(gm.normalizer.denormalize(x_n))
-            g_n = nets.normalizer(gm.normalizer.denormalize(g_n))
-        k = torch.full((x_n.shape[0],), float(self.goal_period))
-        return nets.value_n(x_n, g_n, k)
 
 
 def _linear(x: Tensor, w: Tensor, b: Tensor, relu: bool) -> Tensor:
@@ -175,6 +148,7 @@ class FusedObjective:
         self.value = value
         self.prior_weight = prior_weight
         self._cache: tuple[tuple[object, ...], _Folded] | None = None
+        self._scratch: tuple[object, Scratch] | None = None  # (the weights it was made for, buffers)
 
     @classmethod
     def for_planner(cls, goal_model: object, value: object, prior_weight: float) -> FusedObjective | None:
@@ -190,7 +164,7 @@ class FusedObjective:
         nets = value.nets
         if type(nets).value_n is not CQLNets.value_n or type(nets).features_n is not CQLNets.features_n:
             return None
-        if type(nets.actor) is not TanhGaussianActor or type(nets.critic) is not EnsembleCritic:
+        if type(nets.actor) is not TanhGaussianActor or type(nets.critic) not in (EnsembleCritic, FastEnsembleCritic):
             return None
         if not isinstance(nets.actor.trunk, MLP):
             return None
@@ -222,7 +196,7 @@ class FusedObjective:
     def _fold(self, dtype: torch.dtype, population: int, horizon: int) -> _Folded:
         nets, gm = self.value.nets, self.goal_model
         a_dim, d, _, zd = self._columns()
-        if _same_normalizer(nets.normalizer, gm.normalizer):
+        if same_normalizer(nets.normalizer, gm.normalizer):
             scale, shift = torch.ones(d), torch.zeros(d)
         else:  # x_p = (x * std_gm + mean_gm - mean_p) / std_p
             scale = gm.normalizer.std / nets.normalizer.std
@@ -251,7 +225,7 @@ class FusedObjective:
                 out.append((w, b.detach().to(dtype).contiguous(), r))
             return out
 
-        dec = gm.decoder._layers()
+        dec = mlp_layers(gm.decoder)
         w1 = dec[0][0].detach()  # (hidden, [obs +] zd) on [g_{i-1},] z
         w1, decoder_cols = on_buffer([None, None, w1[:, :d], w1[:, d:]] if gm.spec.conditional
                                      else [None, None, None, w1])
@@ -264,7 +238,7 @@ class FusedObjective:
                        if use_amx and gm.spec.conditional else None)
 
         rows = population * horizon
-        act = nets.actor.trunk._layers()
+        act = mlp_layers(nets.actor.trunk)
         w0, b0 = _first_layer_fold(act[0][0].detach().t(), act[0][1].detach(), d, scale, shift, k_over_n)
         w0, actor_cols = on_buffer([None, w0[:d].t(), w0[d:].t(), None])
         w_last, b_last, _ = act[-1]
@@ -395,3 +369,31 @@ class FusedObjective:
         terms = {"first_segment_value": v[0], "later_segment_values": v[1:].sum(0), "latent_prior": prior}
         total = terms["first_segment_value"] + terms["later_segment_values"] + terms["latent_prior"]
         return total, terms, sc.goals
+
+    # -- the planner's search ---------------------------------------------------------------
+
+    def search(self, planner: SubgoalPlanner, s0_n: Tensor, mean: Tensor, std: Tensor) -> tuple[CEMResult, Tensor]:
+        """The planner's CEM on this objective; the best sequence's sub-goals come from the batch
+        that scored it, not from decoding it again. -> (result, goals (H, obs))"""
+        dtype = torch.bfloat16 if planner.compute_dtype == "bfloat16" else torch.float32
+        batch_goals: list[Tensor] = []  # g_0..g_H (H + 1, P, obs) of the last batch
+        best: list[Tensor] = []
+        weights = self.weights(dtype, planner.population, planner.horizon)  # parameters are frozen here
+        if self._scratch is None or self._scratch[0] is not weights:  # kept across plans: warm in cache
+            self._scratch = (weights, self.scratch(weights, planner.population, planner.horizon))
+        scratch = self._scratch[1]
+
+        def score(z: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+            total, terms, goals = self.evaluate(s0_n, z, dtype, weights, scratch)
+            batch_goals[:] = [goals]
+            return total, terms
+
+        def keep(i: int) -> None:
+            best[:] = [batch_goals[0][1:, i].clone()]  # (H, obs); the scratch is reused by the next batch
+
+        res = cem_maximize(score, mean, std, planner.population, planner.elites, planner.iterations,
+                           planner.generator, on_best=keep)
+        if not best:  # no finite score: res.latents is the sampling mean, decode it as the reference does
+            _, _, goals = self.evaluate(s0_n, res.latents.unsqueeze(0), dtype)
+            return res, goals[1:, 0]
+        return res, best[0]

@@ -32,7 +32,9 @@ from higoc.algos.goal_models import (
     make_goal_model,
 )
 from higoc.algos.iris import MAX_GOAL_SEGMENTS, FutureGoalSampler, GCBCPolicy, GCBCSpec, fit_gcbc, gcbc_checkpoint, gcbc_from_checkpoint
-from higoc.algos.nets import Diverged, EnsembleCritic, MetricSink, Normalizer
+from higoc import kernels
+from higoc.algos.nets import Diverged, MetricSink, Normalizer
+from higoc.kernels import critic_path
 from higoc.planning.planner import SubgoalPlanner
 
 if TYPE_CHECKING:
@@ -128,13 +130,16 @@ def build_goal_model(cfg: ExperimentConfig, dataset_path: Path, out_path: Path, 
     sampler = _sampler(cfg, ds)
     model = make_goal_model(ds.observations.shape[1], cfg.goal_model, cfg.goal_model_train,
                             Normalizer.from_data(ds.observations))
+    kernels.install(model)
     fit_goal_model(model, sampler.sample_goal_pairs, cfg.goal_model_train, seed=cfg.seed,
                    on_metric=on_metric or _no_metric, metrics_every=cfg.policy.metrics_every, progress=progress)
     _save_torch_atomic(goal_model_checkpoint(model) | {"format": CHECKPOINT_FORMAT}, Path(out_path))
 
 
 def load_goal_model(path: Path) -> GoalModel:
-    return goal_model_from_checkpoint(_load_torch(path, "goal_model"))
+    model = goal_model_from_checkpoint(_load_torch(path, "goal_model"))
+    kernels.install(model)
+    return model
 
 
 # -- stage 3: policy -------------------------------------------------------------------------
@@ -146,15 +151,6 @@ def _goal_batch(b: GoalBatch) -> TrainBatch:
 
 def _flat_batch(b: TransitionBatch) -> TrainBatch:
     return TrainBatch.from_numpy(b.observations, b.actions, b.next_observations, b.rewards, b.dones)
-
-
-def critic_path(compute_dtype: str, critic: EnsembleCritic, act_dim: int) -> str:
-    """Which code computes the CQL critic over its sampled actions in training, recorded in the
-    policy checkpoint: bf16 results from the AMX kernel and from oneDNN agree in distribution,
-    not bit for bit, and a sweep on mixed machines may hold both."""
-    dtype = torch.bfloat16 if compute_dtype == "bfloat16" else torch.float32
-    # the kernel's name as policy checkpoints have recorded it since before it moved to higoc/kernels/
-    return f"{compute_dtype}, {'higoc/amx.c' if critic.runs_amx(dtype, act_dim) else 'pytorch'}"
 
 
 class _Curve:
@@ -223,6 +219,7 @@ def build_policy(cfg: ExperimentConfig, dataset_path: Path, goal_model_path: Pat
 
     if cfg.algo == "bc":
         bc = BCPolicy(BCSpec(obs_dim, act_dim, settings.hidden_dim, settings.hidden_layers), normalizer)
+        kernels.install(bc)
         sampler = _sampler(cfg, ds)
 
         def flat_pairs(n: int, r: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -244,6 +241,7 @@ def build_policy(cfg: ExperimentConfig, dataset_path: Path, goal_model_path: Pat
         sampler = _sampler(cfg, ds, perturb)
         nets = make_cql_nets(obs_dim, act_dim, settings, goal_conditioned=True, goal_period=cfg.goal_period,
                              normalizer=normalizer)
+        kernels.install(nets)
         hooks = curve(lambda: _higoc_agent(cfg, nets, gm), [nets]) if gm is not None else None
         CQLTrainer(nets, settings, seed=cfg.seed).fit(
             lambda _s: _goal_batch(sampler.sample(settings.batch_size, rng)), settings.steps, sink, progress,
@@ -253,6 +251,7 @@ def build_policy(cfg: ExperimentConfig, dataset_path: Path, goal_model_path: Pat
         sampler = _sampler(cfg, ds)
         nets = make_cql_nets(obs_dim, act_dim, settings, goal_conditioned=False, goal_period=1,
                              normalizer=normalizer)
+        kernels.install(nets)
         # IRIS's curve follows its low level (GCBC), trained after the task value
         hooks = curve(lambda: FlatAgent(nets), [nets]) if cfg.algo == "cql" else None
         CQLTrainer(nets, settings, seed=cfg.seed).fit(
@@ -264,6 +263,7 @@ def build_policy(cfg: ExperimentConfig, dataset_path: Path, goal_model_path: Pat
             future = FutureGoalSampler(ds.observations, ds.next_observations, ds.actions, ds.episode_starts,
                                        max_offset=MAX_GOAL_SEGMENTS * cfg.goal_period)
             gcbc = GCBCPolicy(GCBCSpec(obs_dim, act_dim, settings.hidden_dim, settings.hidden_layers), normalizer)
+            kernels.install(gcbc)
             iris_hooks = None
             if gm is not None:
                 iris_gm = gm
@@ -291,12 +291,14 @@ class LoadedPolicy:
 
 def load_policy(path: Path) -> LoadedPolicy:
     ckpt = _load_torch(path, "policy")
-    return LoadedPolicy(
+    policy = LoadedPolicy(
         algo=str(ckpt["algo"]),
         cql=cql_from_checkpoint(ckpt["cql"]) if "cql" in ckpt else None,
         gcbc=gcbc_from_checkpoint(ckpt["gcbc"]) if "gcbc" in ckpt else None,
         bc=bc_from_checkpoint(ckpt["bc"]) if "bc" in ckpt else None,
     )
+    kernels.install(*(m for m in (policy.cql, policy.gcbc, policy.bc) if m is not None))
+    return policy
 
 
 # -- stage 4: evaluation ---------------------------------------------------------------------
@@ -304,9 +306,12 @@ def load_policy(path: Path) -> LoadedPolicy:
 def _higoc_agent(cfg: ExperimentConfig, nets: CQLNets, gm: GoalModel) -> HierarchicalAgent:
     assert cfg.planner is not None and cfg.goal_period is not None and cfg.horizon is not None
     p = cfg.planner
-    planner = SubgoalPlanner(gm, goal_value_fn(nets, gm, cfg.goal_period), cfg.horizon, p.population, p.elites,
-                             p.iterations, p.init_std, cfg.prior_weight or 0.0, seed=cfg.seed,
-                             compute_dtype=cfg.policy.compute_dtype if cfg.policy is not None else "float32")
+    value = goal_value_fn(nets, gm, cfg.goal_period)
+    prior_weight = cfg.prior_weight or 0.0
+    planner = SubgoalPlanner(gm, value, cfg.horizon, p.population, p.elites, p.iterations, p.init_std, prior_weight,
+                             seed=cfg.seed,
+                             compute_dtype=cfg.policy.compute_dtype if cfg.policy is not None else "float32",
+                             kernel=kernels.plan_kernel(gm, value, prior_weight))
     return HierarchicalAgent(nets, gm, planner, cfg.goal_period)
 
 

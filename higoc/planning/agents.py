@@ -14,8 +14,7 @@ from higoc.algos.bc import BCPolicy
 from higoc.algos.cql import CQLNets
 from higoc.algos.goal_models import GoalModel
 from higoc.algos.iris import GCBCPolicy
-from higoc.kernels.fused_planner import GoalValue
-from higoc.planning.planner import Plan, SubgoalPlanner, decode_chain
+from higoc.planning.planner import GoalValue, Plan, SubgoalPlanner, decode_chain
 
 
 def _obs_tensor(obs: np.ndarray) -> Tensor:
@@ -140,5 +139,5 @@ class IrisAgent:
 
 def goal_value_fn(nets: CQLNets, goal_model: GoalModel, goal_period: int) -> GoalValue:
     """V(x, g) = Q(x, pi(x, g, N), g, N) for the planner, in the goal model's normalised space
-    (higoc.kernels.fused_planner.GoalValue: the planner recognises it and runs its fused path)."""
+    (a GoalValue, whose nets a planner kernel can read)."""
     return GoalValue(nets, goal_model, goal_period)

@@ -8,13 +8,14 @@ from __future__ import annotations
 import contextlib
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
 import torch
 from torch import Tensor
 
+from higoc.algos.cql import CQLNets
 from higoc.algos.goal_models import GoalModel
-from higoc.algos.nets import tune_allocator
-from higoc.kernels.fused_planner import FusedObjective, Scratch
+from higoc.algos.nets import Normalizer
 
 # objective(z (P, H, zd)) -> (scores (P,), named terms {name: (P,)})
 Objective = Callable[[Tensor], tuple[Tensor, dict[str, Tensor]]]
@@ -59,6 +60,14 @@ def cem_maximize(objective: Objective, mean: Tensor, std: Tensor, population: in
     return CEMResult(latents=best_z, score=best_score, terms=best_terms, mean=mean)
 
 
+class PlanKernel(Protocol):
+    """A faster search of a planner's own objective: the CEM of cem_maximize with the planner's
+    knobs and generator, returning the result and the best sequence's sub-goals (H, obs)."""
+
+    def search(self, planner: SubgoalPlanner, s0_n: Tensor, mean: Tensor, std: Tensor) -> tuple[CEMResult, Tensor]:
+        ...
+
+
 @dataclass(frozen=True)
 class Plan:
     latents: Tensor  # (H, latent_dim)
@@ -78,6 +87,36 @@ def decode_chain(goal_model: GoalModel, s0_n: Tensor, z: Tensor) -> Tensor:
     return torch.stack(out, dim=1)  # (P, H, obs)
 
 
+def same_normalizer(a: Normalizer, b: Normalizer) -> bool:
+    """Whether two normalisers hold the same statistics (the goal model's and the policy's)."""
+    return torch.equal(a.mean, b.mean) and torch.equal(a.std, b.std)
+
+
+class GoalValue:
+    """V(x, g) = Q(x, pi(x, g, N), g, N) for the planner, in the goal model's normalised space
+    (a higoc.planning.planner.ValueFn).
+
+    The goal model and the policy are trained on the same dataset and share its statistics, but
+    each keeps its own copy; map between them in case they differ. A class, not a closure, so
+    that a planner kernel (higoc.kernels.fused_planner) can read the nets it evaluates.
+    """
+
+    def __init__(self, nets: CQLNets, goal_model: GoalModel, goal_period: int) -> None:
+        if not nets.spec.goal_conditioned:
+            raise ValueError("nets: the planner's value needs goal-conditioned nets (spec.goal_conditioned)")
+        self.nets = nets
+        self.goal_model = goal_model
+        self.goal_period = goal_period
+
+    def __call__(self, x_n: Tensor, g_n: Tensor) -> Tensor:
+        nets, gm = self.nets, self.goal_model
+        if not same_normalizer(nets.normalizer, gm.normalizer):
+            x_n = nets.normalizer(gm.normalizer.denormalize(x_n))
+            g_n = nets.normalizer(gm.normalizer.denormalize(g_n))
+        k = torch.full((x_n.shape[0],), float(self.goal_period))
+        return nets.value_n(x_n, g_n, k)
+
+
 class SubgoalPlanner:
     """CEM planner of paper eq. (4): maximise over z_1..z_H
 
@@ -86,18 +125,17 @@ class SubgoalPlanner:
     with g_i = D(g_{i-1}, z_i), g_0 = s_0. The prior term uses N(0, I), not CEM's sampling
     distribution. Each plan warm-starts from the previous one shifted by one segment.
 
-    ``objective`` is the readable form of J. With the low level's value (a
-    higoc.kernels.fused_planner.GoalValue) and a GoalModel, the planner evaluates the same J through
-    higoc.kernels.fused_planner.FusedObjective (folded weights, fewer kernels) unless ``fused=False``.
+    ``objective`` is the readable form of J, and what the planner searches unless it is given a
+    ``kernel``: a faster search of the same J (higoc.kernels.plan_kernel chooses one where the
+    pipeline builds the planner).
     """
 
     def __init__(self, goal_model: GoalModel, value: ValueFn, horizon: int, population: int, elites: int,
                  iterations: int, init_std: float, prior_weight: float, seed: int,
-                 compute_dtype: str = "float32", fused: bool = True) -> None:
+                 compute_dtype: str = "float32", kernel: PlanKernel | None = None) -> None:
         if compute_dtype not in ("float32", "bfloat16"):
             raise ValueError(f"compute_dtype: must be float32 or bfloat16, got {compute_dtype!r}")
         self.compute_dtype = compute_dtype
-        tune_allocator()  # every iteration allocates (P*H, hidden) activations afresh
         self.goal_model = goal_model
         self.value = value
         self.horizon = horizon
@@ -108,9 +146,7 @@ class SubgoalPlanner:
         self.prior_weight = prior_weight
         self.generator = torch.Generator().manual_seed(seed)
         self._warm: Tensor | None = None
-        self._scratch: tuple[object, Scratch] | None = None  # (the weights it was made for, buffers)
-        self.fused = FusedObjective.for_planner(goal_model, value, prior_weight) if fused else None
-        self._dtype = torch.bfloat16 if compute_dtype == "bfloat16" else torch.float32
+        self.kernel = kernel
 
     def reset(self) -> None:
         self._warm = None
@@ -135,31 +171,6 @@ class SubgoalPlanner:
 
         return score
 
-    def _plan_fused(self, fused: FusedObjective, s0_n: Tensor, mean: Tensor, std: Tensor) -> tuple[CEMResult, Tensor]:
-        """CEM on the fused objective; the best sequence's sub-goals come from the batch that
-        scored it, not from decoding it again. -> (result, goals (H, obs))"""
-        batch_goals: list[Tensor] = []  # g_0..g_H (H + 1, P, obs) of the last batch
-        best: list[Tensor] = []
-        weights = fused.weights(self._dtype, self.population, self.horizon)  # parameters are frozen here
-        if self._scratch is None or self._scratch[0] is not weights:  # kept across plans: warm in cache
-            self._scratch = (weights, fused.scratch(weights, self.population, self.horizon))
-        scratch = self._scratch[1]
-
-        def score(z: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
-            total, terms, goals = fused.evaluate(s0_n, z, self._dtype, weights, scratch)
-            batch_goals[:] = [goals]
-            return total, terms
-
-        def keep(i: int) -> None:
-            best[:] = [batch_goals[0][1:, i].clone()]  # (H, obs); the scratch is reused by the next batch
-
-        res = cem_maximize(score, mean, std, self.population, self.elites, self.iterations, self.generator,
-                           on_best=keep)
-        if not best:  # no finite score: res.latents is the sampling mean, decode it as the reference does
-            _, _, goals = fused.evaluate(s0_n, res.latents.unsqueeze(0), self._dtype)
-            return res, goals[1:, 0]
-        return res, best[0]
-
     @torch.inference_mode()
     def plan(self, s0_n: Tensor) -> Plan:
         zd = self.goal_model.latent_dim
@@ -168,8 +179,8 @@ class SubgoalPlanner:
             # shift by one segment: the old z_2..z_H become z_1..z_{H-1}, a fresh prior mean last
             mean[:-1] = self._warm[1:]
         std = torch.full((self.horizon, zd), self.init_std)
-        if self.fused is not None:
-            res, goals = self._plan_fused(self.fused, s0_n, mean, std)
+        if self.kernel is not None:
+            res, goals = self.kernel.search(self, s0_n, mean, std)
             self._warm = res.latents
             return Plan(latents=res.latents, subgoals_n=goals, score=res.score, terms=res.terms)
         # bf16 matmuls (fp32 weights, autocast) are several times faster on AMX CPUs

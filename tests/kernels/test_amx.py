@@ -12,7 +12,8 @@ from torch import Tensor
 
 from higoc.kernels import amx, native
 from higoc.kernels.amx import AmxManyActions
-from higoc.algos.nets import EnsembleCritic, EnsembleManyActions
+from higoc.algos.nets import EnsembleCritic
+from higoc.kernels.onednn import EnsembleManyActions, FastEnsembleCritic
 
 HERE_HAS_AMX = amx.why_not() is None
 
@@ -55,7 +56,7 @@ def test_kernel_matches_autograd(hidden_layers: int, hidden_dim: int, state_dim:
     # values and every parameter's gradient against the fp32 autograd path: no further from it
     # than oneDNN's bf16 path is. Row counts (batch x 31) and column counts are not multiples
     # of 32, so the padding is exercised too.
-    c = EnsembleCritic(state_dim, 2, hidden_dim, hidden_layers)
+    c = FastEnsembleCritic(state_dim, 2, hidden_dim, hidden_layers)
     x, a = torch.randn(batch, state_dim), torch.rand(batch, 31, 2) * 2 - 1
     gq = torch.randn(2, batch * 31)
     q32, g32 = _run(EnsembleManyActions, c, x, a, gq, torch.float32)
@@ -75,7 +76,7 @@ def test_kernel_matches_autograd(hidden_layers: int, hidden_dim: int, state_dim:
 def test_the_comparison_catches_a_slip(slip: str) -> None:
     # the tolerance above can fail: the kernel fed what a slip in the row assembly or the
     # weight layout would feed it gives values and gradients far from autograd's
-    c = EnsembleCritic(16, 2, 64, 2)
+    c = FastEnsembleCritic(16, 2, 64, 2)
     x, a = torch.randn(6, 16), torch.rand(6, 31, 2) * 2 - 1
     gq = torch.randn(2, 6 * 31)
     q32, g32 = _run(EnsembleManyActions, c, x, a, gq, torch.float32)
@@ -95,7 +96,7 @@ def test_the_comparison_catches_a_slip(slip: str) -> None:
 def test_kernel_is_deterministic_and_thread_count_free() -> None:
     # each member is computed by one thread, rows in a fixed order: bitwise equal results on
     # one thread, on two, and run after run
-    c = EnsembleCritic(35, 2, 128, 2)
+    c = FastEnsembleCritic(35, 2, 128, 2)
     x, a = torch.randn(40, 35), torch.rand(40, 31, 2) * 2 - 1
     gq = torch.randn(2, 40 * 31)
     q1, g1 = _run(AmxManyActions, c, x, a, gq, torch.bfloat16)
@@ -110,7 +111,7 @@ def test_kernel_is_deterministic_and_thread_count_free() -> None:
 def test_critic_dispatch_follows_what_runs_here() -> None:
     # bf16 critic over many actions: the kernel where it runs, oneDNN's path elsewhere (with the
     # reason on record); fp32 always the PyTorch path
-    c = EnsembleCritic(8, 2, 64, 2)
+    c = FastEnsembleCritic(8, 2, 64, 2)
     x, a = torch.randn(3, 8), torch.rand(3, 31, 2) * 2 - 1
     with torch.autocast("cpu", dtype=torch.bfloat16):
         fn = c(x, a).grad_fn
@@ -128,9 +129,9 @@ def test_critic_dispatch_follows_what_runs_here() -> None:
         assert f is not None
         return type(f.next_functions[0][0]).__name__
 
-    assert "EnsembleManyActions" in path(EnsembleCritic(8, 2, 48, 2), a)  # a width it does not take
+    assert "EnsembleManyActions" in path(FastEnsembleCritic(8, 2, 48, 2), a)  # a width it does not take
     wide = torch.rand(3, 31, amx.MAX_ACTION_DIM + 1)  # more action dimensions than it takes
-    assert "EnsembleManyActions" in path(EnsembleCritic(8, wide.shape[-1], 64, 2), wide)
+    assert "EnsembleManyActions" in path(FastEnsembleCritic(8, wide.shape[-1], 64, 2), wide)
     before = amx.use_kernel(False)  # switched off in this process (benchmarks' A/B)
     try:
         assert "EnsembleManyActions" in path(c, a)
@@ -167,13 +168,13 @@ def test_packed_mlp_matches_torch_on_strided_views() -> None:
 
 
 def test_policy_checkpoints_name_the_critic_path() -> None:
-    from higoc.pipeline import critic_path
+    from higoc.kernels import critic_path
 
-    assert critic_path("float32", EnsembleCritic(8, 2, 128, 2), 2) == "float32, pytorch"
+    assert critic_path("float32", FastEnsembleCritic(8, 2, 128, 2), 2) == "float32, pytorch"
     expected = "bfloat16, higoc/amx.c" if HERE_HAS_AMX else "bfloat16, pytorch"
-    assert critic_path("bfloat16", EnsembleCritic(8, 2, 128, 2), 2) == expected
+    assert critic_path("bfloat16", FastEnsembleCritic(8, 2, 128, 2), 2) == expected
     # a width the kernel does not take
-    assert critic_path("bfloat16", EnsembleCritic(8, 2, 100, 2), 2) == "bfloat16, pytorch"
+    assert critic_path("bfloat16", FastEnsembleCritic(8, 2, 100, 2), 2) == "bfloat16, pytorch"
 
 
 def test_kernel_source_compiles_without_warnings(tmp_path: Path) -> None:

@@ -9,8 +9,17 @@ import copy
 import pytest
 import torch
 
+from higoc import kernels
 from higoc.algos import nets
-from higoc.algos.nets import EnsembleCritic, mlp, polyak_update
+from higoc.algos.nets import MLP, EnsembleCritic, polyak_update
+from higoc.algos.nets import mlp as reference_mlp
+from higoc.kernels.onednn import FastEnsembleCritic
+
+
+def mlp(in_dim: int, hidden_dim: int, hidden_layers: int, out_dim: int) -> MLP:
+    m = reference_mlp(in_dim, hidden_dim, hidden_layers, out_dim)
+    kernels.install(m)  # its fast forward
+    return m
 
 
 @pytest.fixture(autouse=True)
@@ -48,7 +57,7 @@ def _fast(module: torch.nn.Module, *args: torch.Tensor) -> torch.Tensor:
 
 def test_weight_cache_follows_every_kind_of_update() -> None:
     m = mlp(8, 16, 2, 2)
-    c = EnsembleCritic(8, 2, 16, 2)
+    c = FastEnsembleCritic(8, 2, 16, 2)
     x, a = torch.randn(10, 8), torch.rand(10, 1, 2) * 2 - 1
     before_m, before_c = _fast(m, x), _fast(c, x, a)  # fills the caches
     opt = torch.optim.Adam(list(m.parameters()) + list(c.parameters()), lr=0.1, foreach=True)
@@ -60,10 +69,10 @@ def test_weight_cache_follows_every_kind_of_update() -> None:
 
     target = copy.deepcopy(c)
     _fast(target, x, a)
-    polyak_update(target, EnsembleCritic(8, 2, 16, 2), 0.5)  # a soft target update
+    polyak_update(target, FastEnsembleCritic(8, 2, 16, 2), 0.5)  # a soft target update
     assert torch.allclose(_fast(target, x, a), _plain_critic(target, x, a), atol=1e-5)
 
-    c.load_state_dict(EnsembleCritic(8, 2, 16, 2).state_dict())  # a checkpoint load
+    c.load_state_dict(FastEnsembleCritic(8, 2, 16, 2).state_dict())  # a checkpoint load
     assert torch.allclose(_fast(c, x, a), _plain_critic(c, x, a), atol=1e-5)
 
 
@@ -71,7 +80,7 @@ def test_weight_cache_follows_every_kind_of_update() -> None:
 def test_hand_written_many_action_critic_matches_autograd(hidden_layers: int) -> None:
     # the hand-written forward and backward (EnsembleManyActions) against autograd's batched
     # path, values and every parameter's gradient, in fp32 and (looser) in bf16
-    c = EnsembleCritic(71, 2, 64, hidden_layers)
+    c = FastEnsembleCritic(71, 2, 64, hidden_layers)
     x, a = torch.randn(32, 71), torch.rand(32, 31, 2) * 2 - 1
     gq = torch.randn(2, 32, 31)
 
@@ -106,7 +115,7 @@ def test_hand_written_many_action_critic_matches_autograd(hidden_layers: int) ->
 
 def test_many_action_critic_passes_gradients_to_inputs_that_need_them() -> None:
     # with grad-requiring actions the autograd path runs, and the actions get their gradient
-    c = EnsembleCritic(8, 2, 16, 2)
+    c = FastEnsembleCritic(8, 2, 16, 2)
     x, a = torch.randn(4, 8), (torch.rand(4, 3, 2) * 2 - 1).requires_grad_(True)
     c(x, a).sum().backward()
     assert a.grad is not None and a.grad.abs().sum() > 0

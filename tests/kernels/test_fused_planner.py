@@ -1,4 +1,4 @@
-"""The planner's fused objective (higoc.kernels.fused_planner) computes what the reference objective of
+"""The planner's fused objective (higoc.kernels.kernel_planner) computes what the reference objective of
 SubgoalPlanner computes (paper eq. 4), picks the same sub-goals, and never reads stale weights."""
 
 from __future__ import annotations
@@ -10,6 +10,7 @@ import pytest
 import torch
 from torch import Tensor
 
+from higoc import kernels
 from higoc.kernels import amx
 from higoc.planning.agents import goal_value_fn
 from higoc.config import GoalModelSettings, PolicySettings
@@ -56,8 +57,9 @@ def _models(kind: str, same_normalizer: bool, hidden_layers: int = 2) -> tuple[C
 
 def _planner(nets: CQLNets, gm: GoalModel, dtype: str = "float32", fused: bool = True,
              value: Callable[[Tensor, Tensor], Tensor] | None = None) -> SubgoalPlanner:
-    return SubgoalPlanner(gm, value if value is not None else goal_value_fn(nets, gm, N), H, POP, elites=8,
-                          iterations=3, init_std=1.0, prior_weight=0.1, seed=3, compute_dtype=dtype, fused=fused)
+    v = value if value is not None else goal_value_fn(nets, gm, N)
+    return SubgoalPlanner(gm, v, H, POP, elites=8, iterations=3, init_std=1.0, prior_weight=0.1, seed=3,
+                          compute_dtype=dtype, kernel=kernels.plan_kernel(gm, v, 0.1) if fused else None)
 
 
 def _reference(planner: SubgoalPlanner, s0: Tensor, z: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
@@ -68,10 +70,10 @@ def _reference(planner: SubgoalPlanner, s0: Tensor, z: Tensor) -> tuple[Tensor, 
 
 
 def _fused(planner: SubgoalPlanner, s0: Tensor, z: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
-    assert planner.fused is not None
+    assert planner.kernel is not None
     dtype = torch.bfloat16 if planner.compute_dtype == "bfloat16" else torch.float32
     with torch.inference_mode():
-        total, terms, _ = planner.fused.evaluate(s0, z, dtype)
+        total, terms, _ = planner.kernel.evaluate(s0, z, dtype)
     return total, terms
 
 
@@ -95,7 +97,7 @@ def _wrong_values(nets: CQLNets, gm: GoalModel) -> dict[str, Callable[[Tensor, T
 def test_fused_objective_equals_reference(kind: str, same_normalizer: bool, dtype: str) -> None:
     nets, gm = _models(kind, same_normalizer, hidden_layers=3 if kind == "vae" else 2)
     planner = _planner(nets, gm, dtype)
-    assert planner.fused is not None
+    assert planner.kernel is not None
     gen = torch.Generator().manual_seed(7)
     s0 = torch.randn(OBS, generator=gen)
     z = torch.randn((POP, H, LATENT), generator=gen)
@@ -118,7 +120,7 @@ def test_fused_objective_equals_reference(kind: str, same_normalizer: bool, dtyp
 def test_fused_plan_picks_the_reference_subgoals() -> None:
     nets, gm = _models("cvae", same_normalizer=False)
     fast, ref = _planner(nets, gm), _planner(nets, gm, fused=False)
-    assert fast.fused is not None and ref.fused is None
+    assert fast.kernel is not None and ref.kernel is None
     s0 = torch.randn(OBS, generator=torch.Generator().manual_seed(11))
     for _ in range(2):  # the second plan warm-starts from the first
         pf, pr = fast.plan(s0), ref.plan(s0)
@@ -166,23 +168,24 @@ def test_weight_cache_follows_in_place_changes() -> None:
 
 def test_fused_path_only_where_it_computes_the_reference() -> None:
     nets, gm = _models("cvae", same_normalizer=True)
-    assert _planner(nets, gm).fused is not None
-    assert _planner(nets, gm, fused=False).fused is None
+    assert _planner(nets, gm).kernel is not None
+    assert _planner(nets, gm, fused=False).kernel is None
     # any other value function: the reference objective
-    assert _planner(nets, gm, value=lambda x, g: -(g - x).pow(2).sum(-1)).fused is None
+    assert _planner(nets, gm, value=lambda x, g: -(g - x).pow(2).sum(-1)).kernel is None
     # a value over another goal model's space
     _, other = _models("vae", same_normalizer=True)
-    assert _planner(nets, gm, value=goal_value_fn(nets, other, N)).fused is None
+    assert _planner(nets, gm, value=goal_value_fn(nets, other, N)).kernel is None
     # a decoder replaced on the instance
     gm.decode_n = lambda c, z: c  # type: ignore[method-assign,assignment]
-    assert _planner(nets, gm).fused is None
+    assert _planner(nets, gm).kernel is None
 
 
 @pytest.mark.parametrize("kind", ["cvae", "vae"])
 def test_fused_objective_at_horizon_one(kind: str) -> None:
     nets, gm = _models(kind, same_normalizer=False)
-    planner = SubgoalPlanner(gm, goal_value_fn(nets, gm, N), 1, 16, elites=4, iterations=2, init_std=1.0,
-                             prior_weight=0.1, seed=0)
+    value = goal_value_fn(nets, gm, N)
+    planner = SubgoalPlanner(gm, value, 1, 16, elites=4, iterations=2, init_std=1.0, prior_weight=0.1, seed=0,
+                             kernel=kernels.plan_kernel(gm, value, 0.1))
     s0, z = torch.randn(OBS), torch.randn(16, 1, LATENT)
     ref, _ = _reference(planner, s0, z)
     fast, _ = _fused(planner, s0, z)
@@ -194,7 +197,7 @@ def test_bf16_plans_run_the_amx_kernels_where_they_run(kind: str) -> None:
     # bf16: the CVAE's decoder steps and the values through higoc/kernels/amx.c where it runs (the tests
     # above check the objective against the reference whichever path runs); fp32 never
     nets, gm = _models(kind, False)
-    fused = _planner(nets, gm, "bfloat16").fused
+    fused = _planner(nets, gm, "bfloat16").kernel
     assert fused is not None
     here = amx.mlp_available()
     bf16 = fused.weights(torch.bfloat16, POP, H)
