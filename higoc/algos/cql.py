@@ -95,7 +95,8 @@ class CQLNets(nn.Module):
         return self.actor.mean_action(self.features(obs, goals, steps_left))
 
     def value_n(self, obs_n: Tensor, goals_n: Tensor | None, steps_left: Tensor | None) -> Tensor:
-        """V(x, g) = min_e Q_e(x, pi(x, g, k), g, k) with pi's mean action (DESIGN.md), (B,)."""
+        """V(x, g) = min_e Q_e(x, pi(x, g, k), g, k) with pi's mean action: the value of paper
+        eq. (3) at k steps left (the planner asks it at k = N, higoc.planning.planner.GoalValue), (B,)."""
         x = self.features_n(obs_n, goals_n, steps_left)
         a = self.actor.mean_action(x).unsqueeze(1)  # (B, 1, act_dim)
         return self.critic(x, a).min(0).values.squeeze(-1)  # (E, B, 1) -> (B,)

@@ -14,9 +14,25 @@ from typing import NamedTuple
 import numpy as np
 
 from higoc.data.datasets import Dataset
+from higoc.envs.tasks import weighted_distance
 
 PerturbFn = Callable[[np.ndarray, np.ndarray, np.random.Generator], np.ndarray]
 """perturb(goals (B, obs_dim), contexts (B, obs_dim), rng) -> perturbed goals (B, obs_dim)."""
+
+
+def tdm_reward(distance: np.ndarray, segment_ends: np.ndarray, crash_charge: np.ndarray) -> np.ndarray:
+    """r_TDM(s_tau, g_t, tau) = -delta(tau = t) d(s_tau, g_t), the TDM reward of paper 4.A.
+
+    ``distance`` is d(s_{t+1}, g) (B,), ``segment_ends`` 1 where the segment ends at this step
+    (k == 1, or the episode terminated: delta(tau = t)), ``crash_charge`` the fixed charge of a
+    transition that ends its episode in a crash (crash_penalty, else 0). -> (B,) float32, <= 0.
+    """
+    return np.where(segment_ends > 0, -(distance + crash_charge), 0.0).astype(np.float32)
+
+
+def relabelled_reward(env_rewards: np.ndarray, tdm_rewards: np.ndarray, beta: float) -> np.ndarray:
+    """r_g = r_env + beta * r_TDM, the relabelled reward of paper eq. (5). -> (B,) float32."""
+    return (env_rewards + beta * tdm_rewards).astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -82,7 +98,8 @@ class GoalSampler:
     4. Perturbation (paper 4.B.2): with probability eta per sample, g <- perturb(g, c, rng),
        c = the state N steps before the goal in the same trajectory, s_{u+1-N} (clipped to the
        trajectory's start), the goal model's context. Without a hook, eta must be 0.
-    5. Reward (paper's r_g): r = r_env + beta * r_TDM, r_TDM = -d(s_{t+1}, g) where done,
+    5. Reward (paper eq. 5, `relabelled_reward`): r = r_env + beta * r_TDM, with `tdm_reward`
+       r_TDM = -d(s_{t+1}, g) where done,
        0 elsewhere; done where k == 1 (the segment ends: no bootstrap past it, the learner
        bootstraps at k - 1 otherwise) or where the episode terminated at t (a crash, or a
        maze goal reached): the TDM term is charged there against the terminal state, so an
@@ -150,40 +167,19 @@ class GoalSampler:
         return self.dataset.num_transitions
 
     def distance(self, s: np.ndarray, g: np.ndarray) -> np.ndarray:
-        """d(s, g) = ||w * (s - g)||_2: (B, obs_dim) -> (B,)."""
-        diff = (s - g) * self.weights
-        return np.sqrt(np.sum(diff * diff, axis=-1))
+        """The task's d(s, g) (higoc.envs.tasks.weighted_distance): (B, obs_dim) -> (B,)."""
+        return weighted_distance(s, g, self.weights)
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> GoalBatch:
+        """A relabelled batch: the steps 1-5 of the class docstring, in that order of draws."""
         ds = self.dataset
-        t = rng.integers(0, ds.num_transitions, size=batch_size)  # (B,)
-        start, end = self.row_start[t], self.row_end[t]
-        k = rng.integers(1, self.goal_period + 1, size=batch_size)
-        # the trajectory may end before t + k: see the class docstring, step 2
-        k = np.where(self._row_terminates[t], k, np.minimum(k, end - t))
-        u = np.minimum(t + k, end) - 1
-        later = rng.random(batch_size) < self.future_goal_prob
-        if np.any(later):
-            lo, hi = u[later], end[later] - 1
-            u[later] = lo + np.floor(rng.random(lo.shape[0]) * (hi - lo + 1)).astype(np.int64)
+        t, k = self._rows_and_steps(batch_size, rng)
+        u = self._goal_rows(t, k, rng)
         goals = ds.next_observations[u].copy()  # (B, obs_dim)
-        perturbed = np.zeros(batch_size, dtype=bool)
-        if self.goal_noise_prob > 0:
-            perturbed = rng.random(batch_size) < self.goal_noise_prob
-            if np.any(perturbed):
-                assert self.perturb is not None
-                ctx_rows = np.maximum(u[perturbed] + 1 - self.goal_period, start[perturbed])
-                contexts = ds.observations[ctx_rows]  # (P, obs_dim)
-                new = np.asarray(self.perturb(goals[perturbed], contexts, rng), dtype=np.float32)
-                if new.shape != goals[perturbed].shape:
-                    raise ValueError(
-                        f"perturb: returned shape {new.shape}, expected {goals[perturbed].shape}"
-                    )
-                goals[perturbed] = new
+        goals, perturbed = self._perturbed(goals, u, self.row_start[t], rng)
         next_obs = ds.next_observations[t]
         dones = np.maximum((k == 1).astype(np.float32), self._dones_env[t])  # (B,)
-        charge = self.distance(next_obs, goals) + self.crash_penalty * self._crash_end[t]
-        tdm = np.where(dones > 0, -charge, 0.0).astype(np.float32)
+        tdm = tdm_reward(self.distance(next_obs, goals), dones, self.crash_penalty * self._crash_end[t])
         env_r = ds.rewards[t].astype(np.float32)
         return GoalBatch(
             observations=ds.observations[t],
@@ -191,7 +187,7 @@ class GoalSampler:
             next_observations=next_obs,
             goals=goals.astype(np.float32),
             steps_left=k.astype(np.int64),
-            rewards=(env_r + self.beta * tdm).astype(np.float32),
+            rewards=relabelled_reward(env_r, tdm, self.beta),
             env_rewards=env_r,
             tdm_rewards=tdm,
             dones=dones.astype(np.float32),
@@ -199,6 +195,42 @@ class GoalSampler:
             indices=t.astype(np.int64),
             goal_indices=u.astype(np.int64),
         )
+
+    def _rows_and_steps(self, batch_size: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Steps 1-2: rows t (B,) and steps left k (B,) in 1..N, clipped at a time-out's end."""
+        t = rng.integers(0, self.dataset.num_transitions, size=batch_size)  # (B,)
+        k = rng.integers(1, self.goal_period + 1, size=batch_size)
+        k = np.where(self._row_terminates[t], k, np.minimum(k, self.row_end[t] - t))
+        return t, k
+
+    def _goal_rows(self, t: np.ndarray, k: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Step 3, the goal mixture: u (B,), the goal is next_observations[u]."""
+        end = self.row_end[t]
+        u = np.minimum(t + k, end) - 1
+        later = rng.random(t.shape[0]) < self.future_goal_prob
+        if np.any(later):
+            lo, hi = u[later], end[later] - 1
+            u[later] = lo + np.floor(rng.random(lo.shape[0]) * (hi - lo + 1)).astype(np.int64)
+        return u
+
+    def _perturbed(self, goals: np.ndarray, u: np.ndarray, start: np.ndarray,
+                   rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Step 4: with probability eta per sample, g <- perturb(g, s_{u+1-N}, rng) (paper 4.B.2).
+        -> (goals (B, obs_dim), perturbed (B,) bool)"""
+        n = len(goals)
+        perturbed = np.zeros(n, dtype=bool)
+        if self.goal_noise_prob <= 0:
+            return goals, perturbed
+        perturbed = rng.random(n) < self.goal_noise_prob
+        if np.any(perturbed):
+            assert self.perturb is not None
+            ctx_rows = np.maximum(u[perturbed] + 1 - self.goal_period, start[perturbed])
+            contexts = self.dataset.observations[ctx_rows]  # (P, obs_dim)
+            new = np.asarray(self.perturb(goals[perturbed], contexts, rng), dtype=np.float32)
+            if new.shape != goals[perturbed].shape:
+                raise ValueError(f"perturb: returned shape {new.shape}, expected {goals[perturbed].shape}")
+            goals[perturbed] = new
+        return goals, perturbed
 
     def sample_transitions(self, batch_size: int, rng: np.random.Generator) -> TransitionBatch:
         """Flat transitions for CQL on r_env; done = the episode terminated (not timeouts)."""

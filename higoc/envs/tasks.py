@@ -164,7 +164,9 @@ def task_info(name: str) -> TaskInfo:
 
 
 def weighted_distance(s: np.ndarray, g: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """d(s, g) = ||w * (s - g)||_2 over the last axis: (..., obs_dim) -> (...)."""
+    """The task metric d(s, g) = ||w * (s - g)||_2 over the last axis (paper 4.A: "a distance
+    function specified in tasks"; the weights pick the dimensions that count, xy in a maze):
+    (..., obs_dim) -> (...). The one definition: tasks and the goal sampler both call it."""
     diff = (np.asarray(s, dtype=np.float32) - np.asarray(g, dtype=np.float32)) * weights
     return np.sqrt(np.sum(diff * diff, axis=-1))
 

@@ -87,14 +87,38 @@ def decode_chain(goal_model: GoalModel, s0_n: Tensor, z: Tensor) -> Tensor:
     return torch.stack(out, dim=1)  # (P, H, obs)
 
 
+def plan_objective(goal_model: GoalModel, value: ValueFn, s0_n: Tensor, z: Tensor,
+                   prior_weight: float) -> tuple[Tensor, dict[str, Tensor]]:
+    """The planner's objective, paper eq. (4) over latents with the regulariser of 4.A:
+
+    J(z) = V(s_0, g_1) + sum_{i=1}^{H-1} V(g_i, g_{i+1}) + lambda * sum_{i=1}^{H} log N(z_i; 0, I),
+    g_i = D(g_{i-1}, z_i), g_0 = s_0,
+
+    a sum of named terms. z (P, H, zd), s0_n (obs,) normalised -> (J (P,), terms {name: (P,)}).
+    """
+    p, h, _ = z.shape
+    goals = decode_chain(goal_model, s0_n, z)  # (P, H, obs)
+    starts = torch.cat([s0_n.expand(p, 1, -1), goals[:, :-1]], dim=1)  # (P, H, obs): g_0..g_{H-1}
+    # every segment value in one call: rows (P*H, obs)
+    v = value(starts.reshape(p * h, -1), goals.reshape(p * h, -1)).float().view(p, h)  # (P, H)
+    terms = {
+        "first_segment_value": v[:, 0],
+        "later_segment_values": v[:, 1:].sum(1),
+        "latent_prior": prior_weight * GoalModel.log_prior(z).sum(1),
+    }
+    total = terms["first_segment_value"] + terms["later_segment_values"] + terms["latent_prior"]
+    return total, terms
+
+
 def same_normalizer(a: Normalizer, b: Normalizer) -> bool:
     """Whether two normalisers hold the same statistics (the goal model's and the policy's)."""
     return torch.equal(a.mean, b.mean) and torch.equal(a.std, b.std)
 
 
 class GoalValue:
-    """V(x, g) = Q(x, pi(x, g, N), g, N) for the planner, in the goal model's normalised space
-    (a higoc.planning.planner.ValueFn).
+    """V(x, g) = Q(x, pi(x, g, N), g, N), the segment value of paper eq. (3) (the expected
+    sum over N steps of r_env + beta r_TDM, learned by the goal-conditioned critic) for the
+    planner, in the goal model's normalised space (a ValueFn).
 
     The goal model and the policy are trained on the same dataset and share its statistics, but
     each keeps its own copy; map between them in case they differ. A class, not a closure, so
@@ -152,22 +176,10 @@ class SubgoalPlanner:
         self._warm = None
 
     def objective(self, s0_n: Tensor) -> Objective:
-        """J of paper eq. (4) over z (P, H, zd) from s_0, the reference form."""
-        h = self.horizon
+        """J of paper eq. (4) over z (P, H, zd) from s_0 (`plan_objective`), the reference form."""
 
         def score(z: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
-            p = z.shape[0]
-            goals = decode_chain(self.goal_model, s0_n, z)  # (P, H, obs)
-            starts = torch.cat([s0_n.expand(p, 1, -1), goals[:, :-1]], dim=1)  # (P, H, obs): g_0..g_{H-1}
-            # every segment value in one call: rows (P*H, obs)
-            v = self.value(starts.reshape(p * h, -1), goals.reshape(p * h, -1)).float().view(p, h)  # (P, H)
-            terms = {
-                "first_segment_value": v[:, 0],
-                "later_segment_values": v[:, 1:].sum(1),
-                "latent_prior": self.prior_weight * GoalModel.log_prior(z).sum(1),
-            }
-            total = terms["first_segment_value"] + terms["later_segment_values"] + terms["latent_prior"]
-            return total, terms
+            return plan_objective(self.goal_model, self.value, s0_n, z, self.prior_weight)
 
         return score
 

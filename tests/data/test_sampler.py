@@ -151,3 +151,13 @@ def test_crash_penalty_charges_only_the_crash_transition(synthetic: Dataset) -> 
     np.testing.assert_allclose(b1.tdm_rewards[crash_rows], -3.0)
     np.testing.assert_allclose(b1.rewards[crash_rows] - b0.rewards[crash_rows], -6.0)
     np.testing.assert_array_equal(b1.tdm_rewards[~crash_rows], b0.tdm_rewards[~crash_rows])
+
+
+def test_the_reward_functions_of_the_paper() -> None:
+    from higoc.data.sampler import relabelled_reward, tdm_reward
+
+    d = np.array([2.0, 3.0, 0.5], dtype=np.float32)
+    ends = np.array([1.0, 0.0, 1.0], dtype=np.float32)
+    tdm = tdm_reward(d, ends, np.array([0.0, 0.0, 10.0], dtype=np.float32))
+    np.testing.assert_array_equal(tdm, [-2.0, 0.0, -10.5])  # charged where the segment ends only
+    np.testing.assert_array_equal(relabelled_reward(np.ones(3, dtype=np.float32), tdm, 0.5), [0.0, 1.0, -4.25])
