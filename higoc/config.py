@@ -20,6 +20,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
+from higoc.registry import ALGORITHMS, HIERARCHICAL_FIELDS, Algorithm
+
 # --------------------------------------------------------------------------------------
 # Task registry: names only, so configs validate without highway-env or gymnasium-robotics.
 # higoc.envs.tasks maps each name to its environment.
@@ -39,32 +41,15 @@ Algo = Literal["higoc", "cql", "iris", "bc"]
 GoalModelKind = Literal["cvae", "vae"]
 Preset = Literal["smoke", "standard", "paper"]
 
-ALGOS: tuple[str, ...] = ("higoc", "cql", "iris", "bc")
+# The algorithms and what each reads: higoc.registry. Algo above lists the same names.
+ALGOS: tuple[str, ...] = tuple(ALGORITHMS)
 # the algorithms with a goal model (a CVAE/VAE stage) and a sub-goal planner at evaluation
-GOAL_MODEL_ALGOS: frozenset[str] = frozenset({"higoc", "iris"})
+GOAL_MODEL_ALGOS: frozenset[str] = frozenset(a.name for a in ALGORITHMS.values() if a.goal_model)
 
 # Which of the top-level knobs mean something for each algorithm. A sweep that puts one of
 # the others on a grid axis is refused; a base config that sets one has it dropped for the
 # algorithms it means nothing to (so CQL cells hash the same whatever the base says).
-HIERARCHICAL_FIELDS: tuple[str, ...] = (
-    "horizon",
-    "goal_period",
-    "goal_noise_prob",
-    "beta",
-    "prior_weight",
-    "goal_model",
-    "future_goal_prob",
-    "perturb_scale",
-    "crash_penalty",
-)
-RELEVANT_FIELDS: dict[str, frozenset[str]] = {
-    "higoc": frozenset(HIERARCHICAL_FIELDS),
-    # IRIS: goal proposer (goal_model, goal_period) and look-ahead; no TDM reward, no goal
-    # noise, no latent prior term in its candidate scoring.
-    "iris": frozenset({"horizon", "goal_period", "goal_model"}),
-    "cql": frozenset(),
-    "bc": frozenset(),
-}
+RELEVANT_FIELDS: dict[str, frozenset[str]] = {name: a.fields for name, a in ALGORITHMS.items()}
 
 # Defaults of the hierarchical knobs, applied only where the algorithm uses them.
 HIERARCHICAL_DEFAULTS: dict[str, Any] = {
@@ -386,20 +371,36 @@ class ExperimentConfig(_Frozen):
         return TASKS[self.task]
 
     @property
+    def algorithm(self) -> Algorithm:
+        """The registry entry of ``algo`` (higoc.registry)."""
+        return ALGORITHMS[self.algo]
+
+    @property
     def uses_goal_model(self) -> bool:
         """A goal-model stage, and a sub-goal planner at evaluation (higoc, iris)."""
-        return self.algo in GOAL_MODEL_ALGOS
+        return self.algorithm.goal_model
 
     @property
     def policy_reads_goal_model(self) -> bool:
         """The policy stage loads the goal model: to perturb training goals (higoc, eta > 0)
         or to evaluate its learning curve with the planner (0 < policy.eval_every <= policy.steps;
-        a curve point past the last step is never reached)."""
+        a curve point past the last step is never reached). The one place that says it."""
         assert self.policy is not None
-        if not self.uses_goal_model:
+        if not self.algorithm.goal_model:
             return False
         curve = 0 < self.policy.eval_every <= self.policy.steps
-        return (self.algo == "higoc" and (self.goal_noise_prob or 0) > 0) or curve
+        return (self.algorithm.perturbs_goals and (self.goal_noise_prob or 0) > 0) or curve
+
+    def stage_inputs(self) -> dict[str, tuple[str, ...]]:
+        """The upstream artifacts each of this config's stages reads, exactly the ones its
+        stage key hashes: the dispatcher's plan (workers/stages.py) and `higoc run` follow it."""
+        gm: tuple[str, ...] = ("goal_model",) if self.uses_goal_model else ()
+        inputs: dict[str, tuple[str, ...]] = {"dataset": ()}
+        if gm:
+            inputs["goal_model"] = ("dataset",)
+        inputs["policy"] = ("dataset", *gm) if self.policy_reads_goal_model else ("dataset",)
+        inputs["evaluation"] = ("dataset", *gm, "policy")
+        return inputs
 
     def to_dict(self) -> dict[str, Any]:
         return self.model_dump(mode="json")

@@ -88,17 +88,11 @@ def plan_run(cfg: ExperimentConfig) -> StagePlan:
     learning curve evaluated through the planner), so otherwise HiGoC-no-noise and IRIS
     policies train beside their goal model, not after it.
     """
-    stages: list[tuple[str, str]] = [("dataset", cfg.dataset_key())]
-    inputs: dict[str, tuple[str, ...]] = {"dataset": ()}
-    gm_key = cfg.goal_model_key()
-    if gm_key is not None:
-        stages.append(("goal_model", gm_key))
-        inputs["goal_model"] = ("dataset",)
-    stages.append(("policy", cfg.policy_key()))
-    inputs["policy"] = ("dataset", "goal_model") if cfg.policy_reads_goal_model else ("dataset",)
-    stages.append(("evaluation", cfg.evaluation_key()))
-    inputs["evaluation"] = ("dataset", "goal_model", "policy") if gm_key else ("dataset", "policy")
-    return StagePlan(tuple(stages), inputs)
+    keys = cfg.stage_keys()
+    inputs = cfg.stage_inputs()  # which upstream artifacts each stage reads (higoc.config)
+    stages = tuple((kind, key) for kind, key in keys.items() if key is not None)
+    assert tuple(kind for kind, _ in stages) == tuple(inputs)
+    return StagePlan(stages, inputs)
 
 
 # Pessimistic per-unit costs of the stages on one core of the 2-core machine, 2-8x the

@@ -2,13 +2,13 @@
 workers call them one Ray task each, and `run_local` chaining them for `higoc run`.
 
 Every artifact is written atomically (temp name + os.replace); checkpoints are plain state
-dicts that load with torch.load(weights_only=True). One training path and one evaluation path
-for every algo: higoc (goal model + goal-conditioned CQL + CEM), cql (flat), iris.
+dicts that load with torch.load(weights_only=True). The stages are the same for every
+algorithm: what differs (its knobs, its goal model, how it trains, which agent evaluates it)
+is its entry in higoc.registry, whose functions are in higoc.pipeline.learners.
 """
 
 from __future__ import annotations
 
-import functools
 import json
 import time
 from collections.abc import Callable
@@ -19,11 +19,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from higoc.planning.agents import BCAgent, FlatAgent, HierarchicalAgent, IrisAgent, goal_value_fn
-from higoc.algos.bc import BCPolicy, BCSpec, bc_checkpoint, bc_from_checkpoint, fit_bc
-from higoc.atomic import write_atomic, write_json_atomic
-from higoc.config import HIERARCHICAL_DEFAULTS, ExperimentConfig
-from higoc.algos.cql import CQLNets, CQLTrainer, TrainBatch, cql_checkpoint, cql_from_checkpoint, make_cql_nets
+from higoc import kernels
+from higoc.algos.bc import BCPolicy, bc_from_checkpoint
+from higoc.algos.cql import CQLNets, cql_from_checkpoint
 from higoc.algos.goal_models import (
     GoalModel,
     fit_goal_model,
@@ -31,20 +29,21 @@ from higoc.algos.goal_models import (
     goal_model_from_checkpoint,
     make_goal_model,
 )
-from higoc.algos.iris import MAX_GOAL_SEGMENTS, FutureGoalSampler, GCBCPolicy, GCBCSpec, fit_gcbc, gcbc_checkpoint, gcbc_from_checkpoint
-from higoc import kernels
+from higoc.algos.iris import GCBCPolicy, gcbc_from_checkpoint
 from higoc.algos.nets import Diverged, MetricSink, Normalizer
+from higoc.atomic import write_atomic, write_json_atomic
+from higoc.config import HIERARCHICAL_DEFAULTS, ExperimentConfig, PolicySettings
 from higoc.kernels import critic_path
-from higoc.planning.planner import SubgoalPlanner
+from higoc.planning.agents import HierarchicalAgent
 
 if TYPE_CHECKING:
     from higoc.data.datasets import Dataset
     from higoc.envs.evaluation import Agent
-    from higoc.data.sampler import GoalBatch, GoalSampler, TransitionBatch
+    from higoc.data.sampler import GoalSampler
 
 __all__ = [
     "ArtifactError", "Diverged", "MetricSink", "build_dataset", "build_goal_model", "build_policy",
-    "run_evaluation", "run_local", "check_artifact", "load_agent",
+    "run_evaluation", "run_local", "check_artifact", "load_agent", "critic_path",
 ]
 
 PerturbFn = Callable[[np.ndarray, np.ndarray, np.random.Generator], np.ndarray]
@@ -122,8 +121,9 @@ def build_dataset(cfg: ExperimentConfig, out_path: Path, progress: bool = False)
 def build_goal_model(cfg: ExperimentConfig, dataset_path: Path, out_path: Path, on_metric: MetricSink | None = None,
                      progress: bool = False) -> None:
     """Alg. 1 first loop: the CVAE (or VAE) on (s_t, s_{t+N}) pairs of the dataset."""
-    if cfg.goal_model is None or cfg.goal_period is None:
+    if not cfg.algorithm.goal_model or cfg.goal_period is None:
         raise ValueError(f"algo: {cfg.algo!r} has no goal model")
+    assert cfg.goal_model is not None
     assert cfg.goal_model_train is not None and cfg.policy is not None
     _seed_all(cfg.seed)
     ds = _load_dataset(dataset_path)
@@ -143,15 +143,6 @@ def load_goal_model(path: Path) -> GoalModel:
 
 
 # -- stage 3: policy -------------------------------------------------------------------------
-
-def _goal_batch(b: GoalBatch) -> TrainBatch:
-    return TrainBatch.from_numpy(b.observations, b.actions, b.next_observations, b.rewards, b.dones,
-                                 b.goals, b.steps_left)
-
-
-def _flat_batch(b: TransitionBatch) -> TrainBatch:
-    return TrainBatch.from_numpy(b.observations, b.actions, b.next_observations, b.rewards, b.dones)
-
 
 class _Curve:
     """The learning curve of a policy stage (policy.eval_every > 0): every eval_every gradient
@@ -191,93 +182,6 @@ class _Curve:
             self.sink("curve/" + name.split("/", 1)[1], step, float(value))
 
 
-def build_policy(cfg: ExperimentConfig, dataset_path: Path, goal_model_path: Path | None, out_path: Path,
-                 on_metric: MetricSink | None = None, progress: bool = False) -> None:
-    """Alg. 1 second loop (higoc), flat CQL (cql), flat CQL on r_env + GCBC (iris), or BC (bc).
-
-    ``goal_model_path`` is read where cfg.policy_reads_goal_model: the goal perturbation
-    (higoc, eta > 0) and the learning curve's planner (policy.eval_every > 0).
-    """
-    assert cfg.policy is not None
-    settings = cfg.policy
-    sink = on_metric or _no_metric
-    _seed_all(cfg.seed)
-    ds = _load_dataset(dataset_path)
-    obs_dim, act_dim = ds.observations.shape[1], ds.actions.shape[1]
-    normalizer = Normalizer.from_data(ds.observations)
-    rng = np.random.default_rng(cfg.seed)
-    ckpt: dict[str, Any] = {"kind": "policy", "format": CHECKPOINT_FORMAT, "algo": cfg.algo,
-                            "task": cfg.task, "policy_key": cfg.policy_key()}
-    gm: GoalModel | None = None
-    if cfg.policy_reads_goal_model:
-        if goal_model_path is None:
-            raise ValueError(f"goal_model_path: algo {cfg.algo!r} with this config needs the goal model")
-        gm = load_goal_model(goal_model_path)
-
-    def curve(agent: Callable[[], Agent], modules: list[torch.nn.Module]) -> _Curve:
-        return _Curve(cfg, ds, sink, agent, modules)
-
-    if cfg.algo == "bc":
-        bc = BCPolicy(BCSpec(obs_dim, act_dim, settings.hidden_dim, settings.hidden_layers), normalizer)
-        kernels.install(bc)
-        sampler = _sampler(cfg, ds)
-
-        def flat_pairs(n: int, r: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-            b = sampler.sample_transitions(n, r)
-            return b.observations, b.actions
-
-        fit_bc(bc, flat_pairs, settings.steps, settings.batch_size, settings.actor_lr, seed=cfg.seed,
-               on_metric=sink, metrics_every=settings.metrics_every, progress=progress,
-               after_step=curve(lambda: BCAgent(bc), [bc]))
-        ckpt["bc"] = bc_checkpoint(bc)
-        _save_torch_atomic(ckpt, Path(out_path))
-        return
-    if cfg.algo == "higoc":
-        assert cfg.goal_period is not None
-        perturb = None
-        if (cfg.goal_noise_prob or 0) > 0:
-            assert gm is not None
-            perturb = functools.partial(gm.perturb, scale=cfg.perturb_scale)
-        sampler = _sampler(cfg, ds, perturb)
-        nets = make_cql_nets(obs_dim, act_dim, settings, goal_conditioned=True, goal_period=cfg.goal_period,
-                             normalizer=normalizer)
-        kernels.install(nets)
-        hooks = curve(lambda: _higoc_agent(cfg, nets, gm), [nets]) if gm is not None else None
-        CQLTrainer(nets, settings, seed=cfg.seed).fit(
-            lambda _s: _goal_batch(sampler.sample(settings.batch_size, rng)), settings.steps, sink, progress,
-            desc="goal-conditioned CQL", after_step=hooks)
-        ckpt["cql"] = cql_checkpoint(nets)
-    elif cfg.algo in ("cql", "iris"):
-        sampler = _sampler(cfg, ds)
-        nets = make_cql_nets(obs_dim, act_dim, settings, goal_conditioned=False, goal_period=1,
-                             normalizer=normalizer)
-        kernels.install(nets)
-        # IRIS's curve follows its low level (GCBC), trained after the task value
-        hooks = curve(lambda: FlatAgent(nets), [nets]) if cfg.algo == "cql" else None
-        CQLTrainer(nets, settings, seed=cfg.seed).fit(
-            lambda _s: _flat_batch(sampler.sample_transitions(settings.batch_size, rng)), settings.steps, sink,
-            progress, desc="CQL" if cfg.algo == "cql" else "IRIS task value (CQL)", after_step=hooks)
-        ckpt["cql"] = cql_checkpoint(nets)
-        if cfg.algo == "iris":
-            assert cfg.goal_period is not None
-            future = FutureGoalSampler(ds.observations, ds.next_observations, ds.actions, ds.episode_starts,
-                                       max_offset=MAX_GOAL_SEGMENTS * cfg.goal_period)
-            gcbc = GCBCPolicy(GCBCSpec(obs_dim, act_dim, settings.hidden_dim, settings.hidden_layers), normalizer)
-            kernels.install(gcbc)
-            iris_hooks = None
-            if gm is not None:
-                iris_gm = gm
-                iris_hooks = curve(lambda: _iris_agent(cfg, iris_gm, nets, gcbc), [gcbc])
-            fit_gcbc(gcbc, future.sample, settings.steps, settings.batch_size, settings.actor_lr, seed=cfg.seed,
-                     on_metric=sink, metrics_every=settings.metrics_every, progress=progress,
-                     after_step=iris_hooks)
-            ckpt["gcbc"] = gcbc_checkpoint(gcbc)
-    else:
-        raise ValueError(f"algo: unknown {cfg.algo!r}")
-    ckpt["critic_path"] = critic_path(settings.compute_dtype, nets.critic, act_dim)
-    _save_torch_atomic(ckpt, Path(out_path))
-
-
 @dataclass(frozen=True)
 class LoadedPolicy:
     """A policy artifact's networks: ``cql`` for higoc, cql and iris (its task value), ``gcbc``
@@ -287,6 +191,64 @@ class LoadedPolicy:
     cql: CQLNets | None = None
     gcbc: GCBCPolicy | None = None
     bc: BCPolicy | None = None
+
+
+@dataclass(frozen=True)
+class PolicyInputs:
+    """What an algorithm's ``train`` (higoc.registry, higoc.pipeline.learners) works from."""
+
+    cfg: ExperimentConfig
+    dataset: Dataset
+    normalizer: Normalizer  # the dataset's statistics, shared by every network of the policy
+    rng: np.random.Generator  # the batches' draws, seeded by cfg.seed
+    sink: MetricSink
+    progress: bool
+    goal_model: GoalModel | None  # where cfg.policy_reads_goal_model
+
+    @property
+    def settings(self) -> PolicySettings:
+        assert self.cfg.policy is not None
+        return self.cfg.policy
+
+    @property
+    def obs_dim(self) -> int:
+        return int(self.dataset.observations.shape[1])
+
+    @property
+    def act_dim(self) -> int:
+        return int(self.dataset.actions.shape[1])
+
+    def sampler(self, perturb: PerturbFn | None = None) -> GoalSampler:
+        return _sampler(self.cfg, self.dataset, perturb)
+
+    def curve(self, agent: Callable[[], Agent], modules: list[torch.nn.Module]) -> _Curve:
+        """The learning curve of ``agent()`` (policy.eval_every > 0), ``modules`` in eval mode
+        while it runs."""
+        return _Curve(self.cfg, self.dataset, self.sink, agent, modules)
+
+
+def build_policy(cfg: ExperimentConfig, dataset_path: Path, goal_model_path: Path | None, out_path: Path,
+                 on_metric: MetricSink | None = None, progress: bool = False) -> None:
+    """The policy of cfg.algo, trained as its registry entry says (higoc.registry).
+
+    ``goal_model_path`` is read where cfg.policy_reads_goal_model: the goal perturbation
+    (higoc, eta > 0) and the learning curve's planner (policy.eval_every > 0).
+    """
+    assert cfg.policy is not None
+    _seed_all(cfg.seed)
+    ds = _load_dataset(dataset_path)
+    normalizer = Normalizer.from_data(ds.observations)
+    rng = np.random.default_rng(cfg.seed)
+    ckpt: dict[str, Any] = {"kind": "policy", "format": CHECKPOINT_FORMAT, "algo": cfg.algo,
+                            "task": cfg.task, "policy_key": cfg.policy_key()}
+    gm: GoalModel | None = None
+    if cfg.policy_reads_goal_model:
+        if goal_model_path is None:
+            raise ValueError(f"goal_model_path: algo {cfg.algo!r} with this config needs the goal model")
+        gm = load_goal_model(goal_model_path)
+    inputs = PolicyInputs(cfg, ds, normalizer, rng, on_metric or _no_metric, progress, gm)
+    ckpt.update(cfg.algorithm.train_fn()(inputs))
+    _save_torch_atomic(ckpt, Path(out_path))
 
 
 def load_policy(path: Path) -> LoadedPolicy:
@@ -303,44 +265,21 @@ def load_policy(path: Path) -> LoadedPolicy:
 
 # -- stage 4: evaluation ---------------------------------------------------------------------
 
-def _higoc_agent(cfg: ExperimentConfig, nets: CQLNets, gm: GoalModel) -> HierarchicalAgent:
-    assert cfg.planner is not None and cfg.goal_period is not None and cfg.horizon is not None
-    p = cfg.planner
-    value = goal_value_fn(nets, gm, cfg.goal_period)
-    prior_weight = cfg.prior_weight or 0.0
-    planner = SubgoalPlanner(gm, value, cfg.horizon, p.population, p.elites, p.iterations, p.init_std, prior_weight,
-                             seed=cfg.seed,
-                             compute_dtype=cfg.policy.compute_dtype if cfg.policy is not None else "float32",
-                             kernel=kernels.plan_kernel(gm, value, prior_weight))
-    return HierarchicalAgent(nets, gm, planner, cfg.goal_period)
-
-
-def _iris_agent(cfg: ExperimentConfig, gm: GoalModel, nets: CQLNets, gcbc: GCBCPolicy) -> IrisAgent:
-    assert cfg.planner is not None and cfg.goal_period is not None and cfg.horizon is not None
-    return IrisAgent(gm, nets, gcbc, cfg.horizon, cfg.goal_period, cfg.planner.population, seed=cfg.seed)
-
-
 def load_agent(cfg: ExperimentConfig, goal_model_path: Path | None, policy_path: Path) -> Agent:
     """The evaluation agent of cfg.algo from its artifacts (deterministic actions)."""
     pol = load_policy(policy_path)
     if pol.algo != cfg.algo:
         raise ArtifactError(f"policy artifact {policy_path}: trained for algo {pol.algo!r}, config says {cfg.algo!r}")
-    if pol.algo == "bc":
-        if pol.bc is None:
-            raise ArtifactError(f"policy artifact {policy_path}: no bc network")
-        return BCAgent(pol.bc)
-    if pol.cql is None:
-        raise ArtifactError(f"policy artifact {policy_path}: no cql networks")
-    if pol.algo == "cql":
-        return FlatAgent(pol.cql)
-    if goal_model_path is None:
-        raise ValueError(f"goal_model_path: algo {pol.algo!r} needs its goal model at evaluation")
-    gm = load_goal_model(goal_model_path)
-    if pol.algo == "iris":
-        if pol.gcbc is None:
-            raise ArtifactError(f"policy artifact {policy_path}: no gcbc network")
-        return _iris_agent(cfg, gm, pol.cql, pol.gcbc)
-    return _higoc_agent(cfg, pol.cql, gm)
+    gm: GoalModel | None = None
+    if cfg.algorithm.goal_model:
+        if goal_model_path is None:
+            raise ValueError(f"goal_model_path: algo {pol.algo!r} needs its goal model at evaluation")
+        gm = load_goal_model(goal_model_path)
+    try:
+        agent: Agent = cfg.algorithm.agent_fn()(cfg, pol, gm)
+    except ArtifactError as exc:
+        raise ArtifactError(f"policy artifact {policy_path}: {exc}") from exc
+    return agent
 
 
 def run_evaluation(cfg: ExperimentConfig, dataset_path: Path, goal_model_path: Path | None, policy_path: Path,
@@ -450,7 +389,7 @@ def run_local(cfg: ExperimentConfig, workdir: Path, progress: bool = True) -> di
         stage("goal_model", lambda p: build_goal_model(cfg, ds_path, p, sink_for("goal_model"), progress))
     pol_path = paths["policy"]
     assert pol_path is not None
-    policy_gm = gm_path if cfg.policy_reads_goal_model else None
+    policy_gm = gm_path if "goal_model" in cfg.stage_inputs()["policy"] else None
     stage("policy", lambda p: build_policy(cfg, ds_path, policy_gm, p, sink_for("policy"), progress))
 
     def evaluate_into(p: Path) -> None:

@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from higoc import pipeline
-from higoc.pipeline import stages as pipeline_stages
+from higoc.pipeline import learners as pipeline_learners
 from higoc.config import ExperimentConfig
 from higoc.algos.cql import cql_checkpoint, cql_from_checkpoint, make_cql_nets
 from higoc.algos.nets import Normalizer
@@ -184,7 +184,7 @@ def test_goal_noise_variants_of_one_seed_start_from_the_same_policy_weights(data
     gm_path = dataset_path.parent / "goal_model_for_init.pt"
     pipeline.build_goal_model(_cfg(**VARIANTS["higoc-cvae"]), dataset_path, gm_path, None)
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(pipeline_stages, "CQLTrainer", type("T", (cql.CQLTrainer,), {"__init__": capture}))
+        mp.setattr(pipeline_learners, "CQLTrainer", type("T", (cql.CQLTrainer,), {"__init__": capture}))
         for variant, gm in (("higoc-no-noise", None), ("higoc-cvae", gm_path)):
             pipeline.build_policy(_cfg(**VARIANTS[variant]), dataset_path, gm, dataset_path.parent / f"{variant}.pt",
                                   None)

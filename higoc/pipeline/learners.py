@@ -1,0 +1,159 @@
+"""How each algorithm of higoc.registry trains its policy and which agent evaluates it.
+
+``train_<algo>(inputs) -> dict``: the policy checkpoint's entries (its networks, and for the
+CQL learners the critic path that computed them). ``<algo>_agent(cfg, policy, goal_model)``:
+the agent the evaluation protocol runs, and the one a learning curve evaluates. Every network
+built here gets the machine's fast kernels (higoc.kernels.install) before it trains.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from higoc import kernels
+from higoc.algos.bc import BCPolicy, BCSpec, bc_checkpoint, fit_bc
+from higoc.algos.cql import CQLNets, CQLTrainer, TrainBatch, cql_checkpoint, make_cql_nets
+from higoc.algos.goal_models import GoalModel
+from higoc.algos.iris import MAX_GOAL_SEGMENTS, FutureGoalSampler, GCBCPolicy, GCBCSpec, fit_gcbc, gcbc_checkpoint
+from higoc.config import ExperimentConfig
+from higoc.data.sampler import GoalBatch, TransitionBatch
+from higoc.envs.evaluation import Agent
+from higoc.kernels import critic_path
+from higoc.pipeline.stages import ArtifactError, LoadedPolicy, PolicyInputs
+from higoc.planning.agents import BCAgent, FlatAgent, HierarchicalAgent, IrisAgent, goal_value_fn
+from higoc.planning.planner import SubgoalPlanner
+
+
+def _goal_batch(b: GoalBatch) -> TrainBatch:
+    return TrainBatch.from_numpy(b.observations, b.actions, b.next_observations, b.rewards, b.dones,
+                                 b.goals, b.steps_left)
+
+
+def _flat_batch(b: TransitionBatch) -> TrainBatch:
+    return TrainBatch.from_numpy(b.observations, b.actions, b.next_observations, b.rewards, b.dones)
+
+
+def _cql_entries(inputs: PolicyInputs, nets: CQLNets) -> dict[str, Any]:
+    return {"cql": cql_checkpoint(nets),
+            "critic_path": critic_path(inputs.settings.compute_dtype, nets.critic, inputs.act_dim)}
+
+
+# -- training --------------------------------------------------------------------------------
+
+def train_higoc(inputs: PolicyInputs) -> dict[str, Any]:
+    """Alg. 1 second loop: goal-conditioned CQL on relabelled batches (r_env + beta r_TDM),
+    goals perturbed through the goal model with probability eta (paper 4.B.2)."""
+    cfg, s, gm = inputs.cfg, inputs.settings, inputs.goal_model
+    assert cfg.goal_period is not None
+    perturb = None
+    if (cfg.goal_noise_prob or 0) > 0:
+        assert gm is not None
+        perturb = functools.partial(gm.perturb, scale=cfg.perturb_scale)
+    sampler = inputs.sampler(perturb)
+    nets = make_cql_nets(inputs.obs_dim, inputs.act_dim, s, goal_conditioned=True, goal_period=cfg.goal_period,
+                         normalizer=inputs.normalizer)
+    kernels.install(nets)
+    hooks = inputs.curve(lambda: higoc_agent(cfg, LoadedPolicy("higoc", cql=nets), gm), [nets]) if gm is not None else None
+    CQLTrainer(nets, s, seed=cfg.seed).fit(
+        lambda _s: _goal_batch(sampler.sample(s.batch_size, inputs.rng)), s.steps, inputs.sink, inputs.progress,
+        desc="goal-conditioned CQL", after_step=hooks)
+    return _cql_entries(inputs, nets)
+
+
+def _flat_cql(inputs: PolicyInputs, desc: str, curve: Callable[[CQLNets], Callable[[int], None] | None]) -> CQLNets:
+    s = inputs.settings
+    sampler = inputs.sampler()
+    nets = make_cql_nets(inputs.obs_dim, inputs.act_dim, s, goal_conditioned=False, goal_period=1,
+                         normalizer=inputs.normalizer)
+    kernels.install(nets)
+    CQLTrainer(nets, s, seed=inputs.cfg.seed).fit(
+        lambda _s: _flat_batch(sampler.sample_transitions(s.batch_size, inputs.rng)), s.steps, inputs.sink,
+        inputs.progress, desc=desc, after_step=curve(nets))
+    return nets
+
+
+def train_cql(inputs: PolicyInputs) -> dict[str, Any]:
+    """Flat CQL on the env reward (no goals)."""
+    cfg = inputs.cfg
+    nets = _flat_cql(inputs, "CQL", lambda nets: inputs.curve(lambda: cql_agent(cfg, LoadedPolicy("cql", cql=nets),
+                                                                                None), [nets]))
+    return _cql_entries(inputs, nets)
+
+
+def train_iris(inputs: PolicyInputs) -> dict[str, Any]:
+    """IRIS: the task value by flat CQL on r_env, then goal-conditioned BC towards future states
+    (its learning curve follows the low level, trained after the task value)."""
+    cfg, s, gm, ds = inputs.cfg, inputs.settings, inputs.goal_model, inputs.dataset
+    assert cfg.goal_period is not None
+    nets = _flat_cql(inputs, "IRIS task value (CQL)", lambda _nets: None)
+    entries = _cql_entries(inputs, nets)
+    future = FutureGoalSampler(ds.observations, ds.next_observations, ds.actions, ds.episode_starts,
+                               max_offset=MAX_GOAL_SEGMENTS * cfg.goal_period)
+    gcbc = GCBCPolicy(GCBCSpec(inputs.obs_dim, inputs.act_dim, s.hidden_dim, s.hidden_layers), inputs.normalizer)
+    kernels.install(gcbc)
+    hooks = (inputs.curve(lambda: iris_agent(cfg, LoadedPolicy("iris", cql=nets, gcbc=gcbc), gm), [gcbc])
+             if gm is not None else None)
+    fit_gcbc(gcbc, future.sample, s.steps, s.batch_size, s.actor_lr, seed=cfg.seed, on_metric=inputs.sink,
+             metrics_every=s.metrics_every, progress=inputs.progress, after_step=hooks)
+    return {"cql": entries["cql"], "gcbc": gcbc_checkpoint(gcbc), "critic_path": entries["critic_path"]}
+
+
+def train_bc(inputs: PolicyInputs) -> dict[str, Any]:
+    """Behaviour cloning of the dataset's actions."""
+    cfg, s = inputs.cfg, inputs.settings
+    bc = BCPolicy(BCSpec(inputs.obs_dim, inputs.act_dim, s.hidden_dim, s.hidden_layers), inputs.normalizer)
+    kernels.install(bc)
+    sampler = inputs.sampler()
+
+    def flat_pairs(n: int, r: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        b = sampler.sample_transitions(n, r)
+        return b.observations, b.actions
+
+    fit_bc(bc, flat_pairs, s.steps, s.batch_size, s.actor_lr, seed=cfg.seed, on_metric=inputs.sink,
+           metrics_every=s.metrics_every, progress=inputs.progress,
+           after_step=inputs.curve(lambda: bc_agent(cfg, LoadedPolicy("bc", bc=bc), None), [bc]))
+    return {"bc": bc_checkpoint(bc)}
+
+
+# -- evaluation agents -----------------------------------------------------------------------
+
+def _needs(value: Any, what: str) -> Any:
+    if value is None:
+        raise ArtifactError(f"no {what}")
+    return value
+
+
+def higoc_agent(cfg: ExperimentConfig, policy: LoadedPolicy, goal_model: GoalModel | None) -> Agent:
+    """Alg. 2: the CEM sub-goal planner over the goal model, the goal-conditioned CQL actor below."""
+    assert cfg.planner is not None and cfg.goal_period is not None and cfg.horizon is not None
+    nets: CQLNets = _needs(policy.cql, "cql networks")
+    gm: GoalModel = _needs(goal_model, "goal model")
+    p = cfg.planner
+    value = goal_value_fn(nets, gm, cfg.goal_period)
+    prior_weight = cfg.prior_weight or 0.0
+    planner = SubgoalPlanner(gm, value, cfg.horizon, p.population, p.elites, p.iterations, p.init_std, prior_weight,
+                             seed=cfg.seed,
+                             compute_dtype=cfg.policy.compute_dtype if cfg.policy is not None else "float32",
+                             kernel=kernels.plan_kernel(gm, value, prior_weight))
+    return HierarchicalAgent(nets, gm, planner, cfg.goal_period)
+
+
+def cql_agent(cfg: ExperimentConfig, policy: LoadedPolicy, goal_model: GoalModel | None) -> Agent:
+    return FlatAgent(_needs(policy.cql, "cql networks"))
+
+
+def iris_agent(cfg: ExperimentConfig, policy: LoadedPolicy, goal_model: GoalModel | None) -> Agent:
+    """IRIS: goal candidates from the goal model scored by the task value, GCBC towards the best."""
+    assert cfg.planner is not None and cfg.goal_period is not None and cfg.horizon is not None
+    nets: CQLNets = _needs(policy.cql, "cql networks")
+    gcbc: GCBCPolicy = _needs(policy.gcbc, "gcbc network")
+    gm: GoalModel = _needs(goal_model, "goal model")
+    return IrisAgent(gm, nets, gcbc, cfg.horizon, cfg.goal_period, cfg.planner.population, seed=cfg.seed)
+
+
+def bc_agent(cfg: ExperimentConfig, policy: LoadedPolicy, goal_model: GoalModel | None) -> Agent:
+    return BCAgent(_needs(policy.bc, "bc network"))

@@ -1,0 +1,94 @@
+"""The algorithms, one entry each: what it reads from a config, whether it has a goal model,
+how it trains and which agent evaluates it (in the spirit of ogbench's ``agents`` dict and
+d3rlpy's ``register_learnable``). Nothing else branches on an algorithm's name.
+
+Torch-free, like higoc.config (which reads it to resolve and hash configs): an entry names its
+training and agent functions by import path ("module:function"), resolved when a stage runs.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+# The top-level config knobs of the hierarchical algorithms (higoc.config.ExperimentConfig).
+HIERARCHICAL_FIELDS: tuple[str, ...] = (
+    "horizon",
+    "goal_period",
+    "goal_noise_prob",
+    "beta",
+    "prior_weight",
+    "goal_model",
+    "future_goal_prob",
+    "perturb_scale",
+    "crash_penalty",
+)
+
+
+@dataclass(frozen=True)
+class Algorithm:
+    """One algorithm of the study.
+
+    ``fields``: the hierarchical knobs (HIERARCHICAL_FIELDS) that mean something for it; the
+    others are refused in its configs and left out of its hashes. ``goal_model``: it has a
+    goal-model stage (a CVAE or VAE on the dataset) and its agent proposes sub-goals with it.
+    ``perturbs_goals``: its policy stage reads the goal model to perturb training goals when
+    goal_noise_prob > 0 (paper 4.B.2). ``trains``: "module:function" of
+    ``train(inputs: higoc.pipeline.stages.PolicyInputs) -> dict`` (the policy checkpoint's
+    entries). ``evaluates``: "module:function" of ``agent(cfg, policy: LoadedPolicy,
+    goal_model | None) -> Agent`` (the evaluation protocol's agent, also a learning curve's).
+    """
+
+    name: str
+    summary: str
+    fields: frozenset[str]
+    goal_model: bool
+    perturbs_goals: bool
+    trains: str
+    evaluates: str
+
+    def train_fn(self) -> Callable[..., dict[str, Any]]:
+        fn: Callable[..., dict[str, Any]] = _resolve(self.trains)
+        return fn
+
+    def agent_fn(self) -> Callable[..., Any]:
+        fn: Callable[..., Any] = _resolve(self.evaluates)
+        return fn
+
+
+def _resolve(path: str) -> Any:
+    module, _, attr = path.partition(":")
+    return getattr(importlib.import_module(module), attr)
+
+
+_LEARNERS = "higoc.pipeline.learners"
+
+ALGORITHMS: dict[str, Algorithm] = {
+    a.name: a
+    for a in (
+        Algorithm(
+            "higoc", "HiGoC: CVAE goal model, goal-conditioned CQL on r_env + beta r_TDM, CEM sub-goal planner",
+            fields=frozenset(HIERARCHICAL_FIELDS), goal_model=True, perturbs_goals=True,
+            trains=f"{_LEARNERS}:train_higoc", evaluates=f"{_LEARNERS}:higoc_agent",
+        ),
+        Algorithm(
+            "cql", "flat CQL on the env reward: no goals, no planner",
+            fields=frozenset(), goal_model=False, perturbs_goals=False,
+            trains=f"{_LEARNERS}:train_cql", evaluates=f"{_LEARNERS}:cql_agent",
+        ),
+        Algorithm(
+            # goal proposer (goal_model, goal_period) and look-ahead; no TDM reward, no goal
+            # noise, no latent prior term in its candidate scoring
+            "iris", "IRIS: CVAE goal proposer, task value by flat CQL on r_env, goal-conditioned BC",
+            fields=frozenset({"horizon", "goal_period", "goal_model"}), goal_model=True, perturbs_goals=False,
+            trains=f"{_LEARNERS}:train_iris", evaluates=f"{_LEARNERS}:iris_agent",
+        ),
+        Algorithm(
+            "bc", "behaviour cloning of the dataset's actions",
+            fields=frozenset(), goal_model=False, perturbs_goals=False,
+            trains=f"{_LEARNERS}:train_bc", evaluates=f"{_LEARNERS}:bc_agent",
+        ),
+    )
+}

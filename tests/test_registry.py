@@ -1,0 +1,38 @@
+"""The algorithm registry is the one place that says what an algorithm reads and does."""
+
+from __future__ import annotations
+
+import inspect
+import typing
+
+from higoc import config
+from higoc.config import ExperimentConfig
+from higoc.registry import ALGORITHMS, HIERARCHICAL_FIELDS
+
+
+def test_every_entry_resolves_to_its_train_and_agent_functions() -> None:
+    for algo in ALGORITHMS.values():
+        train, agent = algo.train_fn(), algo.agent_fn()
+        assert list(inspect.signature(train).parameters) == ["inputs"], algo.name
+        assert list(inspect.signature(agent).parameters) == ["cfg", "policy", "goal_model"], algo.name
+        assert algo.fields <= set(HIERARCHICAL_FIELDS)
+        assert not algo.perturbs_goals or algo.goal_model
+
+
+def test_the_config_schema_follows_the_registry() -> None:
+    assert set(typing.get_args(config.Algo)) == set(ALGORITHMS) == set(config.ALGOS)
+    assert config.GOAL_MODEL_ALGOS == {"higoc", "iris"}
+    assert config.RELEVANT_FIELDS == {name: a.fields for name, a in ALGORITHMS.items()}
+
+
+def test_stage_inputs_are_the_dependencies_the_stage_keys_hash() -> None:
+    def inputs(**kw: object) -> dict[str, tuple[str, ...]]:
+        return ExperimentConfig.model_validate({"task": "roundabout", "preset": "smoke", **kw}).stage_inputs()
+
+    assert inputs(algo="higoc")["policy"] == ("dataset", "goal_model")  # eta > 0: goals perturbed
+    assert inputs(algo="higoc", goal_noise_prob=0.0)["policy"] == ("dataset",)
+    assert inputs(algo="iris")["policy"] == ("dataset",)
+    assert inputs(algo="iris", policy={"eval_every": 10})["policy"] == ("dataset", "goal_model")  # its curve plans
+    for algo in ("cql", "bc"):
+        assert inputs(algo=algo) == {"dataset": (), "policy": ("dataset",), "evaluation": ("dataset", "policy")}
+    assert inputs(algo="higoc")["evaluation"] == ("dataset", "goal_model", "policy")
