@@ -107,8 +107,8 @@ class GoalModelSettings(_Frozen):
     steps: int = Field(ge=1, le=MAX_STEPS, description="gradient steps C")
     latent_dim: int = Field(ge=1, le=MAX_WIDTH, description="dimension of z")
     hidden_dim: int = Field(ge=1, le=MAX_WIDTH, description="width of encoder and decoder MLPs")
-    batch_size: int = Field(ge=1, le=MAX_WIDTH)
-    lr: float = Field(gt=0)
+    batch_size: int = Field(ge=1, le=MAX_WIDTH, description="(s_t, s_{t+N}) pairs per gradient step")
+    lr: float = Field(gt=0, description="Adam learning rate of encoder and decoder")
     kl_weight: float = Field(ge=0, description="weight of the KL term of the ELBO")
 
 
@@ -116,12 +116,14 @@ class PolicySettings(_Frozen):
     """Goal-conditioned CQL low level (paper 4.B, Alg. 1 second loop) or a baseline's policy."""
 
     steps: int = Field(ge=1, le=MAX_STEPS, description="gradient steps M")
-    hidden_dim: int = Field(ge=1, le=MAX_WIDTH)
-    hidden_layers: int = Field(ge=1, le=16)
-    batch_size: int = Field(ge=1, le=MAX_WIDTH)
-    actor_lr: float = Field(gt=0)
-    critic_lr: float = Field(gt=0)
-    discount: float = Field(gt=0, le=1)
+    hidden_dim: int = Field(ge=1, le=MAX_WIDTH, description="width of the actor's and each critic's hidden layers")
+    hidden_layers: int = Field(ge=1, le=16, description="hidden layers of the actor and of each critic")
+    batch_size: int = Field(ge=1, le=MAX_WIDTH, description="transitions per gradient step")
+    actor_lr: float = Field(
+        gt=0, description="Adam learning rate epsilon_phi of the actor (and of the SAC temperature; BC, GCBC)"
+    )
+    critic_lr: float = Field(gt=0, description="Adam learning rate epsilon_theta of the twin critics")
+    discount: float = Field(gt=0, le=1, description="gamma of the TD target")
     tau: float = Field(gt=0, le=1, description="soft target update rate")
     cql_alpha: float = Field(ge=0, description="weight of the CQL regulariser")
     n_action_samples: int = Field(ge=1, le=1024, description="sampled actions per state in CQL's logsumexp")
@@ -148,10 +150,12 @@ class PolicySettings(_Frozen):
 class PlannerSettings(_Frozen):
     """CEM over latent sequences (paper eq. 4-5)."""
 
-    population: int = Field(ge=2, le=MAX_WIDTH)
-    elites: int = Field(ge=1)
-    iterations: int = Field(ge=1, le=1000)
-    init_std: float = Field(gt=0)
+    population: int = Field(
+        ge=2, le=MAX_WIDTH, description="latent sequences z_1..z_H sampled per CEM iteration (IRIS: goal candidates)"
+    )
+    elites: int = Field(ge=1, description="best sequences the CEM distribution is refitted to (<= population)")
+    iterations: int = Field(ge=1, le=1000, description="CEM iterations per plan")
+    init_std: float = Field(gt=0, description="std of CEM's sampling distribution at each plan's start (latent units)")
 
     @model_validator(mode="after")
     def _elites_fit(self) -> PlannerSettings:
@@ -163,7 +167,7 @@ class PlannerSettings(_Frozen):
 class EvalSettings(_Frozen):
     """Evaluation protocol (paper 5.A.4)."""
 
-    episodes: int = Field(ge=1, le=MAX_EVAL_EPISODES)
+    episodes: int = Field(ge=1, le=MAX_EVAL_EPISODES, description="evaluation episodes (paper 5.A.4 protocol)")
 
 
 GROUPS: dict[str, type[_Frozen]] = {
@@ -283,7 +287,7 @@ class ExperimentConfig(_Frozen):
 
     task: str = Field(description="task name, one of higoc.config.TASKS")
     quality: Quality = Field("expert", description="dataset quality: expert or medium behaviour")
-    algo: Algo = Field("higoc", description="higoc | cql | iris")
+    algo: Algo = Field("higoc", description="higoc | cql | iris | bc (higoc.registry)")
     label: str = Field("", max_length=200, description="free text; a table column. Default: algo")
     horizon: int | None = Field(None, ge=1, le=100, description="look-ahead H in segments (higoc, iris)")
     goal_period: int | None = Field(None, ge=1, le=10_000, description="N: low-level steps per sub-goal")
@@ -311,11 +315,15 @@ class ExperimentConfig(_Frozen):
     preset: Preset = Field("standard", description="budget: smoke | standard | paper")
     seed: int = Field(0, ge=0, le=MAX_SEED, description="training and evaluation seed")
 
-    data: DataSettings | None = None
-    goal_model_train: GoalModelSettings | None = None
-    policy: PolicySettings | None = None
-    planner: PlannerSettings | None = None
-    evaluation: EvalSettings | None = None
+    data: DataSettings | None = Field(None, description="dataset collection; missing fields from the preset")
+    goal_model_train: GoalModelSettings | None = Field(
+        None, description="goal model training; missing fields from the preset"
+    )
+    policy: PolicySettings | None = Field(None, description="policy training; missing fields from the preset")
+    planner: PlannerSettings | None = Field(
+        None, description="CEM planner (higoc) or goal proposer (iris); missing fields from the preset"
+    )
+    evaluation: EvalSettings | None = Field(None, description="evaluation protocol; missing fields from the preset")
 
     @model_validator(mode="before")
     @classmethod

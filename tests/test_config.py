@@ -110,3 +110,11 @@ def test_a_task_version_rebuilds_that_task_s_artifacts_only(monkeypatch: pytest.
     assert after[2:] == before[2:]  # the roundabout's artifacts stay valid
     monkeypatch.delitem(config.TASK_VERSIONS, "intersection")
     assert inter.dataset_key() not in (before[0], after[0])
+
+
+def test_every_config_field_is_described() -> None:
+    from higoc.config import GROUPS, ExperimentConfig
+
+    for model in (ExperimentConfig, *GROUPS.values()):
+        missing = [name for name, f in model.model_fields.items() if not f.description]
+        assert not missing, f"{model.__name__}: {missing}"
