@@ -27,9 +27,10 @@ test: venv typecheck lint
 typecheck: venv
 	$(VENV)/bin/mypy
 
-# the direction of imports between packages ([tool.importlinter] in pyproject.toml)
+# the direction of imports between packages ([tool.importlinter] in pyproject.toml), and ruff
 lint: venv
 	$(VENV)/bin/lint-imports
+	$(VENV)/bin/ruff check .
 
 demo: venv
 	$(VENV)/bin/higoc demo

@@ -19,13 +19,13 @@ from typing import Any
 
 import torch
 
-from higoc.planning.agents import goal_value_fn
-from higoc.config import PRESETS, GoalModelSettings, PlannerSettings, PolicySettings
 from higoc import kernels
 from higoc.algos.cql import CQLTrainer, TrainBatch, make_cql_nets
 from higoc.algos.goal_models import make_goal_model
 from higoc.algos.iris import GCBCPolicy, GCBCSpec, gcbc_loss
 from higoc.algos.nets import Normalizer
+from higoc.config import PRESETS, GoalModelSettings, PlannerSettings, PolicySettings
+from higoc.planning.agents import goal_value_fn
 from higoc.planning.planner import SubgoalPlanner
 
 OBS_DIM, ACT_DIM, GOAL_PERIOD = 35, 2, 4  # roundabout: 5 vehicles x 7 features, N = 4

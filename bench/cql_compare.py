@@ -131,10 +131,10 @@ def _our_steps_per_s(obs_dim: int, act_dim: int, goal_conditioned: bool, compute
                      warmup: int, seconds: float, seed: int) -> dict[str, Any]:
     import torch
 
-    from higoc.config import MAX_STEPS, PolicySettings
     from higoc import kernels
     from higoc.algos.cql import CQLTrainer, make_cql_nets
     from higoc.algos.nets import Normalizer
+    from higoc.config import MAX_STEPS, PolicySettings
 
     torch.manual_seed(seed)
     settings = PolicySettings(

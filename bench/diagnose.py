@@ -49,11 +49,11 @@ def rollout(agent: Any, task: Any, episodes: int, seed: int) -> dict[str, float]
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    from higoc.envs.behaviour import make_behaviour
     from higoc.config import ExperimentConfig, set_dotted
     from higoc.data.datasets import load_dataset
-    from higoc.pipeline import build_goal_model, build_policy, load_agent
+    from higoc.envs.behaviour import make_behaviour
     from higoc.envs.tasks import make_task
+    from higoc.pipeline import build_goal_model, build_policy, load_agent
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dataset", type=Path, required=True)

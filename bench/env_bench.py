@@ -32,9 +32,9 @@ import numpy as np
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from higoc.envs.behaviour import make_behaviour  # noqa: E402
 from higoc.config import TASKS  # noqa: E402
 from higoc.data.datasets import collect_dataset, save_dataset  # noqa: E402
+from higoc.envs.behaviour import make_behaviour  # noqa: E402
 from higoc.envs.evaluation import episode_seed  # noqa: E402
 from higoc.envs.tasks import OBSERVATIONS, Step, Task, make_task  # noqa: E402
 

@@ -21,11 +21,11 @@ import torch
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    from higoc.data.datasets import load_dataset
     from higoc.algos.goal_models import goal_model_loss
-    from higoc.pipeline import load_goal_model
+    from higoc.data.datasets import load_dataset
     from higoc.data.sampler import GoalSampler
     from higoc.envs.tasks import task_info
+    from higoc.pipeline import load_goal_model
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dataset", type=Path, required=True)

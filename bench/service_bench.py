@@ -68,7 +68,7 @@ def _fill_results(db_url: str, sweep_id: int, rng: np.random.Generator) -> int:
                 {"run_id": rid, "normalized_score": float(sc), "mean_return": float(sc),
                  "collision_rate": 0.1, "success_rate": 0.0, "episodes": 20, "returns": [float(sc)],
                  "extra": {}, "created_at": now}
-                for rid, sc in zip(ids, scores)
+                for rid, sc in zip(ids, scores, strict=True)
             ])
             s.execute(update(Run).where(Run.sweep_id == sweep_id).values(status="succeeded", finished_at=now))
         return len(ids)

@@ -18,21 +18,20 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from higoc.config import PolicySettings
 from higoc.algos.nets import (
     EnsembleCritic,
+    MetricSink,
     Normalizer,
     TanhGaussianActor,
     check_finite,
     feature_dim,
     goal_features,
-    MetricSink,
     module_from_state,
     polyak_update,
     state_dict_cpu,
     train_loop,
 )
-
+from higoc.config import PolicySettings
 
 
 @dataclass(frozen=True)

@@ -16,8 +16,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from higoc.config import GoalModelSettings
 from higoc.algos.nets import MetricSink, Normalizer, check_finite, mlp, module_from_state, state_dict_cpu, train_loop
+from higoc.config import GoalModelSettings
 
 # Perturbation scale sigma_p (paper 4.B.2): eps ~ N(0, sigma_p^2 I) in latent units. With a
 # prior N(0, I), sigma_p = 1 moves a goal about one prior standard deviation away: far enough

@@ -16,7 +16,6 @@ import torch
 from torch import nn
 
 from higoc.algos.nets import MLP, EnsembleCritic
-from higoc.kernels import amx
 from higoc.kernels.allocator import tune_allocator
 from higoc.kernels.onednn import FastEnsembleCritic, FastMLP
 

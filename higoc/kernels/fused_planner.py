@@ -38,9 +38,9 @@ import torch
 from torch import Tensor, nn
 
 from higoc.algos.cql import CQLNets
-from higoc.kernels import amx
 from higoc.algos.goal_models import GoalModel
 from higoc.algos.nets import MLP, EnsembleCritic, TanhGaussianActor
+from higoc.kernels import amx
 from higoc.kernels.onednn import HAS_FUSED_LINEAR, FastEnsembleCritic, mlp_layers
 from higoc.planning.planner import CEMResult, GoalValue, SubgoalPlanner, cem_maximize, same_normalizer
 

@@ -38,8 +38,8 @@ from higoc.planning.agents import HierarchicalAgent
 
 if TYPE_CHECKING:
     from higoc.data.datasets import Dataset
-    from higoc.envs.evaluation import Agent
     from higoc.data.sampler import GoalSampler
+    from higoc.envs.evaluation import Agent
 
 __all__ = [
     "ArtifactError", "Diverged", "MetricSink", "build_dataset", "build_goal_model", "build_policy",

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from higoc.config import GoalModelSettings, PolicySettings
 from higoc.algos.cql import CQLTrainer, TrainBatch, make_cql_nets
 from higoc.algos.goal_models import fit_goal_model, make_goal_model
 from higoc.algos.nets import Diverged, EnsembleCritic, Normalizer
+from higoc.config import GoalModelSettings, PolicySettings
 
 torch.set_num_threads(1)
 

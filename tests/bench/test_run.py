@@ -19,7 +19,6 @@ sys.path.insert(0, str(ROOT))
 from bench.cql_compare import d3rlpy_python  # noqa: E402
 from bench.run import HEADLINE, MEASUREMENTS, TARGETS, Measurement, judge, run_measurement  # noqa: E402
 
-
 SKIPPED = ("env_bench", "ray_bench")
 
 

@@ -13,7 +13,7 @@ def make_synthetic(lengths: list[int], terminal_at_end: list[bool], obs_dim: int
     and a position that moves (j, 2j); next_observations[t] is the same at j + 1, so a goal's
     episode and time can be read off the goal itself. Rewards are 0.5 per step."""
     obs, nxt, term, tout = [], [], [], []
-    for e, (n, is_term) in enumerate(zip(lengths, terminal_at_end)):
+    for e, (n, is_term) in enumerate(zip(lengths, terminal_at_end, strict=True)):
         for j in range(n):
             obs.append([e, j, j, 2 * j][:obs_dim])
             nxt.append([e, j + 1, j + 1, 2 * (j + 1)][:obs_dim])

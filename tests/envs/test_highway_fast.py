@@ -13,8 +13,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from higoc.envs.behaviour import make_behaviour
 from higoc.data.datasets import collect_dataset
+from higoc.envs.behaviour import make_behaviour
 from higoc.envs.tasks import TaskError, make_task, observation_impl
 
 
@@ -89,7 +89,7 @@ def test_lane_lookup_matches_highway_env_everywhere(name: str) -> None:
         assert 0 < len(lookup.lanes)
         # the bound is a bound: never above the distance it stands in for
         bounds = lookup.lower_bounds(points[0])
-        for lane, b in zip(lanes, bounds):
+        for lane, b in zip(lanes, bounds, strict=True):
             assert b <= lane.distance(points[0]) + 1e-9
     finally:
         task.close()

@@ -32,7 +32,7 @@ def test_same_seed_same_episode(name: str) -> None:
     obs_a, rew_a = _rollout(name, 7, steps)
     obs_b, rew_b = _rollout(name, 7, steps)
     assert len(obs_a) == len(obs_b) > 1
-    for a, b in zip(obs_a, obs_b):
+    for a, b in zip(obs_a, obs_b, strict=True):
         np.testing.assert_array_equal(a, b)
     assert rew_a == rew_b
     obs_c, _ = _rollout(name, 8, 1)

@@ -10,9 +10,9 @@ import pytest
 import torch
 from torch import Tensor
 
+from higoc.algos.nets import EnsembleCritic
 from higoc.kernels import amx, native
 from higoc.kernels.amx import AmxManyActions
-from higoc.algos.nets import EnsembleCritic
 from higoc.kernels.onednn import EnsembleManyActions, FastEnsembleCritic
 
 HERE_HAS_AMX = amx.why_not() is None

@@ -10,7 +10,6 @@ import pytest
 import torch
 
 from higoc import kernels
-from higoc.algos import nets
 from higoc.algos.nets import MLP, EnsembleCritic, polyak_update
 from higoc.algos.nets import mlp as reference_mlp
 from higoc.kernels.onednn import FastEnsembleCritic

@@ -11,12 +11,12 @@ import torch
 from torch import Tensor
 
 from higoc import kernels
-from higoc.kernels import amx
-from higoc.planning.agents import goal_value_fn
-from higoc.config import GoalModelSettings, PolicySettings
 from higoc.algos.cql import CQLNets, make_cql_nets
 from higoc.algos.goal_models import GoalModel, make_goal_model
 from higoc.algos.nets import Normalizer
+from higoc.config import GoalModelSettings, PolicySettings
+from higoc.kernels import amx
+from higoc.planning.agents import goal_value_fn
 from higoc.planning.planner import SubgoalPlanner
 
 OBS, ACT, N, LATENT = 9, 2, 4, 3

@@ -14,10 +14,10 @@ import pytest
 import torch
 
 from higoc import pipeline
-from higoc.pipeline import learners as pipeline_learners
-from higoc.config import ExperimentConfig
 from higoc.algos.cql import cql_checkpoint, cql_from_checkpoint, make_cql_nets
 from higoc.algos.nets import Normalizer
+from higoc.config import ExperimentConfig
+from higoc.pipeline import learners as pipeline_learners
 
 torch.set_num_threads(1)
 
