@@ -36,8 +36,11 @@ def _batch(b: int, goals: bool, gen: torch.Generator) -> TrainBatch:
         return torch.randn(shape, generator=gen)
 
     return TrainBatch(
-        observations=r(b, OBS_DIM), actions=torch.rand((b, ACT_DIM), generator=gen) * 2 - 1,
-        next_observations=r(b, OBS_DIM), rewards=r(b), dones=(torch.rand((b,), generator=gen) < 0.25).float(),
+        observations=r(b, OBS_DIM),
+        actions=torch.rand((b, ACT_DIM), generator=gen) * 2 - 1,
+        next_observations=r(b, OBS_DIM),
+        rewards=r(b),
+        dones=(torch.rand((b,), generator=gen) < 0.25).float(),
         goals=r(b, OBS_DIM) if goals else None,
         steps_left=torch.randint(1, GOAL_PERIOD + 1, (b,), generator=gen).float() if goals else None,
     )
@@ -77,17 +80,34 @@ def steps_per_s(algo: str, settings: PolicySettings, seconds: float, warmup: int
     return _rate(step, seconds, warmup)
 
 
-def plan_ms(horizon: int, policy: PolicySettings, gm: GoalModelSettings, planner: PlannerSettings,
-            repeats: int, dtype: str, fused: bool = True) -> float:
+def plan_ms(
+    horizon: int,
+    policy: PolicySettings,
+    gm: GoalModelSettings,
+    planner: PlannerSettings,
+    repeats: int,
+    dtype: str,
+    fused: bool = True,
+) -> float:
     torch.manual_seed(0)
     norm = Normalizer(OBS_DIM)
     nets = make_cql_nets(OBS_DIM, ACT_DIM, policy, True, GOAL_PERIOD, norm).eval()
     model = make_goal_model(OBS_DIM, "cvae", gm, norm).eval()
     kernels.install(nets, model)
     value = goal_value_fn(nets, model, GOAL_PERIOD)
-    p = SubgoalPlanner(model, value, horizon, planner.population, planner.elites, planner.iterations,
-                       planner.init_std, prior_weight=0.1, seed=0, compute_dtype=dtype,
-                       kernel=kernels.plan_kernel(model, value, 0.1) if fused else None)
+    p = SubgoalPlanner(
+        model,
+        value,
+        horizon,
+        planner.population,
+        planner.elites,
+        planner.iterations,
+        planner.init_std,
+        prior_weight=0.1,
+        seed=0,
+        compute_dtype=dtype,
+        kernel=kernels.plan_kernel(model, value, 0.1) if fused else None,
+    )
     assert (p.kernel is not None) == fused
     s0 = torch.randn(OBS_DIM)
     with torch.inference_mode():
@@ -115,11 +135,20 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     planner = PlannerSettings(**preset["planner"])
     seconds = 0.2 if args.small else args.seconds
     warmup = 1 if args.small else 3
-    out: dict[str, Any] = {"threads": args.threads, "small": args.small, "batch_size": policy.batch_size,
-                           "hidden": f"{policy.hidden_layers}x{policy.hidden_dim}",
-                           "n_action_samples": policy.n_action_samples}
-    for algo, dtype in (("cql", "float32"), ("cql", "bfloat16"), ("higoc", "float32"), ("higoc", "bfloat16"),
-                        ("iris", "float32")):
+    out: dict[str, Any] = {
+        "threads": args.threads,
+        "small": args.small,
+        "batch_size": policy.batch_size,
+        "hidden": f"{policy.hidden_layers}x{policy.hidden_dim}",
+        "n_action_samples": policy.n_action_samples,
+    }
+    for algo, dtype in (
+        ("cql", "float32"),
+        ("cql", "bfloat16"),
+        ("higoc", "float32"),
+        ("higoc", "bfloat16"),
+        ("iris", "float32"),
+    ):
         s = policy.model_copy(update={"compute_dtype": dtype})
         key = f"{algo}_{'fp32' if dtype == 'float32' else 'bf16'}_steps_per_s"
         out[key] = round(steps_per_s(algo, s, seconds, warmup), 2)
@@ -129,8 +158,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         for h in (1, 3, 5, 7):
             key = f"cem_ms_h{h}" + ("" if dtype == "float32" else "_bf16")
             out[key] = round(plan_ms(h, policy, gm, planner, repeats, dtype), 3)
-            print(f"{key}: {out[key]} (population {planner.population}, {planner.iterations} iterations)",
-                  file=sys.stderr)
+            print(
+                f"{key}: {out[key]} (population {planner.population}, {planner.iterations} iterations)", file=sys.stderr
+            )
     for dtype in ("float32", "bfloat16"):  # the reference objective, side by side
         key = "cem_ms_h7_reference" + ("" if dtype == "float32" else "_bf16")
         out[key] = round(plan_ms(7, policy, gm, planner, repeats, dtype, fused=False), 3)

@@ -49,9 +49,7 @@ STANDARD: list[dict[str, Any]] = [
 
 def _config(task: str, variant: dict[str, Any]) -> ExperimentConfig:
     policy = {"compute_dtype": "float32", **variant.get("policy", {})}
-    return ExperimentConfig.model_validate(
-        {"task": task, "preset": "smoke", "seed": 0, **variant, "policy": policy}
-    )
+    return ExperimentConfig.model_validate({"task": task, "preset": "smoke", "seed": 0, **variant, "policy": policy})
 
 
 def _digest(value: Any, h: Any) -> None:
@@ -112,18 +110,22 @@ def run(out: Any, workdir: Path, tasks: tuple[str, ...], variants: list[str]) ->
             cfg = _config(task, VARIANTS[name])
             keys = cfg.stage_keys()
             print(f"{task}/{name} keys {json.dumps(keys, sort_keys=True)}", file=out)
-            ds, ds_hash = stage("dataset", keys["dataset"] or "", lambda p: (pipeline.build_dataset(cfg, p), None)[1],
-                                hash_dataset)
+            ds, ds_hash = stage(
+                "dataset", keys["dataset"] or "", lambda p: (pipeline.build_dataset(cfg, p), None)[1], hash_dataset
+            )
             gm: Path | None = None
             gm_hash = "-"
             if keys["goal_model"]:
-                gm, gm_hash = stage("goal_model", keys["goal_model"],
-                                    lambda p: pipeline.build_goal_model(cfg, ds, p), hash_checkpoint)
+                gm, gm_hash = stage(
+                    "goal_model", keys["goal_model"], lambda p: pipeline.build_goal_model(cfg, ds, p), hash_checkpoint
+                )
             pol_gm = gm if cfg.policy_reads_goal_model else None
-            pol, pol_hash = stage("policy", keys["policy"], lambda p: pipeline.build_policy(cfg, ds, pol_gm, p),
-                                  hash_checkpoint)
-            _, ev_hash = stage("evaluation", keys["evaluation"], lambda p: pipeline.run_evaluation(cfg, ds, gm, pol),
-                               hash_result)
+            pol, pol_hash = stage(
+                "policy", keys["policy"], lambda p: pipeline.build_policy(cfg, ds, pol_gm, p), hash_checkpoint
+            )
+            _, ev_hash = stage(
+                "evaluation", keys["evaluation"], lambda p: pipeline.run_evaluation(cfg, ds, gm, pol), hash_result
+            )
             print(f"{task}/{name} dataset {ds_hash}", file=out)
             print(f"{task}/{name} goal_model {gm_hash}", file=out)
             print(f"{task}/{name} policy {pol_hash}", file=out)

@@ -57,11 +57,25 @@ def build_d3rlpy() -> Path:
     return py
 
 
-def d3rlpy_steps_per_s(python: Path, obs_dim: int, act_dim: int, threads: int, steps: int,
-                       warmup: int, seconds: float) -> dict[str, Any]:
-    cmd = [str(python), str(ROOT / "bench" / "d3rlpy_cql.py"), "--obs-dim", str(obs_dim),
-           "--act-dim", str(act_dim), "--threads", str(threads), "--steps", str(steps),
-           "--warmup", str(warmup), "--seconds", str(seconds)]
+def d3rlpy_steps_per_s(
+    python: Path, obs_dim: int, act_dim: int, threads: int, steps: int, warmup: int, seconds: float
+) -> dict[str, Any]:
+    cmd = [
+        str(python),
+        str(ROOT / "bench" / "d3rlpy_cql.py"),
+        "--obs-dim",
+        str(obs_dim),
+        "--act-dim",
+        str(act_dim),
+        "--threads",
+        str(threads),
+        "--steps",
+        str(steps),
+        "--warmup",
+        str(warmup),
+        "--seconds",
+        str(seconds),
+    ]
     # a clean environment for the other venv: nothing of ours on its path
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
@@ -88,14 +102,29 @@ class SampledBatches:
         next_obs = np.roll(obs, -1, axis=0)
         timeouts = np.zeros(size, dtype=bool)
         timeouts[109::110] = True
-        meta = DatasetMeta(task="roundabout", quality="expert", behaviour="synthetic", episodes=episodes,
-                           seed=seed, format_version=FORMAT_VERSION, random_return=0.0, expert_return=1.0,
-                           behaviour_return=0.0, behaviour_collision_rate=0.0, behaviour_success_rate=0.0)
+        meta = DatasetMeta(
+            task="roundabout",
+            quality="expert",
+            behaviour="synthetic",
+            episodes=episodes,
+            seed=seed,
+            format_version=FORMAT_VERSION,
+            random_return=0.0,
+            expert_return=1.0,
+            behaviour_return=0.0,
+            behaviour_collision_rate=0.0,
+            behaviour_success_rate=0.0,
+        )
         dataset = Dataset(
-            observations=obs, actions=rng.uniform(-1.0, 1.0, (size, act_dim)).astype(np.float32),
-            rewards=rng.random(size, dtype=np.float32), next_observations=next_obs,
-            terminals=np.zeros(size, dtype=bool), timeouts=timeouts, collisions=np.zeros(size, dtype=bool),
-            episode_starts=np.arange(0, size + 1, 110, dtype=np.int64), meta=meta,
+            observations=obs,
+            actions=rng.uniform(-1.0, 1.0, (size, act_dim)).astype(np.float32),
+            rewards=rng.random(size, dtype=np.float32),
+            next_observations=next_obs,
+            terminals=np.zeros(size, dtype=bool),
+            timeouts=timeouts,
+            collisions=np.zeros(size, dtype=bool),
+            episode_starts=np.arange(0, size + 1, 110, dtype=np.int64),
+            meta=meta,
         )
         weights = task_info("roundabout").distance_weights
         if len(weights) != obs_dim:
@@ -109,14 +138,24 @@ class SampledBatches:
 
         if self.goal_conditioned:
             b = self.sampler.sample(batch_size, self.rng)
-            return TrainBatch.from_numpy(b.observations, b.actions, b.next_observations, b.rewards, b.dones,
-                                         b.goals, b.steps_left)
+            return TrainBatch.from_numpy(
+                b.observations, b.actions, b.next_observations, b.rewards, b.dones, b.goals, b.steps_left
+            )
         t = self.sampler.sample_transitions(batch_size, self.rng)
         return TrainBatch.from_numpy(t.observations, t.actions, t.next_observations, t.rewards, t.dones)
 
 
-def our_steps_per_s(obs_dim: int, act_dim: int, goal_conditioned: bool, compute_dtype: str, steps: int,
-                    warmup: int, seconds: float, seed: int = 0, kernel: bool = True) -> dict[str, Any]:
+def our_steps_per_s(
+    obs_dim: int,
+    act_dim: int,
+    goal_conditioned: bool,
+    compute_dtype: str,
+    steps: int,
+    warmup: int,
+    seconds: float,
+    seed: int = 0,
+    kernel: bool = True,
+) -> dict[str, Any]:
     """Our CQL's steps/s; kernel=False runs bf16's critic on oneDNN instead of higoc/kernels/amx.c."""
     from higoc.kernels import amx
 
@@ -127,8 +166,16 @@ def our_steps_per_s(obs_dim: int, act_dim: int, goal_conditioned: bool, compute_
         amx.use_kernel(before)
 
 
-def _our_steps_per_s(obs_dim: int, act_dim: int, goal_conditioned: bool, compute_dtype: str, steps: int,
-                     warmup: int, seconds: float, seed: int) -> dict[str, Any]:
+def _our_steps_per_s(
+    obs_dim: int,
+    act_dim: int,
+    goal_conditioned: bool,
+    compute_dtype: str,
+    steps: int,
+    warmup: int,
+    seconds: float,
+    seed: int,
+) -> dict[str, Any]:
     import torch
 
     from higoc import kernels
@@ -138,9 +185,18 @@ def _our_steps_per_s(obs_dim: int, act_dim: int, goal_conditioned: bool, compute
 
     torch.manual_seed(seed)
     settings = PolicySettings(
-        steps=steps, hidden_dim=HIDDEN_DIM, hidden_layers=HIDDEN_LAYERS, batch_size=BATCH_SIZE,
-        actor_lr=1e-4, critic_lr=3e-4, discount=0.99, tau=0.005, cql_alpha=5.0,
-        n_action_samples=N_ACTION_SAMPLES, metrics_every=MAX_STEPS, compute_dtype=compute_dtype,  # type: ignore[arg-type]
+        steps=steps,
+        hidden_dim=HIDDEN_DIM,
+        hidden_layers=HIDDEN_LAYERS,
+        batch_size=BATCH_SIZE,
+        actor_lr=1e-4,
+        critic_lr=3e-4,
+        discount=0.99,
+        tau=0.005,
+        cql_alpha=5.0,
+        n_action_samples=N_ACTION_SAMPLES,
+        metrics_every=MAX_STEPS,
+        compute_dtype=compute_dtype,  # type: ignore[arg-type]
     )
     nets = make_cql_nets(obs_dim, act_dim, settings, goal_conditioned, GOAL_PERIOD, Normalizer(obs_dim))
     kernels.install(nets)  # as the pipeline builds it
@@ -157,8 +213,13 @@ def _our_steps_per_s(obs_dim: int, act_dim: int, goal_conditioned: bool, compute
             break  # a time cap keeps the whole comparison bounded on busy cores
     elapsed = time.perf_counter() - start
     cpu = time.process_time() - cpu_start
-    return {"steps": done, "seconds": elapsed, "steps_per_s": done / elapsed, "cpu_seconds": cpu,
-            "steps_per_cpu_s": done / cpu}
+    return {
+        "steps": done,
+        "seconds": elapsed,
+        "steps_per_s": done / elapsed,
+        "cpu_seconds": cpu,
+        "steps_per_cpu_s": done / cpu,
+    }
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -166,7 +227,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--small", action="store_true", help="a few steps: checks the script, measures nothing")
     ap.add_argument("--threads", type=int, default=2, help="torch threads, the same on both sides")
     ap.add_argument("--rounds", type=int, default=2, help="turns each side takes; the best counts")
-    ap.add_argument("--steps", type=int, default=None, help="timed steps per turn, at most (default: ours 300, d3rlpy 100)")
+    ap.add_argument(
+        "--steps", type=int, default=None, help="timed steps per turn, at most (default: ours 300, d3rlpy 100)"
+    )
     ap.add_argument("--seconds", type=float, default=10.0, help="time cap per turn, after at least 3 steps")
     ap.add_argument("--build-d3rlpy", action="store_true", help="build var/d3rlpy-venv if it is absent")
     args = ap.parse_args(argv)
@@ -187,9 +250,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if python is None and args.build_d3rlpy:
         python = build_d3rlpy()
     out: dict[str, Any] = {
-        "threads": args.threads, "small": args.small, "obs_dim": obs_dim, "act_dim": act_dim,
-        "goal_period": GOAL_PERIOD, "hidden": f"{HIDDEN_LAYERS}x{HIDDEN_DIM}", "n_critics": 2,
-        "batch_size": BATCH_SIZE, "n_action_samples": N_ACTION_SAMPLES, "rounds": rounds,
+        "threads": args.threads,
+        "small": args.small,
+        "obs_dim": obs_dim,
+        "act_dim": act_dim,
+        "goal_period": GOAL_PERIOD,
+        "hidden": f"{HIDDEN_LAYERS}x{HIDDEN_DIM}",
+        "n_critics": 2,
+        "batch_size": BATCH_SIZE,
+        "n_action_samples": N_ACTION_SAMPLES,
+        "rounds": rounds,
     }
     if python is None:
         out["d3rlpy"] = f"not available: {D3RLPY_VENV} absent (bash bench/setup_d3rlpy.sh builds it)"
@@ -200,8 +270,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     kernel = amx.why_not()
     out["critic_kernel"] = "higoc/kernels/amx.c (AMX)" if kernel is None else f"oneDNN (the AMX kernel: {kernel})"
     # (name, goal-conditioned, dtype, AMX kernel); the kernel-off variant only where it is on
-    variants = [("higoc", True, "bfloat16", True), ("higoc", True, "float32", True),
-                ("cql", False, "bfloat16", True), ("cql", False, "float32", True)]
+    variants = [
+        ("higoc", True, "bfloat16", True),
+        ("higoc", True, "float32", True),
+        ("cql", False, "bfloat16", True),
+        ("cql", False, "float32", True),
+    ]
     if kernel is None:
         variants.append(("higoc_onednn", True, "bfloat16", False))
     if args.small:
@@ -215,8 +289,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             value = float(r[k])
             per_round.setdefault(name, []).append(round(value, 2))
             best[name] = max(best.get(name, 0.0), value)
-        print(f"{key}steps_per_s: {r['steps_per_s']:.2f} steps/s ({r['steps_per_cpu_s']:.2f} per CPU second)",
-              file=sys.stderr)
+        print(
+            f"{key}steps_per_s: {r['steps_per_s']:.2f} steps/s ({r['steps_per_cpu_s']:.2f} per CPU second)",
+            file=sys.stderr,
+        )
 
     for _ in range(rounds):
         if python is not None:
@@ -242,7 +318,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         # the same ratio in steps per CPU second: with --threads 1 it shows the work per step
         # even when other processes load the cores (wall-clock rates then swing with the load)
         out["cql_speedup_vs_d3rlpy_cpu"] = round(
-            out["higoc_bf16_steps_per_cpu_s"] / out["d3rlpy_cql_steps_per_cpu_s"], 2)
+            out["higoc_bf16_steps_per_cpu_s"] / out["d3rlpy_cql_steps_per_cpu_s"], 2
+        )
         if "higoc_onednn_bf16_steps_per_s" in out:
             out["cql_onednn_speedup_vs_d3rlpy"] = round(out["higoc_onednn_bf16_steps_per_s"] / ref_rate, 2)
         print(f"speedup vs d3rlpy (goal-conditioned, bf16): {out['cql_speedup_vs_d3rlpy']}x", file=sys.stderr)

@@ -30,8 +30,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--steps", type=int, default=3000, help="gradient steps per policy")
     ap.add_argument("--episodes", type=int, default=60, help="dataset episodes")
-    ap.add_argument("--reference-episodes", type=int, default=20,
-                    help="random and expert episodes for the normalized score's reference returns")
+    ap.add_argument(
+        "--reference-episodes",
+        type=int,
+        default=20,
+        help="random and expert episodes for the normalized score's reference returns",
+    )
     ap.add_argument("--eval-episodes", type=int, default=20)
     ap.add_argument("--quality", default="expert", choices=("expert", "medium"))
     ap.add_argument("--threads", type=int, default=2)
@@ -52,7 +56,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     def config(seed: int, dtype: str) -> ExperimentConfig:
         return ExperimentConfig(
-            task="roundabout", quality=args.quality, algo="cql", preset="standard", seed=seed,
+            task="roundabout",
+            quality=args.quality,
+            algo="cql",
+            preset="standard",
+            seed=seed,
             data={"episodes": args.episodes, "reference_episodes": args.reference_episodes},
             policy={"steps": args.steps, "compute_dtype": dtype, "metrics_every": max(1, args.steps)},
             evaluation={"episodes": args.eval_episodes},
@@ -63,8 +71,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     t0 = time.perf_counter()
     if not dataset_path.exists():
         meta = build_dataset(base, dataset_path)
-        print(f"dataset: {args.episodes} {args.quality} episodes in {time.perf_counter() - t0:.0f} s "
-              f"(random {meta.get('random_return')}, expert {meta.get('expert_return')})", file=sys.stderr)
+        print(
+            f"dataset: {args.episodes} {args.quality} episodes in {time.perf_counter() - t0:.0f} s "
+            f"(random {meta.get('random_return')}, expert {meta.get('expert_return')})",
+            file=sys.stderr,
+        )
     else:
         print(f"dataset: reusing {dataset_path}", file=sys.stderr)
 
@@ -80,11 +91,21 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             result = run_evaluation(cfg, dataset_path, None, policy_path)
             score = float(result["normalized_score"])
             scores[dtype].append(score)
-            runs.append({"seed": seed, "dtype": dtype, "normalized_score": round(score, 2),
-                         "collision_rate": result.get("collision_rate"), "train_s": round(train_s, 1),
-                         "steps_per_s": round(args.steps / train_s, 1)})
-            print(f"seed {seed} {dtype}: normalized score {score:.1f}, collision rate "
-                  f"{result.get('collision_rate')}, {args.steps} steps in {train_s:.0f} s", file=sys.stderr)
+            runs.append(
+                {
+                    "seed": seed,
+                    "dtype": dtype,
+                    "normalized_score": round(score, 2),
+                    "collision_rate": result.get("collision_rate"),
+                    "train_s": round(train_s, 1),
+                    "steps_per_s": round(args.steps / train_s, 1),
+                }
+            )
+            print(
+                f"seed {seed} {dtype}: normalized score {score:.1f}, collision rate "
+                f"{result.get('collision_rate')}, {args.steps} steps in {train_s:.0f} s",
+                file=sys.stderr,
+            )
 
     def stats(xs: list[float]) -> tuple[float, float]:
         return statistics.fmean(xs), (statistics.stdev(xs) if len(xs) > 1 else 0.0)
@@ -92,17 +113,29 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     m32, s32 = stats(scores["float32"])
     m16, s16 = stats(scores["bfloat16"])
     out: dict[str, Any] = {
-        "task": "roundabout", "quality": args.quality, "algo": "cql", "seeds": args.seeds,
-        "steps": args.steps, "dataset_episodes": args.episodes, "eval_episodes": args.eval_episodes,
-        "threads": args.threads, "small": args.small,
+        "task": "roundabout",
+        "quality": args.quality,
+        "algo": "cql",
+        "seeds": args.seeds,
+        "steps": args.steps,
+        "dataset_episodes": args.episodes,
+        "eval_episodes": args.eval_episodes,
+        "threads": args.threads,
+        "small": args.small,
         "hidden": f"{base.policy.hidden_layers}x{base.policy.hidden_dim}" if base.policy else None,
-        "fp32_score_mean": round(m32, 2), "fp32_score_std": round(s32, 2),
-        "bf16_score_mean": round(m16, 2), "bf16_score_std": round(s16, 2),
+        "fp32_score_mean": round(m32, 2),
+        "fp32_score_std": round(s32, 2),
+        "bf16_score_mean": round(m16, 2),
+        "bf16_score_std": round(s16, 2),
         "bf16_within_one_std": abs(m16 - m32) <= s32,
-        "runs": runs, "wall_s": round(time.perf_counter() - t0, 1),
+        "runs": runs,
+        "wall_s": round(time.perf_counter() - t0, 1),
     }
-    print(f"fp32 {m32:.1f} ± {s32:.1f}, bf16 {m16:.1f} ± {s16:.1f}: "
-          f"{'within' if out['bf16_within_one_std'] else 'NOT within'} one std of fp32", file=sys.stderr)
+    print(
+        f"fp32 {m32:.1f} ± {s32:.1f}, bf16 {m16:.1f} ± {s16:.1f}: "
+        f"{'within' if out['bf16_within_one_std'] else 'NOT within'} one std of fp32",
+        file=sys.stderr,
+    )
     print(json.dumps(out))
     return out
 

@@ -23,8 +23,9 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     parser.add_argument("--transitions", type=int, default=20_000)
     parser.add_argument("--warmup", type=int, default=10, help="untimed steps first")
     parser.add_argument("--steps", type=int, default=100, help="timed gradient steps (at most)")
-    parser.add_argument("--seconds", type=float, default=0.0,
-                        help="stop timing after this long (0: no limit), after at least 3 steps")
+    parser.add_argument(
+        "--seconds", type=float, default=0.0, help="stop timing after this long (0: no limit), after at least 3 steps"
+    )
     parser.add_argument("--threads", type=int, default=2, help="torch.set_num_threads")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
@@ -46,8 +47,11 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     timeouts[109::110] = 1.0
     timeouts[-1] = 1.0
     dataset = d3rlpy.dataset.MDPDataset(
-        observations=observations, actions=actions, rewards=rewards,
-        terminals=terminals, timeouts=timeouts,
+        observations=observations,
+        actions=actions,
+        rewards=rewards,
+        terminals=terminals,
+        timeouts=timeouts,
         action_space=d3rlpy.constants.ActionSpace.CONTINUOUS,
     )
     d3rlpy.seed(args.seed)

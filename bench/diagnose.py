@@ -42,10 +42,16 @@ def rollout(agent: Any, task: Any, episodes: int, seed: int) -> dict[str, float]
                 break
         rows.append((ret, len(speeds), step.crashed, step.success, off, float(np.mean(speeds))))
     a = np.asarray(rows, dtype=np.float64)
-    return {"mean_return": float(a[:, 0].mean()), "return_se": float(a[:, 0].std(ddof=1) / np.sqrt(len(a))),
-            "length": float(a[:, 1].mean()), "collision_rate": float(a[:, 2].mean()),
-            "success_rate": float(a[:, 3].mean()), "offroad_steps": float(a[:, 4].mean()),
-            "speed": float(a[:, 5].mean()), "episodes": episodes}
+    return {
+        "mean_return": float(a[:, 0].mean()),
+        "return_se": float(a[:, 0].std(ddof=1) / np.sqrt(len(a))),
+        "length": float(a[:, 1].mean()),
+        "collision_rate": float(a[:, 2].mean()),
+        "success_rate": float(a[:, 3].mean()),
+        "offroad_steps": float(a[:, 4].mean()),
+        "speed": float(a[:, 5].mean()),
+        "episodes": episodes,
+    }
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -70,11 +76,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     out: dict[str, Any] = {"dataset": str(args.dataset), "seed": args.seed}
     t0 = time.perf_counter()
     if args.behaviour:
-        out.update(what=f"behaviour {args.behaviour}", **rollout(make_behaviour(task, args.behaviour, args.seed),
-                                                                 task, args.episodes, args.seed))
+        out.update(
+            what=f"behaviour {args.behaviour}",
+            **rollout(make_behaviour(task, args.behaviour, args.seed), task, args.episodes, args.seed),
+        )
     else:
-        values: dict[str, Any] = {"task": meta.task, "quality": meta.quality, "algo": args.algo,
-                                  "seed": args.seed, "policy": {"steps": args.steps}}
+        values: dict[str, Any] = {
+            "task": meta.task,
+            "quality": meta.quality,
+            "algo": args.algo,
+            "seed": args.seed,
+            "policy": {"steps": args.steps},
+        }
         for item in args.set:
             field, _, raw = item.partition("=")
             set_dotted(values, field, json.loads(raw))
@@ -87,14 +100,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             build_policy(cfg, args.dataset, gm if cfg.policy_reads_goal_model else None, pol)
             out["train_s"] = round(time.perf_counter() - t0, 3)
             agent = load_agent(cfg, gm, pol)
-            out.update(what=f"{args.algo} {args.steps} steps {' '.join(args.set)}".strip(),
-                       **rollout(agent, task, args.episodes, args.seed))
+            out.update(
+                what=f"{args.algo} {args.steps} steps {' '.join(args.set)}".strip(),
+                **rollout(agent, task, args.episodes, args.seed),
+            )
     task.close()
     span = meta.expert_return - meta.random_return
     out["normalized_score"] = 100.0 * (out["mean_return"] - meta.random_return) / span
-    print(f"{out['what']:50s} NS {out['normalized_score']:6.1f}  return {out['mean_return']:6.1f} "
-          f"± {out['return_se']:4.1f}  length {out['length']:6.1f}  collisions {out['collision_rate']:.2f}  "
-          f"success {out['success_rate']:.2f}  off-road steps {out['offroad_steps']:5.1f}  speed {out['speed']:5.2f}")
+    print(
+        f"{out['what']:50s} NS {out['normalized_score']:6.1f}  return {out['mean_return']:6.1f} "
+        f"± {out['return_se']:4.1f}  length {out['length']:6.1f}  collisions {out['collision_rate']:.2f}  "
+        f"success {out['success_rate']:.2f}  off-road steps {out['offroad_steps']:5.1f}  speed {out['speed']:5.2f}"
+    )
     print(json.dumps(out))
     return out
 

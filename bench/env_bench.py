@@ -162,8 +162,13 @@ def bench_evaluation(episodes: int, data_episodes: int, steps: int) -> dict[str,
         ds_path = Path(tmp) / "dataset.npz"
         save_dataset(collect_dataset("roundabout", "medium", data_episodes, 0, 2), ds_path)
         for algo in ("higoc", "bc"):
-            values: dict[str, Any] = {"task": "roundabout", "quality": "medium", "algo": algo, "seed": 0,
-                                      "policy": {"steps": steps, "eval_every": 0}}
+            values: dict[str, Any] = {
+                "task": "roundabout",
+                "quality": "medium",
+                "algo": algo,
+                "seed": 0,
+                "policy": {"steps": steps, "eval_every": 0},
+            }
             if algo == "higoc":
                 values.update(horizon=3, goal_period=4, goal_model_train={"steps": min(steps, 2000)})
             cfg = ExperimentConfig.model_validate(values)
@@ -180,8 +185,11 @@ def bench_evaluation(episodes: int, data_episodes: int, steps: int) -> dict[str,
                 task.close()
             sim_s = task.sim_s + task.reset_s  # the bare simulator's own steps and resets
             out[algo] = {
-                "env_steps": res.env_steps, "eval_s": res.wall_time_s, "simulator_s": sim_s,
-                "simulator_reset_s": task.reset_s, "overhead_pct": 100.0 * (res.wall_time_s / sim_s - 1.0),
+                "env_steps": res.env_steps,
+                "eval_s": res.wall_time_s,
+                "simulator_s": sim_s,
+                "simulator_reset_s": task.reset_s,
+                "overhead_pct": 100.0 * (res.wall_time_s / sim_s - 1.0),
                 "eval_steps_per_s": res.env_steps / res.wall_time_s,
             }
     return out
@@ -192,8 +200,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--small", action="store_true", help="short run (CI smoke)")
-    parser.add_argument("--parts", default="tasks,behaviour,evaluation,collect",
-                        help="comma-separated subset of tasks, behaviour, evaluation, collect")
+    parser.add_argument(
+        "--parts",
+        default="tasks,behaviour,evaluation,collect",
+        help="comma-separated subset of tasks, behaviour, evaluation, collect",
+    )
     args = parser.parse_args(argv)
     parts = set(args.parts.split(","))
     torch.set_num_threads(1)
@@ -205,24 +216,36 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         res = bench_task(name, steps)
         results["tasks"][name] = res
         if kind == "driving":
-            print(f"{name:18s} bare highway-env {res['raw_highway_env_steps_per_s']:6.0f}  bare numpy "
-                  f"{res['raw_numpy_steps_per_s']:6.0f}  task highway-env {res['task_highway_env_steps_per_s']:6.0f}  "
-                  f"task numpy {res['task_numpy_steps_per_s']:6.0f} steps/s  ({res['task_speedup']:.2f}x, "
-                  f"wrapper {res['overhead_pct']:5.1f} %)", flush=True)
+            print(
+                f"{name:18s} bare highway-env {res['raw_highway_env_steps_per_s']:6.0f}  bare numpy "
+                f"{res['raw_numpy_steps_per_s']:6.0f}  task highway-env {res['task_highway_env_steps_per_s']:6.0f}  "
+                f"task numpy {res['task_numpy_steps_per_s']:6.0f} steps/s  ({res['task_speedup']:.2f}x, "
+                f"wrapper {res['overhead_pct']:5.1f} %)",
+                flush=True,
+            )
         else:
-            print(f"{name:18s} bare {res['raw_steps_per_s']:9.0f} steps/s  task {res['task_steps_per_s']:9.0f} "
-                  f"steps/s  wrapper {res['overhead_pct']:5.1f} %", flush=True)
+            print(
+                f"{name:18s} bare {res['raw_steps_per_s']:9.0f} steps/s  task {res['task_steps_per_s']:9.0f} "
+                f"steps/s  wrapper {res['overhead_pct']:5.1f} %",
+                flush=True,
+            )
     for name in (n for n, k in TASKS.items() if k == "driving" and "behaviour" in parts):
         res = bench_behaviour(name, "expert", 2 if args.small else 20)
         results["behaviour"][name] = res
-        print(f"{name:18s} under the expert: highway-env {res['highway_env_steps_per_s']:6.0f}  numpy "
-              f"{res['numpy_steps_per_s']:6.0f} steps/s  ({res['speedup']:.2f}x, {res['steps']} steps)", flush=True)
+        print(
+            f"{name:18s} under the expert: highway-env {res['highway_env_steps_per_s']:6.0f}  numpy "
+            f"{res['numpy_steps_per_s']:6.0f} steps/s  ({res['speedup']:.2f}x, {res['steps']} steps)",
+            flush=True,
+        )
     ev = bench_evaluation(*((3, 5, 200) if args.small else (30, 30, 2000))) if "evaluation" in parts else {}
     results["evaluation"] = ev
     for algo in ("higoc", "bc") if ev else ():
         e = ev[algo]
-        print(f"roundabout eval {algo:5s}: {e['env_steps']} steps in {e['eval_s']:.2f} s, simulator "
-              f"{e['simulator_s']:.2f} s (+{e['overhead_pct']:.0f} %), {e['eval_steps_per_s']:.0f} steps/s", flush=True)
+        print(
+            f"roundabout eval {algo:5s}: {e['env_steps']} steps in {e['eval_s']:.2f} s, simulator "
+            f"{e['simulator_s']:.2f} s (+{e['overhead_pct']:.0f} %), {e['eval_steps_per_s']:.0f} steps/s",
+            flush=True,
+        )
     if "collect" not in parts:
         print(json.dumps(results))
         return results
@@ -231,11 +254,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ds = collect_dataset("roundabout", "expert", episodes=episodes, seed=0, reference_episodes=1)
     collect_s = time.perf_counter() - start
     results["collect_roundabout"] = {
-        "episodes": episodes, "reference_episodes": 1, "seconds": collect_s,
-        "transitions": ds.num_transitions, "steps_per_s": ds.num_transitions / collect_s,
+        "episodes": episodes,
+        "reference_episodes": 1,
+        "seconds": collect_s,
+        "transitions": ds.num_transitions,
+        "steps_per_s": ds.num_transitions / collect_s,
     }
-    print(f"collect roundabout expert: {episodes} episodes (+1+1 reference) in {collect_s:.1f} s "
-          f"({ds.num_transitions} transitions)", flush=True)
+    print(
+        f"collect roundabout expert: {episodes} episodes (+1+1 reference) in {collect_s:.1f} s "
+        f"({ds.num_transitions} transitions)",
+        flush=True,
+    )
     print(json.dumps(results))
     return results
 

@@ -50,7 +50,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         recon = gm.decode(c_t, mu).numpy()
         _, terms = goal_model_loss(gm, gm.normalizer(c_t), gm.normalizer(g_t), 1.0, torch.Generator().manual_seed(0))
     out = {
-        "pairs": int(len(g)), "perturb_std": gm.spec.perturb_std,
+        "pairs": int(len(g)),
+        "perturb_std": gm.spec.perturb_std,
         "segment_median": float(np.median(d(c, g))),
         "reconstruction_median": float(np.median(d(g, recon))),
         "perturbed_median": float(np.median(d(g, g_perturbed))),

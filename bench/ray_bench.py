@@ -26,8 +26,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-for _name, _value in (("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0"), ("SDL_VIDEODRIVER", "dummy"),
-                      ("MUJOCO_GL", "egl")):
+for _name, _value in (("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0"), ("SDL_VIDEODRIVER", "dummy"), ("MUJOCO_GL", "egl")):
     os.environ.setdefault(_name, _value)
 
 REPO = Path(__file__).resolve().parent.parent
@@ -35,7 +34,10 @@ REPO = Path(__file__).resolve().parent.parent
 
 def bench_config(seed: int, steps: int) -> dict[str, Any]:
     return {
-        "task": "roundabout", "preset": "smoke", "algo": "cql", "seed": seed,
+        "task": "roundabout",
+        "preset": "smoke",
+        "algo": "cql",
+        "seed": seed,
         "policy": {"steps": steps, "hidden_dim": 128, "hidden_layers": 2, "batch_size": 128},
         "evaluation": {"episodes": 2},
     }
@@ -131,8 +133,13 @@ def demo_wall(root: Path) -> tuple[float, float]:
     times = []
     for _ in range(2):
         t0 = time.perf_counter()
-        done = subprocess.run([sys.executable, "-m", "workers.cli", "demo", "--port", "0"],
-                              cwd=cwd, env=env, capture_output=True, text=True)
+        done = subprocess.run(
+            [sys.executable, "-m", "workers.cli", "demo", "--port", "0"],
+            cwd=cwd,
+            env=env,
+            capture_output=True,
+            text=True,
+        )
         times.append(time.perf_counter() - t0)
         sys.stderr.write(done.stdout[-4000:])
         if done.returncode != 0:
@@ -146,8 +153,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--demo", action="store_true", help="also time `higoc demo` (about 10 min)")
     parser.add_argument("--runs", type=int, default=None, help="runs per throughput measurement")
     parser.add_argument("--steps", type=int, default=None, help="policy gradient steps per run")
-    parser.add_argument("--rounds", type=int, default=None,
-                        help="1: one phase per worker count; 2 (default, 1 with --small): 1, 2, 2, 1 workers")
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=None,
+        help="1: one phase per worker count; 2 (default, 1 with --small): 1, 2, 2, 1 workers",
+    )
     args = parser.parse_args(argv)
     rounds = args.rounds or (1 if args.small else 2)
     if rounds not in (1, 2):
@@ -162,21 +173,31 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     # On a shared machine the numbers say little unless the load is known: with the kernel's
     # autogroup scheduling every process of this session (all Ray workers included) shares one
     # group's CPU time, so other sessions' load caps what a second worker can add.
-    out: dict[str, Any] = {"runs": runs, "policy_steps": steps, "rounds": rounds, "cpus_on_machine": os.cpu_count(),
-                           "load_avg_1min_start": round(os.getloadavg()[0], 2)}
+    out: dict[str, Any] = {
+        "runs": runs,
+        "policy_steps": steps,
+        "rounds": rounds,
+        "cpus_on_machine": os.cpu_count(),
+        "load_avg_1min_start": round(os.getloadavg()[0], 2),
+    }
     try:
         order = [1, 2] if rounds == 1 else [1, 2, 2, 1]
         phases: dict[int, list[tuple[float, float]]] = {1: [], 2: []}
         for i, workers in enumerate(order):
             phases[workers].append(throughput(workers, runs, steps, root, tag=f"-{i}"))
         (one, cores_one), (two, cores_two) = min(phases[1]), min(phases[2])
-        out.update(walls_s_1_worker=[round(w, 2) for w, _ in phases[1]],
-                   walls_s_2_workers=[round(w, 2) for w, _ in phases[2]])
-        out.update(wall_s_1_worker=round(one, 2), wall_s_2_workers=round(two, 2),
-                   cores_used_1_worker=round(cores_one, 2), cores_used_2_workers=round(cores_two, 2),
-                   runs_per_min_1_worker=round(60 * runs / one, 2),
-                   runs_per_min_2_workers=round(60 * runs / two, 2),
-                   ray_2_vs_1_workers=round(one / two, 3))
+        out.update(
+            walls_s_1_worker=[round(w, 2) for w, _ in phases[1]], walls_s_2_workers=[round(w, 2) for w, _ in phases[2]]
+        )
+        out.update(
+            wall_s_1_worker=round(one, 2),
+            wall_s_2_workers=round(two, 2),
+            cores_used_1_worker=round(cores_one, 2),
+            cores_used_2_workers=round(cores_two, 2),
+            runs_per_min_1_worker=round(60 * runs / one, 2),
+            runs_per_min_2_workers=round(60 * runs / two, 2),
+            ray_2_vs_1_workers=round(one / two, 3),
+        )
         if args.demo:
             first, again = demo_wall(root)
             out.update(demo_wall_s=round(first, 1), demo_rerun_wall_s=round(again, 1))

@@ -51,39 +51,121 @@ class Target:
 SMALL_TIMEOUT_S = 120.0
 
 MEASUREMENTS: tuple[Measurement, ...] = (
-    Measurement("env_bench", "env steps/s bare and through our Task, highway-env's observation code against "
-                "higoc.envs.highway_fast's; under the expert; evaluation against the bare simulator; collection time",
-                (), (), 900.0),
-    Measurement("service_bench", "sweep acceptance over HTTP and ablation table time (service)",
-                (), (), 120.0),
-    Measurement("algo_bench", "gradient steps/s per algo, CEM plan latency at H = 1, 3, 5, 7 (issue 4), 1 thread",
-                ("--threads", "1"), ("--threads", "1"), 180.0),
+    Measurement(
+        "env_bench",
+        "env steps/s bare and through our Task, highway-env's observation code against "
+        "higoc.envs.highway_fast's; under the expert; evaluation against the bare simulator; collection time",
+        (),
+        (),
+        900.0,
+    ),
+    Measurement("service_bench", "sweep acceptance over HTTP and ablation table time (service)", (), (), 120.0),
+    Measurement(
+        "algo_bench",
+        "gradient steps/s per algo, CEM plan latency at H = 1, 3, 5, 7 (issue 4), 1 thread",
+        ("--threads", "1"),
+        ("--threads", "1"),
+        180.0,
+    ),
     # the tiny run uses one thread: it checks the script, and 2 threads on busy cores crawl
-    Measurement("cql_compare", "our CQL vs d3rlpy 2.8.1 at d3rlpy's defaults, 2 threads, one script run (issue 6)",
-                ("--threads", "2", "--build-d3rlpy", "--seconds", "6"), ("--threads", "1"), 300.0),
-    Measurement("ray_bench", "sweep throughput with 2 Ray workers vs 1 on equal runs, phases 1, 2, 2, 1 (issue 5)",
-                (), ("--runs", "2", "--steps", "20"), 600.0),
+    Measurement(
+        "cql_compare",
+        "our CQL vs d3rlpy 2.8.1 at d3rlpy's defaults, 2 threads, one script run (issue 6)",
+        ("--threads", "2", "--build-d3rlpy", "--seconds", "6"),
+        ("--threads", "1"),
+        300.0,
+    ),
+    Measurement(
+        "ray_bench",
+        "sweep throughput with 2 Ray workers vs 1 on equal runs, phases 1, 2, 2, 1 (issue 5)",
+        (),
+        ("--runs", "2", "--steps", "20"),
+        600.0,
+    ),
 )
 
 TARGETS: tuple[Target, ...] = (
-    Target("cql_speedup_vs_d3rlpy", "cql_compare", ("cql_speedup_vs_d3rlpy",), ">=", 5.0, "x",
-           "goal-conditioned CQL steps/s over d3rlpy CQL's at identical sizes"),
-    Target("cem_ms_h7", "algo_bench", ("cem_ms_h7",), "<=", 10.0, "ms",
-           "one CEM plan, H=7, population 256, 5 iterations, one thread, fp32"),
-    Target("cem_ms_h7_bf16", "algo_bench", ("cem_ms_h7_bf16",), "<=", 10.0, "ms",
-           "the same plan with the planner in bf16 (policy.compute_dtype=bfloat16)"),
-    Target("ray_2_vs_1_workers", "ray_bench", ("ray_2_vs_1_workers", "speedup_2_vs_1", "throughput_ratio"),
-           ">=", 1.8, "x", "sweep throughput, 2 Ray workers over 1"),
-    Target("env_wrapper_overhead_pct", "env_bench", ("wrapper_overhead_max_pct",), "<=", 10.0, "%",
-           "our task wrappers' slowdown over the raw env, worst task"),
-    Target("roundabout_expert_speedup", "env_bench", ("roundabout_expert_speedup",), ">=", 2.5, "x",
-           "roundabout Task end to end under the expert, numpy observation code over highway-env's"),
-    Target("intersection_expert_speedup", "env_bench", ("intersection_expert_speedup",), ">=", 2.5, "x",
-           "intersection Task end to end under the expert, numpy observation code over highway-env's"),
-    Target("eval_overhead_bc_pct", "env_bench", ("eval_overhead_bc_pct",), "<=", 20.0, "%",
-           "roundabout evaluation of a flat (BC) agent over the bare simulator's time, same episodes"),
-    Target("eval_overhead_higoc_pct", "env_bench", ("eval_overhead_higoc_pct",), "<=", 20.0, "%",
-           "roundabout evaluation of HiGoC (H = 3, N = 4, CEM 256 x 5) over the bare simulator's time"),
+    Target(
+        "cql_speedup_vs_d3rlpy",
+        "cql_compare",
+        ("cql_speedup_vs_d3rlpy",),
+        ">=",
+        5.0,
+        "x",
+        "goal-conditioned CQL steps/s over d3rlpy CQL's at identical sizes",
+    ),
+    Target(
+        "cem_ms_h7",
+        "algo_bench",
+        ("cem_ms_h7",),
+        "<=",
+        10.0,
+        "ms",
+        "one CEM plan, H=7, population 256, 5 iterations, one thread, fp32",
+    ),
+    Target(
+        "cem_ms_h7_bf16",
+        "algo_bench",
+        ("cem_ms_h7_bf16",),
+        "<=",
+        10.0,
+        "ms",
+        "the same plan with the planner in bf16 (policy.compute_dtype=bfloat16)",
+    ),
+    Target(
+        "ray_2_vs_1_workers",
+        "ray_bench",
+        ("ray_2_vs_1_workers", "speedup_2_vs_1", "throughput_ratio"),
+        ">=",
+        1.8,
+        "x",
+        "sweep throughput, 2 Ray workers over 1",
+    ),
+    Target(
+        "env_wrapper_overhead_pct",
+        "env_bench",
+        ("wrapper_overhead_max_pct",),
+        "<=",
+        10.0,
+        "%",
+        "our task wrappers' slowdown over the raw env, worst task",
+    ),
+    Target(
+        "roundabout_expert_speedup",
+        "env_bench",
+        ("roundabout_expert_speedup",),
+        ">=",
+        2.5,
+        "x",
+        "roundabout Task end to end under the expert, numpy observation code over highway-env's",
+    ),
+    Target(
+        "intersection_expert_speedup",
+        "env_bench",
+        ("intersection_expert_speedup",),
+        ">=",
+        2.5,
+        "x",
+        "intersection Task end to end under the expert, numpy observation code over highway-env's",
+    ),
+    Target(
+        "eval_overhead_bc_pct",
+        "env_bench",
+        ("eval_overhead_bc_pct",),
+        "<=",
+        20.0,
+        "%",
+        "roundabout evaluation of a flat (BC) agent over the bare simulator's time, same episodes",
+    ),
+    Target(
+        "eval_overhead_higoc_pct",
+        "env_bench",
+        ("eval_overhead_higoc_pct",),
+        "<=",
+        20.0,
+        "%",
+        "roundabout evaluation of HiGoC (H = 3, N = 4, CEM 256 x 5) over the bare simulator's time",
+    ),
 )
 
 # headline figures copied to the top level of results.json: (key there, source, keys in source)
@@ -147,8 +229,12 @@ def machine_info() -> dict[str, Any]:
     except ImportError:
         info["torch_version"] = None
     try:
-        info["git_commit"] = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True,
-                                            text=True, timeout=10).stdout.strip() or None
+        info["git_commit"] = (
+            subprocess.run(
+                ["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, timeout=10
+            ).stdout.strip()
+            or None
+        )
     except (OSError, subprocess.SubprocessError):
         info["git_commit"] = None
     return info
@@ -192,8 +278,12 @@ def run_measurement(m: Measurement, small: bool, python: str = sys.executable) -
     try:
         proc = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=timeout)
     except subprocess.TimeoutExpired as e:
-        entry.update(status="failed", reason=f"timed out after {timeout:.0f} s",
-                     stderr_tail=_tail(e.stderr), wall_s=round(time.perf_counter() - start, 1))
+        entry.update(
+            status="failed",
+            reason=f"timed out after {timeout:.0f} s",
+            stderr_tail=_tail(e.stderr),
+            wall_s=round(time.perf_counter() - start, 1),
+        )
         return entry
     entry["wall_s"] = round(time.perf_counter() - start, 1)
     entry["load_after"] = round(os.getloadavg()[0], 2)
@@ -230,11 +320,18 @@ def judge(measurements: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
     rows = []
     for t in TARGETS:
         value = _lookup(measurements, t.source, t.keys)
-        row: dict[str, Any] = {"figure": t.figure, "target": f"{t.op} {t.bound:g}{t.unit}", "why": t.why,
-                               "value": value}
+        row: dict[str, Any] = {
+            "figure": t.figure,
+            "target": f"{t.op} {t.bound:g}{t.unit}",
+            "why": t.why,
+            "value": value,
+        }
         if value is None:
-            row.update(ratio=None, met=None, note=f"not measured ({t.source}: "
-                       f"{measurements.get(t.source, {}).get('status', 'not run')})")
+            row.update(
+                ratio=None,
+                met=None,
+                note=f"not measured ({t.source}: {measurements.get(t.source, {}).get('status', 'not run')})",
+            )
         else:
             row["ratio"] = round(value / t.bound, 3) if t.bound else None
             row["met"] = value >= t.bound if t.op == ">=" else value <= t.bound
@@ -274,8 +371,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     started = time.perf_counter()
     machine = machine_info()
-    print(f"bench on {machine['cpu_model']}, {machine['cores']} cores, torch {machine['torch_version']}, "
-          f"{machine['date_utc']}{' (--small: sizes too tiny to mean anything)' if args.small else ''}")
+    print(
+        f"bench on {machine['cpu_model']}, {machine['cores']} cores, torch {machine['torch_version']}, "
+        f"{machine['date_utc']}{' (--small: sizes too tiny to mean anything)' if args.small else ''}"
+    )
     measurements: dict[str, dict[str, Any]] = {}
     for name in names:
         print(f"-> {name}: {known[name].what}", flush=True)
@@ -292,8 +391,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for key, source, keys in HEADLINE:
         results[key] = _lookup(measurements, source, keys)
     targets = judge(measurements)
-    results.update(small=args.small, machine=machine, targets=targets, measurements=measurements,
-                   total_wall_s=round(time.perf_counter() - started, 1))
+    results.update(
+        small=args.small,
+        machine=machine,
+        targets=targets,
+        measurements=measurements,
+        total_wall_s=round(time.perf_counter() - started, 1),
+    )
 
     print("targets:")
     for row in targets:
@@ -301,8 +405,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             print(f"  {row['figure']:<24} {row['note']}  (target {row['target']})")
         else:
             verdict = "met" if row["met"] else "MISSED"
-            print(f"  {row['figure']:<24} {row['value']:>10.3f}  target {row['target']:<8} "
-                  f"ratio {row['ratio']:.2f}  {verdict}")
+            print(
+                f"  {row['figure']:<24} {row['value']:>10.3f}  target {row['target']:<8} "
+                f"ratio {row['ratio']:.2f}  {verdict}"
+            )
     cql = measurements.get("cql_compare", {}).get("result", {})
     if cql and "d3rlpy" in cql:
         print(f"  note: {cql['d3rlpy']}")

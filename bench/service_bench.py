@@ -64,12 +64,23 @@ def _fill_results(db_url: str, sweep_id: int, rng: np.random.Generator) -> int:
             ids = list(s.scalars(select(Run.id).where(Run.sweep_id == sweep_id)))
             now = utcnow()
             scores = rng.normal(70.0, 10.0, size=len(ids))
-            s.execute(insert(Result), [
-                {"run_id": rid, "normalized_score": float(sc), "mean_return": float(sc),
-                 "collision_rate": 0.1, "success_rate": 0.0, "episodes": 20, "returns": [float(sc)],
-                 "extra": {}, "created_at": now}
-                for rid, sc in zip(ids, scores, strict=True)
-            ])
+            s.execute(
+                insert(Result),
+                [
+                    {
+                        "run_id": rid,
+                        "normalized_score": float(sc),
+                        "mean_return": float(sc),
+                        "collision_rate": 0.1,
+                        "success_rate": 0.0,
+                        "episodes": 20,
+                        "returns": [float(sc)],
+                        "extra": {},
+                        "created_at": now,
+                    }
+                    for rid, sc in zip(ids, scores, strict=True)
+                ],
+            )
             s.execute(update(Run).where(Run.sweep_id == sweep_id).values(status="succeeded", finished_at=now))
         return len(ids)
     finally:
@@ -90,23 +101,30 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
 
     with tempfile.TemporaryDirectory(prefix="higoc-bench-") as tmp:
         db_url = f"sqlite:///{Path(tmp) / 'bench.db'}"
-        settings = Settings(database_url=db_url, api_token=TOKEN,
-                            max_runs=max(n_runs, n_results), max_body_bytes=4 << 20)
+        settings = Settings(
+            database_url=db_url, api_token=TOKEN, max_runs=max(n_runs, n_results), max_body_bytes=4 << 20
+        )
         server, thread, base = _serve(settings)
         try:
             with httpx.Client(base_url=base, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=600) as c:
                 accept: list[float] = []
                 for i in range(repeats):
-                    body = {"name": f"bench-{i}", "base": {"task": "roundabout", "preset": "standard"},
-                            "grid": _grid(n_runs)}
+                    body = {
+                        "name": f"bench-{i}",
+                        "base": {"task": "roundabout", "preset": "standard"},
+                        "grid": _grid(n_runs),
+                    }
                     t0 = time.perf_counter()
                     resp = c.post("/sweeps", json=body)
                     accept.append(time.perf_counter() - t0)
                     resp.raise_for_status()
                     assert resp.json()["runs"] == n_runs, resp.json()["runs"]
 
-                body = {"name": "bench-table", "base": {"task": "roundabout", "preset": "standard"},
-                        "grid": _grid(n_results)}
+                body = {
+                    "name": "bench-table",
+                    "base": {"task": "roundabout", "preset": "standard"},
+                    "grid": _grid(n_results),
+                }
                 sweep_id = c.post("/sweeps", json=body).raise_for_status().json()["id"]
                 filled = _fill_results(db_url, sweep_id, rng)
                 params = {"rows": "horizon", "cols": "goal_period", "metric": "normalized_score"}

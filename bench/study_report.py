@@ -68,7 +68,9 @@ def _matches(run: dict[str, Any], flt: dict[str, Any]) -> bool:
     return all(run.get(k) == v for k, v in flt.items())
 
 
-def cells(runs: list[dict[str, Any]], cache: dict[str, tuple[float, float]]) -> dict[tuple[Any, ...], dict[int, list[float]]]:
+def cells(
+    runs: list[dict[str, Any]], cache: dict[str, tuple[float, float]]
+) -> dict[tuple[Any, ...], dict[int, list[float]]]:
     out: dict[tuple[Any, ...], dict[int, list[float]]] = defaultdict(dict)
     for run in runs:
         out[tuple(run[f] for f in CELL_FIELDS)][int(run["seed"])] = episode_scores(run, cache)
@@ -105,7 +107,9 @@ def plot_curves(runs: list[dict[str, Any]], out_dir: Path) -> list[str]:
     os.environ.setdefault("MPLBACKEND", "Agg")
     import matplotlib.pyplot as plt
 
-    groups: dict[tuple[str, str], dict[str, dict[int, list[tuple[int, float]]]]] = defaultdict(lambda: defaultdict(dict))
+    groups: dict[tuple[str, str], dict[str, dict[int, list[tuple[int, float]]]]] = defaultdict(
+        lambda: defaultdict(dict)
+    )
     for run in runs:
         pts = curve_points(run)
         if pts:
@@ -186,8 +190,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         eps = sum(len(v) for v in per_seed.values())
         mean = float(np.mean([np.mean(v) for v in per_seed.values()]))
         se = episode_standard_error(per_seed)
-        report["cells"].append({**dict(zip(CELL_FIELDS, key, strict=True)), "seeds": len(per_seed),
-                                "episodes": eps, "mean": mean, "episode_se": se})
+        report["cells"].append(
+            {
+                **dict(zip(CELL_FIELDS, key, strict=True)),
+                "seeds": len(per_seed),
+                "episodes": eps,
+                "mean": mean,
+                "episode_se": se,
+            }
+        )
         h = "-" if key[3] is None else key[3]
         print(f"| {key[0]} | {key[1]} | {key[2]} | {h} | {len(per_seed)} | {eps} | {mean:.1f} | {se:.1f} |")
     print()
@@ -203,10 +214,21 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             report["claims"].append({"claim": c["claim"], "error": str(exc)})
             continue
         seeds = ", ".join(f"{x:+.1f}" for x in d.per_seed)
-        print(f"| {c['claim']} | {d.mean:+.1f} ({seeds}) | [{d.low:+.1f}, {d.high:+.1f}] | "
-              f"{d.prob_improvement:.2f} | {d.verdict} (n = {d.seeds}) |")
-        report["claims"].append({"claim": c["claim"], "mean": d.mean, "low": d.low, "high": d.high,
-                                 "per_seed": d.per_seed, "verdict": d.verdict, "seeds": d.seeds})
+        print(
+            f"| {c['claim']} | {d.mean:+.1f} ({seeds}) | [{d.low:+.1f}, {d.high:+.1f}] | "
+            f"{d.prob_improvement:.2f} | {d.verdict} (n = {d.seeds}) |"
+        )
+        report["claims"].append(
+            {
+                "claim": c["claim"],
+                "mean": d.mean,
+                "low": d.low,
+                "high": d.high,
+                "per_seed": d.per_seed,
+                "verdict": d.verdict,
+                "seeds": d.seeds,
+            }
+        )
     curves = curve_table(runs)
     report["curves"] = {k: {str(st): v for st, v in c.items()} for k, c in curves.items()}
     all_steps = sorted({st for c in curves.values() for st in c})

@@ -140,7 +140,10 @@ class PolicySettings(_Frozen):
         0, ge=0, le=MAX_STEPS, description="gradient steps between learning-curve evaluations (curve/...); 0: none"
     )
     eval_episodes: int = Field(
-        5, ge=1, le=MAX_EVAL_EPISODES, description="episodes of each learning-curve evaluation (the evaluation protocol, fewer episodes)"
+        5,
+        ge=1,
+        le=MAX_EVAL_EPISODES,
+        description="episodes of each learning-curve evaluation (the evaluation protocol, fewer episodes)",
     )
     initial_temperature: float = Field(
         1.0, gt=0, description="SAC entropy temperature alpha at step 0 (tuned towards -act_dim entropy)"
@@ -245,8 +248,18 @@ def _preset(
 
 for _kind in ("driving", "maze"):
     PRESETS[("smoke", _kind)] = _preset(
-        episodes=4, gm_steps=30, pol_steps=30, hidden=32, layers=2, latent=4,
-        eval_episodes=2, population=32, elites=4, iterations=2, metrics_every=10, reference_episodes=3,
+        episodes=4,
+        gm_steps=30,
+        pol_steps=30,
+        hidden=32,
+        layers=2,
+        latent=4,
+        eval_episodes=2,
+        population=32,
+        elites=4,
+        iterations=2,
+        metrics_every=10,
+        reference_episodes=3,
         batch_size=64,
     )
 # standard: a real study on a 2-core machine. 2x128 networks in bf16 (the learning check in
@@ -256,24 +269,70 @@ for _kind in ("driving", "maze"):
 # and 100 evaluation episodes (one episode's normalized score has a std of about 50 on medium
 # roundabout data, so a 3-seed cell's standard error over its 300 episodes is about 3).
 PRESETS[("standard", "driving")] = _preset(
-    episodes=100, gm_steps=2000, pol_steps=10_000, hidden=128, layers=2, latent=8,
-    eval_episodes=100, population=256, elites=25, iterations=5, metrics_every=500, reference_episodes=50,
-    eval_every=2000, curve_episodes=10, compute_dtype="bfloat16",
+    episodes=100,
+    gm_steps=2000,
+    pol_steps=10_000,
+    hidden=128,
+    layers=2,
+    latent=8,
+    eval_episodes=100,
+    population=256,
+    elites=25,
+    iterations=5,
+    metrics_every=500,
+    reference_episodes=50,
+    eval_every=2000,
+    curve_episodes=10,
+    compute_dtype="bfloat16",
 )
 PRESETS[("standard", "maze")] = _preset(
-    episodes=100, gm_steps=2000, pol_steps=10_000, hidden=128, layers=2, latent=4,
-    eval_episodes=100, population=256, elites=25, iterations=5, metrics_every=500, reference_episodes=50,
-    eval_every=2000, curve_episodes=10, compute_dtype="bfloat16",
+    episodes=100,
+    gm_steps=2000,
+    pol_steps=10_000,
+    hidden=128,
+    layers=2,
+    latent=4,
+    eval_episodes=100,
+    population=256,
+    elites=25,
+    iterations=5,
+    metrics_every=500,
+    reference_episodes=50,
+    eval_every=2000,
+    curve_episodes=10,
+    compute_dtype="bfloat16",
 )
 PRESETS[("paper", "driving")] = _preset(
-    episodes=1000, gm_steps=50_000, pol_steps=500_000, hidden=256, layers=3, latent=16,
-    eval_episodes=100, population=512, elites=50, iterations=5, metrics_every=5000, reference_episodes=100,
-    eval_every=50_000, curve_episodes=10,
+    episodes=1000,
+    gm_steps=50_000,
+    pol_steps=500_000,
+    hidden=256,
+    layers=3,
+    latent=16,
+    eval_episodes=100,
+    population=512,
+    elites=50,
+    iterations=5,
+    metrics_every=5000,
+    reference_episodes=100,
+    eval_every=50_000,
+    curve_episodes=10,
 )
 PRESETS[("paper", "maze")] = _preset(
-    episodes=1000, gm_steps=50_000, pol_steps=1_000_000, hidden=256, layers=3, latent=8,
-    eval_episodes=100, population=512, elites=50, iterations=5, metrics_every=5000, reference_episodes=100,
-    eval_every=50_000, curve_episodes=10,
+    episodes=1000,
+    gm_steps=50_000,
+    pol_steps=1_000_000,
+    hidden=256,
+    layers=3,
+    latent=8,
+    eval_episodes=100,
+    population=512,
+    elites=50,
+    iterations=5,
+    metrics_every=5000,
+    reference_episodes=100,
+    eval_every=50_000,
+    curve_episodes=10,
 )
 
 
@@ -300,7 +359,9 @@ class ExperimentConfig(_Frozen):
     )
     goal_model: GoalModelKind | None = Field(None, description="cvae | vae (higoc, iris)")
     future_goal_prob: float | None = Field(
-        None, ge=0, le=1,
+        None,
+        ge=0,
+        le=1,
         description="relabelling mixture (higoc): probability that a training goal is a uniformly "
         "later state of the trajectory instead of exactly s_{t+k} (1 = the paper's 'random future state')",
     )
@@ -308,7 +369,8 @@ class ExperimentConfig(_Frozen):
         None, ge=0, description="sigma_p (higoc): std of the latent noise eps of a perturbed goal D(E(g) + eps, c)"
     )
     crash_penalty: float | None = Field(
-        None, ge=0,
+        None,
+        ge=0,
         description="extra TDM charge (higoc) on a transition that ends its episode in a crash: "
         "r_TDM = -(d(s', g) + crash_penalty); 0 charges the distance alone",
     )
@@ -431,8 +493,13 @@ class ExperimentConfig(_Frozen):
 
     def dataset_key(self) -> str:
         assert self.data is not None
-        fields: dict[str, Any] = {"stage": "dataset", "version": STAGE_VERSIONS["dataset"], "task": self.task,
-                                  "quality": self.quality, "data": self.data.model_dump(mode="json")}
+        fields: dict[str, Any] = {
+            "stage": "dataset",
+            "version": STAGE_VERSIONS["dataset"],
+            "task": self.task,
+            "quality": self.quality,
+            "data": self.data.model_dump(mode="json"),
+        }
         if self.task in TASK_VERSIONS:
             fields["task_version"] = TASK_VERSIONS[self.task]
         return stable_hash(fields)
@@ -443,16 +510,26 @@ class ExperimentConfig(_Frozen):
             return None
         assert self.goal_model_train is not None
         return stable_hash(
-            {"stage": "goal_model", "version": STAGE_VERSIONS["goal_model"], "dataset": self.dataset_key(),
-             "goal_period": self.goal_period, "goal_model": self.goal_model,
-             "train": self.goal_model_train.model_dump(mode="json"), "seed": self.seed}
+            {
+                "stage": "goal_model",
+                "version": STAGE_VERSIONS["goal_model"],
+                "dataset": self.dataset_key(),
+                "goal_period": self.goal_period,
+                "goal_model": self.goal_model,
+                "train": self.goal_model_train.model_dump(mode="json"),
+                "seed": self.seed,
+            }
         )
 
     def policy_key(self) -> str:
         assert self.policy is not None
         fields: dict[str, Any] = {
-            "stage": "policy", "version": STAGE_VERSIONS["policy"], "algo": self.algo, "dataset": self.dataset_key(),
-            "policy": self.policy.model_dump(mode="json"), "seed": self.seed,
+            "stage": "policy",
+            "version": STAGE_VERSIONS["policy"],
+            "algo": self.algo,
+            "dataset": self.dataset_key(),
+            "policy": self.policy.model_dump(mode="json"),
+            "seed": self.seed,
         }
         if self.policy_reads_goal_model and not fields.get("goal_model"):
             # the learning curve is evaluated through the goal model's planner
@@ -461,9 +538,12 @@ class ExperimentConfig(_Frozen):
             # the goal model perturbs training goals (eta > 0); with eta = 0 it is unused
             noisy = (self.goal_noise_prob or 0) > 0
             fields.update(
-                goal_period=self.goal_period, goal_noise_prob=self.goal_noise_prob,
-                beta=self.beta, goal_model=self.goal_model_key() if noisy else None,
-                future_goal_prob=self.future_goal_prob, crash_penalty=self.crash_penalty,
+                goal_period=self.goal_period,
+                goal_noise_prob=self.goal_noise_prob,
+                beta=self.beta,
+                goal_model=self.goal_model_key() if noisy else None,
+                future_goal_prob=self.future_goal_prob,
+                crash_penalty=self.crash_penalty,
                 perturb_scale=self.perturb_scale if noisy else None,
             )
             if noisy:
@@ -477,11 +557,17 @@ class ExperimentConfig(_Frozen):
     def evaluation_key(self) -> str:
         assert self.planner is not None and self.evaluation is not None
         return stable_hash(
-            {"stage": "evaluation", "version": STAGE_VERSIONS["evaluation"], "policy": self.policy_key(),
-             "goal_model": self.goal_model_key(), "horizon": self.horizon,
-             "prior_weight": self.prior_weight,
-             "planner": self.planner.model_dump(mode="json") if self.uses_goal_model else None,
-             "evaluation": self.evaluation.model_dump(mode="json"), "seed": self.seed}
+            {
+                "stage": "evaluation",
+                "version": STAGE_VERSIONS["evaluation"],
+                "policy": self.policy_key(),
+                "goal_model": self.goal_model_key(),
+                "horizon": self.horizon,
+                "prior_weight": self.prior_weight,
+                "planner": self.planner.model_dump(mode="json") if self.uses_goal_model else None,
+                "evaluation": self.evaluation.model_dump(mode="json"),
+                "seed": self.seed,
+            }
         )
 
     def stage_keys(self) -> dict[str, str | None]:

@@ -69,26 +69,42 @@ ALGORITHMS: dict[str, Algorithm] = {
     a.name: a
     for a in (
         Algorithm(
-            "higoc", "HiGoC: CVAE goal model, goal-conditioned CQL on r_env + beta r_TDM, CEM sub-goal planner",
-            fields=frozenset(HIERARCHICAL_FIELDS), goal_model=True, perturbs_goals=True,
-            trains=f"{_LEARNERS}:train_higoc", evaluates=f"{_LEARNERS}:higoc_agent",
+            "higoc",
+            "HiGoC: CVAE goal model, goal-conditioned CQL on r_env + beta r_TDM, CEM sub-goal planner",
+            fields=frozenset(HIERARCHICAL_FIELDS),
+            goal_model=True,
+            perturbs_goals=True,
+            trains=f"{_LEARNERS}:train_higoc",
+            evaluates=f"{_LEARNERS}:higoc_agent",
         ),
         Algorithm(
-            "cql", "flat CQL on the env reward: no goals, no planner",
-            fields=frozenset(), goal_model=False, perturbs_goals=False,
-            trains=f"{_LEARNERS}:train_cql", evaluates=f"{_LEARNERS}:cql_agent",
+            "cql",
+            "flat CQL on the env reward: no goals, no planner",
+            fields=frozenset(),
+            goal_model=False,
+            perturbs_goals=False,
+            trains=f"{_LEARNERS}:train_cql",
+            evaluates=f"{_LEARNERS}:cql_agent",
         ),
         Algorithm(
             # goal proposer (goal_model, goal_period) and look-ahead; no TDM reward, no goal
             # noise, no latent prior term in its candidate scoring
-            "iris", "IRIS: CVAE goal proposer, task value by flat CQL on r_env, goal-conditioned BC",
-            fields=frozenset({"horizon", "goal_period", "goal_model"}), goal_model=True, perturbs_goals=False,
-            trains=f"{_LEARNERS}:train_iris", evaluates=f"{_LEARNERS}:iris_agent",
+            "iris",
+            "IRIS: CVAE goal proposer, task value by flat CQL on r_env, goal-conditioned BC",
+            fields=frozenset({"horizon", "goal_period", "goal_model"}),
+            goal_model=True,
+            perturbs_goals=False,
+            trains=f"{_LEARNERS}:train_iris",
+            evaluates=f"{_LEARNERS}:iris_agent",
         ),
         Algorithm(
-            "bc", "behaviour cloning of the dataset's actions",
-            fields=frozenset(), goal_model=False, perturbs_goals=False,
-            trains=f"{_LEARNERS}:train_bc", evaluates=f"{_LEARNERS}:bc_agent",
+            "bc",
+            "behaviour cloning of the dataset's actions",
+            fields=frozenset(),
+            goal_model=False,
+            perturbs_goals=False,
+            trains=f"{_LEARNERS}:train_bc",
+            evaluates=f"{_LEARNERS}:bc_agent",
         ),
     )
 }

@@ -31,16 +31,16 @@ def test_relabelling_fields_are_hashed_into_the_higoc_policy(field: str, value: 
 
 def test_perturb_scale_changes_the_policy_only_with_goal_noise() -> None:
     assert _cfg(perturb_scale=3.0).policy_key() != _cfg().policy_key()
-    assert (_cfg(goal_noise_prob=0.0, perturb_scale=3.0).policy_key()
-            == _cfg(goal_noise_prob=0.0).policy_key())
+    assert _cfg(goal_noise_prob=0.0, perturb_scale=3.0).policy_key() == _cfg(goal_noise_prob=0.0).policy_key()
     with pytest.raises(ValidationError, match="perturb_scale"):
         _cfg(perturb_scale=-1.0)
     with pytest.raises(ValidationError, match="future_goal_prob"):
         _cfg(future_goal_prob=1.5)
 
 
-@pytest.mark.parametrize("override", [{"backup_entropy": True}, {"initial_temperature": 0.1},
-                                      {"eval_every": 100}, {"eval_episodes": 9}])
+@pytest.mark.parametrize(
+    "override", [{"backup_entropy": True}, {"initial_temperature": 0.1}, {"eval_every": 100}, {"eval_episodes": 9}]
+)
 @pytest.mark.parametrize("algo", ["higoc", "cql", "iris", "bc"])
 def test_policy_settings_are_hashed_for_every_algo(algo: str, override: dict[str, Any]) -> None:
     assert _cfg(algo=algo, policy=override).policy_key() != _cfg(algo=algo).policy_key()
@@ -71,8 +71,10 @@ def test_a_learning_curve_makes_the_policy_read_the_goal_model() -> None:
     assert not late.policy_reads_goal_model
     vae = {"algo": "iris", "goal_model": "vae"}
     assert late.policy_key() == _cfg(**vae, policy={"eval_every": 50, "steps": 40}).policy_key()
-    assert _cfg(algo="iris", policy={"eval_every": 40, "steps": 40}).policy_key() != \
-        _cfg(**vae, policy={"eval_every": 40, "steps": 40}).policy_key()
+    assert (
+        _cfg(algo="iris", policy={"eval_every": 40, "steps": 40}).policy_key()
+        != _cfg(**vae, policy={"eval_every": 40, "steps": 40}).policy_key()
+    )
 
 
 def test_bc_has_no_goal_model_planner_or_hierarchical_knobs() -> None:
@@ -84,14 +86,18 @@ def test_bc_has_no_goal_model_planner_or_hierarchical_knobs() -> None:
     assert bc.policy_key() != _cfg(algo="cql").policy_key()
 
 
-@pytest.mark.parametrize("stage,changed", [
-    ("dataset", {"dataset", "goal_model", "policy", "evaluation"}),
-    ("goal_model", {"goal_model", "policy", "evaluation"}),  # eta > 0: the policy reads it
-    ("policy", {"policy", "evaluation"}),
-    ("evaluation", {"evaluation"}),
-])
+@pytest.mark.parametrize(
+    "stage,changed",
+    [
+        ("dataset", {"dataset", "goal_model", "policy", "evaluation"}),
+        ("goal_model", {"goal_model", "policy", "evaluation"}),  # eta > 0: the policy reads it
+        ("policy", {"policy", "evaluation"}),
+        ("evaluation", {"evaluation"}),
+    ],
+)
 def test_a_stage_version_bump_changes_that_stage_and_what_reads_it(
-        stage: str, changed: set[str], monkeypatch: pytest.MonkeyPatch) -> None:
+    stage: str, changed: set[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     cfg = _cfg()
     before = cfg.stage_keys()
     monkeypatch.setitem(config.STAGE_VERSIONS, stage, config.STAGE_VERSIONS[stage] + 1)

@@ -15,9 +15,11 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def _loaded_after(statement: str, prefixes: tuple[str, ...]) -> list[str]:
-    code = (f"import sys, json\n{statement}\n"
-            f"print(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] in {list(prefixes)!r}"
-            f" or m.startswith({prefixes!r}))))")
+    code = (
+        f"import sys, json\n{statement}\n"
+        f"print(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] in {list(prefixes)!r}"
+        f" or m.startswith({prefixes!r}))))"
+    )
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True, capture_output=True, text=True)
     loaded: list[str] = json.loads(out.stdout.strip().splitlines()[-1])
     return loaded
@@ -29,8 +31,10 @@ def test_the_api_and_the_config_load_neither_torch_nor_ray(statement: str) -> No
 
 
 def test_the_science_runs_without_loading_the_speed_code() -> None:
-    statement = ("import higoc.algos.cql, higoc.algos.goal_models, higoc.algos.iris, higoc.algos.bc, "
-                 "higoc.planning.planner, higoc.planning.agents, higoc.data.sampler, higoc.envs.evaluation")
+    statement = (
+        "import higoc.algos.cql, higoc.algos.goal_models, higoc.algos.iris, higoc.algos.bc, "
+        "higoc.planning.planner, higoc.planning.agents, higoc.data.sampler, higoc.envs.evaluation"
+    )
     assert _loaded_after(statement, ("higoc.kernels",)) == []
     # and the pipeline, which builds the learners and planners, is where it plugs in
     assert "higoc.kernels" in _loaded_after("import higoc.pipeline", ("higoc.kernels",))

@@ -44,9 +44,18 @@ def bc_loss(policy: BCPolicy, obs: Tensor, actions: Tensor) -> tuple[Tensor, dic
     return loss, {"bc/loss": loss.detach()}
 
 
-def fit_imitation(module: nn.Module, loss_of: Callable[[np.random.Generator], tuple[Tensor, dict[str, Tensor]]],
-                  steps: int, lr: float, seed: int, on_metric: MetricSink | None, metrics_every: int,
-                  progress: bool, desc: str, after_step: Callable[[int], None] | None) -> dict[str, float]:
+def fit_imitation(
+    module: nn.Module,
+    loss_of: Callable[[np.random.Generator], tuple[Tensor, dict[str, Tensor]]],
+    steps: int,
+    lr: float,
+    seed: int,
+    on_metric: MetricSink | None,
+    metrics_every: int,
+    progress: bool,
+    desc: str,
+    after_step: Callable[[int], None] | None,
+) -> dict[str, float]:
     """``steps`` Adam steps on ``loss_of(rng)`` (rng seeded from ``seed``): the training of BC
     and of IRIS's GCBC. Returns the last metrics reported."""
     rng = np.random.default_rng(seed)
@@ -66,10 +75,18 @@ def fit_imitation(module: nn.Module, loss_of: Callable[[np.random.Generator], tu
     return last
 
 
-def fit_bc(policy: BCPolicy, sample: Callable[[int, np.random.Generator], tuple[np.ndarray, np.ndarray]],
-           steps: int, batch_size: int, lr: float, seed: int, on_metric: MetricSink | None = None,
-           metrics_every: int = 100, progress: bool = False,
-           after_step: Callable[[int], None] | None = None) -> dict[str, float]:
+def fit_bc(
+    policy: BCPolicy,
+    sample: Callable[[int, np.random.Generator], tuple[np.ndarray, np.ndarray]],
+    steps: int,
+    batch_size: int,
+    lr: float,
+    seed: int,
+    on_metric: MetricSink | None = None,
+    metrics_every: int = 100,
+    progress: bool = False,
+    after_step: Callable[[int], None] | None = None,
+) -> dict[str, float]:
     """bc_loss on batches ``sample(batch_size, rng)`` = (obs, actions)."""
 
     def loss_of(rng: np.random.Generator) -> tuple[Tensor, dict[str, Tensor]]:

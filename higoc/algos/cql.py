@@ -47,14 +47,27 @@ class TrainBatch:
     steps_left: Tensor | None = None  # (B,) k in 1..N
 
     @staticmethod
-    def from_numpy(observations: np.ndarray, actions: np.ndarray, next_observations: np.ndarray,
-                   rewards: np.ndarray, dones: np.ndarray, goals: np.ndarray | None = None,
-                   steps_left: np.ndarray | None = None) -> TrainBatch:
+    def from_numpy(
+        observations: np.ndarray,
+        actions: np.ndarray,
+        next_observations: np.ndarray,
+        rewards: np.ndarray,
+        dones: np.ndarray,
+        goals: np.ndarray | None = None,
+        steps_left: np.ndarray | None = None,
+    ) -> TrainBatch:
         def f(x: np.ndarray) -> Tensor:
             return torch.as_tensor(np.asarray(x, dtype=np.float32))
 
-        return TrainBatch(f(observations), f(actions), f(next_observations), f(rewards), f(dones),
-                          None if goals is None else f(goals), None if steps_left is None else f(steps_left))
+        return TrainBatch(
+            f(observations),
+            f(actions),
+            f(next_observations),
+            f(rewards),
+            f(dones),
+            None if goals is None else f(goals),
+            None if steps_left is None else f(steps_left),
+        )
 
 
 @dataclass(frozen=True)
@@ -101,10 +114,22 @@ class CQLNets(nn.Module):
         return self.critic(x, a).min(0).values.squeeze(-1)  # (E, B, 1) -> (B,)
 
 
-def make_cql_nets(obs_dim: int, act_dim: int, settings: PolicySettings, goal_conditioned: bool,
-                  goal_period: int, normalizer: Normalizer) -> CQLNets:
-    spec = CQLSpec(obs_dim, act_dim, settings.hidden_dim, settings.hidden_layers, goal_conditioned,
-                   goal_period if goal_conditioned else 1)
+def make_cql_nets(
+    obs_dim: int,
+    act_dim: int,
+    settings: PolicySettings,
+    goal_conditioned: bool,
+    goal_period: int,
+    normalizer: Normalizer,
+) -> CQLNets:
+    spec = CQLSpec(
+        obs_dim,
+        act_dim,
+        settings.hidden_dim,
+        settings.hidden_layers,
+        goal_conditioned,
+        goal_period if goal_conditioned else 1,
+    )
     nets = CQLNets(spec, normalizer)
     with torch.no_grad():
         nets.log_alpha.fill_(math.log(settings.initial_temperature))
@@ -117,8 +142,9 @@ def _autocast(dtype: str) -> contextlib.AbstractContextManager[Any]:
     return contextlib.nullcontext()
 
 
-def critic_loss(batch: TrainBatch, nets: CQLNets, settings: PolicySettings,
-                generator: torch.Generator | None) -> tuple[Tensor, dict[str, Tensor]]:
+def critic_loss(
+    batch: TrainBatch, nets: CQLNets, settings: PolicySettings, generator: torch.Generator | None
+) -> tuple[Tensor, dict[str, Tensor]]:
     """Conservative policy evaluation J(theta) of Alg. 1 (CQL(H), Kumar et al. 2020, eq. 4).
 
     TD part: 1/2 E[(Q_e(s, a, g, k) - y)^2], y = r_g + gamma (1 - done)
@@ -150,21 +176,30 @@ def critic_loss(batch: TrainBatch, nets: CQLNets, settings: PolicySettings,
     q_data = q_all[:, :, 0]  # (E, B)
     td = 0.5 * (q_data - y.unsqueeze(0)).pow(2).mean()
     log_uniform = -act_dim * math.log(2.0)  # density of U[-1, 1]^act_dim
-    is_terms = torch.cat([
-        q_all[:, :, 1:n + 1] - log_uniform,
-        q_all[:, :, n + 1:2 * n + 1] - logp_pi.unsqueeze(0),
-        q_all[:, :, 2 * n + 1:] - logp_next[:, 1:].unsqueeze(0),
-    ], dim=2)  # (E, B, 3n)
+    is_terms = torch.cat(
+        [
+            q_all[:, :, 1 : n + 1] - log_uniform,
+            q_all[:, :, n + 1 : 2 * n + 1] - logp_pi.unsqueeze(0),
+            q_all[:, :, 2 * n + 1 :] - logp_next[:, 1:].unsqueeze(0),
+        ],
+        dim=2,
+    )  # (E, B, 3n)
     lse = torch.logsumexp(is_terms, dim=2) - math.log(3 * n)  # (E, B)
     gap = (lse - q_data).mean()
     loss = td + settings.cql_alpha * gap
-    return loss, {"critic/loss": loss.detach(), "critic/td_loss": td.detach(), "critic/cql_gap": gap.detach(),
-                  "critic/q_data": q_data.mean().detach(), "critic/q_random": q_all[:, :, 1:n + 1].mean().detach(),
-                  "critic/target": y.mean().detach()}
+    return loss, {
+        "critic/loss": loss.detach(),
+        "critic/td_loss": td.detach(),
+        "critic/cql_gap": gap.detach(),
+        "critic/q_data": q_data.mean().detach(),
+        "critic/q_random": q_all[:, :, 1 : n + 1].mean().detach(),
+        "critic/target": y.mean().detach(),
+    }
 
 
-def actor_loss(batch: TrainBatch, nets: CQLNets,
-               generator: torch.Generator | None) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
+def actor_loss(
+    batch: TrainBatch, nets: CQLNets, generator: torch.Generator | None
+) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
     """SAC-style policy improvement of Alg. 1: maximise E[min_e Q(s, a, g) - alpha log pi(a|s, g)].
 
     Returns (loss, log-probs of the sampled actions for the temperature loss, metrics).
@@ -175,8 +210,11 @@ def actor_loss(batch: TrainBatch, nets: CQLNets,
     logp = logp.squeeze(-1)
     alpha = nets.log_alpha.exp().detach()
     loss = (alpha * logp - q).mean()
-    return loss, logp.detach(), {"actor/loss": loss.detach(), "actor/entropy": -logp.mean().detach(),
-                                 "actor/q": q.mean().detach()}
+    return (
+        loss,
+        logp.detach(),
+        {"actor/loss": loss.detach(), "actor/entropy": -logp.mean().detach(), "actor/q": q.mean().detach()},
+    )
 
 
 def temperature_loss(log_alpha: Tensor, logp: Tensor, target_entropy: float) -> tuple[Tensor, dict[str, Tensor]]:
@@ -228,22 +266,34 @@ class CQLTrainer:
         polyak_update(nets.target_critic, nets.critic, s.tau)
         return {**metrics, **a_metrics, **t_metrics}
 
-    def fit(self, batches: Callable[[int], TrainBatch], steps: int, on_metric: MetricSink | None = None,
-            progress: bool = False, desc: str = "policy",
-            after_step: Callable[[int], None] | None = None) -> dict[str, float]:
+    def fit(
+        self,
+        batches: Callable[[int], TrainBatch],
+        steps: int,
+        on_metric: MetricSink | None = None,
+        progress: bool = False,
+        desc: str = "policy",
+        after_step: Callable[[int], None] | None = None,
+    ) -> dict[str, float]:
         """Run ``steps`` updates, batches(step) giving each one's batch; metrics every
         settings.metrics_every steps (and at the end) through on_metric; after_step(step)
         after each update."""
         self.nets.train()
-        last = train_loop(steps, lambda step: self.update(batches(step), step),
-                          self.settings.metrics_every, on_metric, progress, desc, after_step)
+        last = train_loop(
+            steps,
+            lambda step: self.update(batches(step), step),
+            self.settings.metrics_every,
+            on_metric,
+            progress,
+            desc,
+            after_step,
+        )
         self.nets.eval()
         return last
 
 
 def cql_checkpoint(nets: CQLNets) -> dict[str, Any]:
-    return {"spec": asdict(nets.spec),
-            "state_dict": state_dict_cpu(nets)}
+    return {"spec": asdict(nets.spec), "state_dict": state_dict_cpu(nets)}
 
 
 def cql_from_checkpoint(ckpt: dict[str, Any]) -> CQLNets:

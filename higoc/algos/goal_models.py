@@ -91,8 +91,9 @@ class GoalModel(nn.Module):
         return -0.5 * (z.pow(2).sum(-1) + z.shape[-1] * math.log(2 * math.pi))
 
     @torch.inference_mode()
-    def perturb(self, goals: np.ndarray, contexts: np.ndarray, rng: np.random.Generator,
-                scale: float | None = None) -> np.ndarray:
+    def perturb(
+        self, goals: np.ndarray, contexts: np.ndarray, rng: np.random.Generator, scale: float | None = None
+    ) -> np.ndarray:
         """Paper 4.B.2 / Alg. 1: g' = D(E(g | c) + eps, c), eps ~ N(0, sigma_p^2 I), sigma_p =
         ``scale`` (the config's perturb_scale) or the spec's perturb_std.
 
@@ -106,8 +107,9 @@ class GoalModel(nn.Module):
         return self.decode(c, mu + eps).numpy().astype(np.float32)
 
 
-def goal_model_loss(model: GoalModel, contexts_n: Tensor, goals_n: Tensor, kl_weight: float,
-                    generator: torch.Generator | None) -> tuple[Tensor, dict[str, Tensor]]:
+def goal_model_loss(
+    model: GoalModel, contexts_n: Tensor, goals_n: Tensor, kl_weight: float, generator: torch.Generator | None
+) -> tuple[Tensor, dict[str, Tensor]]:
     """Negative ELBO of the CVAE (paper 4.A; Alg. 1 first loop, "the CVAE objective").
 
     L = E_q[ ||g_{i+1} - D(g_i, z)||^2 ] + kl_weight * KL(E(z | g_i, g_{i+1}) || N(0, I)),
@@ -119,21 +121,27 @@ def goal_model_loss(model: GoalModel, contexts_n: Tensor, goals_n: Tensor, kl_we
     recon = (model.decode_n(contexts_n, z) - goals_n).pow(2).sum(-1).mean()
     kl = 0.5 * (mu.pow(2) + logvar.exp() - 1.0 - logvar).sum(-1).mean()
     loss = recon + kl_weight * kl
-    return loss, {"goal_model/loss": loss.detach(), "goal_model/recon": recon.detach(),
-                  "goal_model/kl": kl.detach()}
+    return loss, {"goal_model/loss": loss.detach(), "goal_model/recon": recon.detach(), "goal_model/kl": kl.detach()}
 
 
 def make_goal_model(obs_dim: int, kind: str, settings: GoalModelSettings, normalizer: Normalizer) -> GoalModel:
     if kind not in ("cvae", "vae"):
         raise ValueError(f"goal_model: must be 'cvae' or 'vae', got {kind!r}")
-    spec = GoalModelSpec(obs_dim=obs_dim, latent_dim=settings.latent_dim, hidden_dim=settings.hidden_dim,
-                         conditional=(kind == "cvae"))
+    spec = GoalModelSpec(
+        obs_dim=obs_dim, latent_dim=settings.latent_dim, hidden_dim=settings.hidden_dim, conditional=(kind == "cvae")
+    )
     return GoalModel(spec, normalizer)
 
 
-def fit_goal_model(model: GoalModel, sample_pairs: PairSampler, settings: GoalModelSettings, seed: int,
-                   on_metric: MetricSink | None = None, metrics_every: int = 100,
-                   progress: bool = False) -> dict[str, float]:
+def fit_goal_model(
+    model: GoalModel,
+    sample_pairs: PairSampler,
+    settings: GoalModelSettings,
+    seed: int,
+    on_metric: MetricSink | None = None,
+    metrics_every: int = 100,
+    progress: bool = False,
+) -> dict[str, float]:
     """Alg. 1, first loop: C gradient steps on (s_t, s_{t+N}) pairs; returns the last metrics."""
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)
@@ -157,8 +165,7 @@ def fit_goal_model(model: GoalModel, sample_pairs: PairSampler, settings: GoalMo
 
 
 def goal_model_checkpoint(model: GoalModel) -> dict[str, Any]:
-    return {"kind": "goal_model", "format": 1, "spec": asdict(model.spec),
-            "state_dict": state_dict_cpu(model)}
+    return {"kind": "goal_model", "format": 1, "spec": asdict(model.spec), "state_dict": state_dict_cpu(model)}
 
 
 def goal_model_from_checkpoint(ckpt: dict[str, Any]) -> GoalModel:

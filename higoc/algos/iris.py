@@ -58,8 +58,14 @@ class FutureGoalSampler:
     Reads observations, next_observations, actions and episode_starts of a higoc.data.datasets.Dataset.
     """
 
-    def __init__(self, observations: np.ndarray, next_observations: np.ndarray, actions: np.ndarray,
-                 episode_starts: np.ndarray, max_offset: int) -> None:
+    def __init__(
+        self,
+        observations: np.ndarray,
+        next_observations: np.ndarray,
+        actions: np.ndarray,
+        episode_starts: np.ndarray,
+        max_offset: int,
+    ) -> None:
         self.obs = np.asarray(observations, dtype=np.float32)
         self.next_obs = np.asarray(next_observations, dtype=np.float32)
         self.actions = np.asarray(actions, dtype=np.float32)
@@ -77,10 +83,18 @@ class FutureGoalSampler:
         return self.obs[t], self.actions[t], self.next_obs[j]
 
 
-def fit_gcbc(policy: GCBCPolicy, sample: Callable[[int, np.random.Generator], tuple[np.ndarray, np.ndarray, np.ndarray]],
-             steps: int, batch_size: int, lr: float, seed: int,
-             on_metric: MetricSink | None = None, metrics_every: int = 100,
-             progress: bool = False, after_step: Callable[[int], None] | None = None) -> dict[str, float]:
+def fit_gcbc(
+    policy: GCBCPolicy,
+    sample: Callable[[int, np.random.Generator], tuple[np.ndarray, np.ndarray, np.ndarray]],
+    steps: int,
+    batch_size: int,
+    lr: float,
+    seed: int,
+    on_metric: MetricSink | None = None,
+    metrics_every: int = 100,
+    progress: bool = False,
+    after_step: Callable[[int], None] | None = None,
+) -> dict[str, float]:
     def loss_of(rng: np.random.Generator) -> tuple[Tensor, dict[str, Tensor]]:
         obs, act, goals = sample(batch_size, rng)
         return gcbc_loss(policy, torch.as_tensor(obs), torch.as_tensor(goals), torch.as_tensor(act))

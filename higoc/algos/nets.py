@@ -129,8 +129,7 @@ class EnsembleCritic(nn.Module):
     is scored against n actions (CQL's sampled actions) its part is computed once and broadcast.
     """
 
-    def __init__(self, state_dim: int, act_dim: int, hidden_dim: int, hidden_layers: int,
-                 ensemble: int = 2) -> None:
+    def __init__(self, state_dim: int, act_dim: int, hidden_dim: int, hidden_layers: int, ensemble: int = 2) -> None:
         super().__init__()
         self.ensemble = ensemble
         e, h = ensemble, hidden_dim
@@ -200,9 +199,15 @@ def state_dict_cpu(module: nn.Module) -> dict[str, Tensor]:
 MetricSink = Callable[[str, int, float], None]  # (name, step, value)
 
 
-def train_loop(steps: int, update: Callable[[int], Mapping[str, Tensor | float]],
-               metrics_every: int, on_metric: MetricSink | None, progress: bool,
-               desc: str, after_step: Callable[[int], None] | None = None) -> dict[str, float]:
+def train_loop(
+    steps: int,
+    update: Callable[[int], Mapping[str, Tensor | float]],
+    metrics_every: int,
+    on_metric: MetricSink | None,
+    progress: bool,
+    desc: str,
+    after_step: Callable[[int], None] | None = None,
+) -> dict[str, float]:
     """Run ``update(step)`` for step 1..steps (one optimiser step each). Every
     ``metrics_every`` steps and at the last one, that step's metrics go to ``on_metric``;
     ``after_step(step)`` follows every update (the pipeline's learning-curve evaluations).

@@ -31,9 +31,7 @@ def collect(
     if task not in TASKS:
         raise typer.BadParameter(f"unknown task {task!r}; known tasks: {', '.join(TASKS)}", param_hint="--task")
     if quality not in ("expert", "medium", "random"):
-        raise typer.BadParameter(
-            f"must be expert, medium or random, got {quality!r}", param_hint="--quality"
-        )
+        raise typer.BadParameter(f"must be expert, medium or random, got {quality!r}", param_hint="--quality")
     from higoc.data.datasets import collect_dataset, save_dataset
 
     path = out if out is not None else Path("data") / f"{task}-{quality}-{episodes}-s{seed}.npz"
@@ -46,8 +44,7 @@ def collect(
         f"collision rate {m.behaviour_collision_rate:.3f}, success rate {m.behaviour_success_rate:.3f}"
     )
     typer.echo(
-        f"reference ({m.reference_episodes} episodes): random {m.random_return:.3f}, "
-        f"expert {m.expert_return:.3f}"
+        f"reference ({m.reference_episodes} episodes): random {m.random_return:.3f}, expert {m.expert_return:.3f}"
     )
 
 

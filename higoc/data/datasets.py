@@ -121,16 +121,12 @@ def _validate_arrays(arrays: dict[str, np.ndarray], where: str) -> None:
     T = arrays["observations"].shape[0]
     for name in ("actions", "rewards", "next_observations", "terminals", "timeouts", "collisions"):
         if arrays[name].shape[0] != T:
-            raise DatasetError(
-                f"{where}: {name} has {arrays[name].shape[0]} rows, observations has {T}"
-            )
+            raise DatasetError(f"{where}: {name} has {arrays[name].shape[0]} rows, observations has {T}")
     if arrays["next_observations"].shape[1] != arrays["observations"].shape[1]:
         raise DatasetError(f"{where}: next_observations and observations differ in width")
     starts = arrays["episode_starts"]
     if starts.shape[0] < 2 or starts[0] != 0 or starts[-1] != T or np.any(np.diff(starts) <= 0):
-        raise DatasetError(
-            f"{where}: episode_starts must rise strictly from 0 to the number of transitions ({T})"
-        )
+        raise DatasetError(f"{where}: episode_starts must rise strictly from 0 to the number of transitions ({T})")
     ends = starts[1:] - 1
     done = arrays["terminals"] | arrays["timeouts"]
     if not np.all(done[ends]):
@@ -177,9 +173,7 @@ def load_dataset(path: str | os.PathLike[str]) -> Dataset:
                 raise DatasetError(f"{where}: header does not name format {FORMAT_NAME!r}")
             version = header.get("format_version")
             if version != FORMAT_VERSION:
-                raise DatasetError(
-                    f"{where}: format_version {version!r}, this higoc reads version {FORMAT_VERSION}"
-                )
+                raise DatasetError(f"{where}: format_version {version!r}, this higoc reads version {FORMAT_VERSION}")
             arrays = {}
             for name in _ARRAYS:
                 if name not in npz.files:
@@ -305,13 +299,19 @@ def collect_dataset(
     finally:
         env.close()
     meta = DatasetMeta(
-        task=task, quality=quality, behaviour=_BEHAVIOUR_NAMES[(info.kind, quality)],
-        episodes=episodes, seed=seed, format_version=FORMAT_VERSION,
-        random_return=random_res.mean_return, expert_return=expert_res.mean_return,
+        task=task,
+        quality=quality,
+        behaviour=_BEHAVIOUR_NAMES[(info.kind, quality)],
+        episodes=episodes,
+        seed=seed,
+        format_version=FORMAT_VERSION,
+        random_return=random_res.mean_return,
+        expert_return=expert_res.mean_return,
         behaviour_return=float(np.mean(returns)),
         behaviour_collision_rate=float(np.mean(crashes)),
         behaviour_success_rate=float(np.mean(successes)),
-        reference_episodes=reference_episodes, transitions=len(obs_l),
+        reference_episodes=reference_episodes,
+        transitions=len(obs_l),
         observation=env.observation,
     )
     ds = Dataset(

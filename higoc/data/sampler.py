@@ -213,8 +213,9 @@ class GoalSampler:
             u[later] = lo + np.floor(rng.random(lo.shape[0]) * (hi - lo + 1)).astype(np.int64)
         return u
 
-    def _perturbed(self, goals: np.ndarray, u: np.ndarray, start: np.ndarray,
-                   rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    def _perturbed(
+        self, goals: np.ndarray, u: np.ndarray, start: np.ndarray, rng: np.random.Generator
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Step 4: with probability eta per sample, g <- perturb(g, s_{u+1-N}, rng) (paper 4.B.2).
         -> (goals (B, obs_dim), perturbed (B,) bool)"""
         n = len(goals)

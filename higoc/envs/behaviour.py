@@ -141,8 +141,12 @@ class ShadowIDMAgent(_Noisy):
 
         ego = self.task.env.vehicle
         shadow = IDMVehicle(
-            self.task.env.road, ego.position.copy(), heading=ego.heading, speed=ego.speed,
-            target_speed=self.target_speed, enable_lane_change=False,
+            self.task.env.road,
+            ego.position.copy(),
+            heading=ego.heading,
+            speed=ego.speed,
+            target_speed=self.target_speed,
+            enable_lane_change=False,
         )
         shadow.plan_route_to(self.destination)
         self.shadow = shadow
@@ -208,7 +212,6 @@ class ShadowIDMAgent(_Noisy):
                 return True
         return False
 
-
     def _predict(self, v: object) -> tuple[np.ndarray, np.ndarray]:
         """Positions (len(times), 2) and headings (len(times),) of ``v`` at self.times: along
         its route, else straight on at constant velocity."""
@@ -243,12 +246,7 @@ class MazeWaypointAgent(_Noisy):
         self.kp = kp
         self.kd = kd
         self.detour_prob = detour_prob
-        self.free = [
-            (i, j)
-            for i, row in enumerate(task.maze_map)
-            for j, c in enumerate(row)
-            if c == 0
-        ]
+        self.free = [(i, j) for i, row in enumerate(task.maze_map) for j, c in enumerate(row) if c == 0]
         self.targets: list[tuple[int, int] | None] = [None]
 
     def reset(self, obs: np.ndarray) -> None:
@@ -292,12 +290,8 @@ def make_behaviour(task: Task, quality: str, seed: int) -> ShadowIDMAgent | Maze
         if task.info.name == "intersection":
             # careless there means lucky as often as not (the expert loses time waiting for
             # gaps): the medium driver hesitates instead (brakes on a quarter of its steps)
-            return ShadowIDMAgent(
-                task, rng, horizon_s=horizon, noise_std=0.3, epsilon=0.1, brake_prob=0.25
-            )
-        return ShadowIDMAgent(
-            task, rng, horizon_s=1.0, safe_distance=5.0, noise_std=0.3, epsilon=0.1
-        )
+            return ShadowIDMAgent(task, rng, horizon_s=horizon, noise_std=0.3, epsilon=0.1, brake_prob=0.25)
+        return ShadowIDMAgent(task, rng, horizon_s=1.0, safe_distance=5.0, noise_std=0.3, epsilon=0.1)
     if isinstance(task, MazeTask):
         if quality == "expert":
             return MazeWaypointAgent(task, rng)
@@ -318,8 +312,11 @@ def measure(names: list[str], episodes: int, seed: int = 0) -> dict[str, dict[st
             for q in QUALITIES:
                 res = evaluate(make_behaviour(task, q, seed), task, episodes, seed, 0.0, 1.0)
                 table[name][q] = (res.mean_return, res.collision_rate, res.success_rate)
-                print(f"{name:18s} {q:7s} return {res.mean_return:9.2f}  collision {res.collision_rate:.2f}  "
-                      f"success {res.success_rate:.2f}  ({res.wall_time_s:.0f} s)", flush=True)
+                print(
+                    f"{name:18s} {q:7s} return {res.mean_return:9.2f}  collision {res.collision_rate:.2f}  "
+                    f"success {res.success_rate:.2f}  ({res.wall_time_s:.0f} s)",
+                    flush=True,
+                )
         finally:
             task.close()
     return table

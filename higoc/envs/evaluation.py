@@ -59,8 +59,7 @@ def normalized_score(ret: float, random_return: float, expert_return: float) -> 
     span = float(expert_return) - float(random_return)
     if abs(span) < 1e-12:
         raise ValueError(
-            f"expert_return: must differ from random_return for a normalized score "
-            f"(both {float(expert_return)})"
+            f"expert_return: must differ from random_return for a normalized score (both {float(expert_return)})"
         )
     return 100.0 * (float(ret) - float(random_return)) / span
 
@@ -133,8 +132,15 @@ def evaluate(
     except ValueError:
         ns = float("nan")
     return EvalResult(
-        returns=returns, crashes=crashes, successes=successes, mean_return=mean_return,
-        normalized_score=ns, collision_rate=float(np.mean(crashes)),
-        success_rate=float(np.mean(successes)), episodes=episodes, env_steps=steps,
-        wall_time_s=time.perf_counter() - start, lengths=lengths,
+        returns=returns,
+        crashes=crashes,
+        successes=successes,
+        mean_return=mean_return,
+        normalized_score=ns,
+        collision_rate=float(np.mean(crashes)),
+        success_rate=float(np.mean(successes)),
+        episodes=episodes,
+        env_steps=steps,
+        wall_time_s=time.perf_counter() - start,
+        lengths=lengths,
     )

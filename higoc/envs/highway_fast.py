@@ -117,9 +117,14 @@ def classes() -> dict[str, type]:
             direction = v.direction
             velocity = v.speed * direction
             values = {
-                "presence": 1.0, "x": v.position[0], "y": v.position[1],
-                "vx": velocity[0], "vy": velocity[1],
-                "cos_h": direction[0], "sin_h": direction[1], "heading": v.heading,
+                "presence": 1.0,
+                "x": v.position[0],
+                "y": v.position[1],
+                "vx": velocity[0],
+                "vy": velocity[1],
+                "cos_h": direction[0],
+                "sin_h": direction[1],
+                "heading": v.heading,
             }
             return [values[f] for f in self.features]
 
@@ -158,8 +163,12 @@ def classes() -> dict[str, type]:
             if self.road is not None and self.road.record_history:
                 return None
             return (
-                self.position.tobytes(), float(self.heading), float(self.speed), self.prediction_type,
-                float(self.action["steering"]), bool(self.crashed),
+                self.position.tobytes(),
+                float(self.heading),
+                float(self.speed),
+                self.prediction_type,
+                float(self.action["steering"]),
+                bool(self.crashed),
                 None if self.impact is None else np.asarray(self.impact).tobytes(),
                 np.asarray(times).tobytes(),
             )
@@ -172,7 +181,9 @@ def classes() -> dict[str, type]:
             return EgoVehicle if not self.dynamical else super().vehicle_class
 
     _CLASSES.update(
-        ArrayKinematics=ArrayKinematics, LightCopyVehicle=LightCopyVehicle, EgoVehicle=EgoVehicle,
+        ArrayKinematics=ArrayKinematics,
+        LightCopyVehicle=LightCopyVehicle,
+        EgoVehicle=EgoVehicle,
         EgoContinuousAction=EgoContinuousAction,
     )
     return _CLASSES
@@ -208,8 +219,11 @@ def memoised_prediction(base: type) -> type:
     class Memoised(MemoisedPrediction, base):
         def _prediction_key(self, times: np.ndarray) -> tuple[Any, ...]:
             return (
-                self.position.tobytes(), float(self.speed), self.lane_index,
-                tuple(self.route or ()), np.asarray(times).tobytes(),
+                self.position.tobytes(),
+                float(self.speed),
+                self.lane_index,
+                tuple(self.route or ()),
+                np.asarray(times).tobytes(),
             )
 
     Memoised.__name__ = Memoised.__qualname__ = f"{base.__name__}Memo"

@@ -135,19 +135,32 @@ MAZES: dict[str, MazeSpec] = {
 
 _INFOS: dict[str, TaskInfo] = {
     "roundabout": TaskInfo(
-        name="roundabout", kind="driving", obs_dim=_ROUNDABOUT_VEHICLES * _N_FEAT, act_dim=2,
-        step_period_s=1.0 / _POLICY_HZ, max_episode_steps=11 * _POLICY_HZ,
+        name="roundabout",
+        kind="driving",
+        obs_dim=_ROUNDABOUT_VEHICLES * _N_FEAT,
+        act_dim=2,
+        step_period_s=1.0 / _POLICY_HZ,
+        max_episode_steps=11 * _POLICY_HZ,
         distance_weights=_driving_weights(_ROUNDABOUT_VEHICLES, 15.0),
     ),
     "intersection": TaskInfo(
-        name="intersection", kind="driving", obs_dim=_INTERSECTION_VEHICLES * _N_FEAT,
-        act_dim=2, step_period_s=1.0 / _POLICY_HZ, max_episode_steps=20 * _POLICY_HZ,
+        name="intersection",
+        kind="driving",
+        obs_dim=_INTERSECTION_VEHICLES * _N_FEAT,
+        act_dim=2,
+        step_period_s=1.0 / _POLICY_HZ,
+        max_episode_steps=20 * _POLICY_HZ,
         distance_weights=_driving_weights(_INTERSECTION_VEHICLES, 20.0),
     ),
     **{
         name: TaskInfo(
-            name=name, kind="maze", obs_dim=6, act_dim=2, step_period_s=0.01,
-            max_episode_steps=spec.max_episode_steps, distance_weights=_maze_weights(),
+            name=name,
+            kind="maze",
+            obs_dim=6,
+            act_dim=2,
+            step_period_s=0.01,
+            max_episode_steps=spec.max_episode_steps,
+            distance_weights=_maze_weights(),
         )
         for name, spec in MAZES.items()
     },
@@ -205,9 +218,7 @@ class Task:
             a = a.astype(np.float64)
         if a.shape != (self.info.act_dim,):
             if a.size != self.info.act_dim:
-                raise TaskError(
-                    f"action: expected shape ({self.info.act_dim},), got {np.shape(action)}"
-                )
+                raise TaskError(f"action: expected shape ({self.info.act_dim},), got {np.shape(action)}")
             a = a.reshape(-1)
         # plain-float checks: numpy's isfinite/clip cost more than a maze step's physics
         values = a.tolist()
@@ -229,6 +240,7 @@ class Task:
 
 # ------------------------------------------------------------------------------------------
 # driving
+
 
 def _highway_classes() -> dict[str, type]:
     """Subclasses of highway-env's scenes, built on first use so importing higoc.envs.tasks stays
@@ -337,9 +349,13 @@ def _driving_config(name: str, observation: str) -> dict[str, Any]:
         return {
             "higoc_observation": observation,
             "observation": {
-                "type": "Kinematics", "vehicles_count": _ROUNDABOUT_VEHICLES,
-                "features": list(_DRIVING_FEATURES), "absolute": False, "normalize": True,
-                "clip": True, "order": "sorted",
+                "type": "Kinematics",
+                "vehicles_count": _ROUNDABOUT_VEHICLES,
+                "features": list(_DRIVING_FEATURES),
+                "absolute": False,
+                "normalize": True,
+                "clip": True,
+                "order": "sorted",
                 "features_range": {"x": [-100, 100], "y": [-100, 100], "vx": [-15, 15], "vy": [-15, 15]},
             },
             "action": continuous,
@@ -350,9 +366,13 @@ def _driving_config(name: str, observation: str) -> dict[str, Any]:
         }
     return {
         "observation": {
-            "type": "Kinematics", "vehicles_count": _INTERSECTION_VEHICLES,
-            "features": list(_DRIVING_FEATURES), "absolute": False, "normalize": True,
-            "clip": True, "order": "sorted",
+            "type": "Kinematics",
+            "vehicles_count": _INTERSECTION_VEHICLES,
+            "features": list(_DRIVING_FEATURES),
+            "absolute": False,
+            "normalize": True,
+            "clip": True,
+            "order": "sorted",
             "features_range": {"x": [-100, 100], "y": [-100, 100], "vx": [-20, 20], "vy": [-20, 20]},
         },
         "action": continuous,
@@ -363,7 +383,8 @@ def _driving_config(name: str, observation: str) -> dict[str, Any]:
         "initial_vehicle_count": 10,
         "spawn_probability": 0.3,
         "normalize_reward": True,
-        "other_vehicles_type": "higoc.envs.tasks._IntersectionIDMMemoPath" if observation == "numpy"
+        "other_vehicles_type": "higoc.envs.tasks._IntersectionIDMMemoPath"
+        if observation == "numpy"
         else "higoc.envs.tasks._IntersectionIDMPath",
         "higoc_observation": observation,
     }
@@ -421,8 +442,11 @@ class DrivingTask(Task):
         terminated = bool(terminated) or crashed
         truncated = bool(truncated) or self._t >= self.info.max_episode_steps
         return Step(
-            obs=self._flat(obs), reward=float(reward), terminated=terminated,
-            truncated=truncated and not terminated, crashed=crashed,
+            obs=self._flat(obs),
+            reward=float(reward),
+            terminated=terminated,
+            truncated=truncated and not terminated,
+            crashed=crashed,
             success=self._success(),
         )
 
@@ -479,12 +503,8 @@ class MazeTask(Task):
         # more than the physics step here
         self.env = gym.make(self.spec.env_id, continuing_task=False, reset_target=False).unwrapped
         self.maze = self.env.maze
-        self.maze_map: list[list[int]] = [
-            [1 if c == 1 else 0 for c in row] for row in self.maze.maze_map
-        ]
-        self._options = {
-            "reset_cell": np.array(self.spec.start_cell), "goal_cell": np.array(self.spec.goal_cell)
-        }
+        self.maze_map: list[list[int]] = [[1 if c == 1 else 0 for c in row] for row in self.maze.maze_map]
+        self._options = {"reset_cell": np.array(self.spec.start_cell), "goal_cell": np.array(self.spec.goal_cell)}
 
     def reset(self, seed: int) -> np.ndarray:
         obs, _ = self.env.reset(seed=int(seed), options=dict(self._options))
@@ -500,8 +520,12 @@ class MazeTask(Task):
         reward = 0.0 if success else -1.0
         truncated = (not terminated) and self._t >= self.info.max_episode_steps
         return Step(
-            obs=self._flat(obs), reward=float(reward), terminated=terminated,
-            truncated=truncated, crashed=False, success=success,
+            obs=self._flat(obs),
+            reward=float(reward),
+            terminated=terminated,
+            truncated=truncated,
+            crashed=False,
+            success=success,
         )
 
     @staticmethod

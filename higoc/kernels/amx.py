@@ -29,15 +29,42 @@ class _Call(ctypes.Structure):
     """critic_call of higoc/kernels/amx.c."""
 
     _fields_ = [(name, _I) for name in ("R", "n", "B", "da", "H", "L", "E", "threads")] + [
-        (name, _P) for name in ("S", "acts", "w_action", "w", "b", "w_out", "b_out", "packed", "q", "gq", "dS",
-                                "dw_action", "dw", "db", "dw_out")]
+        (name, _P)
+        for name in (
+            "S",
+            "acts",
+            "w_action",
+            "w",
+            "b",
+            "w_out",
+            "b_out",
+            "packed",
+            "q",
+            "gq",
+            "dS",
+            "dw_action",
+            "dw",
+            "db",
+            "dw_out",
+        )
+    ]
 
 
 class _MLPCall(ctypes.Structure):
     """mlp_call of higoc/kernels/amx.c."""
 
-    _fields_ = [("rows", _I), ("L", _I), ("x", _P), ("x_stride", _I), ("dims", _P), ("w", _P), ("b", _P),
-                ("relu", _P), ("out", _P), ("out_stride", _I)]
+    _fields_ = [
+        ("rows", _I),
+        ("L", _I),
+        ("x", _P),
+        ("x_stride", _I),
+        ("dims", _P),
+        ("w", _P),
+        ("b", _P),
+        ("relu", _P),
+        ("out", _P),
+        ("out_stride", _I),
+    ]
 
 
 _lib: ctypes.CDLL | None = None
@@ -103,10 +130,24 @@ def _call(S: Tensor, acts: Tensor, params: tuple[Tensor, ...] | list[Tensor], pa
     e, b, h = S.shape
     rows = acts.shape[0]
     w_ptrs, b_ptrs = _ptrs(list(hidden[0::2])), _ptrs(list(hidden[1::2]))
-    call = _Call(R=rows, n=rows // b, B=b, da=w_action.shape[1], H=h, L=len(hidden) // 2 + 1, E=e,
-                 threads=torch.get_num_threads(), S=_ptr(S), acts=_ptr(acts), w_action=_ptr(w_action),
-                 w=ctypes.addressof(w_ptrs), b=ctypes.addressof(b_ptrs), w_out=_ptr(w_out), b_out=_ptr(b_out),
-                 packed=_ptr(packed))
+    call = _Call(
+        R=rows,
+        n=rows // b,
+        B=b,
+        da=w_action.shape[1],
+        H=h,
+        L=len(hidden) // 2 + 1,
+        E=e,
+        threads=torch.get_num_threads(),
+        S=_ptr(S),
+        acts=_ptr(acts),
+        w_action=_ptr(w_action),
+        w=ctypes.addressof(w_ptrs),
+        b=ctypes.addressof(b_ptrs),
+        w_out=_ptr(w_out),
+        b_out=_ptr(b_out),
+        packed=_ptr(packed),
+    )
     return call, (w_ptrs, b_ptrs)
 
 
@@ -122,8 +163,9 @@ class AmxManyActions(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx: Any, S: Tensor, actions: Tensor, w_action: Tensor, w_out: Tensor, b_out: Tensor,
-                *hidden: Tensor) -> Tensor:
+    def forward(
+        ctx: Any, S: Tensor, actions: Tensor, w_action: Tensor, w_out: Tensor, b_out: Tensor, *hidden: Tensor
+    ) -> Tensor:
         lib = _library()
         assert lib is not None, "AmxManyActions used where amx is not available"
         e, b, h = S.shape
@@ -220,9 +262,18 @@ class PackedMLP:
             raise ValueError(f"x: (rows, {self.dims[0]}) bf16 with contiguous rows, got {tuple(x.shape)} {x.dtype}")
         if out.dtype != torch.float32 or out.shape != (x.shape[0], self.dims[-1]) or out.stride(1) != 1:
             raise ValueError(f"out: ({x.shape[0]}, {self.dims[-1]}) fp32 with contiguous rows, got {tuple(out.shape)}")
-        call = _MLPCall(rows=x.shape[0], L=len(self.weights), x=_ptr(x), x_stride=x.stride(0),
-                        dims=ctypes.addressof(self._dims), w=ctypes.addressof(self._w), b=ctypes.addressof(self._b),
-                        relu=ctypes.addressof(self._relu), out=_ptr(out), out_stride=out.stride(0))
+        call = _MLPCall(
+            rows=x.shape[0],
+            L=len(self.weights),
+            x=_ptr(x),
+            x_stride=x.stride(0),
+            dims=ctypes.addressof(self._dims),
+            w=ctypes.addressof(self._w),
+            b=ctypes.addressof(self._b),
+            relu=ctypes.addressof(self._relu),
+            out=_ptr(out),
+            out_stride=out.stride(0),
+        )
         return MLPCall(self, call, (x, out))
 
 

@@ -64,7 +64,8 @@ _NO_SCALARS: list[float] = []
 def _linear(x: Tensor, w: Tensor, b: Tensor, relu: bool) -> Tensor:
     """relu(x W^T + b) (or without relu), inference only; the fastest kernel for the shape."""
     if _LINEAR_POINTWISE is not None and (
-            x.dtype == torch.bfloat16 or (x.shape[0] >= _FP32_FUSED_MIN_ROWS and x.is_contiguous())):
+        x.dtype == torch.bfloat16 or (x.shape[0] >= _FP32_FUSED_MIN_ROWS and x.is_contiguous())
+    ):
         return _LINEAR_POINTWISE(x, w, b, _POST[relu], _NO_SCALARS, "")
     y = nn.functional.linear(x, w, b)
     return torch.relu_(y) if relu else y
@@ -125,11 +126,12 @@ def _params_key(modules: tuple[nn.Module, ...]) -> tuple[object, ...]:
     return tuple((t.data_ptr(), t._version) for m in modules for t in (*m.parameters(), *m.buffers()))
 
 
-def _first_layer_fold(w_in_out: Tensor, bias: Tensor, obs_dim: int, scale: Tensor, shift: Tensor,
-                      k_over_n: Tensor) -> tuple[Tensor, Tensor]:
+def _first_layer_fold(
+    w_in_out: Tensor, bias: Tensor, obs_dim: int, scale: Tensor, shift: Tensor, k_over_n: Tensor
+) -> tuple[Tensor, Tensor]:
     """A layer on [x_p, g_p - x_p, k/N] (in, out) -> the same layer on [x, g] (2 obs, out) and its
     bias, with x_p = scale * x + shift (the goal model's normalisation mapped to the policy's)."""
-    w_x, w_d, w_k = w_in_out[:obs_dim], w_in_out[obs_dim:2 * obs_dim], w_in_out[2 * obs_dim]
+    w_x, w_d, w_k = w_in_out[:obs_dim], w_in_out[obs_dim : 2 * obs_dim], w_in_out[2 * obs_dim]
     folded = torch.cat([scale.unsqueeze(1) * (w_x - w_d), scale.unsqueeze(1) * w_d], 0)  # (2 obs, out)
     return folded, bias + k_over_n * w_k + shift @ w_x
 
@@ -184,8 +186,12 @@ class FusedObjective:
         """The folded weights for the current parameters (checking them costs ~50 us: once per
         plan, not per CEM iteration, is enough while nothing trains)."""
         nets, gm = self.value.nets, self.goal_model
-        key = (dtype, population, horizon,
-               *_params_key((gm.decoder, gm.normalizer, nets.actor, nets.critic, nets.normalizer)))
+        key = (
+            dtype,
+            population,
+            horizon,
+            *_params_key((gm.decoder, gm.normalizer, nets.actor, nets.critic, nets.normalizer)),
+        )
         if self._cache is not None and self._cache[0] == key:
             return self._cache[1]
         with torch.no_grad(), torch.autocast("cpu", enabled=False):
@@ -212,8 +218,14 @@ class FusedObjective:
             lo, hi = (0, len(blocks)) if whole_rows else (used[0], used[-1] + 1)
             out = next(blk for blk in blocks if blk is not None).shape[0]
             widths = self._columns()
-            w = torch.cat([blk if blk is not None else torch.zeros(out, widths[j])
-                           for j, blk in enumerate(blocks) if lo <= j < hi], 1)
+            w = torch.cat(
+                [
+                    blk if blk is not None else torch.zeros(out, widths[j])
+                    for j, blk in enumerate(blocks)
+                    if lo <= j < hi
+                ],
+                1,
+            )
             return w, slice(sum(widths[:lo]), sum(widths[:hi]))
 
         def cast(layers: list[tuple[Tensor, Tensor, bool]], rows: int) -> list[Layer]:
@@ -227,15 +239,15 @@ class FusedObjective:
 
         dec = mlp_layers(gm.decoder)
         w1 = dec[0][0].detach()  # (hidden, [obs +] zd) on [g_{i-1},] z
-        w1, decoder_cols = on_buffer([None, None, w1[:, :d], w1[:, d:]] if gm.spec.conditional
-                                     else [None, None, None, w1])
+        w1, decoder_cols = on_buffer(
+            [None, None, w1[:, :d], w1[:, d:]] if gm.spec.conditional else [None, None, None, w1]
+        )
         dec_rows = population if gm.spec.conditional else population * horizon
         decoder = cast([(w1, dec[0][1], dec[0][2]), *dec[1:]], dec_rows)
         # the CVAE's chain is H sequential steps at P rows, where oneDNN's cost per call dominates:
         # one higoc/kernels/amx.c call a step instead of one oneDNN call a layer
         use_amx = dtype == torch.bfloat16 and amx.mlp_available()
-        decoder_amx = (amx.PackedMLP([(w1, dec[0][1], dec[0][2]), *dec[1:]])
-                       if use_amx and gm.spec.conditional else None)
+        decoder_amx = amx.PackedMLP([(w1, dec[0][1], dec[0][2]), *dec[1:]]) if use_amx and gm.spec.conditional else None
 
         rows = population * horizon
         act = mlp_layers(nets.actor.trunk)
@@ -257,9 +269,16 @@ class FusedObjective:
         values_amx = None
         if use_amx:
             values_amx = (amx.PackedMLP(actor_fp32), [amx.PackedMLP(layers) for layers in critics_fp32])
-        return _Folded(decoder=decoder, decoder_cols=decoder_cols, decoder_amx=decoder_amx, actor=actor,
-                       actor_cols=actor_cols, values_amx=values_amx,
-                       critics=critics, critic_cols=critic_cols)
+        return _Folded(
+            decoder=decoder,
+            decoder_cols=decoder_cols,
+            decoder_amx=decoder_amx,
+            actor=actor,
+            actor_cols=actor_cols,
+            values_amx=values_amx,
+            critics=critics,
+            critic_cols=critic_cols,
+        )
 
     # -- the objective ----------------------------------------------------------------------
 
@@ -285,14 +304,26 @@ class FusedObjective:
         values_calls = None
         if weights.values_amx is not None:
             actor_amx, critics_amx = weights.values_amx
-            values_calls = (actor_amx.bind(actor_in, torch.empty((h * p, a_dim))),
-                            [m.bind(critic_in, torch.empty((h * p, 1))) for m in critics_amx])
-        return Scratch(buf=buf, goals=goals, goal_steps=list(goals.unbind(0)), latents=buf[:h, :, -zd:],
-                       goal_cols=list(buf[:, :, goal].unbind(0)), all_goal_cols=buf[1:, :, goal],
-                       starts=buf[1:, :, prev], starts_src=buf[:-1, :, goal], decoder_in=decoder_in,
-                       decoder_calls=decoder_calls,
-                       actor_in=actor_in, actions=rows[:, :a_dim], critic_in=critic_in,
-                       values_calls=values_calls)
+            values_calls = (
+                actor_amx.bind(actor_in, torch.empty((h * p, a_dim))),
+                [m.bind(critic_in, torch.empty((h * p, 1))) for m in critics_amx],
+            )
+        return Scratch(
+            buf=buf,
+            goals=goals,
+            goal_steps=list(goals.unbind(0)),
+            latents=buf[:h, :, -zd:],
+            goal_cols=list(buf[:, :, goal].unbind(0)),
+            all_goal_cols=buf[1:, :, goal],
+            starts=buf[1:, :, prev],
+            starts_src=buf[:-1, :, goal],
+            decoder_in=decoder_in,
+            decoder_calls=decoder_calls,
+            actor_in=actor_in,
+            actions=rows[:, :a_dim],
+            critic_in=critic_in,
+            values_calls=values_calls,
+        )
 
     def _decode(self, fw: _Folded, sc: Scratch, s0_n: Tensor) -> None:
         """g_0..g_H of decode_chain into sc.goals (fp32) and buf's goal columns."""
@@ -349,8 +380,14 @@ class FusedObjective:
         assert q is not None
         return q.float().view(sc.latents.shape[:2])  # (H, P)
 
-    def evaluate(self, s0_n: Tensor, z: Tensor, dtype: torch.dtype, weights: _Folded | None = None,
-                 scratch: Scratch | None = None) -> tuple[Tensor, dict[str, Tensor], Tensor]:
+    def evaluate(
+        self,
+        s0_n: Tensor,
+        z: Tensor,
+        dtype: torch.dtype,
+        weights: _Folded | None = None,
+        scratch: Scratch | None = None,
+    ) -> tuple[Tensor, dict[str, Tensor], Tensor]:
         """The reference objective's (totals (P,), named terms) and the goals g_0..g_H
         (H + 1, P, obs) fp32, for z (P, H, zd) from s0_n (obs,). ``weights`` from
         ``self.weights(dtype, P, H)`` of the current parameters and ``scratch`` from
@@ -364,8 +401,11 @@ class FusedObjective:
             v = self._values(fw, sc)  # (H, P)
         # lambda * sum_i log N(z_i; 0, I) = -lambda/2 (|z|^2 + H zd log 2 pi), in one rsub
         z_flat = z.reshape(p, h * zd)
-        prior = torch.rsub(torch.linalg.vecdot(z_flat, z_flat), -0.5 * self.prior_weight * h * zd * math.log(2 * math.pi),
-                           alpha=0.5 * self.prior_weight)
+        prior = torch.rsub(
+            torch.linalg.vecdot(z_flat, z_flat),
+            -0.5 * self.prior_weight * h * zd * math.log(2 * math.pi),
+            alpha=0.5 * self.prior_weight,
+        )
         terms = {"first_segment_value": v[0], "later_segment_values": v[1:].sum(0), "latent_prior": prior}
         total = terms["first_segment_value"] + terms["later_segment_values"] + terms["latent_prior"]
         return total, terms, sc.goals
@@ -391,8 +431,9 @@ class FusedObjective:
         def keep(i: int) -> None:
             best[:] = [batch_goals[0][1:, i].clone()]  # (H, obs); the scratch is reused by the next batch
 
-        res = cem_maximize(score, mean, std, planner.population, planner.elites, planner.iterations,
-                           planner.generator, on_best=keep)
+        res = cem_maximize(
+            score, mean, std, planner.population, planner.elites, planner.iterations, planner.generator, on_best=keep
+        )
         if not best:  # no finite score: res.latents is the sampling mean, decode it as the reference does
             _, _, goals = self.evaluate(s0_n, res.latents.unsqueeze(0), dtype)
             return res, goals[1:, 0]

@@ -24,8 +24,23 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 # no -Werror here: a newer compiler's new warning must not turn a kernel off (the tests build
 # with it, tests/algos/test_amx.py)
-FLAGS = ["-O3", "-std=c11", "-fPIC", "-shared", "-Wall", "-Wextra", "-mfma", "-mavx512f", "-mavx512bw",
-         "-mavx512vl", "-mavx512dq", "-mavx512bf16", "-mamx-tile", "-mamx-bf16", "-fopenmp"]
+FLAGS = [
+    "-O3",
+    "-std=c11",
+    "-fPIC",
+    "-shared",
+    "-Wall",
+    "-Wextra",
+    "-mfma",
+    "-mavx512f",
+    "-mavx512bw",
+    "-mavx512vl",
+    "-mavx512dq",
+    "-mavx512bf16",
+    "-mamx-tile",
+    "-mamx-bf16",
+    "-fopenmp",
+]
 _CPU_FLAGS = {"amx": ("avx512f", "avx512bw", "avx512vl", "avx512_bf16", "amx_tile", "amx_bf16")}
 
 _loaded: dict[str, ctypes.CDLL | None] = {}

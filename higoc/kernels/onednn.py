@@ -42,8 +42,9 @@ def compute_dtype_now(x: Tensor) -> torch.dtype:
     return x.dtype
 
 
-def inference_weights(owner: nn.Module, dtype: torch.dtype,
-                      build: Callable[[], list[tuple[Tensor, Tensor, bool]]]) -> list[tuple[Tensor, Tensor, bool]]:
+def inference_weights(
+    owner: nn.Module, dtype: torch.dtype, build: Callable[[], list[tuple[Tensor, Tensor, bool]]]
+) -> list[tuple[Tensor, Tensor, bool]]:
     """``build()``'s (weight, bias, relu) layers cast to ``dtype``, kept on ``owner`` until a
     parameter of ``owner`` changes.
 
@@ -60,8 +61,9 @@ def inference_weights(owner: nn.Module, dtype: torch.dtype,
         cached: list[tuple[Tensor, Tensor, bool]] = hit[2]
         return cached
     with torch.no_grad():
-        layers = [(w.detach().to(dtype).contiguous(), b.detach().to(dtype).contiguous(), relu)
-                  for w, b, relu in build()]
+        layers = [
+            (w.detach().to(dtype).contiguous(), b.detach().to(dtype).contiguous(), relu) for w, b, relu in build()
+        ]
     owner.__dict__["_inference_cache"] = (versions, dtype, layers)
     return layers
 
@@ -104,8 +106,17 @@ class EnsembleManyActions(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx: Any, xa1: Tensor, ds: int, w_state: Tensor, w_action: Tensor, b0: Tensor, w_out: Tensor,
-                b_out: Tensor, *hidden: Tensor) -> Tensor:
+    def forward(
+        ctx: Any,
+        xa1: Tensor,
+        ds: int,
+        w_state: Tensor,
+        w_action: Tensor,
+        b0: Tensor,
+        w_out: Tensor,
+        b_out: Tensor,
+        *hidden: Tensor,
+    ) -> Tensor:
         dtype = xa1.dtype
         depth = len(hidden) // 2
 
@@ -178,7 +189,6 @@ class FastMLP(MLP):
         return h
 
 
-
 class FastEnsembleCritic(EnsembleCritic):
     """EnsembleCritic with the fast paths: the reference forward wherever they do not apply."""
 
@@ -188,8 +198,7 @@ class FastEnsembleCritic(EnsembleCritic):
         without autograd through cached inference weights, anything else the reference."""
         if actions.shape[1] == 1:
             return self._forward_one(x, actions[:, 0])
-        if (torch.is_grad_enabled() and x.device.type == "cpu" and not x.requires_grad
-                and not actions.requires_grad):
+        if torch.is_grad_enabled() and x.device.type == "cpu" and not x.requires_grad and not actions.requires_grad:
             return self._forward_many_by_hand(x, actions)
         return self._forward_many_batched(x, actions)
 
@@ -214,14 +223,23 @@ class FastEnsembleCritic(EnsembleCritic):
         if self.runs_amx(dtype, actions.shape[-1]):
             with torch.autocast("cpu", enabled=False):
                 s = torch.baddbmm(self.b0, x.float().unsqueeze(0).expand(self.ensemble, *x.shape), self.w_state)
-                q = amx.AmxManyActions.apply(s, actions.reshape(b * n, -1), self.w_action, self.w_out, self.b_out,
-                                             *hidden)
+                q = amx.AmxManyActions.apply(
+                    s, actions.reshape(b * n, -1), self.w_action, self.w_out, self.b_out, *hidden
+                )
             return q.view(self.ensemble, b, n)
         with torch.autocast("cpu", enabled=False):
             ones = torch.ones((b, n, 1), dtype=dtype)
             xa1 = torch.cat([x.unsqueeze(1).expand(b, n, x.shape[-1]).to(dtype), actions.to(dtype), ones], dim=-1)
-            q = EnsembleManyActions.apply(xa1.reshape(b * n, -1), x.shape[-1], self.w_state, self.w_action,
-                                          self.b0, self.w_out, self.b_out, *hidden)  # (E, B*n)
+            q = EnsembleManyActions.apply(
+                xa1.reshape(b * n, -1),
+                x.shape[-1],
+                self.w_state,
+                self.w_action,
+                self.b0,
+                self.w_out,
+                self.b_out,
+                *hidden,
+            )  # (E, B*n)
         return q.view(self.ensemble, b, n)
 
     def _infer_one(self, x: Tensor, action: Tensor) -> Tensor:
@@ -234,7 +252,7 @@ class FastEnsembleCritic(EnsembleCritic):
         out = []
         for m in range(self.ensemble):
             h = xa
-            for w, b, relu in layers[m * depth:(m + 1) * depth]:
+            for w, b, relu in layers[m * depth : (m + 1) * depth]:
                 h = linear_act(h, w, b, relu)
             out.append(h)  # (B, 1)
         return torch.stack(out).float()  # (E, B, 1)

@@ -19,6 +19,18 @@ from higoc.pipeline.stages import (
 )
 
 __all__ = [
-    "ArtifactError", "Diverged", "LoadedPolicy", "MetricSink", "build_dataset", "build_goal_model", "build_policy",
-    "check_artifact", "critic_path", "load_agent", "load_goal_model", "load_policy", "run_evaluation", "run_local",
+    "ArtifactError",
+    "Diverged",
+    "LoadedPolicy",
+    "MetricSink",
+    "build_dataset",
+    "build_goal_model",
+    "build_policy",
+    "check_artifact",
+    "critic_path",
+    "load_agent",
+    "load_goal_model",
+    "load_policy",
+    "run_evaluation",
+    "run_local",
 ]

@@ -29,8 +29,9 @@ from higoc.planning.planner import SubgoalPlanner
 
 
 def _goal_batch(b: GoalBatch) -> TrainBatch:
-    return TrainBatch.from_numpy(b.observations, b.actions, b.next_observations, b.rewards, b.dones,
-                                 b.goals, b.steps_left)
+    return TrainBatch.from_numpy(
+        b.observations, b.actions, b.next_observations, b.rewards, b.dones, b.goals, b.steps_left
+    )
 
 
 def _flat_batch(b: TransitionBatch) -> TrainBatch:
@@ -38,11 +39,14 @@ def _flat_batch(b: TransitionBatch) -> TrainBatch:
 
 
 def _cql_entries(inputs: PolicyInputs, nets: CQLNets) -> dict[str, Any]:
-    return {"cql": cql_checkpoint(nets),
-            "critic_path": critic_path(inputs.settings.compute_dtype, nets.critic, inputs.act_dim)}
+    return {
+        "cql": cql_checkpoint(nets),
+        "critic_path": critic_path(inputs.settings.compute_dtype, nets.critic, inputs.act_dim),
+    }
 
 
 # -- training --------------------------------------------------------------------------------
+
 
 def train_higoc(inputs: PolicyInputs) -> dict[str, Any]:
     """Alg. 1 second loop: goal-conditioned CQL on relabelled batches (r_env + beta r_TDM),
@@ -54,33 +58,53 @@ def train_higoc(inputs: PolicyInputs) -> dict[str, Any]:
         assert gm is not None
         perturb = functools.partial(gm.perturb, scale=cfg.perturb_scale)
     sampler = inputs.sampler(perturb)
-    nets = make_cql_nets(inputs.obs_dim, inputs.act_dim, s, goal_conditioned=True, goal_period=cfg.goal_period,
-                         normalizer=inputs.normalizer)
+    nets = make_cql_nets(
+        inputs.obs_dim,
+        inputs.act_dim,
+        s,
+        goal_conditioned=True,
+        goal_period=cfg.goal_period,
+        normalizer=inputs.normalizer,
+    )
     kernels.install(nets)
-    hooks = inputs.curve(lambda: higoc_agent(cfg, LoadedPolicy("higoc", cql=nets), gm), [nets]) if gm is not None else None
+    hooks = (
+        inputs.curve(lambda: higoc_agent(cfg, LoadedPolicy("higoc", cql=nets), gm), [nets]) if gm is not None else None
+    )
     CQLTrainer(nets, s, seed=cfg.seed).fit(
-        lambda _s: _goal_batch(sampler.sample(s.batch_size, inputs.rng)), s.steps, inputs.sink, inputs.progress,
-        desc="goal-conditioned CQL", after_step=hooks)
+        lambda _s: _goal_batch(sampler.sample(s.batch_size, inputs.rng)),
+        s.steps,
+        inputs.sink,
+        inputs.progress,
+        desc="goal-conditioned CQL",
+        after_step=hooks,
+    )
     return _cql_entries(inputs, nets)
 
 
 def _flat_cql(inputs: PolicyInputs, desc: str, curve: Callable[[CQLNets], Callable[[int], None] | None]) -> CQLNets:
     s = inputs.settings
     sampler = inputs.sampler()
-    nets = make_cql_nets(inputs.obs_dim, inputs.act_dim, s, goal_conditioned=False, goal_period=1,
-                         normalizer=inputs.normalizer)
+    nets = make_cql_nets(
+        inputs.obs_dim, inputs.act_dim, s, goal_conditioned=False, goal_period=1, normalizer=inputs.normalizer
+    )
     kernels.install(nets)
     CQLTrainer(nets, s, seed=inputs.cfg.seed).fit(
-        lambda _s: _flat_batch(sampler.sample_transitions(s.batch_size, inputs.rng)), s.steps, inputs.sink,
-        inputs.progress, desc=desc, after_step=curve(nets))
+        lambda _s: _flat_batch(sampler.sample_transitions(s.batch_size, inputs.rng)),
+        s.steps,
+        inputs.sink,
+        inputs.progress,
+        desc=desc,
+        after_step=curve(nets),
+    )
     return nets
 
 
 def train_cql(inputs: PolicyInputs) -> dict[str, Any]:
     """Flat CQL on the env reward (no goals)."""
     cfg = inputs.cfg
-    nets = _flat_cql(inputs, "CQL", lambda nets: inputs.curve(lambda: cql_agent(cfg, LoadedPolicy("cql", cql=nets),
-                                                                                None), [nets]))
+    nets = _flat_cql(
+        inputs, "CQL", lambda nets: inputs.curve(lambda: cql_agent(cfg, LoadedPolicy("cql", cql=nets), None), [nets])
+    )
     return _cql_entries(inputs, nets)
 
 
@@ -91,14 +115,32 @@ def train_iris(inputs: PolicyInputs) -> dict[str, Any]:
     assert cfg.goal_period is not None
     nets = _flat_cql(inputs, "IRIS task value (CQL)", lambda _nets: None)
     entries = _cql_entries(inputs, nets)
-    future = FutureGoalSampler(ds.observations, ds.next_observations, ds.actions, ds.episode_starts,
-                               max_offset=MAX_GOAL_SEGMENTS * cfg.goal_period)
+    future = FutureGoalSampler(
+        ds.observations,
+        ds.next_observations,
+        ds.actions,
+        ds.episode_starts,
+        max_offset=MAX_GOAL_SEGMENTS * cfg.goal_period,
+    )
     gcbc = GCBCPolicy(GCBCSpec(inputs.obs_dim, inputs.act_dim, s.hidden_dim, s.hidden_layers), inputs.normalizer)
     kernels.install(gcbc)
-    hooks = (inputs.curve(lambda: iris_agent(cfg, LoadedPolicy("iris", cql=nets, gcbc=gcbc), gm), [gcbc])
-             if gm is not None else None)
-    fit_gcbc(gcbc, future.sample, s.steps, s.batch_size, s.actor_lr, seed=cfg.seed, on_metric=inputs.sink,
-             metrics_every=s.metrics_every, progress=inputs.progress, after_step=hooks)
+    hooks = (
+        inputs.curve(lambda: iris_agent(cfg, LoadedPolicy("iris", cql=nets, gcbc=gcbc), gm), [gcbc])
+        if gm is not None
+        else None
+    )
+    fit_gcbc(
+        gcbc,
+        future.sample,
+        s.steps,
+        s.batch_size,
+        s.actor_lr,
+        seed=cfg.seed,
+        on_metric=inputs.sink,
+        metrics_every=s.metrics_every,
+        progress=inputs.progress,
+        after_step=hooks,
+    )
     return {"cql": entries["cql"], "gcbc": gcbc_checkpoint(gcbc), "critic_path": entries["critic_path"]}
 
 
@@ -113,13 +155,23 @@ def train_bc(inputs: PolicyInputs) -> dict[str, Any]:
         b = sampler.sample_transitions(n, r)
         return b.observations, b.actions
 
-    fit_bc(bc, flat_pairs, s.steps, s.batch_size, s.actor_lr, seed=cfg.seed, on_metric=inputs.sink,
-           metrics_every=s.metrics_every, progress=inputs.progress,
-           after_step=inputs.curve(lambda: bc_agent(cfg, LoadedPolicy("bc", bc=bc), None), [bc]))
+    fit_bc(
+        bc,
+        flat_pairs,
+        s.steps,
+        s.batch_size,
+        s.actor_lr,
+        seed=cfg.seed,
+        on_metric=inputs.sink,
+        metrics_every=s.metrics_every,
+        progress=inputs.progress,
+        after_step=inputs.curve(lambda: bc_agent(cfg, LoadedPolicy("bc", bc=bc), None), [bc]),
+    )
     return {"bc": bc_checkpoint(bc)}
 
 
 # -- evaluation agents -----------------------------------------------------------------------
+
 
 def _needs(value: Any, what: str) -> Any:
     if value is None:
@@ -135,10 +187,19 @@ def higoc_agent(cfg: ExperimentConfig, policy: LoadedPolicy, goal_model: GoalMod
     p = cfg.planner
     value = goal_value_fn(nets, gm, cfg.goal_period)
     prior_weight = cfg.prior_weight or 0.0
-    planner = SubgoalPlanner(gm, value, cfg.horizon, p.population, p.elites, p.iterations, p.init_std, prior_weight,
-                             seed=cfg.seed,
-                             compute_dtype=cfg.policy.compute_dtype if cfg.policy is not None else "float32",
-                             kernel=kernels.plan_kernel(gm, value, prior_weight))
+    planner = SubgoalPlanner(
+        gm,
+        value,
+        cfg.horizon,
+        p.population,
+        p.elites,
+        p.iterations,
+        p.init_std,
+        prior_weight,
+        seed=cfg.seed,
+        compute_dtype=cfg.policy.compute_dtype if cfg.policy is not None else "float32",
+        kernel=kernels.plan_kernel(gm, value, prior_weight),
+    )
     return HierarchicalAgent(nets, gm, planner, cfg.goal_period)
 
 

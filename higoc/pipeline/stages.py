@@ -42,8 +42,17 @@ if TYPE_CHECKING:
     from higoc.envs.evaluation import Agent
 
 __all__ = [
-    "ArtifactError", "Diverged", "MetricSink", "build_dataset", "build_goal_model", "build_policy",
-    "run_evaluation", "run_local", "check_artifact", "load_agent", "critic_path",
+    "ArtifactError",
+    "Diverged",
+    "MetricSink",
+    "build_dataset",
+    "build_goal_model",
+    "build_policy",
+    "run_evaluation",
+    "run_local",
+    "check_artifact",
+    "load_agent",
+    "critic_path",
 ]
 
 PerturbFn = Callable[[np.ndarray, np.ndarray, np.random.Generator], np.ndarray]
@@ -94,23 +103,31 @@ def _sampler(cfg: ExperimentConfig, dataset: Dataset, perturb: PerturbFn | None 
     from higoc.envs.tasks import task_info
 
     info = task_info(cfg.task)
-    return GoalSampler(dataset, info.distance_weights, goal_period=cfg.goal_period or 1, beta=cfg.beta or 0.0,
-                       goal_noise_prob=(cfg.goal_noise_prob or 0.0) if perturb is not None else 0.0,
-                       perturb=perturb,
-                       future_goal_prob=HIERARCHICAL_DEFAULTS["future_goal_prob"] if cfg.future_goal_prob is None
-                       else cfg.future_goal_prob,
-                       crash_penalty=cfg.crash_penalty or 0.0)
+    return GoalSampler(
+        dataset,
+        info.distance_weights,
+        goal_period=cfg.goal_period or 1,
+        beta=cfg.beta or 0.0,
+        goal_noise_prob=(cfg.goal_noise_prob or 0.0) if perturb is not None else 0.0,
+        perturb=perturb,
+        future_goal_prob=HIERARCHICAL_DEFAULTS["future_goal_prob"]
+        if cfg.future_goal_prob is None
+        else cfg.future_goal_prob,
+        crash_penalty=cfg.crash_penalty or 0.0,
+    )
 
 
 # -- stage 1: dataset ------------------------------------------------------------------------
+
 
 def build_dataset(cfg: ExperimentConfig, out_path: Path, progress: bool = False) -> dict[str, Any]:
     """Collect cfg.data.episodes of the cfg.quality behaviour policy; returns DatasetMeta as a dict."""
     from higoc.data.datasets import collect_dataset, save_dataset
 
     assert cfg.data is not None
-    ds = collect_dataset(cfg.task, cfg.quality, cfg.data.episodes, cfg.data.seed, cfg.data.reference_episodes,
-                         progress=progress)
+    ds = collect_dataset(
+        cfg.task, cfg.quality, cfg.data.episodes, cfg.data.seed, cfg.data.reference_episodes, progress=progress
+    )
     Path(out_path).parent.mkdir(parents=True, exist_ok=True)
     save_dataset(ds, Path(out_path))
     return dict(ds.meta.to_dict())
@@ -118,8 +135,14 @@ def build_dataset(cfg: ExperimentConfig, out_path: Path, progress: bool = False)
 
 # -- stage 2: goal model ---------------------------------------------------------------------
 
-def build_goal_model(cfg: ExperimentConfig, dataset_path: Path, out_path: Path, on_metric: MetricSink | None = None,
-                     progress: bool = False) -> None:
+
+def build_goal_model(
+    cfg: ExperimentConfig,
+    dataset_path: Path,
+    out_path: Path,
+    on_metric: MetricSink | None = None,
+    progress: bool = False,
+) -> None:
     """Alg. 1 first loop: the CVAE (or VAE) on (s_t, s_{t+N}) pairs of the dataset."""
     if not cfg.algorithm.goal_model or cfg.goal_period is None:
         raise ValueError(f"algo: {cfg.algo!r} has no goal model")
@@ -128,11 +151,19 @@ def build_goal_model(cfg: ExperimentConfig, dataset_path: Path, out_path: Path, 
     _seed_all(cfg.seed)
     ds = _load_dataset(dataset_path)
     sampler = _sampler(cfg, ds)
-    model = make_goal_model(ds.observations.shape[1], cfg.goal_model, cfg.goal_model_train,
-                            Normalizer.from_data(ds.observations))
+    model = make_goal_model(
+        ds.observations.shape[1], cfg.goal_model, cfg.goal_model_train, Normalizer.from_data(ds.observations)
+    )
     kernels.install(model)
-    fit_goal_model(model, sampler.sample_goal_pairs, cfg.goal_model_train, seed=cfg.seed,
-                   on_metric=on_metric or _no_metric, metrics_every=cfg.policy.metrics_every, progress=progress)
+    fit_goal_model(
+        model,
+        sampler.sample_goal_pairs,
+        cfg.goal_model_train,
+        seed=cfg.seed,
+        on_metric=on_metric or _no_metric,
+        metrics_every=cfg.policy.metrics_every,
+        progress=progress,
+    )
     _save_torch_atomic(goal_model_checkpoint(model) | {"format": CHECKPOINT_FORMAT}, Path(out_path))
 
 
@@ -144,6 +175,7 @@ def load_goal_model(path: Path) -> GoalModel:
 
 # -- stage 3: policy -------------------------------------------------------------------------
 
+
 class _Curve:
     """The learning curve of a policy stage (policy.eval_every > 0): every eval_every gradient
     steps, the evaluation protocol on policy.eval_episodes episodes with the agent as it is
@@ -151,8 +183,14 @@ class _Curve:
     curve/mean_return at that step. Evaluation seeds are the run's (the same episodes at every
     point); torch's generator is forked around it, so training draws what it would without."""
 
-    def __init__(self, cfg: ExperimentConfig, dataset: Dataset, sink: MetricSink,
-                 agent: Callable[[], Agent], modules: list[torch.nn.Module]) -> None:
+    def __init__(
+        self,
+        cfg: ExperimentConfig,
+        dataset: Dataset,
+        sink: MetricSink,
+        agent: Callable[[], Agent],
+        modules: list[torch.nn.Module],
+    ) -> None:
         assert cfg.policy is not None
         self.cfg = cfg
         self.every = cfg.policy.eval_every
@@ -173,8 +211,9 @@ class _Curve:
         try:
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(self.cfg.seed)
-                res = evaluate(self.agent(), self.cfg.task, self.episodes, self.cfg.seed, self.random_return,
-                               self.expert_return)
+                res = evaluate(
+                    self.agent(), self.cfg.task, self.episodes, self.cfg.seed, self.random_return, self.expert_return
+                )
         finally:
             for m in self.modules:
                 m.train()
@@ -227,8 +266,14 @@ class PolicyInputs:
         return _Curve(self.cfg, self.dataset, self.sink, agent, modules)
 
 
-def build_policy(cfg: ExperimentConfig, dataset_path: Path, goal_model_path: Path | None, out_path: Path,
-                 on_metric: MetricSink | None = None, progress: bool = False) -> None:
+def build_policy(
+    cfg: ExperimentConfig,
+    dataset_path: Path,
+    goal_model_path: Path | None,
+    out_path: Path,
+    on_metric: MetricSink | None = None,
+    progress: bool = False,
+) -> None:
     """The policy of cfg.algo, trained as its registry entry says (higoc.registry).
 
     ``goal_model_path`` is read where cfg.policy_reads_goal_model: the goal perturbation
@@ -239,8 +284,13 @@ def build_policy(cfg: ExperimentConfig, dataset_path: Path, goal_model_path: Pat
     ds = _load_dataset(dataset_path)
     normalizer = Normalizer.from_data(ds.observations)
     rng = np.random.default_rng(cfg.seed)
-    ckpt: dict[str, Any] = {"kind": "policy", "format": CHECKPOINT_FORMAT, "algo": cfg.algo,
-                            "task": cfg.task, "policy_key": cfg.policy_key()}
+    ckpt: dict[str, Any] = {
+        "kind": "policy",
+        "format": CHECKPOINT_FORMAT,
+        "algo": cfg.algo,
+        "task": cfg.task,
+        "policy_key": cfg.policy_key(),
+    }
     gm: GoalModel | None = None
     if cfg.policy_reads_goal_model:
         if goal_model_path is None:
@@ -265,6 +315,7 @@ def load_policy(path: Path) -> LoadedPolicy:
 
 # -- stage 4: evaluation ---------------------------------------------------------------------
 
+
 def load_agent(cfg: ExperimentConfig, goal_model_path: Path | None, policy_path: Path) -> Agent:
     """The evaluation agent of cfg.algo from its artifacts (deterministic actions)."""
     pol = load_policy(policy_path)
@@ -282,8 +333,14 @@ def load_agent(cfg: ExperimentConfig, goal_model_path: Path | None, policy_path:
     return agent
 
 
-def run_evaluation(cfg: ExperimentConfig, dataset_path: Path, goal_model_path: Path | None, policy_path: Path,
-                   on_metric: MetricSink | None = None, progress: bool = False) -> dict[str, Any]:
+def run_evaluation(
+    cfg: ExperimentConfig,
+    dataset_path: Path,
+    goal_model_path: Path | None,
+    policy_path: Path,
+    on_metric: MetricSink | None = None,
+    progress: bool = False,
+) -> dict[str, Any]:
     """Paper 5.A.4 protocol against the dataset's reference returns; EvalResult.to_dict()."""
     from higoc.envs.evaluation import evaluate
 
@@ -292,8 +349,15 @@ def run_evaluation(cfg: ExperimentConfig, dataset_path: Path, goal_model_path: P
     ds = _load_dataset(dataset_path)
     agent = load_agent(cfg, goal_model_path, policy_path)
     torch.manual_seed(cfg.seed)
-    res = evaluate(agent, cfg.task, cfg.evaluation.episodes, cfg.seed, ds.meta.random_return,
-                   ds.meta.expert_return, progress=progress)
+    res = evaluate(
+        agent,
+        cfg.task,
+        cfg.evaluation.episodes,
+        cfg.seed,
+        ds.meta.random_return,
+        ds.meta.expert_return,
+        progress=progress,
+    )
     metrics = dict(res.metrics())
     if isinstance(agent, HierarchicalAgent):
         metrics.update(agent.planner_metrics())
@@ -303,6 +367,7 @@ def run_evaluation(cfg: ExperimentConfig, dataset_path: Path, goal_model_path: P
 
 
 # -- checks and the local chain --------------------------------------------------------------
+
 
 def check_artifact(kind: str, path: Path) -> None:
     """Raise ArtifactError if the artifact at ``path`` cannot be used."""
@@ -337,8 +402,11 @@ def check_artifact(kind: str, path: Path) -> None:
             raise ArtifactError(f"evaluation artifact {path}: unreadable ({exc})") from exc
         if not isinstance(data, dict) or not isinstance(data.get("result"), dict):
             raise ArtifactError(f"evaluation artifact {path}: no 'result' object")
-        missing = [f for f in ("normalized_score", "mean_return", "collision_rate", "success_rate", "episodes")
-                   if f not in data["result"]]
+        missing = [
+            f
+            for f in ("normalized_score", "mean_return", "collision_rate", "success_rate", "episodes")
+            if f not in data["result"]
+        ]
         if missing:
             raise ArtifactError(f"evaluation artifact {path}: result lacks {', '.join(missing)}")
 
@@ -369,6 +437,7 @@ def run_local(cfg: ExperimentConfig, workdir: Path, progress: bool = True) -> di
         def sink(name: str, step: int, value: float) -> None:
             with metrics_file.open("a", encoding="utf-8") as f:
                 f.write(json.dumps({"stage": stage, "name": name, "step": step, "value": value}) + "\n")
+
         return sink
 
     def stage(kind: str, build: Callable[[Path], None]) -> None:

@@ -72,8 +72,11 @@ class HierarchicalAgent:
     def planner_metrics(self) -> dict[str, float]:
         if self.plans == 0:
             return {}
-        return {"planner/plans": float(self.plans), "planner/mean_plan_ms": 1000.0 * self.plan_seconds / self.plans,
-                "planner/mean_best_value": self.plan_score_sum / self.plans}
+        return {
+            "planner/plans": float(self.plans),
+            "planner/mean_plan_ms": 1000.0 * self.plan_seconds / self.plans,
+            "planner/mean_best_value": self.plan_score_sum / self.plans,
+        }
 
     @torch.inference_mode()
     def act(self, obs: np.ndarray) -> np.ndarray:
@@ -101,8 +104,16 @@ class IrisAgent:
     one to the goal-conditioned BC policy until the next replan.
     """
 
-    def __init__(self, goal_model: GoalModel, task_value: CQLNets, low_level: GCBCPolicy, horizon: int,
-                 goal_period: int, population: int, seed: int) -> None:
+    def __init__(
+        self,
+        goal_model: GoalModel,
+        task_value: CQLNets,
+        low_level: GCBCPolicy,
+        horizon: int,
+        goal_period: int,
+        population: int,
+        seed: int,
+    ) -> None:
         self.goal_model = goal_model
         self.task_value = task_value
         self.low_level = low_level

@@ -31,9 +31,16 @@ class CEMResult:
     mean: Tensor  # (H, latent_dim): the final sampling mean (the next warm start)
 
 
-def cem_maximize(objective: Objective, mean: Tensor, std: Tensor, population: int, elites: int,
-                 iterations: int, generator: torch.Generator,
-                 on_best: Callable[[int], None] | None = None) -> CEMResult:
+def cem_maximize(
+    objective: Objective,
+    mean: Tensor,
+    std: Tensor,
+    population: int,
+    elites: int,
+    iterations: int,
+    generator: torch.Generator,
+    on_best: Callable[[int], None] | None = None,
+) -> CEMResult:
     """Cross-entropy method: sample N(mean, std^2), refit to the elites, keep the best ever seen.
 
     on_best(i) is called when row i of the batch just scored is the best so far (the caller may
@@ -64,8 +71,7 @@ class PlanKernel(Protocol):
     """A faster search of a planner's own objective: the CEM of cem_maximize with the planner's
     knobs and generator, returning the result and the best sequence's sub-goals (H, obs)."""
 
-    def search(self, planner: SubgoalPlanner, s0_n: Tensor, mean: Tensor, std: Tensor) -> tuple[CEMResult, Tensor]:
-        ...
+    def search(self, planner: SubgoalPlanner, s0_n: Tensor, mean: Tensor, std: Tensor) -> tuple[CEMResult, Tensor]: ...
 
 
 @dataclass(frozen=True)
@@ -87,8 +93,9 @@ def decode_chain(goal_model: GoalModel, s0_n: Tensor, z: Tensor) -> Tensor:
     return torch.stack(out, dim=1)  # (P, H, obs)
 
 
-def plan_objective(goal_model: GoalModel, value: ValueFn, s0_n: Tensor, z: Tensor,
-                   prior_weight: float) -> tuple[Tensor, dict[str, Tensor]]:
+def plan_objective(
+    goal_model: GoalModel, value: ValueFn, s0_n: Tensor, z: Tensor, prior_weight: float
+) -> tuple[Tensor, dict[str, Tensor]]:
     """The planner's objective, paper eq. (4) over latents with the regulariser of 4.A:
 
     J(z) = V(s_0, g_1) + sum_{i=1}^{H-1} V(g_i, g_{i+1}) + lambda * sum_{i=1}^{H} log N(z_i; 0, I),
@@ -154,9 +161,20 @@ class SubgoalPlanner:
     pipeline builds the planner).
     """
 
-    def __init__(self, goal_model: GoalModel, value: ValueFn, horizon: int, population: int, elites: int,
-                 iterations: int, init_std: float, prior_weight: float, seed: int,
-                 compute_dtype: str = "float32", kernel: PlanKernel | None = None) -> None:
+    def __init__(
+        self,
+        goal_model: GoalModel,
+        value: ValueFn,
+        horizon: int,
+        population: int,
+        elites: int,
+        iterations: int,
+        init_std: float,
+        prior_weight: float,
+        seed: int,
+        compute_dtype: str = "float32",
+        kernel: PlanKernel | None = None,
+    ) -> None:
         if compute_dtype not in ("float32", "bfloat16"):
             raise ValueError(f"compute_dtype: must be float32 or bfloat16, got {compute_dtype!r}")
         self.compute_dtype = compute_dtype
@@ -196,11 +214,15 @@ class SubgoalPlanner:
             self._warm = res.latents
             return Plan(latents=res.latents, subgoals_n=goals, score=res.score, terms=res.terms)
         # bf16 matmuls (fp32 weights, autocast) are several times faster on AMX CPUs
-        ctx = (torch.autocast("cpu", dtype=torch.bfloat16) if self.compute_dtype == "bfloat16"
-               else contextlib.nullcontext())
+        ctx = (
+            torch.autocast("cpu", dtype=torch.bfloat16)
+            if self.compute_dtype == "bfloat16"
+            else contextlib.nullcontext()
+        )
         with ctx:
-            res = cem_maximize(self.objective(s0_n), mean, std, self.population, self.elites, self.iterations,
-                               self.generator)
+            res = cem_maximize(
+                self.objective(s0_n), mean, std, self.population, self.elites, self.iterations, self.generator
+            )
             goals = decode_chain(self.goal_model, s0_n, res.latents.unsqueeze(0))[0].float()  # (H, obs)
         self._warm = res.latents
         return Plan(latents=res.latents, subgoals_n=goals, score=res.score, terms=res.terms)

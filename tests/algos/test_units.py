@@ -15,8 +15,19 @@ torch.set_num_threads(1)
 
 
 def _policy_settings(**kw: object) -> PolicySettings:
-    base = dict(steps=10, hidden_dim=64, hidden_layers=2, batch_size=128, actor_lr=3e-4, critic_lr=3e-4,
-                discount=0.9, tau=0.005, cql_alpha=1.0, n_action_samples=8, metrics_every=50)
+    base = dict(
+        steps=10,
+        hidden_dim=64,
+        hidden_layers=2,
+        batch_size=128,
+        actor_lr=3e-4,
+        critic_lr=3e-4,
+        discount=0.9,
+        tau=0.005,
+        cql_alpha=1.0,
+        n_action_samples=8,
+        metrics_every=50,
+    )
     base.update(kw)
     return PolicySettings(**base)  # type: ignore[arg-type]
 
@@ -144,7 +155,7 @@ def test_ensemble_critic_single_action_path_matches_batched_path() -> None:
     x, a = torch.randn(4, 5), torch.randn(4, 2, 2)
     both = c(x, a)  # batched path (n = 2)
     for j in range(2):
-        assert torch.allclose(c(x, a[:, j:j + 1])[..., 0], both[..., j], atol=1e-5)
+        assert torch.allclose(c(x, a[:, j : j + 1])[..., 0], both[..., j], atol=1e-5)
 
 
 @pytest.mark.parametrize("backup_entropy", [False, True])

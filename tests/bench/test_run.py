@@ -24,8 +24,13 @@ SKIPPED = ("env_bench", "ray_bench")
 
 def test_small_run_writes_results(tmp_path: Path) -> None:
     out = tmp_path / "results.json"
-    proc = subprocess.run([sys.executable, "-m", "bench.run", "--small", "--skip", ",".join(SKIPPED),
-                           "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=150)
+    proc = subprocess.run(
+        [sys.executable, "-m", "bench.run", "--small", "--skip", ",".join(SKIPPED), "--out", str(out)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=150,
+    )
     print(proc.stdout[-4000:])
     assert proc.returncode == 0, proc.stderr[-3000:]
     results = json.loads(out.read_text())
@@ -79,10 +84,12 @@ def test_judge_ratios_and_verdicts() -> None:
 def test_env_bench_figures_are_derived_for_the_targets() -> None:
     from bench.run import derive
 
-    result = {"tasks": {"roundabout": {"overhead_pct": 3.0}, "pointmaze-large": {"overhead_pct": 7.5}},
-              "behaviour": {"roundabout": {"speedup": 6.123}, "intersection": {"speedup": 4.5}},
-              "evaluation": {"episodes": 3, "higoc": {"overhead_pct": 150.04}, "bc": {"overhead_pct": 31.0}},
-              "collect_roundabout": {"seconds": 12.34, "episodes": 5}}
+    result = {
+        "tasks": {"roundabout": {"overhead_pct": 3.0}, "pointmaze-large": {"overhead_pct": 7.5}},
+        "behaviour": {"roundabout": {"speedup": 6.123}, "intersection": {"speedup": 4.5}},
+        "evaluation": {"episodes": 3, "higoc": {"overhead_pct": 150.04}, "bc": {"overhead_pct": 31.0}},
+        "collect_roundabout": {"seconds": 12.34, "episodes": 5},
+    }
     derive("env_bench", result)
     assert result["wrapper_overhead_max_pct"] == 7.5
     assert result["roundabout_expert_speedup"] == 6.12 and result["intersection_expert_speedup"] == 4.5

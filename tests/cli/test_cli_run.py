@@ -15,15 +15,32 @@ REPO = Path(__file__).resolve().parents[2]
 
 def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
-    return subprocess.run([sys.executable, "-m", "workers.cli", "run", *args], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "workers.cli", "run", *args],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 def test_higoc_run_prints_the_json_result(tmp_path: Path) -> None:
     cfg = tmp_path / "smoke.yaml"
     cfg.write_text(yaml.safe_dump({"task": "roundabout", "algo": "higoc", "preset": "smoke"}))
-    proc = _run([str(cfg), "--set", "policy.steps=10", "--set", "evaluation.episodes=1",
-                 "--set", "goal_model=vae", "--no-progress"], tmp_path)
+    proc = _run(
+        [
+            str(cfg),
+            "--set",
+            "policy.steps=10",
+            "--set",
+            "evaluation.episodes=1",
+            "--set",
+            "goal_model=vae",
+            "--no-progress",
+        ],
+        tmp_path,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     last = proc.stdout.strip().splitlines()[-1]
     result = json.loads(last)

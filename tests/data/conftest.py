@@ -22,9 +22,17 @@ def make_synthetic(lengths: list[int], terminal_at_end: list[bool], obs_dim: int
     T = len(obs)
     starts = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
     meta = DatasetMeta(
-        task="pointmaze-umaze", quality="expert", behaviour="synthetic", episodes=len(lengths),
-        seed=0, format_version=FORMAT_VERSION, random_return=0.0, expert_return=1.0,
-        behaviour_return=0.0, behaviour_collision_rate=0.0, behaviour_success_rate=0.0,
+        task="pointmaze-umaze",
+        quality="expert",
+        behaviour="synthetic",
+        episodes=len(lengths),
+        seed=0,
+        format_version=FORMAT_VERSION,
+        random_return=0.0,
+        expert_return=1.0,
+        behaviour_return=0.0,
+        behaviour_collision_rate=0.0,
+        behaviour_success_rate=0.0,
     )
     return Dataset(
         observations=np.asarray(obs, dtype=np.float32),

@@ -32,15 +32,23 @@ def small() -> Dataset:
 
 def test_collect_records_episodes_and_reference_scores(small: Dataset) -> None:
     m = small.meta
-    assert (m.task, m.quality, m.episodes, m.seed, m.format_version) == ("pointmaze-umaze", "medium", 4, 3, FORMAT_VERSION)
+    assert (m.task, m.quality, m.episodes, m.seed, m.format_version) == (
+        "pointmaze-umaze",
+        "medium",
+        4,
+        3,
+        FORMAT_VERSION,
+    )
     assert small.num_episodes == 4 and small.num_transitions == m.transitions
     assert m.expert_return > m.random_return == -300.0  # random never reaches the goal in 300 steps
     np.testing.assert_allclose(small.episode_returns().mean(), m.behaviour_return, rtol=1e-6)
     # each episode ends exactly once: goal reached (terminal) or time limit
     ends = small.episode_starts[1:] - 1
     assert np.all(small.terminals[ends] | small.timeouts[ends])
-    np.testing.assert_array_equal(small.observations[1:][~np.isin(np.arange(1, small.num_transitions), small.episode_starts)],
-                                  small.next_observations[:-1][~np.isin(np.arange(1, small.num_transitions), small.episode_starts)])
+    np.testing.assert_array_equal(
+        small.observations[1:][~np.isin(np.arange(1, small.num_transitions), small.episode_starts)],
+        small.next_observations[:-1][~np.isin(np.arange(1, small.num_transitions), small.episode_starts)],
+    )
     again = collect_dataset("pointmaze-umaze", "medium", episodes=4, seed=3, reference_episodes=3)
     np.testing.assert_array_equal(again.actions, small.actions)
 
@@ -51,7 +59,16 @@ def test_round_trip_is_atomic_and_exact(small: Dataset, tmp_path: Path) -> None:
     assert [p.name for p in path.parent.iterdir()] == ["umaze.npz"], "no temp file left behind"
     back = load_dataset(path)
     assert back.meta == small.meta
-    for name in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts", "collisions", "episode_starts"):
+    for name in (
+        "observations",
+        "actions",
+        "rewards",
+        "next_observations",
+        "terminals",
+        "timeouts",
+        "collisions",
+        "episode_starts",
+    ):
         np.testing.assert_array_equal(getattr(back, name), getattr(small, name))
         assert getattr(back, name).dtype == getattr(small, name).dtype
 
@@ -115,8 +132,22 @@ def test_collect_command_writes_a_loadable_file(tmp_path: Path) -> None:
     out = tmp_path / "c.npz"
     res = CliRunner().invoke(
         app,
-        ["collect", "--task", "pointmaze-umaze", "--quality", "expert", "--episodes", "3",
-         "--seed", "1", "--reference-episodes", "2", "--out", str(out), "--no-progress"],
+        [
+            "collect",
+            "--task",
+            "pointmaze-umaze",
+            "--quality",
+            "expert",
+            "--episodes",
+            "3",
+            "--seed",
+            "1",
+            "--reference-episodes",
+            "2",
+            "--out",
+            str(out),
+            "--no-progress",
+        ],
     )
     assert res.exit_code == 0, res.output
     assert f"wrote {out}" in res.output and "collision rate" in res.output

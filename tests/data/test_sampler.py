@@ -95,7 +95,9 @@ def test_same_generator_same_batch_and_flat_and_pair_sampling(synthetic: Dataset
     np.testing.assert_array_equal(a.goals, b.goals)
     np.testing.assert_array_equal(a.steps_left, b.steps_left)
     flat = s.sample_transitions(5000, np.random.default_rng(3))
-    rows = np.flatnonzero(np.isin(synthetic.observations[:, :2].tolist(), flat.observations[:, :2].tolist()).all(axis=1))
+    rows = np.flatnonzero(
+        np.isin(synthetic.observations[:, :2].tolist(), flat.observations[:, :2].tolist()).all(axis=1)
+    )
     assert rows.size > 0
     # done only at terminals: the crash ending episode 2, never at time-outs
     terminal_obs = synthetic.observations[synthetic.terminals]

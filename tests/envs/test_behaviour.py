@@ -10,9 +10,7 @@ from higoc.envs.evaluation import evaluate
 from higoc.envs.tasks import make_task
 
 
-@pytest.mark.parametrize(
-    ("name", "episodes"), [("roundabout", 6), ("pointmaze-umaze", 10), ("pointmaze-medium", 10)]
-)
+@pytest.mark.parametrize(("name", "episodes"), [("roundabout", 6), ("pointmaze-umaze", 10), ("pointmaze-medium", 10)])
 def test_expert_beats_medium_beats_random(name: str, episodes: int) -> None:
     task = make_task(name)
     try:

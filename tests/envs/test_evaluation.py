@@ -47,10 +47,7 @@ def test_evaluate_counts_and_seeds() -> None:
 def test_evaluate_is_reproducible_and_scores_the_expert_near_100() -> None:
     task = make_task("pointmaze-umaze")
     try:
-        runs = [
-            evaluate(make_behaviour(task, "medium", 4), task, 4, 1, -300.0, -120.0)
-            for _ in range(2)
-        ]
+        runs = [evaluate(make_behaviour(task, "medium", 4), task, 4, 1, -300.0, -120.0) for _ in range(2)]
         expert = evaluate(make_behaviour(task, "expert", 4), task, 4, 1, -300.0, -120.0)
     finally:
         task.close()

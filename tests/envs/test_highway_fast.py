@@ -20,18 +20,22 @@ from higoc.envs.tasks import TaskError, make_task, observation_impl
 
 def _vehicles(task: Any) -> list[tuple[Any, ...]]:
     road = task.env.road
-    return [(v.position.tolist(), float(v.heading), float(v.speed), v.lane_index, bool(v.crashed))
-            for v in road.vehicles]
+    return [
+        (v.position.tolist(), float(v.heading), float(v.speed), v.lane_index, bool(v.crashed)) for v in road.vehicles
+    ]
 
 
-@pytest.mark.parametrize(("name", "quality", "seeds"), [
-    ("roundabout", "expert", (0, 1)),
-    ("roundabout", "medium", (2, 3)),
-    ("roundabout", "random", (4, 5, 6)),
-    ("intersection", "medium", (0, 5)),
-    ("intersection", "expert", (1,)),
-    ("intersection", "random", (2, 3)),
-])
+@pytest.mark.parametrize(
+    ("name", "quality", "seeds"),
+    [
+        ("roundabout", "expert", (0, 1)),
+        ("roundabout", "medium", (2, 3)),
+        ("roundabout", "random", (4, 5, 6)),
+        ("intersection", "medium", (0, 5)),
+        ("intersection", "expert", (1,)),
+        ("intersection", "random", (2, 3)),
+    ],
+)
 def test_numpy_and_highway_env_run_the_same_episodes(name: str, quality: str, seeds: tuple[int, ...]) -> None:
     fast, ref = make_task(name, "numpy"), make_task(name, "highway-env")
     assert type(fast.env.observation_type).__name__ == "ArrayKinematics"
@@ -50,8 +54,13 @@ def test_numpy_and_highway_env_run_the_same_episodes(name: str, quality: str, se
                 steps += 1
                 assert sf.obs.dtype == sr.obs.dtype == np.float32
                 np.testing.assert_array_equal(sf.obs, sr.obs, err_msg=f"seed {seed} step {steps}")
-                assert (sf.reward, sf.terminated, sf.truncated, sf.crashed, sf.success) == \
-                    (sr.reward, sr.terminated, sr.truncated, sr.crashed, sr.success)
+                assert (sf.reward, sf.terminated, sf.truncated, sf.crashed, sf.success) == (
+                    sr.reward,
+                    sr.terminated,
+                    sr.truncated,
+                    sr.crashed,
+                    sr.success,
+                )
                 assert _vehicles(fast) == _vehicles(ref), f"seed {seed} step {steps}"
                 obs_r = sr.obs
                 if sr.terminated or sr.truncated:
@@ -78,8 +87,13 @@ def test_lane_lookup_matches_highway_env_everywhere(name: str) -> None:
         rng = np.random.default_rng(0)
         lanes = lookup.lanes
         centre = [lane.position(s, 0.0) for lane in lanes for s in np.linspace(0.0, lane.length, 5)]
-        points = np.concatenate([rng.uniform(-160, 160, (1500, 2)), np.asarray(centre),
-                                 np.asarray(centre) + rng.normal(0, 2.0, (len(centre), 2))])
+        points = np.concatenate(
+            [
+                rng.uniform(-160, 160, (1500, 2)),
+                np.asarray(centre),
+                np.asarray(centre) + rng.normal(0, 2.0, (len(centre), 2)),
+            ]
+        )
         checked = 0
         for p in points:
             for heading in (None, float(rng.uniform(-np.pi, np.pi))):

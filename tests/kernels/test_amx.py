@@ -30,8 +30,9 @@ def _rows(x: Tensor, a: Tensor, dtype: torch.dtype) -> Tensor:
     return torch.cat([x.unsqueeze(1).expand(b, n, x.shape[-1]).to(dtype), a.to(dtype), ones], -1).reshape(b * n, -1)
 
 
-def _run(fn: type[torch.autograd.Function], c: EnsembleCritic, x: Tensor, a: Tensor, gq: Tensor,
-         dtype: torch.dtype) -> tuple[Tensor, list[Tensor]]:
+def _run(
+    fn: type[torch.autograd.Function], c: EnsembleCritic, x: Tensor, a: Tensor, gq: Tensor, dtype: torch.dtype
+) -> tuple[Tensor, list[Tensor]]:
     hidden = [t for pair in zip(c.weights, c.biases, strict=True) for t in pair]
     if fn is AmxManyActions:
         s = torch.baddbmm(c.b0, x.unsqueeze(0).expand(2, *x.shape), c.w_state)
@@ -50,8 +51,9 @@ needs_amx = pytest.mark.skipif(not HERE_HAS_AMX, reason=f"amx cannot run here: {
 
 
 @needs_amx
-@pytest.mark.parametrize("hidden_layers,hidden_dim,state_dim,batch", [(1, 64, 8, 7), (2, 128, 71, 9),
-                                                                      (3, 64, 35, 5), (2, 256, 29, 4)])
+@pytest.mark.parametrize(
+    "hidden_layers,hidden_dim,state_dim,batch", [(1, 64, 8, 7), (2, 128, 71, 9), (3, 64, 35, 5), (2, 256, 29, 4)]
+)
 def test_kernel_matches_autograd(hidden_layers: int, hidden_dim: int, state_dim: int, batch: int) -> None:
     # values and every parameter's gradient against the fp32 autograd path: no further from it
     # than oneDNN's bf16 path is. Row counts (batch x 31) and column counts are not multiples
@@ -67,8 +69,11 @@ def test_kernel_matches_autograd(hidden_layers: int, hidden_dim: int, state_dim:
     names = [n for n, _ in c.named_parameters()]
     for name, gk_, g16_, g32_ in zip(names, gk, g16, g32, strict=True):
         assert gk_.shape == g32_.shape, name
-        assert _rel(gk_, g32_) < 0.1 and _rel(gk_, g32_) <= 1.5 * _rel(g16_, g32_) + 1e-3, \
-            (name, _rel(gk_, g32_), _rel(g16_, g32_))
+        assert _rel(gk_, g32_) < 0.1 and _rel(gk_, g32_) <= 1.5 * _rel(g16_, g32_) + 1e-3, (
+            name,
+            _rel(gk_, g32_),
+            _rel(g16_, g32_),
+        )
 
 
 @needs_amx
@@ -123,6 +128,7 @@ def test_critic_dispatch_follows_what_runs_here() -> None:
         assert "EnsembleManyActions" in name and amx.why_not()
     fn32 = c(x, a).grad_fn
     assert fn32 is not None and "EnsembleManyActions" in type(fn32.next_functions[0][0]).__name__
+
     def path(critic: EnsembleCritic, actions: Tensor) -> str:
         with torch.autocast("cpu", dtype=torch.bfloat16):
             f = critic(x, actions).grad_fn
@@ -156,7 +162,7 @@ def test_packed_mlp_matches_torch_on_strided_views() -> None:
     out = out_buf[:, 2:5]
     packed.bind(x, out)()
     h = x.float()
-    for (wi, bi, relu) in layers:
+    for wi, bi, relu in layers:
         h = h @ wi.t() + bi
         h = torch.relu(h) if relu else h
     assert _rel(out, h) < 0.02
@@ -182,8 +188,11 @@ def test_kernel_source_compiles_without_warnings(tmp_path: Path) -> None:
     if cc is None:  # then nothing can have built the kernel here
         assert not HERE_HAS_AMX
         return
-    proc = native.subprocess.run([cc, *native.FLAGS, "-Werror", "-o", str(tmp_path / "k.so"),
-                                  str(native.HERE / "amx.c")], capture_output=True, text=True)
+    proc = native.subprocess.run(
+        [cc, *native.FLAGS, "-Werror", "-o", str(tmp_path / "k.so"), str(native.HERE / "amx.c")],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 0, proc.stderr
 
 

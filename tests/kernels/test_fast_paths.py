@@ -109,7 +109,11 @@ def test_hand_written_many_action_critic_matches_autograd(hidden_layers: int) ->
 
     assert rel(q_hand, q_ref) < 0.02
     for gh, ga, gr in zip(g_hand, g_auto, g_ref, strict=True):
-        assert rel(gh, gr) < 0.1 and rel(gh, gr) <= 1.5 * rel(ga, gr) + 1e-3, (tuple(gh.shape), rel(gh, gr), rel(ga, gr))
+        assert rel(gh, gr) < 0.1 and rel(gh, gr) <= 1.5 * rel(ga, gr) + 1e-3, (
+            tuple(gh.shape),
+            rel(gh, gr),
+            rel(ga, gr),
+        )
 
 
 def test_many_action_critic_passes_gradients_to_inputs_that_need_them() -> None:

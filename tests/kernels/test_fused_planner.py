@@ -30,8 +30,7 @@ def _one_thread() -> None:
 
 def _normalizer(seed: int) -> Normalizer:
     rng = np.random.default_rng(seed)
-    return Normalizer(OBS, rng.normal(0.0, 1.0, OBS).astype(np.float32),
-                      rng.uniform(0.5, 2.0, OBS).astype(np.float32))
+    return Normalizer(OBS, rng.normal(0.0, 1.0, OBS).astype(np.float32), rng.uniform(0.5, 2.0, OBS).astype(np.float32))
 
 
 def _layer(mlp: torch.nn.Module, i: int) -> torch.nn.Linear:
@@ -42,9 +41,19 @@ def _layer(mlp: torch.nn.Module, i: int) -> torch.nn.Linear:
 
 def _models(kind: str, same_normalizer: bool, hidden_layers: int = 2) -> tuple[CQLNets, GoalModel]:
     torch.manual_seed(0)
-    pol = PolicySettings(steps=1, hidden_dim=32, hidden_layers=hidden_layers, batch_size=8, actor_lr=1e-3,
-                         critic_lr=1e-3, discount=0.9, tau=0.005, cql_alpha=1.0, n_action_samples=2,
-                         metrics_every=1)
+    pol = PolicySettings(
+        steps=1,
+        hidden_dim=32,
+        hidden_layers=hidden_layers,
+        batch_size=8,
+        actor_lr=1e-3,
+        critic_lr=1e-3,
+        discount=0.9,
+        tau=0.005,
+        cql_alpha=1.0,
+        n_action_samples=2,
+        metrics_every=1,
+    )
     gms = GoalModelSettings(steps=1, latent_dim=LATENT, hidden_dim=32, batch_size=8, lr=1e-3, kl_weight=0.5)
     policy_norm = _normalizer(1)
     nets = make_cql_nets(OBS, ACT, pol, True, N, policy_norm).eval()
@@ -55,17 +64,35 @@ def _models(kind: str, same_normalizer: bool, hidden_layers: int = 2) -> tuple[C
     return nets, gm
 
 
-def _planner(nets: CQLNets, gm: GoalModel, dtype: str = "float32", fused: bool = True,
-             value: Callable[[Tensor, Tensor], Tensor] | None = None) -> SubgoalPlanner:
+def _planner(
+    nets: CQLNets,
+    gm: GoalModel,
+    dtype: str = "float32",
+    fused: bool = True,
+    value: Callable[[Tensor, Tensor], Tensor] | None = None,
+) -> SubgoalPlanner:
     v = value if value is not None else goal_value_fn(nets, gm, N)
-    return SubgoalPlanner(gm, v, H, POP, elites=8, iterations=3, init_std=1.0, prior_weight=0.1, seed=3,
-                          compute_dtype=dtype, kernel=kernels.plan_kernel(gm, v, 0.1) if fused else None)
+    return SubgoalPlanner(
+        gm,
+        v,
+        H,
+        POP,
+        elites=8,
+        iterations=3,
+        init_std=1.0,
+        prior_weight=0.1,
+        seed=3,
+        compute_dtype=dtype,
+        kernel=kernels.plan_kernel(gm, v, 0.1) if fused else None,
+    )
 
 
 def _reference(planner: SubgoalPlanner, s0: Tensor, z: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
     """The readable objective, under autocast in bf16 as SubgoalPlanner.plan runs it."""
-    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16,
-                                                enabled=planner.compute_dtype == "bfloat16"):
+    with (
+        torch.inference_mode(),
+        torch.autocast("cpu", dtype=torch.bfloat16, enabled=planner.compute_dtype == "bfloat16"),
+    ):
         return planner.objective(s0)(z)
 
 
@@ -184,8 +211,18 @@ def test_fused_path_only_where_it_computes_the_reference() -> None:
 def test_fused_objective_at_horizon_one(kind: str) -> None:
     nets, gm = _models(kind, same_normalizer=False)
     value = goal_value_fn(nets, gm, N)
-    planner = SubgoalPlanner(gm, value, 1, 16, elites=4, iterations=2, init_std=1.0, prior_weight=0.1, seed=0,
-                             kernel=kernels.plan_kernel(gm, value, 0.1))
+    planner = SubgoalPlanner(
+        gm,
+        value,
+        1,
+        16,
+        elites=4,
+        iterations=2,
+        init_std=1.0,
+        prior_weight=0.1,
+        seed=0,
+        kernel=kernels.plan_kernel(gm, value, 0.1),
+    )
     s0, z = torch.randn(OBS), torch.randn(16, 1, LATENT)
     ref, _ = _reference(planner, s0, z)
     fast, _ = _fused(planner, s0, z)

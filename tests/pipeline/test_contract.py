@@ -29,15 +29,19 @@ VARIANTS = {
     "cql": {"algo": "cql"},
     "iris": {"algo": "iris"},
     "bc": {"algo": "bc"},
-    "higoc-curve": {"algo": "higoc", "policy": {"steps": 12, "metrics_every": 5, "eval_every": 6,
-                                                "eval_episodes": 1}},
+    "higoc-curve": {"algo": "higoc", "policy": {"steps": 12, "metrics_every": 5, "eval_every": 6, "eval_episodes": 1}},
 }
 
 
 def _cfg(**kw: object) -> ExperimentConfig:
-    base: dict[str, object] = {"task": TASK, "preset": "smoke", "seed": 0,
-                               "evaluation": {"episodes": 1}, "policy": {"steps": 12, "metrics_every": 5},
-                               "goal_model_train": {"steps": 12}}
+    base: dict[str, object] = {
+        "task": TASK,
+        "preset": "smoke",
+        "seed": 0,
+        "evaluation": {"episodes": 1},
+        "policy": {"steps": 12, "metrics_every": 5},
+        "goal_model_train": {"steps": 12},
+    }
     base.update(kw)
     return ExperimentConfig.model_validate(base)
 
@@ -143,9 +147,27 @@ def test_perturb_scale_script_measures_a_trained_goal_model(dataset_path: Path, 
     pipeline.build_goal_model(cfg, dataset_path, gm_path, None)
     repo = Path(__file__).resolve().parents[2]
     proc = subprocess.run(
-        [sys.executable, "-m", "bench.perturb_scale", "--dataset", str(dataset_path), "--goal-model", str(gm_path),
-         "--task", TASK, "--goal-period", str(cfg.goal_period), "--pairs", "64"],
-        cwd=repo, env={**os.environ, "PYTHONPATH": str(repo)}, capture_output=True, text=True, timeout=120)
+        [
+            sys.executable,
+            "-m",
+            "bench.perturb_scale",
+            "--dataset",
+            str(dataset_path),
+            "--goal-model",
+            str(gm_path),
+            "--task",
+            TASK,
+            "--goal-period",
+            str(cfg.goal_period),
+            "--pairs",
+            "64",
+        ],
+        cwd=repo,
+        env={**os.environ, "PYTHONPATH": str(repo)},
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert out["pairs"] == 64 and out["perturb_std"] > 0
@@ -186,7 +208,8 @@ def test_goal_noise_variants_of_one_seed_start_from_the_same_policy_weights(data
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(pipeline_learners, "CQLTrainer", type("T", (cql.CQLTrainer,), {"__init__": capture}))
         for variant, gm in (("higoc-no-noise", None), ("higoc-cvae", gm_path)):
-            pipeline.build_policy(_cfg(**VARIANTS[variant]), dataset_path, gm, dataset_path.parent / f"{variant}.pt",
-                                  None)
+            pipeline.build_policy(
+                _cfg(**VARIANTS[variant]), dataset_path, gm, dataset_path.parent / f"{variant}.pt", None
+            )
     assert len(captured) == 2 and captured[0].keys() == captured[1].keys()
     assert all(torch.equal(captured[0][k], captured[1][k]) for k in captured[0])

@@ -17,15 +17,22 @@ torch.set_num_threads(1)
 
 @pytest.mark.slow
 def test_higoc_learns_pointmaze_umaze(tmp_path: Path) -> None:
-    cfg = ExperimentConfig.model_validate({
-        "task": "pointmaze-umaze", "algo": "higoc", "preset": "smoke", "seed": 0,
-        "horizon": 3, "goal_period": 4, "goal_noise_prob": 0.2,
-        "data": {"episodes": 20, "reference_episodes": 5},
-        "goal_model_train": {"steps": 500, "hidden_dim": 64, "latent_dim": 2, "batch_size": 128},
-        "policy": {"steps": 1000, "hidden_dim": 64, "hidden_layers": 2, "batch_size": 128, "metrics_every": 250},
-        "planner": {"population": 64, "elites": 8, "iterations": 3},
-        "evaluation": {"episodes": 10},
-    })
+    cfg = ExperimentConfig.model_validate(
+        {
+            "task": "pointmaze-umaze",
+            "algo": "higoc",
+            "preset": "smoke",
+            "seed": 0,
+            "horizon": 3,
+            "goal_period": 4,
+            "goal_noise_prob": 0.2,
+            "data": {"episodes": 20, "reference_episodes": 5},
+            "goal_model_train": {"steps": 500, "hidden_dim": 64, "latent_dim": 2, "batch_size": 128},
+            "policy": {"steps": 1000, "hidden_dim": 64, "hidden_layers": 2, "batch_size": 128, "metrics_every": 250},
+            "planner": {"population": 64, "elites": 8, "iterations": 3},
+            "evaluation": {"episodes": 10},
+        }
+    )
     result = pipeline.run_local(cfg, tmp_path, progress=False)
     assert result["built"] == ["dataset", "goal_model", "policy", "evaluation"]
     assert result["episodes"] == 10
@@ -42,13 +49,26 @@ def test_higoc_learns_pointmaze_umaze(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_bc_clones_the_pointmaze_expert_and_records_its_learning_curve(tmp_path: Path) -> None:
-    cfg = ExperimentConfig.model_validate({
-        "task": "pointmaze-umaze", "algo": "bc", "quality": "expert", "preset": "smoke", "seed": 0,
-        "data": {"episodes": 20, "reference_episodes": 5},
-        "policy": {"steps": 1500, "hidden_dim": 64, "hidden_layers": 2, "batch_size": 128, "metrics_every": 250,
-                   "eval_every": 500, "eval_episodes": 3},
-        "evaluation": {"episodes": 10},
-    })
+    cfg = ExperimentConfig.model_validate(
+        {
+            "task": "pointmaze-umaze",
+            "algo": "bc",
+            "quality": "expert",
+            "preset": "smoke",
+            "seed": 0,
+            "data": {"episodes": 20, "reference_episodes": 5},
+            "policy": {
+                "steps": 1500,
+                "hidden_dim": 64,
+                "hidden_layers": 2,
+                "batch_size": 128,
+                "metrics_every": 250,
+                "eval_every": 500,
+                "eval_episodes": 3,
+            },
+            "evaluation": {"episodes": 10},
+        }
+    )
     result = pipeline.run_local(cfg, tmp_path, progress=False)
     assert result["built"] == ["dataset", "policy", "evaluation"]  # no goal model for BC
     # the expert reaches the goal every time; its clone nearly as often, far above random (0)

@@ -26,8 +26,15 @@ def test_cem_finds_the_maximum_of_a_known_function() -> None:
         d = -(z - target).pow(2).sum((1, 2))
         return d, {"neg_sq_dist": d}
 
-    res = cem_maximize(objective, torch.zeros(3, 2), torch.full((3, 2), 1.0), population=256, elites=25,
-                       iterations=12, generator=torch.Generator().manual_seed(0))
+    res = cem_maximize(
+        objective,
+        torch.zeros(3, 2),
+        torch.full((3, 2), 1.0),
+        population=256,
+        elites=25,
+        iterations=12,
+        generator=torch.Generator().manual_seed(0),
+    )
     assert torch.allclose(res.latents, target, atol=0.1), res.latents
     assert res.score > -0.02
     assert res.terms["neg_sq_dist"] == pytest.approx(res.score)
@@ -46,8 +53,9 @@ def test_planner_prefers_high_value_goals() -> None:
     def value(x: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
         return -(g - 3.0).abs().squeeze(-1) - 0.5 * (g - x).pow(2).squeeze(-1)
 
-    planner = SubgoalPlanner(gm, value, horizon=3, population=256, elites=20, iterations=6, init_std=1.0,
-                             prior_weight=0.01, seed=0)
+    planner = SubgoalPlanner(
+        gm, value, horizon=3, population=256, elites=20, iterations=6, init_std=1.0, prior_weight=0.01, seed=0
+    )
     plan = planner.plan(torch.zeros(1))
     assert plan.subgoals_n.shape == (3, 1)
     # brute force over a grid of (g_1, g_2, g_3): CEM must come within a small margin of the best
