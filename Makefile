@@ -31,6 +31,7 @@ typecheck: venv
 lint: venv
 	$(VENV)/bin/lint-imports
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 
 demo: venv
 	$(VENV)/bin/higoc demo
