@@ -101,7 +101,7 @@ def bench_task(name: str, steps: int, repeats: int = 3) -> dict[str, float]:
     around it, measured in the same episodes, for each observation code of a driving task
     (alternating, to cancel drift); ``overhead_pct`` is the Task's over the bare simulator with
     the default code. The action sequences and resets are the same for every code, and so
-    (tests/science/test_highway_fast.py) are the episodes."""
+    (tests/envs/test_highway_fast.py) are the episodes."""
     impls = OBSERVATIONS if TASKS[name] == "driving" else ("",)
     tasks = {impl: _TimedTask(make_task(name, impl or None)) for impl in impls}
     best: dict[str, float] = {}

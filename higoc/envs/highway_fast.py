@@ -3,7 +3,7 @@
 Measured with cProfile on roundabout and intersection steps, highway-env spends most of its
 time in four places that do more work than their answer needs. Each replacement below computes
 the same values from the same attributes in the same float64 arithmetic, so datasets, episodes
-and scores do not change (tests/science/test_highway_fast.py steps both implementations side
+and scores do not change (tests/envs/test_highway_fast.py steps both implementations side
 by side and compares every vehicle and observation, bit for bit):
 
 1. `KinematicObservation.observe` builds a pandas DataFrame each step (one record per vehicle,

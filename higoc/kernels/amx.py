@@ -9,7 +9,7 @@ actions (row r: action r at state r // n); the kernel does the action part of la
 packs the fp32 master weights into its bf16 layouts (in the forward, for the backward to reuse)
 and writes the gradients into the parameters' shapes, so that nothing of the rows' size is
 built here. The mathematics is the C file's, checked
-against autograd in tests/algos/test_amx.py.
+against autograd in tests/kernels/test_amx.py.
 """
 
 from __future__ import annotations

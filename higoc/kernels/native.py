@@ -23,7 +23,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 # no -Werror here: a newer compiler's new warning must not turn a kernel off (the tests build
-# with it, tests/algos/test_amx.py)
+# with it, tests/kernels/test_amx.py)
 FLAGS = [
     "-O3",
     "-std=c11",
