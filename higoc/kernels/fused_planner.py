@@ -42,7 +42,8 @@ from higoc.algos.goal_models import GoalModel
 from higoc.algos.nets import MLP, EnsembleCritic, TanhGaussianActor
 from higoc.kernels import amx
 from higoc.kernels.onednn import HAS_FUSED_LINEAR, FastEnsembleCritic, mlp_layers
-from higoc.planning.planner import CEMResult, GoalValue, SubgoalPlanner, cem_maximize, same_normalizer
+from higoc.planning.cem import CEMResult, cem_maximize
+from higoc.planning.planner import GoalValue, SubgoalPlanner, same_normalizer
 
 # (weight (out, in), bias (out,), relu) in the compute dtype; a bf16 weight may be a packed
 # oneDNN tensor, which only torch.ops.mkldnn._linear_pointwise reads

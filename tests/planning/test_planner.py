@@ -8,7 +8,8 @@ import torch
 from higoc.algos.goal_models import make_goal_model
 from higoc.algos.nets import Normalizer
 from higoc.config import GoalModelSettings
-from higoc.planning.planner import SubgoalPlanner, cem_maximize
+from higoc.planning.cem import cem_maximize
+from higoc.planning.planner import SubgoalPlanner
 
 torch.set_num_threads(1)
 
