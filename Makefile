@@ -10,7 +10,7 @@ export SDL_VIDEODRIVER := dummy
 export MUJOCO_GL := egl
 export PYTHONUNBUFFERED := 1
 
-.PHONY: venv browser test typecheck demo serve bench clean-venv
+.PHONY: venv browser test typecheck lint demo serve bench clean-venv
 
 venv: $(STAMP)
 
@@ -32,11 +32,17 @@ browser:
 	    echo "chromium is missing: sudo apt-get install chromium (the dashboard tests skip without it)" >&2; \
 	  fi; }
 
-test: venv browser typecheck
+test: venv browser typecheck lint
 	$(VENV)/bin/pytest -q -ra
 
 typecheck: venv
 	$(VENV)/bin/mypy
+
+# the direction of imports between packages ([tool.importlinter] in pyproject.toml), and ruff
+lint: venv
+	$(VENV)/bin/lint-imports
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 
 demo: venv
 	$(VENV)/bin/higoc demo

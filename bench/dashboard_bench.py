@@ -55,27 +55,46 @@ def build(db_url: str, n_runs: int, points: int, rng: np.random.Generator) -> tu
         base = {"task": "roundabout", "preset": "standard", "quality": "medium"}
         grid = _grid(n_runs)
         cells = expand(base, grid, n_runs)
-        sweep_id, ids, _ = create_sweep(engine, "bench-dashboard", {"name": "bench-dashboard", "base": base, "grid": grid},
-                                        cells, None)
+        sweep_id, ids, _ = create_sweep(
+            engine, "bench-dashboard", {"name": "bench-dashboard", "base": base, "grid": grid}, cells, None
+        )
         now = utcnow()
         done = ids[: len(ids) - len(ids) // 50]  # 2 % left queued: missing cells stay possible
         scores = rng.normal(70.0, 10.0, size=len(done))
         with Session(write_engine(engine)) as s, s.begin():
-            s.execute(insert(Result), [
-                {"run_id": rid, "normalized_score": float(sc), "mean_return": float(sc), "collision_rate": 0.1,
-                 "success_rate": 0.0, "episodes": 20, "returns": [float(sc)] * 20, "extra": {}, "created_at": now}
-                for rid, sc in zip(done, scores, strict=True)
-            ])
+            s.execute(
+                insert(Result),
+                [
+                    {
+                        "run_id": rid,
+                        "normalized_score": float(sc),
+                        "mean_return": float(sc),
+                        "collision_rate": 0.1,
+                        "success_rate": 0.0,
+                        "episodes": 20,
+                        "returns": [float(sc)] * 20,
+                        "extra": {},
+                        "created_at": now,
+                    }
+                    for rid, sc in zip(done, scores, strict=True)
+                ],
+            )
             s.execute(update(Run).where(Run.id.in_(select(Result.run_id))).values(status="succeeded", finished_at=now))
             steps = np.linspace(1000, 10_000, points).astype(int)
             rows = []
             for rid, sc in zip(done, scores, strict=True):
                 for k, st in enumerate(steps):
-                    rows.append({"run_id": rid, "step": int(st), "name": "curve/normalized_score",
-                                 "value": float(sc * (k + 1) / points)})
+                    rows.append(
+                        {
+                            "run_id": rid,
+                            "step": int(st),
+                            "name": "curve/normalized_score",
+                            "value": float(sc * (k + 1) / points),
+                        }
+                    )
                     rows.append({"run_id": rid, "step": int(st), "name": "critic/loss", "value": float(1.0 / (k + 1))})
             for i in range(0, len(rows), 50_000):
-                s.execute(insert(MetricRow), rows[i:i + 50_000])
+                s.execute(insert(MetricRow), rows[i : i + 50_000])
         return sweep_id, len(rows)
     finally:
         engine.dispose()
@@ -111,8 +130,15 @@ def _browser_load_s(url: str, repeats: int) -> float | None:
         return None
     from playwright.sync_api import sync_playwright
 
-    args = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-            "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+    args = [
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+    ]
     times = []
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=exe, args=args)
@@ -151,6 +177,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         server, thread, base = _serve(Settings(database_url=db_url, max_runs=max(n_runs, 5000)))
         try:
             with httpx.Client(base_url=base, timeout=600) as c:
+
                 def get(path: str, **params: Any) -> Any:
                     resp = c.get(path, params=params)
                     resp.raise_for_status()
@@ -174,8 +201,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                 table = get(f"{api}/table", rows="quality,horizon", cols="label").json()
                 n_total = sum(cell["n"] for row in table["cells"] for cell in row if cell)
                 extra = {
-                    "table_group_field_s": _median_s(lambda: get(f"{api}/table", rows="policy.steps,horizon", cols="label"), repeats),
-                    "table_ci_s": _median_s(lambda: get(f"{api}/table", rows="quality,horizon", cols="label", interval="ci"), repeats),
+                    "table_group_field_s": _median_s(
+                        lambda: get(f"{api}/table", rows="policy.steps,horizon", cols="label"), repeats
+                    ),
+                    "table_ci_s": _median_s(
+                        lambda: get(f"{api}/table", rows="quality,horizon", cols="label", interval="ci"), repeats
+                    ),
                     "export_csv_s": _median_s(lambda: get(f"{api}/export"), 1),
                 }
                 browser_s = _browser_load_s(f"{base}/ui/sweeps/{sweep_id}", repeats) if args.browser else None
@@ -188,8 +219,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         **{f"{k}_s": v for k, v in timed.items()},
         **extra,
         "browser_page_load_s": browser_s,
-        "runs": n_runs, "results_in_table": n_total, "metric_rows": metric_rows,
-        "build_s": round(build_s, 2), "repeats": repeats, "database": "sqlite",
+        "runs": n_runs,
+        "results_in_table": n_total,
+        "metric_rows": metric_rows,
+        "build_s": round(build_s, 2),
+        "repeats": repeats,
+        "database": "sqlite",
     }
     print(json.dumps(result))
     return result

@@ -28,8 +28,8 @@ import torch
 
 def rollout(agent: Any, task: Any, episodes: int, seed: int) -> dict[str, float | None]:
     """Mean return, length, collision and success rates, off-road steps and speed."""
-    from higoc.evaluation import episode_seed
-    from higoc.tasks import OFF_ROAD_MARGIN
+    from higoc.envs.evaluation import episode_seed
+    from higoc.envs.tasks import OFF_ROAD_MARGIN
 
     rows = []
     for i in range(episodes):
@@ -50,23 +50,32 @@ def rollout(agent: Any, task: Any, episodes: int, seed: int) -> dict[str, float 
         # a real departure has no lane of the whole network within the margin of the ego
         near_a_lane = left and any(
             lane.on_lane(ego.position, margin=OFF_ROAD_MARGIN)
-            for tos in task.env.road.network.graph.values() for lanes in tos.values() for lane in lanes
+            for tos in task.env.road.network.graph.values()
+            for lanes in tos.values()
+            for lane in lanes
         )
-        rows.append((ret, len(speeds), step.crashed, step.success, off, float(np.mean(speeds)),
-                     hit, left, near_a_lane))
+        rows.append((ret, len(speeds), step.crashed, step.success, off, float(np.mean(speeds)), hit, left, near_a_lane))
     a = np.asarray(rows, dtype=np.float64)
 
     def mean_step(col: int) -> float | None:
         chosen = a[a[:, col] > 0, 1]
         return round(float(chosen.mean()), 1) if chosen.size else None
 
-    return {"mean_return": float(a[:, 0].mean()), "return_se": float(a[:, 0].std(ddof=1) / np.sqrt(len(a))),
-            "length": float(a[:, 1].mean()), "collision_rate": float(a[:, 2].mean()),
-            "vehicle_collision_rate": float(a[:, 6].mean()), "off_road_rate": float(a[:, 7].mean()),
-            "vehicle_collision_step": mean_step(6), "off_road_step": mean_step(7),
-            "off_road_ends_near_another_lane": int(a[:, 8].sum()),
-            "success_rate": float(a[:, 3].mean()), "offroad_steps": float(a[:, 4].mean()),
-            "speed": float(a[:, 5].mean()), "episodes": episodes}
+    return {
+        "mean_return": float(a[:, 0].mean()),
+        "return_se": float(a[:, 0].std(ddof=1) / np.sqrt(len(a))),
+        "length": float(a[:, 1].mean()),
+        "collision_rate": float(a[:, 2].mean()),
+        "vehicle_collision_rate": float(a[:, 6].mean()),
+        "off_road_rate": float(a[:, 7].mean()),
+        "vehicle_collision_step": mean_step(6),
+        "off_road_step": mean_step(7),
+        "off_road_ends_near_another_lane": int(a[:, 8].sum()),
+        "success_rate": float(a[:, 3].mean()),
+        "offroad_steps": float(a[:, 4].mean()),
+        "speed": float(a[:, 5].mean()),
+        "episodes": episodes,
+    }
 
 
 def stored_agent(url: str, artifacts: Path, run_id: int) -> tuple[Any, dict[str, Any]]:
@@ -85,11 +94,11 @@ def stored_agent(url: str, artifacts: Path, run_id: int) -> tuple[Any, dict[str,
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    from higoc.behaviour import make_behaviour
     from higoc.config import ExperimentConfig, set_dotted
-    from higoc.data import load_dataset
+    from higoc.data.datasets import load_dataset
+    from higoc.envs.behaviour import make_behaviour
+    from higoc.envs.tasks import make_task
     from higoc.pipeline import build_goal_model, build_policy, load_agent
-    from higoc.tasks import make_task
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dataset", type=Path, default=None, help="required unless --run")
@@ -115,14 +124,23 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     out: dict[str, Any] = {"dataset": str(args.dataset), "seed": args.seed}
     t0 = time.perf_counter()
     if args.run is not None:
-        out.update(what=f"run {args.run}: {run['label']} {run['quality']} seed {run['seed']}",
-                   **rollout(agent, task, args.episodes, args.seed))
+        out.update(
+            what=f"run {args.run}: {run['label']} {run['quality']} seed {run['seed']}",
+            **rollout(agent, task, args.episodes, args.seed),
+        )
     elif args.behaviour:
-        out.update(what=f"behaviour {args.behaviour}", **rollout(make_behaviour(task, args.behaviour, args.seed),
-                                                                 task, args.episodes, args.seed))
+        out.update(
+            what=f"behaviour {args.behaviour}",
+            **rollout(make_behaviour(task, args.behaviour, args.seed), task, args.episodes, args.seed),
+        )
     else:
-        values: dict[str, Any] = {"task": meta.task, "quality": meta.quality, "algo": args.algo,
-                                  "seed": args.seed, "policy": {"steps": args.steps}}
+        values: dict[str, Any] = {
+            "task": meta.task,
+            "quality": meta.quality,
+            "algo": args.algo,
+            "seed": args.seed,
+            "policy": {"steps": args.steps},
+        }
         for item in args.set:
             field, _, raw = item.partition("=")
             set_dotted(values, field, json.loads(raw))
@@ -135,15 +153,19 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             build_policy(cfg, args.dataset, gm if cfg.policy_reads_goal_model else None, pol)
             out["train_s"] = round(time.perf_counter() - t0, 3)
             agent = load_agent(cfg, gm, pol)
-            out.update(what=f"{args.algo} {args.steps} steps {' '.join(args.set)}".strip(),
-                       **rollout(agent, task, args.episodes, args.seed))
+            out.update(
+                what=f"{args.algo} {args.steps} steps {' '.join(args.set)}".strip(),
+                **rollout(agent, task, args.episodes, args.seed),
+            )
     task.close()
     span = meta.expert_return - meta.random_return
     out["normalized_score"] = 100.0 * (out["mean_return"] - meta.random_return) / span
-    print(f"{out['what']:50s} NS {out['normalized_score']:6.1f}  return {out['mean_return']:6.1f} "
-          f"± {out['return_se']:4.1f}  length {out['length']:6.1f}  collisions {out['collision_rate']:.2f}  "
-          f"(vehicle {out['vehicle_collision_rate']:.2f}, off road {out['off_road_rate']:.2f})  "
-          f"success {out['success_rate']:.2f}  off-road steps {out['offroad_steps']:5.1f}  speed {out['speed']:5.2f}")
+    print(
+        f"{out['what']:50s} NS {out['normalized_score']:6.1f}  return {out['mean_return']:6.1f} "
+        f"± {out['return_se']:4.1f}  length {out['length']:6.1f}  collisions {out['collision_rate']:.2f}  "
+        f"(vehicle {out['vehicle_collision_rate']:.2f}, off road {out['off_road_rate']:.2f})  "
+        f"success {out['success_rate']:.2f}  off-road steps {out['offroad_steps']:5.1f}  speed {out['speed']:5.2f}"
+    )
     print(json.dumps(out))
     return out
 

@@ -21,11 +21,11 @@ import torch
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    from higoc.data import load_dataset
-    from higoc.goal_models import goal_model_loss
+    from higoc.algos.goal_models import goal_model_loss
+    from higoc.data.datasets import load_dataset
+    from higoc.data.sampler import GoalSampler
+    from higoc.envs.tasks import task_info
     from higoc.pipeline import load_goal_model
-    from higoc.sampler import GoalSampler
-    from higoc.tasks import task_info
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dataset", type=Path, required=True)
@@ -50,7 +50,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         recon = gm.decode(c_t, mu).numpy()
         _, terms = goal_model_loss(gm, gm.normalizer(c_t), gm.normalizer(g_t), 1.0, torch.Generator().manual_seed(0))
     out = {
-        "pairs": int(len(g)), "perturb_std": gm.spec.perturb_std,
+        "pairs": int(len(g)),
+        "perturb_std": gm.spec.perturb_std,
         "segment_median": float(np.median(d(c, g))),
         "reconstruction_median": float(np.median(d(g, recon))),
         "perturbed_median": float(np.median(d(g, g_perturbed))),

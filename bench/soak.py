@@ -131,8 +131,10 @@ def soak_claimers(url: str, runs: int, claimers: int) -> dict[str, Any]:
     ids = _add_runs(url, runs)
     ctx = mp.get_context("spawn")
     out, start = ctx.Queue(), ctx.Event()
-    procs = [ctx.Process(target=_claimer, args=(url, f"soak-{i}-{uuid.uuid4().hex[:6]}", out, start))
-             for i in range(claimers)]
+    procs = [
+        ctx.Process(target=_claimer, args=(url, f"soak-{i}-{uuid.uuid4().hex[:6]}", out, start))
+        for i in range(claimers)
+    ]
     for p in procs:
         p.start()
     time.sleep(2.0)  # every process imported and connected before the race starts
@@ -145,7 +147,9 @@ def soak_claimers(url: str, runs: int, claimers: int) -> dict[str, Any]:
     claims = Counter(i for _, claimed, _ in got for i in claimed)
     per_run, statuses = _count_results(url, ids)
     return {
-        "runs": runs, "claimers": claimers, "wall_s": round(wall, 2),
+        "runs": runs,
+        "claimers": claimers,
+        "wall_s": round(wall, 2),
         "claimed_twice": sum(1 for i in ids if claims[i] > 1),
         "never_claimed": sum(1 for i in ids if claims[i] == 0),
         "results_per_run_max": max(per_run.values(), default=0),
@@ -161,15 +165,32 @@ def soak_claimers(url: str, runs: int, claimers: int) -> dict[str, Any]:
 def _dispatcher(url: str, root: Path, log: str, ray_address: str, delay: str) -> subprocess.Popen[bytes]:
     env = dict(os.environ)
     env.update(
-        HIGOC_DATABASE_URL=url, HIGOC_ARTIFACTS=str(root / "artifacts"),
-        HIGOC_FAKE_MARKERS=str(root / "markers"), HIGOC_FAKE_DELAY=delay,
-        PYTHONPATH=os.pathsep.join([str(WORKERS_TESTS), str(ROOT)]), PYTHONUNBUFFERED="1",
-        RAY_ADDRESS=ray_address, RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0",
+        HIGOC_DATABASE_URL=url,
+        HIGOC_ARTIFACTS=str(root / "artifacts"),
+        HIGOC_FAKE_MARKERS=str(root / "markers"),
+        HIGOC_FAKE_DELAY=delay,
+        PYTHONPATH=os.pathsep.join([str(WORKERS_TESTS), str(ROOT)]),
+        PYTHONUNBUFFERED="1",
+        RAY_ADDRESS=ray_address,
+        RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0",
     )
     return subprocess.Popen(
-        [sys.executable, "-m", "workers.cli", "dispatcher", "--pipeline", "worker_fakes:fake_pipeline",
-         "--retry-base", "0.2", "--lease", "3"],
-        cwd=str(root), env=env, stdout=open(root / log, "wb"), stderr=subprocess.STDOUT,
+        [
+            sys.executable,
+            "-m",
+            "workers.cli",
+            "dispatcher",
+            "--pipeline",
+            "worker_fakes:fake_pipeline",
+            "--retry-base",
+            "0.2",
+            "--lease",
+            "3",
+        ],
+        cwd=str(root),
+        env=env,
+        stdout=open(root / log, "wb"),
+        stderr=subprocess.STDOUT,
         start_new_session=True,
     )
 
@@ -197,8 +218,12 @@ def soak_kills(trials: int, seed: int = 0) -> dict[str, Any]:
             from service.sweeps import expand
 
             engine = make_engine(url)
-            cells = [c for h in (1, 3, 5) for s in (0, 1) for c in expand(
-                {"task": "roundabout", "preset": "smoke", "horizon": h, "seed": s + 10 * trial}, {}, 1)]
+            cells = [
+                c
+                for h in (1, 3, 5)
+                for s in (0, 1)
+                for c in expand({"task": "roundabout", "preset": "smoke", "horizon": h, "seed": s + 10 * trial}, {}, 1)
+            ]
             _, ids, _ = create_sweep(engine, f"kill-{trial}", {"trial": trial}, cells, None, 5)
             engine.dispose()
             ids = list(ids)
@@ -234,8 +259,12 @@ def soak_kills(trials: int, seed: int = 0) -> dict[str, Any]:
     finally:
         ray_runtime.shutdown()
     return {
-        "trials": trials, "runs": runs_total, "runs_lost": lost, "results_duplicated": duplicated,
-        "kill_after_first_claim_s": kill_at, "runs_running_at_kill": held_at_kill,
+        "trials": trials,
+        "runs": runs_total,
+        "runs_lost": lost,
+        "results_duplicated": duplicated,
+        "kill_after_first_claim_s": kill_at,
+        "runs_running_at_kill": held_at_kill,
         "runs_succeeded_at_kill": done_at_kill,
         "wall_s": round(time.monotonic() - t_all, 1),
     }
@@ -248,7 +277,6 @@ def soak_requests(requests: int) -> dict[str, Any]:
     import socket
     import threading
 
-    import httpx
     import uvicorn
 
     from service.app import create_app
@@ -276,15 +304,16 @@ def soak_requests(requests: int) -> dict[str, Any]:
         server.should_exit = True
         thread.join(10)
     return {
-        "generated": generated, "hostile": hostile,
+        "generated": generated,
+        "hostile": hostile,
         "status_5xx": sum(n for code, n in statuses.items() if code >= 500),
         "statuses": {str(k): v for k, v in sorted(statuses.items())},
-        "first_5xx": failures[:3], "wall_s": round(time.monotonic() - t0, 1),
+        "first_5xx": failures[:3],
+        "wall_s": round(time.monotonic() - t0, 1),
     }
 
 
-def _schemathesis_requests(base: str, token: str, requests: int, statuses: Counter[int],
-                           failures: list[str]) -> int:
+def _schemathesis_requests(base: str, token: str, requests: int, statuses: Counter[int], failures: list[str]) -> int:
     import schemathesis
     from hypothesis import HealthCheck, given, settings
 
@@ -292,14 +321,17 @@ def _schemathesis_requests(base: str, token: str, requests: int, statuses: Count
     from service.settings import Settings
 
     schema = schemathesis.openapi.from_dict(
-        create_app(Settings(database_url="sqlite:///:memory:", api_token=token)).openapi())
+        create_app(Settings(database_url="sqlite:///:memory:", api_token=token)).openapi()
+    )
     operations = [op.ok() for op in schema.get_all_operations()]
     per_op = max(1, -(-requests * 13 // (10 * len(operations))))  # some operations give fewer
     sent = 0
     for op in operations:
+
         @given(case=op.as_strategy())
-        @settings(max_examples=per_op, deadline=None, database=None, derandomize=True,
-                  suppress_health_check=list(HealthCheck))
+        @settings(
+            max_examples=per_op, deadline=None, database=None, derandomize=True, suppress_health_check=list(HealthCheck)
+        )
         def call(case: Any) -> None:
             nonlocal sent
             response = case.call(base_url=base, headers={"Authorization": f"Bearer {token}"}, timeout=30)
@@ -320,16 +352,23 @@ def _hostile_requests(base: str, token: str, statuses: Counter[int], failures: l
 
     bodies: list[bytes] = []
     for depth in (17, 64, 260, 300, 1000, 10_000):
-        bodies.append(f'{{"name": "deep", "base": {{"task": "roundabout", "x": {nest(depth)}}}, '
-                      f'"grid": {{"seed": [0]}}}}'.encode())
-        bodies.append(f'{{"name": "deep", "base": {{"task": "roundabout"}}, '
-                      f'"grid": {{"seed": [0], "label": [{nest(depth)}]}}}}'.encode())
+        bodies.append(
+            f'{{"name": "deep", "base": {{"task": "roundabout", "x": {nest(depth)}}}, '
+            f'"grid": {{"seed": [0]}}}}'.encode()
+        )
+        bodies.append(
+            f'{{"name": "deep", "base": {{"task": "roundabout"}}, '
+            f'"grid": {{"seed": [0], "label": [{nest(depth)}]}}}}'.encode()
+        )
     for text in ('"\\ud800"', '"a\\udfffb"', '"\\u0000"'):
         bodies.append(f'{{"name": {text}, "base": {{"task": "roundabout"}}, "grid": {{"seed": [0]}}}}'.encode())
-        bodies.append(f'{{"name": "s", "base": {{"task": "roundabout", "label": {text}}}, '
-                      f'"grid": {{"seed": [0]}}}}'.encode())
+        bodies.append(
+            f'{{"name": "s", "base": {{"task": "roundabout", "label": {text}}}, "grid": {{"seed": [0]}}}}'.encode()
+        )
     for big in (2**31, 2**53 - 1, 2**63, 2**64 + 1, -(2**63) - 1, 10**400):
-        bodies.append(f'{{"name": "big", "base": {{"task": "roundabout"}}, "grid": {{"policy.steps": [{big}]}}}}'.encode())
+        bodies.append(
+            f'{{"name": "big", "base": {{"task": "roundabout"}}, "grid": {{"policy.steps": [{big}]}}}}'.encode()
+        )
         bodies.append(f'{{"name": "big", "base": {{"task": "roundabout", "seed": {big}}}, "grid": {{}}}}'.encode())
     sent = 0
     headers = {"Authorization": f"Bearer {token}", "Content-Type": "application/json"}
@@ -341,8 +380,12 @@ def _hostile_requests(base: str, token: str, statuses: Counter[int], failures: l
             if r.status_code >= 500:
                 failures.append(f"POST /sweeps {body[:80]!r} -> {r.status_code}")
         for big in (2**31, 2**63, 10**30):
-            for path in (f"/api/v1/runs/{big}", f"/api/v1/sweeps/{big}", f"/api/v1/runs?sweep_id={big}",
-                         f"/api/v1/runs?offset={big}"):
+            for path in (
+                f"/api/v1/runs/{big}",
+                f"/api/v1/sweeps/{big}",
+                f"/api/v1/runs?sweep_id={big}",
+                f"/api/v1/runs?offset={big}",
+            ):
                 r = c.get(path, headers=headers)
                 sent += 1
                 statuses[r.status_code] += 1

@@ -20,9 +20,11 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
+from higoc.registry import ALGORITHMS, HIERARCHICAL_FIELDS, Algorithm
+
 # --------------------------------------------------------------------------------------
 # Task registry: names only, so configs validate without highway-env or gymnasium-robotics.
-# higoc.tasks maps each name to its environment.
+# higoc.envs.tasks maps each name to its environment.
 
 TaskKind = Literal["driving", "maze"]
 
@@ -40,32 +42,15 @@ Algo = Literal["higoc", "cql", "iris", "bc"]
 GoalModelKind = Literal["cvae", "vae"]
 Preset = Literal["smoke", "standard", "paper"]
 
-ALGOS: tuple[str, ...] = ("higoc", "cql", "iris", "bc")
+# The algorithms and what each reads: higoc.registry. Algo above lists the same names.
+ALGOS: tuple[str, ...] = tuple(ALGORITHMS)
 # the algorithms with a goal model (a CVAE/VAE stage) and a sub-goal planner at evaluation
-GOAL_MODEL_ALGOS: frozenset[str] = frozenset({"higoc", "iris"})
+GOAL_MODEL_ALGOS: frozenset[str] = frozenset(a.name for a in ALGORITHMS.values() if a.goal_model)
 
 # Which of the top-level knobs mean something for each algorithm. A sweep that puts one of
 # the others on a grid axis is refused; a base config that sets one has it dropped for the
 # algorithms it means nothing to (so CQL cells hash the same whatever the base says).
-HIERARCHICAL_FIELDS: tuple[str, ...] = (
-    "horizon",
-    "goal_period",
-    "goal_noise_prob",
-    "beta",
-    "prior_weight",
-    "goal_model",
-    "future_goal_prob",
-    "perturb_scale",
-    "crash_penalty",
-)
-RELEVANT_FIELDS: dict[str, frozenset[str]] = {
-    "higoc": frozenset(HIERARCHICAL_FIELDS),
-    # IRIS: goal proposer (goal_model, goal_period) and look-ahead; no TDM reward, no goal
-    # noise, no latent prior term in its candidate scoring.
-    "iris": frozenset({"horizon", "goal_period", "goal_model"}),
-    "cql": frozenset(),
-    "bc": frozenset(),
-}
+RELEVANT_FIELDS: dict[str, frozenset[str]] = {name: a.fields for name, a in ALGORITHMS.items()}
 
 # Defaults of the hierarchical knobs, applied only where the algorithm uses them.
 HIERARCHICAL_DEFAULTS: dict[str, Any] = {
@@ -88,7 +73,7 @@ STAGE_VERSIONS: dict[str, int] = {"dataset": 2, "goal_model": 2, "policy": 2, "e
 # A task whose episodes changed (its rules, not the code's speed) after artifacts were built
 # on it: hashed into its dataset key, so its own artifacts rebuild and every other task's stay.
 # intersection 1: after arriving, driving on past the exit road's end no longer counts as
-# leaving the road (higoc.tasks.DrivingTask.step).
+# leaving the road (higoc.envs.tasks.DrivingTask.step).
 TASK_VERSIONS: dict[str, int] = {"intersection": 1}
 
 
@@ -96,9 +81,9 @@ TASK_VERSIONS: dict[str, int] = {"intersection": 1}
 # steps), low enough that a typo cannot queue a run that never ends or allocates without limit.
 MAX_STEPS = 10_000_000
 MAX_WIDTH = 8192  # hidden units, latent dims, batch rows, CEM population
-# evaluation episode i of seed s resets with seed s * 1000 + i (higoc.evaluation.episode_seed):
+# evaluation episode i of seed s resets with seed s * 1000 + i (higoc.envs.evaluation.episode_seed):
 # at most 1000 episodes keep the seeds' episodes apart, and s < 10**6 keeps them below the
-# reference episodes' range (higoc.data.REFERENCE_SEED_OFFSET * 1000)
+# reference episodes' range (higoc.data.datasets.REFERENCE_SEED_OFFSET * 1000)
 MAX_EVAL_EPISODES = 1000
 MAX_SEED = 999_999
 
@@ -123,8 +108,8 @@ class GoalModelSettings(_Frozen):
     steps: int = Field(ge=1, le=MAX_STEPS, description="gradient steps C")
     latent_dim: int = Field(ge=1, le=MAX_WIDTH, description="dimension of z")
     hidden_dim: int = Field(ge=1, le=MAX_WIDTH, description="width of encoder and decoder MLPs")
-    batch_size: int = Field(ge=1, le=MAX_WIDTH)
-    lr: float = Field(gt=0)
+    batch_size: int = Field(ge=1, le=MAX_WIDTH, description="(s_t, s_{t+N}) pairs per gradient step")
+    lr: float = Field(gt=0, description="Adam learning rate of encoder and decoder")
     kl_weight: float = Field(ge=0, description="weight of the KL term of the ELBO")
 
 
@@ -132,12 +117,14 @@ class PolicySettings(_Frozen):
     """Goal-conditioned CQL low level (paper 4.B, Alg. 1 second loop) or a baseline's policy."""
 
     steps: int = Field(ge=1, le=MAX_STEPS, description="gradient steps M")
-    hidden_dim: int = Field(ge=1, le=MAX_WIDTH)
-    hidden_layers: int = Field(ge=1, le=16)
-    batch_size: int = Field(ge=1, le=MAX_WIDTH)
-    actor_lr: float = Field(gt=0)
-    critic_lr: float = Field(gt=0)
-    discount: float = Field(gt=0, le=1)
+    hidden_dim: int = Field(ge=1, le=MAX_WIDTH, description="width of the actor's and each critic's hidden layers")
+    hidden_layers: int = Field(ge=1, le=16, description="hidden layers of the actor and of each critic")
+    batch_size: int = Field(ge=1, le=MAX_WIDTH, description="transitions per gradient step")
+    actor_lr: float = Field(
+        gt=0, description="Adam learning rate epsilon_phi of the actor (and of the SAC temperature; BC, GCBC)"
+    )
+    critic_lr: float = Field(gt=0, description="Adam learning rate epsilon_theta of the twin critics")
+    discount: float = Field(gt=0, le=1, description="gamma of the TD target")
     tau: float = Field(gt=0, le=1, description="soft target update rate")
     cql_alpha: float = Field(ge=0, description="weight of the CQL regulariser")
     n_action_samples: int = Field(ge=1, le=1024, description="sampled actions per state in CQL's logsumexp")
@@ -154,7 +141,10 @@ class PolicySettings(_Frozen):
         0, ge=0, le=MAX_STEPS, description="gradient steps between learning-curve evaluations (curve/...); 0: none"
     )
     eval_episodes: int = Field(
-        5, ge=1, le=MAX_EVAL_EPISODES, description="episodes of each learning-curve evaluation (the evaluation protocol, fewer episodes)"
+        5,
+        ge=1,
+        le=MAX_EVAL_EPISODES,
+        description="episodes of each learning-curve evaluation (the evaluation protocol, fewer episodes)",
     )
     initial_temperature: float = Field(
         1.0, gt=0, description="SAC entropy temperature alpha at step 0 (tuned towards -act_dim entropy)"
@@ -164,10 +154,12 @@ class PolicySettings(_Frozen):
 class PlannerSettings(_Frozen):
     """CEM over latent sequences (paper eq. 4-5)."""
 
-    population: int = Field(ge=2, le=MAX_WIDTH)
-    elites: int = Field(ge=1)
-    iterations: int = Field(ge=1, le=1000)
-    init_std: float = Field(gt=0)
+    population: int = Field(
+        ge=2, le=MAX_WIDTH, description="latent sequences z_1..z_H sampled per CEM iteration (IRIS: goal candidates)"
+    )
+    elites: int = Field(ge=1, description="best sequences the CEM distribution is refitted to (<= population)")
+    iterations: int = Field(ge=1, le=1000, description="CEM iterations per plan")
+    init_std: float = Field(gt=0, description="std of CEM's sampling distribution at each plan's start (latent units)")
 
     @model_validator(mode="after")
     def _elites_fit(self) -> PlannerSettings:
@@ -179,7 +171,7 @@ class PlannerSettings(_Frozen):
 class EvalSettings(_Frozen):
     """Evaluation protocol (paper 5.A.4)."""
 
-    episodes: int = Field(ge=1, le=MAX_EVAL_EPISODES)
+    episodes: int = Field(ge=1, le=MAX_EVAL_EPISODES, description="evaluation episodes (paper 5.A.4 protocol)")
 
 
 GROUPS: dict[str, type[_Frozen]] = {
@@ -257,8 +249,18 @@ def _preset(
 
 for _kind in ("driving", "maze"):
     PRESETS[("smoke", _kind)] = _preset(
-        episodes=4, gm_steps=30, pol_steps=30, hidden=32, layers=2, latent=4,
-        eval_episodes=2, population=32, elites=4, iterations=2, metrics_every=10, reference_episodes=3,
+        episodes=4,
+        gm_steps=30,
+        pol_steps=30,
+        hidden=32,
+        layers=2,
+        latent=4,
+        eval_episodes=2,
+        population=32,
+        elites=4,
+        iterations=2,
+        metrics_every=10,
+        reference_episodes=3,
         batch_size=64,
     )
 # standard: a real study on a 2-core machine. 2x128 networks in bf16 (the learning check in
@@ -268,24 +270,70 @@ for _kind in ("driving", "maze"):
 # and 100 evaluation episodes (one episode's normalized score has a std of about 50 on medium
 # roundabout data, so a 3-seed cell's standard error over its 300 episodes is about 3).
 PRESETS[("standard", "driving")] = _preset(
-    episodes=100, gm_steps=2000, pol_steps=10_000, hidden=128, layers=2, latent=8,
-    eval_episodes=100, population=256, elites=25, iterations=5, metrics_every=500, reference_episodes=50,
-    eval_every=2000, curve_episodes=10, compute_dtype="bfloat16",
+    episodes=100,
+    gm_steps=2000,
+    pol_steps=10_000,
+    hidden=128,
+    layers=2,
+    latent=8,
+    eval_episodes=100,
+    population=256,
+    elites=25,
+    iterations=5,
+    metrics_every=500,
+    reference_episodes=50,
+    eval_every=2000,
+    curve_episodes=10,
+    compute_dtype="bfloat16",
 )
 PRESETS[("standard", "maze")] = _preset(
-    episodes=100, gm_steps=2000, pol_steps=10_000, hidden=128, layers=2, latent=4,
-    eval_episodes=100, population=256, elites=25, iterations=5, metrics_every=500, reference_episodes=50,
-    eval_every=2000, curve_episodes=10, compute_dtype="bfloat16",
+    episodes=100,
+    gm_steps=2000,
+    pol_steps=10_000,
+    hidden=128,
+    layers=2,
+    latent=4,
+    eval_episodes=100,
+    population=256,
+    elites=25,
+    iterations=5,
+    metrics_every=500,
+    reference_episodes=50,
+    eval_every=2000,
+    curve_episodes=10,
+    compute_dtype="bfloat16",
 )
 PRESETS[("paper", "driving")] = _preset(
-    episodes=1000, gm_steps=50_000, pol_steps=500_000, hidden=256, layers=3, latent=16,
-    eval_episodes=100, population=512, elites=50, iterations=5, metrics_every=5000, reference_episodes=100,
-    eval_every=50_000, curve_episodes=10,
+    episodes=1000,
+    gm_steps=50_000,
+    pol_steps=500_000,
+    hidden=256,
+    layers=3,
+    latent=16,
+    eval_episodes=100,
+    population=512,
+    elites=50,
+    iterations=5,
+    metrics_every=5000,
+    reference_episodes=100,
+    eval_every=50_000,
+    curve_episodes=10,
 )
 PRESETS[("paper", "maze")] = _preset(
-    episodes=1000, gm_steps=50_000, pol_steps=1_000_000, hidden=256, layers=3, latent=8,
-    eval_episodes=100, population=512, elites=50, iterations=5, metrics_every=5000, reference_episodes=100,
-    eval_every=50_000, curve_episodes=10,
+    episodes=1000,
+    gm_steps=50_000,
+    pol_steps=1_000_000,
+    hidden=256,
+    layers=3,
+    latent=8,
+    eval_episodes=100,
+    population=512,
+    elites=50,
+    iterations=5,
+    metrics_every=5000,
+    reference_episodes=100,
+    eval_every=50_000,
+    curve_episodes=10,
 )
 
 
@@ -299,7 +347,7 @@ class ExperimentConfig(_Frozen):
 
     task: str = Field(description="task name, one of higoc.config.TASKS")
     quality: Quality = Field("expert", description="dataset quality: expert or medium behaviour")
-    algo: Algo = Field("higoc", description="higoc | cql | iris")
+    algo: Algo = Field("higoc", description="higoc | cql | iris | bc (higoc.registry)")
     label: str = Field("", max_length=200, description="free text; a table column. Default: algo")
     horizon: int | None = Field(None, ge=1, le=100, description="look-ahead H in segments (higoc, iris)")
     goal_period: int | None = Field(None, ge=1, le=10_000, description="N: low-level steps per sub-goal")
@@ -312,7 +360,9 @@ class ExperimentConfig(_Frozen):
     )
     goal_model: GoalModelKind | None = Field(None, description="cvae | vae (higoc, iris)")
     future_goal_prob: float | None = Field(
-        None, ge=0, le=1,
+        None,
+        ge=0,
+        le=1,
         description="relabelling mixture (higoc): probability that a training goal is a uniformly "
         "later state of the trajectory instead of exactly s_{t+k} (1 = the paper's 'random future state')",
     )
@@ -320,18 +370,23 @@ class ExperimentConfig(_Frozen):
         None, ge=0, description="sigma_p (higoc): std of the latent noise eps of a perturbed goal D(E(g) + eps, c)"
     )
     crash_penalty: float | None = Field(
-        None, ge=0,
+        None,
+        ge=0,
         description="extra TDM charge (higoc) on a transition that ends its episode in a crash: "
         "r_TDM = -(d(s', g) + crash_penalty); 0 charges the distance alone",
     )
     preset: Preset = Field("standard", description="budget: smoke | standard | paper")
     seed: int = Field(0, ge=0, le=MAX_SEED, description="training and evaluation seed")
 
-    data: DataSettings | None = None
-    goal_model_train: GoalModelSettings | None = None
-    policy: PolicySettings | None = None
-    planner: PlannerSettings | None = None
-    evaluation: EvalSettings | None = None
+    data: DataSettings | None = Field(None, description="dataset collection; missing fields from the preset")
+    goal_model_train: GoalModelSettings | None = Field(
+        None, description="goal model training; missing fields from the preset"
+    )
+    policy: PolicySettings | None = Field(None, description="policy training; missing fields from the preset")
+    planner: PlannerSettings | None = Field(
+        None, description="CEM planner (higoc) or goal proposer (iris); missing fields from the preset"
+    )
+    evaluation: EvalSettings | None = Field(None, description="evaluation protocol; missing fields from the preset")
 
     @model_validator(mode="before")
     @classmethod
@@ -387,20 +442,36 @@ class ExperimentConfig(_Frozen):
         return TASKS[self.task]
 
     @property
+    def algorithm(self) -> Algorithm:
+        """The registry entry of ``algo`` (higoc.registry)."""
+        return ALGORITHMS[self.algo]
+
+    @property
     def uses_goal_model(self) -> bool:
         """A goal-model stage, and a sub-goal planner at evaluation (higoc, iris)."""
-        return self.algo in GOAL_MODEL_ALGOS
+        return self.algorithm.goal_model
 
     @property
     def policy_reads_goal_model(self) -> bool:
         """The policy stage loads the goal model: to perturb training goals (higoc, eta > 0)
         or to evaluate its learning curve with the planner (0 < policy.eval_every <= policy.steps;
-        a curve point past the last step is never reached)."""
+        a curve point past the last step is never reached). The one place that says it."""
         assert self.policy is not None
-        if not self.uses_goal_model:
+        if not self.algorithm.goal_model:
             return False
         curve = 0 < self.policy.eval_every <= self.policy.steps
-        return (self.algo == "higoc" and (self.goal_noise_prob or 0) > 0) or curve
+        return (self.algorithm.perturbs_goals and (self.goal_noise_prob or 0) > 0) or curve
+
+    def stage_inputs(self) -> dict[str, tuple[str, ...]]:
+        """The upstream artifacts each of this config's stages reads, exactly the ones its
+        stage key hashes: the dispatcher's plan (workers/stages.py) and `higoc run` follow it."""
+        gm: tuple[str, ...] = ("goal_model",) if self.uses_goal_model else ()
+        inputs: dict[str, tuple[str, ...]] = {"dataset": ()}
+        if gm:
+            inputs["goal_model"] = ("dataset",)
+        inputs["policy"] = ("dataset", *gm) if self.policy_reads_goal_model else ("dataset",)
+        inputs["evaluation"] = ("dataset", *gm, "policy")
+        return inputs
 
     def to_dict(self) -> dict[str, Any]:
         return self.model_dump(mode="json")
@@ -423,8 +494,13 @@ class ExperimentConfig(_Frozen):
 
     def dataset_key(self) -> str:
         assert self.data is not None
-        fields: dict[str, Any] = {"stage": "dataset", "version": STAGE_VERSIONS["dataset"], "task": self.task,
-                                  "quality": self.quality, "data": self.data.model_dump(mode="json")}
+        fields: dict[str, Any] = {
+            "stage": "dataset",
+            "version": STAGE_VERSIONS["dataset"],
+            "task": self.task,
+            "quality": self.quality,
+            "data": self.data.model_dump(mode="json"),
+        }
         if self.task in TASK_VERSIONS:
             fields["task_version"] = TASK_VERSIONS[self.task]
         return stable_hash(fields)
@@ -435,16 +511,26 @@ class ExperimentConfig(_Frozen):
             return None
         assert self.goal_model_train is not None
         return stable_hash(
-            {"stage": "goal_model", "version": STAGE_VERSIONS["goal_model"], "dataset": self.dataset_key(),
-             "goal_period": self.goal_period, "goal_model": self.goal_model,
-             "train": self.goal_model_train.model_dump(mode="json"), "seed": self.seed}
+            {
+                "stage": "goal_model",
+                "version": STAGE_VERSIONS["goal_model"],
+                "dataset": self.dataset_key(),
+                "goal_period": self.goal_period,
+                "goal_model": self.goal_model,
+                "train": self.goal_model_train.model_dump(mode="json"),
+                "seed": self.seed,
+            }
         )
 
     def policy_key(self) -> str:
         assert self.policy is not None
         fields: dict[str, Any] = {
-            "stage": "policy", "version": STAGE_VERSIONS["policy"], "algo": self.algo, "dataset": self.dataset_key(),
-            "policy": self.policy.model_dump(mode="json"), "seed": self.seed,
+            "stage": "policy",
+            "version": STAGE_VERSIONS["policy"],
+            "algo": self.algo,
+            "dataset": self.dataset_key(),
+            "policy": self.policy.model_dump(mode="json"),
+            "seed": self.seed,
         }
         if self.policy_reads_goal_model and not fields.get("goal_model"):
             # the learning curve is evaluated through the goal model's planner
@@ -453,14 +539,17 @@ class ExperimentConfig(_Frozen):
             # the goal model perturbs training goals (eta > 0); with eta = 0 it is unused
             noisy = (self.goal_noise_prob or 0) > 0
             fields.update(
-                goal_period=self.goal_period, goal_noise_prob=self.goal_noise_prob,
-                beta=self.beta, goal_model=self.goal_model_key() if noisy else None,
-                future_goal_prob=self.future_goal_prob, crash_penalty=self.crash_penalty,
+                goal_period=self.goal_period,
+                goal_noise_prob=self.goal_noise_prob,
+                beta=self.beta,
+                goal_model=self.goal_model_key() if noisy else None,
+                future_goal_prob=self.future_goal_prob,
+                crash_penalty=self.crash_penalty,
                 perturb_scale=self.perturb_scale if noisy else None,
             )
             if noisy:
                 # policies trained since loading the goal model leaves torch's generator alone
-                # (higoc.nets.module_from_state) start from other weights: not the old artifacts
+                # (higoc.algos.nets.module_from_state) start from other weights: not the old artifacts
                 fields["init"] = "goal-model-load-forks-rng"
         elif self.algo == "iris":
             fields.update(goal_period=self.goal_period)
@@ -469,11 +558,17 @@ class ExperimentConfig(_Frozen):
     def evaluation_key(self) -> str:
         assert self.planner is not None and self.evaluation is not None
         return stable_hash(
-            {"stage": "evaluation", "version": STAGE_VERSIONS["evaluation"], "policy": self.policy_key(),
-             "goal_model": self.goal_model_key(), "horizon": self.horizon,
-             "prior_weight": self.prior_weight,
-             "planner": self.planner.model_dump(mode="json") if self.uses_goal_model else None,
-             "evaluation": self.evaluation.model_dump(mode="json"), "seed": self.seed}
+            {
+                "stage": "evaluation",
+                "version": STAGE_VERSIONS["evaluation"],
+                "policy": self.policy_key(),
+                "goal_model": self.goal_model_key(),
+                "horizon": self.horizon,
+                "prior_weight": self.prior_weight,
+                "planner": self.planner.model_dump(mode="json") if self.uses_goal_model else None,
+                "evaluation": self.evaluation.model_dump(mode="json"),
+                "seed": self.seed,
+            }
         )
 
     def stage_keys(self) -> dict[str, str | None]:

@@ -40,7 +40,13 @@ def demo_sweep(client: object, queue: RunQueue) -> int:
         "base": {"task": "roundabout", "preset": "smoke", "quality": "medium", "goal_period": 4},
         "grid": [
             {"algo": "higoc", "label": "HiGoC", "horizon": [1, 3], "seed": list(range(5))},
-            {"algo": "higoc", "label": "HiGoC-no-noise", "goal_noise_prob": 0.0, "horizon": [1, 3], "seed": list(range(5))},
+            {
+                "algo": "higoc",
+                "label": "HiGoC-no-noise",
+                "goal_noise_prob": 0.0,
+                "horizon": [1, 3],
+                "seed": list(range(5)),
+            },
             {"algo": "cql", "label": "CQL", "seed": list(range(5))},
         ],
     }
@@ -60,8 +66,9 @@ def demo_sweep(client: object, queue: RunQueue) -> int:
         loss = 2.5 * np.exp(-STEPS / 2500) + 0.3 + rng.normal(0, 0.05, size=STEPS.size)
         metrics = [Metric(int(s), "curve/normalized_score", float(v)) for s, v in zip(STEPS, curve, strict=True)]
         metrics += [Metric(int(s), "critic/loss", float(v)) for s, v in zip(STEPS, loss, strict=True)]
-        queue.complete(c.id, owner, RunResult(float(final), float(final) / 2, 0.05, 0.0, 20, [float(final) / 2] * 20),
-                       metrics)
+        queue.complete(
+            c.id, owner, RunResult(float(final), float(final) / 2, 0.05, 0.0, 20, [float(final) / 2] * 20), metrics
+        )
     return sweep_id
 
 
@@ -97,8 +104,16 @@ def _draw(args: argparse.Namespace, srv: Any, app: Any, runner: Any, sync_playwr
     if args.sweep is not None:
         sweep_id = args.sweep
         # a study's table as bars: what a paper's figure shows
-        plot_args = ["--kind", "bars", "--rows", "quality", "--group-by", "label", "--title",
-                     f"sweep {sweep_id}: normalized score, mean ± std over seeds (and look-aheads H)"]
+        plot_args = [
+            "--kind",
+            "bars",
+            "--rows",
+            "quality",
+            "--group-by",
+            "label",
+            "--title",
+            f"sweep {sweep_id}: normalized score, mean ± std over seeds (and look-aheads H)",
+        ]
     else:
         with srv.client(TOKEN) as c:
             sweep_id = demo_sweep(c, RunQueue(engine))
@@ -108,9 +123,18 @@ def _draw(args: argparse.Namespace, srv: Any, app: Any, runner: Any, sync_playwr
     plot = runner().invoke(app, ["plot", str(sweep_id), "--out", str(picture), *plot_args])
     print(plot.output.strip())
     with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=exe, args=[
-            "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-            "--disable-background-networking", "--disable-component-update", "--disable-sync"])
+        browser = pw.chromium.launch(
+            executable_path=exe,
+            args=[
+                "--no-sandbox",
+                "--disable-gpu",
+                "--disable-quic",
+                "--no-first-run",
+                "--disable-background-networking",
+                "--disable-component-update",
+                "--disable-sync",
+            ],
+        )
         page = browser.new_page(viewport={"width": 1280, "height": 1120})
         page.goto(f"{srv.url}/ui/sweeps/{sweep_id}")
         page.wait_for_selector("#chart-loss[data-drawn]")
