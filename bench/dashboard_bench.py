@@ -14,10 +14,8 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import socket
 import sys
 import tempfile
-import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -27,11 +25,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import httpx  # noqa: E402
 import numpy as np  # noqa: E402
-import uvicorn  # noqa: E402
 from sqlalchemy import insert, select, update  # noqa: E402
 from sqlalchemy.orm import Session  # noqa: E402
 
-from service.app import create_app  # noqa: E402
+from bench.service_bench import serve  # noqa: E402
 from service.records import create_sweep  # noqa: E402
 from service.settings import Settings  # noqa: E402
 from service.store import MetricRow, Result, Run, make_engine, upgrade, utcnow, write_engine  # noqa: E402
@@ -100,21 +97,6 @@ def build(db_url: str, n_runs: int, points: int, rng: np.random.Generator) -> tu
         engine.dispose()
 
 
-def _serve(settings: Settings) -> tuple[uvicorn.Server, threading.Thread, str]:
-    sock = socket.socket()
-    sock.bind(("127.0.0.1", 0))
-    port = sock.getsockname()[1]
-    server = uvicorn.Server(uvicorn.Config(create_app(settings), log_level="warning"))
-    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 30
-    while not server.started:
-        if time.monotonic() > deadline:
-            raise RuntimeError("uvicorn did not start")
-        time.sleep(0.01)
-    return server, thread, f"http://127.0.0.1:{port}"
-
-
 def _median_s(fn: Callable[[], Any], repeats: int) -> float:
     times = []
     for _ in range(repeats):
@@ -174,7 +156,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         t0 = time.perf_counter()
         sweep_id, metric_rows = build(db_url, n_runs, points, rng)
         build_s = time.perf_counter() - t0
-        server, thread, base = _serve(Settings(database_url=db_url, max_runs=max(n_runs, 5000)))
+        server, thread, base = serve(Settings(database_url=db_url, max_runs=max(n_runs, 5000)))
         try:
             with httpx.Client(base_url=base, timeout=600) as c:
 

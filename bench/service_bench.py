@@ -35,7 +35,9 @@ from service.store import Result, Run, make_engine, utcnow  # noqa: E402
 TOKEN = "bench-token"
 
 
-def _serve(settings: Settings) -> tuple[uvicorn.Server, threading.Thread, str]:
+def serve(settings: Settings) -> tuple[uvicorn.Server, threading.Thread, str]:
+    """The app under a real uvicorn on 127.0.0.1 (a free port), in a thread; its base URL
+    (http://127.0.0.1:PORT). Stop it with ``server.should_exit = True``."""
     sock = socket.socket()
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
@@ -47,7 +49,7 @@ def _serve(settings: Settings) -> tuple[uvicorn.Server, threading.Thread, str]:
         if time.monotonic() > deadline:
             raise RuntimeError("uvicorn did not start")
         time.sleep(0.01)
-    return server, thread, f"http://127.0.0.1:{port}/api/v1"
+    return server, thread, f"http://127.0.0.1:{port}"
 
 
 def _grid(n: int) -> dict[str, Any]:
@@ -104,7 +106,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         settings = Settings(
             database_url=db_url, api_token=TOKEN, max_runs=max(n_runs, n_results), max_body_bytes=4 << 20
         )
-        server, thread, base = _serve(settings)
+        server, thread, root = serve(settings)
+        base = root + "/api/v1"
         try:
             with httpx.Client(base_url=base, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=600) as c:
                 accept: list[float] = []

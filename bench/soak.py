@@ -274,26 +274,13 @@ def soak_kills(trials: int, seed: int = 0) -> dict[str, Any]:
 
 
 def soak_requests(requests: int) -> dict[str, Any]:
-    import socket
-    import threading
-
-    import uvicorn
-
-    from service.app import create_app
+    from bench.service_bench import serve
     from service.settings import Settings
 
     token = "soak-token"
     tmp = Path(tempfile.mkdtemp(prefix="hgreq-"))
     settings = Settings(database_url=f"sqlite:///{tmp / 'higoc.db'}", artifacts=tmp / "artifacts", api_token=token)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = int(s.getsockname()[1])
-    server = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1", port=port, log_level="error"))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    while not server.started:
-        time.sleep(0.05)
-    base = f"http://127.0.0.1:{port}"
+    server, thread, base = serve(settings)
     statuses: Counter[int] = Counter()
     failures: list[str] = []
     t0 = time.monotonic()
