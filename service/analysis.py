@@ -41,7 +41,8 @@ def _ordered(keys: Iterable[Key]) -> list[Key]:
 
 
 def curve_groups(
-    runs: Sequence[Mapping[str, Any]], points: Mapping[int, Sequence[tuple[int, float]]],
+    runs: Sequence[Mapping[str, Any]],
+    points: Mapping[int, Sequence[tuple[int, float]]],
     group_by: Sequence[str],
 ) -> list[dict[str, Any]]:
     """One entry per value of ``group_by`` among runs with points: at each logged step, the
@@ -63,10 +64,17 @@ def curve_groups(
         steps = sorted(at)
         means = [math.fsum(at[s]) / len(at[s]) for s in steps]
         stds = [statistics.stdev(at[s]) if len(at[s]) > 1 else None for s in steps]
-        out.append({
-            "key": list(key), "label": group_label(group_by, key), "runs": len(members[key]),
-            "steps": steps, "mean": means, "std": stds, "n": [len(at[s]) for s in steps],
-        })
+        out.append(
+            {
+                "key": list(key),
+                "label": group_label(group_by, key),
+                "runs": len(members[key]),
+                "steps": steps,
+                "mean": means,
+                "std": stds,
+                "n": [len(at[s]) for s in steps],
+            }
+        )
     return out
 
 
@@ -94,8 +102,14 @@ def _strata(rows: Sequence[Mapping[str, Any]], metric: str) -> list[list[float]]
 def iqm_summary(rows: Sequence[Mapping[str, Any]], metric: str, reps: int, level: float) -> dict[str, Any]:
     strata = _strata(rows, metric)
     est = stratified_bootstrap_iqm(strata, reps=reps, level=level)
-    return {"iqm": est.point, "low": est.low, "high": est.high, "runs": est.n, "strata": len(strata),
-            "mean": math.fsum(float(r[metric]) for r in rows) / len(rows)}
+    return {
+        "iqm": est.point,
+        "low": est.low,
+        "high": est.high,
+        "runs": est.n,
+        "strata": len(strata),
+        "mean": math.fsum(float(r[metric]) for r in rows) / len(rows),
+    }
 
 
 def values_of(rows: Sequence[Mapping[str, Any]], field: str) -> list[str]:
@@ -114,7 +128,13 @@ def iqm_by(rows: Sequence[Mapping[str, Any]], field: str, metric: str, reps: int
 
 
 def compare(
-    rows: Sequence[Mapping[str, Any]], field: str, a: str, b: str, metric: str, reps: int, level: float,
+    rows: Sequence[Mapping[str, Any]],
+    field: str,
+    a: str,
+    b: str,
+    metric: str,
+    reps: int,
+    level: float,
 ) -> dict[str, Any]:
     """a - b on ``metric`` between the runs whose ``field`` reads ``a`` and those reading ``b``,
     paired by seed; plus each side's IQM. ValueError (naming 'a' or 'b') when a side has no
@@ -127,19 +147,25 @@ def compare(
             raise ValueError(f"{name}: no succeeded run has {field} = {value!r} (values in this sweep: {present})")
         sides[name] = side
     try:
-        d = paired_seed_difference(_per_seed(sides["a"], metric), _per_seed(sides["b"], metric),
-                                   reps=reps, level=level)
+        d = paired_seed_difference(_per_seed(sides["a"], metric), _per_seed(sides["b"], metric), reps=reps, level=level)
     except ValueError:
         raise ValueError(f"b: {field} = {a!r} and {field} = {b!r} have no seed in common to pair") from None
     seeds = sorted(set(_per_seed(sides["a"], metric)) & set(_per_seed(sides["b"], metric)))
     return {
-        "field": field, "metric": metric, "level": level, "reps": reps,
+        "field": field,
+        "metric": metric,
+        "level": level,
+        "reps": reps,
         "a": {"value": a, **iqm_summary(sides["a"], metric, reps, level)},
         "b": {"value": b, **iqm_summary(sides["b"], metric, reps, level)},
         "difference": {
-            "mean": d.mean, "low": d.low, "high": d.high, "seeds": d.seeds,
+            "mean": d.mean,
+            "low": d.low,
+            "high": d.high,
+            "seeds": d.seeds,
             "per_seed": [{"seed": s, "difference": x} for s, x in zip(seeds, d.per_seed, strict=True)],
-            "prob_improvement": d.prob_improvement, "verdict": d.verdict,
+            "prob_improvement": d.prob_improvement,
+            "verdict": d.verdict,
         },
     }
 

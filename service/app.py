@@ -16,17 +16,17 @@ from typing import Annotated, Any, Literal
 from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException, Path, Query, Request, status
 from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
-from starlette.exceptions import HTTPException as StarletteHTTPException
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy import Engine
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service import analysis, dashboard, records, tables
 from service.errors import Conflict, InvalidTransition, NotFound, RequestInvalid
 from service.queue import RunQueue
 from service.schemas import (
-    ArtifactKind,
     MAX_NESTING,
+    ArtifactKind,
     ArtifactPage,
     CancelOut,
     CompareOut,
@@ -173,8 +173,9 @@ class LoopbackGuard:
     def _refusal(self, scope: Scope) -> str | None:
         server = scope.get("server")
         if server is not None and not _host_is_loopback(str(server[0])):
-            return ("this service has no HIGOC_API_TOKEN and answers on loopback only; "
-                    "set a token to listen on " + str(server[0]))
+            return "this service has no HIGOC_API_TOKEN and answers on loopback only; set a token to listen on " + str(
+                server[0]
+            )
         headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}
         host = headers.get("host")
         if host is not None and not _host_is_loopback(host):
@@ -248,8 +249,11 @@ def _writes_need_the_token(request: Request, settings: SettingsDep) -> None:
         return
     scheme, _, given = request.headers.get("authorization", "").partition(" ")
     _check_token(settings, given.strip() if scheme.lower() == "bearer" else "")
+
+
 ERRORS: dict[int | str, dict[str, Any]] = {
-    404: {"description": "unknown id"}, 409: {"description": "invalid transition"},
+    404: {"description": "unknown id"},
+    409: {"description": "invalid transition"},
 }
 
 sweeps = APIRouter(prefix="/sweeps", tags=["sweeps"])
@@ -257,11 +261,22 @@ runs = APIRouter(prefix="/runs", tags=["runs"])
 misc = APIRouter(tags=["service"])
 
 
-@sweeps.post("", status_code=201, response_model=SweepCreated, dependencies=[AuthDep],
-             responses={401: {"description": "token required"}, 409: {"description": "Idempotency-Key reused"},
-                        413: {"description": "body too large"}})
+@sweeps.post(
+    "",
+    status_code=201,
+    response_model=SweepCreated,
+    dependencies=[AuthDep],
+    responses={
+        401: {"description": "token required"},
+        409: {"description": "Idempotency-Key reused"},
+        413: {"description": "body too large"},
+    },
+)
 def create_sweep(
-    body: SweepRequest, engine: EngineDep, settings: SettingsDep, response: Response,
+    body: SweepRequest,
+    engine: EngineDep,
+    settings: SettingsDep,
+    response: Response,
     idempotency_key: Annotated[
         str | None, Header(alias="Idempotency-Key", min_length=1, max_length=200, pattern=r"^[\x21-\x7e]+$")
     ] = None,
@@ -313,7 +328,9 @@ def cancel_sweep(sweep_id: IdPath, engine: EngineDep, queue: QueueDep) -> SweepC
 
 TABLE_MEDIA = {"csv": "text/csv", "markdown": "text/markdown", "latex": "application/x-latex"}
 MetricName = Literal["normalized_score", "mean_return", "collision_rate", "success_rate"]
-FieldsQuery = Annotated[str, Query(max_length=500, description="comma-separated config fields (policy.steps for a group's)")]
+FieldsQuery = Annotated[
+    str, Query(max_length=500, description="comma-separated config fields (policy.steps for a group's)")
+]
 Reps = Annotated[int, Query(ge=100, le=100_000, description="bootstrap resamples")]
 Level = Annotated[float, Query(ge=0.5, le=0.999, description="interval coverage")]
 _TOP_FIELDS = ", ".join(f for f in tables.TABLE_FIELDS if "." not in f)
@@ -322,42 +339,62 @@ _TOP_FIELDS = ", ".join(f for f in tables.TABLE_FIELDS if "." not in f)
 def _fields(param: str, text: str) -> list[str]:
     names = [f.strip() for f in text.split(",") if f.strip()]
     if not names:
-        raise RequestInvalid([{"loc": ["query", param], "msg": "name at least one config field", "type": "value_error"}])
+        raise RequestInvalid(
+            [{"loc": ["query", param], "msg": "name at least one config field", "type": "value_error"}]
+        )
     bad = [f for f in names if f not in tables.TABLE_FIELDS]
     if bad:
-        raise RequestInvalid([{
-            "loc": ["query", param], "type": "value_error",
-            "msg": f"unknown field {bad[0]!r}; must be a config field ({_TOP_FIELDS}) or a group's field "
-                   "written group.field (policy.steps, data.episodes, planner.population, ...)",
-        }])
+        raise RequestInvalid(
+            [
+                {
+                    "loc": ["query", param],
+                    "type": "value_error",
+                    "msg": f"unknown field {bad[0]!r}; must be a config field ({_TOP_FIELDS}) or a group's field "
+                    "written group.field (policy.steps, data.episodes, planner.population, ...)",
+                }
+            ]
+        )
     if len(set(names)) != len(names):
         raise RequestInvalid([{"loc": ["query", param], "msg": "a field is named twice", "type": "value_error"}])
     return names
 
 
 @sweeps.get(
-    "/{sweep_id}/table", response_model=TableOut,
+    "/{sweep_id}/table",
+    response_model=TableOut,
     responses={**ERRORS, 200: {"content": {m: {"schema": {"type": "string"}} for m in TABLE_MEDIA.values()}}},
 )
 def sweep_table(
-    sweep_id: IdPath, engine: EngineDep,
+    sweep_id: IdPath,
+    engine: EngineDep,
     rows: FieldsQuery = "quality,horizon",
     cols: FieldsQuery = "label",
     metric: MetricName = "normalized_score",
     format: Literal["json", "csv", "markdown", "latex"] = "json",
     digits: Annotated[int | None, Query(ge=0, le=10, description="decimals in text formats")] = None,
-    interval: Annotated[Literal["std", "ci"], Query(
-        description="std: mean ± sample std; ci: also a 95 % bootstrap interval of the mean over "
-        "seeds, shown in place of the std in text formats")] = "std",
+    interval: Annotated[
+        Literal["std", "ci"],
+        Query(
+            description="std: mean ± sample std; ci: also a 95 % bootstrap interval of the mean over "
+            "seeds, shown in place of the std in text formats"
+        ),
+    ] = "std",
 ) -> Any:
     """Mean ± one sample standard deviation (ddof=1) and n over seeds per cell; cells with no
     result are missing (null, "-", empty), never zero. Rows and columns: any config field."""
     row_fields = _fields("rows", rows)
     col_fields = _fields("cols", cols)
     if set(row_fields) & set(col_fields):
-        raise RequestInvalid([{"loc": ["query", "cols"], "msg": "a field cannot be both a row and a column", "type": "value_error"}])
-    table = tables.build_table(records.table_rows(engine, sweep_id, metric, [*row_fields, *col_fields]),
-                               metric, row_fields, col_fields, interval)
+        raise RequestInvalid(
+            [{"loc": ["query", "cols"], "msg": "a field cannot be both a row and a column", "type": "value_error"}]
+        )
+    table = tables.build_table(
+        records.table_rows(engine, sweep_id, metric, [*row_fields, *col_fields]),
+        metric,
+        row_fields,
+        col_fields,
+        interval,
+    )
     out = tables.render(table, format, digits)
     if isinstance(out, dict):
         return TableOut.model_validate(out)
@@ -366,9 +403,16 @@ def sweep_table(
 
 @sweeps.get("/{sweep_id}/curves", response_model=CurvesOut, responses=ERRORS)
 def sweep_curves(
-    sweep_id: IdPath, engine: EngineDep,
-    metric: Annotated[str | None, Query(max_length=200, pattern=r"^[^\x00]*$",
-                                        description="a curve's name (default: curve/normalized_score, else the first)")] = None,
+    sweep_id: IdPath,
+    engine: EngineDep,
+    metric: Annotated[
+        str | None,
+        Query(
+            max_length=200,
+            pattern=r"^[^\x00]*$",
+            description="a curve's name (default: curve/normalized_score, else the first)",
+        ),
+    ] = None,
     group_by: FieldsQuery = "label",
 ) -> CurvesOut:
     """Learning curves of the sweep's runs grouped by config fields: at each gradient step the
@@ -379,11 +423,24 @@ def sweep_curves(
     if metric is None:
         metric = "curve/normalized_score" if "curve/normalized_score" in names else (names[0] if names else None)
     elif metric not in names:
-        raise RequestInvalid([{"loc": ["query", "metric"], "type": "value_error",
-                               "msg": f"no run of this sweep logged {metric!r}; logged: {', '.join(names) or 'none'}"}])
-    groups = [] if metric is None else analysis.curve_groups(
-        records.table_rows(engine, sweep_id, "normalized_score", fields), records.curve_points(engine, sweep_id, metric),
-        fields)
+        raise RequestInvalid(
+            [
+                {
+                    "loc": ["query", "metric"],
+                    "type": "value_error",
+                    "msg": f"no run of this sweep logged {metric!r}; logged: {', '.join(names) or 'none'}",
+                }
+            ]
+        )
+    groups = (
+        []
+        if metric is None
+        else analysis.curve_groups(
+            records.table_rows(engine, sweep_id, "normalized_score", fields),
+            records.curve_points(engine, sweep_id, metric),
+            fields,
+        )
+    )
     return CurvesOut.model_validate({"metric": metric, "group_by": fields, "names": names, "groups": groups})
 
 
@@ -396,11 +453,16 @@ def _one_field(param: str, text: str) -> str:
 
 @sweeps.get("/{sweep_id}/compare", response_model=CompareOut, responses=ERRORS)
 def sweep_compare(
-    sweep_id: IdPath, engine: EngineDep,
-    a: Annotated[str, Query(min_length=1, max_length=200, pattern=r"^[^\x00]*$", description="a value of field ('-' for none)")],
+    sweep_id: IdPath,
+    engine: EngineDep,
+    a: Annotated[
+        str, Query(min_length=1, max_length=200, pattern=r"^[^\x00]*$", description="a value of field ('-' for none)")
+    ],
     b: Annotated[str, Query(min_length=1, max_length=200, pattern=r"^[^\x00]*$", description="another value of field")],
     field: Annotated[str, Query(max_length=200, description="the config field whose values are compared")] = "label",
-    metric: MetricName = "normalized_score", reps: Reps = 10_000, level: Level = 0.95,
+    metric: MetricName = "normalized_score",
+    reps: Reps = 10_000,
+    level: Level = 0.95,
 ) -> CompareOut:
     """a - b on a metric, paired by seed (a side spanning several cells averages them per seed):
     the mean difference, its percentile bootstrap interval over seeds, P(improvement) (share of
@@ -413,22 +475,34 @@ def sweep_compare(
         out = analysis.compare(rows, name, a, b, metric, reps, level)
     except ValueError as exc:
         side = str(exc).split(":", 1)[0]
-        raise RequestInvalid([{"loc": ["query", side if side in ("a", "b") else "b"], "msg": str(exc),
-                               "type": "value_error"}]) from None
+        raise RequestInvalid(
+            [{"loc": ["query", side if side in ("a", "b") else "b"], "msg": str(exc), "type": "value_error"}]
+        ) from None
     return CompareOut.model_validate(out)
 
 
 @sweeps.get("/{sweep_id}/iqm", response_model=IqmPage, responses=ERRORS)
 def sweep_iqm(
-    sweep_id: IdPath, engine: EngineDep, field: Annotated[str, Query(max_length=200)] = "label",
-    metric: MetricName = "normalized_score", reps: Reps = 10_000, level: Level = 0.95,
+    sweep_id: IdPath,
+    engine: EngineDep,
+    field: Annotated[str, Query(max_length=200)] = "label",
+    metric: MetricName = "normalized_score",
+    reps: Reps = 10_000,
+    level: Level = 0.95,
 ) -> IqmPage:
     """Interquartile mean of the metric for each value of a field (rliable), with a stratified
     bootstrap interval: runs are resampled within their cell (runs that differ only by seed)."""
     name = _one_field("field", field)
     rows = records.table_rows(engine, sweep_id, metric, [name])
-    return IqmPage.model_validate({"field": name, "metric": metric, "level": level, "reps": reps,
-                                   "items": analysis.iqm_by(rows, name, metric, reps, level)})
+    return IqmPage.model_validate(
+        {
+            "field": name,
+            "metric": metric,
+            "level": level,
+            "reps": reps,
+            "items": analysis.iqm_by(rows, name, metric, reps, level),
+        }
+    )
 
 
 @sweeps.get("/{sweep_id}/export", responses={**ERRORS, 200: {"content": {"text/csv": {"schema": {"type": "string"}}}}})
@@ -438,26 +512,49 @@ def sweep_export(sweep_id: IdPath, engine: EngineDep, format: Literal["csv", "js
     rows = records.export_rows(engine, sweep_id)
     if format == "json":
         return JSONResponse(rows)
-    return PlainTextResponse(analysis.export_csv(rows), media_type="text/csv",
-                             headers={"Content-Disposition": f'attachment; filename="sweep-{sweep_id}.csv"'})
+    return PlainTextResponse(
+        analysis.export_csv(rows),
+        media_type="text/csv",
+        headers={"Content-Disposition": f'attachment; filename="sweep-{sweep_id}.csv"'},
+    )
 
 
 @runs.get("", response_model=RunPage)
 def list_runs(
     engine: EngineDep,
-    sweep_id: IntFilter = None, status: RunStatus | None = None,
-    task: TextFilter = None, quality: TextFilter = None, algo: TextFilter = None,
-    label: TextFilter = None, horizon: IntFilter = None, goal_period: IntFilter = None,
-    goal_noise_prob: FloatFilter = None, beta: FloatFilter = None, prior_weight: FloatFilter = None,
-    goal_model: TextFilter = None, preset: TextFilter = None, seed: IntFilter = None,
-    limit: Limit = 100, offset: Offset = 0,
+    sweep_id: IntFilter = None,
+    status: RunStatus | None = None,
+    task: TextFilter = None,
+    quality: TextFilter = None,
+    algo: TextFilter = None,
+    label: TextFilter = None,
+    horizon: IntFilter = None,
+    goal_period: IntFilter = None,
+    goal_noise_prob: FloatFilter = None,
+    beta: FloatFilter = None,
+    prior_weight: FloatFilter = None,
+    goal_model: TextFilter = None,
+    preset: TextFilter = None,
+    seed: IntFilter = None,
+    limit: Limit = 100,
+    offset: Offset = 0,
 ) -> RunPage:
     """Runs, oldest first, filtered by sweep, status and any top-level config field."""
     filters = {
-        "sweep_id": sweep_id, "status": status, "task": task, "quality": quality, "algo": algo,
-        "label": label, "horizon": horizon, "goal_period": goal_period,
-        "goal_noise_prob": goal_noise_prob, "beta": beta, "prior_weight": prior_weight,
-        "goal_model": goal_model, "preset": preset, "seed": seed,
+        "sweep_id": sweep_id,
+        "status": status,
+        "task": task,
+        "quality": quality,
+        "algo": algo,
+        "label": label,
+        "horizon": horizon,
+        "goal_period": goal_period,
+        "goal_noise_prob": goal_noise_prob,
+        "beta": beta,
+        "prior_weight": prior_weight,
+        "goal_model": goal_model,
+        "preset": preset,
+        "seed": seed,
     }
     items, total = records.list_runs(engine, filters, limit, offset)
     return RunPage.model_validate({"items": items, "total": total, "limit": limit, "offset": offset})
@@ -512,17 +609,33 @@ def _error_handlers(app: FastAPI) -> None:
         # FastAPI's default echoes each offending input back: a lone surrogate cannot be
         # encoded, a deep object overflows the encoder. The field and the rule are enough.
         assert isinstance(exc, RequestValidationError)
-        detail = [{"loc": [_printable(p) for p in e.get("loc", ())], "msg": _printable(e.get("msg", "")),
-                   "type": _printable(e.get("type", ""))} for e in exc.errors()]
+        detail = [
+            {
+                "loc": [_printable(p) for p in e.get("loc", ())],
+                "msg": _printable(e.get("msg", "")),
+                "type": _printable(e.get("type", "")),
+            }
+            for e in exc.errors()
+        ]
         return JSONResponse({"detail": detail}, status_code=422)
 
     async def http_error(request: Request, exc: Exception) -> Response:
         assert isinstance(exc, StarletteHTTPException)
         if exc.status_code == 400 and isinstance(exc.__cause__, RecursionError):
             # FastAPI's "error parsing the body": json.loads past the recursion limit
-            return JSONResponse({"detail": [{"loc": ["body"], "msg": "the JSON body nests too deep to parse "
-                                 f"(a sweep nests at most {MAX_NESTING} levels)", "type": "json_too_deep"}]},
-                                status_code=422)
+            return JSONResponse(
+                {
+                    "detail": [
+                        {
+                            "loc": ["body"],
+                            "msg": "the JSON body nests too deep to parse "
+                            f"(a sweep nests at most {MAX_NESTING} levels)",
+                            "type": "json_too_deep",
+                        }
+                    ]
+                },
+                status_code=422,
+            )
         return await http_exception_handler(request, exc)
 
     app.add_exception_handler(NotFound, not_found)
@@ -560,7 +673,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             engine.dispose()
 
     app = FastAPI(
-        title="higoc", version="0.1.0", lifespan=lifespan, dependencies=[Depends(_writes_need_the_token)],
+        title="higoc",
+        version="0.1.0",
+        lifespan=lifespan,
+        dependencies=[Depends(_writes_need_the_token)],
         description="Experiment service for HiGoC (hierarchical planning through goal-conditioned "
         "offline RL): sweeps, a durable run queue, results and ablation tables.",
     )

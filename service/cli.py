@@ -49,8 +49,9 @@ def _client() -> Any:
     token = os.environ.get("HIGOC_API_TOKEN")
     if token:
         headers["Authorization"] = f"Bearer {token}"
-    return httpx.Client(base_url=os.environ.get("HIGOC_URL", DEFAULT_URL).rstrip("/") + "/api/v1",
-                        headers=headers, timeout=60.0)
+    return httpx.Client(
+        base_url=os.environ.get("HIGOC_URL", DEFAULT_URL).rstrip("/") + "/api/v1", headers=headers, timeout=60.0
+    )
 
 
 def _check(resp: Any) -> Any:
@@ -60,9 +61,7 @@ def _check(resp: Any) -> Any:
         except ValueError:
             detail = resp.text
         if isinstance(detail, list):
-            detail = "; ".join(
-                f"{'.'.join(str(p) for p in d.get('loc', []))}: {d.get('msg')}" for d in detail
-            )
+            detail = "; ".join(f"{'.'.join(str(p) for p in d.get('loc', []))}: {d.get('msg')}" for d in detail)
         _fail(f"HTTP {resp.status_code}: {detail}")
     return resp
 
@@ -123,7 +122,9 @@ def table(
     sweep_id: int,
     rows: Annotated[str, typer.Option(help="comma-separated config fields")] = "quality,horizon",
     cols: Annotated[str, typer.Option(help="comma-separated config fields")] = "label",
-    metric: Annotated[str, typer.Option(help="normalized_score | mean_return | collision_rate | success_rate")] = "normalized_score",
+    metric: Annotated[
+        str, typer.Option(help="normalized_score | mean_return | collision_rate | success_rate")
+    ] = "normalized_score",
     format: Annotated[str, typer.Option("--format", help="json | csv | markdown | latex")] = "markdown",
     digits: Annotated[int | None, typer.Option(help="decimals")] = None,
     interval: Annotated[str, typer.Option(help="std | ci (95 % bootstrap interval of the mean over seeds)")] = "std",
@@ -151,12 +152,16 @@ def sweep_list(
     if as_json:
         typer.echo(json.dumps(out, indent=1))
         return
-    typer.echo(f"{'id':>5}  {'created (UTC)':<19}  {'runs':>5}  {'queued':>6} {'running':>7} {'succeeded':>9} "
-               f"{'failed':>6} {'cancelled':>9}  name")
+    typer.echo(
+        f"{'id':>5}  {'created (UTC)':<19}  {'runs':>5}  {'queued':>6} {'running':>7} {'succeeded':>9} "
+        f"{'failed':>6} {'cancelled':>9}  name"
+    )
     for sw in out["items"]:
         k = sw["counts"]
-        typer.echo(f"{sw['id']:>5}  {sw['created_at'][:19].replace('T', ' '):<19}  {sw['runs']:>5}  {k['queued']:>6} "
-                   f"{k['running']:>7} {k['succeeded']:>9} {k['failed']:>6} {k['cancelled']:>9}  {sw['name']}")
+        typer.echo(
+            f"{sw['id']:>5}  {sw['created_at'][:19].replace('T', ' '):<19}  {sw['runs']:>5}  {k['queued']:>6} "
+            f"{k['running']:>7} {k['succeeded']:>9} {k['failed']:>6} {k['cancelled']:>9}  {sw['name']}"
+        )
     typer.echo(f"{len(out['items'])} of {out['total']} sweeps")
 
 
@@ -165,8 +170,10 @@ def sweep_cancel(sweep_id: int) -> None:
     """Cancel a sweep's unfinished runs: queued ones at once, running ones flagged."""
     with _client() as c:
         out = _check(c.post(f"/sweeps/{sweep_id}/cancel")).json()
-    typer.echo(f"sweep {sweep_id}: {len(out['cancelled'])} queued runs cancelled, "
-               f"{len(out['flagged'])} running runs flagged to stop")
+    typer.echo(
+        f"sweep {sweep_id}: {len(out['cancelled'])} queued runs cancelled, "
+        f"{len(out['flagged'])} running runs flagged to stop"
+    )
 
 
 @sweep_app.command("retry")
@@ -183,16 +190,32 @@ def _id_list(ids: list[int], shown: int = 20) -> str:
     return text + (f", ... ({len(ids) - shown} more)" if len(ids) > shown else "")
 
 
-RUN_FILTERS = ("task", "quality", "algo", "label", "horizon", "goal_period", "goal_noise_prob", "beta",
-               "prior_weight", "goal_model", "preset", "seed")
+RUN_FILTERS = (
+    "task",
+    "quality",
+    "algo",
+    "label",
+    "horizon",
+    "goal_period",
+    "goal_noise_prob",
+    "beta",
+    "prior_weight",
+    "goal_model",
+    "preset",
+    "seed",
+)
 
 
 @runs_app.command("list")
 def runs_list(
     sweep: Annotated[int | None, typer.Option("--sweep", help="sweep id")] = None,
     status: Annotated[str | None, typer.Option(help="queued | running | succeeded | failed | cancelled")] = None,
-    where: Annotated[list[str] | None, typer.Option(
-        "--where", help="FIELD=VALUE on a top-level config field (task, label, horizon, seed, ...); repeatable")] = None,
+    where: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--where", help="FIELD=VALUE on a top-level config field (task, label, horizon, seed, ...); repeatable"
+        ),
+    ] = None,
     limit: Annotated[int, typer.Option(min=1, max=1000)] = 100,
     offset: Annotated[int, typer.Option(min=0)] = 0,
     as_json: Annotated[bool, typer.Option("--json", help="the API's JSON")] = False,
@@ -213,13 +236,17 @@ def runs_list(
     if as_json:
         typer.echo(json.dumps(out, indent=1))
         return
-    typer.echo(f"{'id':>6} {'sweep':>5}  {'status':<9} {'tries':>5}  {'task':<12} {'quality':<7} {'label':<14} "
-               f"{'H':>3} {'N':>3} {'seed':>5}")
+    typer.echo(
+        f"{'id':>6} {'sweep':>5}  {'status':<9} {'tries':>5}  {'task':<12} {'quality':<7} {'label':<14} "
+        f"{'H':>3} {'N':>3} {'seed':>5}"
+    )
     for r in out["items"]:
         tries = f"{r['attempts']}/{r['max_attempts']}"
-        typer.echo(f"{r['id']:>6} {r['sweep_id'] if r['sweep_id'] is not None else '-':>5}  {r['status']:<9} "
-                   f"{tries:>5}  {r['task']:<12} {r['quality']:<7} {r['label']:<14} {_dash(r['horizon']):>3} "
-                   f"{_dash(r['goal_period']):>3} {r['seed']:>5}")
+        typer.echo(
+            f"{r['id']:>6} {r['sweep_id'] if r['sweep_id'] is not None else '-':>5}  {r['status']:<9} "
+            f"{tries:>5}  {r['task']:<12} {r['quality']:<7} {r['label']:<14} {_dash(r['horizon']):>3} "
+            f"{_dash(r['goal_period']):>3} {r['seed']:>5}"
+        )
     typer.echo(f"{len(out['items'])} of {out['total']} runs")
 
 
@@ -229,7 +256,8 @@ def _dash(value: Any) -> str:
 
 @runs_app.command("show")
 def runs_show(
-    run_id: int, as_json: Annotated[bool, typer.Option("--json", help="the API's JSON, curves included")] = False,
+    run_id: int,
+    as_json: Annotated[bool, typer.Option("--json", help="the API's JSON, curves included")] = False,
 ) -> None:
     """A run: status and attempts, error, result, artifacts (built or reused), resolved config."""
     with _client() as c:
@@ -237,15 +265,19 @@ def runs_show(
     if as_json:
         typer.echo(json.dumps(out, indent=1))
         return
-    typer.echo(f"run {out['id']} (sweep {_dash(out['sweep_id'])}): {out['status']}, attempt "
-               f"{out['attempts']} of {out['max_attempts']}" + (", cancel requested" if out["cancel_requested"] else ""))
+    typer.echo(
+        f"run {out['id']} (sweep {_dash(out['sweep_id'])}): {out['status']}, attempt "
+        f"{out['attempts']} of {out['max_attempts']}" + (", cancel requested" if out["cancel_requested"] else "")
+    )
     if out["error"]:
         typer.echo("error:\n  " + out["error"].rstrip().replace("\n", "\n  "))
     res = out["result"]
     if res is not None:
-        typer.echo(f"result: normalized_score {res['normalized_score']:.2f}, mean_return {res['mean_return']:.2f}, "
-                   f"collision_rate {res['collision_rate']:.3f}, success_rate {res['success_rate']:.3f} "
-                   f"({res['episodes']} episodes)")
+        typer.echo(
+            f"result: normalized_score {res['normalized_score']:.2f}, mean_return {res['mean_return']:.2f}, "
+            f"collision_rate {res['collision_rate']:.3f}, success_rate {res['success_rate']:.3f} "
+            f"({res['episodes']} episodes)"
+        )
     for a in out["artifacts"]:
         how = f"reused (built by run {a['built_by_run_id']})" if a["reused"] else "built by this run"
         typer.echo(f"artifact {a['kind']:<11} {a['key']}  {how}")
@@ -268,7 +300,9 @@ def compare(
     a: Annotated[str | None, typer.Argument(help="a value of FIELD ('-' for none); omit A and B for IQMs")] = None,
     b: Annotated[str | None, typer.Argument(help="the value A is compared against")] = None,
     field: Annotated[str, typer.Option(help="config field whose values are compared (policy.steps too)")] = "label",
-    metric: Annotated[str, typer.Option(help="normalized_score | mean_return | collision_rate | success_rate")] = "normalized_score",
+    metric: Annotated[
+        str, typer.Option(help="normalized_score | mean_return | collision_rate | success_rate")
+    ] = "normalized_score",
     reps: Annotated[int, typer.Option(min=100, max=100_000, help="bootstrap resamples")] = 10_000,
     level: Annotated[float, typer.Option(min=0.5, max=0.999, help="interval coverage")] = 0.95,
     as_json: Annotated[bool, typer.Option("--json", help="the API's JSON")] = False,
@@ -290,16 +324,22 @@ def compare(
         typer.echo(json.dumps(out, indent=1))
         return
     sides = out["items"] if a is None else [out["a"], out["b"]]
-    typer.echo(f"{field:<16} {'IQM':>9}  {pct + ' interval (stratified bootstrap)':<34} {'mean':>9} {'runs':>5} {'cells':>5}")
+    typer.echo(
+        f"{field:<16} {'IQM':>9}  {pct + ' interval (stratified bootstrap)':<34} {'mean':>9} {'runs':>5} {'cells':>5}"
+    )
     for side in sides:
         iv = "-" if side["low"] is None else f"[{side['low']:.2f}, {side['high']:.2f}]"
-        typer.echo(f"{side['value']:<16} {side['iqm']:>9.2f}  {iv:<34} {side['mean']:>9.2f} {side['runs']:>5} {side['strata']:>5}")
+        typer.echo(
+            f"{side['value']:<16} {side['iqm']:>9.2f}  {iv:<34} {side['mean']:>9.2f} {side['runs']:>5} {side['strata']:>5}"
+        )
     if a is not None:
         d = out["difference"]
         seeds = ", ".join(f"{x['seed']}: {x['difference']:+.2f}" for x in d["per_seed"])
-        typer.echo(f"{a} - {b} on {metric}, paired over {d['seeds']} seeds: {d['mean']:+.2f}, "
-                   f"{pct} interval [{d['low']:+.2f}, {d['high']:+.2f}]; P(improvement) {d['prob_improvement']:.2f}; "
-                   f"{d['verdict']}")
+        typer.echo(
+            f"{a} - {b} on {metric}, paired over {d['seeds']} seeds: {d['mean']:+.2f}, "
+            f"{pct} interval [{d['low']:+.2f}, {d['high']:+.2f}]; P(improvement) {d['prob_improvement']:.2f}; "
+            f"{d['verdict']}"
+        )
         typer.echo(f"per seed: {seeds}")
 
 
@@ -334,10 +374,16 @@ def plot(
     sweep_id: int,
     out: Annotated[Path, typer.Option("--out", "-o", help="FILE.png, FILE.svg or FILE.pdf")],
     kind: Annotated[str, typer.Option(help="curves (learning curves) | bars (a table's metric)")] = "curves",
-    group_by: Annotated[str, typer.Option(help="config field(s) that make the lines or bars (policy.steps too)")] = "label",
-    metric: Annotated[str | None, typer.Option(
-        help="curves: a logged curve (default curve/normalized_score); bars: normalized_score | mean_return | "
-             "collision_rate | success_rate")] = None,
+    group_by: Annotated[
+        str, typer.Option(help="config field(s) that make the lines or bars (policy.steps too)")
+    ] = "label",
+    metric: Annotated[
+        str | None,
+        typer.Option(
+            help="curves: a logged curve (default curve/normalized_score); bars: normalized_score | mean_return | "
+            "collision_rate | success_rate"
+        ),
+    ] = None,
     rows: Annotated[str, typer.Option(help="bars: the table's rows, one group of bars each")] = "quality",
     interval: Annotated[str, typer.Option(help="bars: error bars std | ci")] = "std",
     title: Annotated[str | None, typer.Option(help="title (default: what is drawn)")] = None,
@@ -380,8 +426,10 @@ def api(
 
     settings = Settings()
     if settings.token is None and not is_loopback(host):
-        _fail(f"refusing to listen on non-loopback address {host!r} without HIGOC_API_TOKEN; "
-              "set a token or use --host 127.0.0.1")
+        _fail(
+            f"refusing to listen on non-loopback address {host!r} without HIGOC_API_TOKEN; "
+            "set a token or use --host 127.0.0.1"
+        )
     import uvicorn
 
     from service.app import create_app

@@ -44,8 +44,9 @@ class PairedDifference:
         return "cannot tell"
 
 
-def paired_difference(a: Episodes, b: Episodes, reps: int = 10_000, seed: int = 0,
-                      level: float = 0.95) -> PairedDifference:
+def paired_difference(
+    a: Episodes, b: Episodes, reps: int = 10_000, seed: int = 0, level: float = 0.95
+) -> PairedDifference:
     """a - b over the seeds both have; raises ValueError when they share none."""
     common = sorted(set(a) & set(b))
     if not common:
@@ -65,13 +66,19 @@ def paired_difference(a: Episodes, b: Episodes, reps: int = 10_000, seed: int = 
         total = 0.0
         for i in idx:
             xa, xb = ea[i], eb[i]
-            total += xa[rng.integers(0, xa.size, size=xa.size)].mean() - xb[rng.integers(0, xb.size, size=xb.size)].mean()
+            total += (
+                xa[rng.integers(0, xa.size, size=xa.size)].mean() - xb[rng.integers(0, xb.size, size=xb.size)].mean()
+            )
         draws[r] = total / n
     tail = (1.0 - level) / 2.0
     low, high = np.quantile(draws, [tail, 1.0 - tail])
     return PairedDifference(
-        mean=float(per_seed.mean()), low=float(low), high=float(high), seeds=n,
-        per_seed=tuple(float(d) for d in per_seed), prob_improvement=float(np.mean(per_seed > 0)),
+        mean=float(per_seed.mean()),
+        low=float(low),
+        high=float(high),
+        seeds=n,
+        per_seed=tuple(float(d) for d in per_seed),
+        prob_improvement=float(np.mean(per_seed > 0)),
     )
 
 
@@ -105,8 +112,9 @@ def _percentile(draws: np.ndarray, level: float) -> tuple[float, float]:
     return float(low), float(high)
 
 
-def paired_seed_difference(a: Mapping[int, float], b: Mapping[int, float], reps: int = 10_000,
-                           seed: int = 0, level: float = 0.95) -> PairedDifference:
+def paired_seed_difference(
+    a: Mapping[int, float], b: Mapping[int, float], reps: int = 10_000, seed: int = 0, level: float = 0.95
+) -> PairedDifference:
     """a - b over the seeds both have, from one score per seed and side (a run's metric):
     the mean of the per-seed differences, a percentile bootstrap interval that resamples
     seeds with replacement, and P(improvement) = share of seeds where a beats b. The same
@@ -120,8 +128,12 @@ def paired_seed_difference(a: Mapping[int, float], b: Mapping[int, float], reps:
     draws = per_seed[rng.integers(0, n, size=(reps, n))].mean(axis=1)  # (reps,)
     low, high = _percentile(draws, level)
     return PairedDifference(
-        mean=float(per_seed.mean()), low=low, high=high, seeds=n,
-        per_seed=tuple(float(d) for d in per_seed), prob_improvement=float(np.mean(per_seed > 0)),
+        mean=float(per_seed.mean()),
+        low=low,
+        high=high,
+        seeds=n,
+        per_seed=tuple(float(d) for d in per_seed),
+        prob_improvement=float(np.mean(per_seed > 0)),
     )
 
 
@@ -134,7 +146,7 @@ def _trimmed_mean(x: np.ndarray) -> np.ndarray:
     if k == 0:
         return np.asarray(x.mean(axis=-1))
     part = np.partition(x, [k, n - k - 1], axis=-1)
-    return np.asarray(part[..., k:n - k].mean(axis=-1))
+    return np.asarray(part[..., k : n - k].mean(axis=-1))
 
 
 def iqm(scores: Sequence[float]) -> float:
@@ -149,8 +161,9 @@ def iqm(scores: Sequence[float]) -> float:
 _DRAW_ELEMENTS = 1 << 21  # bootstrap values held at once (16 MiB of float64)
 
 
-def stratified_bootstrap_iqm(strata: Sequence[Sequence[float]], reps: int = 10_000, seed: int = 0,
-                             level: float = 0.95) -> Interval:
+def stratified_bootstrap_iqm(
+    strata: Sequence[Sequence[float]], reps: int = 10_000, seed: int = 0, level: float = 0.95
+) -> Interval:
     """IQM over all runs of all strata (tasks, or cells: runs that differ only by seed) with
     rliable's stratified bootstrap: each draw resamples the runs of every stratum with
     replacement, within that stratum, so each stratum keeps its size; the interval is the
@@ -170,13 +183,12 @@ def stratified_bootstrap_iqm(strata: Sequence[Sequence[float]], reps: int = 10_0
         draws = np.concatenate(
             [g[rng.integers(0, g.size, size=(m, g.size))] for g in groups], axis=1
         )  # (m, total runs): each stratum resampled within itself
-        iqms[start:start + m] = _trimmed_mean(draws)
+        iqms[start : start + m] = _trimmed_mean(draws)
     low, high = _percentile(iqms, level)
     return Interval(point, low, high, total, level)
 
 
-def bootstrap_mean(values: Sequence[float], reps: int = 2_000, seed: int = 0,
-                   level: float = 0.95) -> Interval:
+def bootstrap_mean(values: Sequence[float], reps: int = 2_000, seed: int = 0, level: float = 0.95) -> Interval:
     """The mean over seeds and its percentile bootstrap interval (seeds resampled with
     replacement); no interval for a single seed."""
     x = np.asarray(values, dtype=np.float64)

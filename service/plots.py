@@ -14,11 +14,18 @@ from typing import Any, cast
 
 FORMATS = ("png", "svg", "pdf")
 STYLE: dict[str, Any] = {
-    "figure.figsize": (6.4, 4.0), "figure.dpi": 100, "savefig.dpi": 200, "font.size": 10,
-    "axes.spines.top": False, "axes.spines.right": False, "axes.grid": True, "grid.alpha": 0.3,
+    "figure.figsize": (6.4, 4.0),
+    "figure.dpi": 100,
+    "savefig.dpi": 200,
+    "font.size": 10,
+    "axes.spines.top": False,
+    "axes.spines.right": False,
+    "axes.grid": True,
+    "grid.alpha": 0.3,
     "legend.frameon": False,
     "svg.fonttype": "none",  # text stays text in an SVG: editable, searchable
-    "pdf.fonttype": 42, "ps.fonttype": 42,  # TrueType in PDFs, as journals ask
+    "pdf.fonttype": 42,
+    "ps.fonttype": 42,  # TrueType in PDFs, as journals ask
 }
 
 
@@ -48,8 +55,9 @@ def plot_curves(curves: Mapping[str, Any], out: Path, title: str | None = None) 
         fig, ax = plt.subplots(layout="constrained")
         for g in curves["groups"]:
             steps, mean = g["steps"], g["mean"]
-            (line,) = ax.plot(steps, mean, marker="o" if len(steps) < 12 else None, ms=3,
-                              label=f"{g['label']} (n={g['runs']})")
+            (line,) = ax.plot(
+                steps, mean, marker="o" if len(steps) < 12 else None, ms=3, label=f"{g['label']} (n={g['runs']})"
+            )
             band = [(s, m - d, m + d) for s, m, d in zip(steps, mean, g["std"], strict=True) if d is not None]
             if band:
                 xs, lo, hi = zip(*band, strict=True)
@@ -99,8 +107,7 @@ def plot_bars(table: Mapping[str, Any], out: Path, title: str | None = None) -> 
                 else:
                     err_lo.append(cell["std"] or 0.0)
                     err_hi.append(cell["std"] or 0.0)
-            ax.bar(xs, heights, width * 0.95, yerr=[err_lo, err_hi], capsize=3,
-                   label=", ".join(_label(v) for v in col))
+            ax.bar(xs, heights, width * 0.95, yerr=[err_lo, err_hi], capsize=3, label=", ".join(_label(v) for v in col))
         ax.set_xticks(x, [", ".join(_label(v) for v in r) for r in rows])
         ax.set_xlabel(", ".join(table["rows"]))
         ax.set_ylabel(str(table["metric"]))

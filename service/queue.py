@@ -87,10 +87,14 @@ def _leased_to(run_id: int, owner: str, attempt: int | None = None) -> tuple[Col
 
 def _cas(s: Session, run_id: int, owner: str, attempt: int | None = None, **values: Any) -> int:
     """UPDATE the run with ``values`` only while ``owner`` holds its lease; rows changed."""
-    return _rowcount(s.execute(
-        update(Run).where(*_leased_to(run_id, owner, attempt)).values(**values)
-        .execution_options(synchronize_session=False)
-    ))
+    return _rowcount(
+        s.execute(
+            update(Run)
+            .where(*_leased_to(run_id, owner, attempt))
+            .values(**values)
+            .execution_options(synchronize_session=False)
+        )
+    )
 
 
 @dataclass(frozen=True)
@@ -177,9 +181,7 @@ class RunQueue:
 
     # -- claiming ----------------------------------------------------------------------
 
-    def claim(
-        self, owner: str, lease_seconds: float, limit: int = 1, sweep_id: int | None = None
-    ) -> list[ClaimedRun]:
+    def claim(self, owner: str, lease_seconds: float, limit: int = 1, sweep_id: int | None = None) -> list[ClaimedRun]:
         """Lease up to ``limit`` runs to ``owner``: queued ones whose run_after has come and
         whose cancel flag is clear, oldest first, and running ones whose lease expired.
         attempts + 1 on each. Atomic: no run is leased to two owners at once. ``sweep_id``
@@ -193,8 +195,7 @@ class RunQueue:
             claimable = self._claimable(now, sweep_id)
             ids = list(
                 s.scalars(
-                    select(Run.id).where(claimable).order_by(Run.id).limit(limit)
-                    .with_for_update(skip_locked=True)
+                    select(Run.id).where(claimable).order_by(Run.id).limit(limit).with_for_update(skip_locked=True)
                 )
             )
             if not ids:
@@ -203,15 +204,17 @@ class RunQueue:
                 update(Run)
                 .where(Run.id.in_(ids), claimable)
                 .values(
-                    status="running", lease_owner=owner, lease_expires_at=expires,
-                    attempts=Run.attempts + 1, started_at=now,
+                    status="running",
+                    lease_owner=owner,
+                    lease_expires_at=expires,
+                    attempts=Run.attempts + 1,
+                    started_at=now,
                 )
                 .returning(Run.id, Run.sweep_id, Run.config, Run.attempts, Run.max_attempts)
                 .execution_options(synchronize_session=False)
             ).all()
         return sorted(
-            (ClaimedRun(r.id, r.sweep_id, r.config, r.attempts, r.max_attempts, owner, expires)
-             for r in rows),
+            (ClaimedRun(r.id, r.sweep_id, r.config, r.attempts, r.max_attempts, owner, expires) for r in rows),
             key=lambda c: c.id,
         )
 
@@ -244,7 +247,8 @@ class RunQueue:
             expired = s.execute(
                 select(Run.id, Run.cancel_requested, Run.attempts, Run.max_attempts, Run.error)
                 .where(Run.status == "running", Run.lease_expires_at < now)
-                .order_by(Run.id).with_for_update(skip_locked=True)
+                .order_by(Run.id)
+                .with_for_update(skip_locked=True)
             ).all()
             for r in expired:
                 values: dict[str, Any]
@@ -252,13 +256,18 @@ class RunQueue:
                     values = {"status": "cancelled", "lease_expires_at": None, "finished_at": now}
                 elif r.attempts >= r.max_attempts:
                     note = f"lease expired on the last attempt ({r.attempts} of {r.max_attempts}): worker lost"
-                    values = {"status": "failed", "lease_expires_at": None, "finished_at": now,
-                              "error": f"{r.error}\n{note}" if r.error else note}
+                    values = {
+                        "status": "failed",
+                        "lease_expires_at": None,
+                        "finished_at": now,
+                        "error": f"{r.error}\n{note}" if r.error else note,
+                    }
                 else:
-                    values = {"status": "queued", "lease_owner": None, "lease_expires_at": None,
-                              "run_after": now}
+                    values = {"status": "queued", "lease_owner": None, "lease_expires_at": None, "run_after": now}
                 s.execute(
-                    update(Run).where(Run.id == r.id, Run.status == "running").values(**values)
+                    update(Run)
+                    .where(Run.id == r.id, Run.status == "running")
+                    .values(**values)
                     .execution_options(synchronize_session=False)
                 )
         return len(expired)
@@ -266,16 +275,10 @@ class RunQueue:
     # -- reporting back ------------------------------------------------------------------
 
     def _held(self, s: Session, run_id: int, owner: str, attempt: int | None = None) -> bool:
-        held = s.scalar(
-            select(Run.id)
-            .where(*_leased_to(run_id, owner, attempt))
-            .with_for_update()
-        )
+        held = s.scalar(select(Run.id).where(*_leased_to(run_id, owner, attempt)).with_for_update())
         return held is not None
 
-    def add_metrics(
-        self, run_id: int, owner: str, metrics: Sequence[Metric], attempt: int | None = None
-    ) -> bool:
+    def add_metrics(self, run_id: int, owner: str, metrics: Sequence[Metric], attempt: int | None = None) -> bool:
         """Append learning-curve points while running; False (nothing written) if stale."""
         with self._tx() as s:
             if not self._held(s, run_id, owner, attempt):
@@ -289,12 +292,15 @@ class RunQueue:
         if metrics:
             s.execute(
                 insert(MetricRow),
-                [{"run_id": run_id, "step": m.step, "name": m.name, "value": m.value}
-                 for m in metrics],
+                [{"run_id": run_id, "step": m.step, "name": m.name, "value": m.value} for m in metrics],
             )
 
     def complete(
-        self, run_id: int, owner: str, result: RunResult, metrics: Sequence[Metric] = (),
+        self,
+        run_id: int,
+        owner: str,
+        result: RunResult,
+        metrics: Sequence[Metric] = (),
         attempt: int | None = None,
     ) -> bool:
         """CAS running -> succeeded on (id, owner[, attempt]); writes the result and final
@@ -312,18 +318,28 @@ class RunQueue:
                 return False
             s.execute(
                 insert(Result).values(
-                    run_id=run_id, normalized_score=result.normalized_score,
-                    mean_return=result.mean_return, collision_rate=result.collision_rate,
-                    success_rate=result.success_rate, episodes=result.episodes,
-                    returns=list(result.returns), extra=dict(result.extra), created_at=now,
+                    run_id=run_id,
+                    normalized_score=result.normalized_score,
+                    mean_return=result.mean_return,
+                    collision_rate=result.collision_rate,
+                    success_rate=result.success_rate,
+                    episodes=result.episodes,
+                    returns=list(result.returns),
+                    extra=dict(result.extra),
+                    created_at=now,
                 )
             )
             self._insert_metrics(s, run_id, metrics)
         return True
 
     def fail(
-        self, run_id: int, owner: str, error: str, retry_delay_s: float = 5.0,
-        retryable: bool = True, attempt: int | None = None,
+        self,
+        run_id: int,
+        owner: str,
+        error: str,
+        retry_delay_s: float = 5.0,
+        retryable: bool = True,
+        attempt: int | None = None,
     ) -> str | None:
         """An application failure: 'queued' again after a backoff while attempts remain and
         the error is ``retryable``, else 'failed'; 'cancelled' if a cancel was pending. The
@@ -339,7 +355,8 @@ class RunQueue:
             if run is None:
                 return None
             values: dict[str, Any] = {
-                "error": error_history(run.error, run.attempts, error), "lease_expires_at": None,
+                "error": error_history(run.error, run.attempts, error),
+                "lease_expires_at": None,
             }
             if run.cancel_requested:
                 values.update(status="cancelled", finished_at=now)
@@ -347,13 +364,11 @@ class RunQueue:
                 values.update(status="failed", finished_at=now)
             else:
                 values.update(
-                    status="queued", lease_owner=None,
+                    status="queued",
+                    lease_owner=None,
                     run_after=now + timedelta(seconds=retry_delay(retry_delay_s, run.attempts)),
                 )
-            s.execute(
-                update(Run).where(Run.id == run_id).values(**values)
-                .execution_options(synchronize_session=False)
-            )
+            s.execute(update(Run).where(Run.id == run_id).values(**values).execution_options(synchronize_session=False))
         return str(values["status"])
 
     # -- cancellation --------------------------------------------------------------------
@@ -370,22 +385,23 @@ class RunQueue:
                 raise InvalidTransition(f"run {run_id} is already {status}; cannot cancel")
             values: dict[str, Any] = (
                 {"status": "cancelled", "finished_at": now, "cancel_requested": True}
-                if status == "queued" else {"cancel_requested": True}
+                if status == "queued"
+                else {"cancel_requested": True}
             )
-            s.execute(
-                update(Run).where(Run.id == run_id).values(**values)
-                .execution_options(synchronize_session=False)
-            )
+            s.execute(update(Run).where(Run.id == run_id).values(**values).execution_options(synchronize_session=False))
         return "cancelled" if status == "queued" else status
 
     def cancel_requested(self, owner: str) -> list[int]:
         with Session(self._engine) as s:
             return list(
                 s.scalars(
-                    select(Run.id).where(
-                        Run.lease_owner == owner, Run.status == "running",
+                    select(Run.id)
+                    .where(
+                        Run.lease_owner == owner,
+                        Run.status == "running",
                         Run.cancel_requested.is_(True),
-                    ).order_by(Run.id)
+                    )
+                    .order_by(Run.id)
                 )
             )
 
@@ -402,14 +418,16 @@ class RunQueue:
                 return None
             values: dict[str, Any] = (
                 {"status": "cancelled", "lease_expires_at": None, "finished_at": now}
-                if run.cancel_requested else
-                {"status": "queued", "lease_owner": None, "lease_expires_at": None, "run_after": now,
-                 "attempts": Run.attempts - 1}
+                if run.cancel_requested
+                else {
+                    "status": "queued",
+                    "lease_owner": None,
+                    "lease_expires_at": None,
+                    "run_after": now,
+                    "attempts": Run.attempts - 1,
+                }
             )
-            s.execute(
-                update(Run).where(Run.id == run_id).values(**values)
-                .execution_options(synchronize_session=False)
-            )
+            s.execute(update(Run).where(Run.id == run_id).values(**values).execution_options(synchronize_session=False))
         return str(values["status"])
 
     def mark_cancelled(self, run_id: int, owner: str, attempt: int | None = None) -> bool:
@@ -424,22 +442,27 @@ class RunQueue:
         finished runs are left as they are. Returns (cancelled ids, flagged ids)."""
         with self._tx() as s:
             now = db_now(s)
-            rows = list(s.execute(
-                select(Run.id, Run.status)
-                .where(Run.sweep_id == sweep_id, Run.status.in_(("queued", "running")))
-                .order_by(Run.id).with_for_update()
-            ).tuples())
+            rows = list(
+                s.execute(
+                    select(Run.id, Run.status)
+                    .where(Run.sweep_id == sweep_id, Run.status.in_(("queued", "running")))
+                    .order_by(Run.id)
+                    .with_for_update()
+                ).tuples()
+            )
             queued = [rid for rid, st in rows if st == "queued"]
             running = [rid for rid, st in rows if st == "running"]
             if queued:
                 s.execute(
-                    update(Run).where(Run.id.in_(queued), Run.status == "queued")
+                    update(Run)
+                    .where(Run.id.in_(queued), Run.status == "queued")
                     .values(status="cancelled", finished_at=now, cancel_requested=True)
                     .execution_options(synchronize_session=False)
                 )
             if running:
                 s.execute(
-                    update(Run).where(Run.id.in_(running), Run.status == "running")
+                    update(Run)
+                    .where(Run.id.in_(running), Run.status == "running")
                     .values(cancel_requested=True)
                     .execution_options(synchronize_session=False)
                 )
@@ -454,7 +477,8 @@ class RunQueue:
                 s.scalars(
                     select(Run.id)
                     .where(Run.sweep_id == sweep_id, Run.status.in_(("failed", "cancelled")))
-                    .order_by(Run.id).with_for_update()
+                    .order_by(Run.id)
+                    .with_for_update()
                 )
             )
             if ids:
@@ -462,8 +486,13 @@ class RunQueue:
                     update(Run)
                     .where(Run.id.in_(ids), Run.status.in_(("failed", "cancelled")))
                     .values(
-                        status="queued", attempts=0, cancel_requested=False, lease_owner=None,
-                        lease_expires_at=None, run_after=now, finished_at=None,
+                        status="queued",
+                        attempts=0,
+                        cancel_requested=False,
+                        lease_owner=None,
+                        lease_expires_at=None,
+                        run_after=now,
+                        finished_at=None,
                     )
                     .execution_options(synchronize_session=False)
                 )
@@ -484,8 +513,7 @@ class RunQueue:
             try:
                 with self._tx() as s:
                     art = s.scalars(
-                        select(Artifact).where(Artifact.kind == kind, Artifact.key == key)
-                        .with_for_update()
+                        select(Artifact).where(Artifact.kind == kind, Artifact.key == key).with_for_update()
                     ).one_or_none()
                     if art is None:
                         art = Artifact(kind=kind, key=key)
@@ -502,9 +530,7 @@ class RunQueue:
 
     def find_artifact(self, kind: str, key: str) -> ArtifactInfo | None:
         with Session(self._engine) as s:
-            art = s.scalars(
-                select(Artifact).where(Artifact.kind == kind, Artifact.key == key)
-            ).one_or_none()
+            art = s.scalars(select(Artifact).where(Artifact.kind == kind, Artifact.key == key)).one_or_none()
             return None if art is None else _artifact_info(art)
 
     def mark_artifact_used(self, kind: str, key: str, run_id: int) -> None:
@@ -516,9 +542,7 @@ class RunQueue:
             if s.get(Run, run_id) is None:
                 raise NotFound("run", run_id)
             used = s.scalar(
-                select(ArtifactUse.run_id).where(
-                    ArtifactUse.artifact_id == art_id, ArtifactUse.run_id == run_id
-                )
+                select(ArtifactUse.run_id).where(ArtifactUse.artifact_id == art_id, ArtifactUse.run_id == run_id)
             )
             if used is None:
                 try:

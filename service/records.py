@@ -48,8 +48,12 @@ def find_idempotent(engine: Engine, key: str, req_hash: str) -> tuple[int, list[
 
 
 def create_sweep(
-    engine: Engine, name: str, request: Mapping[str, Any], cells: list[Cell],
-    idempotency_key: str | None, max_attempts: int = 3,
+    engine: Engine,
+    name: str,
+    request: Mapping[str, Any],
+    cells: list[Cell],
+    idempotency_key: str | None,
+    max_attempts: int = 3,
 ) -> tuple[int, list[int], bool]:
     """Store the sweep and one queued run per cell. Returns (id, run ids, created); a racing
     request with the same Idempotency-Key gets the first one's sweep (created False)."""
@@ -61,20 +65,30 @@ def create_sweep(
     now = utcnow()
     try:
         with Session(write_engine(engine)) as s, s.begin():
-            sweep = Sweep(name=name, request=dict(request), request_hash=req_hash,
-                          idempotency_key=idempotency_key, created_at=now)
+            sweep = Sweep(
+                name=name, request=dict(request), request_hash=req_hash, idempotency_key=idempotency_key, created_at=now
+            )
             s.add(sweep)
             s.flush()
             rows = []
             for cell in cells:
                 cfg = cell.config
                 d = cfg.to_dict()
-                rows.append({
-                    "sweep_id": sweep.id, "config": d, "config_hash": cfg.config_hash(),
-                    "group_key": cfg.group_key(), "status": "queued", "attempts": 0,
-                    "max_attempts": max_attempts, "run_after": now, "cancel_requested": False,
-                    "created_at": now, **{c: d[c] for c in RUN_CONFIG_COLUMNS},
-                })
+                rows.append(
+                    {
+                        "sweep_id": sweep.id,
+                        "config": d,
+                        "config_hash": cfg.config_hash(),
+                        "group_key": cfg.group_key(),
+                        "status": "queued",
+                        "attempts": 0,
+                        "max_attempts": max_attempts,
+                        "run_after": now,
+                        "cancel_requested": False,
+                        "created_at": now,
+                        **{c: d[c] for c in RUN_CONFIG_COLUMNS},
+                    }
+                )
             if rows:
                 s.execute(insert(Run), rows)
             ids = list(s.scalars(select(Run.id).where(Run.sweep_id == sweep.id).order_by(Run.id)))
@@ -104,9 +118,13 @@ def sweep_summary(engine: Engine, sweep_id: int) -> dict[str, Any]:
             raise NotFound("sweep", sweep_id)
         counts = _status_counts(s, sweep_id)
         return {
-            "id": sweep.id, "name": sweep.name, "created_at": sweep.created_at,
-            "idempotency_key": sweep.idempotency_key, "runs": sum(counts.values()),
-            "counts": counts, "request": sweep.request,
+            "id": sweep.id,
+            "name": sweep.name,
+            "created_at": sweep.created_at,
+            "idempotency_key": sweep.idempotency_key,
+            "runs": sum(counts.values()),
+            "counts": counts,
+            "request": sweep.request,
         }
 
 
@@ -118,12 +136,18 @@ def list_sweeps(engine: Engine, limit: int, offset: int) -> tuple[list[dict[str,
         if sweeps:
             for sid, st, n in s.execute(  # sweep_id is never None here: filtered by IN
                 select(Run.sweep_id, Run.status, func.count())
-                .where(Run.sweep_id.in_(list(counts))).group_by(Run.sweep_id, Run.status)
+                .where(Run.sweep_id.in_(list(counts)))
+                .group_by(Run.sweep_id, Run.status)
             ):
                 counts[cast(int, sid)][st] = int(n)
         items = [
-            {"id": sw.id, "name": sw.name, "created_at": sw.created_at,
-             "runs": sum(counts[sw.id].values()), "counts": counts[sw.id]}
+            {
+                "id": sw.id,
+                "name": sw.name,
+                "created_at": sw.created_at,
+                "runs": sum(counts[sw.id].values()),
+                "counts": counts[sw.id],
+            }
             for sw in sweeps
         ]
     return items, total
@@ -131,17 +155,23 @@ def list_sweeps(engine: Engine, limit: int, offset: int) -> tuple[list[dict[str,
 
 def _run_brief(run: Run) -> dict[str, Any]:
     return {
-        "id": run.id, "sweep_id": run.sweep_id, "status": run.status, "attempts": run.attempts,
-        "max_attempts": run.max_attempts, "config_hash": run.config_hash,
-        "group_key": run.group_key, "cancel_requested": run.cancel_requested,
-        "error": run.error, "created_at": run.created_at, "started_at": run.started_at,
-        "finished_at": run.finished_at, **{c: getattr(run, c) for c in RUN_CONFIG_COLUMNS},
+        "id": run.id,
+        "sweep_id": run.sweep_id,
+        "status": run.status,
+        "attempts": run.attempts,
+        "max_attempts": run.max_attempts,
+        "config_hash": run.config_hash,
+        "group_key": run.group_key,
+        "cancel_requested": run.cancel_requested,
+        "error": run.error,
+        "created_at": run.created_at,
+        "started_at": run.started_at,
+        "finished_at": run.finished_at,
+        **{c: getattr(run, c) for c in RUN_CONFIG_COLUMNS},
     }
 
 
-def list_runs(
-    engine: Engine, filters: Mapping[str, Any], limit: int, offset: int
-) -> tuple[list[dict[str, Any]], int]:
+def list_runs(engine: Engine, filters: Mapping[str, Any], limit: int, offset: int) -> tuple[list[dict[str, Any]], int]:
     """Runs matching every given filter (sweep_id, status, any top-level config field)."""
     conds = [getattr(Run, k) == v for k, v in filters.items() if v is not None]
     with Session(engine) as s:
@@ -154,9 +184,13 @@ def _result_dict(res: Result | None) -> dict[str, Any] | None:
     if res is None:
         return None
     return {
-        "normalized_score": res.normalized_score, "mean_return": res.mean_return,
-        "collision_rate": res.collision_rate, "success_rate": res.success_rate,
-        "episodes": res.episodes, "returns": res.returns, "extra": res.extra,
+        "normalized_score": res.normalized_score,
+        "mean_return": res.mean_return,
+        "collision_rate": res.collision_rate,
+        "success_rate": res.success_rate,
+        "episodes": res.episodes,
+        "returns": res.returns,
+        "extra": res.extra,
         "created_at": res.created_at,
     }
 
@@ -170,21 +204,30 @@ def run_detail(engine: Engine, run_id: int) -> dict[str, Any]:
         curve: dict[str, list[list[float]]] = {}
         for name, step, value in s.execute(
             select(MetricRow.name, MetricRow.step, MetricRow.value)
-            .where(MetricRow.run_id == run_id).order_by(MetricRow.name, MetricRow.step, MetricRow.id)
+            .where(MetricRow.run_id == run_id)
+            .order_by(MetricRow.name, MetricRow.step, MetricRow.id)
         ):
             curve.setdefault(name, []).append([step, value])
-        used = list(s.execute(
-            select(Artifact.kind, Artifact.key, Artifact.built_by_run_id)
-            .join(ArtifactUse, ArtifactUse.artifact_id == Artifact.id)
-            .where(ArtifactUse.run_id == run_id).order_by(Artifact.kind)
-        ).tuples())
+        used = list(
+            s.execute(
+                select(Artifact.kind, Artifact.key, Artifact.built_by_run_id)
+                .join(ArtifactUse, ArtifactUse.artifact_id == Artifact.id)
+                .where(ArtifactUse.run_id == run_id)
+                .order_by(Artifact.kind)
+            ).tuples()
+        )
         return {
-            **_run_brief(run), "config": run.config, "lease_owner": run.lease_owner,
-            "lease_expires_at": run.lease_expires_at, "run_after": run.run_after,
-            "result": _result_dict(res), "curve": curve,
+            **_run_brief(run),
+            "config": run.config,
+            "lease_owner": run.lease_owner,
+            "lease_expires_at": run.lease_expires_at,
+            "run_after": run.run_after,
+            "result": _result_dict(res),
+            "curve": curve,
             # reused: built by another run (of this sweep or an earlier one), not this one
-            "artifacts": [{"kind": k, "key": key, "built_by_run_id": by, "reused": by != run_id}
-                          for k, key, by in used],
+            "artifacts": [
+                {"kind": k, "key": key, "built_by_run_id": by, "reused": by != run_id} for k, key, by in used
+            ],
         }
 
 
@@ -200,9 +243,7 @@ def sweep_exists(engine: Engine, sweep_id: int) -> None:
             raise NotFound("sweep", sweep_id)
 
 
-def table_rows(
-    engine: Engine, sweep_id: int, metric: str, fields: Sequence[str] = ()
-) -> list[dict[str, Any]]:
+def table_rows(engine: Engine, sweep_id: int, metric: str, fields: Sequence[str] = ()) -> list[dict[str, Any]]:
     """One mapping per run of the sweep: its config columns, ``fields`` that are not columns
     (read from the stored config; dotted ones from inside a group), ``id``, ``group_key`` and
     ``metric`` (None unless the run succeeded with a result)."""
@@ -214,7 +255,8 @@ def table_rows(
         rows = s.execute(
             select(Run.id, Run.group_key, *cols, *extra, getattr(Result, metric).label("_metric"), Run.status)
             .outerjoin(Result, Result.run_id == Run.id)
-            .where(Run.sweep_id == sweep_id).order_by(Run.id)
+            .where(Run.sweep_id == sweep_id)
+            .order_by(Run.id)
         ).all()
     out = []
     for r in rows:
@@ -231,10 +273,11 @@ def table_rows(
 def metric_names(engine: Engine, sweep_id: int) -> list[str]:
     """The learning-curve names the sweep's runs logged, sorted."""
     with Session(engine) as s:
-        return sorted(s.scalars(
-            select(MetricRow.name).join(Run, Run.id == MetricRow.run_id)
-            .where(Run.sweep_id == sweep_id).distinct()
-        ))
+        return sorted(
+            s.scalars(
+                select(MetricRow.name).join(Run, Run.id == MetricRow.run_id).where(Run.sweep_id == sweep_id).distinct()
+            )
+        )
 
 
 def curve_points(engine: Engine, sweep_id: int, name: str) -> dict[int, list[tuple[int, float]]]:
@@ -261,21 +304,29 @@ def export_rows(engine: Engine, sweep_id: int) -> list[dict[str, Any]]:
     sweep_exists(engine, sweep_id)
     with Session(engine) as s:
         runs = s.execute(
-            select(Run.id, Run.status, Run.attempts, Run.error, Run.config,
-                   *[getattr(Result, m) for m in RESULT_METRICS])
+            select(
+                Run.id, Run.status, Run.attempts, Run.error, Run.config, *[getattr(Result, m) for m in RESULT_METRICS]
+            )
             .outerjoin(Result, Result.run_id == Run.id)
-            .where(Run.sweep_id == sweep_id).order_by(Run.id)
+            .where(Run.sweep_id == sweep_id)
+            .order_by(Run.id)
         ).all()
         last_step = (
             select(MetricRow.run_id, MetricRow.name, func.max(MetricRow.step).label("step"))
-            .join(Run, Run.id == MetricRow.run_id).where(Run.sweep_id == sweep_id)
-            .group_by(MetricRow.run_id, MetricRow.name).subquery()
+            .join(Run, Run.id == MetricRow.run_id)
+            .where(Run.sweep_id == sweep_id)
+            .group_by(MetricRow.run_id, MetricRow.name)
+            .subquery()
         )
         finals: dict[int, dict[str, float]] = {}
         for run_id, name, value in s.execute(
             select(MetricRow.run_id, MetricRow.name, MetricRow.value)
-            .join(last_step, (last_step.c.run_id == MetricRow.run_id) & (last_step.c.name == MetricRow.name)
-                  & (last_step.c.step == MetricRow.step))
+            .join(
+                last_step,
+                (last_step.c.run_id == MetricRow.run_id)
+                & (last_step.c.name == MetricRow.name)
+                & (last_step.c.step == MetricRow.step),
+            )
             .order_by(MetricRow.id)
         ):
             finals.setdefault(int(run_id), {})[f"final:{name}"] = float(value)  # the last write wins
@@ -299,12 +350,12 @@ def queue_stats(engine: Engine, leases_shown: int = 100) -> dict[str, Any]:
             select(Run.id, Run.created_at).where(Run.status == "queued").order_by(Run.created_at, Run.id).limit(1)
         ).first()
         leases = [
-            {"run_id": rid, "sweep_id": sid, "owner": owner, "expires_at": exp, "attempts": att,
-             "cancel_requested": cr}
+            {"run_id": rid, "sweep_id": sid, "owner": owner, "expires_at": exp, "attempts": att, "cancel_requested": cr}
             for rid, sid, owner, exp, att, cr in s.execute(
-                select(Run.id, Run.sweep_id, Run.lease_owner, Run.lease_expires_at, Run.attempts,
-                       Run.cancel_requested)
-                .where(Run.status == "running").order_by(Run.lease_expires_at, Run.id).limit(leases_shown)
+                select(Run.id, Run.sweep_id, Run.lease_owner, Run.lease_expires_at, Run.attempts, Run.cancel_requested)
+                .where(Run.status == "running")
+                .order_by(Run.lease_expires_at, Run.id)
+                .limit(leases_shown)
             )
         ]
     oldest: datetime | None = None if oldest_row is None else oldest_row[1]
@@ -314,13 +365,12 @@ def queue_stats(engine: Engine, leases_shown: int = 100) -> dict[str, Any]:
         "counts": counts,
         "oldest_queued_age_s": None if oldest is None else max((now - oldest).total_seconds(), 0.0),
         "oldest_queued_run_id": None if oldest_row is None else oldest_row[0],
-        "leases_held": counts["running"], "leases": leases,
+        "leases_held": counts["running"],
+        "leases": leases,
     }
 
 
-def list_artifacts(
-    engine: Engine, kind: str | None, limit: int, offset: int
-) -> tuple[list[dict[str, Any]], int]:
+def list_artifacts(engine: Engine, kind: str | None, limit: int, offset: int) -> tuple[list[dict[str, Any]], int]:
     conds = [Artifact.kind == kind] if kind is not None else []
     with Session(engine) as s:
         total = int(s.scalar(select(func.count()).select_from(Artifact).where(*conds)) or 0)
@@ -329,12 +379,21 @@ def list_artifacts(
         if arts:
             for aid, rid in s.execute(
                 select(ArtifactUse.artifact_id, ArtifactUse.run_id)
-                .where(ArtifactUse.artifact_id.in_(list(used))).order_by(ArtifactUse.run_id)
+                .where(ArtifactUse.artifact_id.in_(list(used)))
+                .order_by(ArtifactUse.run_id)
             ):
                 used[aid].append(rid)
         items = [
-            {"id": a.id, "kind": a.kind, "key": a.key, "path": a.path, "size_bytes": a.size_bytes,
-             "built_by_run_id": a.built_by_run_id, "created_at": a.created_at, "used_by": used[a.id]}
+            {
+                "id": a.id,
+                "kind": a.kind,
+                "key": a.key,
+                "path": a.path,
+                "size_bytes": a.size_bytes,
+                "built_by_run_id": a.built_by_run_id,
+                "created_at": a.created_at,
+                "used_by": used[a.id],
+            }
             for a in arts
         ]
     return items, total

@@ -192,7 +192,8 @@ class TableOut(BaseModel):
     std: str
     interval: Literal["std", "ci"] = "std"
     intervals: list[list[tuple[float, float] | None]] | None = Field(
-        None, description="with interval=ci: [low, high], the 95 % percentile bootstrap interval of "
+        None,
+        description="with interval=ci: [low, high], the 95 % percentile bootstrap interval of "
         "each cell's mean over seeds (null for n = 1 and for missing cells)",
     )
 

@@ -40,8 +40,18 @@ FINISHED_STATUSES: frozenset[str] = frozenset({"succeeded", "failed", "cancelled
 # Top-level config knobs copied into indexed columns of `runs`, so GET /runs can filter on
 # them with plain SQL on SQLite and PostgreSQL alike (no JSON operators).
 RUN_CONFIG_COLUMNS: tuple[str, ...] = (
-    "task", "quality", "algo", "label", "horizon", "goal_period", "goal_noise_prob",
-    "beta", "prior_weight", "goal_model", "preset", "seed",
+    "task",
+    "quality",
+    "algo",
+    "label",
+    "horizon",
+    "goal_period",
+    "goal_noise_prob",
+    "beta",
+    "prior_weight",
+    "goal_model",
+    "preset",
+    "seed",
 )
 
 

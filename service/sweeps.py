@@ -75,7 +75,9 @@ def grid_entries(grid: Mapping[str, Any] | Sequence[Mapping[str, Any]]) -> list[
         axes: dict[str, list[Any]] = {}
         for axis, values in entry.items():
             if not isinstance(axis, str) or not axis or any(not p for p in axis.split(".")):
-                raise RequestInvalid([_err([*loc, str(axis)], "axis must be a config field name, dotted for a group (policy.steps)")])
+                raise RequestInvalid(
+                    [_err([*loc, str(axis)], "axis must be a config field name, dotted for a group (policy.steps)")]
+                )
             vals = list(values) if isinstance(values, list) else [values]
             if not vals:
                 raise RequestInvalid([_err([*loc, axis], "an axis needs at least one value")])
@@ -88,20 +90,24 @@ def count_cells(entries: list[dict[str, list[Any]]]) -> int:
     return sum(math.prod(len(v) for v in axes.values()) for axes in entries)
 
 
-def expand(
-    base: Mapping[str, Any], grid: Mapping[str, Any] | Sequence[Mapping[str, Any]], max_runs: int
-) -> list[Cell]:
+def expand(base: Mapping[str, Any], grid: Mapping[str, Any] | Sequence[Mapping[str, Any]], max_runs: int) -> list[Cell]:
     """All cells of the grid's union, in grid order, identical configs merged (first kept)."""
     check_json_values(dict(base), ["body", "base"])
     check_json_values(grid if isinstance(grid, Mapping) else list(grid), ["body", "grid"])
     entries = grid_entries(grid)
     n = count_cells(entries)
     if n > max_runs:
-        raise RequestInvalid([_err(
-            ["body", "grid"],
-            f"the grid would make {n} runs; at most {max_runs} are allowed (HIGOC_MAX_RUNS)",
-            "too_many_runs", cells=n, max_runs=max_runs,
-        )])
+        raise RequestInvalid(
+            [
+                _err(
+                    ["body", "grid"],
+                    f"the grid would make {n} runs; at most {max_runs} are allowed (HIGOC_MAX_RUNS)",
+                    "too_many_runs",
+                    cells=n,
+                    max_runs=max_runs,
+                )
+            ]
+        )
     union_loc = not isinstance(grid, Mapping)
     seen: set[str] = set()
     cells: list[Cell] = []
@@ -110,24 +116,30 @@ def expand(
         names = list(axes)
         for combo in itertools.product(*(axes[a] for a in names)):
             values: dict[str, Any] = copy.deepcopy(dict(base))
-            for axis, value in zip(names, combo):
+            for axis, value in zip(names, combo, strict=True):
                 try:
                     set_dotted(values, axis, copy.deepcopy(value))
                 except ValueError as exc:
                     raise RequestInvalid([_err([*entry_loc, axis], str(exc))]) from None
-            cell_axes = dict(zip(names, combo))
+            cell_axes = dict(zip(names, combo, strict=True))
             _check_scalars(values, names, entry_loc)
             algo = values.get("algo", "higoc")
             if algo in RELEVANT_FIELDS:
                 for axis in names:
                     top = axis.split(".")[0]
                     if top in HIERARCHICAL_FIELDS and top not in RELEVANT_FIELDS[algo]:
-                        raise RequestInvalid([_err(
-                            [*entry_loc, axis],
-                            f"axis {top!r} means nothing for algo {algo!r}; put it only in grid "
-                            f"entries of {', '.join(a for a in sorted(RELEVANT_FIELDS) if top in RELEVANT_FIELDS[a])}",
-                            "irrelevant_axis", grid_entry=i, algo=algo,
-                        )])
+                        raise RequestInvalid(
+                            [
+                                _err(
+                                    [*entry_loc, axis],
+                                    f"axis {top!r} means nothing for algo {algo!r}; put it only in grid "
+                                    f"entries of {', '.join(a for a in sorted(RELEVANT_FIELDS) if top in RELEVANT_FIELDS[a])}",
+                                    "irrelevant_axis",
+                                    grid_entry=i,
+                                    algo=algo,
+                                )
+                            ]
+                        )
                 # a base knob that means nothing for this cell's algo is dropped, so a base
                 # goal_period does not stop a CQL grid entry
                 values = strip_irrelevant(values)
@@ -135,16 +147,24 @@ def expand(
                 cfg = ExperimentConfig.model_validate(values)
             except (TypeError, ValueError) as exc:
                 if not isinstance(exc, ValidationError):  # a check that crashed on odd input
-                    raise RequestInvalid([_err(["body", "base"], f"invalid config: {exc}",
-                                               grid_entry=i, cell=_jsonable(cell_axes))]) from None
-                raise RequestInvalid([
-                    _err(
-                        [*(entry_loc if _from_grid(e["loc"], names) else ["body", "base"]),
-                         *[str(p) for p in e["loc"]]],
-                        e["msg"], e["type"], grid_entry=i, cell=_jsonable(cell_axes),
-                    )
-                    for e in exc.errors(include_url=False)
-                ]) from None
+                    raise RequestInvalid(
+                        [_err(["body", "base"], f"invalid config: {exc}", grid_entry=i, cell=_jsonable(cell_axes))]
+                    ) from None
+                raise RequestInvalid(
+                    [
+                        _err(
+                            [
+                                *(entry_loc if _from_grid(e["loc"], names) else ["body", "base"]),
+                                *[str(p) for p in e["loc"]],
+                            ],
+                            e["msg"],
+                            e["type"],
+                            grid_entry=i,
+                            cell=_jsonable(cell_axes),
+                        )
+                        for e in exc.errors(include_url=False)
+                    ]
+                ) from None
             h = cfg.config_hash()
             if h in seen:
                 continue

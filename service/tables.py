@@ -23,7 +23,6 @@ from typing import Any
 
 from higoc.config import GROUPS, ExperimentConfig
 from service.compare import bootstrap_mean
-from service.store import RUN_CONFIG_COLUMNS
 
 
 def _config_fields() -> tuple[str, ...]:
@@ -48,11 +47,16 @@ def config_value(config: Mapping[str, Any], field: str) -> Any:
             return None
         node = node.get(part)
     return node
+
+
 METRICS: tuple[str, ...] = ("normalized_score", "mean_return", "collision_rate", "success_rate")
 FORMATS: tuple[str, ...] = ("json", "csv", "markdown", "latex")
 STD_NOTE = "mean ± sample std (ddof=1) over seeds; std missing when n = 1"
 DEFAULT_DIGITS: dict[str, int] = {
-    "normalized_score": 1, "mean_return": 1, "collision_rate": 3, "success_rate": 3,
+    "normalized_score": 1,
+    "mean_return": 1,
+    "collision_rate": 3,
+    "success_rate": 3,
 }
 
 Key = tuple[Any, ...]
@@ -115,7 +119,10 @@ def stats(values: Sequence[float], interval: str = "std") -> CellStats:
 
 
 def build_table(
-    runs: Iterable[Mapping[str, Any]], metric: str, rows: Sequence[str], cols: Sequence[str],
+    runs: Iterable[Mapping[str, Any]],
+    metric: str,
+    rows: Sequence[str],
+    cols: Sequence[str],
     interval: str = "std",
 ) -> Table:
     """``runs``: one mapping per run of the sweep with its config fields and ``metric``
@@ -133,8 +140,13 @@ def build_table(
         if value is not None:
             groups.setdefault((r, c), []).append(float(value))
     return Table(
-        metric, tuple(rows), tuple(cols), _ordered_keys(row_keys), _ordered_keys(col_keys),
-        {k: stats(v, interval) for k, v in groups.items()}, interval,
+        metric,
+        tuple(rows),
+        tuple(cols),
+        _ordered_keys(row_keys),
+        _ordered_keys(col_keys),
+        {k: stats(v, interval) for k, v in groups.items()},
+        interval,
     )
 
 
@@ -157,13 +169,12 @@ def to_json(t: Table) -> dict[str, Any]:
         "cols": list(t.cols),
         "row_values": [list(k) for k in t.row_keys],
         "col_values": [list(k) for k in t.col_keys],
-        "cells": [
-            [None if (s := t.cell(r, c)) is None else s.to_dict() for c in t.col_keys]
-            for r in t.row_keys
-        ],
+        "cells": [[None if (s := t.cell(r, c)) is None else s.to_dict() for c in t.col_keys] for r in t.row_keys],
         "std": "sample (ddof=1); null when n = 1",
         "interval": t.interval,
-        "intervals": None if t.interval != "ci" else [
+        "intervals": None
+        if t.interval != "ci"
+        else [
             [None if (s := t.cell(r, c)) is None or s.low is None else [s.low, s.high] for c in t.col_keys]
             for r in t.row_keys
         ],
@@ -214,8 +225,16 @@ def to_markdown(t: Table, digits: int) -> str:
 
 
 _LATEX_SPECIAL = {
-    "\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_",
-    "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}",
+    "\\": r"\textbackslash{}",
+    "&": r"\&",
+    "%": r"\%",
+    "$": r"\$",
+    "#": r"\#",
+    "_": r"\_",
+    "{": r"\{",
+    "}": r"\}",
+    "~": r"\textasciitilde{}",
+    "^": r"\textasciicircum{}",
 }
 
 

@@ -61,9 +61,7 @@ def register(app: typer.Typer) -> None:
 
     @app.command("demo")
     def demo(
-        sweep: Annotated[
-            Optional[Path], typer.Option(help="sweep file (default: examples/demo-sweep.json)")
-        ] = None,
+        sweep: Annotated[Optional[Path], typer.Option(help="sweep file (default: examples/demo-sweep.json)")] = None,
         port: Annotated[int, typer.Option(min=0, max=65535, help="0: any free port")] = 8000,
         num_cpus: NumCpus = None,
         timeout: Annotated[float, typer.Option(min=1.0, help="give up after this many seconds")] = 3600.0,

@@ -130,22 +130,31 @@ def run_demo(
         code = 130
     finally:
         stop_service(proc, out)
-        print(f"stopped the service, its dispatcher and Ray ({time.monotonic() - started:.0f} s in all)",
-              file=out, flush=True)
+        print(
+            f"stopped the service, its dispatcher and Ray ({time.monotonic() - started:.0f} s in all)",
+            file=out,
+            flush=True,
+        )
     print(
         "\nTo keep the service up and explore: `make serve` (or `.venv/bin/higoc serve`), then open "
         "the dashboard at http://127.0.0.1:8000/ui (API docs at /docs)\n"
         f"  database:  {describe_database(settings.database_url)}\n"
         f"  artifacts: {settings.artifacts.resolve()}\n"
         f"  service log of this demo: {log_path}",
-        file=out, flush=True,
+        file=out,
+        flush=True,
     )
     return code
 
 
 def _drive(
-    proc: subprocess.Popen[bytes], base: str, request: dict[str, Any], sweep_path: Path,
-    timeout_s: float, started: float, out: TextIO,
+    proc: subprocess.Popen[bytes],
+    base: str,
+    request: dict[str, Any],
+    sweep_path: Path,
+    timeout_s: float,
+    started: float,
+    out: TextIO,
 ) -> int:
     with httpx.Client(base_url=base + "/api/v1", headers=_headers(), timeout=60.0) as c:
         deadline = started + 180.0
@@ -196,8 +205,7 @@ def _drive(
             print(f"\n## {title} (mean ± std over seeds)\n\n{table.text.rstrip()}", file=out, flush=True)
         print(SMOKE_NOTE, file=out, flush=True)
         failed = [
-            r for r in c.get("/runs", params={"sweep_id": sweep_id, "status": "failed", "limit": 1000})
-            .json()["items"]
+            r for r in c.get("/runs", params={"sweep_id": sweep_id, "status": "failed", "limit": 1000}).json()["items"]
         ]
         if failed:
             print(f"\n{len(failed)} run(s) failed; see GET /api/v1/runs/<id> for the error", file=out)

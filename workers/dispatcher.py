@@ -34,6 +34,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import ray
+
 from higoc.config import ExperimentConfig
 from higoc.errors import Diverged
 from service.queue import ClaimedRun, Metric, RunQueue, RunResult, retry_delay
@@ -47,8 +49,6 @@ from workers.stages import (
     stage_time_bound_s,
 )
 from workers.tasks import RESULT_FIELDS, STAGE_KINDS, Pipeline, RealPipeline
-
-import ray
 
 log = logging.getLogger("higoc.dispatcher")
 
@@ -115,7 +115,10 @@ class Dispatcher:
         self.settings = settings or DispatcherSettings()
         self.owner = owner or default_owner()
         self.cache = StageCache(
-            queue, artifacts_root, pipeline or RealPipeline(), self.settings.ray_max_retries,
+            queue,
+            artifacts_root,
+            pipeline or RealPipeline(),
+            self.settings.ray_max_retries,
             time_bound=lambda kind, cfg: stage_time_bound_s(
                 kind, cfg, self.settings.stage_time_scale, self.settings.stage_time_min_s
             ),
@@ -166,8 +169,15 @@ class Dispatcher:
         never wait on, or are skipped by, another phase's database error; the first error
         is raised once the turn is over."""
         failure: BaseException | None = None
-        for phase in (self._renew, self._reclaim, lambda: self._claim(stop), self._cancellations,
-                      self._overdue, lambda: self._collect(stop), self._complete_ready):
+        for phase in (
+            self._renew,
+            self._reclaim,
+            lambda: self._claim(stop),
+            self._cancellations,
+            self._overdue,
+            lambda: self._collect(stop),
+            self._complete_ready,
+        ):
             try:
                 phase()
             except Exception as exc:
@@ -219,8 +229,9 @@ class Dispatcher:
         log.info("run %d (attempt %d/%d) claimed", run.id, claim.attempts, claim.max_attempts)
         try:
             eval_key = plan.stages[-1][1]
-            if (("evaluation", eval_key) not in self.cache.in_flight
-                    and (found := self.cache.lookup("evaluation", eval_key)) is not None):
+            if ("evaluation", eval_key) not in self.cache.in_flight and (
+                found := self.cache.lookup("evaluation", eval_key)
+            ) is not None:
                 # evaluated before (another sweep, an earlier dispatcher): nothing to build
                 self.queue.mark_artifact_used("evaluation", eval_key, run.id)
                 for kind, key in plan.stages[:-1]:
@@ -280,12 +291,15 @@ class Dispatcher:
             users = [self.live[u] for u in sorted(build.users) if u in self.live]
             self.cache.cancel(build)
             log.warning(
-                "build %s %s ran past its bound of %.0f s: cancelled", build.kind, build.key,
+                "build %s %s ran past its bound of %.0f s: cancelled",
+                build.kind,
+                build.key,
                 build.bound_s,
             )
             for run in users:
                 self._fail(
-                    run, f"stage {build.kind} {build.key} ran past its time bound of "
+                    run,
+                    f"stage {build.kind} {build.key} ran past its time bound of "
                     f"{build.bound_s:.0f} s (DispatcherSettings.stage_time_scale x its budget's "
                     "estimate): cancelled",
                 )
@@ -315,12 +329,16 @@ class Dispatcher:
                 retryable = not _is_diverged(outcome)
                 for run in users:
                     self._fail(
-                        run, f"stage {build.kind} {build.key} failed:\n{_error_text(outcome)}",
+                        run,
+                        f"stage {build.kind} {build.key} failed:\n{_error_text(outcome)}",
                         retryable=retryable,
                     )
                 continue
             log.info(
-                "built %s %s in %.1f s for run(s) %s", build.kind, build.key, outcome.wall_s,
+                "built %s %s in %.1f s for run(s) %s",
+                build.kind,
+                build.key,
+                outcome.wall_s,
                 ",".join(str(r.id) for r in users) or "-",
             )
             for run in users:
@@ -361,7 +379,9 @@ class Dispatcher:
             self.counts["completed"] += 1
             log.info(
                 "run %d succeeded: normalized_score %.1f, collision_rate %.2f",
-                run.id, run_result.normalized_score, run_result.collision_rate,
+                run.id,
+                run_result.normalized_score,
+                run_result.collision_rate,
             )
         else:
             # our lease expired and the run moved on; the queue kept the other result
@@ -380,8 +400,12 @@ class Dispatcher:
     def _fail_run_claim(self, claim: ClaimedRun, error: str, retryable: bool = True) -> None:
         delay = retry_delay(self.settings.retry_base_s, claim.attempts)
         status = self.queue.fail(
-            claim.id, self.owner, error, retry_delay_s=self.settings.retry_base_s,
-            retryable=retryable, attempt=claim.attempts,
+            claim.id,
+            self.owner,
+            error,
+            retry_delay_s=self.settings.retry_base_s,
+            retryable=retryable,
+            attempt=claim.attempts,
         )
         if status is None:
             self.counts["stale"] += 1
@@ -390,8 +414,12 @@ class Dispatcher:
         if status == "failed":
             self.counts["failed"] += 1
         log.warning(
-            "run %d attempt %d/%d failed -> %s%s", claim.id, claim.attempts, claim.max_attempts,
-            status, f" (retry in {delay:.0f} s)" if status != "failed" else "",
+            "run %d attempt %d/%d failed -> %s%s",
+            claim.id,
+            claim.attempts,
+            claim.max_attempts,
+            status,
+            f" (retry in {delay:.0f} s)" if status != "failed" else "",
         )
 
 

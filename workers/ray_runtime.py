@@ -76,8 +76,7 @@ def connect(
     tmp = Path(temp_dir).resolve() if temp_dir else default_temp_dir()
     if len(str(tmp)) > MAX_TEMP_DIR_CHARS:
         raise ValueError(
-            f"temp_dir: {tmp} is {len(str(tmp))} characters; Ray's unix sockets need it "
-            f"under {MAX_TEMP_DIR_CHARS}"
+            f"temp_dir: {tmp} is {len(str(tmp))} characters; Ray's unix sockets need it under {MAX_TEMP_DIR_CHARS}"
         )
     tmp.mkdir(parents=True, exist_ok=True)
     ray.init(
@@ -105,9 +104,14 @@ def _join(ray: Any, address: str) -> None:
             ray.shutdown()
             if attempt == JOIN_ATTEMPTS:
                 raise
-            log.warning("joining Ray at %s failed (attempt %d/%d): %s; retrying in %.0f s",
-                        address, attempt, JOIN_ATTEMPTS, str(exc).strip().splitlines()[0],
-                        JOIN_RETRY_S)
+            log.warning(
+                "joining Ray at %s failed (attempt %d/%d): %s; retrying in %.0f s",
+                address,
+                attempt,
+                JOIN_ATTEMPTS,
+                str(exc).strip().splitlines()[0],
+                JOIN_RETRY_S,
+            )
             time.sleep(JOIN_RETRY_S)
 
 

@@ -78,12 +78,12 @@ def run_dispatcher(
     conn = ray_runtime.connect(num_cpus=num_cpus)
     log.info(
         "Ray: %s, %d CPU(s); database %s; artifacts %s",
-        conn.address or f"local ({conn.gcs_address})", conn.num_cpus,
-        settings.database_shown, settings.artifacts.resolve(),
+        conn.address or f"local ({conn.gcs_address})",
+        conn.num_cpus,
+        settings.database_shown,
+        settings.artifacts.resolve(),
     )
-    dispatcher = make_dispatcher(
-        settings.database_url, settings.artifacts, lease_s, max_runs, pipeline, retry_base_s
-    )
+    dispatcher = make_dispatcher(settings.database_url, settings.artifacts, lease_s, max_runs, pipeline, retry_base_s)
     stop = threading.Event()
 
     def _stop(signum: int, frame: FrameType | None) -> None:
@@ -117,9 +117,7 @@ def run_serve(
 
     settings = Settings()
     if settings.token is None and not is_loopback(host):
-        raise ValueError(
-            f"--host: {host} is not a loopback address; set HIGOC_API_TOKEN to listen on it"
-        )
+        raise ValueError(f"--host: {host} is not a loopback address; set HIGOC_API_TOKEN to listen on it")
     upgrade(settings.database_url)
     conn = ray_runtime.connect(num_cpus=num_cpus)
     dispatcher = make_dispatcher(settings.database_url, settings.artifacts, lease_s)
@@ -128,12 +126,14 @@ def run_serve(
     worker.start()
     log.info(
         "serving http://%s:%d (dashboard at /ui, API docs at /docs); Ray %s with %d CPU(s); database %s; artifacts %s",
-        host, port, conn.address or "local", conn.num_cpus, settings.database_shown,
+        host,
+        port,
+        conn.address or "local",
+        conn.num_cpus,
+        settings.database_shown,
         settings.artifacts.resolve(),
     )
-    server = uvicorn.Server(
-        uvicorn.Config(create_app(settings), host=host, port=port, log_level="warning")
-    )
+    server = uvicorn.Server(uvicorn.Config(create_app(settings), host=host, port=port, log_level="warning"))
     try:
         server.run()  # returns on SIGINT / SIGTERM (uvicorn's own handlers)
     finally:

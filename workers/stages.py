@@ -17,10 +17,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
+import ray
+
 from higoc.config import ExperimentConfig
 from workers.tasks import EXTENSIONS, STAGE_KINDS, Pipeline, read_evaluation, read_metrics, run_stage
-
-import ray
 
 log = logging.getLogger("higoc.stages")
 
@@ -30,9 +30,7 @@ MetricRow = tuple[str, int, float]
 class ArtifactStore(Protocol):
     """The artifact half of service.queue.RunQueue that the cache uses."""
 
-    def record_artifact(
-        self, kind: str, key: str, path: str, size_bytes: int, built_by_run_id: int | None
-    ) -> Any: ...
+    def record_artifact(self, kind: str, key: str, path: str, size_bytes: int, built_by_run_id: int | None) -> Any: ...
 
     def find_artifact(self, kind: str, key: str) -> Any: ...
 
@@ -208,26 +206,24 @@ class StageCache:
             self.store.mark_artifact_used(kind, key, run_id)
             return found
         path = self.artifact_path(kind, key)
-        args = {
-            name: (h.ref if isinstance(h, StageBuild) else h.as_task_arg())
-            for name, h in upstream.items()
-        }
+        args = {name: (h.ref if isinstance(h, StageBuild) else h.as_task_arg()) for name, h in upstream.items()}
         ref = run_stage.options(
             num_cpus=1,
             max_retries=self.max_retries,
             retry_exceptions=False,
             name=f"{kind}:{key[:12]}",
         ).remote(
-            self.pipeline, kind, key, cfg, str(path),
-            args.get("dataset"), args.get("goal_model"), args.get("policy"),
+            self.pipeline,
+            kind,
+            key,
+            cfg,
+            str(path),
+            args.get("dataset"),
+            args.get("goal_model"),
+            args.get("policy"),
         )
-        bound = (
-            float("inf") if self.time_bound is None
-            else self.time_bound(kind, ExperimentConfig.model_validate(cfg))
-        )
-        build = StageBuild(
-            kind, key, str(path), ref, run_id, {run_id}, bound, time.monotonic() + bound
-        )
+        bound = float("inf") if self.time_bound is None else self.time_bound(kind, ExperimentConfig.model_validate(cfg))
+        build = StageBuild(kind, key, str(path), ref, run_id, {run_id}, bound, time.monotonic() + bound)
         self.in_flight[(kind, key)] = build
         self.builds_submitted[kind] += 1
         log.info("build %s %s for run %d", kind, key, run_id)
@@ -288,9 +284,7 @@ class StageCache:
 
     def _record(self, build: StageBuild, out: dict[str, Any]) -> StageOutput:
         st = os.stat(out["path"])
-        self.store.record_artifact(
-            build.kind, build.key, out["path"], int(out["size_bytes"]), build.builder_run_id
-        )
+        self.store.record_artifact(build.kind, build.key, out["path"], int(out["size_bytes"]), build.builder_run_id)
         for run_id in sorted(build.users):
             self.store.mark_artifact_used(build.kind, build.key, run_id)
         self._checked[(build.kind, build.key)] = (out["path"], st.st_size, st.st_mtime_ns)
@@ -298,6 +292,12 @@ class StageCache:
         result = summary.get("result") if build.kind == "evaluation" else None
         metrics = tuple((str(n), int(s), float(v)) for n, s, v in out.get("metrics", ()))
         return StageOutput(
-            build.kind, build.key, out["path"], int(out["size_bytes"]), metrics, result,
-            built=True, wall_s=float(out.get("wall_s", 0.0)),
+            build.kind,
+            build.key,
+            out["path"],
+            int(out["size_bytes"]),
+            metrics,
+            result,
+            built=True,
+            wall_s=float(out.get("wall_s", 0.0)),
         )

@@ -10,8 +10,9 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable, Protocol
+from typing import Any, Protocol
 
 from higoc.atomic import write_json_atomic
 from workers.ray_runtime import RAY_ENV, apply_ray_env

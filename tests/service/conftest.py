@@ -48,14 +48,21 @@ class Server:
 
 @contextmanager
 def running_api(
-    db: Path, token: str | None, hook: Callable[[FastAPI], None] | None = None,
+    db: Path,
+    token: str | None,
+    hook: Callable[[FastAPI], None] | None = None,
     db_url: str | None = None,
 ) -> Iterator[Server]:
     """A real uvicorn on 127.0.0.1 (a free port) serving create_app over SQLite at ``db``
     (or over ``db_url``, artifacts beside ``db``); ``hook`` may add to the app first."""
     db_url = db_url or f"sqlite:///{db}"
-    settings = Settings(database_url=db_url, api_token=token, max_runs=MAX_RUNS,
-                        max_body_bytes=MAX_BODY, artifacts=db.parent / "artifacts")
+    settings = Settings(
+        database_url=db_url,
+        api_token=token,
+        max_runs=MAX_RUNS,
+        max_body_bytes=MAX_BODY,
+        artifacts=db.parent / "artifacts",
+    )
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     sock.bind(("127.0.0.1", 0))
@@ -181,8 +188,9 @@ def queue(engine: Engine) -> RunQueue:
 def add_runs(engine: Engine, n: int, name: str = "t", max_attempts: int = 3, **base: Any) -> list[int]:
     """Queue ``n`` smoke runs (seeds 0..n-1) in a new sweep; returns their ids."""
     cells = expand({"task": "roundabout", "preset": "smoke", **base}, {"seed": list(range(n))}, n)
-    _, ids, _ = create_sweep(engine, name, {"name": name, "n": n, "uid": uuid.uuid4().hex}, cells,
-                             None, max_attempts=max_attempts)
+    _, ids, _ = create_sweep(
+        engine, name, {"name": name, "n": n, "uid": uuid.uuid4().hex}, cells, None, max_attempts=max_attempts
+    )
     return ids
 
 
@@ -228,7 +236,8 @@ def finish_sweep(client: httpx.Client, queue: RunQueue, name: str) -> int:
         score = FINISHED_SCORES[key]
         curve = [Metric(st, "curve/normalized_score", score * st / CURVE_STEPS[-1]) for st in CURVE_STEPS]
         curve += [Metric(st, "critic/loss", 10.0 / st + c.config["seed"]) for st in CURVE_STEPS]
-        result = RunResult(score, score / 2, 0.1, 0.0, 4, [score / 2] * 4,
-                           extra={"reused": ["dataset"] if c.config["seed"] else []})
+        result = RunResult(
+            score, score / 2, 0.1, 0.0, 4, [score / 2] * 4, extra={"reused": ["dataset"] if c.config["seed"] else []}
+        )
         assert queue.complete(c.id, owner, result, curve)
     return sweep_id

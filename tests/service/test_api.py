@@ -19,8 +19,11 @@ EXAMPLES = Path(__file__).resolve().parents[2] / "examples" / "sweeps"
 
 
 def _sweep(**over: Any) -> dict[str, Any]:
-    body: dict[str, Any] = {"name": f"t-{uuid.uuid4().hex[:8]}", "base": {"task": "roundabout", "preset": "smoke"},
-                            "grid": {"seed": [0, 1]}}
+    body: dict[str, Any] = {
+        "name": f"t-{uuid.uuid4().hex[:8]}",
+        "base": {"task": "roundabout", "preset": "smoke"},
+        "grid": {"seed": [0, 1]},
+    }
     body.update(over)
     return body
 
@@ -58,7 +61,8 @@ def test_table1_expands_to_the_papers_cells(api: httpx.Client) -> None:
                 assert {(label, q, h, s) for s in range(5)} <= cells
     for flat in ("CQL", "BC"):
         assert {(r["quality"], r["seed"]) for r in runs if r["label"] == flat} == {
-            (q, s) for q in ("medium", "expert") for s in range(5)}
+            (q, s) for q in ("medium", "expert") for s in range(5)
+        }
     by = {r["label"]: r for r in runs}
     assert by["HiGoC-0.4s"]["goal_period"] == 4 and by["HiGoC-2.0s"]["goal_period"] == 20
     assert by["HiGoC-no-noise"]["goal_noise_prob"] == 0.0
@@ -84,17 +88,20 @@ def test_shared_examples_accepted(api: httpx.Client) -> None:
 
 
 def test_union_grid_dotted_axes_and_merging(api: httpx.Client) -> None:
-    body = _sweep(grid=[
-        {"algo": "higoc", "horizon": [1, 3], "policy.steps": [5, 7], "seed": 0},
-        {"algo": "higoc", "horizon": 1, "policy.steps": 5, "seed": 0},  # same cell again: merged
-        {"algo": "cql", "seed": [0, 1]},
-    ])
+    body = _sweep(
+        grid=[
+            {"algo": "higoc", "horizon": [1, 3], "policy.steps": [5, 7], "seed": 0},
+            {"algo": "higoc", "horizon": 1, "policy.steps": 5, "seed": 0},  # same cell again: merged
+            {"algo": "cql", "seed": [0, 1]},
+        ]
+    )
     resp = api.post("/sweeps", json=body)
     assert resp.status_code == 201, resp.text
     assert resp.json()["runs"] == 6
     runs = _runs(api, resp.json()["id"])
-    steps = sorted(api.get(f"/runs/{r['id']}").json()["config"]["policy"]["steps"]
-                   for r in runs if r["algo"] == "higoc")
+    steps = sorted(
+        api.get(f"/runs/{r['id']}").json()["config"]["policy"]["steps"] for r in runs if r["algo"] == "higoc"
+    )
     assert steps == [5, 5, 7, 7]
 
 
@@ -191,14 +198,18 @@ def test_404_and_409(api: httpx.Client) -> None:
 
 
 def test_run_lifecycle_visible_through_api(api: httpx.Client, server_queue: RunQueue) -> None:
-    sweep_id = api.post("/sweeps", json=_sweep(base={"task": "pointmaze-umaze", "preset": "smoke"},
-                                               grid={"seed": [0, 1, 2]})).json()["id"]
+    sweep_id = api.post(
+        "/sweeps", json=_sweep(base={"task": "pointmaze-umaze", "preset": "smoke"}, grid={"seed": [0, 1, 2]})
+    ).json()["id"]
     ids = [r["id"] for r in _runs(api, sweep_id)]
     owner = f"test-{uuid.uuid4().hex}"
     assert [c.id for c in server_queue.claim(owner, 60, limit=10, sweep_id=sweep_id)] == ids
     ok, bad, cancel = ids
-    server_queue.add_metrics(ok, owner, [Metric(20, "critic/td_loss", 0.5), Metric(10, "critic/td_loss", 0.9),
-                                         Metric(10, "actor/entropy", 1.2)])
+    server_queue.add_metrics(
+        ok,
+        owner,
+        [Metric(20, "critic/td_loss", 0.5), Metric(10, "critic/td_loss", 0.9), Metric(10, "actor/entropy", 1.2)],
+    )
     assert server_queue.complete(ok, owner, RunResult(55.0, 12.0, 0.0, 1.0, 2, [11.0, 13.0]))
     for _ in range(3):
         if server_queue.fail(bad, owner, "RuntimeError: diverged at step 7", retry_delay_s=0) == "failed":
@@ -214,7 +225,8 @@ def test_run_lifecycle_visible_through_api(api: httpx.Client, server_queue: RunQ
     failed = api.get(f"/runs/{bad}").json()
     assert failed["status"] == "failed" and failed["attempts"] == 3
     assert failed["error"] == "\n\n".join(
-        ["RuntimeError: diverged at step 7"] + [f"[attempt {n}] RuntimeError: diverged at step 7" for n in (2, 3)])
+        ["RuntimeError: diverged at step 7"] + [f"[attempt {n}] RuntimeError: diverged at step 7" for n in (2, 3)]
+    )
     assert failed["result"] is None
     counts = api.get(f"/sweeps/{sweep_id}").json()["counts"]
     assert counts == {"queued": 0, "running": 0, "succeeded": 1, "failed": 1, "cancelled": 1}
@@ -252,9 +264,11 @@ def test_artifacts_listed(api: httpx.Client, server_queue: RunQueue) -> None:
     assert api.get("/artifacts", params={"kind": "weights"}).status_code == 422
     # r1 built the goal model, r2 reused it
     assert api.get(f"/runs/{r1}").json()["artifacts"] == [
-        {"kind": "goal_model", "key": key, "built_by_run_id": r1, "reused": False}]
+        {"kind": "goal_model", "key": key, "built_by_run_id": r1, "reused": False}
+    ]
     assert api.get(f"/runs/{r2}").json()["artifacts"] == [
-        {"kind": "goal_model", "key": key, "built_by_run_id": r1, "reused": True}]
+        {"kind": "goal_model", "key": key, "built_by_run_id": r1, "reused": True}
+    ]
 
 
 def test_openapi_served(server: Server) -> None:

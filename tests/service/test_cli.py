@@ -23,8 +23,11 @@ def cli_env(server: Server, monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def test_submit_show_table(cli_env: None, tmp_path: Path) -> None:
-    sweep = {"name": "cli", "base": {"task": "roundabout", "preset": "smoke"},
-             "grid": [{"algo": "higoc", "horizon": [1, 3], "seed": [0, 1]}, {"algo": "cql", "seed": 0}]}
+    sweep = {
+        "name": "cli",
+        "base": {"task": "roundabout", "preset": "smoke"},
+        "grid": [{"algo": "higoc", "horizon": [1, 3], "seed": [0, 1]}, {"algo": "cql", "seed": 0}],
+    }
     path = tmp_path / "sweep.yaml"
     path.write_text(yaml.safe_dump(sweep))
     runner = CliRunner()
@@ -38,8 +41,9 @@ def test_submit_show_table(cli_env: None, tmp_path: Path) -> None:
     shown = runner.invoke(app, ["sweep", "show", str(first["id"])])
     assert shown.exit_code == 0 and "5 runs" in shown.output and "queued     5" in shown.output
 
-    table = runner.invoke(app, ["table", str(first["id"]), "--rows", "horizon", "--cols", "label",
-                                "--format", "markdown"])
+    table = runner.invoke(
+        app, ["table", str(first["id"]), "--rows", "horizon", "--cols", "label", "--format", "markdown"]
+    )
     assert table.exit_code == 0, table.output
     assert "| horizon | higoc | cql |" in table.output and "| 1 | - | - |" in table.output
     latex = runner.invoke(app, ["table", str(first["id"]), "--format", "latex"])

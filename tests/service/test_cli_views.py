@@ -44,8 +44,11 @@ def _submit(n: int) -> int:
     import json
 
     path = Path(f"/tmp/higoc-cli-{uuid.uuid4().hex}.json")
-    path.write_text(json.dumps({"name": "cli-cancel", "base": {"task": "roundabout", "preset": "smoke"},
-                                "grid": {"seed": list(range(n))}}))
+    path.write_text(
+        json.dumps(
+            {"name": "cli-cancel", "base": {"task": "roundabout", "preset": "smoke"}, "grid": {"seed": list(range(n))}}
+        )
+    )
     try:
         return int(json.loads(_run("sweep", "submit", str(path)).strip().splitlines()[-1])["id"])
     finally:
@@ -57,7 +60,9 @@ def test_sweep_list_cancel_retry(cli_env: None, finished: int) -> None:
     (line,) = [ln for ln in listed.splitlines() if ln.split()[:1] == [str(finished)] and "cli-views-" in ln]
     assert line.split()[3:9] == ["12", "0", "0", "11", "0", "1"]  # runs, queued .. cancelled
     sweep_id = _submit(3)
-    assert f"sweep {sweep_id}: 3 queued runs cancelled, 0 running runs flagged" in _run("sweep", "cancel", str(sweep_id))
+    assert f"sweep {sweep_id}: 3 queued runs cancelled, 0 running runs flagged" in _run(
+        "sweep", "cancel", str(sweep_id)
+    )
     assert f"sweep {sweep_id}: 3 runs queued again" in _run("sweep", "retry", str(sweep_id))
     out = CliRunner().invoke(app, ["sweep", "cancel", "987654"])
     assert out.exit_code == 1 and "HTTP 404" in out.output

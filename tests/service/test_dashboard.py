@@ -22,8 +22,15 @@ from service.store import make_engine
 
 from .conftest import TOKEN, Server, finish_sweep
 
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
 PLOTLY_BLUE = (31, 119, 180)  # the first trace's colour
 
 
@@ -158,8 +165,10 @@ def test_sweep_page_table_equals_the_api_and_the_charts_draw(page: Any, server: 
     # a budget ablation: rows over a group field, and intervals in place of the std
     page.fill("#rows", "policy.steps")
     page.select_option("#interval", "ci")
-    page.wait_for_function("() => document.querySelector('#ablation th').textContent === 'policy.steps' "
-                           "&& document.querySelector('#ablation td[data-low]:not([data-low=\"\"])')")
+    page.wait_for_function(
+        "() => document.querySelector('#ablation th').textContent === 'policy.steps' "
+        "&& document.querySelector('#ablation td[data-low]:not([data-low=\"\"])')"
+    )
     ci = api.get(f"/sweeps/{finished}/table", params={"rows": "policy.steps", "cols": "label", "interval": "ci"}).json()
     _assert_same_table(_page_table(page), ci)
     page.fill("#rows", "policy.nope")
@@ -171,8 +180,9 @@ def test_sweep_page_table_equals_the_api_and_the_charts_draw(page: Any, server: 
     page.wait_for_selector("#chart-score[data-drawn]")
     page.wait_for_selector("#chart-loss[data-drawn]")
     assert page.get_attribute("#chart-score", "data-drawn") == "4"  # 2 groups x (band + mean line)
-    lines = page.eval_on_selector_all("#chart-score .scatterlayer path.js-line",
-                                      "ps => ps.map((p) => p.getAttribute('d') || '')")
+    lines = page.eval_on_selector_all(
+        "#chart-score .scatterlayer path.js-line", "ps => ps.map((p) => p.getAttribute('d') || '')"
+    )
     assert len(lines) >= 2 and all(d.startswith("M") and "L" in d for d in lines[:2])
     legend = page.text_content("#chart-score .legend")
     assert "HiGoC (n=6)" in legend and "CQL (n=5)" in legend
@@ -194,39 +204,52 @@ def test_sweep_page_table_equals_the_api_and_the_charts_draw(page: Any, server: 
     page.select_option("#cmp-a", "3")
     page.select_option("#cmp-b", "1")
     page.click("#compare")
-    page.wait_for_function("() => document.querySelector('#cmp-mean') && document.querySelector('#cmp-mean').textContent === '+11.0'")
+    page.wait_for_function(
+        "() => document.querySelector('#cmp-mean') && document.querySelector('#cmp-mean').textContent === '+11.0'"
+    )
     assert page.text_content("#cmp-verdict") == "holds"
     assert len(page.query_selector_all("#run-list tbody tr")) == 12
     api.close()
 
 
-def test_sweeps_queue_and_run_pages_show_what_the_api_says(page: Any, server: Server, finished: int,
-                                                          server_queue: RunQueue) -> None:
+def test_sweeps_queue_and_run_pages_show_what_the_api_says(
+    page: Any, server: Server, finished: int, server_queue: RunQueue
+) -> None:
     api = server.client(token=None)
     _open(page, f"{server.url}/ui")
     sw = api.get(f"/sweeps/{finished}").json()
     row = page.locator(f"tr[data-sweep='{finished}']")
     assert row.locator("td").nth(1).text_content() == sw["name"]
     assert [row.locator(f"td[data-status='{s}']").text_content() for s in sw["counts"]] == [
-        str(n) for n in sw["counts"].values()]
+        str(n) for n in sw["counts"].values()
+    ]
 
     # a run that failed with its error kept, and one that reused another run's artifact
-    body = {"name": f"dash-run-{uuid.uuid4().hex[:6]}", "base": {"task": "roundabout", "preset": "smoke"},
-            "grid": {"seed": [0, 1]}}
+    body = {
+        "name": f"dash-run-{uuid.uuid4().hex[:6]}",
+        "base": {"task": "roundabout", "preset": "smoke"},
+        "grid": {"seed": [0, 1]},
+    }
     ids = server.client().post("/sweeps", json=body).json()["run_ids"]
     owner = f"dash-{uuid.uuid4().hex}"
-    claimed = {c.id: c for c in server_queue.claim(owner, 600, limit=2, sweep_id=api.get(f"/runs/{ids[0]}").json()["sweep_id"])}
+    claimed = {
+        c.id: c for c in server_queue.claim(owner, 600, limit=2, sweep_id=api.get(f"/runs/{ids[0]}").json()["sweep_id"])
+    }
     assert set(claimed) == set(ids)
     key = uuid.uuid4().hex
     server_queue.record_artifact("dataset", key, "/tmp/d.npz", 100, ids[0])
     server_queue.mark_artifact_used("dataset", key, ids[0])
     server_queue.mark_artifact_used("dataset", key, ids[1])
-    assert server_queue.fail(ids[0], owner, "Traceback: stage policy failed\nValueError: boom", retryable=False) == "failed"
+    assert (
+        server_queue.fail(ids[0], owner, "Traceback: stage policy failed\nValueError: boom", retryable=False)
+        == "failed"
+    )
 
     _open(page, f"{server.url}/ui/queue")
     q = api.get("/queue").json()
     assert [page.text_content(f"#queue-counts td[data-status='{s}']") for s in q["counts"]] == [
-        str(n) for n in q["counts"].values()]
+        str(n) for n in q["counts"].values()
+    ]
     assert page.text_content("h2").startswith(f"leases held: {q['leases_held']}")
     assert page.locator(f"#leases a[href='/ui/runs/{ids[1]}']").count() == 1
     assert "null" not in page.text_content("#main") and "undefined" not in page.text_content("#main")
@@ -247,13 +270,19 @@ def test_sweeps_queue_and_run_pages_show_what_the_api_says(page: Any, server: Se
     _open(page, f"{server.url}/ui/runs/1")  # a finished run of the sweep: its result and curves
     result = api.get("/runs/1").json()["result"]
     if result is not None:
-        assert float(page.get_attribute("#run-result td[data-normalized_score]", "data-normalized_score")) == result["normalized_score"]
+        assert (
+            float(page.get_attribute("#run-result td[data-normalized_score]", "data-normalized_score"))
+            == result["normalized_score"]
+        )
     api.close()
 
 
 def test_write_buttons_need_the_token_typed_into_the_page(page: Any, server: Server) -> None:
-    body = {"name": f"dash-cancel-{uuid.uuid4().hex[:6]}", "base": {"task": "roundabout", "preset": "smoke"},
-            "grid": {"seed": [0, 1]}}
+    body = {
+        "name": f"dash-cancel-{uuid.uuid4().hex[:6]}",
+        "base": {"task": "roundabout", "preset": "smoke"},
+        "grid": {"seed": [0, 1]},
+    }
     sweep_id = server.client().post("/sweeps", json=body).json()["id"]
     _open(page, f"{server.url}/ui/sweeps/{sweep_id}")
     page.click("button:has-text('cancel sweep')")
@@ -266,10 +295,14 @@ def test_write_buttons_need_the_token_typed_into_the_page(page: Any, server: Ser
     page.click("#token-save")
     assert page.text_content("#token-state") == "token set"
     page.click("button:has-text('cancel sweep')")
-    page.wait_for_function("() => [...document.querySelectorAll('#notice div')].some((d) => d.textContent.includes('2 queued runs cancelled'))")
+    page.wait_for_function(
+        "() => [...document.querySelectorAll('#notice div')].some((d) => d.textContent.includes('2 queued runs cancelled'))"
+    )
     assert api.get(f"/sweeps/{sweep_id}").json()["counts"]["cancelled"] == 2
     page.click("button:has-text('retry failed and cancelled')")
-    page.wait_for_function("() => [...document.querySelectorAll('#notice div')].some((d) => d.textContent.includes('2 runs queued again'))")
+    page.wait_for_function(
+        "() => [...document.querySelectorAll('#notice div')].some((d) => d.textContent.includes('2 runs queued again'))"
+    )
     assert api.get(f"/sweeps/{sweep_id}").json()["counts"]["queued"] == 2
     # the token lives in this tab's sessionStorage: never in the URL or the page
     assert TOKEN not in page.url and TOKEN not in page.content()
@@ -279,22 +312,30 @@ def test_write_buttons_need_the_token_typed_into_the_page(page: Any, server: Ser
 def test_an_open_service_takes_the_pages_writes_from_loopback(page: Any, open_server: Server) -> None:
     """Without a token the page's same-origin POST carries a loopback Origin, which LoopbackGuard
     lets through; a cross-site Origin is refused (tests/service/test_loopback_guard.py)."""
-    body = {"name": f"dash-open-{uuid.uuid4().hex[:6]}", "base": {"task": "roundabout", "preset": "smoke"},
-            "grid": {"seed": [0]}}
+    body = {
+        "name": f"dash-open-{uuid.uuid4().hex[:6]}",
+        "base": {"task": "roundabout", "preset": "smoke"},
+        "grid": {"seed": [0]},
+    }
     with open_server.client(token=None) as api:
         sweep_id = api.post("/sweeps", json=body).json()["id"]
         _open(page, f"{open_server.url}/ui/sweeps/{sweep_id}")
         assert page.text_content("#token-state") == "read-only"
         page.click("button:has-text('cancel sweep')")
-        page.wait_for_function("() => [...document.querySelectorAll('#notice div')].some((d) => d.textContent.includes('1 queued runs cancelled'))")
+        page.wait_for_function(
+            "() => [...document.querySelectorAll('#notice div')].some((d) => d.textContent.includes('1 queued runs cancelled'))"
+        )
         assert api.get(f"/sweeps/{sweep_id}").json()["counts"]["cancelled"] == 1
         evil = api.post(f"/sweeps/{sweep_id}/retry", headers={"Origin": "http://evil.example"})
         assert evil.status_code == 403
 
 
 def test_a_sweep_page_follows_its_runs_live(page: Any, server: Server, server_queue: RunQueue) -> None:
-    body = {"name": f"dash-live-{uuid.uuid4().hex[:6]}", "base": {"task": "roundabout", "preset": "smoke"},
-            "grid": {"seed": [0, 1]}}
+    body = {
+        "name": f"dash-live-{uuid.uuid4().hex[:6]}",
+        "base": {"task": "roundabout", "preset": "smoke"},
+        "grid": {"seed": [0, 1]},
+    }
     sweep_id = server.client().post("/sweeps", json=body).json()["id"]
     _open(page, f"{server.url}/ui/sweeps/{sweep_id}")
     assert page.text_content("#counts td[data-status='queued']") == "2"
@@ -305,7 +346,8 @@ def test_a_sweep_page_follows_its_runs_live(page: Any, server: Server, server_qu
     for c in server_queue.claim(owner, 600, limit=2, sweep_id=sweep_id):
         assert server_queue.complete(c.id, owner, RunResult(40.0 + 10 * c.config["seed"], 1.0, 0.0, 0.0, 2, [1.0, 1.0]))
     # the page polls every 3 s and redraws once the counts change, without a reload
-    page.wait_for_function("() => document.querySelector(\"#counts td[data-status='succeeded']\").textContent === '2'",
-                           timeout=15_000)
+    page.wait_for_function(
+        "() => document.querySelector(\"#counts td[data-status='succeeded']\").textContent === '2'", timeout=15_000
+    )
     page.wait_for_selector("#ablation td[data-mean]", timeout=15_000)
     assert page.text_content("#ablation td[data-mean]") == "45.0 ± 7.1 (n=2)"

@@ -4,9 +4,7 @@ database's columns."""
 
 from __future__ import annotations
 
-import json
 import uuid
-from typing import Any
 
 import httpx
 import pytest
@@ -17,8 +15,9 @@ def _name() -> str:
 
 
 def _post_raw(api: httpx.Client, body: str) -> httpx.Response:
-    return api.post("/sweeps", content=body.encode("utf-8", "surrogatepass"),
-                    headers={"Content-Type": "application/json"})
+    return api.post(
+        "/sweeps", content=body.encode("utf-8", "surrogatepass"), headers={"Content-Type": "application/json"}
+    )
 
 
 def _nested(depth: int) -> str:
@@ -43,19 +42,25 @@ def test_deep_nesting_is_refused_with_the_field(api: httpx.Client, where: str, d
 
 
 def test_nesting_a_config_needs_is_accepted(api: httpx.Client) -> None:
-    body = {"name": _name(), "base": {"task": "roundabout", "preset": "smoke"},
-            "grid": [{"policy": {"steps": 5, "metrics_every": 5}, "seed": [0, 1]}]}
+    body = {
+        "name": _name(),
+        "base": {"task": "roundabout", "preset": "smoke"},
+        "grid": [{"policy": {"steps": 5, "metrics_every": 5}, "seed": [0, 1]}],
+    }
     resp = api.post("/sweeps", json=body)
     assert resp.status_code == 201, resp.text
 
 
-@pytest.mark.parametrize("body", [
-    '{"name": "x\\ud800y", "base": {"task": "roundabout", "preset": "smoke"}, "grid": {"seed": [0]}}',
-    '{"name": "ok", "base": {"task": "roundabout", "label": "\\udfff"}, "grid": {"seed": [0]}}',
-    '{"name": "ok", "base": {"task": "roundabout"}, "grid": {"label": ["a", "\\ud83d"]}}',
-    '{"name": "ok", "base": {"task": "roundabout", "\\ud800": 1}, "grid": {}}',
-    '{"name": "ok", "base": {"task": "roundabout"}, "grid": {}, "\\ud800": 1}',
-])
+@pytest.mark.parametrize(
+    "body",
+    [
+        '{"name": "x\\ud800y", "base": {"task": "roundabout", "preset": "smoke"}, "grid": {"seed": [0]}}',
+        '{"name": "ok", "base": {"task": "roundabout", "label": "\\udfff"}, "grid": {"seed": [0]}}',
+        '{"name": "ok", "base": {"task": "roundabout"}, "grid": {"label": ["a", "\\ud83d"]}}',
+        '{"name": "ok", "base": {"task": "roundabout", "\\ud800": 1}, "grid": {}}',
+        '{"name": "ok", "base": {"task": "roundabout"}, "grid": {}, "\\ud800": 1}',
+    ],
+)
 def test_lone_surrogate_in_a_string_is_refused(api: httpx.Client, body: str) -> None:
     resp = _post_raw(api, body)
     assert resp.status_code == 422, resp.text[:300]
@@ -65,19 +70,27 @@ def test_lone_surrogate_in_a_string_is_refused(api: httpx.Client, body: str) -> 
 
 def test_endless_budgets_are_refused(api: httpx.Client) -> None:
     for field in ("policy.steps", "goal_model_train.steps", "data.episodes", "evaluation.episodes"):
-        body = {"name": _name(), "base": {"task": "roundabout", "preset": "smoke"},
-                "grid": {field: [9007199254740991]}}
+        body = {"name": _name(), "base": {"task": "roundabout", "preset": "smoke"}, "grid": {field: [9007199254740991]}}
         resp = api.post("/sweeps", json=body)
         assert resp.status_code == 422, (field, resp.text[:300])
         assert field.split(".")[-1] in resp.text and "less than or equal" in resp.text
 
 
-@pytest.mark.parametrize("path", ["/runs/2147483648", "/sweeps/2147483648", "/runs?offset=2147483648",
-                                  "/runs?sweep_id=2147483648", "/runs/9223372036854775808"])
+@pytest.mark.parametrize(
+    "path",
+    [
+        "/runs/2147483648",
+        "/sweeps/2147483648",
+        "/runs?offset=2147483648",
+        "/runs?sweep_id=2147483648",
+        "/runs/9223372036854775808",
+    ],
+)
 def test_ids_past_the_integer_columns_are_refused(api: httpx.Client, path: str) -> None:
     """PostgreSQL's INTEGER columns end at 2**31 - 1: refused by the API on every database."""
     resp = api.get(path)
     assert resp.status_code == 422, resp.text[:300]
     assert "less than or equal to 2147483647" in resp.text
-    assert api.get(path.replace("2147483648", "2147483647").replace("9223372036854775808", "2147483647")
-                   ).status_code in (200, 404)
+    assert api.get(
+        path.replace("2147483648", "2147483647").replace("9223372036854775808", "2147483647")
+    ).status_code in (200, 404)

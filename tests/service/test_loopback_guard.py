@@ -27,8 +27,10 @@ def test_loopback_clients_read_and_write_without_a_token(open_server: Server) ->
         assert c.get("/queue", headers={"Host": "localhost:8000"}).status_code == 200
         created = c.post("/sweeps", json=SWEEP)
         assert created.status_code == 201, created.text
-        same_site = c.post(f"/runs/{created.json()['run_ids'][0]}/cancel",
-                           headers={"Origin": open_server.url, "Sec-Fetch-Site": "same-origin"})
+        same_site = c.post(
+            f"/runs/{created.json()['run_ids'][0]}/cancel",
+            headers={"Origin": open_server.url, "Sec-Fetch-Site": "same-origin"},
+        )
         assert same_site.status_code == 200, same_site.text
 
 
@@ -39,12 +41,15 @@ def test_other_host_names_are_refused(open_server: Server, host: str) -> None:
         assert resp.status_code == 403 and "not this machine" in resp.text
 
 
-@pytest.mark.parametrize("headers", [
-    {"Origin": "http://evil.example"},
-    {"Origin": "null"},
-    {"Sec-Fetch-Site": "cross-site"},
-    {"Origin": "https://127.0.0.1.evil.example", "Content-Type": "application/x-www-form-urlencoded"},
-])
+@pytest.mark.parametrize(
+    "headers",
+    [
+        {"Origin": "http://evil.example"},
+        {"Origin": "null"},
+        {"Sec-Fetch-Site": "cross-site"},
+        {"Origin": "https://127.0.0.1.evil.example", "Content-Type": "application/x-www-form-urlencoded"},
+    ],
+)
 def test_cross_site_writes_are_refused_and_change_nothing(open_server: Server, headers: dict[str, str]) -> None:
     with _client(open_server) as c:
         run_id = c.post("/sweeps", json={**SWEEP, "name": "guard-2"}).json()["run_ids"][0]
@@ -60,8 +65,11 @@ def test_writes_from_another_local_origin_are_refused(open_server: Server) -> No
     port = int(open_server.url.rsplit(":", 1)[1])
     with _client(open_server) as c:
         run_id = c.post("/sweeps", json={**SWEEP, "name": "guard-origin"}).json()["run_ids"][0]
-        for headers in ({"Origin": f"http://127.0.0.1:{port + 1}"}, {"Origin": f"http://localhost:{port}"},
-                        {"Sec-Fetch-Site": "same-site"}):
+        for headers in (
+            {"Origin": f"http://127.0.0.1:{port + 1}"},
+            {"Origin": f"http://localhost:{port}"},
+            {"Sec-Fetch-Site": "same-site"},
+        ):
             resp = c.post(f"/runs/{run_id}/cancel", headers=headers)
             assert resp.status_code == 403 and "cross-origin" in resp.text, headers
         assert c.get(f"/runs/{run_id}").json()["status"] == "queued"
@@ -92,8 +100,14 @@ def test_a_bind_beyond_loopback_without_a_token_is_refused() -> None:
 
     def request(server: tuple[str, int], token_set: bool) -> int:
         sent.clear()
-        scope = {"type": "http", "method": "GET", "path": "/api/v1/queue", "headers": [(b"host", b"127.0.0.1")],
-                 "server": server, "query_string": b""}
+        scope = {
+            "type": "http",
+            "method": "GET",
+            "path": "/api/v1/queue",
+            "headers": [(b"host", b"127.0.0.1")],
+            "server": server,
+            "query_string": b"",
+        }
         asyncio.run(LoopbackGuard(app, token_set)(scope, receive, send))
         return int(sent[0]["status"]) if sent else 200
 

@@ -18,8 +18,15 @@ from service.store import MetricRow, Result, Run, utcnow
 
 from .conftest import add_runs
 
-RESULT = RunResult(normalized_score=71.5, mean_return=80.0, collision_rate=0.1,
-                   success_rate=0.0, episodes=2, returns=[79.0, 81.0], extra={"env_steps": 220})
+RESULT = RunResult(
+    normalized_score=71.5,
+    mean_return=80.0,
+    collision_rate=0.1,
+    success_rate=0.0,
+    episodes=2,
+    returns=[79.0, 81.0],
+    extra={"env_steps": 220},
+)
 
 
 def _run(engine: Engine, run_id: int) -> Run:
@@ -167,7 +174,11 @@ def test_requeue_sweep_spares_succeeded(engine: Engine, queue: RunQueue) -> None
     assert sweep_id is not None
     assert queue.requeue_sweep(sweep_id) == [bad, cancelled]
     assert [_run(engine, r).status for r in (ok, bad, cancelled, waiting)] == [
-        "succeeded", "queued", "queued", "queued"]
+        "succeeded",
+        "queued",
+        "queued",
+        "queued",
+    ]
     assert _run(engine, bad).attempts == 0
     assert queue.counts()["succeeded"] == 1
 
@@ -180,7 +191,11 @@ def test_cancel_sweep_stops_what_has_not_finished(engine: Engine, queue: RunQueu
     assert queue.complete(done, "w", RESULT)
     assert queue.cancel_sweep(sweep_id) == ([waiting], [running])
     assert [_run(engine, r).status for r in (done, running, waiting, other)] == [
-        "succeeded", "running", "cancelled", "queued"]  # another sweep's run is untouched
+        "succeeded",
+        "running",
+        "cancelled",
+        "queued",
+    ]  # another sweep's run is untouched
     assert _run(engine, running).cancel_requested and not _run(engine, done).cancel_requested
     assert queue.cancel_requested("w") == [running]
     assert queue.cancel_sweep(sweep_id) == ([], [running])  # nothing new to cancel
@@ -254,8 +269,7 @@ def test_concurrent_claimers_claim_each_run_once(engine: Engine, db_url: str) ->
 def test_non_finite_values_never_reach_the_store(engine: Engine, queue: RunQueue) -> None:
     (rid,) = add_runs(engine, 1)
     queue.claim("w", 60)
-    assert queue.add_metrics(rid, "w", [Metric(1, "critic/td_loss", float("nan")),
-                                        Metric(2, "critic/td_loss", 0.5)])
+    assert queue.add_metrics(rid, "w", [Metric(1, "critic/td_loss", float("nan")), Metric(2, "critic/td_loss", 0.5)])
     bad = RunResult(float("nan"), 1.0, 0.0, 0.0, 1, [1.0])
     with pytest.raises(ValueError, match="normalized_score must be finite"):
         queue.complete(rid, "w", bad)

@@ -14,9 +14,14 @@ from service.tables import build_table
 
 
 def test_filters_detail_table_and_stats(engine: Engine, queue: RunQueue) -> None:
-    cells = expand({"task": "roundabout", "preset": "smoke"},
-                   [{"algo": "higoc", "horizon": [1, 3], "goal_noise_prob": [0.0, 0.2], "seed": [0, 1]},
-                    {"algo": "cql", "seed": [0, 1]}], 100)
+    cells = expand(
+        {"task": "roundabout", "preset": "smoke"},
+        [
+            {"algo": "higoc", "horizon": [1, 3], "goal_noise_prob": [0.0, 0.2], "seed": [0, 1]},
+            {"algo": "cql", "seed": [0, 1]},
+        ],
+        100,
+    )
     req = {"name": "r", "n": len(cells)}
     sweep_id, ids, created = records.create_sweep(engine, "r", req, cells, "key-1")
     assert created and len(ids) == 10
@@ -35,16 +40,19 @@ def test_filters_detail_table_and_stats(engine: Engine, queue: RunQueue) -> None
     owner = "w"
     claimed = queue.claim(owner, 60, limit=10, sweep_id=sweep_id)
     for i, c in enumerate(claimed):
-        assert queue.complete(c.id, owner, RunResult(float(i), 0.0, 0.0, 0.0, 1, [0.0]),
-                              [Metric(5, "critic/td_loss", float(i)), Metric(1, "critic/td_loss", 9.0)])
+        assert queue.complete(
+            c.id,
+            owner,
+            RunResult(float(i), 0.0, 0.0, 0.0, 1, [0.0]),
+            [Metric(5, "critic/td_loss", float(i)), Metric(1, "critic/td_loss", 9.0)],
+        )
     detail = records.run_detail(engine, ids[0])
     assert detail["result"]["normalized_score"] == 0.0
     assert detail["curve"] == {"critic/td_loss": [[1, 9.0], [5, 0.0]]}
     with pytest.raises(NotFound):
         records.run_detail(engine, 10**9)
 
-    t = build_table(records.table_rows(engine, sweep_id, "normalized_score"), "normalized_score",
-                    ["algo"], ["horizon"])
+    t = build_table(records.table_rows(engine, sweep_id, "normalized_score"), "normalized_score", ["algo"], ["horizon"])
     assert t.row_keys == [("higoc",), ("cql",)] and t.col_keys == [(1,), (3,), (None,)]
     cql = t.cell(("cql",), (None,))
     assert cql is not None and cql.n == 2 and cql.mean == 8.5  # results 8 and 9
@@ -56,21 +64,33 @@ def test_filters_detail_table_and_stats(engine: Engine, queue: RunQueue) -> None
 
 def test_sweep_views_queries(engine: Engine, queue: RunQueue) -> None:
     """The curves, export, group-field table and leases queries, on each database."""
-    cells = expand({"task": "roundabout", "preset": "smoke"},
-                   [{"algo": "cql", "policy.steps": [20, 40], "seed": [0, 1]}], 100)
+    cells = expand(
+        {"task": "roundabout", "preset": "smoke"}, [{"algo": "cql", "policy.steps": [20, 40], "seed": [0, 1]}], 100
+    )
     sweep_id, ids, _ = records.create_sweep(engine, "v", {"name": "v"}, cells, None)
     claimed = queue.claim("w", 60, limit=3, sweep_id=sweep_id)
     for i, c in enumerate(claimed[:2]):
-        assert queue.complete(c.id, "w", RunResult(10.0 * (i + 1), 0.0, 0.0, 0.0, 1, [0.0]),
-                              [Metric(2, "critic/loss", 1.0), Metric(4, "critic/loss", 0.5 + i),
-                               Metric(4, "curve/normalized_score", 7.0)])
+        assert queue.complete(
+            c.id,
+            "w",
+            RunResult(10.0 * (i + 1), 0.0, 0.0, 0.0, 1, [0.0]),
+            [
+                Metric(2, "critic/loss", 1.0),
+                Metric(4, "critic/loss", 0.5 + i),
+                Metric(4, "curve/normalized_score", 7.0),
+            ],
+        )
     assert records.metric_names(engine, sweep_id) == ["critic/loss", "curve/normalized_score"]
     points = records.curve_points(engine, sweep_id, "critic/loss")
     assert points == {ids[0]: [(2, 1.0), (4, 0.5)], ids[1]: [(2, 1.0), (4, 1.5)]}
 
     rows = records.table_rows(engine, sweep_id, "normalized_score", ["policy.steps"])
     assert [(r["id"], r["policy.steps"], r["normalized_score"]) for r in rows] == [
-        (ids[0], 20, 10.0), (ids[1], 20, 20.0), (ids[2], 40, None), (ids[3], 40, None)]
+        (ids[0], 20, 10.0),
+        (ids[1], 20, 20.0),
+        (ids[2], 40, None),
+        (ids[3], 40, None),
+    ]
     assert rows[0]["group_key"] == rows[1]["group_key"] != rows[2]["group_key"]  # cells differ by steps
 
     export = records.export_rows(engine, sweep_id)

@@ -31,8 +31,11 @@ def finished(server: Server) -> int:
 
 
 def _small_sweep(api: httpx.Client, n: int = 3) -> int:
-    body = {"name": f"cancel-{uuid.uuid4().hex[:6]}", "base": {"task": "roundabout", "preset": "smoke"},
-            "grid": {"seed": list(range(n))}}
+    body = {
+        "name": f"cancel-{uuid.uuid4().hex[:6]}",
+        "base": {"task": "roundabout", "preset": "smoke"},
+        "grid": {"seed": list(range(n))},
+    }
     resp = api.post("/sweeps", json=body)
     assert resp.status_code == 201, resp.text
     return int(resp.json()["id"])
@@ -88,7 +91,9 @@ def test_table_refuses_unknown_fields_naming_them(api: httpx.Client, finished: i
         d = bad.json()["detail"][0]
         assert d["loc"] == ["query", "rows"] and f"unknown field {name!r}" in d["msg"] and "policy.steps" in d["msg"]
     assert api.get(f"/sweeps/{finished}/table", params={"interval": "sem"}).json()["detail"][0]["loc"] == [
-        "query", "interval"]
+        "query",
+        "interval",
+    ]
 
 
 def test_curves_grouped_with_mean_and_band_over_seeds(api: httpx.Client, finished: int) -> None:
@@ -99,25 +104,31 @@ def test_curves_grouped_with_mean_and_band_over_seeds(api: httpx.Client, finishe
     finals = [v for k, v in FINISHED_SCORES.items() if k[0] == "HiGoC"]
     assert math.isclose(higoc["mean"][-1], statistics.fmean(finals))
     assert math.isclose(higoc["std"][-1], statistics.stdev(finals))
-    by_h = api.get(f"/sweeps/{finished}/curves",
-                   params={"group_by": "label,horizon", "metric": "critic/loss"}).json()
-    assert [g["label"] for g in by_h["groups"]] == ["label=HiGoC, horizon=1", "label=HiGoC, horizon=3",
-                                                   "label=CQL, horizon=-"]
+    by_h = api.get(f"/sweeps/{finished}/curves", params={"group_by": "label,horizon", "metric": "critic/loss"}).json()
+    assert [g["label"] for g in by_h["groups"]] == [
+        "label=HiGoC, horizon=1",
+        "label=HiGoC, horizon=3",
+        "label=CQL, horizon=-",
+    ]
     # critic/loss = 10 / step + seed: at step 10 over seeds 0, 1, 2 -> mean 2, std 1
     assert by_h["groups"][0]["mean"][0] == 2.0 and by_h["groups"][0]["std"][0] == 1.0
     bad = api.get(f"/sweeps/{finished}/curves", params={"metric": "actor/nope"})
     assert bad.status_code == 422 and bad.json()["detail"][0]["loc"] == ["query", "metric"]
     assert "critic/loss" in bad.json()["detail"][0]["msg"]
     assert api.get(f"/sweeps/{finished}/curves", params={"group_by": "nope"}).json()["detail"][0]["loc"] == [
-        "query", "group_by"]
+        "query",
+        "group_by",
+    ]
 
 
 def test_paired_comparison_of_two_values(api: httpx.Client, finished: int) -> None:
-    js = api.get(f"/sweeps/{finished}/compare",
-                 params={"field": "horizon", "a": "3", "b": "1", "reps": 2000}).json()
+    js = api.get(f"/sweeps/{finished}/compare", params={"field": "horizon", "a": "3", "b": "1", "reps": 2000}).json()
     d = js["difference"]
-    assert d["per_seed"] == [{"seed": 0, "difference": 10.0}, {"seed": 1, "difference": 11.0},
-                             {"seed": 2, "difference": 12.0}]
+    assert d["per_seed"] == [
+        {"seed": 0, "difference": 10.0},
+        {"seed": 1, "difference": 11.0},
+        {"seed": 2, "difference": 12.0},
+    ]
     assert d["mean"] == 11.0 and 10.0 <= d["low"] < 11.0 < d["high"] <= 12.0
     assert d["prob_improvement"] == 1.0 and d["verdict"] == "holds" and d["seeds"] == 3
     assert js["a"]["iqm"] == 81.0 and js["b"]["iqm"] == 70.0 and js["a"]["strata"] == 1
@@ -157,8 +168,17 @@ def test_export_one_line_per_run(api: httpx.Client, finished: int) -> None:
     assert resp.headers["content-type"].startswith("text/csv")
     rows = list(csv.DictReader(io.StringIO(resp.text)))
     assert len(rows) == 12
-    for col in ("run_id", "status", "label", "horizon", "policy.steps", "planner.population", "normalized_score",
-                "final:critic/loss", "final:curve/normalized_score"):
+    for col in (
+        "run_id",
+        "status",
+        "label",
+        "horizon",
+        "policy.steps",
+        "planner.population",
+        "normalized_score",
+        "final:critic/loss",
+        "final:curve/normalized_score",
+    ):
         assert col in rows[0], col
     done = [r for r in rows if r["status"] == "succeeded"]
     assert len(done) == 11

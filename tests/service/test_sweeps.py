@@ -23,9 +23,15 @@ def _errors(base: dict, grid: object, max_runs: int = 100) -> list[dict]:
 
 
 def test_union_and_merge() -> None:
-    cells = expand(BASE, [{"algo": "higoc", "horizon": [1, 3], "seed": [0, 1]},
-                          {"algo": "higoc", "horizon": 3, "seed": 1},
-                          {"algo": "cql", "seed": [0, 1]}], 100)
+    cells = expand(
+        BASE,
+        [
+            {"algo": "higoc", "horizon": [1, 3], "seed": [0, 1]},
+            {"algo": "higoc", "horizon": 3, "seed": 1},
+            {"algo": "cql", "seed": [0, 1]},
+        ],
+        100,
+    )
     assert len(cells) == 6
     assert [c.grid_entry for c in cells] == [0, 0, 0, 0, 2, 2]
     assert len({c.config.config_hash() for c in cells}) == 6
@@ -84,7 +90,11 @@ def test_settings_refuse_unsafe_values(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 _json = st.recursive(
-    st.none() | st.booleans() | st.integers(-3, 2**54) | st.floats(allow_nan=True) | st.text(max_size=5)
+    st.none()
+    | st.booleans()
+    | st.integers(-3, 2**54)
+    | st.floats(allow_nan=True)
+    | st.text(max_size=5)
     | st.sampled_from(["roundabout", "higoc", "cql", "iris", "smoke", "expert", "vae"]),
     lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=4), inner, max_size=3),
     max_leaves=6,
@@ -93,8 +103,11 @@ _fields = st.sampled_from([*CONFIG_FIELDS, "policy.steps", "planner.elites", "bo
 
 
 @settings(max_examples=300, deadline=None, database=None, derandomize=True)
-@given(base=st.dictionaries(_fields, _json, max_size=5),
-       grid=st.dictionaries(_fields, _json, max_size=3) | st.lists(st.dictionaries(_fields, _json, max_size=3), max_size=3))
+@given(
+    base=st.dictionaries(_fields, _json, max_size=5),
+    grid=st.dictionaries(_fields, _json, max_size=3)
+    | st.lists(st.dictionaries(_fields, _json, max_size=3), max_size=3),
+)
 def test_any_json_is_a_config_or_a_named_refusal(base: dict, grid: object) -> None:
     """Odd JSON in any config field gives RequestInvalid with a location, never a crash."""
     try:

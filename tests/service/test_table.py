@@ -16,8 +16,11 @@ from service.tables import build_table, latex_escape, to_markdown
 # (label, horizon, seed) -> (normalized_score, collision_rate); cells chosen so the mean and
 # sample std are easy by hand: [80, 90, 100] -> 90 ± 10; [10, 14] -> 12 ± 2.828...
 SCORES: dict[tuple[str, int | None, int], tuple[float, float]] = {
-    ("HiGoC", 1, 0): (80.0, 0.0), ("HiGoC", 1, 1): (90.0, 0.5), ("HiGoC", 1, 2): (100.0, 1.0),
-    ("HiGoC", 3, 0): (10.0, 0.25), ("HiGoC", 3, 1): (14.0, 0.75),  # seed 2 left unfinished
+    ("HiGoC", 1, 0): (80.0, 0.0),
+    ("HiGoC", 1, 1): (90.0, 0.5),
+    ("HiGoC", 1, 2): (100.0, 1.0),
+    ("HiGoC", 3, 0): (10.0, 0.25),
+    ("HiGoC", 3, 1): (14.0, 0.75),  # seed 2 left unfinished
     ("CQL", None, 0): (42.5, 0.2),  # n = 1: std missing
 }
 
@@ -80,8 +83,9 @@ def test_table_matches_hand_computation_in_every_format(api: httpx.Client, serve
     assert "medium & 3 & $12.0 \\pm 2.8$ & - \\\\" in tex
     assert "medium & - & - & $42.5$ \\\\" in tex
 
-    rows = list(csv.DictReader(io.StringIO(
-        api.get(f"/sweeps/{sweep_id}/table", params={**params, "format": "csv"}).text)))
+    rows = list(
+        csv.DictReader(io.StringIO(api.get(f"/sweeps/{sweep_id}/table", params={**params, "format": "csv"}).text))
+    )
     assert len(rows) == 6
     by = {(r["horizon"], r["label"]): r for r in rows}
     assert by[("1", "HiGoC")]["normalized_score_mean"] == "90.0"
@@ -90,13 +94,15 @@ def test_table_matches_hand_computation_in_every_format(api: httpx.Client, serve
     assert by[("", "CQL")]["normalized_score_std"] == "" and by[("", "CQL")]["n"] == "1"
     assert by[("1", "CQL")]["normalized_score_mean"] == "" and by[("1", "CQL")]["n"] == "0"
 
-    coll = api.get(f"/sweeps/{sweep_id}/table",
-                   params={"rows": "horizon", "cols": "label", "metric": "collision_rate"}).json()
+    coll = api.get(
+        f"/sweeps/{sweep_id}/table", params={"rows": "horizon", "cols": "label", "metric": "collision_rate"}
+    ).json()
     assert coll["cells"][0][0]["mean"] == 0.5 and coll["cells"][0][0]["std"] == 0.5
     assert coll["cells"][1][0]["mean"] == 0.5 and math.isclose(coll["cells"][1][0]["std"], math.sqrt(0.125))
     # success_rate is accepted; all zero here, and zero is a value, not a missing cell
-    succ = api.get(f"/sweeps/{sweep_id}/table", params={"rows": "horizon", "cols": "label",
-                                                         "metric": "success_rate"}).json()
+    succ = api.get(
+        f"/sweeps/{sweep_id}/table", params={"rows": "horizon", "cols": "label", "metric": "success_rate"}
+    ).json()
     assert succ["cells"][0][0] == {"mean": 0.0, "std": 0.0, "n": 3}
 
 

@@ -17,10 +17,11 @@ os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
 # workers_support and worker_fakes are imported by name, here and in dispatcher subprocesses
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from workers_support import Api, Store, free_port, wait_for  # noqa: E402
+
 from service.queue import RunQueue  # noqa: E402
 from service.store import make_engine, upgrade  # noqa: E402
 from workers import ray_runtime  # noqa: E402
-from workers_support import Api, Store, free_port, wait_for  # noqa: E402
 
 
 @pytest.fixture(scope="session")
@@ -63,5 +64,3 @@ def api(store: Store) -> Iterator[Api]:
     yield Api(f"http://127.0.0.1:{port}/api/v1", store)
     server.should_exit = True
     t.join(timeout=10)
-
-

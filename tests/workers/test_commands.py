@@ -14,7 +14,6 @@ from pathlib import Path
 import pytest
 import yaml
 from sqlalchemy import create_engine, text
-
 from workers_support import REPO
 
 TINY_SWEEP = {
@@ -28,7 +27,11 @@ def run_demo(cwd: Path, sweep: Path) -> subprocess.CompletedProcess[str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith(("HIGOC_", "RAY_ADDRESS"))}
     return subprocess.run(
         [sys.executable, "-m", "workers.cli", "demo", "--sweep", str(sweep), "--port", "0", "--num-cpus", "2"],
-        cwd=cwd, env=env, capture_output=True, text=True, timeout=400,
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=400,
     )
 
 
@@ -60,8 +63,12 @@ def test_demo_on_a_fresh_directory_then_again_reusing_everything(short_tmp: Path
     assert "submitted sweep 2 (tiny.json): 4 runs" in second.stdout
     with engine.connect() as conn:
         assert conn.execute(text("select count(*) from artifacts")).scalar() == artifacts_before
-        extras = [json.loads(e) if isinstance(e, str) else e for (e,) in conn.execute(
-            text("select r.extra from results r join runs u on u.id = r.run_id where u.sweep_id = 2"))]
+        extras = [
+            json.loads(e) if isinstance(e, str) else e
+            for (e,) in conn.execute(
+                text("select r.extra from results r join runs u on u.id = r.run_id where u.sweep_id = 2")
+            )
+        ]
     assert len(extras) == 4 and all("evaluation" in e["reused"] for e in extras)
     engine.dispose()
     # nothing of the service is left running: its Ray lived under cwd/var/ray
@@ -82,12 +89,20 @@ def test_cli_registers_the_workers_commands() -> None:
     assert {"dispatcher", "serve", "demo"} <= registered_commands()
 
 
-@pytest.mark.skipif(shutil.which("docker-compose") is None and not os.environ.get("CI"),
-                    reason="docker-compose not installed (apt-get install docker-compose; .ci/run does)")
+@pytest.mark.skipif(
+    shutil.which("docker-compose") is None and not os.environ.get("CI"),
+    reason="docker-compose not installed (apt-get install docker-compose; .ci/run does)",
+)
 def test_docker_compose_file_is_valid_and_runs_real_commands() -> None:
     def config(*args: str, **env: str) -> subprocess.CompletedProcess[str]:
-        return subprocess.run(["docker-compose", "-f", str(REPO / "docker-compose.yml"), *args, "config"],
-                              cwd=REPO, env={**os.environ, **env}, capture_output=True, text=True, timeout=60)
+        return subprocess.run(
+            ["docker-compose", "-f", str(REPO / "docker-compose.yml"), *args, "config"],
+            cwd=REPO,
+            env={**os.environ, **env},
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
 
     tokens = {"HIGOC_API_TOKEN": "test-token", "RAY_AUTH_TOKEN": "ray-token"}
     # the API listens beyond loopback: without a token the file does not even resolve
@@ -130,8 +145,14 @@ def test_docker_compose_file_is_valid_and_runs_real_commands() -> None:
 def test_serve_refuses_a_public_address_without_a_token(tmp_path: Path) -> None:
     env = {k: v for k, v in os.environ.items() if not k.startswith("HIGOC_")}
     env["COLUMNS"] = "300"  # one line per message in typer's error box
-    done = subprocess.run([sys.executable, "-m", "workers.cli", "serve", "--host", "0.0.0.0", "--port", "8123"],
-                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60)
+    done = subprocess.run(
+        [sys.executable, "-m", "workers.cli", "serve", "--host", "0.0.0.0", "--port", "8123"],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert done.returncode != 0
     assert "--host" in done.stderr and "HIGOC_API_TOKEN" in done.stderr
     assert not (tmp_path / "var" / "ray").exists()  # refused before starting anything

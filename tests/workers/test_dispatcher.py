@@ -6,17 +6,16 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 from collections import Counter
 from pathlib import Path
 
 import pytest
 import ray
-
+from worker_fakes import FakePipeline
 from workers_support import FAST, REPO, Store, drain, smoke, wait_for
+
 from higoc.config import ExperimentConfig
 from service.sweeps import expand
-from worker_fakes import FakePipeline
 from workers.dispatcher import Dispatcher, DispatcherSettings
 from workers.stages import plan_run
 

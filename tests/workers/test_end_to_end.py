@@ -8,8 +8,8 @@ from collections import Counter
 from typing import Any
 
 import pytest
-
 from workers_support import Api, run_in_thread, wait_for
+
 from workers.dispatcher import Dispatcher, DispatcherSettings
 
 pytestmark = pytest.mark.usefixtures("ray_session")
@@ -32,8 +32,11 @@ def test_sweep_over_http_runs_end_to_end_with_shared_stages(api: Api) -> None:
     stop, thread = run_in_thread(dispatcher)
     try:
         with api.client() as c:
-            body = {"name": "e2e-2x2", "base": {"task": "roundabout", "preset": "smoke", "algo": "higoc"},
-                    "grid": {"horizon": [1, 3], "seed": [0, 1]}}
+            body = {
+                "name": "e2e-2x2",
+                "base": {"task": "roundabout", "preset": "smoke", "algo": "higoc"},
+                "grid": {"horizon": [1, 3], "seed": [0, 1]},
+            }
             created = c.post("/sweeps", json=body)
             assert created.status_code == 201, created.text
             sweep_id, run_ids = created.json()["id"], created.json()["run_ids"]
@@ -63,17 +66,24 @@ def test_sweep_over_http_runs_end_to_end_with_shared_stages(api: Api) -> None:
             assert table.status_code == 200 and "higoc" in table.text
 
             # a second sweep repeats those cells and adds CQL: only CQL's stages are built
-            body2 = {"name": "e2e-again", "base": {"task": "roundabout", "preset": "smoke"},
-                     "grid": [{"algo": "higoc", "horizon": [1, 3], "seed": [0, 1]},
-                              {"algo": "cql", "seed": 0}]}
+            body2 = {
+                "name": "e2e-again",
+                "base": {"task": "roundabout", "preset": "smoke"},
+                "grid": [{"algo": "higoc", "horizon": [1, 3], "seed": [0, 1]}, {"algo": "cql", "seed": 0}],
+            }
             created2 = c.post("/sweeps", json=body2)
             assert created2.status_code == 201, created2.text
             sweep2 = created2.json()["id"]
             wait_for(lambda: sweep_done(c, sweep2), 120, "the second sweep")
             assert c.get(f"/sweeps/{sweep2}").json()["counts"]["succeeded"] == 5
             assert artifact_counts(c) == Counter(dataset=1, goal_model=2, policy=3, evaluation=5)
-            first = {c.get(f"/runs/{i}").json()["config"]["seed"] * 10 + c.get(f"/runs/{i}").json()["config"]["horizon"]:
-                     c.get(f"/runs/{i}").json()["result"]["normalized_score"] for i in run_ids}
+            first = {
+                c.get(f"/runs/{i}").json()["config"]["seed"] * 10
+                + c.get(f"/runs/{i}").json()["config"]["horizon"]: c.get(f"/runs/{i}").json()["result"][
+                    "normalized_score"
+                ]
+                for i in run_ids
+            }
             for run_id in created2.json()["run_ids"]:
                 run = c.get(f"/runs/{run_id}").json()
                 if run["config"]["algo"] == "higoc":

@@ -13,12 +13,11 @@ import time
 from typing import Any
 
 import pytest
-import ray
 from sqlalchemy.exc import OperationalError
-
-from workers_support import FAKE_ARGS, FAST, Store, drain, smoke, start_dispatcher, stop, wait_for
-from service.queue import RunQueue
 from worker_fakes import FakePipeline
+from workers_support import FAKE_ARGS, FAST, Store, drain, smoke, start_dispatcher, stop, wait_for
+
+from service.queue import RunQueue
 from workers.dispatcher import Dispatcher, DispatcherSettings
 
 pytestmark = pytest.mark.usefixtures("ray_session")
@@ -55,8 +54,7 @@ class FlakyQueue(RunQueue):
 
 def make(store: Store, queue: RunQueue | None = None, delay_s: float = 0.2, **settings: Any) -> Dispatcher:
     s = DispatcherSettings(**{**FAST.__dict__, **settings})
-    return Dispatcher(queue or store.queue, store.artifacts, s,
-                      pipeline=FakePipeline(str(store.markers), delay_s))
+    return Dispatcher(queue or store.queue, store.artifacts, s, pipeline=FakePipeline(str(store.markers), delay_s))
 
 
 def step_through_errors(d: Dispatcher, store: Store, ids: list[int], timeout_s: float = 90.0) -> dict[int, Any]:
@@ -132,7 +130,8 @@ def test_the_bound_comes_from_the_budget() -> None:
 
     small = ExperimentConfig.model_validate({"task": "roundabout", "preset": "standard", "algo": "cql"})
     big = ExperimentConfig.model_validate(
-        {"task": "roundabout", "preset": "standard", "algo": "cql", "policy": {"steps": 1_000_000}})
+        {"task": "roundabout", "preset": "standard", "algo": "cql", "policy": {"steps": 1_000_000}}
+    )
     assert stage_time_bound_s("policy", small, 10.0, 600.0) < stage_time_bound_s("policy", big, 10.0, 600.0)
     assert stage_time_bound_s("policy", big, 10.0, 600.0) >= 10 * 1_000_000 * 0.01
     assert stage_time_bound_s("dataset", small, 0.0, 600.0) == 600.0
@@ -144,8 +143,11 @@ def test_a_crashed_worker_costs_its_run_one_attempt_in_the_store(store: Store) -
     d = make(store)
     pid_file = store.markers / "crash-5.pid"
     # the file appears before its content: wait for the pid itself
-    wait_for(lambda: (d.step(), pid_file.exists() and pid_file.read_text().strip() != "")[1], 60,
-             "the policy task to report its pid")
+    wait_for(
+        lambda: (d.step(), pid_file.exists() and pid_file.read_text().strip() != "")[1],
+        60,
+        "the policy task to report its pid",
+    )
     os.kill(int(pid_file.read_text()), signal.SIGKILL)
     runs = drain(d, store, ids)
     run = runs[ids[0]]
@@ -158,17 +160,23 @@ def test_a_dispatcher_stopped_past_its_lease_and_continued_finishes_nothing_twic
 ) -> None:
     ids = store.add_sweep([smoke(horizon=h, seed=s) for h in (1, 3) for s in (0, 1)])
     address = ray_session.gcs_address
-    first = start_dispatcher(store, "d1.log", [*FAKE_ARGS, "--lease", "3"], RAY_ADDRESS=address,
-                             HIGOC_FAKE_DELAY="1.5")
+    first = start_dispatcher(store, "d1.log", [*FAKE_ARGS, "--lease", "3"], RAY_ADDRESS=address, HIGOC_FAKE_DELAY="1.5")
     second = None
     try:
-        wait_for(lambda: any(r.status == "running" for r in store.runs(ids).values()), 90,
-                 "the first dispatcher to hold runs")
+        wait_for(
+            lambda: any(r.status == "running" for r in store.runs(ids).values()),
+            90,
+            "the first dispatcher to hold runs",
+        )
         os.kill(first.pid, signal.SIGSTOP)  # a VM paused, a process swapped out
-        second = start_dispatcher(store, "d2.log", [*FAKE_ARGS, "--lease", "3"], RAY_ADDRESS=address,
-                                  HIGOC_FAKE_DELAY="0.1")
-        wait_for(lambda: {r.status for r in store.runs(ids).values()} == {"succeeded"}, 120,
-                 "the second dispatcher to finish every run")
+        second = start_dispatcher(
+            store, "d2.log", [*FAKE_ARGS, "--lease", "3"], RAY_ADDRESS=address, HIGOC_FAKE_DELAY="0.1"
+        )
+        wait_for(
+            lambda: {r.status for r in store.runs(ids).values()} == {"succeeded"},
+            120,
+            "the second dispatcher to finish every run",
+        )
         os.kill(first.pid, signal.SIGCONT)  # it wakes up with stale leases and late results
         time.sleep(8)
     finally:
@@ -209,8 +217,11 @@ def test_two_dispatchers_on_one_sweep_run_every_run_once_with_valid_artifacts(st
         thread.start()
         stops.append((stop_event, thread))
     try:
-        wait_for(lambda: {r.status for r in store.runs(ids).values()} == {"succeeded"}, 120,
-                 "both dispatchers to finish the sweep")
+        wait_for(
+            lambda: {r.status for r in store.runs(ids).values()} == {"succeeded"},
+            120,
+            "both dispatchers to finish the sweep",
+        )
     finally:
         for stop_event, thread in stops:
             stop_event.set()
@@ -263,17 +274,19 @@ def test_a_process_killed_mid_write_leaves_no_artifact_under_its_name(store: Sto
     assert cache.lookup("dataset", "k" * 32) is None
 
 
-def test_a_stopped_dispatcher_gives_its_runs_back_without_charging_an_attempt(
-    ray_session: Any, store: Store
-) -> None:
+def test_a_stopped_dispatcher_gives_its_runs_back_without_charging_an_attempt(ray_session: Any, store: Store) -> None:
     # a deploy or restart (SIGTERM) must not cost a run an attempt, nor make it wait out a lease
     ids = store.add_sweep([smoke(seed=s) for s in (0, 1)], max_attempts=1)
     address = ray_session.gcs_address
-    first = start_dispatcher(store, "d1.log", [*FAKE_ARGS, "--lease", "600"], RAY_ADDRESS=address,
-                             HIGOC_FAKE_DELAY="60")
+    first = start_dispatcher(
+        store, "d1.log", [*FAKE_ARGS, "--lease", "600"], RAY_ADDRESS=address, HIGOC_FAKE_DELAY="60"
+    )
     try:
-        wait_for(lambda: all(r.status == "running" for r in store.runs(ids).values()), 90,
-                 "the first dispatcher to hold both runs")
+        wait_for(
+            lambda: all(r.status == "running" for r in store.runs(ids).values()),
+            90,
+            "the first dispatcher to hold both runs",
+        )
     finally:
         code = stop(first)
     assert code == 0, (store.root / "d1.log").read_text()[-3000:]
@@ -281,11 +294,15 @@ def test_a_stopped_dispatcher_gives_its_runs_back_without_charging_an_attempt(
     assert {r.status for r in runs.values()} == {"queued"}  # at once, not after a 600 s lease
     assert {r.attempts for r in runs.values()} == {0}
     assert "given back: queued" in (store.root / "d1.log").read_text()
-    second = start_dispatcher(store, "d2.log", [*FAKE_ARGS, "--lease", "5"], RAY_ADDRESS=address,
-                              HIGOC_FAKE_DELAY="0.1")
+    second = start_dispatcher(
+        store, "d2.log", [*FAKE_ARGS, "--lease", "5"], RAY_ADDRESS=address, HIGOC_FAKE_DELAY="0.1"
+    )
     try:
-        wait_for(lambda: {r.status for r in store.runs(ids).values()} == {"succeeded"}, 90,
-                 "the second dispatcher to finish them")
+        wait_for(
+            lambda: {r.status for r in store.runs(ids).values()} == {"succeeded"},
+            90,
+            "the second dispatcher to finish them",
+        )
     finally:
         assert stop(second) == 0
     assert {r.attempts for r in store.runs(ids).values()} == {1}  # max_attempts 1 was enough

@@ -7,8 +7,9 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import ray.cloudpickle
 
@@ -72,8 +73,11 @@ class FakePipeline:
             returns = [float(cfg["seed"]), float(cfg["seed"]) + 2.0]
             result = {
                 "normalized_score": 10.0 * cfg["seed"] + (cfg.get("horizon") or 0),
-                "mean_return": sum(returns) / 2, "collision_rate": 0.5, "success_rate": 0.0,
-                "episodes": 2, "returns": returns,
+                "mean_return": sum(returns) / 2,
+                "collision_rate": 0.5,
+                "success_rate": 0.0,
+                "episodes": 2,
+                "returns": returns,
             }
             Path(out_path).write_text(json.dumps({"result": result}))
             return {"result": result}

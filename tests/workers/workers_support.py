@@ -129,7 +129,10 @@ def start_dispatcher(store: Store, log_name: str, args: list[str], **env: str) -
     log = open(store.root / log_name, "wb")
     return subprocess.Popen(
         [sys.executable, "-m", "workers.cli", "dispatcher", *args],
-        cwd=str(store.root), env=dispatcher_env(store, **env), stdout=log, stderr=subprocess.STDOUT,
+        cwd=str(store.root),
+        env=dispatcher_env(store, **env),
+        stdout=log,
+        stderr=subprocess.STDOUT,
         start_new_session=True,
     )
 
