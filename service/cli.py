@@ -190,22 +190,6 @@ def _id_list(ids: list[int], shown: int = 20) -> str:
     return text + (f", ... ({len(ids) - shown} more)" if len(ids) > shown else "")
 
 
-RUN_FILTERS = (
-    "task",
-    "quality",
-    "algo",
-    "label",
-    "horizon",
-    "goal_period",
-    "goal_noise_prob",
-    "beta",
-    "prior_weight",
-    "goal_model",
-    "preset",
-    "seed",
-)
-
-
 @runs_app.command("list")
 def runs_list(
     sweep: Annotated[int | None, typer.Option("--sweep", help="sweep id")] = None,
@@ -226,10 +210,12 @@ def runs_list(
         params["sweep_id"] = sweep
     if status is not None:
         params["status"] = status
+    from service.store import RUN_CONFIG_COLUMNS  # the columns GET /runs filters on
+
     for item in where or []:
         field, sep, value = item.partition("=")
-        if not sep or field not in RUN_FILTERS:
-            _fail(f"--where {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(RUN_FILTERS)}")
+        if not sep or field not in RUN_CONFIG_COLUMNS:
+            _fail(f"--where {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(RUN_CONFIG_COLUMNS)}")
         params[field] = value
     with _client() as c:
         out = _check(c.get("/runs", params=params)).json()
