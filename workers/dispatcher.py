@@ -119,9 +119,6 @@ class Dispatcher:
             artifacts_root,
             pipeline or RealPipeline(),
             self.settings.ray_max_retries,
-            time_bound=lambda kind, cfg: stage_time_bound_s(
-                kind, cfg, self.settings.stage_time_scale, self.settings.stage_time_min_s
-            ),
         )
         self.live: dict[int, LiveRun] = {}
         self.counts = {"completed": 0, "failed": 0, "cancelled": 0, "stale": 0, "lost": 0}
@@ -241,7 +238,8 @@ class Dispatcher:
                 return
             for kind, key in plan.stages:
                 upstream = {name: run.handles[name] for name in plan.inputs[kind]}
-                handle = self.cache.acquire(kind, key, run.id, cfg_dict, upstream)
+                bound = stage_time_bound_s(kind, cfg, self.settings.stage_time_scale, self.settings.stage_time_min_s)
+                handle = self.cache.acquire(kind, key, run.id, cfg_dict, upstream, bound)
                 run.handles[kind] = handle
                 if isinstance(handle, StageOutput):
                     run.outputs[kind] = handle

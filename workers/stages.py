@@ -12,7 +12,6 @@ from __future__ import annotations
 import logging
 import os
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -135,13 +134,11 @@ class StageCache:
         artifacts_root: str | Path,
         pipeline: Pipeline,
         max_retries: int = 0,
-        time_bound: Callable[[str, ExperimentConfig], float] | None = None,
     ) -> None:
         self.store = store
         self.root = Path(artifacts_root).resolve()
         self.pipeline = pipeline
         self.max_retries = max_retries
-        self.time_bound = time_bound
         self.in_flight: dict[tuple[str, str], StageBuild] = {}
         # (kind, key) -> (path, size, mtime_ns) of a file that passed the check: a changed or
         # deleted file no longer matches and is checked (or rebuilt) again
@@ -195,8 +192,10 @@ class StageCache:
         run_id: int,
         cfg: dict[str, Any],
         upstream: dict[str, StageHandle],
+        bound_s: float = float("inf"),
     ) -> StageHandle:
-        """The stage for `run_id`: reused, joined in flight, or submitted now."""
+        """The stage for `run_id`: reused, joined in flight, or submitted now (a new Ray task
+        is cancelled as hung after ``bound_s``, see `stage_time_bound_s`)."""
         build = self.in_flight.get((kind, key))
         if build is not None:
             build.users.add(run_id)
@@ -222,8 +221,7 @@ class StageCache:
             args.get("goal_model"),
             args.get("policy"),
         )
-        bound = float("inf") if self.time_bound is None else self.time_bound(kind, ExperimentConfig.model_validate(cfg))
-        build = StageBuild(kind, key, str(path), ref, run_id, {run_id}, bound, time.monotonic() + bound)
+        build = StageBuild(kind, key, str(path), ref, run_id, {run_id}, bound_s, time.monotonic() + bound_s)
         self.in_flight[(kind, key)] = build
         self.builds_submitted[kind] += 1
         log.info("build %s %s for run %d", kind, key, run_id)
