@@ -110,22 +110,21 @@ def _add_runs(url: str, n: int) -> list[int]:
     return list(ids)
 
 
-def _count_results(url: str, ids: list[int]) -> tuple[Counter[int], Counter[str]]:
+def _count_results(engine: Any, ids: list[int]) -> tuple[Counter[int], Counter[str]]:
+    """Results per run and runs per status, over one engine the caller keeps open."""
     from sqlalchemy import select
     from sqlalchemy.orm import Session
 
-    from service.store import Result, Run, make_engine
+    from service.store import Result, Run
 
-    engine = make_engine(url)
     with Session(engine) as s:
         per_run = Counter(s.scalars(select(Result.run_id).where(Result.run_id.in_(ids))))
         statuses = Counter(s.scalars(select(Run.status).where(Run.id.in_(ids))))
-    engine.dispose()
     return per_run, statuses
 
 
 def soak_claimers(url: str, runs: int, claimers: int) -> dict[str, Any]:
-    from service.store import upgrade
+    from service.store import make_engine, upgrade
 
     upgrade(url)
     ids = _add_runs(url, runs)
@@ -145,7 +144,9 @@ def soak_claimers(url: str, runs: int, claimers: int) -> dict[str, Any]:
     for p in procs:
         p.join(60)
     claims = Counter(i for _, claimed, _ in got for i in claimed)
-    per_run, statuses = _count_results(url, ids)
+    engine = make_engine(url)
+    per_run, statuses = _count_results(engine, ids)
+    engine.dispose()
     return {
         "runs": runs,
         "claimers": claimers,
@@ -225,16 +226,15 @@ def soak_kills(trials: int, seed: int = 0) -> dict[str, Any]:
                 for c in expand({"task": "roundabout", "preset": "smoke", "horizon": h, "seed": s + 10 * trial}, {}, 1)
             ]
             _, ids, _ = create_sweep(engine, f"kill-{trial}", {"trial": trial}, cells, None, 5)
-            engine.dispose()
             ids = list(ids)
             first = _dispatcher(url, root, "d1.log", conn.gcs_address, "0.5")
             # a random moment of the sweep: after the first claim, before or after results
             deadline = time.monotonic() + 120
-            while _count_results(url, ids)[1].get("running", 0) == 0 and time.monotonic() < deadline:
+            while _count_results(engine, ids)[1].get("running", 0) == 0 and time.monotonic() < deadline:
                 time.sleep(0.05)
             at = rng.uniform(0.0, 4.0)
             time.sleep(at)
-            _, statuses = _count_results(url, ids)
+            _, statuses = _count_results(engine, ids)
             os.killpg(first.pid, signal.SIGKILL)
             first.wait(30)
             kill_at.append(round(at, 2))
@@ -243,7 +243,7 @@ def soak_kills(trials: int, seed: int = 0) -> dict[str, Any]:
             second = _dispatcher(url, root, "d2.log", conn.gcs_address, "0.1")
             deadline = time.monotonic() + 120
             while time.monotonic() < deadline:
-                _, statuses = _count_results(url, ids)
+                _, statuses = _count_results(engine, ids)
                 if statuses.get("succeeded", 0) == len(ids):
                     break
                 time.sleep(0.5)
@@ -252,10 +252,11 @@ def soak_kills(trials: int, seed: int = 0) -> dict[str, Any]:
                 second.wait(30)
             except subprocess.TimeoutExpired:
                 os.killpg(second.pid, signal.SIGKILL)
-            per_run, statuses = _count_results(url, ids)
+            per_run, statuses = _count_results(engine, ids)
             runs_total += len(ids)
             lost += len(ids) - statuses.get("succeeded", 0)
             duplicated += sum(1 for i in ids if per_run[i] > 1)
+            engine.dispose()
     finally:
         ray_runtime.shutdown()
     return {
