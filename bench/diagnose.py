@@ -47,7 +47,8 @@ def rollout(agent: Any, task: Any, episodes: int, seed: int) -> dict[str, float 
                 break
         hit = bool(step.crashed and ego.crashed)  # a vehicle; otherwise the road was left
         left = bool(step.crashed and not hit)
-        # a real departure has no lane of the whole network within the margin of the ego
+        # a real departure has no lane of the whole network within the margin of the ego (0
+        # since the driving tasks judge by position against every lane, higoc.envs.tasks.off_road)
         near_a_lane = left and any(
             lane.on_lane(ego.position, margin=OFF_ROAD_MARGIN)
             for tos in task.env.road.network.graph.values()

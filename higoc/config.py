@@ -73,8 +73,10 @@ STAGE_VERSIONS: dict[str, int] = {"dataset": 2, "goal_model": 2, "policy": 2, "e
 # A task whose episodes changed (its rules, not the code's speed) after artifacts were built
 # on it: hashed into its dataset key, so its own artifacts rebuild and every other task's stay.
 # intersection 1: after arriving, driving on past the exit road's end no longer counts as
-# leaving the road (higoc.envs.tasks.DrivingTask.step).
-TASK_VERSIONS: dict[str, int] = {"intersection": 1}
+# leaving the road (higoc.envs.tasks.DrivingTask.step). Every driving task +1: leaving the road
+# is judged by position against every lane, not against highway-env's lane of the ego (the
+# closest by position and heading; higoc.envs.tasks.off_road).
+TASK_VERSIONS: dict[str, int] = {"intersection": 2, "roundabout": 1, "roundabout-lane": 1}
 
 
 # Upper bounds on sizes and budgets: far beyond any study here (the paper trains 500K-1M

@@ -15,7 +15,7 @@ Driving (highway-env, continuous acceleration + steering at 10 Hz, a 0.1 s step 
   (8 -> 0 .. 16 m/s -> 1) because highway-env's speed index is always 0 below 20 m/s.
   Success: the ego reached its exit road without a crash.
   Both driving tasks end on a collision: with a vehicle, or leaving the road (the ego's centre
-  more than OFF_ROAD_MARGIN = 1 m beyond its nearest lane's edge), which counts as a
+  more than OFF_ROAD_MARGIN = 1 m beyond the edge of every lane, `off_road`), which counts as a
   collision; otherwise at the time limit. The reward's on-road term stays highway-env's own
   (0 as soon as the centre is past the edge).
 - ``intersection``: intersection-v0's 4-way crossing with continuous actions, standing in for
@@ -415,7 +415,28 @@ def _driving_config(name: str, observation: str) -> dict[str, Any]:
     }
 
 
-OFF_ROAD_MARGIN = 1.0  # m beyond the lane's edge at which a driving episode ends (a collision)
+OFF_ROAD_MARGIN = 1.0  # m beyond every lane's edge at which a driving episode ends (a collision)
+
+
+def off_road(ego: Any, margin: float = OFF_ROAD_MARGIN) -> bool:
+    """The ego's centre lies more than ``margin`` beyond the edge of every lane of its road.
+
+    Judged by position alone, against the whole network. highway-env's own lane of a vehicle
+    (`Vehicle.lane`) is the closest by position *and* heading, so a car crossing at an angle
+    onto the pavement of another lane (an entry lane beside the ring) would otherwise count as
+    off the road while it is on it. The ego's own lane is tried first: it answers nearly
+    every step, and the whole network is searched only when the ego is beyond it.
+    """
+    position = ego.position
+    if ego.lane.on_lane(position, margin=margin):
+        return False
+    return not any(
+        lane.on_lane(position, margin=margin)
+        for tos in ego.road.network.graph.values()
+        for lanes in tos.values()
+        for lane in lanes
+    )
+
 
 OBSERVATIONS = ("numpy", "highway-env")  # how a driving task computes its kinematics observation
 
@@ -471,12 +492,13 @@ class DrivingTask(Task):
         # leaving the road is a collision (with the kerb, the island, the verge) and ends the
         # episode: in highway-env the off-road plane is open, reward 0 but nothing to hit, and
         # offline critics valued those states, never seen in the data, above the road. Off the
-        # road means the ego's centre OFF_ROAD_MARGIN beyond its nearest lane's edge (the car
-        # wholly over the edge line); the behaviour policies' wobbles stay within 0.4 m of it.
+        # road means the ego's centre OFF_ROAD_MARGIN beyond the edge of every lane (the car
+        # wholly over the edge line; `off_road`); the behaviour policies' wobbles stay within
+        # 0.4 m of their lane's edge.
         # Not once the intersection's ego has arrived: arrival is an absorbing success, and
         # past the exit road's end (100 m on) the nearest lane is the oncoming entry lane,
         # beside which the ego would count as off the road
-        left_road = not self._arrived() and not ego.lane.on_lane(ego.position, margin=OFF_ROAD_MARGIN)
+        left_road = not self._arrived() and off_road(ego)
         crashed = bool(info.get("crashed", False)) or left_road
         terminated = bool(terminated) or crashed
         truncated = bool(truncated) or self._t >= self.info.max_episode_steps

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -87,6 +90,20 @@ def test_driving_distance_is_ego_position_and_speed() -> None:
         task.close()
 
 
+def _beyond_every_lane(ego: Any) -> float:
+    """How far (m) the ego's centre is beyond the edge of the nearest lane it lies alongside."""
+    from highway_env.vehicle.kinematics import Vehicle
+
+    beyond = math.inf
+    for tos in ego.road.network.graph.values():
+        for lanes in tos.values():
+            for lane in lanes:
+                lon, lat = lane.local_coordinates(ego.position)
+                if -Vehicle.LENGTH <= lon < lane.length + Vehicle.LENGTH:
+                    beyond = min(beyond, abs(lat) - lane.width_at(lon) / 2)
+    return beyond
+
+
 @pytest.mark.parametrize("name", ["roundabout", "intersection"])
 def test_leaving_the_road_ends_the_episode_as_a_collision(name: str) -> None:
     from higoc.envs.tasks import OFF_ROAD_MARGIN
@@ -98,8 +115,7 @@ def test_leaving_the_road_ends_the_episode_as_a_collision(name: str) -> None:
         for _ in range(task.info.max_episode_steps):
             step = task.step(np.array([0.5, 1.0]))  # speed up, full lock: off the road sideways
             ego = task.env.vehicle
-            lon, lat = ego.lane.local_coordinates(ego.position)
-            beyond.append(abs(lat) - ego.lane.width_at(lon) / 2)
+            beyond.append(_beyond_every_lane(ego))
             if step.terminated or step.truncated:
                 break
         # it ends early, as a collision, once the centre is past the edge by the margin ...
@@ -109,6 +125,40 @@ def test_leaving_the_road_ends_the_episode_as_a_collision(name: str) -> None:
         assert beyond[-1] > OFF_ROAD_MARGIN
         # ... and not before: every earlier step was within it
         assert all(b <= OFF_ROAD_MARGIN for b in beyond[:-1])
+    finally:
+        task.close()
+
+
+@pytest.mark.parametrize("name", ["roundabout", "intersection"])
+def test_off_the_road_is_judged_against_every_lane_by_position(name: str) -> None:
+    """On another lane's pavement is on the road, whichever lane highway-env assigns the ego
+    (its closest by position and heading); 20 m from every lane is off it."""
+    from higoc.envs.tasks import OFF_ROAD_MARGIN, off_road
+
+    task = make_task(name)
+    try:
+        task.reset(0)
+        ego = task.env.vehicle
+        own = ego.lane
+        others = [
+            lane
+            for tos in ego.road.network.graph.values()
+            for lanes in tos.values()
+            for lane in lanes
+            if lane is not own
+        ]
+        # the centre of another lane, far from the ego's own
+        far = max(others, key=lambda lane: float(np.linalg.norm(lane.position(lane.length / 2, 0.0) - ego.position)))
+        ego.position = far.position(far.length / 2, 0.0)
+        assert ego.lane is own and not own.on_lane(ego.position, margin=OFF_ROAD_MARGIN)
+        assert not off_road(ego)
+        # just inside the margin past either edge of that lane
+        for side in (1.0, -1.0):
+            edge = far.width_at(far.length / 2) / 2
+            ego.position = far.position(far.length / 2, side * (edge + OFF_ROAD_MARGIN - 0.05))
+            assert not off_road(ego)
+        ego.position = np.array([1e3, 1e3])
+        assert _beyond_every_lane(ego) > 20 and off_road(ego)
     finally:
         task.close()
 
