@@ -149,7 +149,13 @@ class PolicySettings(_Frozen):
         description="episodes of each learning-curve evaluation (the evaluation protocol, fewer episodes)",
     )
     initial_temperature: float = Field(
-        1.0, gt=0, description="SAC entropy temperature alpha at step 0 (tuned towards -act_dim entropy)"
+        1.0, gt=0, description="SAC entropy temperature alpha at step 0 (tuned towards target_entropy)"
+    )
+    target_entropy: float | None = Field(
+        None,
+        ge=-100,
+        le=100,
+        description="entropy (nats) the SAC temperature tunes the actor towards; None: -act_dim (SAC's)",
     )
 
 
@@ -534,6 +540,9 @@ class ExperimentConfig(_Frozen):
             "policy": self.policy.model_dump(mode="json"),
             "seed": self.seed,
         }
+        if self.policy.target_entropy is None:
+            # SAC's -act_dim, as before the field existed: those policies' keys stay valid
+            del fields["policy"]["target_entropy"]
         if self.policy_reads_goal_model and not fields.get("goal_model"):
             # the learning curve is evaluated through the goal model's planner
             fields["curve_goal_model"] = self.goal_model_key()

@@ -39,7 +39,14 @@ def test_perturb_scale_changes_the_policy_only_with_goal_noise() -> None:
 
 
 @pytest.mark.parametrize(
-    "override", [{"backup_entropy": True}, {"initial_temperature": 0.1}, {"eval_every": 100}, {"eval_episodes": 9}]
+    "override",
+    [
+        {"backup_entropy": True},
+        {"initial_temperature": 0.1},
+        {"target_entropy": -4.0},
+        {"eval_every": 100},
+        {"eval_episodes": 9},
+    ],
 )
 @pytest.mark.parametrize("algo", ["higoc", "cql", "iris", "bc"])
 def test_policy_settings_are_hashed_for_every_algo(algo: str, override: dict[str, Any]) -> None:
@@ -52,6 +59,9 @@ def test_defaults_of_the_backup_and_the_curve() -> None:
     assert pol.eval_every == 0
     with pytest.raises(ValidationError, match="initial_temperature"):
         _cfg(policy={"initial_temperature": 0.0})
+    assert pol.target_entropy is None  # SAC's -act_dim
+    with pytest.raises(ValidationError, match="target_entropy"):
+        _cfg(policy={"target_entropy": 1000.0})
     # the standard and paper presets record learning curves
     for preset in ("standard", "paper"):
         std = ExperimentConfig(task="roundabout", preset=preset).policy

@@ -218,7 +218,8 @@ def actor_loss(
 
 
 def temperature_loss(log_alpha: Tensor, logp: Tensor, target_entropy: float) -> tuple[Tensor, dict[str, Tensor]]:
-    """Automatic entropy temperature (SAC): -log_alpha * (log pi + target_entropy), target -act_dim."""
+    """Automatic entropy temperature (SAC): -log_alpha * (log pi + target_entropy); the target is
+    `PolicySettings.target_entropy`, by default -act_dim (Haarnoja et al. 2018)."""
     loss = -(log_alpha * (logp + target_entropy)).mean()
     return loss, {"actor/alpha": log_alpha.exp().detach(), "actor/alpha_loss": loss.detach()}
 
@@ -235,7 +236,8 @@ class CQLTrainer:
         self.critic_opt = torch.optim.Adam(nets.critic.parameters(), lr=settings.critic_lr, foreach=True)
         self.actor_opt = torch.optim.Adam(nets.actor.parameters(), lr=settings.actor_lr, foreach=True)
         self.alpha_opt = torch.optim.Adam([nets.log_alpha], lr=settings.actor_lr)
-        self.target_entropy = -float(nets.spec.act_dim)
+        te = settings.target_entropy
+        self.target_entropy = -float(nets.spec.act_dim) if te is None else float(te)
         self._critic_params = list(nets.critic.parameters())
         self._actor_params = list(nets.actor.parameters())
 

@@ -176,3 +176,19 @@ def test_entropy_enters_the_td_target_only_with_backup_entropy(backup_entropy: b
         assert abs(targets[1] - targets[0]) > 0.1  # -alpha log pi(a'|s') moves the target
     else:
         assert targets[1] == targets[0]  # the reward's own value: alpha does not enter
+
+
+def test_the_temperature_tunes_the_actor_towards_target_entropy() -> None:
+    """SAC's temperature rises while the actor's entropy is below its target and falls while
+    above: a target far above the actor's reach drives alpha up, one far below drives it down."""
+    alphas = {}
+    for target in (None, 5.0, -10.0):
+        torch.manual_seed(0)
+        rng = np.random.default_rng(0)
+        settings = _policy_settings(target_entropy=target)
+        nets = make_cql_nets(1, 1, settings, goal_conditioned=False, goal_period=1, normalizer=Normalizer(1))
+        trainer = CQLTrainer(nets, settings, seed=0)
+        assert trainer.target_entropy == (-1.0 if target is None else target)  # None: -act_dim
+        trainer.fit(lambda _s, rng=rng: _toy_batch(rng, 128), steps=200)
+        alphas[target] = float(nets.log_alpha.detach().exp())
+    assert alphas[5.0] > 1.05 > 0.95 > alphas[-10.0]  # from 1.0 at step 0, each its own way

@@ -1,0 +1,100 @@
+"""What a policy's training did, step by step, next to its learning curve: the logged training
+metrics of every run of a sweep (each policy artifact's `.metrics.json`), averaged over seeds
+per cell.
+
+    .venv/bin/python -m bench.training_trace --sweep 7 --artifacts var/study/artifacts
+        [--url http://127.0.0.1:8000] [--where algo=higoc --where horizon=3]
+        [--metrics actor/alpha actor/entropy critic/q_data curve/normalized_score]
+        [--every 2000]
+
+A cell is (task, quality, label); runs that share a policy (different horizons of one HiGoC
+policy) count once per policy. Prints one Markdown table per metric: a row per cell, a
+column per logged step (every ``--every``), mean over the cell's policies.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+DEFAULT_METRICS = (
+    "curve/normalized_score",
+    "actor/alpha",
+    "actor/entropy",
+    "actor/q",
+    "critic/q_data",
+    "critic/cql_gap",
+)
+
+
+def policy_traces(url: str, sweep: int, artifacts: Path, where: dict[str, str]) -> dict[tuple, list[dict]]:
+    """Per cell, each distinct policy's metrics as {metric: {step: value}}."""
+    cells: dict[tuple, dict[str, dict]] = defaultdict(dict)
+    with httpx.Client(base_url=url, timeout=60) as client:
+        offset = 0
+        while True:
+            page = client.get("/api/v1/runs", params={"sweep_id": sweep, "limit": 500, "offset": offset, **where})
+            page.raise_for_status()
+            body = page.json()
+            for item in body["items"]:
+                if item["status"] != "succeeded":
+                    continue
+                run = client.get(f"/api/v1/runs/{item['id']}").json()
+                key = next((a["key"] for a in run["artifacts"] if a["kind"] == "policy"), None)
+                if key is None:
+                    continue
+                cell = (run["task"], run["quality"], run["label"])
+                if key not in cells[cell]:
+                    cells[cell][key] = _read(artifacts / "policy", key)
+            offset += len(body["items"])
+            if offset >= body["total"] or not body["items"]:
+                break
+    return {cell: list(by_key.values()) for cell, by_key in sorted(cells.items())}
+
+
+def _read(root: Path, key: str) -> dict[str, dict[int, float]]:
+    path = next(root.glob(f"{key}*.metrics.json"))
+    out: dict[str, dict[int, float]] = defaultdict(dict)
+    for name, step, value in json.loads(path.read_text()):
+        out[name][int(step)] = float(value)
+    return out
+
+
+def tables(traces: dict[tuple, list[dict]], metrics: list[str], every: int) -> str:
+    lines: list[str] = []
+    for metric in metrics:
+        steps = sorted({s for runs in traces.values() for r in runs for s in r.get(metric, {}) if s % every == 0})
+        if not steps:
+            continue
+        lines += [f"\n{metric} (mean over policies)\n", "| cell | n | " + " | ".join(map(str, steps)) + " |"]
+        lines.append("|---|---:|" + "---:|" * len(steps))
+        for cell, runs in traces.items():
+            row = []
+            for s in steps:
+                vals = [r[metric][s] for r in runs if s in r.get(metric, {})]
+                row.append(f"{np.mean(vals):.2f}" if vals else "")
+            lines.append(f"| {' '.join(map(str, cell))} | {len(runs)} | " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--sweep", type=int, required=True)
+    p.add_argument("--artifacts", type=Path, required=True)
+    p.add_argument("--url", default="http://127.0.0.1:8000")
+    p.add_argument("--where", action="append", default=[], help="field=value, as GET /runs filters")
+    p.add_argument("--metrics", nargs="+", default=list(DEFAULT_METRICS))
+    p.add_argument("--every", type=int, default=2000)
+    args = p.parse_args(argv)
+    where: dict[str, Any] = dict(w.split("=", 1) for w in args.where)
+    print(tables(policy_traces(args.url, args.sweep, args.artifacts, where), args.metrics, args.every))
+
+
+if __name__ == "__main__":
+    main()
