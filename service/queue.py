@@ -28,9 +28,8 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from service.errors import InvalidTransition, NotFound
+from service.status import RUN_STATUSES, RunStatus
 from service.store import (
-    FINISHED_STATUSES,
-    RUN_STATUSES,
     Artifact,
     ArtifactUse,
     MetricRow,
@@ -81,7 +80,7 @@ def _rowcount(result: SqlResult[Any]) -> int:
 def _leased_to(run_id: int, owner: str, attempt: int | None = None) -> tuple[ColumnElement[bool], ...]:
     """The compare of every compare-and-set: the run is running under ``owner``'s lease (on
     ``attempt``, when given)."""
-    cond = (Run.id == run_id, Run.lease_owner == owner, Run.status == "running")
+    cond = (Run.id == run_id, Run.lease_owner == owner, Run.status == RunStatus.RUNNING)
     return cond if attempt is None else (*cond, Run.attempts == attempt)
 
 
@@ -204,7 +203,7 @@ class RunQueue:
                 update(Run)
                 .where(Run.id.in_(ids), claimable)
                 .values(
-                    status="running",
+                    status=RunStatus.RUNNING,
                     lease_owner=owner,
                     lease_expires_at=expires,
                     attempts=Run.attempts + 1,
@@ -221,9 +220,9 @@ class RunQueue:
     @staticmethod
     def _claimable(now: datetime, sweep_id: int | None) -> ColumnElement[bool]:
         claimable = or_(
-            and_(Run.status == "queued", Run.run_after <= now, Run.cancel_requested.is_(False)),
+            and_(Run.status == RunStatus.QUEUED, Run.run_after <= now, Run.cancel_requested.is_(False)),
             and_(
-                Run.status == "running",
+                Run.status == RunStatus.RUNNING,
                 Run.lease_expires_at < now,
                 Run.cancel_requested.is_(False),
                 Run.attempts < Run.max_attempts,
@@ -246,27 +245,32 @@ class RunQueue:
             # SKIP LOCKED: rows a claimer holds right now are its business; never wait on them
             expired = s.execute(
                 select(Run.id, Run.cancel_requested, Run.attempts, Run.max_attempts, Run.error)
-                .where(Run.status == "running", Run.lease_expires_at < now)
+                .where(Run.status == RunStatus.RUNNING, Run.lease_expires_at < now)
                 .order_by(Run.id)
                 .with_for_update(skip_locked=True)
             ).all()
             for r in expired:
                 values: dict[str, Any]
                 if r.cancel_requested:
-                    values = {"status": "cancelled", "lease_expires_at": None, "finished_at": now}
+                    values = {"status": RunStatus.CANCELLED, "lease_expires_at": None, "finished_at": now}
                 elif r.attempts >= r.max_attempts:
                     note = f"lease expired on the last attempt ({r.attempts} of {r.max_attempts}): worker lost"
                     values = {
-                        "status": "failed",
+                        "status": RunStatus.FAILED,
                         "lease_expires_at": None,
                         "finished_at": now,
                         "error": f"{r.error}\n{note}" if r.error else note,
                     }
                 else:
-                    values = {"status": "queued", "lease_owner": None, "lease_expires_at": None, "run_after": now}
+                    values = {
+                        "status": RunStatus.QUEUED,
+                        "lease_owner": None,
+                        "lease_expires_at": None,
+                        "run_after": now,
+                    }
                 s.execute(
                     update(Run)
-                    .where(Run.id == r.id, Run.status == "running")
+                    .where(Run.id == r.id, Run.status == RunStatus.RUNNING)
                     .values(**values)
                     .execution_options(synchronize_session=False)
                 )
@@ -313,7 +317,7 @@ class RunQueue:
         _check_result(result)
         with self._tx() as s:
             now = db_now(s)
-            n = _cas(s, run_id, owner, attempt, status="succeeded", lease_expires_at=None, finished_at=now)
+            n = _cas(s, run_id, owner, attempt, status=RunStatus.SUCCEEDED, lease_expires_at=None, finished_at=now)
             if n != 1:
                 return False
             s.execute(
@@ -340,7 +344,7 @@ class RunQueue:
         retry_delay_s: float = 5.0,
         retryable: bool = True,
         attempt: int | None = None,
-    ) -> str | None:
+    ) -> RunStatus | None:
         """An application failure: 'queued' again after a backoff while attempts remain and
         the error is ``retryable``, else 'failed'; 'cancelled' if a cancel was pending. The
         error is appended to the run's earlier attempts' errors (`error_history`). None if
@@ -359,21 +363,21 @@ class RunQueue:
                 "lease_expires_at": None,
             }
             if run.cancel_requested:
-                values.update(status="cancelled", finished_at=now)
+                values.update(status=RunStatus.CANCELLED, finished_at=now)
             elif run.attempts >= run.max_attempts or not retryable:
-                values.update(status="failed", finished_at=now)
+                values.update(status=RunStatus.FAILED, finished_at=now)
             else:
                 values.update(
-                    status="queued",
+                    status=RunStatus.QUEUED,
                     lease_owner=None,
                     run_after=now + timedelta(seconds=retry_delay(retry_delay_s, run.attempts)),
                 )
             s.execute(update(Run).where(Run.id == run_id).values(**values).execution_options(synchronize_session=False))
-        return str(values["status"])
+        return RunStatus(values["status"])
 
     # -- cancellation --------------------------------------------------------------------
 
-    def request_cancel(self, run_id: int) -> str:
+    def request_cancel(self, run_id: int) -> RunStatus:
         """queued -> cancelled at once; running -> cancel flag for its dispatcher (status stays
         'running' until it calls mark_cancelled); finished -> InvalidTransition."""
         with self._tx() as s:
@@ -381,15 +385,15 @@ class RunQueue:
             status = s.scalar(select(Run.status).where(Run.id == run_id).with_for_update())
             if status is None:
                 raise NotFound("run", run_id)
-            if status in FINISHED_STATUSES:
+            if status.finished:
                 raise InvalidTransition(f"run {run_id} is already {status}; cannot cancel")
             values: dict[str, Any] = (
-                {"status": "cancelled", "finished_at": now, "cancel_requested": True}
-                if status == "queued"
+                {"status": RunStatus.CANCELLED, "finished_at": now, "cancel_requested": True}
+                if status == RunStatus.QUEUED
                 else {"cancel_requested": True}
             )
             s.execute(update(Run).where(Run.id == run_id).values(**values).execution_options(synchronize_session=False))
-        return "cancelled" if status == "queued" else status
+        return RunStatus.CANCELLED if status == RunStatus.QUEUED else status
 
     def cancel_requested(self, owner: str) -> list[int]:
         with Session(self._engine) as s:
@@ -398,14 +402,14 @@ class RunQueue:
                     select(Run.id)
                     .where(
                         Run.lease_owner == owner,
-                        Run.status == "running",
+                        Run.status == RunStatus.RUNNING,
                         Run.cancel_requested.is_(True),
                     )
                     .order_by(Run.id)
                 )
             )
 
-    def release(self, run_id: int, owner: str, attempt: int | None = None) -> str | None:
+    def release(self, run_id: int, owner: str, attempt: int | None = None) -> RunStatus | None:
         """Give a run back unfinished (its dispatcher is stopping): 'queued', claimable at
         once and with this attempt not counted, or 'cancelled' if a cancel was pending.
         None if the lease is no longer ours (nothing written)."""
@@ -417,10 +421,10 @@ class RunQueue:
             if run is None:
                 return None
             values: dict[str, Any] = (
-                {"status": "cancelled", "lease_expires_at": None, "finished_at": now}
+                {"status": RunStatus.CANCELLED, "lease_expires_at": None, "finished_at": now}
                 if run.cancel_requested
                 else {
-                    "status": "queued",
+                    "status": RunStatus.QUEUED,
                     "lease_owner": None,
                     "lease_expires_at": None,
                     "run_after": now,
@@ -428,12 +432,12 @@ class RunQueue:
                 }
             )
             s.execute(update(Run).where(Run.id == run_id).values(**values).execution_options(synchronize_session=False))
-        return str(values["status"])
+        return RunStatus(values["status"])
 
     def mark_cancelled(self, run_id: int, owner: str, attempt: int | None = None) -> bool:
         with self._tx() as s:
             now = db_now(s)
-            n = _cas(s, run_id, owner, attempt, status="cancelled", lease_expires_at=None, finished_at=now)
+            n = _cas(s, run_id, owner, attempt, status=RunStatus.CANCELLED, lease_expires_at=None, finished_at=now)
         return n == 1
 
     def cancel_sweep(self, sweep_id: int) -> tuple[list[int], list[int]]:
@@ -445,24 +449,24 @@ class RunQueue:
             rows = list(
                 s.execute(
                     select(Run.id, Run.status)
-                    .where(Run.sweep_id == sweep_id, Run.status.in_(("queued", "running")))
+                    .where(Run.sweep_id == sweep_id, Run.status.in_((RunStatus.QUEUED, RunStatus.RUNNING)))
                     .order_by(Run.id)
                     .with_for_update()
                 ).tuples()
             )
-            queued = [rid for rid, st in rows if st == "queued"]
-            running = [rid for rid, st in rows if st == "running"]
+            queued = [rid for rid, st in rows if st == RunStatus.QUEUED]
+            running = [rid for rid, st in rows if st == RunStatus.RUNNING]
             if queued:
                 s.execute(
                     update(Run)
-                    .where(Run.id.in_(queued), Run.status == "queued")
-                    .values(status="cancelled", finished_at=now, cancel_requested=True)
+                    .where(Run.id.in_(queued), Run.status == RunStatus.QUEUED)
+                    .values(status=RunStatus.CANCELLED, finished_at=now, cancel_requested=True)
                     .execution_options(synchronize_session=False)
                 )
             if running:
                 s.execute(
                     update(Run)
-                    .where(Run.id.in_(running), Run.status == "running")
+                    .where(Run.id.in_(running), Run.status == RunStatus.RUNNING)
                     .values(cancel_requested=True)
                     .execution_options(synchronize_session=False)
                 )
@@ -476,7 +480,7 @@ class RunQueue:
             ids = list(
                 s.scalars(
                     select(Run.id)
-                    .where(Run.sweep_id == sweep_id, Run.status.in_(("failed", "cancelled")))
+                    .where(Run.sweep_id == sweep_id, Run.status.in_((RunStatus.FAILED, RunStatus.CANCELLED)))
                     .order_by(Run.id)
                     .with_for_update()
                 )
@@ -484,9 +488,9 @@ class RunQueue:
             if ids:
                 s.execute(
                     update(Run)
-                    .where(Run.id.in_(ids), Run.status.in_(("failed", "cancelled")))
+                    .where(Run.id.in_(ids), Run.status.in_((RunStatus.FAILED, RunStatus.CANCELLED)))
                     .values(
-                        status="queued",
+                        status=RunStatus.QUEUED,
                         attempts=0,
                         cancel_requested=False,
                         lease_owner=None,
@@ -498,7 +502,7 @@ class RunQueue:
                 )
         return ids
 
-    def counts(self) -> dict[str, int]:
+    def counts(self) -> dict[RunStatus, int]:
         with Session(self._engine) as s:
             got = {st: n for st, n in s.execute(select(Run.status, func.count()).group_by(Run.status)).tuples()}
         return {status: int(got.get(status, 0)) for status in RUN_STATUSES}

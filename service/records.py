@@ -14,9 +14,9 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from service.errors import Conflict, NotFound
+from service.status import RUN_STATUSES, RunStatus
 from service.store import (
     RUN_CONFIG_COLUMNS,
-    RUN_STATUSES,
     Artifact,
     ArtifactUse,
     MetricRow,
@@ -80,7 +80,7 @@ def create_sweep(
                         "config": d,
                         "config_hash": cfg.config_hash(),
                         "group_key": cfg.group_key(),
-                        "status": "queued",
+                        "status": RunStatus.QUEUED,
                         "attempts": 0,
                         "max_attempts": max_attempts,
                         "run_after": now,
@@ -103,7 +103,7 @@ def create_sweep(
     return sweep_id, ids, True
 
 
-def _status_counts(s: Session, sweep_id: int | None = None) -> dict[str, int]:
+def _status_counts(s: Session, sweep_id: int | None = None) -> dict[RunStatus, int]:
     q = select(Run.status, func.count()).group_by(Run.status)
     if sweep_id is not None:
         q = q.where(Run.sweep_id == sweep_id)
@@ -132,7 +132,7 @@ def list_sweeps(engine: Engine, limit: int, offset: int) -> tuple[list[dict[str,
     with Session(engine) as s:
         total = int(s.scalar(select(func.count()).select_from(Sweep)) or 0)
         sweeps = list(s.scalars(select(Sweep).order_by(Sweep.id).limit(limit).offset(offset)))
-        counts: dict[int, dict[str, int]] = {sw.id: dict.fromkeys(RUN_STATUSES, 0) for sw in sweeps}
+        counts: dict[int, dict[RunStatus, int]] = {sw.id: dict.fromkeys(RUN_STATUSES, 0) for sw in sweeps}
         if sweeps:
             for sid, st, n in s.execute(  # sweep_id is never None here: filtered by IN
                 select(Run.sweep_id, Run.status, func.count())
@@ -265,7 +265,7 @@ def table_rows(engine: Engine, sweep_id: int, metric: str, fields: Sequence[str]
             d[f] = config_value(r.config, f)
         d["id"] = r.id
         d["group_key"] = r.group_key
-        d[metric] = r._metric if r.status == "succeeded" else None
+        d[metric] = r._metric if r.status == RunStatus.SUCCEEDED else None
         out.append(d)
     return out
 
@@ -347,13 +347,13 @@ def queue_stats(engine: Engine, leases_shown: int = 100) -> dict[str, Any]:
     with Session(engine) as s:
         counts = _status_counts(s)
         oldest_row = s.execute(
-            select(Run.id, Run.created_at).where(Run.status == "queued").order_by(Run.created_at, Run.id).limit(1)
+            select(Run.id, Run.created_at).where(Run.status == RunStatus.QUEUED).order_by(Run.created_at, Run.id).limit(1)
         ).first()
         leases = [
             {"run_id": rid, "sweep_id": sid, "owner": owner, "expires_at": exp, "attempts": att, "cancel_requested": cr}
             for rid, sid, owner, exp, att, cr in s.execute(
                 select(Run.id, Run.sweep_id, Run.lease_owner, Run.lease_expires_at, Run.attempts, Run.cancel_requested)
-                .where(Run.status == "running")
+                .where(Run.status == RunStatus.RUNNING)
                 .order_by(Run.lease_expires_at, Run.id)
                 .limit(leases_shown)
             )
@@ -365,7 +365,7 @@ def queue_stats(engine: Engine, leases_shown: int = 100) -> dict[str, Any]:
         "counts": counts,
         "oldest_queued_age_s": None if oldest is None else max((now - oldest).total_seconds(), 0.0),
         "oldest_queued_run_id": None if oldest_row is None else oldest_row[0],
-        "leases_held": counts["running"],
+        "leases_held": counts[RunStatus.RUNNING],
         "leases": leases,
     }
 

@@ -7,7 +7,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-RunStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
+from service.status import RunStatus
+
 ArtifactKind = Literal["dataset", "goal_model", "policy", "evaluation"]
 Scalar = str | int | float | bool | None
 AxisValue = Scalar | dict[str, Any] | list[Scalar | dict[str, Any]]

@@ -32,10 +32,9 @@ from sqlalchemy import (
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
-MIGRATIONS_DIR = Path(__file__).resolve().parent.parent / "migrations"
+from service.status import RunStatus
 
-RUN_STATUSES: tuple[str, ...] = ("queued", "running", "succeeded", "failed", "cancelled")
-FINISHED_STATUSES: frozenset[str] = frozenset({"succeeded", "failed", "cancelled"})
+MIGRATIONS_DIR = Path(__file__).resolve().parent.parent / "migrations"
 
 # Top-level config knobs copied into indexed columns of `runs`, so GET /runs can filter on
 # them with plain SQL on SQLite and PostgreSQL alike (no JSON operators).
@@ -76,6 +75,20 @@ class UTCDateTime(TypeDecorator[datetime]):
         return None if value is None else value.replace(tzinfo=UTC)
 
 
+class StatusColumn(TypeDecorator[RunStatus]):
+    """A run's status: stored as its plain value in VARCHAR(16), read back as a RunStatus. A
+    value that names no status is refused before it reaches the database."""
+
+    impl = String(16)
+    cache_ok = True
+
+    def process_bind_param(self, value: RunStatus | str | None, dialect: Dialect) -> str | None:
+        return None if value is None else RunStatus(value).value
+
+    def process_result_value(self, value: str | None, dialect: Dialect) -> RunStatus | None:
+        return None if value is None else RunStatus(value)
+
+
 class Base(DeclarativeBase):
     pass
 
@@ -103,7 +116,7 @@ class Run(Base):
     config: Mapped[dict[str, Any]] = mapped_column(JSON)
     config_hash: Mapped[str] = mapped_column(String(64), index=True)
     group_key: Mapped[str] = mapped_column(String(64), index=True)
-    status: Mapped[str] = mapped_column(String(16), default="queued")
+    status: Mapped[RunStatus] = mapped_column(StatusColumn, default=RunStatus.QUEUED)
     attempts: Mapped[int] = mapped_column(Integer, default=0)
     max_attempts: Mapped[int] = mapped_column(Integer, default=3)
     lease_owner: Mapped[str | None] = mapped_column(String(200))
