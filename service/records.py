@@ -1,5 +1,11 @@
 """Reads and writes the API needs beyond the queue: storing sweeps, listing runs with their
-results and curves, queue statistics, artifacts and table inputs. SQL only; routes call these."""
+results and curves, queue statistics, artifacts and table inputs. SQL only; routes call these.
+
+A sweep, run, result, artifact or the queue comes back as a TypedDict below: the keys and
+types are the response schema's (service/schemas.py), so a route validates it into that schema
+unchanged and a reader sees what a record holds without running a query. Table and export
+rows stay ``dict[str, Any]``: their keys are the config fields a caller names at run time.
+"""
 
 from __future__ import annotations
 
@@ -7,7 +13,7 @@ import hashlib
 import json
 from collections.abc import Mapping, Sequence
 from datetime import datetime
-from typing import Any, cast
+from typing import Any, TypedDict, cast
 
 from sqlalchemy import Engine, func, insert, select
 from sqlalchemy.exc import IntegrityError
@@ -28,6 +34,109 @@ from service.store import (
 )
 from service.sweeps import Cell
 from service.tables import TABLE_FIELDS, config_value
+
+StatusCounts = dict[RunStatus, int]  # every status, 0 when no run has it
+
+
+class SweepRecord(TypedDict):
+    id: int
+    name: str
+    created_at: datetime
+    runs: int
+    counts: StatusCounts
+
+
+class SweepSummary(SweepRecord):
+    idempotency_key: str | None
+    request: dict[str, Any]
+
+
+class RunConfigRecord(TypedDict):
+    """The config knobs `runs` keeps in indexed columns (store.RUN_CONFIG_COLUMNS, same order)."""
+
+    task: str
+    quality: str
+    algo: str
+    label: str
+    horizon: int | None
+    goal_period: int | None
+    goal_noise_prob: float | None
+    beta: float | None
+    prior_weight: float | None
+    goal_model: str | None
+    preset: str
+    seed: int
+
+
+class RunRecord(RunConfigRecord):
+    id: int
+    sweep_id: int | None
+    status: RunStatus
+    attempts: int
+    max_attempts: int
+    config_hash: str
+    group_key: str
+    cancel_requested: bool
+    error: str | None
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+
+
+class ResultRecord(TypedDict):
+    normalized_score: float
+    mean_return: float
+    collision_rate: float
+    success_rate: float
+    episodes: int
+    returns: list[float]
+    extra: dict[str, Any]
+    created_at: datetime
+
+
+class ArtifactRefRecord(TypedDict):
+    kind: str
+    key: str
+    built_by_run_id: int | None
+    reused: bool  # built by another run (of this sweep or an earlier one), not this one
+
+
+class RunDetailRecord(RunRecord):
+    config: dict[str, Any]
+    lease_owner: str | None
+    lease_expires_at: datetime | None
+    run_after: datetime
+    result: ResultRecord | None
+    curve: dict[str, list[list[float]]]  # name -> [[step, value], ...] in step order
+    artifacts: list[ArtifactRefRecord]
+
+
+class LeaseRecord(TypedDict):
+    run_id: int
+    sweep_id: int | None
+    owner: str | None
+    expires_at: datetime | None
+    attempts: int
+    cancel_requested: bool
+
+
+class QueueRecord(TypedDict):
+    counts: StatusCounts
+    oldest_queued_age_s: float | None
+    oldest_queued_run_id: int | None
+    leases_held: int
+    leases: list[LeaseRecord]
+
+
+class ArtifactRecord(TypedDict):
+    id: int
+    kind: str
+    key: str
+    path: str
+    size_bytes: int
+    built_by_run_id: int | None
+    created_at: datetime
+    used_by: list[int]
 
 
 def request_hash(request: Mapping[str, Any]) -> str:
@@ -103,7 +212,7 @@ def create_sweep(
     return sweep_id, ids, True
 
 
-def _status_counts(s: Session, sweep_id: int | None = None) -> dict[RunStatus, int]:
+def _status_counts(s: Session, sweep_id: int | None = None) -> StatusCounts:
     q = select(Run.status, func.count()).group_by(Run.status)
     if sweep_id is not None:
         q = q.where(Run.sweep_id == sweep_id)
@@ -111,28 +220,28 @@ def _status_counts(s: Session, sweep_id: int | None = None) -> dict[RunStatus, i
     return {st: int(got.get(st, 0)) for st in RUN_STATUSES}
 
 
-def sweep_summary(engine: Engine, sweep_id: int) -> dict[str, Any]:
+def sweep_summary(engine: Engine, sweep_id: int) -> SweepSummary:
     with Session(engine) as s:
         sweep = s.get(Sweep, sweep_id)
         if sweep is None:
             raise NotFound("sweep", sweep_id)
         counts = _status_counts(s, sweep_id)
-        return {
-            "id": sweep.id,
-            "name": sweep.name,
-            "created_at": sweep.created_at,
-            "idempotency_key": sweep.idempotency_key,
-            "runs": sum(counts.values()),
-            "counts": counts,
-            "request": sweep.request,
-        }
+        return SweepSummary(
+            id=sweep.id,
+            name=sweep.name,
+            created_at=sweep.created_at,
+            idempotency_key=sweep.idempotency_key,
+            runs=sum(counts.values()),
+            counts=counts,
+            request=sweep.request,
+        )
 
 
-def list_sweeps(engine: Engine, limit: int, offset: int) -> tuple[list[dict[str, Any]], int]:
+def list_sweeps(engine: Engine, limit: int, offset: int) -> tuple[list[SweepRecord], int]:
     with Session(engine) as s:
         total = int(s.scalar(select(func.count()).select_from(Sweep)) or 0)
         sweeps = list(s.scalars(select(Sweep).order_by(Sweep.id).limit(limit).offset(offset)))
-        counts: dict[int, dict[RunStatus, int]] = {sw.id: dict.fromkeys(RUN_STATUSES, 0) for sw in sweeps}
+        counts: dict[int, StatusCounts] = {sw.id: dict.fromkeys(RUN_STATUSES, 0) for sw in sweeps}
         if sweeps:
             for sid, st, n in s.execute(  # sweep_id is never None here: filtered by IN
                 select(Run.sweep_id, Run.status, func.count())
@@ -141,61 +250,72 @@ def list_sweeps(engine: Engine, limit: int, offset: int) -> tuple[list[dict[str,
             ):
                 counts[cast(int, sid)][st] = int(n)
         items = [
-            {
-                "id": sw.id,
-                "name": sw.name,
-                "created_at": sw.created_at,
-                "runs": sum(counts[sw.id].values()),
-                "counts": counts[sw.id],
-            }
+            SweepRecord(
+                id=sw.id,
+                name=sw.name,
+                created_at=sw.created_at,
+                runs=sum(counts[sw.id].values()),
+                counts=counts[sw.id],
+            )
             for sw in sweeps
         ]
     return items, total
 
 
-def _run_brief(run: Run) -> dict[str, Any]:
-    return {
-        "id": run.id,
-        "sweep_id": run.sweep_id,
-        "status": run.status,
-        "attempts": run.attempts,
-        "max_attempts": run.max_attempts,
-        "config_hash": run.config_hash,
-        "group_key": run.group_key,
-        "cancel_requested": run.cancel_requested,
-        "error": run.error,
-        "created_at": run.created_at,
-        "started_at": run.started_at,
-        "finished_at": run.finished_at,
-        **{c: getattr(run, c) for c in RUN_CONFIG_COLUMNS},
-    }
+def _run_record(run: Run) -> RunRecord:
+    return RunRecord(
+        id=run.id,
+        sweep_id=run.sweep_id,
+        status=run.status,
+        attempts=run.attempts,
+        max_attempts=run.max_attempts,
+        config_hash=run.config_hash,
+        group_key=run.group_key,
+        cancel_requested=run.cancel_requested,
+        error=run.error,
+        created_at=run.created_at,
+        started_at=run.started_at,
+        finished_at=run.finished_at,
+        task=run.task,
+        quality=run.quality,
+        algo=run.algo,
+        label=run.label,
+        horizon=run.horizon,
+        goal_period=run.goal_period,
+        goal_noise_prob=run.goal_noise_prob,
+        beta=run.beta,
+        prior_weight=run.prior_weight,
+        goal_model=run.goal_model,
+        preset=run.preset,
+        seed=run.seed,
+    )
 
 
-def list_runs(engine: Engine, filters: Mapping[str, Any], limit: int, offset: int) -> tuple[list[dict[str, Any]], int]:
+def list_runs(engine: Engine, filters: Mapping[str, Any], limit: int, offset: int) -> tuple[list[RunRecord], int]:
     """Runs matching every given filter (sweep_id, status, any top-level config field)."""
     conds = [getattr(Run, k) == v for k, v in filters.items() if v is not None]
     with Session(engine) as s:
         total = int(s.scalar(select(func.count()).select_from(Run).where(*conds)) or 0)
         runs = s.scalars(select(Run).where(*conds).order_by(Run.id).limit(limit).offset(offset))
-        return [_run_brief(r) for r in runs], total
+        return [_run_record(r) for r in runs], total
 
 
-def _result_dict(res: Result | None) -> dict[str, Any] | None:
+def _result_record(res: Result | None) -> ResultRecord | None:
     if res is None:
         return None
-    return {
-        "normalized_score": res.normalized_score,
-        "mean_return": res.mean_return,
-        "collision_rate": res.collision_rate,
-        "success_rate": res.success_rate,
-        "episodes": res.episodes,
-        "returns": res.returns,
-        "extra": res.extra,
-        "created_at": res.created_at,
-    }
+    return ResultRecord(
+        normalized_score=res.normalized_score,
+        mean_return=res.mean_return,
+        collision_rate=res.collision_rate,
+        success_rate=res.success_rate,
+        episodes=res.episodes,
+        returns=res.returns,
+        extra=res.extra,
+        created_at=res.created_at,
+    )
 
 
-def run_detail(engine: Engine, run_id: int) -> dict[str, Any]:
+def run_detail(engine: Engine, run_id: int) -> RunDetailRecord:
     with Session(engine) as s:
         run = s.get(Run, run_id)
         if run is None:
@@ -216,19 +336,18 @@ def run_detail(engine: Engine, run_id: int) -> dict[str, Any]:
                 .order_by(Artifact.kind)
             ).tuples()
         )
-        return {
-            **_run_brief(run),
-            "config": run.config,
-            "lease_owner": run.lease_owner,
-            "lease_expires_at": run.lease_expires_at,
-            "run_after": run.run_after,
-            "result": _result_dict(res),
-            "curve": curve,
-            # reused: built by another run (of this sweep or an earlier one), not this one
-            "artifacts": [
-                {"kind": k, "key": key, "built_by_run_id": by, "reused": by != run_id} for k, key, by in used
+        return RunDetailRecord(
+            **_run_record(run),
+            config=run.config,
+            lease_owner=run.lease_owner,
+            lease_expires_at=run.lease_expires_at,
+            run_after=run.run_after,
+            result=_result_record(res),
+            curve=curve,
+            artifacts=[
+                ArtifactRefRecord(kind=k, key=key, built_by_run_id=by, reused=by != run_id) for k, key, by in used
             ],
-        }
+        )
 
 
 def run_exists(engine: Engine, run_id: int) -> None:
@@ -340,17 +459,20 @@ def export_rows(engine: Engine, sweep_id: int) -> list[dict[str, Any]]:
     return out
 
 
-def queue_stats(engine: Engine, leases_shown: int = 100) -> dict[str, Any]:
+def queue_stats(engine: Engine, leases_shown: int = 100) -> QueueRecord:
     """Counts by status, the oldest queued run's age, and the leases held (running runs,
     soonest expiry first; at most ``leases_shown`` of them listed)."""
     now = utcnow()
     with Session(engine) as s:
         counts = _status_counts(s)
         oldest_row = s.execute(
-            select(Run.id, Run.created_at).where(Run.status == RunStatus.QUEUED).order_by(Run.created_at, Run.id).limit(1)
+            select(Run.id, Run.created_at)
+            .where(Run.status == RunStatus.QUEUED)
+            .order_by(Run.created_at, Run.id)
+            .limit(1)
         ).first()
         leases = [
-            {"run_id": rid, "sweep_id": sid, "owner": owner, "expires_at": exp, "attempts": att, "cancel_requested": cr}
+            LeaseRecord(run_id=rid, sweep_id=sid, owner=owner, expires_at=exp, attempts=att, cancel_requested=cr)
             for rid, sid, owner, exp, att, cr in s.execute(
                 select(Run.id, Run.sweep_id, Run.lease_owner, Run.lease_expires_at, Run.attempts, Run.cancel_requested)
                 .where(Run.status == RunStatus.RUNNING)
@@ -361,16 +483,16 @@ def queue_stats(engine: Engine, leases_shown: int = 100) -> dict[str, Any]:
     oldest: datetime | None = None if oldest_row is None else oldest_row[1]
     if oldest is not None and oldest.tzinfo is None:
         oldest = oldest.replace(tzinfo=now.tzinfo)
-    return {
-        "counts": counts,
-        "oldest_queued_age_s": None if oldest is None else max((now - oldest).total_seconds(), 0.0),
-        "oldest_queued_run_id": None if oldest_row is None else oldest_row[0],
-        "leases_held": counts[RunStatus.RUNNING],
-        "leases": leases,
-    }
+    return QueueRecord(
+        counts=counts,
+        oldest_queued_age_s=None if oldest is None else max((now - oldest).total_seconds(), 0.0),
+        oldest_queued_run_id=None if oldest_row is None else oldest_row[0],
+        leases_held=counts[RunStatus.RUNNING],
+        leases=leases,
+    )
 
 
-def list_artifacts(engine: Engine, kind: str | None, limit: int, offset: int) -> tuple[list[dict[str, Any]], int]:
+def list_artifacts(engine: Engine, kind: str | None, limit: int, offset: int) -> tuple[list[ArtifactRecord], int]:
     conds = [Artifact.kind == kind] if kind is not None else []
     with Session(engine) as s:
         total = int(s.scalar(select(func.count()).select_from(Artifact).where(*conds)) or 0)
@@ -384,16 +506,16 @@ def list_artifacts(engine: Engine, kind: str | None, limit: int, offset: int) ->
             ):
                 used[aid].append(rid)
         items = [
-            {
-                "id": a.id,
-                "kind": a.kind,
-                "key": a.key,
-                "path": a.path,
-                "size_bytes": a.size_bytes,
-                "built_by_run_id": a.built_by_run_id,
-                "created_at": a.created_at,
-                "used_by": used[a.id],
-            }
+            ArtifactRecord(
+                id=a.id,
+                kind=a.kind,
+                key=a.key,
+                path=a.path,
+                size_bytes=a.size_bytes,
+                built_by_run_id=a.built_by_run_id,
+                created_at=a.created_at,
+                used_by=used[a.id],
+            )
             for a in arts
         ]
     return items, total

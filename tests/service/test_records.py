@@ -9,6 +9,8 @@ from sqlalchemy import Engine
 from service import records
 from service.errors import Conflict, NotFound
 from service.queue import Metric, RunQueue, RunResult
+from service.schemas import ArtifactOut, QueueOut, RunBrief, RunDetail, SweepDetail
+from service.store import RUN_CONFIG_COLUMNS
 from service.sweeps import expand
 from service.tables import build_table
 
@@ -103,3 +105,13 @@ def test_sweep_views_queries(engine: Engine, queue: RunQueue) -> None:
     (lease,) = [x for x in stats["leases"] if x["run_id"] == ids[2]]
     assert lease["owner"] == "w" and lease["attempts"] == 1 and stats["leases_held"] >= 1
     assert stats["oldest_queued_run_id"] == ids[3]
+
+
+def test_run_records_name_the_config_columns_the_store_keeps() -> None:
+    # RunConfigRecord spells out the indexed config columns; it must follow the store's list
+    assert tuple(records.RunConfigRecord.__annotations__) == RUN_CONFIG_COLUMNS
+    assert set(records.RunRecord.__annotations__) == set(RunBrief.model_fields)
+    assert set(records.RunDetailRecord.__annotations__) == set(RunDetail.model_fields)
+    assert set(records.SweepSummary.__annotations__) == set(SweepDetail.model_fields)
+    assert set(records.QueueRecord.__annotations__) == set(QueueOut.model_fields)
+    assert set(records.ArtifactRecord.__annotations__) == set(ArtifactOut.model_fields)
