@@ -10,7 +10,7 @@ from typing import Any
 import httpx
 import pytest
 
-from service.app import LoopbackGuard
+from service.middleware import LoopbackGuard
 
 from .conftest import Server
 

@@ -14,20 +14,16 @@ import importlib.util
 import json
 from functools import cache
 from pathlib import Path
-from typing import Annotated
 
-from fastapi import APIRouter, HTTPException, Request
-from fastapi import Path as PathParam
+from fastapi import HTTPException
 from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse
-from sqlalchemy import Engine
 
 from service import records, tables
+from service.deps import EngineDep, IdPath, Router
 
-HERE = Path(__file__).resolve().parent
+HERE = Path(__file__).resolve().parent.parent  # service/: its templates/ and static/
 STATIC = HERE / "static"
 PAGE = HERE / "templates" / "page.html"
-MAX_ID = 2**31 - 1
-IdPath = Annotated[int, PathParam(ge=1, le=MAX_ID)]
 
 # The pages run only our own script and plotly's; nothing inline, nothing from elsewhere, and no
 # framing by another site (a framed page could be clicked into a cancel).
@@ -41,7 +37,7 @@ SECURITY_HEADERS = {
     "Cache-Control": "no-store",
 }
 
-router = APIRouter(prefix="/ui", include_in_schema=False)
+router = Router(include_in_schema=False)
 
 
 @cache
@@ -74,29 +70,24 @@ def render(page: str, title: str, ident: int | None = None) -> HTMLResponse:
     return HTMLResponse(body, headers=SECURITY_HEADERS)
 
 
-def _engine(request: Request) -> Engine:
-    engine: Engine = request.app.state.engine
-    return engine
-
-
-@router.get("", response_class=HTMLResponse)
+@router.get("/ui", response_class=HTMLResponse)
 def sweeps_page() -> HTMLResponse:
     return render("sweeps", "sweeps")
 
 
-@router.get("/sweeps/{sweep_id}", response_class=HTMLResponse)
-def sweep_page(sweep_id: IdPath, request: Request) -> HTMLResponse:
-    records.sweep_exists(_engine(request), sweep_id)
+@router.get("/ui/sweeps/{sweep_id}", response_class=HTMLResponse)
+def sweep_page(sweep_id: IdPath, engine: EngineDep) -> HTMLResponse:
+    records.sweep_exists(engine, sweep_id)
     return render("sweep", f"sweep {sweep_id}", sweep_id)
 
 
-@router.get("/runs/{run_id}", response_class=HTMLResponse)
-def run_page(run_id: IdPath, request: Request) -> HTMLResponse:
-    records.run_exists(_engine(request), run_id)
+@router.get("/ui/runs/{run_id}", response_class=HTMLResponse)
+def run_page(run_id: IdPath, engine: EngineDep) -> HTMLResponse:
+    records.run_exists(engine, run_id)
     return render("run", f"run {run_id}", run_id)
 
 
-@router.get("/queue", response_class=HTMLResponse)
+@router.get("/ui/queue", response_class=HTMLResponse)
 def queue_page() -> HTMLResponse:
     return render("queue", "queue")
 
@@ -104,7 +95,7 @@ def queue_page() -> HTMLResponse:
 STATIC_FILES = {"dashboard.js": "text/javascript", "dashboard.css": "text/css"}
 
 
-@router.get("/static/{name}")
+@router.get("/ui/static/{name}")
 def static_file(name: str) -> FileResponse:
     if name == "plotly.min.js":
         return FileResponse(
@@ -115,5 +106,6 @@ def static_file(name: str) -> FileResponse:
     return FileResponse(STATIC / name, media_type=STATIC_FILES[name], headers={"Cache-Control": "no-cache"})
 
 
+@router.get("/")
 def root() -> RedirectResponse:
     return RedirectResponse("/ui", status_code=307)

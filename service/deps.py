@@ -1,0 +1,103 @@
+"""What the routes depend on, in one place: the engine, queue and settings the app holds, the
+token check, and the parameter types routes share.
+
+Auth is attached once: `create_app` gives the whole app the `require_token` dependency, so
+every write (anything but GET, HEAD, OPTIONS) needs the token, on every route however it was
+added: a route added later starts closed without its author remembering to close it. Every
+router of the service is a `Router`, which marks its write routes with the bearer scheme, so
+/docs shows the lock on exactly the routes that need it. tests/service/test_auth_routes.py
+walks the app's routes to prove both.
+"""
+
+from __future__ import annotations
+
+import hmac
+from collections.abc import Callable
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request, status
+from fastapi.security import HTTPBearer
+from sqlalchemy import Engine
+
+from service.queue import RunQueue
+from service.settings import Settings
+
+WRITES = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+MAX_ID = 2**31 - 1  # ids, offsets and id filters: PostgreSQL's INTEGER columns
+
+
+# -- what the app holds (create_app puts them on app.state) --------------------------------
+
+
+def get_engine(request: Request) -> Engine:
+    engine: Engine = request.app.state.engine
+    return engine
+
+
+def get_queue(request: Request) -> RunQueue:
+    queue: RunQueue = request.app.state.queue
+    return queue
+
+
+def get_settings(request: Request) -> Settings:
+    settings: Settings = request.app.state.settings
+    return settings
+
+
+EngineDep = Annotated[Engine, Depends(get_engine)]
+QueueDep = Annotated[RunQueue, Depends(get_queue)]
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+
+
+# -- the token every write needs --------------------------------------------------------------
+
+READS = frozenset({"GET", "HEAD", "OPTIONS"})
+
+# the bearer scheme as /docs shows it; `Router` puts it on write routes (it checks nothing)
+bearer_scheme = HTTPBearer(auto_error=False, description="HIGOC_API_TOKEN, when the service has one")
+
+
+def require_token(request: Request, settings: SettingsDep) -> None:
+    """401 unless the request is a read or carries ``Authorization: Bearer <HIGOC_API_TOKEN>``
+    (or the service has no token; then LoopbackGuard keeps writes to this machine's own
+    pages). Attached to the whole app by `create_app`."""
+    token = settings.token
+    if request.method in READS or token is None:
+        return
+    scheme, _, given = request.headers.get("authorization", "").partition(" ")
+    given = given.strip() if scheme.lower() == "bearer" else ""
+    if not hmac.compare_digest(given.encode(), token.encode()):
+        raise HTTPException(
+            status.HTTP_401_UNAUTHORIZED,
+            detail="missing or wrong bearer token (Authorization: Bearer <HIGOC_API_TOKEN>)",
+            headers={"WWW-Authenticate": "Bearer"},
+        )
+
+
+RequireToken = Depends(require_token)
+
+
+class Router(APIRouter):
+    """An APIRouter whose write routes (POST, PUT, PATCH, DELETE) show the bearer scheme in
+    /docs, without each route asking for it."""
+
+    def add_api_route(self, path: str, endpoint: Callable[..., Any], **kwargs: Any) -> None:
+        methods = {m.upper() for m in kwargs.get("methods") or ()}
+        if methods & WRITES:
+            kwargs["dependencies"] = [*(kwargs.get("dependencies") or ()), Depends(bearer_scheme)]
+        super().add_api_route(path, endpoint, **kwargs)
+
+
+# -- parameters routes share ------------------------------------------------------------------
+
+IdPath = Annotated[int, Path(ge=1, le=MAX_ID, description="database id")]
+Limit = Annotated[int, Query(ge=1, le=1000)]
+Offset = Annotated[int, Query(ge=0, le=MAX_ID)]
+TextFilter = Annotated[str | None, Query(max_length=200, pattern=r"^[^\x00]*$")]
+IntFilter = Annotated[int | None, Query(ge=0, le=MAX_ID)]
+FloatFilter = Annotated[float | None, Query(allow_inf_nan=False, ge=-1e300, le=1e300)]
+
+ERRORS: dict[int | str, dict[str, Any]] = {
+    404: {"description": "unknown id"},
+    409: {"description": "invalid transition"},
+}

@@ -1,0 +1,156 @@
+"""The service's two ASGI middlewares, which answer before any route is found or any body parsed.
+
+- ``BodyLimit``: a request body over HIGOC_MAX_BODY_BYTES is a 413, whether or not the
+  client sent Content-Length;
+- ``LoopbackGuard``: without HIGOC_API_TOKEN the service answers this machine only (bound
+  beyond loopback, a foreign Host header, a write from another site or another local origin:
+  403). With a token it stands aside: writes need the token (service/deps.py).
+
+Both are added by `service.app.create_app`.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+from collections.abc import Awaitable, Callable, MutableMapping
+from typing import Any
+
+from fastapi.responses import JSONResponse
+
+from service.deps import WRITES
+
+Scope = MutableMapping[str, Any]
+Message = MutableMapping[str, Any]
+ASGIApp = Callable[[Scope, Callable[[], Awaitable[Message]], Callable[[Message], Awaitable[None]]], Awaitable[None]]
+
+
+class BodyLimit:
+    """Refuse request bodies over ``limit`` bytes (413) before the app parses them, whether
+    or not the client sent Content-Length."""
+
+    def __init__(self, app: ASGIApp, limit: int) -> None:
+        self.app = app
+        self.limit = limit
+
+    async def _refuse(self, scope: Scope, receive: Any, send: Any, code: int, msg: str) -> None:
+        resp = JSONResponse(
+            {"detail": [{"loc": ["body"], "msg": msg, "type": "body_too_large" if code == 413 else "bad_request"}]},
+            status_code=code,
+        )
+        await resp(scope, receive, send)
+
+    async def __call__(self, scope: Scope, receive: Any, send: Any) -> None:
+        if scope["type"] != "http" or scope["method"] in ("GET", "HEAD", "OPTIONS"):
+            await self.app(scope, receive, send)
+            return
+        too_large = f"request body larger than {self.limit} bytes (HIGOC_MAX_BODY_BYTES)"
+        for name, value in scope.get("headers", []):
+            if name == b"content-length":
+                try:
+                    declared = int(value)
+                except ValueError:
+                    await self._refuse(scope, receive, send, 400, "Content-Length is not an integer")
+                    return
+                if declared > self.limit:
+                    await self._refuse(scope, receive, send, 413, too_large)
+                    return
+        chunks: list[bytes] = []
+        size = 0
+        more = True
+        while more:
+            message = await receive()
+            if message["type"] == "http.disconnect":
+                return
+            body = message.get("body", b"")
+            size += len(body)
+            if size > self.limit:
+                await self._refuse(scope, receive, send, 413, too_large)
+                return
+            chunks.append(body)
+            more = message.get("more_body", False)
+        data = b"".join(chunks)
+        replayed = False
+
+        async def replay() -> Message:
+            nonlocal replayed
+            if not replayed:
+                replayed = True
+                return {"type": "http.request", "body": data, "more_body": False}
+            return await receive()
+
+        await self.app(scope, replay, send)
+
+
+def _host_is_loopback(host: str) -> bool:
+    """``host`` (a Host header or a URL's host, maybe with a port) names this machine only.
+    Names are never resolved, unlike the CLI's `is_loopback`: a rebinding name resolves to
+    127.0.0.1 by design."""
+    host = host.strip().lower()
+    if host.startswith("["):  # [::1]:8000
+        host = host[1:].split("]", 1)[0]
+    elif host.count(":") == 1:  # 127.0.0.1:8000, localhost:8000
+        host = host.split(":", 1)[0]
+    if host in ("localhost", "localhost."):
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+class LoopbackGuard:
+    """Without HIGOC_API_TOKEN the service is open, so it answers this machine only, whoever
+    started it (``higoc api``, or uvicorn on the factory directly):
+
+    - bound beyond loopback: every request is refused (403);
+    - a Host header that is not a loopback name (DNS rebinding: a page on evil.example whose
+      name resolves to 127.0.0.1 would otherwise read every GET): 403;
+    - a write (POST, PUT, PATCH, DELETE) a browser sends from another site (its Origin, or
+      Sec-Fetch-Site: cross-site; a plain HTML form can POST a cancel): 403;
+    - a write from another origin of this machine (an Origin whose host:port is not the Host
+      header's, or Sec-Fetch-Site: same-site): 403, so that only the dashboard's own pages
+      can press its cancel and retry buttons.
+
+    With a token, writes need it and the service may listen anywhere; this guard stands aside.
+    """
+
+    def __init__(self, app: ASGIApp, token_set: bool) -> None:
+        self.app = app
+        self.token_set = token_set
+
+    async def __call__(self, scope: Scope, receive: Any, send: Any) -> None:
+        if self.token_set or scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        why = self._refusal(scope)
+        if why is None:
+            await self.app(scope, receive, send)
+            return
+        resp = JSONResponse({"detail": why}, status_code=403)
+        await resp(scope, receive, send)
+
+    def _refusal(self, scope: Scope) -> str | None:
+        server = scope.get("server")
+        if server is not None and not _host_is_loopback(str(server[0])):
+            return "this service has no HIGOC_API_TOKEN and answers on loopback only; set a token to listen on " + str(
+                server[0]
+            )
+        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}
+        host = headers.get("host")
+        if host is not None and not _host_is_loopback(host):
+            return f"Host {host!r} is not this machine (without HIGOC_API_TOKEN only loopback names are served)"
+        if scope["method"] in WRITES:
+            origin = headers.get("origin")
+            if origin is not None and origin != "null":
+                origin_host = origin.split("://", 1)[-1].split("/", 1)[0]
+                if not _host_is_loopback(origin_host):
+                    return f"cross-site request from {origin!r} refused (set HIGOC_API_TOKEN for remote clients)"
+                if host is not None and origin_host.lower() != host.strip().lower():
+                    # another port of this machine is another web app (a notebook, a dev
+                    # server): its pages may not press the dashboard's buttons either
+                    return f"cross-origin request from {origin!r} refused: only this service's own pages may write"
+            elif origin == "null" or headers.get("sec-fetch-site") == "cross-site":
+                return "cross-site request refused (set HIGOC_API_TOKEN for remote clients)"
+            if headers.get("sec-fetch-site") in ("cross-site", "same-site"):
+                return "cross-origin request refused: only this service's own pages may write"
+        return None

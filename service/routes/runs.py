@@ -1,0 +1,65 @@
+"""/api/v1/runs: list runs filtered by sweep, status and config fields; show one; cancel one."""
+
+from __future__ import annotations
+
+from service import records
+from service.deps import ERRORS, EngineDep, FloatFilter, IdPath, IntFilter, Limit, Offset, QueueDep, Router, TextFilter
+from service.schemas import CancelOut, RunDetail, RunPage
+from service.status import RunStatus
+
+router = Router(prefix="/runs", tags=["runs"])
+
+
+@router.get("", response_model=RunPage)
+def list_runs(
+    engine: EngineDep,
+    sweep_id: IntFilter = None,
+    status: RunStatus | None = None,
+    task: TextFilter = None,
+    quality: TextFilter = None,
+    algo: TextFilter = None,
+    label: TextFilter = None,
+    horizon: IntFilter = None,
+    goal_period: IntFilter = None,
+    goal_noise_prob: FloatFilter = None,
+    beta: FloatFilter = None,
+    prior_weight: FloatFilter = None,
+    goal_model: TextFilter = None,
+    preset: TextFilter = None,
+    seed: IntFilter = None,
+    limit: Limit = 100,
+    offset: Offset = 0,
+) -> RunPage:
+    """Runs, oldest first, filtered by sweep, status and any top-level config field."""
+    filters = {
+        "sweep_id": sweep_id,
+        "status": status,
+        "task": task,
+        "quality": quality,
+        "algo": algo,
+        "label": label,
+        "horizon": horizon,
+        "goal_period": goal_period,
+        "goal_noise_prob": goal_noise_prob,
+        "beta": beta,
+        "prior_weight": prior_weight,
+        "goal_model": goal_model,
+        "preset": preset,
+        "seed": seed,
+    }
+    items, total = records.list_runs(engine, filters, limit, offset)
+    return RunPage.model_validate({"items": items, "total": total, "limit": limit, "offset": offset})
+
+
+@router.get("/{run_id}", response_model=RunDetail, responses=ERRORS)
+def get_run(run_id: IdPath, engine: EngineDep) -> RunDetail:
+    """Config, status, attempts, error, result and learning curves (name -> [[step, value]])."""
+    return RunDetail.model_validate(records.run_detail(engine, run_id))
+
+
+@router.post("/{run_id}/cancel", response_model=CancelOut, responses=ERRORS)
+def cancel_run(run_id: IdPath, queue: QueueDep) -> CancelOut:
+    """A queued run is cancelled at once; a running one is flagged for its dispatcher to stop.
+    409 once finished."""
+    new = queue.request_cancel(run_id)
+    return CancelOut(id=run_id, status=new, cancel_requested=True)

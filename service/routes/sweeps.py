@@ -1,0 +1,80 @@
+"""/api/v1/sweeps: submit a sweep (its grid expanded into queued runs), list, show, cancel
+and retry one. The views of a sweep's results are in sweep_views.py."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Header, Response
+
+from service import records
+from service.deps import ERRORS, EngineDep, IdPath, Limit, Offset, QueueDep, Router, SettingsDep
+from service.errors import RequestInvalid
+from service.schemas import RetryOut, SweepCancelOut, SweepCreated, SweepDetail, SweepPage, SweepRequest
+from service.sweeps import expand
+
+router = Router(prefix="/sweeps", tags=["sweeps"])
+
+
+@router.post(
+    "",
+    status_code=201,
+    response_model=SweepCreated,
+    responses={
+        401: {"description": "token required"},
+        409: {"description": "Idempotency-Key reused"},
+        413: {"description": "body too large"},
+    },
+)
+def create_sweep(
+    body: SweepRequest,
+    engine: EngineDep,
+    settings: SettingsDep,
+    response: Response,
+    idempotency_key: Annotated[
+        str | None, Header(alias="Idempotency-Key", min_length=1, max_length=200, pattern=r"^[\x21-\x7e]+$")
+    ] = None,
+) -> SweepCreated:
+    """Expand the grid into runs and queue them. A repeat with the same Idempotency-Key
+    returns the first request's sweep (200)."""
+    request = body.model_dump(mode="json")
+    if idempotency_key is not None:
+        found = records.find_idempotent(engine, idempotency_key, records.request_hash(request))
+        if found is not None:
+            response.status_code = 200
+            return SweepCreated(id=found[0], run_ids=found[1], runs=len(found[1]))
+    cells = expand(body.base, body.grid, settings.max_runs)
+    if not cells:
+        raise RequestInvalid([{"loc": ["body", "grid"], "msg": "the grid makes no runs", "type": "empty_grid"}])
+    sweep_id, run_ids, created = records.create_sweep(engine, body.name, request, cells, idempotency_key)
+    if not created:
+        response.status_code = 200
+    return SweepCreated(id=sweep_id, run_ids=run_ids, runs=len(run_ids))
+
+
+@router.get("", response_model=SweepPage)
+def list_sweeps(engine: EngineDep, limit: Limit = 100, offset: Offset = 0) -> SweepPage:
+    items, total = records.list_sweeps(engine, limit, offset)
+    return SweepPage.model_validate({"items": items, "total": total, "limit": limit, "offset": offset})
+
+
+@router.get("/{sweep_id}", response_model=SweepDetail, responses=ERRORS)
+def get_sweep(sweep_id: IdPath, engine: EngineDep) -> SweepDetail:
+    """The sweep, with its run counts by status."""
+    return SweepDetail.model_validate(records.sweep_summary(engine, sweep_id))
+
+
+@router.post("/{sweep_id}/retry", response_model=RetryOut, responses=ERRORS)
+def retry_sweep(sweep_id: IdPath, engine: EngineDep, queue: QueueDep) -> RetryOut:
+    """Requeue the sweep's failed and cancelled runs (never succeeded ones)."""
+    records.sweep_exists(engine, sweep_id)
+    return RetryOut(sweep_id=sweep_id, requeued=queue.requeue_sweep(sweep_id))
+
+
+@router.post("/{sweep_id}/cancel", response_model=SweepCancelOut, responses=ERRORS)
+def cancel_sweep(sweep_id: IdPath, engine: EngineDep, queue: QueueDep) -> SweepCancelOut:
+    """Cancel the sweep's unfinished runs: queued ones at once, running ones flagged for their
+    dispatcher. Finished runs are left as they are (and nothing is deleted)."""
+    records.sweep_exists(engine, sweep_id)
+    cancelled, flagged = queue.cancel_sweep(sweep_id)
+    return SweepCancelOut(sweep_id=sweep_id, cancelled=cancelled, flagged=flagged)
