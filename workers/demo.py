@@ -19,6 +19,8 @@ from typing import Any, TextIO
 
 import httpx
 
+from service.status import FINISHED_STATUSES, RUN_STATUSES
+
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT_SWEEP = "examples/demo-sweep.json"
 
@@ -29,8 +31,6 @@ SMOKE_NOTE = (
     "For numbers that mean something (the standard preset: 10,000 steps, 100 evaluation\n"
     "episodes, 3 or more seeds) and what they say about the paper's claims, see docs/results.md."
 )
-TERMINAL = ("succeeded", "failed", "cancelled")
-STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
 
 
 def find_sweep(path: Path | None) -> Path:
@@ -77,7 +77,7 @@ def _headers() -> dict[str, str]:
 
 
 def _counts_line(elapsed: float, counts: dict[str, int]) -> str:
-    parts = "  ".join(f"{s} {counts.get(s, 0):>3}" for s in STATUSES)
+    parts = "  ".join(f"{s} {counts.get(s, 0):>3}" for s in RUN_STATUSES)
     return f"[{elapsed:6.0f} s] {parts}"
 
 
@@ -189,7 +189,7 @@ def _drive(
             if counts != last:
                 print(_counts_line(time.monotonic() - t0, counts), file=out, flush=True)
                 last = counts
-            if sum(counts[s] for s in TERMINAL) >= n_runs:
+            if sum(counts[s] for s in FINISHED_STATUSES) >= n_runs:
                 break
             if time.monotonic() - started > timeout_s:
                 print(f"gave up after {timeout_s:.0f} s (--timeout)", file=out)

@@ -39,6 +39,7 @@ import ray
 from higoc.config import ExperimentConfig
 from higoc.errors import Diverged
 from service.queue import ClaimedRun, Metric, RunQueue, RunResult, retry_delay
+from service.status import RunStatus
 from workers.stages import (
     StageBuild,
     StageCache,
@@ -409,7 +410,7 @@ class Dispatcher:
             self.counts["stale"] += 1
             log.warning("run %d: failure dropped, the lease was stale", claim.id)
             return
-        if status == "failed":
+        if status == RunStatus.FAILED:
             self.counts["failed"] += 1
         log.warning(
             "run %d attempt %d/%d failed -> %s%s",
@@ -417,7 +418,7 @@ class Dispatcher:
             claim.attempts,
             claim.max_attempts,
             status,
-            f" (retry in {delay:.0f} s)" if status != "failed" else "",
+            f" (retry in {delay:.0f} s)" if status != RunStatus.FAILED else "",
         )
 
 
