@@ -9,7 +9,8 @@ per cell.
 
 A cell is (task, quality, label); runs that share a policy (different horizons of one HiGoC
 policy) count once per policy. Prints one Markdown table per metric: a row per cell, a
-column per logged step (every ``--every``), mean over the cell's policies.
+column per logged step (every ``--every``), mean over the cell's policies; then, per cell,
+how the learning curve's last two points differ from its first two.
 """
 
 from __future__ import annotations
@@ -83,6 +84,30 @@ def tables(traces: dict[tuple, list[dict]], metrics: list[str], every: int) -> s
     return "\n".join(lines)
 
 
+def curve_change(traces: dict[tuple, list[dict]], metric: str = "curve/normalized_score") -> str:
+    """Per cell, the learning curve's last two points against its first two, per policy: does
+    the score rise or fall with training? Mean and standard error over the cell's policies."""
+    lines = [
+        f"\n{metric}: mean of the last two points - mean of the first two, per policy\n",
+        "| cell | n | early | late | late - early | per policy | SE |",
+        "|---|---:|---:|---:|---:|---|---:|",
+    ]
+    for cell, runs in traces.items():
+        curves = [r[metric] for r in runs if len(r.get(metric, {})) >= 4]
+        if not curves:
+            continue
+        early = np.array([np.mean([c[s] for s in sorted(c)[:2]]) for c in curves])
+        late = np.array([np.mean([c[s] for s in sorted(c)[-2:]]) for c in curves])
+        d = late - early
+        se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("nan")
+        per = ", ".join(f"{x:+.0f}" for x in d)
+        lines.append(
+            f"| {' '.join(map(str, cell))} | {len(d)} | {early.mean():.1f} | {late.mean():.1f} | "
+            f"{d.mean():+.1f} | {per} | {se:.1f} |"
+        )
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sweep", type=int, required=True)
@@ -93,7 +118,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--every", type=int, default=2000)
     args = p.parse_args(argv)
     where: dict[str, Any] = dict(w.split("=", 1) for w in args.where)
-    print(tables(policy_traces(args.url, args.sweep, args.artifacts, where), args.metrics, args.every))
+    traces = policy_traces(args.url, args.sweep, args.artifacts, where)
+    print(tables(traces, args.metrics, args.every))
+    print(curve_change(traces))
 
 
 if __name__ == "__main__":
