@@ -543,27 +543,21 @@ class ExperimentConfig(_Frozen):
         if self.policy.target_entropy is None:
             # SAC's -act_dim, as before the field existed: those policies' keys stay valid
             del fields["policy"]["target_entropy"]
-        if self.policy_reads_goal_model and not fields.get("goal_model"):
+        if self.policy_reads_goal_model:
             # the learning curve is evaluated through the goal model's planner
             fields["curve_goal_model"] = self.goal_model_key()
-        if self.algo == "higoc":
+        fields.update({name: getattr(self, name) for name in self.algorithm.policy_fields})
+        if self.algorithm.perturbs_goals:
             # the goal model perturbs training goals (eta > 0); with eta = 0 it is unused
             noisy = (self.goal_noise_prob or 0) > 0
             fields.update(
-                goal_period=self.goal_period,
-                goal_noise_prob=self.goal_noise_prob,
-                beta=self.beta,
                 goal_model=self.goal_model_key() if noisy else None,
-                future_goal_prob=self.future_goal_prob,
-                crash_penalty=self.crash_penalty,
                 perturb_scale=self.perturb_scale if noisy else None,
             )
             if noisy:
                 # policies trained since loading the goal model leaves torch's generator alone
                 # (higoc.algos.nets.module_from_state) start from other weights: not the old artifacts
                 fields["init"] = "goal-model-load-forks-rng"
-        elif self.algo == "iris":
-            fields.update(goal_period=self.goal_period)
         return stable_hash(fields)
 
     def evaluation_key(self) -> str:

@@ -35,7 +35,9 @@ class Algorithm:
     others are refused in its configs and left out of its hashes. ``goal_model``: it has a
     goal-model stage (a CVAE or VAE on the dataset) and its agent proposes sub-goals with it.
     ``perturbs_goals``: its policy stage reads the goal model to perturb training goals when
-    goal_noise_prob > 0 (paper 4.B.2). ``trains``: "module:function" of
+    goal_noise_prob > 0 (paper 4.B.2), so the goal model's key and perturb_scale enter its
+    policy key then. ``policy_fields``: the knobs its policy stage reads, hashed into the
+    policy key (the planner's knobs enter only the evaluation key). ``trains``: "module:function" of
     ``train(inputs: higoc.pipeline.stages.PolicyInputs) -> dict`` (the policy checkpoint's
     entries). ``evaluates``: "module:function" of ``agent(cfg, policy: LoadedPolicy,
     goal_model | None) -> Agent`` (the evaluation protocol's agent, also a learning curve's).
@@ -46,6 +48,7 @@ class Algorithm:
     fields: frozenset[str]
     goal_model: bool
     perturbs_goals: bool
+    policy_fields: tuple[str, ...]
     trains: str
     evaluates: str
 
@@ -74,6 +77,7 @@ ALGORITHMS: dict[str, Algorithm] = {
             fields=frozenset(HIERARCHICAL_FIELDS),
             goal_model=True,
             perturbs_goals=True,
+            policy_fields=("goal_period", "goal_noise_prob", "beta", "future_goal_prob", "crash_penalty"),
             trains=f"{_LEARNERS}:train_higoc",
             evaluates=f"{_LEARNERS}:higoc_agent",
         ),
@@ -83,6 +87,7 @@ ALGORITHMS: dict[str, Algorithm] = {
             fields=frozenset(),
             goal_model=False,
             perturbs_goals=False,
+            policy_fields=(),
             trains=f"{_LEARNERS}:train_cql",
             evaluates=f"{_LEARNERS}:cql_agent",
         ),
@@ -94,6 +99,7 @@ ALGORITHMS: dict[str, Algorithm] = {
             fields=frozenset({"horizon", "goal_period", "goal_model"}),
             goal_model=True,
             perturbs_goals=False,
+            policy_fields=("goal_period",),  # its GCBC's goals lie up to MAX_GOAL_SEGMENTS periods ahead
             trains=f"{_LEARNERS}:train_iris",
             evaluates=f"{_LEARNERS}:iris_agent",
         ),
@@ -103,6 +109,7 @@ ALGORITHMS: dict[str, Algorithm] = {
             fields=frozenset(),
             goal_model=False,
             perturbs_goals=False,
+            policy_fields=(),
             trains=f"{_LEARNERS}:train_bc",
             evaluates=f"{_LEARNERS}:bc_agent",
         ),

@@ -36,3 +36,18 @@ def test_stage_inputs_are_the_dependencies_the_stage_keys_hash() -> None:
     for algo in ("cql", "bc"):
         assert inputs(algo=algo) == {"dataset": (), "policy": ("dataset",), "evaluation": ("dataset", "policy")}
     assert inputs(algo="higoc")["evaluation"] == ("dataset", "goal_model", "policy")
+
+
+def test_an_algorithm_s_policy_key_hashes_exactly_its_policy_fields() -> None:
+    """Each knob an entry lists moves its policy key; a knob it does not list never does."""
+    for algo in ALGORITHMS.values():
+        assert set(algo.policy_fields) <= algo.fields
+        if not algo.fields:
+            continue
+        base = ExperimentConfig(task="roundabout", preset="smoke", algo=algo.name)
+        for name, value in [("goal_period", 7), ("beta", 0.5), ("future_goal_prob", 0.5), ("crash_penalty", 1.0)]:
+            if name not in algo.fields:
+                continue
+            other = base.model_copy(update={name: value})
+            moved = other.policy_key() != base.policy_key()
+            assert moved == (name in algo.policy_fields), (algo.name, name)
