@@ -97,6 +97,19 @@ def build(db_url: str, n_runs: int, points: int, rng: np.random.Generator) -> tu
         engine.dispose()
 
 
+# Debian's chromium under Playwright, headless, offline: no sandbox (containers), no GPU, and
+# none of the background traffic a first run starts (also the dashboard tests' and figures')
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+
+
 def _median_s(fn: Callable[[], Any], repeats: int) -> float:
     times = []
     for _ in range(repeats):
@@ -112,18 +125,9 @@ def _browser_load_s(url: str, repeats: int) -> float | None:
         return None
     from playwright.sync_api import sync_playwright
 
-    args = [
-        "--no-sandbox",
-        "--disable-gpu",
-        "--disable-quic",
-        "--no-first-run",
-        "--disable-background-networking",
-        "--disable-component-update",
-        "--disable-sync",
-    ]
     times = []
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=exe, args=args)
+        browser = p.chromium.launch(executable_path=exe, args=CHROMIUM_ARGS)
         page = browser.new_page(viewport={"width": 1280, "height": 900})
         page.goto(url)  # a first load warms plotly.min.js into the cache, as a second visit
         page.wait_for_selector("#chart-loss[data-drawn]", timeout=60_000)

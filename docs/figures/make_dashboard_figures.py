@@ -25,6 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 import numpy as np  # noqa: E402
 
+from bench.dashboard_bench import CHROMIUM_ARGS  # noqa: E402
 from service.queue import Metric, RunQueue, RunResult  # noqa: E402
 from service.store import make_engine  # noqa: E402
 from tests.service.conftest import running_api  # noqa: E402
@@ -125,15 +126,7 @@ def _draw(args: argparse.Namespace, srv: Any, app: Any, runner: Any, sync_playwr
     with sync_playwright() as pw:
         browser = pw.chromium.launch(
             executable_path=exe,
-            args=[
-                "--no-sandbox",
-                "--disable-gpu",
-                "--disable-quic",
-                "--no-first-run",
-                "--disable-background-networking",
-                "--disable-component-update",
-                "--disable-sync",
-            ],
+            args=CHROMIUM_ARGS,
         )
         page = browser.new_page(viewport={"width": 1280, "height": 1120})
         page.goto(f"{srv.url}/ui/sweeps/{sweep_id}")

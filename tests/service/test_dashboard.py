@@ -17,20 +17,12 @@ from typing import Any
 import httpx
 import pytest
 
+from bench.dashboard_bench import CHROMIUM_ARGS
 from service.queue import RunQueue
 from service.store import make_engine
 
 from .conftest import TOKEN, Server, finish_sweep
 
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
 PLOTLY_BLUE = (31, 119, 180)  # the first trace's colour
 
 
