@@ -24,6 +24,8 @@ from typing import Any
 import httpx
 import numpy as np
 
+from bench.study_report import _field, fetch_runs
+
 DEFAULT_METRICS = (
     "curve/normalized_score",
     "actor/alpha",
@@ -35,27 +37,20 @@ DEFAULT_METRICS = (
 
 
 def policy_traces(url: str, sweep: int, artifacts: Path, where: dict[str, str]) -> dict[tuple, list[dict]]:
-    """Per cell, each distinct policy's metrics as {metric: {step: value}}."""
+    """Per cell, each distinct policy's metrics as {metric: {step: value}}, over the sweep's
+    succeeded runs that match ``where`` (fields as `bench.study_report`'s claim filters)."""
     cells: dict[tuple, dict[str, dict]] = defaultdict(dict)
-    with httpx.Client(base_url=url, timeout=60) as client:
-        offset = 0
-        while True:
-            page = client.get("/api/v1/runs", params={"sweep_id": sweep, "limit": 500, "offset": offset, **where})
-            page.raise_for_status()
-            body = page.json()
-            for item in body["items"]:
-                if item["status"] != "succeeded":
-                    continue
-                run = client.get(f"/api/v1/runs/{item['id']}").json()
-                key = next((a["key"] for a in run["artifacts"] if a["kind"] == "policy"), None)
-                if key is None:
-                    continue
-                cell = (run["task"], run["quality"], run["label"])
-                if key not in cells[cell]:
-                    cells[cell][key] = _read(artifacts / "policy", key)
-            offset += len(body["items"])
-            if offset >= body["total"] or not body["items"]:
-                break
+    with httpx.Client(base_url=url.rstrip("/") + "/api/v1", timeout=60) as client:
+        runs = fetch_runs(client, [sweep])
+    for run in runs:
+        if not all(str(_field(run, k)) == v for k, v in where.items()):
+            continue
+        key = next((a["key"] for a in run["artifacts"] if a["kind"] == "policy"), None)
+        if key is None:
+            continue
+        cell = (run["task"], run["quality"], run["label"])
+        if key not in cells[cell]:
+            cells[cell][key] = _read(artifacts / "policy", key)
     return {cell: list(by_key.values()) for cell, by_key in sorted(cells.items())}
 
 
@@ -113,7 +108,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--sweep", type=int, required=True)
     p.add_argument("--artifacts", type=Path, required=True)
     p.add_argument("--url", default="http://127.0.0.1:8000")
-    p.add_argument("--where", action="append", default=[], help="field=value, as GET /runs filters")
+    p.add_argument("--where", action="append", default=[], help="field=value: a run field or a dotted config path")
     p.add_argument("--metrics", nargs="+", default=list(DEFAULT_METRICS))
     p.add_argument("--every", type=int, default=2000)
     args = p.parse_args(argv)
