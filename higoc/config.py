@@ -63,7 +63,7 @@ Preset = Literal["smoke", "standard", "paper", "cql-published"]
 # The algorithms and what each reads: higoc.registry. Algo above lists the same names.
 ALGOS: tuple[str, ...] = tuple(ALGORITHMS)
 # the algorithms with a goal model (a CVAE/VAE stage) and a sub-goal planner at evaluation
-GOAL_MODEL_ALGOS: frozenset[str] = frozenset(a.name for a in ALGORITHMS.values() if a.goal_model)
+GOAL_MODEL_ALGOS: frozenset[str] = frozenset(a.name for a in ALGORITHMS.values() if a.has_goal_model)
 
 # Which of the top-level knobs mean something for each algorithm. A sweep that puts one of
 # the others on a grid axis is refused; a base config that sets one has it dropped for the
@@ -847,7 +847,7 @@ class ExperimentConfig(_Frozen):
     @property
     def uses_goal_model(self) -> bool:
         """A goal-model stage, and a sub-goal planner at evaluation (higoc, iris)."""
-        return self.algorithm.goal_model
+        return self.algorithm.has_goal_model
 
     @property
     def policy_reads_goal_model(self) -> bool:
@@ -855,14 +855,14 @@ class ExperimentConfig(_Frozen):
         or to evaluate its learning curve with the planner (0 < policy.eval_every <= policy.steps;
         a curve point past the last step is never reached). The one place that says it."""
         assert self.policy is not None
-        if not self.algorithm.goal_model:
+        if not self.algorithm.has_goal_model:
             return False
         curve = 0 < self.policy.eval_every <= self.policy.steps
         return (self.algorithm.perturbs_goals and (self.goal_noise_prob or 0) > 0) or curve
 
     def stage_inputs(self) -> dict[str, tuple[str, ...]]:
         """The upstream artifacts each of this config's stages reads, exactly the ones its
-        stage key hashes: the dispatcher's plan (workers/stages.py) and `higoc run` follow it."""
+        stage key hashes: the dispatcher's plan (workers/stage_cache.py) and `higoc run` follow it."""
         gm: tuple[str, ...] = ("goal_model",) if self.uses_goal_model else ()
         inputs: dict[str, tuple[str, ...]] = {"dataset": ()}
         if gm:
@@ -1005,7 +1005,7 @@ class ExperimentConfig(_Frozen):
         HiGoC learns goal-conditioned CQL), or bf16 (its single learner's AMX critic kernel is
         faster than a stack without it)."""
         assert self.policy is not None
-        if self.algorithm.trains_stacked is None or self.policy.compute_dtype != "float32":
+        if not self.algorithm.trains_stacked or self.policy.compute_dtype != "float32":
             return None
         if self.policy.iris_value != "cql" or self.policy.low_level != "cql":
             return None
@@ -1016,7 +1016,7 @@ class ExperimentConfig(_Frozen):
                 "algo": self.algo,
                 "dataset": self.dataset_key(),
                 "policy": self.policy.model_dump(mode="json"),
-                "goal_period": self.goal_period if self.algorithm.goal_model else None,
+                "goal_period": self.goal_period if self.algorithm.has_goal_model else None,
             }
         )
 

@@ -1,17 +1,17 @@
 """The algorithms, one entry each: what it reads from a config, whether it has a goal model,
-how it trains and which agent evaluates it (in the spirit of ogbench's ``agents`` dict and
-d3rlpy's ``register_learnable``). Nothing else branches on an algorithm's name.
+whether its seeds can train stacked (in the spirit of ogbench's ``agents`` dict and d3rlpy's
+``register_learnable``). Nothing else branches on an algorithm's name.
 
-Torch-free, like higoc.config (which reads it to resolve and hash configs): an entry names its
-training and agent functions by import path ("module:function"), resolved when a stage runs.
+Torch-free, like higoc.config (which reads it to resolve and hash configs), so it holds facts
+only. The code registers itself against these names: each algorithm's training and agent
+functions in higoc.pipeline.learners.LEARNERS, its stacked learner in
+higoc.pipeline.batched.STACKED_LEARNERS (tests/test_registry.py checks both tables name exactly
+these algorithms).
 """
 
 from __future__ import annotations
 
-import importlib
-from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 # The top-level config knobs of the hierarchical algorithms (higoc.config.ExperimentConfig).
 HIERARCHICAL_FIELDS: tuple[str, ...] = (
@@ -42,32 +42,26 @@ class Algorithm:
     """One algorithm of the study.
 
     ``fields``: the hierarchical knobs (HIERARCHICAL_FIELDS) that mean something for it; the
-    others are refused in its configs and left out of its hashes. ``goal_model``: it has a
+    others are refused in its configs and left out of its hashes. ``has_goal_model``: it has a
     goal-model stage (a CVAE or VAE on the dataset) and its agent proposes sub-goals with it.
     ``perturbs_goals``: its policy stage reads the goal model to perturb training goals when
     goal_noise_prob > 0 (paper 4.B.2), so the goal model's key and perturb_scale enter its
     policy key then. ``policy_fields``: the knobs its policy stage reads, hashed into the
     policy key (the planner's knobs enter only the evaluation key). ``policy_settings``: the
     algorithm-specific PolicySettings knobs (ALGORITHM_SETTINGS) it reads; where they include
-    ``low_level``, the chosen learner's LOW_LEVEL_SETTINGS too (``settings_read``). ``trains``: "module:function" of
-    ``train(inputs: higoc.pipeline.stages.PolicyInputs) -> dict`` (the policy checkpoint's
-    entries). ``evaluates``: "module:function" of ``agent(cfg, policy: LoadedPolicy,
-    goal_model | None) -> Agent`` (the evaluation protocol's agent, also a learning curve's).
-    ``trains_stacked``: "module:function" of ``train(inputs: list[PolicyInputs]) -> list[dict |
-    BaseException]``, the members of one study cell trained as one stacked program
-    (higoc.pipeline.batched), or None where the algorithm trains one seed at a time.
+    ``low_level``, the chosen learner's LOW_LEVEL_SETTINGS too (``settings_read``).
+    ``trains_stacked``: the members of one study cell (its seeds) can train as one stacked
+    program (higoc.pipeline.batched.STACKED_LEARNERS); False where it trains one seed at a time.
     """
 
     name: str
     summary: str
     fields: frozenset[str]
-    goal_model: bool
+    has_goal_model: bool
     perturbs_goals: bool
     policy_fields: tuple[str, ...]
-    trains: str
-    evaluates: str
     policy_settings: tuple[str, ...] = ()
-    trains_stacked: str | None = None
+    trains_stacked: bool = False
 
     def settings_read(self, low_level: str) -> tuple[str, ...]:
         """The ALGORITHM_SETTINGS its policy stage reads with PolicySettings.low_level = low_level:
@@ -76,27 +70,6 @@ class Algorithm:
             return self.policy_settings
         return (*self.policy_settings, *LOW_LEVEL_SETTINGS[low_level])
 
-    def train_fn(self) -> Callable[..., dict[str, Any]]:
-        fn: Callable[..., dict[str, Any]] = _resolve(self.trains)
-        return fn
-
-    def trains_stacked_fn(self) -> Callable[..., list[Any]]:
-        assert self.trains_stacked is not None, f"algo {self.name!r} has no stacked learner"
-        fn: Callable[..., list[Any]] = _resolve(self.trains_stacked)
-        return fn
-
-    def agent_fn(self) -> Callable[..., Any]:
-        fn: Callable[..., Any] = _resolve(self.evaluates)
-        return fn
-
-
-def _resolve(path: str) -> Any:
-    module, _, attr = path.partition(":")
-    return getattr(importlib.import_module(module), attr)
-
-
-_LEARNERS = "higoc.pipeline.learners"
-_BATCHED = "higoc.pipeline.batched"
 
 ALGORITHMS: dict[str, Algorithm] = {
     a.name: a
@@ -105,24 +78,20 @@ ALGORITHMS: dict[str, Algorithm] = {
             "higoc",
             "HiGoC: CVAE goal model, goal-conditioned CQL (or IQL) on r_env + beta r_TDM, CEM sub-goal planner",
             fields=frozenset(HIERARCHICAL_FIELDS),
-            goal_model=True,
+            has_goal_model=True,
             perturbs_goals=True,
             policy_fields=("goal_period", "goal_noise_prob", "beta", "future_goal_prob", "crash_penalty"),
-            trains=f"{_LEARNERS}:train_higoc",
-            trains_stacked=f"{_BATCHED}:train_higoc_stacked",
-            evaluates=f"{_LEARNERS}:higoc_agent",
+            trains_stacked=True,
             policy_settings=("low_level",),  # cql | iql; "iql" also reads LOW_LEVEL_SETTINGS["iql"]
         ),
         Algorithm(
             "cql",
             "flat CQL on the env reward: no goals, no planner",
             fields=frozenset(),
-            goal_model=False,
+            has_goal_model=False,
             perturbs_goals=False,
             policy_fields=(),
-            trains=f"{_LEARNERS}:train_cql",
-            trains_stacked=f"{_BATCHED}:train_cql_stacked",
-            evaluates=f"{_LEARNERS}:cql_agent",
+            trains_stacked=True,
         ),
         Algorithm(
             # goal proposer (goal_model, goal_period) and look-ahead; no TDM reward, no goal
@@ -130,35 +99,29 @@ ALGORITHMS: dict[str, Algorithm] = {
             "iris",
             "IRIS: CVAE goal proposer, task value on r_env (flat CQL, or BCQ as the IRIS paper), goal-conditioned BC",
             fields=frozenset({"horizon", "goal_period", "goal_model"}),
-            goal_model=True,
+            has_goal_model=True,
             perturbs_goals=False,
             policy_fields=("goal_period",),  # its GCBC's goals lie up to MAX_GOAL_SEGMENTS periods ahead
-            trains=f"{_LEARNERS}:train_iris",
-            trains_stacked=f"{_BATCHED}:train_iris_stacked",
-            evaluates=f"{_LEARNERS}:iris_agent",
+            trains_stacked=True,
             policy_settings=("iris_value",),  # cql | bcq; BCQ's own knobs: higoc.config.BCQ_SETTINGS
         ),
         Algorithm(
             "bc",
             "behaviour cloning of the dataset's actions",
             fields=frozenset(),
-            goal_model=False,
+            has_goal_model=False,
             perturbs_goals=False,
             policy_fields=(),
-            trains=f"{_LEARNERS}:train_bc",
-            trains_stacked=f"{_BATCHED}:train_bc_stacked",
-            evaluates=f"{_LEARNERS}:bc_agent",
+            trains_stacked=True,
         ),
         Algorithm(
             "iql",
             "flat IQL on the env reward: expectile value, advantage-weighted actor (Kostrikov et al. 2021)",
             fields=frozenset(),
-            goal_model=False,
+            has_goal_model=False,
             perturbs_goals=False,
             policy_fields=(),
-            trains=f"{_LEARNERS}:train_iql",
-            trains_stacked=f"{_BATCHED}:train_iql_stacked",
-            evaluates=f"{_LEARNERS}:iql_agent",
+            trains_stacked=True,
             policy_settings=("iql_expectile", "iql_temperature"),
         ),
     )

@@ -13,13 +13,23 @@ from higoc.config import ExperimentConfig
 from higoc.registry import ALGORITHMS, HIERARCHICAL_FIELDS
 
 
-def test_every_entry_resolves_to_its_train_and_agent_functions() -> None:
-    for algo in ALGORITHMS.values():
-        train, agent = algo.train_fn(), algo.agent_fn()
-        assert list(inspect.signature(train).parameters) == ["inputs"], algo.name
-        assert list(inspect.signature(agent).parameters) == ["cfg", "policy", "goal_model"], algo.name
+def test_every_entry_has_its_learner_and_no_learner_lacks_an_entry() -> None:
+    """The learners register against the registry's names: the stages' table holds exactly its
+    algorithms, the stacked table exactly those whose entry says trains_stacked."""
+    from higoc.pipeline.batched import STACKED_LEARNERS
+    from higoc.pipeline.learners import LEARNERS
+
+    assert set(LEARNERS) == set(ALGORITHMS)
+    assert set(STACKED_LEARNERS) == {name for name, a in ALGORITHMS.items() if a.trains_stacked}
+    for name, algo in ALGORITHMS.items():
+        learner = LEARNERS[name]
+        assert list(inspect.signature(learner.train).parameters) == ["inputs"], name
+        assert list(inspect.signature(learner.agent).parameters) == ["cfg", "policy", "goal_model"], name
+        assert learner.train.__name__ == f"train_{name}" and learner.agent.__name__ == f"{name}_agent", name
+        if algo.trains_stacked:
+            assert STACKED_LEARNERS[name].__name__ == f"train_{name}_stacked", name
         assert algo.fields <= set(HIERARCHICAL_FIELDS)
-        assert not algo.perturbs_goals or algo.goal_model
+        assert not algo.perturbs_goals or algo.has_goal_model
 
 
 def test_the_config_schema_follows_the_registry() -> None:

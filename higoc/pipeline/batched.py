@@ -9,7 +9,8 @@ learning curve and metrics, as `build_policy` gives them; the artifact's checkpo
 same entries, with ``critic_path`` naming the stacked critic. Configs with one
 `ExperimentConfig.policy_batch_key` (an algorithm with a stacked learner, the registry's
 ``trains_stacked``, in fp32) train stacked; a config without one trains alone through
-`build_policy`, so a caller never has to ask.
+`build_policy`, so a caller never has to ask. ``STACKED_LEARNERS`` (at the end) registers the
+stacked learner of each algorithm whose registry entry says ``trains_stacked``.
 """
 
 from __future__ import annotations
@@ -40,10 +41,9 @@ from higoc.algos.stacked import (
 )
 from higoc.config import ExperimentConfig
 from higoc.pipeline import learners
+from higoc.pipeline.inputs import LoadedPolicy, PolicyInputs
 from higoc.pipeline.stages import (
     CHECKPOINT_FORMAT,
-    LoadedPolicy,
-    PolicyInputs,
     _load_dataset,
     _no_metric,
     _save_torch_atomic,
@@ -104,7 +104,7 @@ def build_policies(
                 raise ValueError(f"goal_model_paths: algo {cfg.algo!r} with this config needs the goal model")
             gm = load_goal_model(gm_path)
         inputs.append(PolicyInputs(cfg, ds, normalizer, np.random.default_rng(cfg.seed), sink, progress, gm))
-    train = cfg0.algorithm.trains_stacked_fn()
+    train = STACKED_LEARNERS[cfg0.algo]
     results: list[dict[str, Any] | BaseException] = train(inputs)
     outcomes: list[Outcome] = []
     for cfg, out, res in zip(cfgs, out_paths, results, strict=True):
@@ -134,7 +134,7 @@ def _alone(
     return None
 
 
-# -- the stacked learners (registry entries' trains_stacked) ---------------------------------
+# -- the stacked learners (STACKED_LEARNERS, for the registry's trains_stacked) ----------------------------
 
 
 def _cql_members(inputs: Sequence[PolicyInputs], goal_conditioned: bool) -> list[CQLNets]:
@@ -500,3 +500,17 @@ def train_iql_stacked(inputs: Sequence[PolicyInputs]) -> list[dict[str, Any] | B
 
     _fit_stacked(stacked, trainer, inputs, batch_of, curves, "stacked IQL")
     return _outcomes(inputs, trainer.diverged, lambda k: {"iql": iql_checkpoint(stacked.member(k, members[k]))})
+
+
+# -- the table build_policies reads ----------------------------------------------------------
+
+StackedTrainFn = Callable[[Sequence[PolicyInputs]], list[dict[str, Any] | BaseException]]
+
+# one per algorithm whose higoc.registry entry says trains_stacked (tests/test_registry.py)
+STACKED_LEARNERS: dict[str, StackedTrainFn] = {
+    "higoc": train_higoc_stacked,
+    "cql": train_cql_stacked,
+    "iris": train_iris_stacked,
+    "bc": train_bc_stacked,
+    "iql": train_iql_stacked,
+}

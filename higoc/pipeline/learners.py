@@ -4,12 +4,19 @@
 CQL learners the critic path that computed them). ``<algo>_agent(cfg, policy, goal_model)``:
 the agent the evaluation protocol runs, and the one a learning curve evaluates. Every network
 built here gets the machine's fast kernels (higoc.kernels.install) before it trains.
+
+``LEARNERS`` (at the end) registers them, one ``Learner`` per algorithm of higoc.registry: the
+policy stage calls ``LEARNERS[cfg.algo].train``, the evaluation stage ``LEARNERS[cfg.algo].agent``
+(higoc.pipeline.stages). The registry keeps the torch-free facts (what a config reads, what is
+hashed); this table is where its names meet code. The stacked learners register in
+higoc.pipeline.batched.STACKED_LEARNERS.
 """
 
 from __future__ import annotations
 
 import functools
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -26,7 +33,7 @@ from higoc.config import ExperimentConfig, PolicySettings
 from higoc.data.sampler import GoalBatch, TransitionBatch, relabelled_reward, scaled_reward
 from higoc.envs.evaluation import Agent
 from higoc.kernels import critic_path
-from higoc.pipeline.stages import LoadedPolicy, PolicyInputs
+from higoc.pipeline.inputs import LoadedPolicy, PolicyInputs
 from higoc.planning.agents import (
     BCAgent,
     FlatAgent,
@@ -310,3 +317,27 @@ def bc_agent(cfg: ExperimentConfig, policy: LoadedPolicy, goal_model: GoalModel 
 def iql_agent(cfg: ExperimentConfig, policy: LoadedPolicy, goal_model: GoalModel | None) -> Agent:
     """The actor's mean action tanh(mu(s)), as the authors evaluate (sample_actions at temperature 0)."""
     return FlatAgent(_needs(policy.iql, "iql networks"))
+
+
+# -- the table the stages read ---------------------------------------------------------------
+
+TrainFn = Callable[[PolicyInputs], dict[str, Any]]
+AgentFn = Callable[[ExperimentConfig, LoadedPolicy, GoalModel | None], Agent]
+
+
+@dataclass(frozen=True)
+class Learner:
+    """One algorithm's code: ``train(inputs) -> dict`` (the policy checkpoint's entries) and
+    ``agent(cfg, policy, goal_model) -> Agent`` (the evaluation protocol's agent)."""
+
+    train: TrainFn
+    agent: AgentFn
+
+
+LEARNERS: dict[str, Learner] = {
+    "higoc": Learner(train_higoc, higoc_agent),
+    "cql": Learner(train_cql, cql_agent),
+    "iris": Learner(train_iris, iris_agent),
+    "bc": Learner(train_bc, bc_agent),
+    "iql": Learner(train_iql, iql_agent),
+}

@@ -4,7 +4,8 @@ workers call them one Ray task each, and `run_local` chaining them for `higoc ru
 Every artifact is written atomically (temp name + os.replace); checkpoints are plain state
 dicts that load with torch.load(weights_only=True). The stages are the same for every
 algorithm: what differs (its knobs, its goal model, how it trains, which agent evaluates it)
-is its entry in higoc.registry, whose functions are in higoc.pipeline.learners. What a stage
+is its entry in higoc.registry (torch-free facts) and in higoc.pipeline.learners.LEARNERS (its
+training and agent functions). What a stage
 is (its kinds, file extensions, the evaluation artifact's shape and check) is higoc.artifacts'.
 """
 
@@ -13,7 +14,6 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -21,9 +21,9 @@ import numpy as np
 import torch
 
 from higoc import kernels
-from higoc.algos.bc import BCPolicy, bc_from_checkpoint
-from higoc.algos.bcq import BCQNets, bcq_from_checkpoint
-from higoc.algos.cql import CQLNets, cql_from_checkpoint
+from higoc.algos.bc import bc_from_checkpoint
+from higoc.algos.bcq import bcq_from_checkpoint
+from higoc.algos.cql import cql_from_checkpoint
 from higoc.algos.goal_models import (
     GoalModel,
     fit_goal_model,
@@ -31,23 +31,26 @@ from higoc.algos.goal_models import (
     goal_model_from_checkpoint,
     make_goal_model,
 )
-from higoc.algos.iql import IQLNets, iql_from_checkpoint
-from higoc.algos.iris import GCBCPolicy, gcbc_from_checkpoint
+from higoc.algos.iql import iql_from_checkpoint
+from higoc.algos.iris import gcbc_from_checkpoint
 from higoc.algos.nets import Diverged, MetricSink, Normalizer
 from higoc.artifacts import ArtifactError, check_kind, local_artifact_path, read_evaluation, write_evaluation
 from higoc.atomic import write_atomic
-from higoc.config import HIERARCHICAL_DEFAULTS, ExperimentConfig, PolicySettings
+from higoc.config import ExperimentConfig
 from higoc.kernels import critic_path
+from higoc.pipeline.inputs import LoadedPolicy, PolicyInputs, _sampler
+from higoc.pipeline.learners import LEARNERS
 from higoc.planning.agents import HierarchicalAgent
 
 if TYPE_CHECKING:
     from higoc.data.datasets import Dataset
-    from higoc.data.sampler import GoalSampler
     from higoc.envs.evaluation import Agent, EpisodeObserver, EvalResult
 
 __all__ = [
     "ArtifactError",
     "Diverged",
+    "LoadedPolicy",
+    "PolicyInputs",
     "MetricSink",
     "build_dataset",
     "build_goal_model",
@@ -60,7 +63,6 @@ __all__ = [
     "critic_path",
 ]
 
-PerturbFn = Callable[[np.ndarray, np.ndarray, np.random.Generator], np.ndarray]
 CHECKPOINT_FORMAT = 1
 
 
@@ -95,25 +97,6 @@ def _load_dataset(path: Path) -> Dataset:
     from higoc.data.datasets import load_dataset
 
     return load_dataset(path)
-
-
-def _sampler(cfg: ExperimentConfig, dataset: Dataset, perturb: PerturbFn | None = None) -> GoalSampler:
-    from higoc.data.sampler import GoalSampler
-    from higoc.envs.tasks import task_info
-
-    info = task_info(cfg.task)
-    return GoalSampler(
-        dataset,
-        info.distance_weights,
-        goal_period=cfg.goal_period or 1,
-        beta=cfg.beta or 0.0,
-        goal_noise_prob=(cfg.goal_noise_prob or 0.0) if perturb is not None else 0.0,
-        perturb=perturb,
-        future_goal_prob=HIERARCHICAL_DEFAULTS["future_goal_prob"]
-        if cfg.future_goal_prob is None
-        else cfg.future_goal_prob,
-        crash_penalty=cfg.crash_penalty or 0.0,
-    )
 
 
 # -- stage 1: dataset ------------------------------------------------------------------------
@@ -160,7 +143,7 @@ def build_goal_model(
     progress: bool = False,
 ) -> None:
     """Alg. 1 first loop: the CVAE (or VAE) on (s_t, s_{t+N}) pairs of the dataset."""
-    if not cfg.algorithm.goal_model or cfg.goal_period is None:
+    if not cfg.algorithm.has_goal_model or cfg.goal_period is None:
         raise ValueError(f"algo: {cfg.algo!r} has no goal model")
     assert cfg.goal_model is not None
     assert cfg.goal_model_train is not None and cfg.policy is not None
@@ -192,100 +175,6 @@ def load_goal_model(path: Path) -> GoalModel:
 # -- stage 3: policy -------------------------------------------------------------------------
 
 
-class _Curve:
-    """The learning curve of a policy stage (policy.eval_every > 0): every eval_every gradient
-    steps, the evaluation protocol on policy.eval_episodes episodes with the agent as it is
-    now, reported as curve/normalized_score, curve/collision_rate, curve/success_rate and
-    curve/mean_return at that step. Evaluation seeds are the run's (the same episodes at every
-    point); torch's generator is forked around it, so training draws what it would without."""
-
-    def __init__(
-        self,
-        cfg: ExperimentConfig,
-        dataset: Dataset,
-        sink: MetricSink,
-        agent: Callable[[], Agent],
-        modules: list[torch.nn.Module],
-    ) -> None:
-        assert cfg.policy is not None
-        self.cfg = cfg
-        self.every = cfg.policy.eval_every
-        self.episodes = cfg.policy.eval_episodes
-        self.random_return = dataset.meta.random_return
-        self.expert_return = dataset.meta.expert_return
-        self.sink = sink
-        self.agent = agent
-        self.modules = modules
-
-    def __call__(self, step: int) -> None:
-        if self.every <= 0 or step % self.every != 0:
-            return
-        from higoc.envs.evaluation import evaluate
-
-        for m in self.modules:
-            m.eval()
-        try:
-            with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(self.cfg.seed)
-                res = evaluate(
-                    self.agent(), self.cfg.task, self.episodes, self.cfg.seed, self.random_return, self.expert_return
-                )
-        finally:
-            for m in self.modules:
-                m.train()
-        for name, value in res.metrics().items():
-            self.sink("curve/" + name.split("/", 1)[1], step, float(value))
-
-
-@dataclass(frozen=True)
-class LoadedPolicy:
-    """A policy artifact's networks: ``cql`` for higoc, cql and iris (its task value), ``gcbc``
-    for iris, ``bc`` for bc, ``iql`` for iql and for higoc with policy.low_level "iql" (in place
-    of ``cql``), ``bcq`` for iris with policy.iris_value "bcq"
-    (its task value in place of ``cql``)."""
-
-    algo: str
-    cql: CQLNets | None = None
-    gcbc: GCBCPolicy | None = None
-    bc: BCPolicy | None = None
-    iql: IQLNets | None = None
-    bcq: BCQNets | None = None
-
-
-@dataclass(frozen=True)
-class PolicyInputs:
-    """What an algorithm's ``train`` (higoc.registry, higoc.pipeline.learners) works from."""
-
-    cfg: ExperimentConfig
-    dataset: Dataset
-    normalizer: Normalizer  # the dataset's statistics, shared by every network of the policy
-    rng: np.random.Generator  # the batches' draws, seeded by cfg.seed
-    sink: MetricSink
-    progress: bool
-    goal_model: GoalModel | None  # where cfg.policy_reads_goal_model
-
-    @property
-    def settings(self) -> PolicySettings:
-        assert self.cfg.policy is not None
-        return self.cfg.policy
-
-    @property
-    def obs_dim(self) -> int:
-        return int(self.dataset.observations.shape[1])
-
-    @property
-    def act_dim(self) -> int:
-        return int(self.dataset.actions.shape[1])
-
-    def sampler(self, perturb: PerturbFn | None = None) -> GoalSampler:
-        return _sampler(self.cfg, self.dataset, perturb)
-
-    def curve(self, agent: Callable[[], Agent], modules: list[torch.nn.Module]) -> _Curve:
-        """The learning curve of ``agent()`` (policy.eval_every > 0), ``modules`` in eval mode
-        while it runs."""
-        return _Curve(self.cfg, self.dataset, self.sink, agent, modules)
-
-
 def build_policy(
     cfg: ExperimentConfig,
     dataset_path: Path,
@@ -294,7 +183,7 @@ def build_policy(
     on_metric: MetricSink | None = None,
     progress: bool = False,
 ) -> None:
-    """The policy of cfg.algo, trained as its registry entry says (higoc.registry).
+    """The policy of cfg.algo, trained by its learner (higoc.pipeline.learners.LEARNERS).
 
     ``goal_model_path`` is read where cfg.policy_reads_goal_model: the goal perturbation
     (higoc, eta > 0) and the learning curve's planner (policy.eval_every > 0).
@@ -318,7 +207,7 @@ def build_policy(
             raise ValueError(f"goal_model_path: algo {cfg.algo!r} with this config needs the goal model")
         gm = load_goal_model(goal_model_path)
     inputs = PolicyInputs(cfg, ds, normalizer, rng, on_metric or _no_metric, progress, gm)
-    ckpt.update(cfg.algorithm.train_fn()(inputs))
+    ckpt.update(LEARNERS[cfg.algo].train(inputs))
     _save_torch_atomic(ckpt, Path(out_path))
 
 
@@ -345,12 +234,12 @@ def load_agent(cfg: ExperimentConfig, goal_model_path: Path | None, policy_path:
     if pol.algo != cfg.algo:
         raise ArtifactError(f"policy artifact {policy_path}: trained for algo {pol.algo!r}, config says {cfg.algo!r}")
     gm: GoalModel | None = None
-    if cfg.algorithm.goal_model:
+    if cfg.algorithm.has_goal_model:
         if goal_model_path is None:
             raise ValueError(f"goal_model_path: algo {pol.algo!r} needs its goal model at evaluation")
         gm = load_goal_model(goal_model_path)
     try:
-        agent: Agent = cfg.algorithm.agent_fn()(cfg, pol, gm)
+        agent: Agent = LEARNERS[cfg.algo].agent(cfg, pol, gm)
     except ArtifactError as exc:
         raise ArtifactError(f"policy artifact {policy_path}: {exc}") from exc
     return agent
