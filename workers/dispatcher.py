@@ -41,7 +41,7 @@ from higoc.config import ExperimentConfig
 from higoc.errors import Diverged
 from service.queue import ClaimedRun, Metric, RunQueue, RunResult, retry_delay
 from service.status import RunStatus
-from workers.stages import (
+from workers.stage_cache import (
     BatchMember,
     StageBuild,
     StageCache,

@@ -1,6 +1,6 @@
 """Where a run's artifacts lie, for the pictures drawn of it: a `higoc run` work directory
 (files `<stage>-<key><ext>`, higoc.pipeline.run_local) or the service's artifact root
-(`<root>/<stage>/<key><ext>`, workers/stages.py). Pictures go to the run's media folder,
+(`<root>/<stage>/<key><ext>`, workers/stage_cache.py). Pictures go to the run's media folder,
 `media/<evaluation key>/` beside the stage files, which the dashboard's run page lists.
 """
 

@@ -17,7 +17,7 @@ from workers_support import FAST, REPO, Store, drain, smoke, wait_for
 from higoc.config import ExperimentConfig
 from service.sweeps import expand
 from workers.dispatcher import Dispatcher, DispatcherSettings
-from workers.stages import plan_run
+from workers.stage_cache import plan_run
 
 pytestmark = pytest.mark.usefixtures("ray_session")
 

@@ -126,7 +126,7 @@ def test_a_hung_stage_is_cancelled_past_its_bound_and_the_run_retried(store: Sto
 
 def test_the_bound_comes_from_the_budget() -> None:
     from higoc.config import ExperimentConfig
-    from workers.stages import stage_time_bound_s
+    from workers.stage_cache import stage_time_bound_s
 
     small = ExperimentConfig.model_validate({"task": "roundabout", "preset": "standard", "algo": "cql"})
     big = ExperimentConfig.model_validate(
@@ -254,7 +254,7 @@ def test_a_process_killed_mid_write_leaves_no_artifact_under_its_name(store: Sto
     import sys
     import textwrap
 
-    from workers.stages import StageCache
+    from workers.stage_cache import StageCache
 
     cache = StageCache(store.queue, store.artifacts, FakePipeline(str(store.markers)))
     target = cache.artifact_path("dataset", "k" * 32)
