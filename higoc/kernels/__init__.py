@@ -62,8 +62,9 @@ def critic_path(compute_dtype: str, critic: EnsembleCritic, act_dim: int) -> str
     dtype = torch.bfloat16 if compute_dtype == "bfloat16" else torch.float32
     fast = isinstance(critic, FastEnsembleCritic)
     if isinstance(critic, FastEnsembleCritic) and critic.runs_amx(dtype, act_dim):
-        # the kernel's name as policy checkpoints have recorded it since before it moved to higoc/kernels/
-        return f"{compute_dtype}, higoc/amx.c"
+        # the kernel's file; checkpoints written before it moved into higoc/kernels/ say
+        # "bfloat16, higoc/amx.c" for the same kernel
+        return f"{compute_dtype}, higoc/kernels/amx.c"
     if fast and dtype == torch.float32:
         # EnsembleManyActionsSplit: layer 1's state part once per state; equal to the reference up
         # to the order of sums, as the path before it, whose checkpoints say "float32, pytorch"

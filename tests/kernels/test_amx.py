@@ -177,7 +177,7 @@ def test_policy_checkpoints_name_the_critic_path() -> None:
     from higoc.kernels import critic_path
 
     assert critic_path("float32", FastEnsembleCritic(8, 2, 128, 2), 2) == "float32, pytorch, layer 1 split"
-    expected = "bfloat16, higoc/amx.c" if HERE_HAS_AMX else "bfloat16, pytorch"
+    expected = "bfloat16, higoc/kernels/amx.c" if HERE_HAS_AMX else "bfloat16, pytorch"
     assert critic_path("bfloat16", FastEnsembleCritic(8, 2, 128, 2), 2) == expected
     # a width the kernel does not take
     assert critic_path("bfloat16", FastEnsembleCritic(8, 2, 100, 2), 2) == "bfloat16, pytorch"
