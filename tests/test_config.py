@@ -231,7 +231,8 @@ def test_policy_fields_at_their_defaults_are_not_hashed(algo: str, monkeypatch: 
     key, as before each existed, and the artifacts of earlier studies stay valid."""
     hashed: list[Any] = []
     real = config.stable_hash
-    monkeypatch.setattr(config, "stable_hash", lambda value: hashed.append(value) or real(value))
+    # the keys are computed in higoc.config.keys, which hashes with its own stable_hash
+    monkeypatch.setattr(config.keys, "stable_hash", lambda value: hashed.append(value) or real(value))
     _cfg(algo=algo).policy_key()
     policy_fields = [v["policy"] for v in hashed if isinstance(v, dict) and v.get("stage") == "policy"]
     assert len(policy_fields) == 1
