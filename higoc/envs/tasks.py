@@ -19,13 +19,11 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
-from higoc.config import TASKS
-
-TaskKind = Literal["driving", "maze"]
+from higoc.config import TASKS, TaskKind
 
 
 @dataclass(frozen=True)
