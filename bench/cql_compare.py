@@ -91,6 +91,7 @@ class SampledBatches:
     roundabout's dims, then TrainBatch.from_numpy, as higoc.pipeline does."""
 
     def __init__(self, obs_dim: int, act_dim: int, goal_conditioned: bool, size: int, seed: int) -> None:
+        from higoc.config import HIERARCHICAL_DEFAULTS
         from higoc.data.datasets import FORMAT_VERSION, Dataset, DatasetMeta
         from higoc.data.sampler import GoalSampler
         from higoc.envs.tasks import task_info
@@ -129,7 +130,15 @@ class SampledBatches:
         weights = task_info("roundabout").distance_weights
         if len(weights) != obs_dim:
             weights = tuple([1.0] * obs_dim)
-        self.sampler = GoalSampler(dataset, weights, goal_period=GOAL_PERIOD, beta=1.0, goal_noise_prob=0.0)
+        self.sampler = GoalSampler(
+            dataset,
+            weights,
+            goal_period=GOAL_PERIOD,
+            beta=1.0,
+            goal_noise_prob=0.0,
+            future_goal_prob=HIERARCHICAL_DEFAULTS["future_goal_prob"],
+            crash_penalty=HIERARCHICAL_DEFAULTS["crash_penalty"],
+        )
         self.rng = rng
         self.goal_conditioned = goal_conditioned
 

@@ -83,7 +83,10 @@ class GoalSampler:
     Reads: ``dataset`` (observations, actions, rewards, next_observations, terminals,
     episode_starts), the task's ``distance_weights`` (d(s, g) = ||w * (s - g)||_2),
     ``goal_period`` N, ``beta``, ``goal_noise_prob`` eta, ``future_goal_prob``,
-    ``crash_penalty`` (with the dataset's collisions) and the optional ``perturb`` hook. All randomness comes from the Generator passed to each call.
+    ``crash_penalty`` (with the dataset's collisions) and the optional ``perturb`` hook, each
+    required: their defaults are the config's (higoc.config.presets.HIERARCHICAL_DEFAULTS). All
+    randomness comes from the Generator passed to each call. ``GoalSampler.plain`` is the sampler
+    of plain transitions and goal pairs alone, which reads the dataset and N and nothing else.
 
     Notation: the dataset's row t holds (s_t, a_t, r_t, s_{t+1}); the state reached k steps
     after row t is s_{t+k} = next_observations[t + k - 1]. For each sample:
@@ -96,8 +99,8 @@ class GoalSampler:
          terminal state. The terminal state is absorbing: every later "state" is s_term,
          so the distance after k steps is d(s_term, g), which step 5 charges.
        Either way a goal never lies past the trajectory's last state.
-    3. Goal mixture: with probability 1 - future_goal_prob (default 0.8) the goal is exactly
-       the state k steps ahead, u = min(t + k, end) - 1 (reachable in k steps); with
+    3. Goal mixture: with probability 1 - future_goal_prob (the config's default: 0.8) the goal
+       is exactly the state k steps ahead, u = min(t + k, end) - 1 (reachable in k steps); with
        probability future_goal_prob (default 0.2) it is a uniformly later state of the same
        trajectory, u uniform in [t + k - 1, end - 1] (teaches "how close can I get in k
        steps" to a goal that is further). The goal is next_observations[u].
@@ -113,7 +116,7 @@ class GoalSampler:
        perturbed goal, so values at goals the data never reached go down.
        For a goal relabelled from the data that charge is 0: every goal of a crashing
        trajectory lies at or before its crash, and the goals at the crash are the crash state
-       itself. ``crash_penalty`` (default 0) adds a fixed charge on the transition that ends
+       itself. ``crash_penalty`` (the config's default: 0) adds a fixed charge on the transition that ends
        its episode in a crash: r_TDM = -(d(s_{t+1}, g) + crash_penalty). (The env reward
        already charges a crash on the driving tasks: the per-step reward, 0.83-1, stops.)
     """
@@ -125,9 +128,9 @@ class GoalSampler:
         goal_period: int,
         beta: float,
         goal_noise_prob: float,
+        future_goal_prob: float,
+        crash_penalty: float,
         perturb: PerturbFn | None = None,
-        future_goal_prob: float = 0.2,
-        crash_penalty: float = 0.0,
     ) -> None:
         obs_dim = dataset.observations.shape[1]
         w = np.asarray(distance_weights, dtype=np.float32)
@@ -145,15 +148,34 @@ class GoalSampler:
             raise ValueError(f"crash_penalty: must be >= 0, got {crash_penalty}")
         if goal_noise_prob > 0 and perturb is None:
             raise ValueError("perturb: a perturbation hook is required when goal_noise_prob > 0")
-        self.dataset = dataset
-        self.weights = w
+        self._index(dataset, int(goal_period))
+        self.relabels = True
         self.goal_period = int(goal_period)
+        self.weights = w
         self.beta = float(beta)
         self.goal_noise_prob = float(goal_noise_prob)
         self.future_goal_prob = float(future_goal_prob)
         self.perturb = perturb
         self.crash_penalty = float(crash_penalty)
 
+    @classmethod
+    def plain(cls, dataset: Dataset, goal_period: int | None) -> GoalSampler:
+        """The sampler of plain transitions (`sample_transitions`, the flat learners') and of
+        (s_t, s_{t+N}) goal pairs (`sample_goal_pairs`, the goal model's; ``goal_period`` N,
+        None where the config has none: no pairs). It reads the dataset and N only, has none of
+        the relabelling knobs, and refuses `sample`. Its draws are those of a full sampler's
+        same methods."""
+        if goal_period is not None and int(goal_period) < 1:
+            raise ValueError(f"goal_period: must be >= 1, got {goal_period}")
+        sampler = cls.__new__(cls)
+        sampler._index(dataset, None if goal_period is None else int(goal_period))
+        sampler.relabels = False
+        return sampler
+
+    def _index(self, dataset: Dataset, goal_period: int | None) -> None:
+        """Per-row trajectory bounds and flags, and the rows that have a goal pair."""
+        self.dataset = dataset
+        self._pairs_period = goal_period
         starts = dataset.episode_starts
         lengths = np.diff(starts)  # (E,)
         T = dataset.num_transitions
@@ -166,7 +188,8 @@ class GoalSampler:
         # per row: its trajectory ends in a terminal state (absorbing), not a time-out
         self._row_terminates = np.repeat(dataset.terminals[starts[1:] - 1], lengths)  # (T,)
         # rows from which s_{t+N} exists in the same trajectory (for goal pairs)
-        self._pair_rows = np.nonzero(np.arange(T) + self.goal_period <= self.row_end)[0]
+        if goal_period is not None:
+            self._pair_rows = np.nonzero(np.arange(T) + goal_period <= self.row_end)[0]
 
     @property
     def num_transitions(self) -> int:
@@ -178,6 +201,8 @@ class GoalSampler:
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> GoalBatch:
         """A relabelled batch: the steps 1-5 of the class docstring, in that order of draws."""
+        if not self.relabels:
+            raise ValueError("sample: a plain sampler (GoalSampler.plain) draws no relabelled batches")
         ds = self.dataset
         t, k = self._rows_and_steps(batch_size, rng)
         u = self._goal_rows(t, k, rng)
@@ -257,10 +282,13 @@ class GoalSampler:
         If no trajectory is longer than N - 1 steps, s_{t+N} is clipped to the trajectory's
         last state.
         """
+        n = self._pairs_period
+        if n is None:
+            raise ValueError("sample_goal_pairs: this sampler has no goal period N")
         ds = self.dataset
         if self._pair_rows.size > 0:
             t = self._pair_rows[rng.integers(0, self._pair_rows.size, size=batch_size)]
-            g = t + self.goal_period - 1
+            g = t + n - 1
         else:
             t = rng.integers(0, ds.num_transitions, size=batch_size)
             g = self.row_end[t] - 1

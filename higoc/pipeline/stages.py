@@ -36,7 +36,7 @@ from higoc.algos.iris import GCBCPolicy, gcbc_from_checkpoint
 from higoc.algos.nets import Diverged, MetricSink, Normalizer
 from higoc.artifacts import ArtifactError, check_kind, local_artifact_path, read_evaluation, write_evaluation
 from higoc.atomic import write_atomic
-from higoc.config import HIERARCHICAL_DEFAULTS, ExperimentConfig, PolicySettings
+from higoc.config import ExperimentConfig, PolicySettings
 from higoc.kernels import critic_path
 from higoc.planning.agents import HierarchicalAgent
 
@@ -101,18 +101,23 @@ def _sampler(cfg: ExperimentConfig, dataset: Dataset, perturb: PerturbFn | None 
     from higoc.data.sampler import GoalSampler
     from higoc.envs.tasks import task_info
 
-    info = task_info(cfg.task)
+    if cfg.beta is None:
+        # no relabelled goals (the config sets HiGoC's relabelling knobs only where the algorithm
+        # reads them, higoc.registry): the flat learners draw plain transitions, the goal-model
+        # stage goal pairs (N where the algorithm has one), neither reading the relabelling knobs
+        return GoalSampler.plain(dataset, cfg.goal_period)
+    assert cfg.goal_period is not None and cfg.goal_noise_prob is not None
+    assert cfg.future_goal_prob is not None and cfg.crash_penalty is not None
     return GoalSampler(
         dataset,
-        info.distance_weights,
-        goal_period=cfg.goal_period or 1,
-        beta=cfg.beta or 0.0,
-        goal_noise_prob=(cfg.goal_noise_prob or 0.0) if perturb is not None else 0.0,
+        task_info(cfg.task).distance_weights,
+        goal_period=cfg.goal_period,
+        beta=cfg.beta,
+        # no hook (the goal-model stage, or eta = 0): no goal is perturbed
+        goal_noise_prob=cfg.goal_noise_prob if perturb is not None else 0.0,
+        future_goal_prob=cfg.future_goal_prob,
+        crash_penalty=cfg.crash_penalty,
         perturb=perturb,
-        future_goal_prob=HIERARCHICAL_DEFAULTS["future_goal_prob"]
-        if cfg.future_goal_prob is None
-        else cfg.future_goal_prob,
-        crash_penalty=cfg.crash_penalty or 0.0,
     )
 
 

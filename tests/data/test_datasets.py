@@ -13,6 +13,7 @@ import typer
 from typer.testing import CliRunner
 
 from higoc.cli import data as commands_data
+from higoc.config import DataSettings
 from higoc.data.datasets import (
     FORMAT_VERSION,
     Dataset,
@@ -29,7 +30,7 @@ from higoc.envs.tasks import make_task
 
 @pytest.fixture(scope="module")
 def small() -> Dataset:
-    return collect_dataset("pointmaze-umaze", "medium", episodes=4, seed=3, reference_episodes=3)
+    return collect_dataset("pointmaze-umaze", "medium", episodes=4, seed=3, reference_episodes=3, behaviour="scripted")
 
 
 def test_collect_records_episodes_and_reference_scores(small: Dataset) -> None:
@@ -51,7 +52,7 @@ def test_collect_records_episodes_and_reference_scores(small: Dataset) -> None:
         small.observations[1:][~np.isin(np.arange(1, small.num_transitions), small.episode_starts)],
         small.next_observations[:-1][~np.isin(np.arange(1, small.num_transitions), small.episode_starts)],
     )
-    again = collect_dataset("pointmaze-umaze", "medium", episodes=4, seed=3, reference_episodes=3)
+    again = collect_dataset("pointmaze-umaze", "medium", episodes=4, seed=3, reference_episodes=3, behaviour="scripted")
     np.testing.assert_array_equal(again.actions, small.actions)
 
 
@@ -179,11 +180,9 @@ def _digest(ds: Dataset) -> str:
     return h.hexdigest()
 
 
-def test_scripted_is_the_default_and_records_its_coverage(small: Dataset) -> None:
-    explicit = collect_dataset(
-        "pointmaze-umaze", "medium", episodes=4, seed=3, reference_episodes=3, behaviour="scripted"
-    )
-    assert _digest(explicit) == _digest(small) and explicit.meta == small.meta
+def test_scripted_is_the_config_default_and_records_its_coverage(small: Dataset) -> None:
+    # the default lives in the config alone: collect_dataset is told the behaviour every time
+    assert DataSettings.model_fields["behaviour"].default == "scripted"
     assert small.meta.behaviour_source == "scripted"
     # start to goal: every episode starts at the task's start and reaches its goal
     assert small.meta.start_near_start_fraction == 1.0
@@ -231,7 +230,15 @@ def test_undirected_data_feeds_the_relabelling_and_flat_samplers(diverse: Datase
     save_dataset(diverse, tmp_path / "d.npz")
     back = load_dataset(tmp_path / "d.npz")
     assert back.meta == diverse.meta and _digest(back) == _digest(diverse)
-    sampler = GoalSampler(back, (1.0, 1.0, 0.0, 0.0, 0.0, 0.0), goal_period=10, beta=1.0, goal_noise_prob=0.0)
+    sampler = GoalSampler(
+        back,
+        (1.0, 1.0, 0.0, 0.0, 0.0, 0.0),
+        goal_period=10,
+        beta=1.0,
+        goal_noise_prob=0.0,
+        future_goal_prob=0.2,
+        crash_penalty=0.0,
+    )
     batch = sampler.sample(4096, np.random.default_rng(0))
     # goals from the same 400-step trajectory, at or after s_{t+1}; done only where the segment ends
     episode = np.searchsorted(back.episode_starts, batch.indices, side="right")

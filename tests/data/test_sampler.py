@@ -9,6 +9,8 @@ from higoc.data.datasets import Dataset
 from higoc.data.sampler import GoalSampler
 
 W = (0.0, 0.0, 1.0, 1.0)  # distance over the (x, y) columns
+# future_goal_prob and crash_penalty, where a test does not vary them, are the config's defaults
+# (higoc.config.HIERARCHICAL_DEFAULTS: 0.2 and 0.0), passed as every caller passes them
 
 
 def _episode_of(ds: Dataset, rows: np.ndarray) -> np.ndarray:
@@ -17,7 +19,7 @@ def _episode_of(ds: Dataset, rows: np.ndarray) -> np.ndarray:
 
 def test_goals_come_from_the_same_trajectory_future(synthetic: Dataset) -> None:
     N = 5
-    s = GoalSampler(synthetic, W, goal_period=N, beta=2.0, goal_noise_prob=0.0)
+    s = GoalSampler(synthetic, W, goal_period=N, beta=2.0, goal_noise_prob=0.0, future_goal_prob=0.2, crash_penalty=0.0)
     b = s.sample(20_000, np.random.default_rng(0))
     ends = synthetic.episode_starts[_episode_of(synthetic, b.indices) + 1]
     # goal's own (episode, time) columns: same episode, strictly later than s_t
@@ -45,7 +47,9 @@ def test_goals_come_from_the_same_trajectory_future(synthetic: Dataset) -> None:
 
 def test_tdm_reward_only_where_the_segment_ends(synthetic: Dataset) -> None:
     beta = 2.0
-    s = GoalSampler(synthetic, W, goal_period=4, beta=beta, goal_noise_prob=0.0)
+    s = GoalSampler(
+        synthetic, W, goal_period=4, beta=beta, goal_noise_prob=0.0, future_goal_prob=0.2, crash_penalty=0.0
+    )
     b = s.sample(20_000, np.random.default_rng(1))
     terminal = synthetic.terminals[b.indices]
     expected_done = (b.steps_left == 1) | terminal
@@ -71,7 +75,16 @@ def test_perturbation_rate_contexts_and_reward_against_perturbed_goal(synthetic:
         seen.append((goals.copy(), contexts.copy()))
         return goals + np.array([0, 0, 100.0, 0], dtype=np.float32)
 
-    s = GoalSampler(synthetic, W, goal_period=N, beta=1.0, goal_noise_prob=eta, perturb=shift)
+    s = GoalSampler(
+        synthetic,
+        W,
+        goal_period=N,
+        beta=1.0,
+        goal_noise_prob=eta,
+        perturb=shift,
+        future_goal_prob=0.2,
+        crash_penalty=0.0,
+    )
     b = s.sample(40_000, np.random.default_rng(2))
     assert abs(b.perturbed.mean() - eta) < 0.01
     orig = synthetic.next_observations[b.goal_indices]
@@ -89,7 +102,7 @@ def test_perturbation_rate_contexts_and_reward_against_perturbed_goal(synthetic:
 
 
 def test_same_generator_same_batch_and_flat_and_pair_sampling(synthetic: Dataset) -> None:
-    s = GoalSampler(synthetic, W, goal_period=6, beta=1.0, goal_noise_prob=0.0)
+    s = GoalSampler(synthetic, W, goal_period=6, beta=1.0, goal_noise_prob=0.0, future_goal_prob=0.2, crash_penalty=0.0)
     a = s.sample(256, np.random.default_rng(9))
     b = s.sample(256, np.random.default_rng(9))
     np.testing.assert_array_equal(a.goals, b.goals)
@@ -109,22 +122,24 @@ def test_same_generator_same_batch_and_flat_and_pair_sampling(synthetic: Dataset
 
 def test_bad_arguments_are_named(synthetic: Dataset) -> None:
     with pytest.raises(ValueError, match="distance_weights"):
-        GoalSampler(synthetic, (1.0, 1.0), 4, 1.0, 0.0)
+        GoalSampler(synthetic, (1.0, 1.0), 4, 1.0, 0.0, future_goal_prob=0.2, crash_penalty=0.0)
     with pytest.raises(ValueError, match="perturb"):
-        GoalSampler(synthetic, W, 4, 1.0, 0.2)
+        GoalSampler(synthetic, W, 4, 1.0, 0.2, future_goal_prob=0.2, crash_penalty=0.0)
     with pytest.raises(ValueError, match="goal_period"):
-        GoalSampler(synthetic, W, 0, 1.0, 0.0)
+        GoalSampler(synthetic, W, 0, 1.0, 0.0, future_goal_prob=0.2, crash_penalty=0.0)
     with pytest.raises(ValueError, match="goal_noise_prob"):
-        GoalSampler(synthetic, W, 4, 1.0, 1.5, perturb=lambda g, c, r: g)
+        GoalSampler(synthetic, W, 4, 1.0, 1.5, perturb=lambda g, c, r: g, future_goal_prob=0.2, crash_penalty=0.0)
     with pytest.raises(ValueError, match="crash_penalty"):
-        GoalSampler(synthetic, W, 4, 1.0, 0.0, crash_penalty=-1.0)
+        GoalSampler(synthetic, W, 4, 1.0, 0.0, crash_penalty=-1.0, future_goal_prob=0.2)
     with pytest.raises(ValueError, match="future_goal_prob"):
-        GoalSampler(synthetic, W, 4, 1.0, 0.0, future_goal_prob=1.5)
+        GoalSampler(synthetic, W, 4, 1.0, 0.0, future_goal_prob=1.5, crash_penalty=0.0)
 
 
 @pytest.mark.parametrize("future_goal_prob", [0.0, 0.5, 1.0])
 def test_future_goal_prob_sets_the_relabelling_mixture(synthetic: Dataset, future_goal_prob: float) -> None:
-    s = GoalSampler(synthetic, W, goal_period=4, beta=1.0, goal_noise_prob=0.0, future_goal_prob=future_goal_prob)
+    s = GoalSampler(
+        synthetic, W, goal_period=4, beta=1.0, goal_noise_prob=0.0, future_goal_prob=future_goal_prob, crash_penalty=0.0
+    )
     b = s.sample(20_000, np.random.default_rng(5))
     ends = synthetic.episode_starts[_episode_of(synthetic, b.indices) + 1]
     k_state = np.minimum(b.indices + b.steps_left, ends) - 1
@@ -140,8 +155,12 @@ def test_future_goal_prob_sets_the_relabelling_mixture(synthetic: Dataset, futur
 
 
 def test_crash_penalty_charges_only_the_crash_transition(synthetic: Dataset) -> None:
-    base = GoalSampler(synthetic, W, goal_period=4, beta=2.0, goal_noise_prob=0.0)
-    charged = GoalSampler(synthetic, W, goal_period=4, beta=2.0, goal_noise_prob=0.0, crash_penalty=3.0)
+    base = GoalSampler(
+        synthetic, W, goal_period=4, beta=2.0, goal_noise_prob=0.0, future_goal_prob=0.2, crash_penalty=0.0
+    )
+    charged = GoalSampler(
+        synthetic, W, goal_period=4, beta=2.0, goal_noise_prob=0.0, crash_penalty=3.0, future_goal_prob=0.2
+    )
     b0 = base.sample(20_000, np.random.default_rng(6))
     b1 = charged.sample(20_000, np.random.default_rng(6))
     np.testing.assert_array_equal(b0.indices, b1.indices)
@@ -163,3 +182,28 @@ def test_the_reward_functions_of_the_paper() -> None:
     tdm = tdm_reward(d, ends, np.array([0.0, 0.0, 10.0], dtype=np.float32))
     np.testing.assert_array_equal(tdm, [-2.0, 0.0, -10.5])  # charged where the segment ends only
     np.testing.assert_array_equal(relabelled_reward(np.ones(3, dtype=np.float32), tdm, 0.5), [0.0, 1.0, -4.25])
+
+
+def test_the_plain_sampler_draws_what_the_full_one_draws_and_no_relabelled_batches(synthetic: Dataset) -> None:
+    full = GoalSampler(
+        synthetic, W, goal_period=5, beta=1.0, goal_noise_prob=0.0, future_goal_prob=0.2, crash_penalty=0.0
+    )
+    plain = GoalSampler.plain(synthetic, goal_period=5)
+    a, b = (
+        full.sample_transitions(256, np.random.default_rng(3)),
+        plain.sample_transitions(256, np.random.default_rng(3)),
+    )
+    for name in ("observations", "actions", "rewards", "next_observations", "dones"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    pa, pb = (
+        full.sample_goal_pairs(256, np.random.default_rng(4)),
+        plain.sample_goal_pairs(256, np.random.default_rng(4)),
+    )
+    np.testing.assert_array_equal(pa.contexts, pb.contexts)
+    np.testing.assert_array_equal(pa.goals, pb.goals)
+    with pytest.raises(ValueError, match="plain sampler"):
+        plain.sample(8, np.random.default_rng(0))
+    flat = GoalSampler.plain(synthetic, goal_period=None)  # a flat config has no N
+    flat.sample_transitions(8, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="no goal period"):
+        flat.sample_goal_pairs(8, np.random.default_rng(0))
