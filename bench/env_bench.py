@@ -161,7 +161,7 @@ def bench_evaluation(episodes: int, data_episodes: int, steps: int) -> dict[str,
     out: dict[str, Any] = {"episodes": episodes, "train_steps": steps}
     with tempfile.TemporaryDirectory() as tmp:
         ds_path = Path(tmp) / "dataset.npz"
-        save_dataset(collect_dataset("roundabout", "medium", data_episodes, 0, 2), ds_path)
+        save_dataset(collect_dataset("roundabout", "medium", data_episodes, 0, 2, behaviour="scripted"), ds_path)
         for algo in ("higoc", "bc"):
             values: dict[str, Any] = {
                 "task": "roundabout",
@@ -252,7 +252,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         return results
     episodes = 5 if args.small else 300
     start = time.perf_counter()
-    ds = collect_dataset("roundabout", "expert", episodes=episodes, seed=0, reference_episodes=1)
+    ds = collect_dataset("roundabout", "expert", episodes=episodes, seed=0, reference_episodes=1, behaviour="scripted")
     collect_s = time.perf_counter() - start
     results["collect_roundabout"] = {
         "episodes": episodes,

@@ -95,10 +95,10 @@ def fit_bc(
     lr: float,
     seed: int,
     on_metric: MetricSink | None = None,
-    metrics_every: int = 100,
     progress: bool = False,
     after_step: Callable[[int], None] | None = None,
     *,
+    metrics_every: int,
     compute_dtype: str,
 ) -> dict[str, float]:
     """bc_loss on batches ``sample(batch_size, rng)`` = (obs, actions)."""

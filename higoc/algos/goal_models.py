@@ -19,11 +19,6 @@ from torch import Tensor, nn
 from higoc.algos.nets import MetricSink, Normalizer, check_finite, mlp, module_from_state, state_dict_cpu, train_loop
 from higoc.config import GoalModelSettings
 
-# Perturbation scale sigma_p (paper 4.B.2): eps ~ N(0, sigma_p^2 I) in latent units. With a
-# prior N(0, I), sigma_p = 1 moves a goal about one prior standard deviation away: far enough
-# to leave the data manifold, near enough to stay a plausible-looking observation.
-PERTURB_STD = 1.0
-
 PairSampler = Callable[[int, np.random.Generator], tuple[np.ndarray, np.ndarray]]
 
 
@@ -33,8 +28,9 @@ class GoalModelSpec:
     latent_dim: int
     hidden_dim: int
     conditional: bool  # True: CVAE E(z|g_i, g_{i+1}), D(g_{i+1}|g_i, z); False: VAE ablation
-    hidden_layers: int = 2
-    perturb_std: float = PERTURB_STD
+    hidden_layers: int = (
+        2  # not a config knob (GoalModelSettings has none): the pipeline builds two; checkpoints record it
+    )
 
 
 class GoalModel(nn.Module):
@@ -92,14 +88,18 @@ class GoalModel(nn.Module):
 
     @torch.inference_mode()
     def perturb(
-        self, goals: np.ndarray, contexts: np.ndarray, rng: np.random.Generator, scale: float | None = None
+        self, goals: np.ndarray, contexts: np.ndarray, rng: np.random.Generator, scale: float | None
     ) -> np.ndarray:
         """Paper 4.B.2 / Alg. 1: g' = D(E(g | c) + eps, c), eps ~ N(0, sigma_p^2 I), sigma_p =
-        ``scale`` (the config's perturb_scale) or the spec's perturb_std.
+        ``scale``, the config's perturb_scale (its default and why: higoc.config.presets).
 
         The GoalSampler's perturbation hook (with ``scale`` bound): numpy in (B, obs_dim), numpy out.
+        ``scale`` is typed as the config's field (None where the algorithm has no perturbation) and
+        refused when None.
         """
-        sigma = self.spec.perturb_std if scale is None else float(scale)
+        if scale is None:
+            raise ValueError("scale: sigma_p is required (the config's perturb_scale)")
+        sigma = float(scale)
         g = torch.as_tensor(goals, dtype=torch.float32)
         c = torch.as_tensor(contexts, dtype=torch.float32)
         mu, _ = self.encode(g, c)
@@ -139,8 +139,9 @@ def fit_goal_model(
     settings: GoalModelSettings,
     seed: int,
     on_metric: MetricSink | None = None,
-    metrics_every: int = 100,
     progress: bool = False,
+    *,
+    metrics_every: int,
 ) -> dict[str, float]:
     """Alg. 1, first loop: C gradient steps on (s_t, s_{t+N}) pairs; returns the last metrics."""
     rng = np.random.default_rng(seed)
@@ -169,4 +170,7 @@ def goal_model_checkpoint(model: GoalModel) -> dict[str, Any]:
 
 
 def goal_model_from_checkpoint(ckpt: dict[str, Any]) -> GoalModel:
-    return module_from_state(lambda: GoalModel(GoalModelSpec(**ckpt["spec"])), ckpt["state_dict"])
+    # checkpoints written before the perturbation scale was the config's alone carry the spec's
+    # perturb_std (always 1.0, and read by no caller that passed perturb_scale): dropped on load
+    spec = {k: v for k, v in ckpt["spec"].items() if k != "perturb_std"}
+    return module_from_state(lambda: GoalModel(GoalModelSpec(**spec)), ckpt["state_dict"])

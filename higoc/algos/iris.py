@@ -92,10 +92,10 @@ def fit_gcbc(
     lr: float,
     seed: int,
     on_metric: MetricSink | None = None,
-    metrics_every: int = 100,
     progress: bool = False,
     after_step: Callable[[int], None] | None = None,
     *,
+    metrics_every: int,
     compute_dtype: str,
 ) -> dict[str, float]:
     def loss_of(rng: np.random.Generator) -> tuple[Tensor, dict[str, Tensor]]:

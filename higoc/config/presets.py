@@ -20,6 +20,9 @@ HIERARCHICAL_DEFAULTS: dict[str, Any] = {
     "prior_weight": 0.1,
     "goal_model": "cvae",
     "future_goal_prob": 0.2,
+    # sigma_p (paper 4.B.2): eps ~ N(0, sigma_p^2 I) in latent units. With a prior N(0, I),
+    # sigma_p = 1 moves a goal about one prior standard deviation away: far enough to leave the
+    # data manifold, near enough to stay a plausible-looking observation.
     "perturb_scale": 1.0,
     "crash_penalty": 0.0,
 }

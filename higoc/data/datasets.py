@@ -375,7 +375,8 @@ def collect_dataset(
     seed: int,
     reference_episodes: int,
     progress: bool = False,
-    behaviour: str = "scripted",
+    *,
+    behaviour: str,
     episode_steps: int = EPISODE_STEPS,
 ) -> Dataset:
     """Run the ``quality`` behaviour policy of ``behaviour`` for ``episodes`` episodes on ``task``.

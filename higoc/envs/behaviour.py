@@ -312,7 +312,7 @@ def make_behaviour(task: Task, quality: str, seed: int) -> ShadowIDMAgent | Maze
     raise ValueError(f"task: no behaviour policies for {task.info.name!r}")
 
 
-def measure(names: list[str], episodes: int, seed: int = 0) -> dict[str, dict[str, tuple[float, float, float]]]:
+def measure(names: list[str], episodes: int, seed: int) -> dict[str, dict[str, tuple[float, float, float]]]:
     """(mean return, collision rate, success rate) of each quality on each task."""
     from higoc.envs.evaluation import evaluate
     from higoc.envs.tasks import make_task
@@ -340,4 +340,4 @@ if __name__ == "__main__":
 
     from higoc.config import TASKS
 
-    measure(sys.argv[1:] or list(TASKS), episodes=50)
+    measure(sys.argv[1:] or list(TASKS), episodes=50, seed=0)

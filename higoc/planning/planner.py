@@ -132,7 +132,7 @@ class SubgoalPlanner:
         init_std: float,
         prior_weight: float,
         seed: int,
-        compute_dtype: str = "float32",
+        compute_dtype: str,
         kernel: PlanKernel | None = None,
     ) -> None:
         if compute_dtype not in ("float32", "bfloat16"):

@@ -129,7 +129,7 @@ def test_cvae_learns_context_dependent_goals_and_vae_does_not() -> None:
     errs = {}
     for kind in ("cvae", "vae"):
         gm = make_goal_model(2, kind, _gm_settings(), norm)
-        fit_goal_model(gm, _pairs, _gm_settings(), seed=0)
+        fit_goal_model(gm, _pairs, _gm_settings(), seed=0, metrics_every=100)
         ctx = torch.tensor([[1.0, 1.0]]).expand(200, 2)
         samples = gm.sample(ctx, torch.Generator().manual_seed(1))
         errs[kind] = float((samples - ctx).norm(dim=1).mean().detach())
@@ -140,10 +140,10 @@ def test_cvae_learns_context_dependent_goals_and_vae_does_not() -> None:
 def test_perturb_moves_goals_and_is_seeded() -> None:
     torch.manual_seed(0)
     gm = make_goal_model(2, "cvae", _gm_settings(steps=100), Normalizer(2))
-    fit_goal_model(gm, _pairs, _gm_settings(steps=100), seed=0)
+    fit_goal_model(gm, _pairs, _gm_settings(steps=100), seed=0, metrics_every=100)
     c, g = _pairs(64, np.random.default_rng(3))
-    p1 = gm.perturb(g, c, np.random.default_rng(5))
-    p2 = gm.perturb(g, c, np.random.default_rng(5))
+    p1 = gm.perturb(g, c, np.random.default_rng(5), scale=1.0)
+    p2 = gm.perturb(g, c, np.random.default_rng(5), scale=1.0)
     assert p1.shape == g.shape and p1.dtype == np.float32
     np.testing.assert_array_equal(p1, p2)
     assert np.linalg.norm(p1 - g, axis=1).mean() > 0.05

@@ -115,11 +115,16 @@ def test_observation_choice_is_recorded_and_checked(monkeypatch: pytest.MonkeyPa
     monkeypatch.setenv("HIGOC_OBSERVATION", "highway-env")
     assert observation_impl() == "highway-env"
     assert make_task("roundabout").observation == "highway-env"
-    ds = collect_dataset("roundabout", "expert", episodes=1, seed=0, reference_episodes=1)
+    ds = collect_dataset("roundabout", "expert", episodes=1, seed=0, reference_episodes=1, behaviour="scripted")
     assert ds.meta.observation == "highway-env"
     monkeypatch.setenv("HIGOC_OBSERVATION", "pandas")
     with pytest.raises(TaskError, match="observation: must be one of numpy, highway-env, got 'pandas'"):
         make_task("roundabout")
     monkeypatch.delenv("HIGOC_OBSERVATION")
-    assert collect_dataset("roundabout", "expert", episodes=1, seed=0, reference_episodes=1).meta.observation == "numpy"
+    assert (
+        collect_dataset(
+            "roundabout", "expert", episodes=1, seed=0, reference_episodes=1, behaviour="scripted"
+        ).meta.observation
+        == "numpy"
+    )
     assert make_task("pointmaze-umaze").observation == "gymnasium-robotics"

@@ -239,6 +239,7 @@ def test_fused_objective_at_horizon_one(kind: str) -> None:
         init_std=1.0,
         prior_weight=0.1,
         seed=0,
+        compute_dtype="float32",
         kernel=kernels.plan_kernel(gm, value, 0.1),
     )
     s0, z = torch.randn(OBS), torch.randn(16, 1, LATENT)

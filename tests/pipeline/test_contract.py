@@ -203,7 +203,7 @@ def test_perturb_scale_script_measures_a_trained_goal_model(dataset_path: Path, 
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert out["pairs"] == 64 and out["perturb_std"] > 0
+    assert out["pairs"] == 64 and out["perturb_scale"] > 0
     # the perturbation moves goals (eps is never all zero) and every distance is finite
     assert out["perturbed_median"] > 0 and out["segment_median"] > 0
     assert all(np.isfinite(v) for v in out.values())

@@ -55,7 +55,16 @@ def test_planner_prefers_high_value_goals() -> None:
         return -(g - 3.0).abs().squeeze(-1) - 0.5 * (g - x).pow(2).squeeze(-1)
 
     planner = SubgoalPlanner(
-        gm, value, horizon=3, population=256, elites=20, iterations=6, init_std=1.0, prior_weight=0.01, seed=0
+        gm,
+        value,
+        horizon=3,
+        population=256,
+        elites=20,
+        iterations=6,
+        init_std=1.0,
+        prior_weight=0.01,
+        seed=0,
+        compute_dtype="float32",
     )
     plan = planner.plan(torch.zeros(1))
     assert plan.subgoals_n.shape == (3, 1)
