@@ -7,7 +7,12 @@ import pytest
 import torch
 
 from higoc.algos.cql import CQLTrainer, TrainBatch, make_cql_nets
-from higoc.algos.goal_models import fit_goal_model, make_goal_model
+from higoc.algos.goal_models import (
+    fit_goal_model,
+    goal_model_checkpoint,
+    goal_model_from_checkpoint,
+    make_goal_model,
+)
 from higoc.algos.nets import Diverged, EnsembleCritic, Normalizer
 from higoc.config import GoalModelSettings, PolicySettings
 
@@ -192,3 +197,18 @@ def test_the_temperature_tunes_the_actor_towards_target_entropy() -> None:
         trainer.fit(lambda _s, rng=rng: _toy_batch(rng, 128), steps=200)
         alphas[target] = float(nets.log_alpha.detach().exp())
     assert alphas[5.0] > 1.05 > 0.95 > alphas[-10.0]  # from 1.0 at step 0, each its own way
+
+
+def test_a_goal_model_checkpoint_with_the_old_perturb_std_loads_and_perturbs_by_the_given_scale() -> None:
+    torch.manual_seed(0)
+    gm = make_goal_model(2, "cvae", _gm_settings(steps=5), Normalizer(2))
+    ckpt = goal_model_checkpoint(gm)
+    assert "perturb_std" not in ckpt["spec"]  # sigma_p is the config's perturb_scale alone
+    old = {**ckpt, "spec": {**ckpt["spec"], "perturb_std": 1.0}}  # as checkpoints were written before
+    back = goal_model_from_checkpoint(old)
+    c, g = _pairs(16, np.random.default_rng(3))
+    np.testing.assert_array_equal(
+        back.perturb(g, c, np.random.default_rng(5), scale=0.5), gm.perturb(g, c, np.random.default_rng(5), scale=0.5)
+    )
+    with pytest.raises(ValueError, match="scale"):
+        gm.perturb(g, c, np.random.default_rng(5), scale=None)
