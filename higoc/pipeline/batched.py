@@ -294,9 +294,10 @@ def train_higoc_stacked(inputs: Sequence[PolicyInputs]) -> list[dict[str, Any] |
     samplers = []
     for inp in inputs:
         cfg = inp.cfg
+        assert cfg.goal_noise_prob is not None
         perturb = None
-        if (cfg.goal_noise_prob or 0) > 0:
-            assert inp.goal_model is not None
+        if cfg.goal_noise_prob > 0:
+            assert inp.goal_model is not None and cfg.perturb_scale is not None
             perturb = functools.partial(inp.goal_model.perturb, scale=cfg.perturb_scale)
         samplers.append(inp.sampler(perturb))
     members = _cql_members(inputs, True)

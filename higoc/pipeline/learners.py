@@ -80,10 +80,10 @@ def train_higoc(inputs: PolicyInputs) -> dict[str, Any]:
     batches (r_env + beta r_TDM), goals perturbed through the goal model with probability eta
     (paper 4.B.2)."""
     cfg, s, gm = inputs.cfg, inputs.settings, inputs.goal_model
-    assert cfg.goal_period is not None
+    assert cfg.goal_period is not None and cfg.goal_noise_prob is not None
     perturb = None
-    if (cfg.goal_noise_prob or 0) > 0:
-        assert gm is not None
+    if cfg.goal_noise_prob > 0:
+        assert gm is not None and cfg.perturb_scale is not None
         perturb = functools.partial(gm.perturb, scale=cfg.perturb_scale)
     sampler = inputs.sampler(perturb)
 
@@ -269,12 +269,13 @@ def higoc_agent(cfg: ExperimentConfig, policy: LoadedPolicy, goal_model: GoalMod
     """Alg. 2: the CEM sub-goal planner over the goal model, the goal-conditioned CQL (or IQL,
     policy.low_level "iql") actor below, its value V(s, g) at k = N the planner's."""
     assert cfg.planner is not None and cfg.goal_period is not None and cfg.horizon is not None
-    iql = cfg.policy is not None and cfg.policy.low_level == "iql"
+    assert cfg.policy is not None and cfg.prior_weight is not None
+    iql = cfg.policy.low_level == "iql"
     nets: CQLNets | IQLNets = _needs(policy.iql, "iql networks") if iql else _needs(policy.cql, "cql networks")
     gm: GoalModel = _needs(goal_model, "goal model")
     p = cfg.planner
     value = goal_value_fn(nets, gm, cfg.goal_period)
-    prior_weight = cfg.prior_weight or 0.0
+    prior_weight = cfg.prior_weight
     planner = SubgoalPlanner(
         gm,
         value,
@@ -285,7 +286,7 @@ def higoc_agent(cfg: ExperimentConfig, policy: LoadedPolicy, goal_model: GoalMod
         p.init_std,
         prior_weight,
         seed=cfg.seed,
-        compute_dtype=cfg.policy.compute_dtype if cfg.policy is not None else "float32",
+        compute_dtype=cfg.policy.compute_dtype,
         kernel=kernels.plan_kernel(gm, value, prior_weight),
     )
     return HierarchicalAgent(nets, gm, planner, cfg.goal_period)

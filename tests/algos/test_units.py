@@ -7,7 +7,12 @@ import pytest
 import torch
 
 from higoc.algos.cql import CQLTrainer, TrainBatch, make_cql_nets
-from higoc.algos.goal_models import fit_goal_model, make_goal_model
+from higoc.algos.goal_models import (
+    fit_goal_model,
+    goal_model_checkpoint,
+    goal_model_from_checkpoint,
+    make_goal_model,
+)
 from higoc.algos.nets import Diverged, EnsembleCritic, Normalizer
 from higoc.config import GoalModelSettings, PolicySettings
 
@@ -129,7 +134,7 @@ def test_cvae_learns_context_dependent_goals_and_vae_does_not() -> None:
     errs = {}
     for kind in ("cvae", "vae"):
         gm = make_goal_model(2, kind, _gm_settings(), norm)
-        fit_goal_model(gm, _pairs, _gm_settings(), seed=0)
+        fit_goal_model(gm, _pairs, _gm_settings(), seed=0, metrics_every=100)
         ctx = torch.tensor([[1.0, 1.0]]).expand(200, 2)
         samples = gm.sample(ctx, torch.Generator().manual_seed(1))
         errs[kind] = float((samples - ctx).norm(dim=1).mean().detach())
@@ -140,10 +145,10 @@ def test_cvae_learns_context_dependent_goals_and_vae_does_not() -> None:
 def test_perturb_moves_goals_and_is_seeded() -> None:
     torch.manual_seed(0)
     gm = make_goal_model(2, "cvae", _gm_settings(steps=100), Normalizer(2))
-    fit_goal_model(gm, _pairs, _gm_settings(steps=100), seed=0)
+    fit_goal_model(gm, _pairs, _gm_settings(steps=100), seed=0, metrics_every=100)
     c, g = _pairs(64, np.random.default_rng(3))
-    p1 = gm.perturb(g, c, np.random.default_rng(5))
-    p2 = gm.perturb(g, c, np.random.default_rng(5))
+    p1 = gm.perturb(g, c, np.random.default_rng(5), scale=1.0)
+    p2 = gm.perturb(g, c, np.random.default_rng(5), scale=1.0)
     assert p1.shape == g.shape and p1.dtype == np.float32
     np.testing.assert_array_equal(p1, p2)
     assert np.linalg.norm(p1 - g, axis=1).mean() > 0.05
@@ -192,3 +197,20 @@ def test_the_temperature_tunes_the_actor_towards_target_entropy() -> None:
         trainer.fit(lambda _s, rng=rng: _toy_batch(rng, 128), steps=200)
         alphas[target] = float(nets.log_alpha.detach().exp())
     assert alphas[5.0] > 1.05 > 0.95 > alphas[-10.0]  # from 1.0 at step 0, each its own way
+
+
+def test_a_goal_model_checkpoint_with_the_old_perturb_std_loads_and_perturbs_by_the_given_scale() -> None:
+    torch.manual_seed(0)
+    gm = make_goal_model(2, "cvae", _gm_settings(steps=5), Normalizer(2))
+    ckpt = goal_model_checkpoint(gm)
+    assert "perturb_std" not in ckpt["spec"]  # sigma_p is the config's perturb_scale alone
+    old = {**ckpt, "spec": {**ckpt["spec"], "perturb_std": 1.0}}  # as checkpoints were written before
+    back = goal_model_from_checkpoint(old)
+    c, g = _pairs(16, np.random.default_rng(3))
+    np.testing.assert_array_equal(
+        back.perturb(g, c, np.random.default_rng(5), scale=0.5), gm.perturb(g, c, np.random.default_rng(5), scale=0.5)
+    )
+    # the scale is the perturbation's size: twice the scale moves the goals further
+    near = np.abs(gm.perturb(g, c, np.random.default_rng(5), scale=0.5) - gm.perturb(g, c, np.random.default_rng(5), scale=0.0))
+    far = np.abs(gm.perturb(g, c, np.random.default_rng(5), scale=1.0) - gm.perturb(g, c, np.random.default_rng(5), scale=0.0))
+    assert far.mean() > near.mean() > 0
