@@ -24,7 +24,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     from higoc.algos.goal_models import goal_model_loss
     from higoc.config import HIERARCHICAL_DEFAULTS
     from higoc.data.datasets import load_dataset
-    from higoc.data.sampler import GoalSampler
+    from higoc.data.sampler import TransitionSampler
     from higoc.envs.tasks import task_info, weighted_distance
     from higoc.pipeline import load_goal_model
 
@@ -45,7 +45,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ds = load_dataset(args.dataset)
     gm = load_goal_model(args.goal_model)
     info = task_info(args.task)
-    pairs = GoalSampler.plain(ds, args.goal_period).sample_goal_pairs(args.pairs, np.random.default_rng(0))
+    pairs = TransitionSampler(ds, args.goal_period).sample_goal_pairs(args.pairs, np.random.default_rng(0))
     c, g = pairs.contexts, pairs.goals
     w = np.asarray(info.distance_weights, dtype=np.float32)
 

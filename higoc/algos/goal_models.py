@@ -87,9 +87,7 @@ class GoalModel(nn.Module):
         return -0.5 * (z.pow(2).sum(-1) + z.shape[-1] * math.log(2 * math.pi))
 
     @torch.inference_mode()
-    def perturb(
-        self, goals: np.ndarray, contexts: np.ndarray, rng: np.random.Generator, scale: float
-    ) -> np.ndarray:
+    def perturb(self, goals: np.ndarray, contexts: np.ndarray, rng: np.random.Generator, scale: float) -> np.ndarray:
         """Paper 4.B.2 / Alg. 1: g' = D(E(g | c) + eps, c), eps ~ N(0, sigma_p^2 I), sigma_p =
         ``scale``, the config's perturb_scale (its default and why: higoc.config.presets).
 

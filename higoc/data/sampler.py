@@ -77,7 +77,73 @@ class GoalPairs(NamedTuple):
     goals: np.ndarray  # (B, obs_dim) float32, g_{i+1} = s_{t+N}
 
 
-class GoalSampler:
+class TransitionSampler:
+    """Plain transitions (`sample_transitions`: the flat learners' and IRIS's task value's) and
+    (s_t, s_{t+N}) goal pairs (`sample_goal_pairs`: the goal model's) from a dataset. Reads the
+    dataset and the goal period N only (None where the config has none: then no pairs), none of
+    the relabelling knobs; `GoalSampler` adds those. All randomness comes from the Generator
+    passed to each call."""
+
+    def __init__(self, dataset: Dataset, goal_period: int | None) -> None:
+        if goal_period is not None and int(goal_period) < 1:
+            raise ValueError(f"goal_period: must be >= 1, got {goal_period}")
+        self._index(dataset, None if goal_period is None else int(goal_period))
+
+    def _index(self, dataset: Dataset, goal_period: int | None) -> None:
+        """Per-row trajectory bounds and flags, and the rows that have a goal pair."""
+        self.dataset = dataset
+        self._pairs_period = goal_period
+        starts = dataset.episode_starts
+        lengths = np.diff(starts)  # (E,)
+        T = dataset.num_transitions
+        # per row: its trajectory's [start, end)
+        self.row_start = np.repeat(starts[:-1], lengths).astype(np.int64)  # (T,)
+        self.row_end = np.repeat(starts[1:], lengths).astype(np.int64)  # (T,)
+        self._dones_env = dataset.terminals.astype(np.float32)
+        # rows where the episode ends in a crash (a terminal row with the collision flag)
+        self._crash_end = (dataset.terminals & dataset.collisions).astype(np.float32)
+        # per row: its trajectory ends in a terminal state (absorbing), not a time-out
+        self._row_terminates = np.repeat(dataset.terminals[starts[1:] - 1], lengths)  # (T,)
+        # rows from which s_{t+N} exists in the same trajectory (for goal pairs)
+        if goal_period is not None:
+            self._pair_rows = np.nonzero(np.arange(T) + goal_period <= self.row_end)[0]
+
+    @property
+    def num_transitions(self) -> int:
+        return self.dataset.num_transitions
+
+    def sample_transitions(self, batch_size: int, rng: np.random.Generator) -> TransitionBatch:
+        """Flat transitions for CQL on r_env; done = the episode terminated (not timeouts)."""
+        ds = self.dataset
+        t = rng.integers(0, ds.num_transitions, size=batch_size)
+        return TransitionBatch(
+            observations=ds.observations[t],
+            actions=ds.actions[t],
+            rewards=ds.rewards[t].astype(np.float32),
+            next_observations=ds.next_observations[t],
+            dones=self._dones_env[t],
+        )
+
+    def sample_goal_pairs(self, batch_size: int, rng: np.random.Generator) -> GoalPairs:
+        """(s_t, s_{t+N}) from the same trajectory, t uniform over rows where s_{t+N} exists.
+
+        If no trajectory is longer than N - 1 steps, s_{t+N} is clipped to the trajectory's
+        last state.
+        """
+        n = self._pairs_period
+        if n is None:
+            raise ValueError("sample_goal_pairs: this sampler has no goal period N")
+        ds = self.dataset
+        if self._pair_rows.size > 0:
+            t = self._pair_rows[rng.integers(0, self._pair_rows.size, size=batch_size)]
+            g = t + n - 1
+        else:
+            t = rng.integers(0, ds.num_transitions, size=batch_size)
+            g = self.row_end[t] - 1
+        return GoalPairs(contexts=ds.observations[t], goals=ds.next_observations[g])
+
+
+class GoalSampler(TransitionSampler):
     """Samples (s, a, s', g, k, r, done) from a dataset, relabelled with goals from the future.
 
     Reads: ``dataset`` (observations, actions, rewards, next_observations, terminals,
@@ -85,8 +151,8 @@ class GoalSampler:
     ``goal_period`` N, ``beta``, ``goal_noise_prob`` eta, ``future_goal_prob``,
     ``crash_penalty`` (with the dataset's collisions) and the optional ``perturb`` hook, each
     required: their defaults are the config's (higoc.config.presets.HIERARCHICAL_DEFAULTS). All
-    randomness comes from the Generator passed to each call. ``GoalSampler.plain`` is the sampler
-    of plain transitions and goal pairs alone, which reads the dataset and N and nothing else.
+    randomness comes from the Generator passed to each call. Its base, `TransitionSampler`, draws
+    plain transitions and goal pairs alone, reading the dataset and N and nothing else.
 
     Notation: the dataset's row t holds (s_t, a_t, r_t, s_{t+1}); the state reached k steps
     after row t is s_{t+k} = next_observations[t + k - 1]. For each sample:
@@ -148,8 +214,7 @@ class GoalSampler:
             raise ValueError(f"crash_penalty: must be >= 0, got {crash_penalty}")
         if goal_noise_prob > 0 and perturb is None:
             raise ValueError("perturb: a perturbation hook is required when goal_noise_prob > 0")
-        self._index(dataset, int(goal_period))
-        self.relabels = True
+        super().__init__(dataset, int(goal_period))
         self.goal_period = int(goal_period)
         self.weights = w
         self.beta = float(beta)
@@ -158,51 +223,12 @@ class GoalSampler:
         self.perturb = perturb
         self.crash_penalty = float(crash_penalty)
 
-    @classmethod
-    def plain(cls, dataset: Dataset, goal_period: int | None) -> GoalSampler:
-        """The sampler of plain transitions (`sample_transitions`, the flat learners') and of
-        (s_t, s_{t+N}) goal pairs (`sample_goal_pairs`, the goal model's; ``goal_period`` N,
-        None where the config has none: no pairs). It reads the dataset and N only, has none of
-        the relabelling knobs, and refuses `sample`. Its draws are those of a full sampler's
-        same methods."""
-        if goal_period is not None and int(goal_period) < 1:
-            raise ValueError(f"goal_period: must be >= 1, got {goal_period}")
-        sampler = cls.__new__(cls)
-        sampler._index(dataset, None if goal_period is None else int(goal_period))
-        sampler.relabels = False
-        return sampler
-
-    def _index(self, dataset: Dataset, goal_period: int | None) -> None:
-        """Per-row trajectory bounds and flags, and the rows that have a goal pair."""
-        self.dataset = dataset
-        self._pairs_period = goal_period
-        starts = dataset.episode_starts
-        lengths = np.diff(starts)  # (E,)
-        T = dataset.num_transitions
-        # per row: its trajectory's [start, end)
-        self.row_start = np.repeat(starts[:-1], lengths).astype(np.int64)  # (T,)
-        self.row_end = np.repeat(starts[1:], lengths).astype(np.int64)  # (T,)
-        self._dones_env = dataset.terminals.astype(np.float32)
-        # rows where the episode ends in a crash (a terminal row with the collision flag)
-        self._crash_end = (dataset.terminals & dataset.collisions).astype(np.float32)
-        # per row: its trajectory ends in a terminal state (absorbing), not a time-out
-        self._row_terminates = np.repeat(dataset.terminals[starts[1:] - 1], lengths)  # (T,)
-        # rows from which s_{t+N} exists in the same trajectory (for goal pairs)
-        if goal_period is not None:
-            self._pair_rows = np.nonzero(np.arange(T) + goal_period <= self.row_end)[0]
-
-    @property
-    def num_transitions(self) -> int:
-        return self.dataset.num_transitions
-
     def distance(self, s: np.ndarray, g: np.ndarray) -> np.ndarray:
         """The task's d(s, g) (higoc.envs.tasks.weighted_distance): (B, obs_dim) -> (B,)."""
         return weighted_distance(s, g, self.weights)
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> GoalBatch:
         """A relabelled batch: the steps 1-5 of the class docstring, in that order of draws."""
-        if not self.relabels:
-            raise ValueError("sample: a plain sampler (GoalSampler.plain) draws no relabelled batches")
         ds = self.dataset
         t, k = self._rows_and_steps(batch_size, rng)
         u = self._goal_rows(t, k, rng)
@@ -263,33 +289,3 @@ class GoalSampler:
                 raise ValueError(f"perturb: returned shape {new.shape}, expected {goals[perturbed].shape}")
             goals[perturbed] = new
         return goals, perturbed
-
-    def sample_transitions(self, batch_size: int, rng: np.random.Generator) -> TransitionBatch:
-        """Flat transitions for CQL on r_env; done = the episode terminated (not timeouts)."""
-        ds = self.dataset
-        t = rng.integers(0, ds.num_transitions, size=batch_size)
-        return TransitionBatch(
-            observations=ds.observations[t],
-            actions=ds.actions[t],
-            rewards=ds.rewards[t].astype(np.float32),
-            next_observations=ds.next_observations[t],
-            dones=self._dones_env[t],
-        )
-
-    def sample_goal_pairs(self, batch_size: int, rng: np.random.Generator) -> GoalPairs:
-        """(s_t, s_{t+N}) from the same trajectory, t uniform over rows where s_{t+N} exists.
-
-        If no trajectory is longer than N - 1 steps, s_{t+N} is clipped to the trajectory's
-        last state.
-        """
-        n = self._pairs_period
-        if n is None:
-            raise ValueError("sample_goal_pairs: this sampler has no goal period N")
-        ds = self.dataset
-        if self._pair_rows.size > 0:
-            t = self._pair_rows[rng.integers(0, self._pair_rows.size, size=batch_size)]
-            g = t + n - 1
-        else:
-            t = rng.integers(0, ds.num_transitions, size=batch_size)
-            g = self.row_end[t] - 1
-        return GoalPairs(contexts=ds.observations[t], goals=ds.next_observations[g])

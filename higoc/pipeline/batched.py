@@ -231,7 +231,7 @@ def _outcomes(
 def train_cql_stacked(inputs: Sequence[PolicyInputs]) -> list[dict[str, Any] | BaseException]:
     """learners.train_cql for every member, stacked."""
     members = _cql_members(inputs, False)
-    samplers = [inp.sampler() for inp in inputs]
+    samplers = [inp.transitions() for inp in inputs]
     holder = _lazy_holder()
     curves = _cql_curves(
         inputs, holder, lambda inp, nets: learners.cql_agent(inp.cfg, LoadedPolicy("cql", cql=nets), None), False
@@ -299,7 +299,7 @@ def train_higoc_stacked(inputs: Sequence[PolicyInputs]) -> list[dict[str, Any] |
         if cfg.goal_noise_prob > 0:
             assert inp.goal_model is not None and cfg.perturb_scale is not None
             perturb = functools.partial(inp.goal_model.perturb, scale=cfg.perturb_scale)
-        samplers.append(inp.sampler(perturb))
+        samplers.append(inp.goal_sampler(perturb))
     members = _cql_members(inputs, True)
     holder = _lazy_holder()
     curves = _cql_curves(
@@ -378,7 +378,7 @@ def train_bc_stacked(inputs: Sequence[PolicyInputs]) -> list[dict[str, Any] | Ba
         policies.append(BCPolicy(spec, inp.normalizer))
         with torch.random.fork_rng(devices=[]):
             templates.append(BCPolicy(spec, Normalizer(inp.obs_dim)))
-    samplers = [inp.sampler() for inp in inputs]
+    samplers = [inp.transitions() for inp in inputs]
 
     def sample(k: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
         b = samplers[k].sample_transitions(inputs[k].settings.batch_size, rng)
@@ -405,7 +405,7 @@ def train_iris_stacked(inputs: Sequence[PolicyInputs]) -> list[dict[str, Any] | 
         gcbcs.append(GCBCPolicy(spec, inp.normalizer))
         with torch.random.fork_rng(devices=[]):
             templates.append(GCBCPolicy(spec, Normalizer(inp.obs_dim)))
-    samplers = [inp.sampler() for inp in inputs]
+    samplers = [inp.transitions() for inp in inputs]
     value_holder = _lazy_holder()
     stacked, trainer = _fit_stacked_cql_into(
         inputs,
@@ -484,7 +484,7 @@ def train_iql_stacked(inputs: Sequence[PolicyInputs]) -> list[dict[str, Any] | B
         members.append(make_iql_nets(inp.obs_dim, inp.act_dim, inp.settings, inp.normalizer))
         with torch.random.fork_rng(devices=[]):
             templates.append(make_iql_nets(inp.obs_dim, inp.act_dim, inp.settings, Normalizer(inp.obs_dim)))
-    samplers = [inp.sampler() for inp in inputs]
+    samplers = [inp.transitions() for inp in inputs]
     s = inputs[0].settings
     stacked = StackedIQL(members)
     trainer = StackedIQLTrainer(stacked, s)

@@ -27,29 +27,33 @@ from higoc.config import ExperimentConfig, PolicySettings
 
 if TYPE_CHECKING:
     from higoc.data.datasets import Dataset
-    from higoc.data.sampler import GoalSampler
+    from higoc.data.sampler import GoalSampler, TransitionSampler
     from higoc.envs.evaluation import Agent
 
 PerturbFn = Callable[[np.ndarray, np.ndarray, np.random.Generator], np.ndarray]
 
 
-def _sampler(cfg: ExperimentConfig, dataset: Dataset, perturb: PerturbFn | None = None) -> GoalSampler:
+def transition_sampler(cfg: ExperimentConfig, dataset: Dataset) -> TransitionSampler:
+    """Plain transitions (the flat learners', IRIS's task value's) and (s_t, s_{t+N}) goal pairs
+    (the goal model's; N where the algorithm has one): no relabelling knob is read."""
+    from higoc.data.sampler import TransitionSampler
+
+    return TransitionSampler(dataset, cfg.goal_period)
+
+
+def goal_sampler(cfg: ExperimentConfig, dataset: Dataset, perturb: PerturbFn | None) -> GoalSampler:
+    """HiGoC's relabelled batches (paper 4.B, Alg. 1), every knob from the config; goals perturbed
+    through ``perturb`` with probability goal_noise_prob (no hook, as with eta = 0: none is)."""
     from higoc.data.sampler import GoalSampler
     from higoc.envs.tasks import task_info
 
-    if cfg.beta is None:
-        # no relabelled goals (the config sets HiGoC's relabelling knobs only where the algorithm
-        # reads them, higoc.registry): the flat learners draw plain transitions, the goal-model
-        # stage goal pairs (N where the algorithm has one), neither reading the relabelling knobs
-        return GoalSampler.plain(dataset, cfg.goal_period)
-    assert cfg.goal_period is not None and cfg.goal_noise_prob is not None
-    assert cfg.future_goal_prob is not None and cfg.crash_penalty is not None
+    assert cfg.goal_period is not None and cfg.beta is not None and cfg.goal_noise_prob is not None
+    assert cfg.future_goal_prob is not None and cfg.crash_penalty is not None, f"algo {cfg.algo!r} relabels no goals"
     return GoalSampler(
         dataset,
         task_info(cfg.task).distance_weights,
         goal_period=cfg.goal_period,
         beta=cfg.beta,
-        # no hook (the goal-model stage, or eta = 0): no goal is perturbed
         goal_noise_prob=cfg.goal_noise_prob if perturb is not None else 0.0,
         future_goal_prob=cfg.future_goal_prob,
         crash_penalty=cfg.crash_penalty,
@@ -143,8 +147,13 @@ class PolicyInputs:
     def act_dim(self) -> int:
         return int(self.dataset.actions.shape[1])
 
-    def sampler(self, perturb: PerturbFn | None = None) -> GoalSampler:
-        return _sampler(self.cfg, self.dataset, perturb)
+    def transitions(self) -> TransitionSampler:
+        """The dataset's plain transitions (`transition_sampler`)."""
+        return transition_sampler(self.cfg, self.dataset)
+
+    def goal_sampler(self, perturb: PerturbFn | None) -> GoalSampler:
+        """The dataset relabelled with goals (`goal_sampler`), perturbed through ``perturb``."""
+        return goal_sampler(self.cfg, self.dataset, perturb)
 
     def curve(self, agent: Callable[[], Agent], modules: list[torch.nn.Module]) -> LearningCurve:
         """The learning curve of ``agent()`` (policy.eval_every > 0), ``modules`` in eval mode

@@ -85,7 +85,7 @@ def train_higoc(inputs: PolicyInputs) -> dict[str, Any]:
     if cfg.goal_noise_prob > 0:
         assert gm is not None and cfg.perturb_scale is not None
         perturb = functools.partial(gm.perturb, scale=cfg.perturb_scale)
-    sampler = inputs.sampler(perturb)
+    sampler = inputs.goal_sampler(perturb)
 
     def batch(_step: int) -> TrainBatch:
         return _goal_batch(sampler.sample(s.batch_size, inputs.rng), s, sampler.beta)
@@ -127,7 +127,7 @@ def train_higoc(inputs: PolicyInputs) -> dict[str, Any]:
 
 def _flat_cql(inputs: PolicyInputs, desc: str, curve: Callable[[CQLNets], Callable[[int], None] | None]) -> CQLNets:
     s = inputs.settings
-    sampler = inputs.sampler()
+    sampler = inputs.transitions()
     nets = make_cql_nets(
         inputs.obs_dim, inputs.act_dim, s, goal_conditioned=False, goal_period=1, normalizer=inputs.normalizer
     )
@@ -155,7 +155,7 @@ def train_cql(inputs: PolicyInputs) -> dict[str, Any]:
 def _bcq_value(inputs: PolicyInputs) -> BCQNets:
     """IRIS's task value by BCQ on r_env (policy.iris_value "bcq"; higoc.algos.bcq)."""
     s = inputs.settings
-    sampler = inputs.sampler()
+    sampler = inputs.transitions()
     nets = make_bcq_nets(inputs.obs_dim, inputs.act_dim, s, inputs.normalizer)
     kernels.install(nets)
     BCQTrainer(nets, s, seed=inputs.cfg.seed).fit(
@@ -216,7 +216,7 @@ def train_bc(inputs: PolicyInputs) -> dict[str, Any]:
     cfg, s = inputs.cfg, inputs.settings
     bc = BCPolicy(BCSpec(inputs.obs_dim, inputs.act_dim, s.hidden_dim, s.hidden_layers), inputs.normalizer)
     kernels.install(bc)
-    sampler = inputs.sampler()
+    sampler = inputs.transitions()
 
     def flat_pairs(n: int, r: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         b = sampler.sample_transitions(n, r)
@@ -241,7 +241,7 @@ def train_bc(inputs: PolicyInputs) -> dict[str, Any]:
 def train_iql(inputs: PolicyInputs) -> dict[str, Any]:
     """Flat IQL on the env reward (higoc.algos.iql), expectile and temperature from policy settings."""
     cfg, s = inputs.cfg, inputs.settings
-    sampler = inputs.sampler()
+    sampler = inputs.transitions()
     nets = make_iql_nets(inputs.obs_dim, inputs.act_dim, s, inputs.normalizer)
     kernels.install(nets)
     IQLTrainer(nets, s).fit(

@@ -38,7 +38,7 @@ from higoc.artifacts import ArtifactError, check_kind, local_artifact_path, read
 from higoc.atomic import write_atomic
 from higoc.config import ExperimentConfig
 from higoc.kernels import critic_path
-from higoc.pipeline.inputs import LoadedPolicy, PolicyInputs, _sampler
+from higoc.pipeline.inputs import LoadedPolicy, PolicyInputs, transition_sampler
 from higoc.pipeline.learners import LEARNERS
 from higoc.planning.agents import HierarchicalAgent
 
@@ -149,7 +149,7 @@ def build_goal_model(
     assert cfg.goal_model_train is not None and cfg.policy is not None
     _seed_all(cfg.seed)
     ds = _load_dataset(dataset_path)
-    sampler = _sampler(cfg, ds)
+    sampler = transition_sampler(cfg, ds)  # its (s_t, s_{t+N}) pairs
     model = make_goal_model(
         ds.observations.shape[1], cfg.goal_model, cfg.goal_model_train, Normalizer.from_data(ds.observations)
     )

@@ -211,6 +211,10 @@ def test_a_goal_model_checkpoint_with_the_old_perturb_std_loads_and_perturbs_by_
         back.perturb(g, c, np.random.default_rng(5), scale=0.5), gm.perturb(g, c, np.random.default_rng(5), scale=0.5)
     )
     # the scale is the perturbation's size: twice the scale moves the goals further
-    near = np.abs(gm.perturb(g, c, np.random.default_rng(5), scale=0.5) - gm.perturb(g, c, np.random.default_rng(5), scale=0.0))
-    far = np.abs(gm.perturb(g, c, np.random.default_rng(5), scale=1.0) - gm.perturb(g, c, np.random.default_rng(5), scale=0.0))
+    near = np.abs(
+        gm.perturb(g, c, np.random.default_rng(5), scale=0.5) - gm.perturb(g, c, np.random.default_rng(5), scale=0.0)
+    )
+    far = np.abs(
+        gm.perturb(g, c, np.random.default_rng(5), scale=1.0) - gm.perturb(g, c, np.random.default_rng(5), scale=0.0)
+    )
     assert far.mean() > near.mean() > 0

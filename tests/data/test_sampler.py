@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from higoc.data.datasets import Dataset
-from higoc.data.sampler import GoalSampler
+from higoc.data.sampler import GoalSampler, TransitionSampler
 
 W = (0.0, 0.0, 1.0, 1.0)  # distance over the (x, y) columns
 # future_goal_prob and crash_penalty, where a test does not vary them, are the config's defaults
@@ -184,11 +184,13 @@ def test_the_reward_functions_of_the_paper() -> None:
     np.testing.assert_array_equal(relabelled_reward(np.ones(3, dtype=np.float32), tdm, 0.5), [0.0, 1.0, -4.25])
 
 
-def test_the_plain_sampler_draws_what_the_full_one_draws_and_no_relabelled_batches(synthetic: Dataset) -> None:
+def test_the_transition_sampler_draws_what_the_goal_sampler_draws_and_reads_no_relabelling_knob(
+    synthetic: Dataset,
+) -> None:
     full = GoalSampler(
         synthetic, W, goal_period=5, beta=1.0, goal_noise_prob=0.0, future_goal_prob=0.2, crash_penalty=0.0
     )
-    plain = GoalSampler.plain(synthetic, goal_period=5)
+    plain = TransitionSampler(synthetic, goal_period=5)
     a, b = (
         full.sample_transitions(256, np.random.default_rng(3)),
         plain.sample_transitions(256, np.random.default_rng(3)),
@@ -201,9 +203,10 @@ def test_the_plain_sampler_draws_what_the_full_one_draws_and_no_relabelled_batch
     )
     np.testing.assert_array_equal(pa.contexts, pb.contexts)
     np.testing.assert_array_equal(pa.goals, pb.goals)
-    with pytest.raises(ValueError, match="plain sampler"):
-        plain.sample(8, np.random.default_rng(0))
-    flat = GoalSampler.plain(synthetic, goal_period=None)  # a flat config has no N
+    assert not hasattr(plain, "sample")  # relabelled batches are the GoalSampler's alone
+    flat = TransitionSampler(synthetic, goal_period=None)  # a flat config has no N
     flat.sample_transitions(8, np.random.default_rng(0))
     with pytest.raises(ValueError, match="no goal period"):
         flat.sample_goal_pairs(8, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="goal_period"):
+        TransitionSampler(synthetic, goal_period=0)
