@@ -205,7 +205,7 @@ def render_episode(run: RunFiles, episode: int = 0, progress: bool = False) -> R
 
 
 def write_video(ep: RenderedEpisode, out: Path) -> Path:
-    """A GIF (Pillow) or MP4 (imageio with its ffmpeg plugin, where installed) of the frames.
+    """A GIF (Pillow) or MP4 (H.264 through imageio and imageio-ffmpeg) of the frames.
     Driving plays in real time (10 Hz); a maze's 100 Hz steps play at 25 frames a second."""
     out = Path(out)
     fmt = out.suffix.lower().lstrip(".")
@@ -215,18 +215,19 @@ def write_video(ep: RenderedEpisode, out: Path) -> Path:
         raise ValueError("the episode has no frames")
     frame_s = max(ep.step_period_s, 0.04)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp")
+    tmp = out.with_name(f".{out.stem}.tmp{out.suffix}")  # the writer reads the format from the suffix
     if fmt == "gif":
         images = [Image.fromarray(f) for f in ep.frames]
         images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=int(1000 * frame_s), loop=0)
     else:
-        try:
-            import imageio.v3 as iio
-            import imageio_ffmpeg  # noqa: F401
-        except ImportError:
-            raise ValueError(
-                "MP4 needs imageio's ffmpeg plugin (pip install imageio-ffmpeg); write a .gif instead"
-            ) from None
-        iio.imwrite(tmp, np.stack(ep.frames), extension=".mp4", fps=round(1.0 / frame_s), codec="libx264")
+        import imageio.v3 as iio  # with imageio-ffmpeg, whose wheel ships the ffmpeg binary
+
+        frames = np.stack(ep.frames)  # (T, H, W, 3)
+        # H.264 in yuv420p needs even sides: pad the last row or column rather than let the
+        # writer resize every frame to a multiple of 16
+        pad_h, pad_w = frames.shape[1] % 2, frames.shape[2] % 2
+        if pad_h or pad_w:
+            frames = np.pad(frames, ((0, 0), (0, pad_h), (0, pad_w), (0, 0)), mode="edge")
+        iio.imwrite(tmp, frames, extension=".mp4", fps=round(1.0 / frame_s), codec="libx264", macro_block_size=1)
     tmp.replace(out)
     return out

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import imageio.v3 as iio
 import numpy as np
 import pytest
 import torch
@@ -76,6 +77,16 @@ def test_rendered_maze_episode_is_the_stored_one(maze_run: Path, tmp_path: Path)
     gif = write_video(ep, tmp_path / "maze.gif")
     with Image.open(gif) as im:
         assert im.n_frames == len(ep.frames)
+    # MP4 (H.264): one decoded frame per step, at the drawn size, and the drawn pictures
+    mp4 = write_video(ep, tmp_path / "maze.mp4")
+    decoded = iio.imread(mp4, extension=".mp4")  # (T, H, W, 3)
+    assert decoded.shape == (len(ep.frames), *ep.frames[0].shape)
+    for k in (0, len(ep.frames) - 1):
+        assert np.abs(decoded[k].astype(np.int16) - ep.frames[k].astype(np.int16)).mean() < 8  # lossy, close
+    assert (
+        np.abs(decoded[0].astype(np.int16) - ep.frames[-1].astype(np.int16)).mean()
+        > np.abs(decoded[0].astype(np.int16) - ep.frames[0].astype(np.int16)).mean()
+    )  # and each is its own step's
     with pytest.raises(ValueError, match=r"\.gif or \.mp4"):
         write_video(ep, tmp_path / "maze.avi")
     with pytest.raises(ValueError, match="episodes 0..0"):
