@@ -108,6 +108,8 @@ def register(app: typer.Typer, locate: RunLocator | None = None) -> None:
     ) -> None:
         """V(s, g) of a run's policy over goal positions, for a state of its dataset, with the
         data's s_{t+N} marked (maze: the whole maze; driving: around the car)."""
+        import numpy as np
+
         from higoc.viz import figures
         from higoc.viz.runs import RunNotFound
 
@@ -121,7 +123,9 @@ def register(app: typer.Typer, locate: RunLocator | None = None) -> None:
             _fail(str(exc))
         typer.echo(
             f"t = {vm.index}: peak of V at ({vm.peak[0]:.2f}, {vm.peak[1]:.2f}), "
-            f"{vm.peak_distance:.2f} m from the data's s_(t+{vm.goal_period})"
+            f"{vm.peak_distance:.2f} m from the data's s_(t+{vm.goal_period}); V there {vm.true_goal_value:.2f}, "
+            f"max {float(np.nanmax(vm.values)):.2f}; rank correlation of V with the goal's distance "
+            f"from s_t {vm.distance_correlation:+.2f}"
         )
         typer.echo(f"wrote {path} ({path.stat().st_size} bytes)")
 

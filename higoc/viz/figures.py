@@ -93,6 +93,27 @@ class ValueMap:
         """Metres between the map's peak and the data's s_{t+N}."""
         return float(np.linalg.norm(self.peak - scene.positions(self.task, self.true_goal)))
 
+    @property
+    def true_goal_value(self) -> float:
+        """V at the grid point nearest the data's s_{t+N}."""
+        gx, gy = scene.positions(self.task, self.true_goal)
+        return float(self.values[int(np.argmin(np.abs(self.ys - gy))), int(np.argmin(np.abs(self.xs - gx)))])
+
+    @property
+    def distance_correlation(self) -> float:
+        """Spearman's rank correlation, over the map's goals (free cells), between V and the
+        goal's distance from s_t: below 0 where nearer goals are worth more, as they are in truth
+        (every step costs, and the TDM term charges the distance left after N steps)."""
+        x, y = np.meshgrid(self.xs, self.ys)  # (ny, nx) each
+        cx, cy = scene.positions(self.task, self.state)
+        free = np.isfinite(self.values)
+        dist, v = np.hypot(x - cx, y - cy)[free], self.values[free]
+
+        def ranks(a: np.ndarray) -> np.ndarray:
+            return np.argsort(np.argsort(a, kind="stable"), kind="stable").astype(np.float64)
+
+        return float(np.corrcoef(ranks(dist), ranks(v))[0, 1])
+
 
 def value_map(run: RunFiles, index: int | None = None, resolution: int = 61, seed: int = 0) -> ValueMap:
     """V(s_t, g) of the run's goal-conditioned low level at k = N steps left (the planner's value),

@@ -56,6 +56,11 @@ def test_value_map_peaks_near_the_datas_future_state(tmp_path: Path) -> None:
     chance = float(np.mean(np.linalg.norm(free - scene.positions(vm.task, vm.true_goal), axis=-1)))
     assert chance > 1.5
     assert float(np.median(dists)) < PEAK_MARGIN_M, dists
+    # nearer goals are worth more, as in truth (each step costs -1 and the TDM term the distance left)
+    rhos = [vm.distance_correlation for vm in maps.values()]
+    assert float(np.median(rhos)) < -0.2, rhos
+    for vm in maps.values():  # the data's s_{t+N} is among the better goals of its map
+        assert vm.true_goal_value > float(np.nanquantile(vm.values, 0.5)), (vm.index, vm.true_goal_value)
     out = figures.plot_value_map(vm, tmp_path / "vm.svg")
     assert out.stat().st_size > 10_000 and b"<svg" in out.read_bytes()[:500]
 
@@ -101,6 +106,7 @@ def test_cli_draws_value_map_and_subgoals(smoke_runs: dict[str, Path], tmp_path:
     assert res.exit_code == 0, res.output
     media = local_run(smoke_runs["cvae"]).media_dir
     assert (media / "value-map.png").stat().st_size > 5_000 and "m from the data's s_(t+" in res.output
+    assert "rank correlation of V with the goal's distance from s_t" in res.output
     out = tmp_path / "sg.pdf"
     res = CliRunner().invoke(app, ["plot", "subgoals", cvae, "--against", vae, "--samples", "4", "--out", str(out)])
     assert res.exit_code == 0, res.output
