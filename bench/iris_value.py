@@ -15,14 +15,14 @@ Prints one JSON object per run, then the mean and std over seeds per value.
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+
+from bench.variants import parser, print_summaries, small_config
 
 
 def _rank(x: np.ndarray) -> np.ndarray:
@@ -31,45 +31,15 @@ def _rank(x: np.ndarray) -> np.ndarray:
 
 def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     from higoc import pipeline
-    from higoc.config import ExperimentConfig
     from higoc.data.datasets import load_dataset
     from higoc.planning.agents import bcq_task_value, cql_task_value
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--task", default="pointmaze-umaze")
-    ap.add_argument("--quality", default="expert")
-    ap.add_argument("--behaviour", default="scripted", help="data.behaviour (mazes: scripted, diverse, play)")
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
-    ap.add_argument("--steps", type=int, default=2000)
-    ap.add_argument("--data-episodes", type=int, default=50)
-    ap.add_argument("--episodes", type=int, default=20, help="evaluation episodes")
-    ap.add_argument("--workdir", type=Path, default=Path("var/iris_value"))
-    args = ap.parse_args(argv)
+    args = parser(__doc__, behaviour="scripted", data_episodes=50, workdir="var/iris_value").parse_args(argv)
     torch.set_num_threads(1)
     runs: list[dict[str, Any]] = []
     for seed in args.seeds:
         for value in ("cql", "bcq"):
-            cfg = ExperimentConfig.model_validate(
-                {
-                    "task": args.task,
-                    "algo": "iris",
-                    "quality": args.quality,
-                    "preset": "smoke",
-                    "seed": seed,
-                    "data": {"episodes": args.data_episodes, "reference_episodes": 10, "behaviour": args.behaviour},
-                    "goal_model_train": {"steps": 1000, "hidden_dim": 64, "latent_dim": 2, "batch_size": 128},
-                    "policy": {
-                        "steps": args.steps,
-                        "hidden_dim": 64,
-                        "hidden_layers": 2,
-                        "batch_size": 128,
-                        "metrics_every": 500,
-                        "iris_value": value,
-                    },
-                    "planner": {"population": 64, "elites": 8, "iterations": 3},
-                    "evaluation": {"episodes": args.episodes},
-                }
-            )
+            cfg = small_config(args, "iris", seed, iris_value=value)
             t0 = time.perf_counter()
             res = pipeline.run_local(cfg, args.workdir, progress=False)
             ds = load_dataset(args.workdir / f"dataset-{cfg.dataset_key()}.npz")
@@ -99,13 +69,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
             }
             print(json.dumps(run), flush=True)
             runs.append(run)
-    for value in ("cql", "bcq"):
-        mine = [r for r in runs if r["iris_value"] == value]
-        summary = {"iris_value": value, "seeds": len(mine)}
-        for k in ("normalized_score", "success_rate", "value_rank_rho"):
-            xs = np.array([r[k] for r in mine], dtype=np.float64)
-            summary[k] = f"{xs.mean():.2f} ± {xs.std(ddof=1) if len(xs) > 1 else 0.0:.2f}"
-        print(json.dumps(summary, ensure_ascii=False), flush=True)
+    print_summaries(runs, "iris_value", ("cql", "bcq"), ("normalized_score", "success_rate", "value_rank_rho"))
     return runs
 
 
