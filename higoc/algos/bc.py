@@ -15,10 +15,12 @@ import torch
 from torch import Tensor, nn
 
 from higoc.algos.nets import (
+    Checkpoints,
     MetricSink,
     Normalizer,
     autocast,
     check_finite,
+    loop_checkpoint,
     mlp,
     module_from_state,
     state_dict_cpu,
@@ -65,10 +67,12 @@ def fit_imitation(
     desc: str,
     after_step: Callable[[int], None] | None,
     compute_dtype: str,
+    checkpoints: Checkpoints | None = None,
 ) -> dict[str, float]:
     """``steps`` Adam steps on ``loss_of(rng)`` (rng seeded from ``seed``): the training of BC
     and of IRIS's GCBC, its forward in ``compute_dtype`` (the study's precision, as every other
-    learner's). Returns the last metrics reported."""
+    learner's), its module, optimiser and generator in the stage's ``checkpoints``. Returns the
+    last metrics reported."""
     rng = np.random.default_rng(seed)
     opt = torch.optim.Adam(module.parameters(), lr=lr)
 
@@ -82,7 +86,16 @@ def fit_imitation(
         return metrics
 
     module.train()
-    last = train_loop(steps, update, metrics_every, on_metric, progress, desc, after_step)
+    last = train_loop(
+        steps,
+        update,
+        metrics_every,
+        on_metric,
+        progress,
+        desc,
+        after_step,
+        loop_checkpoint(checkpoints, module, opt, rng),
+    )
     module.eval()
     return last
 
@@ -100,6 +113,7 @@ def fit_bc(
     *,
     metrics_every: int,
     compute_dtype: str,
+    checkpoints: Checkpoints | None = None,
 ) -> dict[str, float]:
     """bc_loss on batches ``sample(batch_size, rng)`` = (obs, actions)."""
 
@@ -108,7 +122,18 @@ def fit_bc(
         return bc_loss(policy, torch.as_tensor(obs), torch.as_tensor(act))
 
     return fit_imitation(
-        policy, loss_of, steps, lr, seed, on_metric, metrics_every, progress, "bc", after_step, compute_dtype
+        policy,
+        loss_of,
+        steps,
+        lr,
+        seed,
+        on_metric,
+        metrics_every,
+        progress,
+        "bc",
+        after_step,
+        compute_dtype,
+        checkpoints,
     )
 
 

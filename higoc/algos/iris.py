@@ -15,7 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from higoc.algos.bc import fit_imitation
-from higoc.algos.nets import MetricSink, Normalizer, mlp, module_from_state, state_dict_cpu
+from higoc.algos.nets import Checkpoints, MetricSink, Normalizer, mlp, module_from_state, state_dict_cpu
 
 # Training goals lie 1..MAX_GOAL_SEGMENTS * N steps ahead (capped at the episode's end). At
 # evaluation the proposer hands over a goal H segments ahead; with H <= 8 it stays inside the
@@ -97,13 +97,25 @@ def fit_gcbc(
     *,
     metrics_every: int,
     compute_dtype: str,
+    checkpoints: Checkpoints | None = None,
 ) -> dict[str, float]:
     def loss_of(rng: np.random.Generator) -> tuple[Tensor, dict[str, Tensor]]:
         obs, act, goals = sample(batch_size, rng)
         return gcbc_loss(policy, torch.as_tensor(obs), torch.as_tensor(goals), torch.as_tensor(act))
 
     return fit_imitation(
-        policy, loss_of, steps, lr, seed, on_metric, metrics_every, progress, "gcbc", after_step, compute_dtype
+        policy,
+        loss_of,
+        steps,
+        lr,
+        seed,
+        on_metric,
+        metrics_every,
+        progress,
+        "gcbc",
+        after_step,
+        compute_dtype,
+        checkpoints,
     )
 
 

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import contextlib
 import math
-from collections.abc import Callable, Iterable, Mapping
-from typing import Any, Generic, TypeVar
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from typing import Any, Generic, Protocol, TypeVar
 
 import numpy as np
 import torch
@@ -210,6 +210,28 @@ def state_dict_cpu(module: nn.Module) -> dict[str, Tensor]:
 MetricSink = Callable[[str, int, float], None]  # (name, step, value)
 
 
+class LoopCheckpoint(Protocol):
+    """How a training loop resumes and checkpoints (higoc.pipeline.resume.Phase): ``resume(steps)``
+    restores the loop's objects and returns the steps already done (0: from the start; ``steps``:
+    finished before the checkpoint) with the last metrics reported; ``after(step, steps, last)``
+    follows every step and may save, or save and stop the stage (SIGTERM)."""
+
+    def resume(self, steps: int) -> tuple[int, dict[str, float]]: ...
+
+    def after(self, step: int, steps: int, last: dict[str, float]) -> None: ...
+
+
+class Checkpoints(Protocol):
+    """A stage's checkpointer as its learners see it: one ``phase`` per training loop, given the
+    objects that loop mutates (trainers, modules, optimisers, generators)."""
+
+    def phase(self, objects: Sequence[Any]) -> LoopCheckpoint: ...
+
+
+def loop_checkpoint(checkpoints: Checkpoints | None, *objects: Any) -> LoopCheckpoint | None:
+    return None if checkpoints is None else checkpoints.phase(objects)
+
+
 ModuleT = TypeVar("ModuleT", bound=nn.Module)
 
 
@@ -232,10 +254,11 @@ class UpdateLoop(Generic[ModuleT]):
         progress: bool = False,
         desc: str = "policy",
         after_step: Callable[[int], None] | None = None,
+        checkpoints: Checkpoints | None = None,
     ) -> dict[str, float]:
         """Run ``steps`` updates, batches(step) giving each one's batch; metrics every
         settings.metrics_every steps (and at the end) through on_metric; after_step(step)
-        after each update."""
+        after each update; the trainer's state in the stage's ``checkpoints``."""
         self.nets.train()
         last = train_loop(
             steps,
@@ -245,6 +268,7 @@ class UpdateLoop(Generic[ModuleT]):
             progress,
             desc,
             after_step,
+            loop_checkpoint(checkpoints, self),
         )
         self.nets.eval()
         return last
@@ -258,17 +282,20 @@ def train_loop(
     progress: bool,
     desc: str,
     after_step: Callable[[int], None] | None = None,
+    checkpoint: LoopCheckpoint | None = None,
 ) -> dict[str, float]:
     """Run ``update(step)`` for step 1..steps (one optimiser step each). Every
     ``metrics_every`` steps and at the last one, that step's metrics go to ``on_metric``;
     ``after_step(step)`` follows every update (the pipeline's learning-curve evaluations).
-    Returns the last metrics reported. The one loop of every learner here."""
-    last: dict[str, float] = {}
-    it: Iterable[int] = range(1, steps + 1)
+    With a ``checkpoint``, the loop starts after the steps it restored and reports every step
+    to it (higoc.pipeline.resume). Returns the last metrics reported. The one loop of every
+    learner here."""
+    done, last = (0, {}) if checkpoint is None else checkpoint.resume(steps)
+    it: Iterable[int] = range(done + 1, steps + 1)
     if progress:
         from tqdm import tqdm
 
-        it = tqdm(it, desc=desc, leave=False)
+        it = tqdm(it, desc=desc, leave=False, initial=done, total=steps)
     for step in it:
         metrics = update(step)
         if step % metrics_every == 0 or step == steps:
@@ -278,6 +305,8 @@ def train_loop(
                     on_metric(k, step, v)
         if after_step is not None:
             after_step(step)
+        if checkpoint is not None:
+            checkpoint.after(step, steps, last)
     return last
 
 

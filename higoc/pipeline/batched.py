@@ -29,7 +29,7 @@ from higoc.algos.cql import CQLNets, cql_checkpoint, make_cql_nets
 from higoc.algos.goal_models import GoalModel
 from higoc.algos.iql import iql_checkpoint, make_iql_nets
 from higoc.algos.iris import MAX_GOAL_SEGMENTS, FutureGoalSampler, GCBCPolicy, GCBCSpec, gcbc_checkpoint
-from higoc.algos.nets import Diverged, MetricSink, Normalizer, train_loop
+from higoc.algos.nets import Diverged, LoopCheckpoint, MetricSink, Normalizer, loop_checkpoint, train_loop
 from higoc.algos.stacked import (
     StackedBC,
     StackedBCTrainer,
@@ -42,6 +42,7 @@ from higoc.algos.stacked import (
 from higoc.config import ExperimentConfig
 from higoc.pipeline import learners
 from higoc.pipeline.inputs import LoadedPolicy, PolicyInputs
+from higoc.pipeline.resume import Checkpointer, ResumeEvery, batch_resume_path
 from higoc.pipeline.stages import (
     CHECKPOINT_FORMAT,
     _load_dataset,
@@ -69,8 +70,11 @@ def build_policies(
     out_paths: Sequence[Path],
     on_metrics: Sequence[MetricSink | None] | None = None,
     progress: bool = False,
+    resume: ResumeEvery | None = None,
 ) -> list[Outcome]:
-    """The policy stages of ``cfgs`` (one batch key), trained together; one outcome each."""
+    """The policy stages of ``cfgs`` (one batch key), trained together; one outcome each. The
+    batch resumes as `build_policy` does, from one checkpoint of the whole stack (beside the
+    first member's artifact, for exactly these members: another batch of them starts afresh)."""
     n = len(cfgs)
     if not (len(goal_model_paths) == len(out_paths) == n) or (on_metrics is not None and len(on_metrics) != n):
         raise ValueError("cfgs, goal_model_paths, out_paths, on_metrics: one entry per member")
@@ -82,7 +86,7 @@ def build_policies(
                 "cfgs: members of one batch must share a policy batch key (algo, dataset, policy settings, goal period)"
             )
         return [
-            _alone(c, dataset_path, g, o, s, progress)
+            _alone(c, dataset_path, g, o, s, progress, resume)
             for c, g, o, s in zip(cfgs, goal_model_paths, out_paths, sinks, strict=True)
         ]
     if len(keys) != 1:
@@ -96,16 +100,23 @@ def build_policies(
     kernels.check_precision(cfg0.policy.compute_dtype)
     ds = _load_dataset(dataset_path)
     normalizer = Normalizer.from_data(ds.observations)
+    every = resume or ResumeEvery()
+    identity = "batch:" + ",".join(c.policy_key() for c in cfgs)
+    rngs = [np.random.default_rng(c.seed) for c in cfgs]
+    checkpointer = Checkpointer(
+        batch_resume_path(Path(out_paths[0]), identity), identity, every.steps, every.seconds, rngs, sinks
+    )
     inputs = []
-    for cfg, gm_path, sink in zip(cfgs, goal_model_paths, sinks, strict=True):
+    for k, (cfg, gm_path) in enumerate(zip(cfgs, goal_model_paths, strict=True)):
         gm: GoalModel | None = None
         if cfg.policy_reads_goal_model:
             if gm_path is None:
                 raise ValueError(f"goal_model_paths: algo {cfg.algo!r} with this config needs the goal model")
             gm = load_goal_model(gm_path)
-        inputs.append(PolicyInputs(cfg, ds, normalizer, np.random.default_rng(cfg.seed), sink, progress, gm))
+        inputs.append(PolicyInputs(cfg, ds, normalizer, rngs[k], checkpointer.sink(k), progress, gm, checkpointer))
     train = STACKED_LEARNERS[cfg0.algo]
-    results: list[dict[str, Any] | BaseException] = train(inputs)
+    with checkpointer.on_sigterm():
+        results: list[dict[str, Any] | BaseException] = train(inputs)
     outcomes: list[Outcome] = []
     for cfg, out, res in zip(cfgs, out_paths, results, strict=True):
         if isinstance(res, BaseException):
@@ -121,14 +132,21 @@ def build_policies(
         }
         _save_torch_atomic(ckpt, Path(out))
         outcomes.append(None)
+    checkpointer.finish()
     return outcomes
 
 
 def _alone(
-    cfg: ExperimentConfig, dataset: Path, gm: Path | None, out: Path, sink: MetricSink, progress: bool
+    cfg: ExperimentConfig,
+    dataset: Path,
+    gm: Path | None,
+    out: Path,
+    sink: MetricSink,
+    progress: bool,
+    resume: ResumeEvery | None,
 ) -> Outcome:
     try:
-        build_policy(cfg, dataset, gm, out, sink, progress)
+        build_policy(cfg, dataset, gm, out, sink, progress, resume)
     except Exception as exc:  # one member's failure is its own
         return exc
     return None
@@ -165,9 +183,11 @@ def _loop(
     curves: Sequence[Callable[[int], None] | None],
     progress: bool,
     desc: str,
+    checkpoint: LoopCheckpoint | None,
 ) -> None:
     """train_loop over the stacked update: member k's metrics to inputs[k].sink, its curve hook
-    after each step, nothing more for a member once it has diverged."""
+    after each step, nothing more for a member once it has diverged; the loop's objects in the
+    batch's ``checkpoint``."""
     holder: dict[str, dict[str, torch.Tensor]] = {}
 
     def one(step: int) -> dict[str, torch.Tensor]:
@@ -187,7 +207,7 @@ def _loop(
             if hook is not None:
                 hook(step)
 
-    train_loop(steps, one, metrics_every, None, progress, desc, after)
+    train_loop(steps, one, metrics_every, None, progress, desc, after, checkpoint)
 
 
 def _cql_curves(
@@ -284,6 +304,7 @@ def _fit_stacked(
         curves,
         inputs[0].progress,
         desc,
+        loop_checkpoint(inputs[0].checkpoints, trainer),
     )
     stacked.eval()
 
@@ -342,7 +363,17 @@ def _fit_stacked_imitation(
         return trainer.update(obs, act, step, goals)
 
     stacked.train()
-    _loop(s.steps, update, s.metrics_every, inputs, trainer.diverged, curves, inputs[0].progress, desc)
+    _loop(
+        s.steps,
+        update,
+        s.metrics_every,
+        inputs,
+        trainer.diverged,
+        curves,
+        inputs[0].progress,
+        desc,
+        loop_checkpoint(inputs[0].checkpoints, trainer, rngs),
+    )
     stacked.eval()
     return stacked, trainer
 

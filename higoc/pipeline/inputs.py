@@ -22,7 +22,7 @@ from higoc.algos.cql import CQLNets
 from higoc.algos.goal_models import GoalModel
 from higoc.algos.iql import IQLNets
 from higoc.algos.iris import GCBCPolicy
-from higoc.algos.nets import MetricSink, Normalizer
+from higoc.algos.nets import Checkpoints, MetricSink, Normalizer
 from higoc.config import ExperimentConfig, PolicySettings
 
 if TYPE_CHECKING:
@@ -133,6 +133,7 @@ class PolicyInputs:
     sink: MetricSink
     progress: bool
     goal_model: GoalModel | None  # where cfg.policy_reads_goal_model
+    checkpoints: Checkpoints | None = None  # the stage's resumable state (higoc.pipeline.resume)
 
     @property
     def settings(self) -> PolicySettings:

@@ -99,7 +99,13 @@ def train_higoc(inputs: PolicyInputs) -> dict[str, Any]:
             else None
         )
         IQLTrainer(iql, s).fit(
-            batch, s.steps, inputs.sink, inputs.progress, desc="goal-conditioned IQL", after_step=curve
+            batch,
+            s.steps,
+            inputs.sink,
+            inputs.progress,
+            desc="goal-conditioned IQL",
+            after_step=curve,
+            checkpoints=inputs.checkpoints,
         )
         return {"iql": iql_checkpoint(iql)}  # no critic_path: IQL's critics score the data's actions only
     nets = make_cql_nets(
@@ -121,6 +127,7 @@ def train_higoc(inputs: PolicyInputs) -> dict[str, Any]:
         inputs.progress,
         desc="goal-conditioned CQL",
         after_step=hooks,
+        checkpoints=inputs.checkpoints,
     )
     return _cql_entries(inputs, nets)
 
@@ -139,6 +146,7 @@ def _flat_cql(inputs: PolicyInputs, desc: str, curve: Callable[[CQLNets], Callab
         inputs.progress,
         desc=desc,
         after_step=curve(nets),
+        checkpoints=inputs.checkpoints,
     )
     return nets
 
@@ -164,6 +172,7 @@ def _bcq_value(inputs: PolicyInputs) -> BCQNets:
         inputs.sink,
         inputs.progress,
         desc="IRIS task value (BCQ)",
+        checkpoints=inputs.checkpoints,
     )
     return nets
 
@@ -207,6 +216,7 @@ def train_iris(inputs: PolicyInputs) -> dict[str, Any]:
         progress=inputs.progress,
         after_step=hooks,
         compute_dtype=s.compute_dtype,
+        checkpoints=inputs.checkpoints,
     )
     return {**entries, "gcbc": gcbc_checkpoint(gcbc)}
 
@@ -234,6 +244,7 @@ def train_bc(inputs: PolicyInputs) -> dict[str, Any]:
         progress=inputs.progress,
         after_step=inputs.curve(lambda: bc_agent(cfg, LoadedPolicy("bc", bc=bc), None), [bc]),
         compute_dtype=s.compute_dtype,
+        checkpoints=inputs.checkpoints,
     )
     return {"bc": bc_checkpoint(bc)}
 
@@ -251,6 +262,7 @@ def train_iql(inputs: PolicyInputs) -> dict[str, Any]:
         inputs.progress,
         desc="IQL",
         after_step=inputs.curve(lambda: iql_agent(cfg, LoadedPolicy("iql", iql=nets), None), [nets]),
+        checkpoints=inputs.checkpoints,
     )
     # no critic_path: IQL's critics score the data's actions only, never CQL's sampled ones
     return {"iql": iql_checkpoint(nets)}

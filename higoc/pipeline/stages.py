@@ -40,6 +40,7 @@ from higoc.config import ExperimentConfig
 from higoc.kernels import critic_path
 from higoc.pipeline.inputs import LoadedPolicy, PolicyInputs, transition_sampler
 from higoc.pipeline.learners import LEARNERS
+from higoc.pipeline.resume import Checkpointer, ResumeEvery, resume_path
 from higoc.planning.agents import HierarchicalAgent
 
 if TYPE_CHECKING:
@@ -182,11 +183,16 @@ def build_policy(
     out_path: Path,
     on_metric: MetricSink | None = None,
     progress: bool = False,
+    resume: ResumeEvery | None = None,
 ) -> None:
     """The policy of cfg.algo, trained by its learner (higoc.pipeline.learners.LEARNERS).
 
     ``goal_model_path`` is read where cfg.policy_reads_goal_model: the goal perturbation
-    (higoc, eta > 0) and the learning curve's planner (policy.eval_every > 0).
+    (higoc, eta > 0) and the learning curve's planner (policy.eval_every > 0). The stage
+    resumes: its training state is checkpointed beside ``out_path`` as ``resume`` says (default:
+    every RESUME_EVERY_S seconds, and on SIGTERM), a stage started again continues from its
+    checkpoint to the artifact an uninterrupted run writes, and the checkpoint is removed once
+    the artifact is written (higoc.pipeline.resume).
     """
     assert cfg.policy is not None
     kernels.check_precision(cfg.policy.compute_dtype)
@@ -194,6 +200,10 @@ def build_policy(
     ds = _load_dataset(dataset_path)
     normalizer = Normalizer.from_data(ds.observations)
     rng = np.random.default_rng(cfg.seed)
+    every = resume or ResumeEvery()
+    checkpointer = Checkpointer(
+        resume_path(Path(out_path)), cfg.policy_key(), every.steps, every.seconds, [rng], [on_metric or _no_metric]
+    )
     ckpt: dict[str, Any] = {
         "kind": "policy",
         "format": CHECKPOINT_FORMAT,
@@ -206,9 +216,11 @@ def build_policy(
         if goal_model_path is None:
             raise ValueError(f"goal_model_path: algo {cfg.algo!r} with this config needs the goal model")
         gm = load_goal_model(goal_model_path)
-    inputs = PolicyInputs(cfg, ds, normalizer, rng, on_metric or _no_metric, progress, gm)
-    ckpt.update(LEARNERS[cfg.algo].train(inputs))
+    inputs = PolicyInputs(cfg, ds, normalizer, rng, checkpointer.sink(0), progress, gm, checkpointer)
+    with checkpointer.on_sigterm():
+        ckpt.update(LEARNERS[cfg.algo].train(inputs))
     _save_torch_atomic(ckpt, Path(out_path))
+    checkpointer.finish()
 
 
 def load_policy(path: Path) -> LoadedPolicy:
