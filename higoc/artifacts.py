@@ -56,6 +56,25 @@ def local_artifact_path(workdir: Path, kind: str, key: str) -> Path:
     return Path(workdir) / f"{kind}-{key}{EXTENSIONS[kind]}"
 
 
+PROGRESS_SUFFIX = ".progress.json"
+
+
+def progress_path(artifact: Path) -> Path:
+    """A running stage's progress beside its artifact (higoc.pipeline.resume writes it): the
+    loop, steps done of total, the rate and the time left; gone once the artifact is written."""
+    artifact = Path(artifact)
+    return artifact.with_name(artifact.name + PROGRESS_SUFFIX)
+
+
+def read_progress(artifact: Path) -> dict[str, Any] | None:
+    """The progress of the stage building ``artifact``, or None (not running, or not a loop)."""
+    try:
+        data = json.loads(progress_path(artifact).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
 def evaluation_artifact(result: Mapping[str, Any], config: Mapping[str, Any]) -> dict[str, Any]:
     """The evaluation artifact's one shape: the stage's result and the resolved config."""
     return {"result": dict(result), "config": dict(config)}

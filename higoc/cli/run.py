@@ -68,7 +68,8 @@ def register(app: typer.Typer) -> None:
         workdir: Path | None = typer.Option(None, "--workdir", help="default ./var/runs/<config_hash>"),
         progress: bool = typer.Option(True, "--progress/--no-progress", help="progress bars on stderr"),
     ) -> None:
-        """Train and evaluate one config locally; the last line is the result as JSON."""
+        """Train and evaluate one config locally; the last line is the result as JSON. Stopped
+        (SIGTERM, a kill), the same command with the same --workdir resumes its policy stage."""
         from pydantic import ValidationError
 
         try:
@@ -82,6 +83,7 @@ def register(app: typer.Typer) -> None:
             raise typer.Exit(2) from None
 
         from higoc.pipeline import Diverged, run_local
+        from higoc.pipeline.resume import StageInterrupted
 
         wd = workdir if workdir is not None else Path("var") / "runs" / cfg.config_hash()
         typer.echo(f"run {cfg.config_hash()} ({cfg.algo} on {cfg.task}, preset {cfg.preset}) in {wd}", err=True)
@@ -90,5 +92,12 @@ def register(app: typer.Typer) -> None:
         except Diverged as exc:
             typer.echo(json.dumps({"error": str(exc), "diverged_at_step": exc.step}))
             raise typer.Exit(1) from None
+        except StageInterrupted as exc:
+            typer.echo(
+                f"stopped by SIGTERM after step {exc.step}; its checkpoint is in {wd}: "
+                "the same command with the same --workdir resumes it",
+                err=True,
+            )
+            raise typer.Exit(128 + 15) from None
         typer.echo(f"stage wall times (s): {json.dumps(result.get('stage_times_s', {}))}", err=True)
         typer.echo(json.dumps({k: _json_number(result[k]) for k in RESULT_SCALARS}))

@@ -104,7 +104,13 @@ def build_policies(
     identity = "batch:" + ",".join(c.policy_key() for c in cfgs)
     rngs = [np.random.default_rng(c.seed) for c in cfgs]
     checkpointer = Checkpointer(
-        batch_resume_path(Path(out_paths[0]), identity), identity, every.steps, every.seconds, rngs, sinks
+        batch_resume_path(Path(out_paths[0]), identity),
+        identity,
+        every.steps,
+        every.seconds,
+        rngs,
+        sinks,
+        [Path(p) for p in out_paths],
     )
     inputs = []
     for k, (cfg, gm_path) in enumerate(zip(cfgs, goal_model_paths, strict=True)):

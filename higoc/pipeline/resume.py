@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 from higoc.algos.nets import MetricSink
+from higoc.artifacts import progress_path
 from higoc.atomic import write_atomic, write_json_atomic
 
 RESUME_FORMAT = 1
@@ -43,7 +44,6 @@ RESUME_FORMAT = 1
 # minute to a kill and costs well under 1 % of the stage (a few MB, written atomically).
 RESUME_EVERY_S = 60.0
 RESUME_SUFFIX = ".resume.pt"
-PROGRESS_SUFFIX = ".progress.json"
 
 
 class StageInterrupted(BaseException):
@@ -73,11 +73,6 @@ def batch_resume_path(first_artifact: Path, identity: str) -> Path:
     members (``identity``), so a batch of other members never reads it."""
     tag = hashlib.sha256(identity.encode("utf-8")).hexdigest()[:12]
     return first_artifact.with_name(f"{first_artifact.name}.batch-{tag}{RESUME_SUFFIX}")
-
-
-def progress_path(artifact: Path) -> Path:
-    """A running stage's progress beside its artifact: steps done of total, and the rate."""
-    return artifact.with_name(artifact.name + PROGRESS_SUFFIX)
 
 
 # -- state of arbitrary training objects -----------------------------------------------------
@@ -190,7 +185,8 @@ class Checkpointer:
     always saves); ``stage_state``: the
     objects every phase draws from (the batches' numpy generators), with torch's default
     generator added. Metrics reach the stage's sinks through ``sink(k, ...)`` so they are kept
-    for the checkpoint; a loaded checkpoint's metrics are replayed there at once.
+    for the checkpoint; a loaded checkpoint's metrics are replayed there at once. Progress goes
+    beside each of ``artifacts`` (higoc.artifacts.progress_path) every 10 s while it trains.
     """
 
     def __init__(
@@ -201,6 +197,7 @@ class Checkpointer:
         every_s: float,
         stage_state: Sequence[Any],
         sinks: Sequence[MetricSink],
+        artifacts: Sequence[Path] = (),
     ) -> None:
         if every < 0 or every_s < 0:
             raise ValueError(f"every, every_s: must be >= 0, got {every}, {every_s}")
@@ -217,11 +214,7 @@ class Checkpointer:
         self._started = time.monotonic()
         self._progress_at = 0.0
         self.resumed_from: tuple[int, int] | None = None  # (phase, step) of the checkpoint loaded
-        self._progress = (
-            None
-            if self.path is None
-            else self.path.with_name(self.path.name.removesuffix(RESUME_SUFFIX) + PROGRESS_SUFFIX)
-        )
+        self._progress = [progress_path(Path(a)) for a in artifacts]
         self._saved: dict[str, Any] | None = self._load()
         if self._saved is not None:
             self.resumed_from = (int(self._saved["phase"]), int(self._saved["step"]))
@@ -304,26 +297,24 @@ class Checkpointer:
         self._saved_at = time.monotonic()
 
     def _write_progress(self, phase: Phase, step: int, steps: int) -> None:
-        if self._progress is None:
-            return
         elapsed = time.monotonic() - self._started
         done_here = step - (self.resumed_from[1] if self.resumed_from and self.resumed_from[0] == phase.index else 0)
         rate = done_here / elapsed if elapsed > 0 and done_here > 0 else None
-        write_json_atomic(
-            self._progress,
-            {
-                "phase": phase.index,
-                "step": step,
-                "steps": steps,
-                "steps_per_s": rate,
-                "eta_s": (steps - step) / rate if rate else None,
-                "updated": time.time(),
-            },
-        )
+        progress = {
+            "loop": phase.index + 1,
+            "step": step,
+            "steps": steps,
+            "steps_per_s": rate,
+            "eta_s": (steps - step) / rate if rate else None,
+            "resumed_at": None if self.resumed_from is None else list(self.resumed_from),
+            "updated": time.time(),
+        }
+        for p in self._progress:
+            write_json_atomic(p, progress)
 
     def finish(self) -> None:
         """The artifact is written: the checkpoint and the progress file are scratch now."""
-        for p in (self.path, self._progress):
+        for p in [self.path, *self._progress]:
             if p is None:
                 continue
             with contextlib.suppress(FileNotFoundError):

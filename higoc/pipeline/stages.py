@@ -202,7 +202,13 @@ def build_policy(
     rng = np.random.default_rng(cfg.seed)
     every = resume or ResumeEvery()
     checkpointer = Checkpointer(
-        resume_path(Path(out_path)), cfg.policy_key(), every.steps, every.seconds, [rng], [on_metric or _no_metric]
+        resume_path(Path(out_path)),
+        cfg.policy_key(),
+        every.steps,
+        every.seconds,
+        [rng],
+        [on_metric or _no_metric],
+        [Path(out_path)],
     )
     ckpt: dict[str, Any] = {
         "kind": "policy",
@@ -358,7 +364,8 @@ def _usable(kind: str, path: Path) -> bool:
 
 
 def run_local(cfg: ExperimentConfig, workdir: Path, progress: bool = True) -> dict[str, Any]:
-    """All stages into ``workdir`` (files named by stage key), skipping those already built.
+    """All stages into ``workdir`` (files named by stage key), skipping those already built; a
+    policy stage that was stopped resumes from its checkpoint there.
 
     Metrics go to workdir/metrics.jsonl. Returns the evaluation result plus the stage keys,
     which stages were built and each stage's wall time.
@@ -396,6 +403,14 @@ def run_local(cfg: ExperimentConfig, workdir: Path, progress: bool = True) -> di
         stage("goal_model", lambda p: build_goal_model(cfg, ds_path, p, sink_for("goal_model"), progress))
     pol_path = paths["policy"]
     assert pol_path is not None
+    if resume_path(pol_path).is_file() and metrics_file.is_file():
+        # the resumed stage replays its curve up to its checkpoint: drop what the stopped one wrote
+        kept = [
+            line
+            for line in metrics_file.read_text(encoding="utf-8").splitlines()
+            if json.loads(line)["stage"] != "policy"
+        ]
+        write_atomic(metrics_file, lambda fh: fh.write("".join(line + "\n" for line in kept).encode("utf-8")))
     policy_gm = gm_path if "goal_model" in cfg.stage_inputs()["policy"] else None
     stage("policy", lambda p: build_policy(cfg, ds_path, policy_gm, p, sink_for("policy"), progress))
 

@@ -63,3 +63,50 @@ def test_higoc_run_names_the_bad_field(tmp_path: Path) -> None:
     assert proc.returncode == 2 and "field=value" in proc.stderr
     proc = _run([str(tmp_path / "missing.yaml")], tmp_path)
     assert proc.returncode == 2 and "no such file" in proc.stderr
+
+
+def _policies(workdir: Path) -> list[Path]:
+    return [p for p in workdir.glob("policy-*.pt") if p.name.count(".") == 1]
+
+
+def test_higoc_run_stopped_by_sigterm_resumes_in_its_workdir(tmp_path: Path) -> None:
+    """SIGTERM during the policy stage: `higoc run` saves its checkpoint and says so; the same
+    command again resumes it and writes the policy an uninterrupted run writes, with one curve."""
+    import signal
+    import time
+
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(yaml.safe_dump({"task": "pointmaze-umaze", "algo": "cql", "preset": "smoke"}))
+    args = [str(cfg), "--set", "policy.steps=3000", "--set", "evaluation.episodes=1", "--no-progress"]
+    whole = _run([*args, "--workdir", str(tmp_path / "whole")], tmp_path)
+    assert whole.returncode == 0, whole.stderr[-2000:]
+
+    wd = tmp_path / "stopped"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "workers.cli", "run", *args, "--workdir", str(wd)],
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.monotonic() + 240
+    while not list(wd.glob("policy-*.pt.progress.json")):
+        assert proc.poll() is None and time.monotonic() < deadline, "the policy stage never started"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 143, err[-2000:]
+    assert "the same command with the same --workdir resumes it" in err
+    assert list(wd.glob("policy-*.pt.resume.pt")) and not _policies(wd)
+
+    again = _run([*args, "--workdir", str(wd)], tmp_path)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert again.stdout.strip().splitlines()[-1] == whole.stdout.strip().splitlines()[-1]
+    (a,) = _policies(tmp_path / "whole")
+    (b,) = _policies(wd)
+    assert a.read_bytes() == b.read_bytes()
+    lines = [json.loads(x) for x in (wd / "metrics.jsonl").read_text().splitlines()]
+    ref = [json.loads(x) for x in (tmp_path / "whole" / "metrics.jsonl").read_text().splitlines()]
+    assert [x for x in lines if x["stage"] == "policy"] == [x for x in ref if x["stage"] == "policy"]

@@ -18,6 +18,7 @@ import pytest
 import torch
 
 from higoc import pipeline
+from higoc.artifacts import read_progress
 from higoc.config import ExperimentConfig
 from higoc.pipeline.batched import build_policies
 from higoc.pipeline.resume import ResumeEvery, StageInterrupted, batch_resume_path, resume_path
@@ -127,6 +128,8 @@ def test_a_stopped_stage_resumes_to_the_uninterrupted_artifact(
         with pytest.raises(Stop):
             pipeline.build_policy(cfg, dataset_path, gm, out, _stopping_sink(first, [loop]), resume=EVERY)
         assert not out.exists() and resume_path(out).is_file()
+        progress = read_progress(out)
+        assert progress is not None and progress["steps"] == STEPS and 1 <= progress["step"] <= STEPS
         saved = torch.load(resume_path(out), weights_only=True)
         assert (saved["phase"], saved["step"]) == (loop, 20)
         again: list[tuple[str, int, float]] = []
@@ -136,7 +139,7 @@ def test_a_stopped_stage_resumes_to_the_uninterrupted_artifact(
         _assert_same_weights(ref, out)
         # the resumed stage's sink gets the whole curve: replayed up to step 20, then the rest
         assert again == whole
-        assert not resume_path(out).exists()
+        assert not resume_path(out).exists() and read_progress(out) is None
     if cfg.policy is not None and cfg.policy.eval_every > 0:
         assert any(n.startswith("curve/") for n, _, _ in whole)
 
