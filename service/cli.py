@@ -1,9 +1,9 @@
 """Service commands of the `higoc` script: api, db upgrade, sweep submit/show/list/cancel/retry,
-runs list/show/cancel, table, compare, export and plot (a sweep; `plot` is a group the science
+runs list/show/cancel, table, compare, export, study save/load/tables and plot (a sweep; `plot` is a group the science
 layer adds the pictures of one run to).
 
 Client commands talk to the REST API at HIGOC_URL (default http://127.0.0.1:8000) with
-HIGOC_API_TOKEN; `api` and `db` open the database themselves. Heavy imports stay inside the
+HIGOC_API_TOKEN; `api`, `db` and `study` open the database themselves. Heavy imports stay inside the
 command bodies so `higoc --help` is quick.
 """
 
@@ -37,6 +37,11 @@ class PlotGroup(TyperGroup):
         return super().parse_args(ctx, args)
 
 
+study_app = typer.Typer(
+    no_args_is_help=True,
+    help="A study as a folder: save sweeps with their results and artifacts, load them into another store, "
+    "print their tables (service/study.py).",
+)
 plot_app = typer.Typer(
     cls=PlotGroup,
     no_args_is_help=True,
@@ -451,6 +456,144 @@ def api(
     uvicorn.run(create_app(settings), host=host, port=port, log_level="info")
 
 
+def _size(n: int) -> str:
+    for unit in ("B", "kB", "MB", "GB"):
+        if n < 1000 or unit == "GB":
+            return f"{n} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000  # type: ignore[assignment]
+    raise AssertionError
+
+
+def _ranges(pairs: list[tuple[int, int]]) -> list[str]:
+    """``a -> b`` per source/target id pair, runs of consecutive pairs written ``a-a' -> b-b'``."""
+    out: list[str] = []
+    i = 0
+    while i < len(pairs):
+        j = i
+        while j + 1 < len(pairs) and pairs[j + 1][0] == pairs[j][0] + 1 and pairs[j + 1][1] == pairs[j][1] + 1:
+            j += 1
+        (a, b), (a2, b2) = pairs[i], pairs[j]
+        out.append(f"{a} -> {b}" if i == j else f"{a}-{a2} -> {b}-{b2}")
+        i = j + 1
+    return out
+
+
+@study_app.command("save")
+def study_save(
+    out: Annotated[Path, typer.Argument(help="the bundle's folder (created; studies/<name>/ in the repository)")],
+    sweep: Annotated[list[int], typer.Option("--sweep", help="a sweep id of the store; repeatable")],
+    with_policies: Annotated[
+        bool, typer.Option("--with-policies", help="also the goal models' and policies' files (large)")
+    ] = False,
+    force: Annotated[bool, typer.Option("--force", help="replace a bundle already at OUT")] = False,
+) -> None:
+    """Save sweeps of HIGOC_DATABASE_URL with their runs, results, curves and stage records, and the
+    artifact files of HIGOC_ARTIFACTS dear to rebuild (datasets, SAC behaviour runs, evaluations,
+    checkpoints of unfinished stages), to a folder another machine loads with `higoc study load`."""
+    from service.settings import Settings
+    from service.store import make_engine
+    from service.study import StudyError, save_study
+
+    settings = Settings()
+    engine = make_engine(settings.database_url)
+    try:
+        saved = save_study(engine, settings.artifacts, out, sweep, with_policies=with_policies, force=force)
+    except StudyError as exc:
+        _fail(str(exc))
+    finally:
+        engine.dispose()
+    typer.echo(f"saved sweeps {', '.join(map(str, saved.sweeps))} ({saved.rows['runs']} runs) to {saved.path}")
+    rows = ", ".join(f"{name} {n}" for name, n in saved.rows.items())
+    for kind, n in saved.weights.items():
+        typer.echo(f"  {kind:<11} {_size(n):>10}" + (f"  ({rows})" if kind == "rows" else ""))
+    typer.echo(f"  {'total':<11} {_size(saved.total_bytes):>10}  ({saved.files} artifact files)")
+
+
+@study_app.command("load")
+def study_load(
+    bundle: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="a folder `higoc study save` wrote")],
+) -> None:
+    """Import a study into HIGOC_DATABASE_URL and HIGOC_ARTIFACTS: all or nothing, again adds
+    nothing; a key the target holds otherwise is refused. Unfinished runs come in queued."""
+    from service.settings import Settings
+    from service.store import make_engine, upgrade
+    from service.study import StudyError, load_study
+
+    settings = Settings()
+    upgrade(settings.database_url)
+    engine = make_engine(settings.database_url)
+    try:
+        loaded = load_study(engine, settings.artifacts, bundle)
+    except StudyError as exc:
+        _fail(f"{exc} (nothing was imported)")
+    finally:
+        engine.dispose()
+    typer.echo(f"loaded {bundle} into {settings.database_shown} (artifacts {settings.artifacts})")
+    typer.echo("sweeps (bundle -> store): " + ", ".join(_ranges(sorted(loaded.sweep_ids.items()))))
+    typer.echo("runs (bundle -> store): " + ", ".join(_ranges(sorted(loaded.run_ids.items()))))
+    if loaded.nothing_added:
+        typer.echo("nothing added: the store already holds this study")
+        return
+    typer.echo(
+        "added: "
+        + ", ".join(f"{name} {n}" for name, n in loaded.added.items())
+        + f"; {loaded.files_written} files ({_size(loaded.bytes_written)})"
+    )
+    if loaded.requeued:
+        typer.echo(f"queued for the dispatcher: {len(loaded.requeued)} runs ({_id_list(loaded.requeued)})")
+
+
+@study_app.command("tables")
+def study_tables(
+    bundle: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="a folder `higoc study save` wrote")],
+    sweep: Annotated[
+        list[int] | None, typer.Option("--sweep", help="a sweep id as the bundle keeps it (default: every sweep)")
+    ] = None,
+    rows: Annotated[str, typer.Option(help="comma-separated config fields")] = "quality,horizon",
+    cols: Annotated[str, typer.Option(help="comma-separated config fields")] = "label",
+    metric: Annotated[
+        str, typer.Option(help="normalized_score | mean_return | collision_rate | success_rate")
+    ] = "normalized_score",
+    format: Annotated[str, typer.Option("--format", help="json | csv | markdown | latex")] = "markdown",
+    digits: Annotated[int | None, typer.Option(help="decimals")] = None,
+    interval: Annotated[str, typer.Option(help="std | ci (95 % bootstrap interval of the mean over seeds)")] = "std",
+    mix_precisions: Annotated[
+        bool, typer.Option("--mix-precisions", help="allow runs of different policy.compute_dtype in one table")
+    ] = False,
+) -> None:
+    """A bundle's ablation tables, as `higoc table` prints them, without a service: the bundle is
+    loaded into a temporary SQLite store (docs print their tables from studies/<name>/)."""
+    from service.fields import TABLE_FIELDS
+    from service.study import StudyError, bundle_tables
+
+    row_fields = [f.strip() for f in rows.split(",") if f.strip()]
+    col_fields = [f.strip() for f in cols.split(",") if f.strip()]
+    bad = [f for f in [*row_fields, *col_fields] if f not in TABLE_FIELDS]
+    if bad or not row_fields or not col_fields:
+        _fail(f"--rows/--cols: unknown or missing field {bad[0] if bad else ''!r}")
+    if metric not in ("normalized_score", "mean_return", "collision_rate", "success_rate"):
+        _fail(f"--metric: unknown metric {metric!r}")
+    if format not in ("json", "csv", "markdown", "latex") or interval not in ("std", "ci"):
+        _fail("--format: json | csv | markdown | latex; --interval: std | ci")
+    try:
+        out = bundle_tables(
+            bundle, row_fields, col_fields, metric, format, digits, interval, mix_precisions, sweep or ()
+        )
+    except StudyError as exc:
+        _fail(str(exc))
+    if format == "json":
+        typer.echo(json.dumps([{"sweep": t.sweep_id, "name": t.name, "table": t.table} for t in out], indent=1))
+        return
+    for i, t in enumerate(out):
+        if len(out) > 1:
+            if i:
+                typer.echo("")
+            heading = f"sweep {t.sweep_id}: {t.name}"
+            typer.echo(f"### {heading}\n" if format == "markdown" else f"% {heading}" if format == "latex" else heading)
+        assert isinstance(t.table, str)
+        typer.echo(t.table.rstrip("\n"))
+
+
 def register(app: typer.Typer) -> None:
     """Add this layer's commands to the top-level app (workers/cli.py)."""
     app.command("api")(api)
@@ -462,3 +605,4 @@ def register(app: typer.Typer) -> None:
     app.add_typer(db_app, name="db")
     app.add_typer(sweep_app, name="sweep")
     app.add_typer(runs_app, name="runs")
+    app.add_typer(study_app, name="study")
