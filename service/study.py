@@ -46,7 +46,7 @@ from typing import Any
 from sqlalchemy import Engine, Table, insert, or_, select, text
 from sqlalchemy.orm import Session
 
-from higoc.artifacts import EXTENSIONS, store_artifact_path
+from higoc.artifacts import EXTENSIONS, RESULT_FIELDS, store_artifact_path
 from higoc.config import ExperimentConfig
 from service.status import RunStatus
 from service.store import (
@@ -69,6 +69,7 @@ MANIFEST = "manifest.json"
 ROWS_DIR = "rows"
 FILES_DIR = "artifacts"
 BEHAVIOUR = "behaviour"  # <artifacts>/behaviour/<key>.pt: the SAC runs (higoc.pipeline.behaviour)
+RESUME = "resume"  # <artifacts>/resume/...: checkpoints of stages, named by their keys
 # the tables a bundle holds, in the order they load (each row's references come before it)
 TABLES: tuple[str, ...] = ("sweeps", "runs", "results", "metrics", "artifacts", "artifact_uses")
 DEFAULT_KINDS: frozenset[str] = frozenset({"dataset", BEHAVIOUR, "evaluation"})
@@ -241,8 +242,8 @@ def _plan_files(
     of every stage an unfinished run still has to build."""
     files: dict[str, _File] = {}
 
-    def add(source: Path, folder: Path, kind: str, key: str, main: bool) -> None:
-        rel = (PurePosixPath(kind) / PurePosixPath(*source.relative_to(folder).parts)).as_posix()
+    def add(source: Path, folder: Path, kind: str, key: str, main: bool, under: str | None = None) -> None:
+        rel = (PurePosixPath(under or kind) / PurePosixPath(*source.relative_to(folder).parts)).as_posix()
         if rel not in files:
             files[rel] = _File(source, rel, kind, key, main)
 
@@ -277,6 +278,11 @@ def _plan_files(
             for key, paths in _companions(folder, keys).items():
                 for path in paths:
                     add(path, folder, kind, key, False)
+    # checkpoints kept in a resume/ folder of the root, under a part named by the stage's key
+    kind_of = {key: kind for kind, by_key in wanted.items() for key in by_key}
+    for key, paths in _companions(root / RESUME, set(kind_of)).items():
+        for path in paths:
+            add(path, root / RESUME, kind_of[key], key, False, under=RESUME)
     return sorted(files.values(), key=lambda f: f.rel)
 
 
@@ -507,11 +513,9 @@ def _target_hash(path: Path) -> str | None:
         return None
 
 
-def _result_differs(a: Mapping[str, Any], b: Mapping[str, Any]) -> str | None:
-    for name in ("normalized_score", "mean_return", "collision_rate", "success_rate", "episodes", "returns"):
-        if a.get(name) != b.get(name):
-            return name
-    return None
+def _result_differs(bundle: Mapping[str, Any], have: Result) -> str | None:
+    """The first of a result's fields (higoc.artifacts.RESULT_FIELDS) where the two differ."""
+    return next((name for name in RESULT_FIELDS if bundle.get(name) != getattr(have, name)), None)
 
 
 class _Loader:
@@ -628,7 +632,7 @@ class _Loader:
             raise StudyConflict(
                 f"{name}: succeeded in the bundle with a result, {found.status} without one in the store"
             )
-        differs = _result_differs(result, _row_json({c: getattr(have, c) for c in result if hasattr(have, c)}))
+        differs = _result_differs(result, have)
         if differs is not None:
             raise StudyConflict(f"{name}: its result's {differs} differs from the store's")
 

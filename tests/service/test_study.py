@@ -90,6 +90,9 @@ def make_source(tmp: Path, idempotency_key: str | None = None) -> Source:
     policy = store_artifact_path(root, "policy", str(running["policy"]))
     _write(policy.with_name(policy.name + ".resume-step400.pt"), b"checkpoint " + os.urandom(1000))
     _write(root / "policy" / f".{policy.name}.x1y2.tmp", b"a torn temp file")  # never travels
+    _write(root / "resume" / "policy" / str(running["policy"]) / "optimizer.pt", b"its optimiser " + os.urandom(500))
+    finished = cfgs[ids[0]].policy_key()  # a finished policy's leftover checkpoint: stays with the policy
+    _write(root / "resume" / "policy" / finished / "optimizer.pt", b"stale")
     return Source(engine, root, sweep_id, ids, cfgs)
 
 
@@ -135,9 +138,12 @@ def test_round_trip_gives_the_same_tables_curves_and_files(source: Source, tmp_p
     assert not any(n.endswith((".lock", ".tmp")) for n in names)
     # without --with-policies: the finished policies and goal models stay, the checkpoint travels
     assert [n for n in names if n.startswith("artifacts/policy/")] == [
-        n for n in names if "resume-step400" in n and n.startswith("artifacts/policy/")
+        f"artifacts/policy/{source.cfgs[source.run_ids[2]].policy_key()}.pt.resume-step400.pt"
     ]
     assert not any(n.startswith("artifacts/goal_model/") for n in names)
+    running_policy = source.cfgs[source.run_ids[2]].policy_key()
+    assert f"artifacts/resume/policy/{running_policy}/optimizer.pt" in names
+    assert not any(source.cfgs[source.run_ids[0]].policy_key() in n for n in names)
 
     target = fresh_store(tmp_path, "target")
     target_root = tmp_path / "target-artifacts"
