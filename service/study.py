@@ -13,7 +13,7 @@ A bundle::
     artifacts/<kind>/... the files, as laid out under the artifact root: datasets, the SAC
                          behaviour runs (behaviour/), evaluations, with --with-policies goal models
                          and policies, and every file beside an artifact whose name starts with its
-                         key (its curve, checkpoints of an unfinished stage)
+                         key (its curve, checkpoints of an unfinished stage; resume/ likewise)
 
 Loading is one transaction and never modifies or deletes a row of the target: a sweep already
 there (the same idempotency key, or the same name, request and creation time) and its runs are
@@ -605,10 +605,10 @@ class _Loader:
             self.out.run_ids[src] = found.id
             return
         values = _column_values(Run, run)
-        values["sweep_id"] = sweep_id
+        values.update(sweep_id=sweep_id, lease_owner=None, lease_expires_at=None)  # no lease of another machine
         status = RunStatus(run["status"])
         if status in UNFINISHED:
-            values.update(lease_owner=None, lease_expires_at=None, run_after=now)
+            values["run_after"] = now
             if status == RunStatus.RUNNING:
                 if run.get("cancel_requested"):  # what its dispatcher would have done on release
                     values.update(status=RunStatus.CANCELLED, finished_at=now)
