@@ -540,7 +540,8 @@ def study_load(
         + f"; {loaded.files_written} files ({_size(loaded.bytes_written)})"
     )
     if loaded.requeued:
-        typer.echo(f"queued for the dispatcher: {len(loaded.requeued)} runs ({_id_list(loaded.requeued)})")
+        n = len(loaded.requeued)
+        typer.echo(f"queued for the dispatcher: {n} run{'s' if n != 1 else ''} ({_id_list(loaded.requeued)})")
 
 
 @study_app.command("tables")

@@ -347,6 +347,9 @@ def save_study(
 
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o777 & ~umask)  # a folder like any other (mkdtemp's is private): studies/ is shared
     try:
         manifest_files: dict[str, dict[str, Any]] = {}
         weights: dict[str, int] = {}

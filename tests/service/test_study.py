@@ -131,6 +131,7 @@ def test_round_trip_gives_the_same_tables_curves_and_files(source: Source, tmp_p
     bundle = tmp_path / "studies" / "small"
     saved = save_study(source.engine, source.root, bundle, [source.sweep_id])
     manifest = read_manifest(bundle)
+    assert bundle.stat().st_mode & 0o055  # readable by others, as the folders beside it
     assert manifest["format_version"] == 1 and manifest["rows"]["runs"] == 4
     assert set(saved.weights) == {"rows", "dataset", "behaviour", "evaluation", "policy"}
     assert saved.total_bytes == sum(e["size"] for e in manifest["files"].values())
