@@ -1,12 +1,15 @@
 """The policy stage for several seeds at once: the members of one study cell train as one
 stacked program (higoc.algos.stacked) and each writes the artifact it would have written alone.
 
-`build_policies(cfgs, ...)` takes configs that differ only in seed (`batch_key` equal) and
-returns one outcome per member: None (its artifact is written at its path) or the error that
-stopped it (a member whose loss stopped being finite gets ``Diverged`` at that step; the others
-go on). Each member keeps its own initial weights, data order, RNG streams, optimiser state,
-learning curve and metrics, as `build_policy` gives them; the artifact's checkpoint holds the
-same entries, with ``critic_path`` naming the stacked critic. Configs with one
+`build_policies(cfgs, ...)` takes configs of one batch key (`check_batch`: distinct policy
+stages, whatever their seeds) and returns one outcome per member: None (its artifact is
+written at its path) or the error that stopped it (a member whose loss stopped being finite
+gets ``Diverged`` at that step; the others go on). Each member keeps its own initial weights,
+data order, RNG streams, optimiser state, learning curve and metrics, as `build_policy` gives
+them, all by its place in the batch and built from its own config: members that share a seed
+(HiGoC and HiGoC-no-noise, a CVAE and a VAE goal model) start from the same weights and draw
+the same streams, as they do alone, and part where their configs part. The artifact's
+checkpoint holds the same entries, with ``critic_path`` naming the stacked critic. Configs with one
 `ExperimentConfig.policy_batch_key` (an algorithm with a stacked learner, the registry's
 ``trains_stacked``, in fp32) train stacked; a config without one trains alone through
 `build_policy`, so a caller never has to ask. ``STACKED_LEARNERS`` (at the end) registers the
@@ -62,6 +65,27 @@ def batch_key(cfg: ExperimentConfig) -> str | None:
     return cfg.policy_batch_key()
 
 
+def check_batch(cfgs: Sequence[ExperimentConfig]) -> bool:
+    """Whether ``cfgs`` train as one stacked program (True) or one by one (False: a single
+    config, or configs without a batch key); ValueError where they may do neither.
+
+    A batch is one batch key and distinct policy stages (one policy key each, so no artifact
+    is written twice). Seeds may repeat: the stacked learners keep nothing by seed, every
+    member's state is its own slice, built from its own config. The checks hold for any part
+    of a batch that passes, so every batch the dispatcher cuts from one batch key's distinct
+    policy keys passes too."""
+    keys = {batch_key(c) for c in cfgs}
+    if len(cfgs) > 1 and len(keys) > 1:
+        raise ValueError(
+            "cfgs: members of one batch must share a policy batch key (algo, dataset, policy settings, goal period)"
+        )
+    if len(cfgs) <= 1 or keys == {None}:
+        return False
+    if len({c.policy_key() for c in cfgs}) != len(cfgs):
+        raise ValueError("cfgs: members of one batch must be distinct policy stages (one policy key each)")
+    return True
+
+
 def build_policies(
     cfgs: Sequence[ExperimentConfig],
     dataset_path: Path,
@@ -75,22 +99,11 @@ def build_policies(
     if not (len(goal_model_paths) == len(out_paths) == n) or (on_metrics is not None and len(on_metrics) != n):
         raise ValueError("cfgs, goal_model_paths, out_paths, on_metrics: one entry per member")
     sinks = [(s or _no_metric) for s in (on_metrics or [None] * n)]
-    keys = {batch_key(c) for c in cfgs}
-    if n == 1 or None in keys:
-        if n > 1 and keys != {None}:
-            raise ValueError(
-                "cfgs: members of one batch must share a policy batch key (algo, dataset, policy settings, goal period)"
-            )
+    if not check_batch(cfgs):
         return [
             _alone(c, dataset_path, g, o, s, progress)
             for c, g, o, s in zip(cfgs, goal_model_paths, out_paths, sinks, strict=True)
         ]
-    if len(keys) != 1:
-        raise ValueError(
-            "cfgs: members of one batch must share a policy batch key (algo, dataset, policy settings, goal period)"
-        )
-    if len({c.seed for c in cfgs}) != n:
-        raise ValueError("cfgs: members of one batch must have distinct seeds")
     cfg0 = cfgs[0]
     assert cfg0.policy is not None
     kernels.check_precision(cfg0.policy.compute_dtype)
@@ -472,7 +485,8 @@ def train_iris_stacked(inputs: Sequence[PolicyInputs]) -> list[dict[str, Any] | 
 def _iris_curve_agent(
     sub: Sequence[PolicyInputs], values: Sequence[CQLNets], inp: PolicyInputs, gcbc: GCBCPolicy
 ) -> Any:
-    j = list(sub).index(inp)
+    # the member by identity, not by equality: members are told apart by their place alone
+    j = next(i for i, x in enumerate(sub) if x is inp)
     return learners.iris_agent(inp.cfg, LoadedPolicy("iris", cql=values[j], gcbc=gcbc), inp.goal_model)
 
 

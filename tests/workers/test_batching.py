@@ -12,10 +12,13 @@ from pathlib import Path
 import pytest
 import ray
 import torch
+from sqlalchemy import select
+from sqlalchemy.orm import Session
 from worker_fakes import BatchingFakePipeline
 from workers_support import FAST, Store, drain, smoke, wait_for
 
 from higoc.config import ExperimentConfig
+from service.store import MetricRow
 from workers.dispatcher import Dispatcher, DispatcherSettings
 
 pytestmark = pytest.mark.usefixtures("ray_session")
@@ -120,3 +123,64 @@ def test_real_science_trains_a_batch_of_stacked_policies(store: Store) -> None:
         paths.append(info.path)
     critic_paths = sorted(torch.load(p, weights_only=True)["critic_path"] for p in paths)
     assert critic_paths == ["float32, pytorch, layer 1 split", "float32, stacked", "float32, stacked"]
+
+
+def test_goal_models_swept_with_a_learning_curve_train_in_batches_sharing_seeds(
+    store: Store, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Issue 33: goal_model [cvae, vae] x seed [0, 1] with a learning curve (policy.eval_every
+    250 of 500 steps there, 20 of 40 here) on the roundabout, the standard preset cut to a tiny
+    budget, through the real pipeline. Its four
+    policies are one batch key; cut in two for the 2 CPUs in claim order (seed first), each
+    batch holds a CVAE and a VAE member of one seed, which was refused ("members of one batch
+    must have distinct seeds"). Every run succeeds, each policy stacked, with its own artifact,
+    stage key and learning curve."""
+    tiny = {
+        "task": "roundabout",
+        "preset": "standard",
+        "algo": "higoc",
+        "data": {"episodes": 4, "reference_episodes": 2},
+        "goal_model_train": {"steps": 20, "hidden_dim": 32, "batch_size": 64},
+        "policy": {
+            "steps": 40,
+            "eval_every": 20,
+            "eval_episodes": 1,
+            "hidden_dim": 16,
+            "batch_size": 16,
+            "n_action_samples": 2,
+            "metrics_every": 20,
+        },
+        "planner": {"population": 8, "elites": 2, "iterations": 1},
+        "evaluation": {"episodes": 1},
+    }
+    grid = [tiny | {"seed": s, "goal_model": g} for s in (0, 1) for g in ("cvae", "vae")]
+    cfgs = [ExperimentConfig.model_validate(c) for c in grid]
+    assert len({c.policy_batch_key() for c in cfgs}) == 1 and len({c.policy_key() for c in cfgs}) == 4
+    ids = store.add_sweep(grid, max_attempts=1)
+    s = DispatcherSettings(lease_s=30.0, poll_s=0.2, reclaim_every_s=1.0, retry_base_s=0.5)
+    with caplog.at_level("INFO", logger="higoc.stages"):
+        runs = drain(Dispatcher(store.queue, store.artifacts, s), store, ids, timeout_s=240)
+    assert {r.status for r in runs.values()} == {"succeeded"}, [r.error for r in runs.values()]
+    seed_of = {i: ExperimentConfig.model_validate(runs[i].config).seed for i in ids}
+    batches = [
+        [int(r) for r in m.split(" for runs ")[1].split(",")]
+        for m in caplog.messages
+        if m.startswith("build policy x") and " for runs " in m
+    ]
+    assert batches and any(len({seed_of[r] for r in b}) < len(b) for b in batches), batches
+    results = store.results(ids)
+    for i in ids:
+        cfg = ExperimentConfig.model_validate(runs[i].config)
+        policy = store.queue.find_artifact("policy", cfg.policy_key())
+        assert policy is not None
+        ckpt = torch.load(policy.path, weights_only=True)
+        assert ckpt["critic_path"] == "float32, stacked" and ckpt["policy_key"] == cfg.policy_key()
+        (res,) = results[i]
+        assert res.extra["stage_keys"] == cfg.stage_keys()
+        with Session(store.engine()) as session:
+            steps = session.scalars(
+                select(MetricRow.step)
+                .where(MetricRow.run_id == i, MetricRow.name == "curve/normalized_score")
+                .order_by(MetricRow.step)
+            ).all()
+        assert list(steps) == [20, 40]  # its own curve, evaluated through its own goal model
