@@ -271,7 +271,8 @@ def runs_show(
     run_id: int,
     as_json: Annotated[bool, typer.Option("--json", help="the API's JSON, curves included")] = False,
 ) -> None:
-    """A run: status and attempts, error, result, artifacts (built or reused), resolved config."""
+    """A run: status and attempts, why it failed (then every attempt's error), result, artifacts
+    (built or reused), resolved config."""
     with _client() as c:
         out = _check(c.get(f"/runs/{run_id}")).json()
     if as_json:
@@ -282,7 +283,9 @@ def runs_show(
         f"{out['attempts']} of {out['max_attempts']}" + (", cancel requested" if out["cancel_requested"] else "")
     )
     if out["error"]:
-        typer.echo("error:\n  " + out["error"].rstrip().replace("\n", "\n  "))
+        # the cause first: the traceback below it is long, and its first line is the dispatcher's
+        typer.echo(f"error: {out['cause'] or '-'}")
+        typer.echo("every attempt's error:\n  " + out["error"].rstrip().replace("\n", "\n  "))
     res = out["result"]
     if res is not None:
         typer.echo(

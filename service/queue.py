@@ -35,6 +35,7 @@ from higoc.artifacts import RESULT_SCORES
 from service import artifact_records
 from service.artifact_records import ArtifactInfo
 from service.errors import InvalidTransition, NotFound
+from service.failures import strip_ansi
 from service.status import RUN_STATUSES, RunStatus
 from service.store import MetricRow, Result, Run, db_now, write_session
 
@@ -44,7 +45,9 @@ MAX_ERROR_CHARS = 65_536  # a run's error history keeps its newest this many cha
 
 def error_history(previous: str | None, attempt: int, error: str) -> str:
     """The error text kept on a run: every attempt's error, newest last, cut from the front
-    beyond MAX_ERROR_CHARS (an earlier attempt's failure is often the telling one)."""
+    beyond MAX_ERROR_CHARS (an earlier attempt's failure is often the telling one). Kept plain:
+    ANSI colour codes (Ray's tracebacks) are stripped."""
+    error = strip_ansi(error)
     if not previous:
         return error[-MAX_ERROR_CHARS:]
     joined = f"{previous}\n\n[attempt {attempt}] {error}"
@@ -222,7 +225,8 @@ class RunQueue:
                         "status": RunStatus.FAILED,
                         "lease_expires_at": None,
                         "finished_at": now,
-                        "error": f"{r.error}\n{note}" if r.error else note,
+                        # its own attempt, so the note is the cause shown (service.failures)
+                        "error": error_history(r.error, r.attempts, note),
                     }
                 else:
                     values = {

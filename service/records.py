@@ -20,6 +20,7 @@ from sqlalchemy.orm import Session
 
 from higoc.artifacts import RESULT_SCALARS
 from service.errors import NotFound
+from service.failures import failure_cause, strip_ansi
 from service.fields import TABLE_FIELDS, config_value
 from service.status import RunStatus
 from service.store import (
@@ -61,7 +62,8 @@ class RunRecord(RunConfigRecord):
     config_hash: str
     group_key: str
     cancel_requested: bool
-    error: str | None
+    error: str | None  # every attempt's error, tracebacks included, without colour codes
+    cause: str | None  # the last attempt's exception line (service.failures.failure_cause)
     created_at: datetime
     started_at: datetime | None
     finished_at: datetime | None
@@ -122,7 +124,8 @@ def _run_record(run: Run) -> RunRecord:
         config_hash=run.config_hash,
         group_key=run.group_key,
         cancel_requested=run.cancel_requested,
-        error=run.error,
+        error=None if run.error is None else strip_ansi(run.error),
+        cause=failure_cause(run.error),
         created_at=run.created_at,
         started_at=run.started_at,
         finished_at=run.finished_at,
@@ -281,7 +284,8 @@ def curve_points(engine: Engine, sweep_id: int, name: str) -> dict[int, list[tup
 
 
 def export_rows(engine: Engine, sweep_id: int) -> list[dict[str, Any]]:
-    """One flat mapping per run of the sweep: id, status, attempts, error, every config field
+    """One flat mapping per run of the sweep: id, status, attempts, the failure's cause and its
+    error (service.failures), every config field
     (groups flattened with dots), the result's metrics and the last value of each learning
     curve (``final:<name>``). Missing values are None."""
     sweep_exists(engine, sweep_id)
@@ -315,7 +319,13 @@ def export_rows(engine: Engine, sweep_id: int) -> list[dict[str, Any]]:
             finals.setdefault(int(run_id), {})[f"final:{name}"] = float(value)  # the last write wins
     out = []
     for r in runs:
-        row: dict[str, Any] = {"run_id": r.id, "status": r.status, "attempts": r.attempts, "error": r.error}
+        row: dict[str, Any] = {
+            "run_id": r.id,
+            "status": r.status,
+            "attempts": r.attempts,
+            "cause": failure_cause(r.error),
+            "error": None if r.error is None else strip_ansi(r.error),
+        }
         row.update({f: config_value(r.config, f) for f in TABLE_FIELDS})
         row.update({m: getattr(r, m) for m in RESULT_SCALARS})
         row.update(finals.get(r.id, {}))

@@ -116,7 +116,8 @@ class RunBrief(BaseModel):
     config_hash: str
     group_key: str
     cancel_requested: bool
-    error: str | None
+    error: str | None = Field(description="every attempt's error, tracebacks included, without colour codes")
+    cause: str | None = Field(description="why the last attempt failed: its exception's line, e.g. 'ValueError: ...'")
     created_at: datetime
     started_at: datetime | None
     finished_at: datetime | None

@@ -39,6 +39,7 @@ import ray
 from higoc.artifacts import RESULT_FIELDS, STAGE_KINDS
 from higoc.config import ExperimentConfig
 from higoc.errors import Diverged
+from service.failures import failure_cause
 from service.queue import ClaimedRun, Metric, RunQueue, RunResult, retry_delay
 from service.status import RunStatus
 from workers.stage_cache import (
@@ -428,7 +429,7 @@ class Dispatcher:
             users = [self.live[u] for u in sorted(build.users) if u in self.live]
             outcome = self.cache.finish(build)
             if isinstance(outcome, BaseException):
-                log.warning("build %s %s failed: %s", build.kind, build.key, _first_line(outcome))
+                log.warning("build %s %s failed: %s", build.kind, build.key, failure_cause(_error_text(outcome)))
                 retryable = not _is_diverged(outcome)
                 for run in users:
                     self._fail(
@@ -530,11 +531,6 @@ def _is_diverged(exc: BaseException) -> bool:
     """A diverged training is deterministic under its seed: a retry would diverge again.
     Ray wraps a task's exception; the original is its ``cause``."""
     return isinstance(exc, Diverged) or isinstance(getattr(exc, "cause", None), Diverged)
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return text[0] if text else type(exc).__name__
 
 
 def _error_text(exc: BaseException) -> str:

@@ -227,7 +227,7 @@ def sweep_iqm(
 
 @router.get("/{sweep_id}/export", responses={**ERRORS, 200: {"content": {"text/csv": {"schema": {"type": "string"}}}}})
 def sweep_export(sweep_id: IdPath, engine: EngineDep, format: Literal["csv", "json"] = "csv") -> Response:
-    """One line per run: run_id, status, attempts, error, every config field (group fields as
+    """One line per run: run_id, status, attempts, cause, error, every config field (group fields as
     group.field), the result's metrics and each learning curve's last value (final:<name>)."""
     rows = records.export_rows(engine, sweep_id)
     if format == "json":

@@ -375,7 +375,7 @@ async function sweepPage(main, id) {
       el("td", { class: "num" }, link(`/ui/runs/${r.id}`, r.id)), el("td", {}, statusSpan(r.status)), el("td", { class: "num" }, `${r.attempts}/${r.max_attempts}`),
       el("td", {}, r.task), el("td", {}, r.quality), el("td", {}, r.label), el("td", { class: "num" }, label(r.horizon)),
       el("td", { class: "num" }, label(r.goal_period)), el("td", { class: "num" }, r.seed),
-      el("td", { class: "error-text" }, r.error ? r.error.split("\n")[0].slice(0, 120) : ""))));
+      el("td", { class: "error-text", "data-cause": r.cause || "" }, r.cause ? r.cause.slice(0, 160) : ""))));
     const nav = el("div", { class: "controls" });
     if (runsOffset > 0) nav.append(el("button", { type: "button", onclick: () => { runsOffset = Math.max(runsOffset - 200, 0); loadRuns(); } }, "previous 200"));
     if (runsOffset + page.items.length < page.total) nav.append(el("button", { type: "button", onclick: () => { runsOffset += 200; loadRuns(); } }, "next 200"));
@@ -445,7 +445,8 @@ async function runPage(main, id) {
         : null,
       el("table", { class: "kv", id: "run-info" }, el("tbody", {}, rows.map(([k, v]) => el("tr", {}, el("td", {}, k), el("td", {}, v))))),
     ];
-    if (r.error) parts.push(el("h2", {}, "error"), el("pre", { class: "error", id: "run-error" }, r.error));
+    if (r.error) parts.push(el("h2", {}, "error"), el("p", { class: "error-text", id: "run-cause" }, r.cause || ""),
+      el("pre", { class: "error", id: "run-error" }, r.error));
     if (r.result) {
       const res = r.result;
       parts.push(el("h2", {}, "result"), el("table", { class: "kv", id: "run-result" }, el("tbody", {},

@@ -236,10 +236,9 @@ def test_sweeps_queue_and_run_pages_show_what_the_api_says(
     server_queue.record_artifact("dataset", key, "/tmp/d.npz", 100, ids[0])
     server_queue.mark_artifact_used("dataset", key, ids[0])
     server_queue.mark_artifact_used("dataset", key, ids[1])
-    assert (
-        server_queue.fail(ids[0], owner, "Traceback: stage policy failed\nValueError: boom", retryable=False)
-        == "failed"
-    )
+    # the dispatcher's header, then Ray's coloured traceback: the page leads with the cause
+    error = 'stage policy k failed:\n\x1b[36mray::policy()\x1b[39m (pid=1)\n  File "t.py", line 1\nValueError: boom'
+    assert server_queue.fail(ids[0], owner, error, retryable=False) == "failed"
 
     _open(page, f"{server.url}/ui/queue")
     q = api.get("/queue").json()
@@ -252,6 +251,8 @@ def test_sweeps_queue_and_run_pages_show_what_the_api_says(
 
     _open(page, f"{server.url}/ui/runs/{ids[0]}")
     assert "ValueError: boom" in page.text_content("#run-error")
+    assert page.text_content("#run-cause") == "ValueError: boom"
+    assert "\x1b" not in page.text_content("#run-error") and "[36m" not in page.text_content("#run-error")
     assert "null" not in page.text_content("#run-info") and "undefined" not in page.text_content("#main")
     assert page.text_content("#run-info .status") == "failed"
     assert page.get_attribute("#run-artifacts td[data-reused]", "data-reused") == "0"
@@ -262,6 +263,11 @@ def test_sweeps_queue_and_run_pages_show_what_the_api_says(
     _open(page, f"{server.url}/ui/runs/{ids[1]}")
     assert page.get_attribute("#run-artifacts td[data-reused]", "data-reused") == "1"
     assert page.text_content("#run-artifacts a") == f"run {ids[0]}"
+
+    # the sweep's runs table: the failed run's cause, not its error's first line (the header)
+    _open(page, f"{server.url}/ui/sweeps/{api.get(f'/runs/{ids[0]}').json()['sweep_id']}")
+    row = page.locator("#run-list tbody tr", has=page.locator(f"a[href='/ui/runs/{ids[0]}']"))
+    assert row.locator("td.error-text").text_content() == "ValueError: boom"
 
     _open(page, f"{server.url}/ui/runs/1")  # a finished run of the sweep: its result and curves
     result = api.get("/runs/1").json()["result"]

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import ray
 from worker_fakes import FakePipeline
-from workers_support import FAST, REPO, Store, drain, smoke, wait_for
+from workers_support import FAST, REPO, Api, Store, drain, smoke, wait_for
 
 from higoc.config import ExperimentConfig
 from service.sweeps import expand
@@ -90,6 +90,56 @@ def test_application_error_is_retried_then_failed_with_traceback(store: Store) -
     assert good.status == "succeeded" and good.attempts == 1
     assert builds(store)["policy"] == 2 + 1  # two tries of the bad one, one of the good one
     assert store.results(ids)[ids[0]] == []
+
+
+def test_a_failed_runs_cause_shows_first_without_colour_codes(api: Api, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Ray's traceback of a stage that raised starts with a coloured "ray::..." line below the
+    dispatcher's "stage policy KEY failed:": the run's error is stored without the colour
+    codes, and the API's run and runs list and `higoc runs show` give the exception's own line
+    first, the last attempt's."""
+    from typer.testing import CliRunner
+
+    from workers.cli import app
+
+    store = api.store
+    ids = store.add_sweep([smoke(label="raise", seed=7)], max_attempts=2)
+    (run,) = drain(make(store), store, ids).values()
+    cause = "RuntimeError: planned failure in the policy stage (seed 7)"
+    assert run.status == "failed" and run.error is not None
+    assert "ray::" in run.error and "\x1b" not in run.error  # Ray's header, its colours stripped
+    assert run.error.startswith("stage policy ") and "[attempt 2] stage policy " in run.error
+    with api.client() as c:
+        shown = c.get(f"/runs/{run.id}").json()
+        (listed,) = c.get("/runs", params={"sweep_id": run.sweep_id}).json()["items"]
+    assert shown["cause"] == listed["cause"] == cause
+    assert shown["error"] == listed["error"] == run.error
+
+    monkeypatch.setenv("HIGOC_URL", api.base.removesuffix("/api/v1"))
+    out = CliRunner().invoke(app, ["runs", "show", str(run.id)])
+    assert out.exit_code == 0, out.output
+    lines = out.output.splitlines()
+    assert lines[1] == f"error: {cause}"  # right below the status line, before the tracebacks
+    assert lines.index(f"error: {cause}") < min(
+        i for i, line in enumerate(lines) if "Traceback" in line or "ray::" in line
+    )
+    assert "\x1b" not in out.output
+
+    # a row stored before the codes were stripped reads back plain too
+    from sqlalchemy import update
+
+    from service.store import Run
+
+    with store.engine().begin() as conn:
+        conn.execute(
+            update(Run)
+            .where(Run.id == run.id)
+            .values(
+                error='stage x failed:\n\x1b[36mray::t()\x1b[39m\n  File "f", line 1\nValueError: \x1b[31mboom\x1b[0m'
+            )
+        )
+    with api.client() as c:
+        shown = c.get(f"/runs/{run.id}").json()
+    assert shown["cause"] == "ValueError: boom" and "\x1b" not in shown["error"]
 
 
 def test_diverged_training_fails_at_once_without_retries(store: Store) -> None:
