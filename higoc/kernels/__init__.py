@@ -1,6 +1,7 @@
 """Code that exists only for speed, and where it plugs in.
 
-The AMX C kernels and their builder (amx.c, amx.py, native.py), the oneDNN fast paths of the
+The AMX C kernels and their builder (amx.c, amx.py, native.py), the fp32 critic kernel for
+AVX2/AVX-512 (critic_fp32.c, critic_fp32.py), the oneDNN fast paths of the
 networks (onednn.py), the fused planner objective (fused_planner.py) and the allocator tuning
 (allocator.py). Each computes what a readable reference in higoc.algos or higoc.planning
 computes, and is tested against it. The science never imports this package: the pipeline
@@ -17,6 +18,7 @@ from torch import nn
 
 from higoc.algos.nets import MLP, EnsembleCritic
 from higoc.algos.stacked import StackedCritic
+from higoc.kernels import critic_fp32
 from higoc.kernels.allocator import tune_allocator
 from higoc.kernels.native import cpu_flags
 from higoc.kernels.onednn import FastEnsembleCritic, FastMLP, FastStackedCritic
@@ -24,7 +26,16 @@ from higoc.kernels.onednn import FastEnsembleCritic, FastMLP, FastStackedCritic
 if TYPE_CHECKING:
     from higoc.planning.planner import PlanKernel
 
-__all__ = ["install", "plan_kernel", "critic_path", "tune_allocator", "cpu_kind", "check_precision", "PrecisionError"]
+__all__ = [
+    "install",
+    "plan_kernel",
+    "critic_path",
+    "stacked_critic_path",
+    "tune_allocator",
+    "cpu_kind",
+    "check_precision",
+    "PrecisionError",
+]
 
 
 def install(*modules: nn.Module) -> None:
@@ -66,10 +77,21 @@ def critic_path(compute_dtype: str, critic: EnsembleCritic, act_dim: int) -> str
         # "bfloat16, higoc/amx.c" for the same kernel
         return f"{compute_dtype}, higoc/kernels/amx.c"
     if fast and dtype == torch.float32:
+        if critic_fp32.available(critic.b0.shape[-1]):
+            # the C kernel, and which build of it (the vector width): "avx2" or "avx512f"
+            return f"float32, {critic_fp32.SOURCE}, {critic_fp32.variant()}"
         # EnsembleManyActionsSplit: layer 1's state part once per state; equal to the reference up
         # to the order of sums, as the path before it, whose checkpoints say "float32, pytorch"
         return "float32, pytorch, layer 1 split"
     return f"{compute_dtype}, pytorch"
+
+
+def stacked_critic_path(hidden_dim: int) -> str:
+    """critic_path of seeds trained together (FastStackedCritic, fp32): "float32, stacked" for
+    EnsembleManyActionsSplit per member, with the C kernel's file and build where it runs."""
+    if critic_fp32.available(hidden_dim):
+        return f"float32, stacked, {critic_fp32.SOURCE}, {critic_fp32.variant()}"
+    return "float32, stacked"
 
 
 class PrecisionError(ValueError):

@@ -19,6 +19,7 @@ import os
 import shutil
 import subprocess
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -43,6 +44,23 @@ FLAGS = [
 ]
 _CPU_FLAGS = {"amx": ("avx512f", "avx512bw", "avx512vl", "avx512_bf16", "amx_tile", "amx_bf16")}
 
+
+@dataclass(frozen=True)
+class Variant:
+    """A library built from a source of another name with its own flags: the fp32 critic
+    (critic_fp32.c) for AVX2+FMA and, the same source at twice the vector width, AVX-512F."""
+
+    source: str  # higoc/kernels/<source>.c
+    cpu: tuple[str, ...]  # the /proc/cpuinfo flags it needs
+    flags: list[str]  # the compiler's
+
+
+_BASE = ["-O3", "-std=c11", "-fPIC", "-shared", "-Wall", "-Wextra", "-fopenmp"]
+VARIANTS = {
+    "critic_fp32_avx2": Variant("critic_fp32", ("avx2", "fma"), [*_BASE, "-mavx2", "-mfma"]),
+    "critic_fp32_avx512f": Variant("critic_fp32", ("avx512f", "fma"), [*_BASE, "-mavx512f", "-mfma", "-DHIGOC_AVX512"]),
+}
+
 _loaded: dict[str, ctypes.CDLL | None] = {}
 why_not: dict[str, str] = {}
 
@@ -65,13 +83,16 @@ def cache_dir() -> Path:
 
 
 def build(name: str) -> Path:
-    """Compile higoc/<name>.c (if not already built) and return the shared object's path.
-    Raises RuntimeError with the compiler's output when the build fails."""
-    source = HERE / f"{name}.c"
+    """Compile higoc/kernels/<name>.c, or a variant's source with its flags (VARIANTS), if not
+    already built, and return the shared object's path. Raises RuntimeError with the
+    compiler's output when the build fails."""
+    variant = VARIANTS.get(name)
+    source = HERE / f"{variant.source if variant else name}.c"
+    flags = variant.flags if variant else FLAGS
     cc = os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
     if cc is None:
         raise RuntimeError("no C compiler (gcc or cc) on PATH")
-    digest = hashlib.sha256(source.read_bytes() + " ".join([cc, *FLAGS]).encode()).hexdigest()[:16]
+    digest = hashlib.sha256(source.read_bytes() + " ".join([cc, *flags]).encode()).hexdigest()[:16]
     out = cache_dir() / f"{name}-{digest}.so"
     if out.exists():
         return out
@@ -79,7 +100,7 @@ def build(name: str) -> Path:
     fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
     os.close(fd)
     try:
-        proc = subprocess.run([cc, *FLAGS, "-o", tmp, str(source)], capture_output=True, text=True, timeout=300)
+        proc = subprocess.run([cc, *flags, "-o", tmp, str(source)], capture_output=True, text=True, timeout=300)
         if proc.returncode != 0:
             raise RuntimeError(f"{cc} failed on {source.name}: {proc.stderr.strip()[-2000:]}")
         os.replace(tmp, out)
@@ -94,7 +115,8 @@ def load(name: str) -> ctypes.CDLL | None:
     if name in _loaded:
         return _loaded[name]
     lib: ctypes.CDLL | None = None
-    missing = sorted(set(_CPU_FLAGS.get(name, ())) - cpu_flags())
+    variant = VARIANTS.get(name)
+    missing = sorted(set(variant.cpu if variant else _CPU_FLAGS.get(name, ())) - cpu_flags())
     if os.environ.get("HIGOC_NATIVE", "1") == "0":
         why_not[name] = "HIGOC_NATIVE=0"
     elif missing:

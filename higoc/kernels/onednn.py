@@ -8,7 +8,8 @@ of floating-point sums; higoc.kernels.install swaps them in where a learner or p
   (`inference_weights`), with linear+relu fused into one oneDNN call in bf16 (`linear_act`).
 - CQL's critic over many sampled actions per state, with only the parameters needing
   gradients, runs forward and backward by hand (`EnsembleManyActions`), or in bf16 on a CPU
-  with AMX through higoc/kernels/amx.c (`amx.AmxManyActions`).
+  with AMX through higoc/kernels/amx.c (`amx.AmxManyActions`), in fp32 on AVX2+FMA or AVX-512F
+  through higoc/kernels/critic_fp32.c (`critic_fp32.Fp32ManyActions`).
 - The weight caches key on parameters' `_version` counters: step these nets' optimisers with
   `foreach` or the default, not `fused=True`, which leaves the counters as they are.
 """
@@ -23,7 +24,8 @@ from torch import Tensor, nn
 
 from higoc.algos.nets import MLP, EnsembleCritic
 from higoc.algos.stacked import StackedCritic
-from higoc.kernels import amx
+from higoc.kernels import amx, critic_fp32
+from higoc.kernels.critic_fp32 import Fp32ManyActions
 
 
 def _has_fused_linear() -> bool:
@@ -261,12 +263,14 @@ class EnsembleManyActionsSplit(torch.autograd.Function):
 
 
 def many_actions_fp32(x: Tensor, actions: Tensor, ensemble: int, critic_params: list[Tensor]) -> Tensor:
-    """Q over many actions per state by EnsembleManyActionsSplit. x (G, B, ds), actions
+    """Q over many actions per state by higoc/kernels/critic_fp32.c where it runs here for this
+    width (critic_fp32.available), else by EnsembleManyActionsSplit. x (G, B, ds), actions
     (G, B, n, da), critic_params = [w_state, w_action, b0, w_out, b_out, w_1, b_1, ...] with
     G * ensemble members -> q (G * ensemble, B, n) fp32."""
     g, b, n, da = actions.shape
+    fn = Fp32ManyActions if critic_fp32.available(critic_params[0].shape[-1]) else EnsembleManyActionsSplit
     with torch.autocast("cpu", enabled=False):
-        q = EnsembleManyActionsSplit.apply(
+        q = fn.apply(
             x.float().contiguous(), actions.float().reshape(g, b * n, da).contiguous(), ensemble, *critic_params
         )
     return q.view(-1, b, n)

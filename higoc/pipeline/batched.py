@@ -51,9 +51,6 @@ from higoc.pipeline.stages import (
     load_goal_model,
 )
 
-# what a stacked policy checkpoint records as the code that computed its critic
-STACKED_CRITIC_PATH = "float32, stacked"
-
 Outcome = BaseException | None
 
 
@@ -219,7 +216,8 @@ def _lazy_holder() -> dict[str, StackedCQL]:
 
 
 def _cql_entries(nets: CQLNets) -> dict[str, Any]:
-    return {"cql": cql_checkpoint(nets), "critic_path": STACKED_CRITIC_PATH}
+    # what a stacked policy checkpoint records as the code that computed its critic
+    return {"cql": cql_checkpoint(nets), "critic_path": kernels.stacked_critic_path(nets.spec.hidden_dim)}
 
 
 def _outcomes(
@@ -464,7 +462,7 @@ def train_iris_stacked(inputs: Sequence[PolicyInputs]) -> list[dict[str, Any] | 
                 results[k] = {
                     "cql": cql_checkpoint(values[k]),
                     "gcbc": gcbc_checkpoint(g_stacked.member(j, gcbcs[k])),
-                    "critic_path": STACKED_CRITIC_PATH,
+                    "critic_path": kernels.stacked_critic_path(values[k].spec.hidden_dim),
                 }
     return [results[k] for k in range(len(inputs))]
 

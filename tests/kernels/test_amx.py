@@ -11,7 +11,7 @@ import torch
 from torch import Tensor
 
 from higoc.algos.nets import EnsembleCritic
-from higoc.kernels import amx, native
+from higoc.kernels import amx, critic_fp32, native
 from higoc.kernels.amx import AmxManyActions
 from higoc.kernels.onednn import EnsembleManyActions, FastEnsembleCritic
 
@@ -126,8 +126,9 @@ def test_critic_dispatch_follows_what_runs_here() -> None:
         assert "AmxManyActions" in name
     else:
         assert "EnsembleManyActions" in name and amx.why_not()
-    fn32 = c(x, a).grad_fn
-    assert fn32 is not None and "EnsembleManyActions" in type(fn32.next_functions[0][0]).__name__
+    fn32 = c(x, a).grad_fn  # fp32: the fp32 kernel where it runs (tests/kernels/test_critic_fp32.py)
+    name32 = type(fn32.next_functions[0][0]).__name__ if fn32 is not None else ""
+    assert ("Fp32ManyActions" if critic_fp32.available(64) else "EnsembleManyActionsSplit") in name32
 
     def path(critic: EnsembleCritic, actions: Tensor) -> str:
         with torch.autocast("cpu", dtype=torch.bfloat16):
@@ -176,7 +177,9 @@ def test_packed_mlp_matches_torch_on_strided_views() -> None:
 def test_policy_checkpoints_name_the_critic_path() -> None:
     from higoc.kernels import critic_path
 
-    assert critic_path("float32", FastEnsembleCritic(8, 2, 128, 2), 2) == "float32, pytorch, layer 1 split"
+    fp32 = f"float32, higoc/kernels/critic_fp32.c, {critic_fp32.variant()}"
+    expected32 = fp32 if critic_fp32.available(128) else "float32, pytorch, layer 1 split"
+    assert critic_path("float32", FastEnsembleCritic(8, 2, 128, 2), 2) == expected32
     expected = "bfloat16, higoc/kernels/amx.c" if HERE_HAS_AMX else "bfloat16, pytorch"
     assert critic_path("bfloat16", FastEnsembleCritic(8, 2, 128, 2), 2) == expected
     # a width the kernel does not take

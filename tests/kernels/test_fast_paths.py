@@ -91,7 +91,8 @@ def test_hand_written_many_action_critic_matches_autograd(hidden_layers: int) ->
         return q.detach(), [p.grad.clone() for p in c.parameters() if p.grad is not None]
 
     fn = c(x, a).grad_fn  # forward dispatches to the hand-written path (under a view)
-    assert fn is not None and "EnsembleManyActions" in type(fn.next_functions[0][0]).__name__
+    name = type(fn.next_functions[0][0]).__name__ if fn is not None else ""
+    assert "EnsembleManyActions" in name or "Fp32ManyActions" in name  # the C kernel in fp32 where it runs
     q_hand, g_hand = run("_forward_many_by_hand", False)
     q_auto, g_auto = run("_forward_many_batched", False)
     assert torch.allclose(q_hand, q_auto, atol=1e-5)

@@ -15,7 +15,9 @@ import torch
 from worker_fakes import BatchingFakePipeline
 from workers_support import FAST, Store, drain, smoke, wait_for
 
-from higoc.config import ExperimentConfig
+from higoc import kernels
+from higoc.config import PRESETS, ExperimentConfig
+from higoc.kernels.onednn import FastEnsembleCritic
 from workers.dispatcher import Dispatcher, DispatcherSettings
 
 pytestmark = pytest.mark.usefixtures("ray_session")
@@ -119,4 +121,6 @@ def test_real_science_trains_a_batch_of_stacked_policies(store: Store) -> None:
         assert info is not None
         paths.append(info.path)
     critic_paths = sorted(torch.load(p, weights_only=True)["critic_path"] for p in paths)
-    assert critic_paths == ["float32, pytorch, layer 1 split", "float32, stacked", "float32, stacked"]
+    hidden = PRESETS[("smoke", "driving")]["policy"]["hidden_dim"]
+    alone = kernels.critic_path("float32", FastEnsembleCritic(4, 2, hidden, 1), 2)
+    assert critic_paths == sorted([alone, kernels.stacked_critic_path(hidden), kernels.stacked_critic_path(hidden)])
