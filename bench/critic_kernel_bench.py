@@ -92,7 +92,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "threads": 1,
     }
     print(f"CPU kind {kind}; kernel build {critic_fp32.variant()}; fp32 FMA peak {peak:.1f} GFLOP/s (one thread)")
-    for size in args.sizes.split(","):
+    sizes, algos, stack = args.sizes, args.algos, args.members
+    if args.small:  # a smoke test of the script: small nets, two learners, 2 stacked
+        sizes, algos, stack = "2x32", "cql,iris", 2
+    for size in sizes.split(","):
         layers, hidden = (int(v) for v in size.split("x"))
         s = PolicySettings(**{**preset["policy"], "hidden_layers": layers, "hidden_dim": hidden})
         if not args.small:
@@ -105,8 +108,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 f"{100 * alone['kernel_gflops'] / peak:.0f} % of peak), reference {alone['reference_ms']:.1f} ms "
                 f"({alone['reference_gflops']:.1f} GFLOP/s, {100 * alone['reference_gflops'] / peak:.0f} %)"
             )
-        for algo in args.algos.split(","):
-            for members in (1, args.members):
+        for algo in algos.split(","):
+            for members in (1, stack):
                 step = single_step(algo, s) if members == 1 else stacked_step(algo, s, members)
                 steps = {"kernel": _switched(step, True), "reference": _switched(step, False)}
                 rates = _rates(steps, 0.4 if args.small else args.seconds, 1 if args.small else 2)
@@ -114,6 +117,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 for path, rate in rates.items():
                     # per policy: a stacked step advances every member by one step
                     out[f"{algo}_{size}_{label}_{path}"] = round(rate * members, 2)
+                out[f"{algo}_{size}_{label}_speedup"] = round(rates["kernel"] / rates["reference"], 3)
                 print(
                     f"{algo} {size} {label}: kernel {rates['kernel'] * members:.2f} steps/s, reference "
                     f"{rates['reference'] * members:.2f} ({rates['kernel'] / rates['reference']:.2f}x)"

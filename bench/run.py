@@ -84,6 +84,22 @@ MEASUREMENTS: tuple[Measurement, ...] = (
         900.0,
     ),
     Measurement(
+        "fma_peak",
+        "the core's fp32 FMA peak on one thread (register-only FMA chains, best of many short runs)",
+        (),
+        (),
+        120.0,
+    ),
+    Measurement(
+        "critic_kernel_bench",
+        "the fp32 critic kernel (higoc/kernels/critic_fp32.c) against the PyTorch path: the critic "
+        "alone as a share of the FMA peak, CQL/HiGoC/IRIS update steps/s at 2x128 and 3x256, alone "
+        "and 5 stacked, 1 thread (issue 32)",
+        (),
+        (),
+        1500.0,
+    ),
+    Measurement(
         "compile_bench",
         "torch.compile (inductor) over the CQL critic loss and backward against eager, with and "
         "without the fast many-action critic, 1 thread (issue 26)",
@@ -119,6 +135,15 @@ MEASUREMENTS: tuple[Measurement, ...] = (
 )
 
 TARGETS: tuple[Target, ...] = (
+    Target(
+        "fp32_critic_kernel_cql_2x128",
+        "critic_kernel_bench",
+        ("cql_2x128_alone_speedup",),
+        ">=",
+        2.0,
+        "x",
+        "fp32 CQL update steps/s with the C critic kernel over the PyTorch path (2x128, one thread)",
+    ),
     Target(
         "batched_policies_per_hour_m5",
         "batched_bench",
