@@ -3,7 +3,8 @@ bench/results.json carries the headline figures, the targets and the machine.
 
 env_bench and ray_bench are left out of the tiny run (--skip): at their smallest they take
 about 30 s each here (highway-env episodes; a Ray start), past this file's 60 s budget; so is
-compile_bench (inductor compiles for about 40 s whatever the size). The runner treats them
+compile_bench (inductor compiles for about 40 s whatever the size), and critic_kernel_bench
+(about 15 s; tests/bench/test_critic_kernel_bench.py runs it alone). The runner treats them
 like the others, and the full `make bench` runs them."""
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ sys.path.insert(0, str(ROOT))
 from bench.cql_compare import d3rlpy_python  # noqa: E402
 from bench.run import HEADLINE, MEASUREMENTS, TARGETS, Measurement, judge, run_measurement  # noqa: E402
 
-SKIPPED = ("env_bench", "ray_bench", "compile_bench")
+SKIPPED = ("env_bench", "ray_bench", "compile_bench", "critic_kernel_bench")
 
 
 def test_small_run_writes_results(tmp_path: Path) -> None:
