@@ -17,7 +17,9 @@ from sqlalchemy.orm import Session
 from worker_fakes import BatchingFakePipeline
 from workers_support import FAST, Store, drain, smoke, wait_for
 
-from higoc.config import ExperimentConfig
+from higoc import kernels
+from higoc.config import PRESETS, ExperimentConfig
+from higoc.kernels.onednn import FastEnsembleCritic
 from service.store import MetricRow
 from workers.dispatcher import Dispatcher, DispatcherSettings
 
@@ -122,7 +124,9 @@ def test_real_science_trains_a_batch_of_stacked_policies(store: Store) -> None:
         assert info is not None
         paths.append(info.path)
     critic_paths = sorted(torch.load(p, weights_only=True)["critic_path"] for p in paths)
-    assert critic_paths == ["float32, pytorch, layer 1 split", "float32, stacked", "float32, stacked"]
+    hidden = PRESETS[("smoke", "driving")]["policy"]["hidden_dim"]
+    alone = kernels.critic_path("float32", FastEnsembleCritic(4, 2, hidden, 1), 2)
+    assert critic_paths == sorted([alone, kernels.stacked_critic_path(hidden), kernels.stacked_critic_path(hidden)])
 
 
 def test_goal_models_swept_with_a_learning_curve_train_in_batches_sharing_seeds(
@@ -174,7 +178,7 @@ def test_goal_models_swept_with_a_learning_curve_train_in_batches_sharing_seeds(
         policy = store.queue.find_artifact("policy", cfg.policy_key())
         assert policy is not None
         ckpt = torch.load(policy.path, weights_only=True)
-        assert ckpt["critic_path"] == "float32, stacked" and ckpt["policy_key"] == cfg.policy_key()
+        assert ckpt["critic_path"] == kernels.stacked_critic_path(16) and ckpt["policy_key"] == cfg.policy_key()
         (res,) = results[i]
         assert res.extra["stage_keys"] == cfg.stage_keys()
         with Session(store.engine()) as session:
