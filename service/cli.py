@@ -12,6 +12,7 @@ from __future__ import annotations
 import ipaddress
 import json
 import os
+import re
 import socket
 from pathlib import Path
 from typing import Annotated, Any
@@ -596,6 +597,53 @@ def study_tables(
             typer.echo(f"### {heading}\n" if format == "markdown" else f"% {heading}" if format == "latex" else heading)
         assert isinstance(t.table, str)
         typer.echo(t.table.rstrip("\n"))
+
+
+DOC_BLOCK = re.compile(r"(<!-- higoc (study tables [^\n]*?) -->\n)(.*?)(<!-- end higoc -->)", re.DOTALL)
+
+
+def render_doc_tables(text: str) -> str:
+    """``text`` with every block between ``<!-- higoc study tables ARGS -->`` and ``<!-- end higoc -->``
+    replaced by what `higoc study tables ARGS` prints now (paths relative to the working directory)."""
+    import shlex
+
+    from typer.testing import CliRunner
+
+    runner = CliRunner()
+
+    def block(m: re.Match[str]) -> str:
+        args = shlex.split(m.group(2))[1:]  # after "study"
+        res = runner.invoke(study_app, args)
+        if res.exit_code != 0:
+            raise ValueError(f"`higoc {m.group(2)}` failed: {res.output.strip()}")
+        return f"{m.group(1)}{res.output.rstrip()}\n{m.group(4)}"
+
+    return DOC_BLOCK.sub(block, text)
+
+
+@study_app.command("docs")
+def study_docs(
+    files: Annotated[list[Path], typer.Argument(exists=True, dir_okay=False, help="Markdown files to refresh")],
+    check: Annotated[bool, typer.Option("--check", help="change nothing; exit 1 where a table is stale")] = False,
+) -> None:
+    """Refresh the tables a Markdown page prints from studies/: each block between
+    `<!-- higoc study tables ARGS -->` and `<!-- end higoc -->` becomes what that command prints,
+    so a page cannot drift from its data (--check: say which page is stale, exit 1)."""
+    stale = []
+    for f in files:
+        text = f.read_text(encoding="utf-8")
+        try:
+            fresh = render_doc_tables(text)
+        except ValueError as exc:
+            _fail(f"{f}: {exc}")
+        if fresh != text:
+            stale.append(f)
+            if not check:
+                f.write_text(fresh, encoding="utf-8")
+    for f in stale:
+        typer.echo(f"{f}: {'stale (run `higoc study docs` on it)' if check else 'refreshed'}")
+    if check and stale:
+        raise typer.Exit(1)
 
 
 def register(app: typer.Typer) -> None:

@@ -386,3 +386,32 @@ def test_the_bundle_keeps_the_source_ids(source: Source, tmp_path: Path) -> None
     assert [r["id"] for r in _rows(tmp_path / "b", "runs")] == source.run_ids
     assert {r["run_id"] for r in _rows(tmp_path / "b", "results")} == set(source.run_ids[:2])
     assert len(_rows(tmp_path / "b", "metrics")) == 12
+
+
+def test_study_docs_prints_a_pages_tables_from_the_bundle(
+    source: Source, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`higoc study docs PAGE`: the block under a `<!-- higoc study tables ARGS -->` marker is
+    what that command prints; `--check` fails on a stale page and passes on a fresh one."""
+    runner = CliRunner()
+    monkeypatch.setenv("HIGOC_DATABASE_URL", str(source.engine.url))
+    monkeypatch.setenv("HIGOC_ARTIFACTS", str(source.root))
+    assert runner.invoke(app, ["study", "save", str(tmp_path / "b"), "--sweep", str(source.sweep_id)]).exit_code == 0
+    monkeypatch.chdir(tmp_path)
+    page = tmp_path / "results.md"
+    page.write_text(
+        "# Results\n\n<!-- higoc study tables b --digits 2 -->\n| an old | table |\n<!-- end higoc -->\n\nThe end.\n",
+        encoding="utf-8",
+    )
+    stale = runner.invoke(app, ["study", "docs", str(page), "--check"])
+    assert stale.exit_code == 1 and "stale" in stale.output
+    assert "| an old | table |" in page.read_text(encoding="utf-8")
+    assert runner.invoke(app, ["study", "docs", str(page)]).exit_code == 0
+    text = page.read_text(encoding="utf-8")
+    table = runner.invoke(app, ["study", "tables", "b", "--digits", "2"]).output.rstrip()
+    assert text == f"# Results\n\n<!-- higoc study tables b --digits 2 -->\n{table}\n<!-- end higoc -->\n\nThe end.\n"
+    assert table == table_text(source.engine, source.sweep_id).rstrip("\n")
+    assert runner.invoke(app, ["study", "docs", str(page), "--check"]).exit_code == 0
+    page.write_text("<!-- higoc study tables missing-bundle -->\nx\n<!-- end higoc -->\n", encoding="utf-8")
+    broken = runner.invoke(app, ["study", "docs", str(page)])
+    assert broken.exit_code == 1 and "missing-bundle" in broken.output
