@@ -25,6 +25,10 @@ from higoc.atomic import write_json_atomic
 # a run's stages in build order: dataset -> goal model -> policy -> evaluation
 STAGE_KINDS: tuple[str, ...] = ("dataset", "goal_model", "policy", "evaluation")
 EXTENSIONS: dict[str, str] = {"dataset": ".npz", "goal_model": ".pt", "policy": ".pt", "evaluation": ".json"}
+# the stages of a run's chain that another config builds, by name, and the kind of artifact each
+# is (higoc.config.ExperimentConfig.stage_inputs, stage_artifacts): "task_critic", HiGoC's
+# terminal value V_task (planner.terminal_value > 0), is the policy artifact of a flat CQL run
+NAMED_INPUTS: dict[str, str] = {"task_critic": "policy"}
 
 # the scores of an evaluation result: what a table aggregates over seeds, finite or not stored
 RESULT_SCORES: tuple[str, ...] = ("normalized_score", "mean_return", "collision_rate", "success_rate")

@@ -31,6 +31,11 @@ HIERARCHICAL_FIELDS: tuple[str, ...] = (
 # out of every other's, so adding one leaves the keys of the other algorithms as they were.
 ALGORITHM_SETTINGS: tuple[str, ...] = ("iql_expectile", "iql_temperature", "iris_value", "low_level")
 
+# The higoc.config.PlannerSettings knobs that only one algorithm reads (listed in its
+# ``planner_settings``): refused away from their default elsewhere, and hashed into the
+# evaluation key only away from it (so adding one leaves every earlier key as it was).
+ALGORITHM_PLANNER_SETTINGS: tuple[str, ...] = ("terminal_value",)
+
 # HiGoC's low-level learners (PolicySettings.low_level; paper IV-B takes any model-free offline RL
 # algorithm there), each with the ALGORITHM_SETTINGS it brings into its owner's policy key: the
 # "iql" low level reads IQL's knobs as algo iql does, the "cql" one reads none of them.
@@ -50,6 +55,8 @@ class Algorithm:
     policy key (the planner's knobs enter only the evaluation key). ``policy_settings``: the
     algorithm-specific PolicySettings knobs (ALGORITHM_SETTINGS) it reads; where they include
     ``low_level``, the chosen learner's LOW_LEVEL_SETTINGS too (``settings_read``).
+    ``planner_settings``: the algorithm-specific PlannerSettings knobs (ALGORITHM_PLANNER_SETTINGS)
+    its evaluation reads (HiGoC's terminal value: ``planner.terminal_value``).
     ``trains_stacked``: the members of one study cell (its seeds) can train as one stacked
     program (higoc.pipeline.batched.STACKED_LEARNERS); False where it trains one seed at a time.
     """
@@ -62,6 +69,7 @@ class Algorithm:
     policy_fields: tuple[str, ...]
     policy_settings: tuple[str, ...] = ()
     trains_stacked: bool = False
+    planner_settings: tuple[str, ...] = ()
 
     def settings_read(self, low_level: str) -> tuple[str, ...]:
         """The ALGORITHM_SETTINGS its policy stage reads with PolicySettings.low_level = low_level:
@@ -83,6 +91,8 @@ ALGORITHMS: dict[str, Algorithm] = {
             policy_fields=("goal_period", "goal_noise_prob", "beta", "future_goal_prob", "crash_penalty"),
             trains_stacked=True,
             policy_settings=("low_level",),  # cql | iql; "iql" also reads LOW_LEVEL_SETTINGS["iql"]
+            # w * V_task(g_H) on the last sub-goal, V_task another run's flat CQL critic (ours)
+            planner_settings=("terminal_value",),
         ),
         Algorithm(
             "cql",

@@ -316,3 +316,71 @@ def test_iris_value_at_its_default_keeps_every_key_and_bcq_moves_the_policy_and_
         _cfg(algo="iris", policy={"iris_value": "iql"})
     with pytest.raises(ValidationError, match="bcq_lambda"):
         _cfg(algo="iris", policy={"iris_value": "bcq", "bcq_lambda": 1.5})
+
+
+# -- planner.terminal_value: HiGoC's terminal value w * V_task(g_H) on its last sub-goal --------
+
+
+def test_terminal_value_at_its_default_keeps_every_key_and_is_off() -> None:
+    for algo in ("higoc", "iris", "cql", "bc", "iql"):
+        base = _cfg(algo=algo)
+        assert base.planner is not None and base.planner.terminal_value == 0.0
+        assert _cfg(algo=algo, planner={"terminal_value": 0.0}).stage_keys() == base.stage_keys()
+        assert not base.reads_task_critic and base.task_critic_config() is None and base.task_critic_key() is None
+        assert "task_critic" not in base.stage_inputs()
+
+
+@pytest.mark.parametrize("algo", ["cql", "iris", "bc", "iql"])
+def test_terminal_value_is_refused_for_every_algorithm_but_higoc(algo: str) -> None:
+    with pytest.raises(ValidationError, match=rf"planner.terminal_value: 1.0 .*algo '{algo}' \(algo higoc only\)"):
+        _cfg(algo=algo, planner={"terminal_value": 1.0})
+    # a sweep's base knob is dropped for the cells of an algorithm that does not read it
+    stripped = config.strip_irrelevant({"task": "roundabout", "algo": algo, "planner": {"terminal_value": 1.0}})
+    assert ExperimentConfig.model_validate(stripped).stage_keys() == _cfg(algo=algo, preset="standard").stage_keys()
+    kept = config.strip_irrelevant({"task": "roundabout", "algo": "higoc", "planner": {"terminal_value": 1.0}})
+    assert kept["planner"] == {"terminal_value": 1.0}
+
+
+@pytest.mark.parametrize("value", [-1.0, -1e-9, float("nan"), float("inf"), "nan"])
+def test_terminal_value_must_be_a_finite_weight_at_least_zero(value: object) -> None:
+    with pytest.raises(ValidationError, match=r"planner.terminal_value: must be a finite number >= 0"):
+        _cfg(planner={"terminal_value": value})
+
+
+def test_terminal_value_moves_the_evaluation_key_only() -> None:
+    base = _cfg(goal_period=4, horizon=3)
+    on = _cfg(goal_period=4, horizon=3, planner={"terminal_value": 1.0})
+    heavier = _cfg(goal_period=4, horizon=3, planner={"terminal_value": 2.5})
+    for name in ("dataset", "goal_model", "policy"):
+        assert on.stage_keys()[name] == base.stage_keys()[name] == heavier.stage_keys()[name], name
+    assert len({base.evaluation_key(), on.evaluation_key(), heavier.evaluation_key()}) == 3
+    assert on.policy_batch_key() == base.policy_batch_key()  # HiGoC's seeds train as before
+    # the task critic: flat CQL on the same data, policy settings and seed, the `cql` run's policy
+    critic = on.task_critic_config()
+    cql = _cfg(algo="cql")
+    assert critic is not None and critic.algo == "cql"
+    assert on.task_critic_key() == critic.policy_key() == cql.policy_key() == heavier.task_critic_key()
+    assert critic.dataset_key() == on.dataset_key()
+    # whatever HiGoC's goal period, look-ahead or low-level learner, one critic per data and seed
+    other = _cfg(goal_period=10, horizon=5, planner={"terminal_value": 1.0}, policy={"low_level": "iql"})
+    assert other.task_critic_key() == cql.policy_key()
+    assert _cfg(planner={"terminal_value": 1.0}, seed=1).task_critic_key() == _cfg(algo="cql", seed=1).policy_key()
+    # the evaluation key hashes the critic's key: other critic settings, another evaluation
+    steps = {"policy": {"steps": 7}}
+    a = _cfg(planner={"terminal_value": 1.0}, **steps)
+    assert a.task_critic_key() == _cfg(algo="cql", **steps).policy_key() != cql.policy_key()
+    assert on.stage_inputs() == {
+        "dataset": (),
+        "goal_model": ("dataset",),
+        "policy": ("dataset", "goal_model"),
+        "task_critic": ("dataset",),
+        "evaluation": ("dataset", "goal_model", "policy", "task_critic"),
+    }
+    assert on.stage_artifacts()["task_critic"][:2] == ("policy", cql.policy_key())
+
+
+def test_the_evaluation_key_hashes_the_task_critic_key(monkeypatch: pytest.MonkeyPatch) -> None:
+    on = _cfg(planner={"terminal_value": 1.0})
+    before = on.evaluation_key()
+    monkeypatch.setattr(ExperimentConfig, "task_critic_key", lambda self: "another critic")
+    assert on.evaluation_key() != before

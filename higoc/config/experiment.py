@@ -36,7 +36,7 @@ from higoc.config.schema import (
     _Frozen,
     check_free_text,
 )
-from higoc.registry import ALGORITHMS, HIERARCHICAL_FIELDS, Algorithm
+from higoc.registry import ALGORITHM_PLANNER_SETTINGS, ALGORITHMS, HIERARCHICAL_FIELDS, Algorithm
 
 
 class ExperimentConfig(_Frozen):
@@ -189,6 +189,16 @@ class ExperimentConfig(_Frozen):
             )
         return self
 
+    @model_validator(mode="after")
+    def _terminal_value_is_higoc_s(self) -> ExperimentConfig:
+        assert self.planner is not None
+        if self.planner.terminal_value != 0.0 and "terminal_value" not in self.algorithm.planner_settings:
+            raise ValueError(
+                f"planner.terminal_value: {self.planner.terminal_value!r} weighs a terminal value in HiGoC's "
+                f"planner objective and means nothing for algo {self.algo!r} (algo higoc only); leave it unset"
+            )
+        return self
+
     @field_validator(*HIERARCHICAL_FIELDS)
     @classmethod
     def _relevant_to_algo(cls, value: Any, info: ValidationInfo) -> Any:
@@ -224,16 +234,76 @@ class ExperimentConfig(_Frozen):
         curve = 0 < self.policy.eval_every <= self.policy.steps
         return (self.algorithm.perturbs_goals and (self.goal_noise_prob or 0) > 0) or curve
 
+    @property
+    def reads_task_critic(self) -> bool:
+        """The evaluation reads a flat task critic: HiGoC's planner with a terminal value
+        (planner.terminal_value > 0). The one place that says it."""
+        assert self.planner is not None
+        return "terminal_value" in self.algorithm.planner_settings and self.planner.terminal_value > 0
+
+    def task_critic_config(self) -> ExperimentConfig | None:
+        """The run whose policy artifact is this evaluation's task critic V_task (None where it
+        reads none): flat CQL (algo cql) on the same task, data, policy settings and seed, so its
+        policy key is that of the `cql` run beside this one in a sweep, whose artifact is reused
+        (or built once for both). IRIS's CQL task value is the same networks (the same learner
+        on the same batches from the same initialisation), but its key also hashes IRIS's goal
+        period, and IRIS with policy.iris_value "bcq" has none."""
+        if not self.reads_task_critic:
+            return None
+        assert self.policy is not None
+        # HiGoC's own choice of low-level learner is not the flat critic's: cql's default
+        policy = {**self.policy.model_dump(), "low_level": "cql"}
+        return ExperimentConfig(
+            task=self.task,
+            quality=self.quality,
+            algo="cql",
+            label="task critic",
+            preset=self.preset,
+            seed=self.seed,
+            data=self.data,
+            policy=policy,
+            evaluation=self.evaluation,
+        )
+
+    def task_critic_key(self) -> str | None:
+        """The policy key of `task_critic_config` (None where the evaluation reads none)."""
+        critic = self.task_critic_config()
+        return None if critic is None else critic.policy_key()
+
     def stage_inputs(self) -> dict[str, tuple[str, ...]]:
         """The upstream artifacts each of this config's stages reads, exactly the ones its
-        stage key hashes: the dispatcher's plan (workers/stage_cache.py) and `higoc run` follow it."""
+        stage key hashes, in build order: the dispatcher's plan (workers/stage_cache.py) and
+        `higoc run` follow it. A stage is named by its artifact kind (higoc.artifacts.STAGE_KINDS)
+        or, for one another config builds, by what it is to this run (higoc.artifacts.NAMED_INPUTS:
+        "task_critic", a policy artifact, where `reads_task_critic`); `stage_artifacts` says
+        which artifact each name is."""
         gm: tuple[str, ...] = ("goal_model",) if self.uses_goal_model else ()
+        critic: tuple[str, ...] = ("task_critic",) if self.reads_task_critic else ()
         inputs: dict[str, tuple[str, ...]] = {"dataset": ()}
         if gm:
             inputs["goal_model"] = ("dataset",)
         inputs["policy"] = ("dataset", *gm) if self.policy_reads_goal_model else ("dataset",)
-        inputs["evaluation"] = ("dataset", *gm, "policy")
+        if critic:
+            inputs["task_critic"] = ("dataset",)  # the critic's own dataset key is this run's
+        inputs["evaluation"] = ("dataset", *gm, "policy", *critic)
         return inputs
+
+    def stage_artifacts(self) -> dict[str, tuple[str, str, ExperimentConfig]]:
+        """Every stage of `stage_inputs`, by name, in build order: (its artifact kind, its key,
+        the config that builds it). This config's own stages are its `stage_keys`; the task
+        critic is the policy artifact of `task_critic_config`."""
+        keys = self.stage_keys()
+        out: dict[str, tuple[str, str, ExperimentConfig]] = {}
+        for name in self.stage_inputs():
+            if name == "task_critic":
+                critic = self.task_critic_config()
+                assert critic is not None and critic.dataset_key() == keys["dataset"]
+                out[name] = ("policy", critic.policy_key(), critic)
+            else:
+                key = keys[name]
+                assert key is not None
+                out[name] = (name, key, self)
+        return out
 
     def to_dict(self) -> dict[str, Any]:
         return self.model_dump(mode="json")
@@ -297,10 +367,17 @@ def set_dotted(target: dict[str, Any], dotted: str, value: Any) -> None:
 
 
 def strip_irrelevant(values: dict[str, Any]) -> dict[str, Any]:
-    """Drop the hierarchical knobs that mean nothing for ``values['algo']``."""
+    """Drop the hierarchical knobs that mean nothing for ``values['algo']``, and the planner
+    knobs only another algorithm reads (higoc.registry.ALGORITHM_PLANNER_SETTINGS: a sweep's base
+    planner.terminal_value does not stop its CQL cells)."""
     algo = values.get("algo", "higoc")
     relevant = RELEVANT_FIELDS.get(algo, frozenset(HIERARCHICAL_FIELDS))
-    return {k: v for k, v in values.items() if k in relevant or k not in HIERARCHICAL_FIELDS}
+    out = {k: v for k, v in values.items() if k in relevant or k not in HIERARCHICAL_FIELDS}
+    planner = out.get("planner")
+    if algo in ALGORITHMS and isinstance(planner, dict):
+        read = ALGORITHMS[algo].planner_settings
+        out["planner"] = {k: v for k, v in planner.items() if k in read or k not in ALGORITHM_PLANNER_SETTINGS}
+    return out
 
 
 CONFIG_FIELDS: tuple[str, ...] = tuple(ExperimentConfig.model_fields)

@@ -48,6 +48,9 @@ POLICY_FIELDS_KEYED_WHEN_SET: dict[str, Any] = {
     "iris_value": "cql",
     "low_level": "cql",
 }
+# PlannerSettings fields added after evaluations were run, each with the default that computes
+# what the code computed before the field existed: hashed into the evaluation key only when set.
+PLANNER_FIELDS_KEYED_WHEN_SET: dict[str, Any] = {"terminal_value": 0.0}
 # The knobs of IRIS's BCQ task value (PolicySettings.iris_value "bcq", higoc.algos.bcq): read
 # by nothing else, so hashed into the policy key only where iris_value is "bcq".
 BCQ_SETTINGS: tuple[str, ...] = ("bcq_lr", "bcq_perturbation", "bcq_lambda", "bcq_samples")
@@ -93,6 +96,7 @@ class Keyed(Protocol):
     def uses_goal_model(self) -> bool: ...
     @property
     def policy_reads_goal_model(self) -> bool: ...
+    def task_critic_key(self) -> str | None: ...
 
 
 # -- stage keys: each the hash of exactly what that stage's output depends on ---------
@@ -234,20 +238,32 @@ def policy_batch_key(cfg: Keyed) -> str | None:
 
 
 def evaluation_key(cfg: Keyed) -> str:
+    """The policy and goal model it evaluates, the planner's knobs (higoc, iris), the protocol and
+    seed; with a terminal value (planner.terminal_value > 0, higoc) its weight, in the planner's
+    knobs, and the key of the task critic's policy artifact it reads (`task_critic_key`)."""
     assert cfg.planner is not None and cfg.evaluation is not None
-    return stable_hash(
-        {
-            "stage": "evaluation",
-            "version": STAGE_VERSIONS["evaluation"],
-            "policy": policy_key(cfg),
-            "goal_model": goal_model_key(cfg),
-            "horizon": cfg.horizon,
-            "prior_weight": cfg.prior_weight,
-            "planner": cfg.planner.model_dump(mode="json") if cfg.uses_goal_model else None,
-            "evaluation": cfg.evaluation.model_dump(mode="json"),
-            "seed": cfg.seed,
-        }
-    )
+    planner: dict[str, Any] | None = None
+    if cfg.uses_goal_model:
+        planner = cfg.planner.model_dump(mode="json")
+        for name, default in PLANNER_FIELDS_KEYED_WHEN_SET.items():
+            # at its default a field leaves the plans as before it existed: those keys stay valid
+            if planner[name] == default:
+                del planner[name]
+    fields: dict[str, Any] = {
+        "stage": "evaluation",
+        "version": STAGE_VERSIONS["evaluation"],
+        "policy": policy_key(cfg),
+        "goal_model": goal_model_key(cfg),
+        "horizon": cfg.horizon,
+        "prior_weight": cfg.prior_weight,
+        "planner": planner,
+        "evaluation": cfg.evaluation.model_dump(mode="json"),
+        "seed": cfg.seed,
+    }
+    task_critic = cfg.task_critic_key()
+    if task_critic is not None:
+        fields["task_critic"] = task_critic
+    return stable_hash(fields)
 
 
 def stage_keys(cfg: Keyed) -> dict[str, str | None]:

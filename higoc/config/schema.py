@@ -8,6 +8,7 @@ of higoc but higoc.registry, and no torch.
 
 from __future__ import annotations
 
+import math
 import re
 import types
 import typing
@@ -356,6 +357,24 @@ class PlannerSettings(_Frozen):
     elites: int = Field(ge=1, description="best sequences the CEM distribution is refitted to (<= population)")
     iterations: int = Field(ge=1, le=1000, description="CEM iterations per plan")
     init_std: float = Field(gt=0, description="std of CEM's sampling distribution at each plan's start (latent units)")
+    # HiGoC's knob (higoc.registry.Algorithm.planner_settings), refused away from 0 for every
+    # other algorithm; at 0 it is left out of the evaluation key (higoc.config.keys)
+    terminal_value: float = Field(
+        0.0,
+        description="w (higoc only; ours, not the paper's): weight of a terminal term w * V_task(g_H) added to "
+        "eq. (4)'s objective, V_task the flat CQL critic on r_env of the same data, policy settings and seed, "
+        "as learned (its own scale, not the segment values'); finite, >= 0; 0 = off, the paper's objective",
+    )
+
+    @field_validator("terminal_value")
+    @classmethod
+    def _terminal_value_is_a_weight(cls, value: float) -> float:
+        if not math.isfinite(value) or value < 0:
+            raise ValueError(
+                f"planner.terminal_value: must be a finite number >= 0 (the weight w of w * V_task(g_H); "
+                f"0 = off), got {value!r}"
+            )
+        return value
 
     @model_validator(mode="after")
     def _elites_fit(self) -> PlannerSettings:
