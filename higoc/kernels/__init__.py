@@ -57,9 +57,15 @@ def install(*modules: nn.Module) -> None:
                 m.__class__ = FastStackedCritic
 
 
-def plan_kernel(goal_model: object, value: object, prior_weight: float) -> PlanKernel | None:
+def plan_kernel(
+    goal_model: object, value: object, prior_weight: float, terminal: object | None = None
+) -> PlanKernel | None:
     """The fused search of SubgoalPlanner's objective (higoc.kernels.fused_planner) where it
-    computes exactly the reference objective for this goal model and value, else None."""
+    computes exactly the reference objective for this goal model and value, else None. None
+    with a ``terminal`` value (higoc.planning.planner.TerminalValue, planner.terminal_value > 0):
+    the fused objective has no w * V_task(g_H) term."""
+    if terminal is not None:
+        return None
     from higoc.kernels.fused_planner import FusedObjective
 
     tune_allocator()  # every CEM iteration allocates (P*H, hidden) activations afresh

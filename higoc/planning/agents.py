@@ -74,6 +74,7 @@ class HierarchicalAgent:
         self.plans = 0  # over the agent's life, for the planner/ metrics
         self.plan_seconds = 0.0
         self.plan_score_sum = 0.0
+        self.terminal_value_sum = 0.0  # V_task(g_H) of the chosen plans, unweighted (planner.terminal_value > 0)
 
     def reset(self, obs: np.ndarray) -> None:
         self._t = 0
@@ -81,13 +82,19 @@ class HierarchicalAgent:
         self.planner.reset()
 
     def planner_metrics(self) -> dict[str, float]:
+        """planner/plans, mean_plan_ms, mean_best_value (J of the chosen plans), and with a
+        terminal value planner/terminal_value: the mean V_task(g_H) of the chosen plans, as the
+        task critic learned it (not times w), beside the segment values it is weighed against."""
         if self.plans == 0:
             return {}
-        return {
+        metrics = {
             "planner/plans": float(self.plans),
             "planner/mean_plan_ms": 1000.0 * self.plan_seconds / self.plans,
             "planner/mean_best_value": self.plan_score_sum / self.plans,
         }
+        if self.planner.terminal is not None:
+            metrics["planner/terminal_value"] = self.terminal_value_sum / self.plans
+        return metrics
 
     @torch.inference_mode()
     def act(self, obs: np.ndarray) -> np.ndarray:
@@ -99,6 +106,8 @@ class HierarchicalAgent:
             self.last_plan = self.planner.plan(self.goal_model.normalizer(o)[0])
             self.plan_seconds += time.perf_counter() - t0
             self.plan_score_sum += self.last_plan.score
+            if self.planner.terminal is not None:
+                self.terminal_value_sum += self.last_plan.terms["terminal_value"] / self.planner.terminal.weight
             g1 = self.goal_model.normalizer.denormalize(self.last_plan.subgoals_n[:1])  # (1, obs_dim) raw g_1
             self._goal_n = self.nets.normalizer(g1)
             self.plans += 1

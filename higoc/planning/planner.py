@@ -1,11 +1,14 @@
 """The HiGoC high level: CEM over latent sub-goal sequences z_1..z_H (paper eq. 4 with the
 -lambda log p(z) regulariser of 4.A), decoding sub-goals with the goal model and scoring
-them with the low level's goal-conditioned value. Fully batched over the population.
+them with the low level's goal-conditioned value, plus, where planner.terminal_value > 0, a
+terminal value w * V_task(g_H) of the last sub-goal (ours, not the paper's). Fully batched
+over the population.
 """
 
 from __future__ import annotations
 
 import contextlib
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
@@ -23,6 +26,8 @@ from higoc.planning.cem import CEMResult, Objective, cem_maximize
 ValueFn = Callable[[Tensor, Tensor], Tensor]
 # HiGoC's goal-conditioned low level (policy.low_level): CQL's networks or IQL's
 LowLevelNets = CQLNets | IQLNets
+# task_value(g_n (R, obs)) -> (R,): a task value V_task at sub-goals in the goal model's normalised space
+GoalTaskValue = Callable[[Tensor], Tensor]
 
 
 class PlanKernel(Protocol):
@@ -51,15 +56,57 @@ def decode_chain(goal_model: GoalModel, s0_n: Tensor, z: Tensor) -> Tensor:
     return torch.stack(out, dim=1)  # (P, H, obs)
 
 
+@dataclass(frozen=True)
+class TerminalValue:
+    """The terminal term of the planner objective, w * V_task(g_H) (planner.terminal_value = w;
+    ours, not the paper's): ``task_value`` is a task value V_task at sub-goals (the flat CQL
+    critic on r_env, `flat_task_value`), ``weight`` multiplies it as learned. V_task and the
+    segment values V(g_i, g_{i+1}) live on different scales (V_task sums discounted r_env over the
+    whole episode, a segment value r_env + beta r_TDM over N steps), and no rescaling is applied:
+    a sweep over w is the ablation."""
+
+    task_value: GoalTaskValue
+    weight: float
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.weight) and self.weight > 0):
+            raise ValueError(
+                f"weight: the terminal value's weight must be finite and > 0 (off: no term), got {self.weight}"
+            )
+
+
+def flat_task_value(nets: CQLNets, goal_model: GoalModel) -> GoalTaskValue:
+    """V_task(g) = min_e Q_e(g, pi(g)) of flat CQL on r_env (pi's mean action; the value IRIS scores
+    its candidates with, higoc.planning.agents.cql_task_value), at goals in the goal model's
+    normalised space, mapped into the critic's own normaliser."""
+    if nets.spec.goal_conditioned:
+        raise ValueError("nets: the task value is a flat critic (spec.goal_conditioned False)")
+
+    def value(g_n: Tensor) -> Tensor:
+        return nets.value_n(nets.normalizer(goal_model.normalizer.denormalize(g_n)), None, None)
+
+    return value
+
+
 def plan_objective(
-    goal_model: GoalModel, value: ValueFn, s0_n: Tensor, z: Tensor, prior_weight: float
+    goal_model: GoalModel,
+    value: ValueFn,
+    s0_n: Tensor,
+    z: Tensor,
+    prior_weight: float,
+    terminal: TerminalValue | None = None,
 ) -> tuple[Tensor, dict[str, Tensor]]:
     """The planner's objective, paper eq. (4) over latents with the regulariser of 4.A:
 
-    J(z) = V(s_0, g_1) + sum_{i=1}^{H-1} V(g_i, g_{i+1}) + lambda * sum_{i=1}^{H} log N(z_i; 0, I),
+    J(z) = V(s_0, g_1) + sum_{i=1}^{H-1} V(g_i, g_{i+1}) + lambda * sum_{i=1}^{H} log N(z_i; 0, I)
+           [+ w * V_task(g_H)],
     g_i = D(g_{i-1}, z_i), g_0 = s_0,
 
-    a sum of named terms. z (P, H, zd), s0_n (obs,) normalised -> (J (P,), terms {name: (P,)}).
+    a sum of named terms. The bracketed terminal term (``terminal``, planner.terminal_value = w)
+    is ours, not the paper's: eq. (4) has no value past the last sub-goal, so a task's reward
+    further than H x N steps away never enters it (docs/results.md, Table III); V_task is the
+    flat task critic on r_env. None (w = 0) is the paper's objective, without the term.
+    z (P, H, zd), s0_n (obs,) normalised -> (J (P,), terms {name: (P,)}).
     """
     p, h, _ = z.shape
     goals = decode_chain(goal_model, s0_n, z)  # (P, H, obs)
@@ -71,7 +118,11 @@ def plan_objective(
         "later_segment_values": v[:, 1:].sum(1),
         "latent_prior": prior_weight * GoalModel.log_prior(z).sum(1),
     }
+    if terminal is not None:
+        terms["terminal_value"] = terminal.weight * terminal.task_value(goals[:, -1]).float()  # (P,) at g_H
     total = terms["first_segment_value"] + terms["later_segment_values"] + terms["latent_prior"]
+    if terminal is not None:
+        total = total + terms["terminal_value"]
     return total, terms
 
 
@@ -114,11 +165,13 @@ class SubgoalPlanner:
     J(z) = V(s_0, g_1) + sum_{i=1}^{H-1} V(g_i, g_{i+1}) + lambda * sum_{i=1}^{H} log N(z_i; 0, I),
 
     with g_i = D(g_{i-1}, z_i), g_0 = s_0. The prior term uses N(0, I), not CEM's sampling
-    distribution. Each plan warm-starts from the previous one shifted by one segment.
+    distribution. Each plan warm-starts from the previous one shifted by one segment. With a
+    ``terminal`` value (planner.terminal_value > 0; ours) J gains w * V_task(g_H) (`plan_objective`);
+    None is the paper's J.
 
     ``objective`` is the readable form of J, and what the planner searches unless it is given a
     ``kernel``: a faster search of the same J (higoc.kernels.plan_kernel chooses one where the
-    pipeline builds the planner).
+    pipeline builds the planner, and none where J has the terminal term).
     """
 
     def __init__(
@@ -134,6 +187,7 @@ class SubgoalPlanner:
         seed: int,
         compute_dtype: str,
         kernel: PlanKernel | None = None,
+        terminal: TerminalValue | None = None,
     ) -> None:
         if compute_dtype not in ("float32", "bfloat16"):
             raise ValueError(f"compute_dtype: must be float32 or bfloat16, got {compute_dtype!r}")
@@ -148,7 +202,10 @@ class SubgoalPlanner:
         self.prior_weight = prior_weight
         self.generator = torch.Generator().manual_seed(seed)
         self._warm: Tensor | None = None
+        if kernel is not None and terminal is not None:
+            raise ValueError("kernel: a planner kernel computes eq. (4) without the terminal term; pass none")
         self.kernel = kernel
+        self.terminal = terminal
 
     def reset(self) -> None:
         self._warm = None
@@ -157,7 +214,7 @@ class SubgoalPlanner:
         """J of paper eq. (4) over z (P, H, zd) from s_0 (`plan_objective`), the reference form."""
 
         def score(z: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
-            return plan_objective(self.goal_model, self.value, s0_n, z, self.prior_weight)
+            return plan_objective(self.goal_model, self.value, s0_n, z, self.prior_weight, self.terminal)
 
         return score
 
