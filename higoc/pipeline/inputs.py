@@ -111,7 +111,9 @@ class LoadedPolicy:
     """A policy artifact's networks: ``cql`` for higoc, cql and iris (its task value), ``gcbc``
     for iris, ``bc`` for bc, ``iql`` for iql and for higoc with policy.low_level "iql" (in place
     of ``cql``), ``bcq`` for iris with policy.iris_value "bcq"
-    (its task value in place of ``cql``)."""
+    (its task value in place of ``cql``). ``task_critic``: not the artifact's own but another
+    run's flat CQL networks, the terminal value V_task of HiGoC's planner where
+    planner.terminal_value > 0 (higoc.pipeline.stages.load_agent adds it)."""
 
     algo: str
     cql: CQLNets | None = None
@@ -119,6 +121,7 @@ class LoadedPolicy:
     bc: BCPolicy | None = None
     iql: IQLNets | None = None
     bcq: BCQNets | None = None
+    task_critic: CQLNets | None = None
 
 
 @dataclass(frozen=True)

@@ -43,7 +43,7 @@ from higoc.planning.agents import (
     cql_task_value,
     goal_value_fn,
 )
-from higoc.planning.planner import SubgoalPlanner
+from higoc.planning.planner import SubgoalPlanner, TerminalValue, flat_task_value
 
 
 def _scales_reward(s: PolicySettings) -> bool:
@@ -279,7 +279,9 @@ def _needs(value: Any, what: str) -> Any:
 
 def higoc_agent(cfg: ExperimentConfig, policy: LoadedPolicy, goal_model: GoalModel | None) -> Agent:
     """Alg. 2: the CEM sub-goal planner over the goal model, the goal-conditioned CQL (or IQL,
-    policy.low_level "iql") actor below, its value V(s, g) at k = N the planner's."""
+    policy.low_level "iql") actor below, its value V(s, g) at k = N the planner's; with
+    planner.terminal_value = w > 0, w * V_task(g_H) too, V_task the flat CQL critic of
+    ``policy.task_critic`` (another run's artifact), and the reference objective (no kernel)."""
     assert cfg.planner is not None and cfg.goal_period is not None and cfg.horizon is not None
     assert cfg.policy is not None and cfg.prior_weight is not None
     iql = cfg.policy.low_level == "iql"
@@ -288,6 +290,10 @@ def higoc_agent(cfg: ExperimentConfig, policy: LoadedPolicy, goal_model: GoalMod
     p = cfg.planner
     value = goal_value_fn(nets, gm, cfg.goal_period)
     prior_weight = cfg.prior_weight
+    terminal = None
+    if cfg.reads_task_critic:
+        critic: CQLNets = _needs(policy.task_critic, "task critic (planner.terminal_value > 0)")
+        terminal = TerminalValue(flat_task_value(critic, gm), p.terminal_value)
     planner = SubgoalPlanner(
         gm,
         value,
@@ -299,7 +305,8 @@ def higoc_agent(cfg: ExperimentConfig, policy: LoadedPolicy, goal_model: GoalMod
         prior_weight,
         seed=cfg.seed,
         compute_dtype=cfg.policy.compute_dtype,
-        kernel=kernels.plan_kernel(gm, value, prior_weight),
+        kernel=kernels.plan_kernel(gm, value, prior_weight, terminal),
+        terminal=terminal,
     )
     return HierarchicalAgent(nets, gm, planner, cfg.goal_period)
 

@@ -11,6 +11,7 @@ is (its kinds, file extensions, the evaluation artifact's shape and check) is hi
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from collections.abc import Callable
@@ -23,7 +24,7 @@ import torch
 from higoc import kernels
 from higoc.algos.bc import bc_from_checkpoint
 from higoc.algos.bcq import bcq_from_checkpoint
-from higoc.algos.cql import cql_from_checkpoint
+from higoc.algos.cql import CQLNets, cql_from_checkpoint
 from higoc.algos.goal_models import (
     GoalModel,
     fit_goal_model,
@@ -34,7 +35,14 @@ from higoc.algos.goal_models import (
 from higoc.algos.iql import iql_from_checkpoint
 from higoc.algos.iris import gcbc_from_checkpoint
 from higoc.algos.nets import Diverged, MetricSink, Normalizer
-from higoc.artifacts import ArtifactError, check_kind, local_artifact_path, read_evaluation, write_evaluation
+from higoc.artifacts import (
+    NAMED_INPUTS,
+    ArtifactError,
+    check_kind,
+    local_artifact_path,
+    read_evaluation,
+    write_evaluation,
+)
 from higoc.atomic import write_atomic
 from higoc.config import ExperimentConfig
 from higoc.kernels import critic_path
@@ -246,11 +254,35 @@ def load_policy(path: Path) -> LoadedPolicy:
 # -- stage 4: evaluation ---------------------------------------------------------------------
 
 
-def load_agent(cfg: ExperimentConfig, goal_model_path: Path | None, policy_path: Path) -> Agent:
-    """The evaluation agent of cfg.algo from its artifacts (deterministic actions)."""
+def load_task_critic(cfg: ExperimentConfig, path: Path | None) -> CQLNets:
+    """The flat CQL networks of the policy artifact at ``path``: the task critic V_task of
+    cfg's terminal value (ExperimentConfig.task_critic_config), checked by its policy key."""
+    if path is None:
+        raise ValueError(
+            "task_critic_path: planner.terminal_value > 0 reads the task critic, the policy artifact "
+            "of ExperimentConfig.task_critic_config() (algo cql)"
+        )
+    ckpt = _load_torch(path, "policy")
+    if ckpt.get("policy_key") != cfg.task_critic_key() or ckpt.get("algo") != "cql":
+        raise ArtifactError(
+            f"task critic artifact {path}: policy key {ckpt.get('policy_key')!r} (algo {ckpt.get('algo')!r}) "
+            f"is not the task critic's {cfg.task_critic_key()!r} (algo 'cql')"
+        )
+    nets = cql_from_checkpoint(ckpt["cql"])
+    kernels.install(nets)
+    return nets
+
+
+def load_agent(
+    cfg: ExperimentConfig, goal_model_path: Path | None, policy_path: Path, task_critic_path: Path | None = None
+) -> Agent:
+    """The evaluation agent of cfg.algo from its artifacts (deterministic actions); where
+    cfg.reads_task_critic, with the task critic from ``task_critic_path`` (`load_task_critic`)."""
     pol = load_policy(policy_path)
     if pol.algo != cfg.algo:
         raise ArtifactError(f"policy artifact {policy_path}: trained for algo {pol.algo!r}, config says {cfg.algo!r}")
+    if cfg.reads_task_critic:
+        pol = dataclasses.replace(pol, task_critic=load_task_critic(cfg, task_critic_path))
     gm: GoalModel | None = None
     if cfg.algorithm.has_goal_model:
         if goal_model_path is None:
@@ -271,6 +303,7 @@ def evaluation_episodes(
     episodes: int | None = None,
     observer: EpisodeObserver | None = None,
     progress: bool = False,
+    task_critic_path: Path | None = None,
 ) -> tuple[EvalResult, Agent]:
     """The evaluation stage's episodes: the first ``episodes`` (default: all
     cfg.evaluation.episodes) of the protocol, with the agent, seeds and generators the stage
@@ -281,7 +314,7 @@ def evaluation_episodes(
     assert cfg.evaluation is not None and cfg.policy is not None
     kernels.check_precision(cfg.policy.compute_dtype)
     ds = _load_dataset(dataset_path)
-    agent = load_agent(cfg, goal_model_path, policy_path)
+    agent = load_agent(cfg, goal_model_path, policy_path, task_critic_path)
     torch.manual_seed(cfg.seed)
     res = evaluate(
         agent,
@@ -303,12 +336,16 @@ def run_evaluation(
     policy_path: Path,
     on_metric: MetricSink | None = None,
     progress: bool = False,
+    task_critic_path: Path | None = None,
 ) -> dict[str, Any]:
     """Paper 5.A.4 protocol against the dataset's reference returns; EvalResult.to_dict() plus
-    ``precision`` and ``references`` (DatasetMeta.references: the NS's random and expert returns)."""
+    ``precision`` and ``references`` (DatasetMeta.references: the NS's random and expert returns).
+    ``task_critic_path``: the task critic's policy artifact, where cfg.reads_task_critic."""
     assert cfg.policy is not None
     sink = on_metric or _no_metric
-    res, agent = evaluation_episodes(cfg, dataset_path, goal_model_path, policy_path, progress=progress)
+    res, agent = evaluation_episodes(
+        cfg, dataset_path, goal_model_path, policy_path, progress=progress, task_critic_path=task_critic_path
+    )
     metrics = dict(res.metrics())
     if isinstance(agent, HierarchicalAgent):
         metrics.update(agent.planner_metrics())
@@ -365,7 +402,10 @@ def _usable(kind: str, path: Path) -> bool:
 
 def run_local(cfg: ExperimentConfig, workdir: Path, progress: bool = True) -> dict[str, Any]:
     """All stages into ``workdir`` (files named by stage key), skipping those already built; a
-    policy stage that was stopped resumes from its checkpoint there.
+    policy stage that was stopped resumes from its checkpoint there. A task critic
+    (planner.terminal_value > 0) is the policy artifact of ExperimentConfig.task_critic_config(),
+    named by that config's policy key, so a `higoc run` of that flat CQL config in the same
+    workdir shares it.
 
     Metrics go to workdir/metrics.jsonl. Returns the evaluation result plus the stage keys,
     which stages were built and each stage's wall time.
@@ -385,15 +425,15 @@ def run_local(cfg: ExperimentConfig, workdir: Path, progress: bool = True) -> di
 
         return sink
 
-    def stage(kind: str, build: Callable[[Path], None]) -> None:
-        path = paths[kind]
+    def stage(name: str, build: Callable[[Path], None]) -> None:
+        path = paths[name]
         assert path is not None
-        if _usable(kind, path):
+        if _usable(NAMED_INPUTS.get(name, name), path):
             return
         t0 = time.perf_counter()
         build(path)
-        times[kind] = round(time.perf_counter() - t0, 3)
-        built.append(kind)
+        times[name] = round(time.perf_counter() - t0, 3)
+        built.append(name)
 
     stage("dataset", lambda p: (build_dataset(cfg, p, progress=progress, behaviour_dir=workdir / "behaviour"), None)[1])
     ds_path = paths["dataset"]
@@ -411,15 +451,29 @@ def run_local(cfg: ExperimentConfig, workdir: Path, progress: bool = True) -> di
             if json.loads(line)["stage"] != "policy"
         ]
         write_atomic(metrics_file, lambda fh: fh.write("".join(line + "\n" for line in kept).encode("utf-8")))
-    policy_gm = gm_path if "goal_model" in cfg.stage_inputs()["policy"] else None
+    inputs = cfg.stage_inputs()
+    policy_gm = gm_path if "goal_model" in inputs["policy"] else None
     stage("policy", lambda p: build_policy(cfg, ds_path, policy_gm, p, sink_for("policy"), progress))
+    critic_path: Path | None = None
+    if "task_critic" in inputs:
+        # another config's policy stage (flat CQL on this dataset), under that stage's own name
+        # and key: a `higoc run` of that config in this workdir built it, or this one builds it
+        kind, key, critic_cfg = cfg.stage_artifacts()["task_critic"]
+        critic_path = local_artifact_path(workdir, kind, key)
+        paths["task_critic"] = critic_path
+        stage("task_critic", lambda p: build_policy(critic_cfg, ds_path, None, p, sink_for("task_critic"), progress))
 
     def evaluate_into(p: Path) -> None:
-        result = run_evaluation(cfg, ds_path, gm_path, pol_path, sink_for("evaluation"), progress)
+        result = run_evaluation(
+            cfg, ds_path, gm_path, pol_path, sink_for("evaluation"), progress, task_critic_path=critic_path
+        )
         write_evaluation(p, result, cfg.to_dict())
 
     eval_path = paths["evaluation"]
     assert eval_path is not None
     stage("evaluation", evaluate_into)
     result = read_evaluation(eval_path)
-    return {**result, "stage_keys": keys, "built": built, "stage_times_s": times, "workdir": str(workdir)}
+    stage_keys: dict[str, str | None] = dict(keys)
+    if critic_path is not None:
+        stage_keys["task_critic"] = cfg.task_critic_key()
+    return {**result, "stage_keys": stage_keys, "built": built, "stage_times_s": times, "workdir": str(workdir)}
