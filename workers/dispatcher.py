@@ -318,8 +318,8 @@ class Dispatcher:
             ) is not None:
                 # evaluated before (another sweep, an earlier dispatcher): nothing to build
                 self.queue.mark_artifact_used("evaluation", eval_key, run.id)
-                for kind, key in plan.stages[:-1]:
-                    run.outputs[kind] = self.cache.recorded(kind, key, run.id)
+                for name, key in plan.stages[:-1]:
+                    run.outputs[name] = self.cache.recorded(plan.kind(name), key, run.id)
                 run.outputs["evaluation"] = found
                 self._complete(run)
                 return
@@ -330,23 +330,28 @@ class Dispatcher:
 
     def _acquire(self, run: LiveRun, start: int, deferred: list[LiveRun] | None) -> None:
         """Acquire the run's stages from index ``start`` on; with ``deferred``, stop before a
-        policy stage not already built or in flight and add the run there (`_start_batched`)."""
+        policy stage not already built or in flight and add the run there (`_start_batched`).
+        A stage another config builds (the task critic) is acquired by its artifact kind and key
+        with that config, so the run that owns it and this one share one build."""
         cfg_dict = run.cfg.to_dict()
         try:
             for i in range(start, len(run.plan.stages)):
-                kind, key = run.plan.stages[i]
-                if kind == "policy" and deferred is not None and ("policy", key) not in self.cache.in_flight:
+                name, key = run.plan.stages[i]
+                if name == "policy" and deferred is not None and ("policy", key) not in self.cache.in_flight:
                     run.resume_at = i
                     deferred.append(run)
                     return
-                upstream = {name: run.handles[name] for name in run.plan.inputs[kind]}
+                kind = run.plan.kind(name)
+                builder = run.plan.configs.get(name)
+                upstream = {up: run.handles[up] for up in run.plan.inputs[name]}
                 bound = stage_time_bound_s(
-                    kind, run.cfg, self.settings.stage_time_scale, self.settings.stage_time_min_s
+                    kind, builder or run.cfg, self.settings.stage_time_scale, self.settings.stage_time_min_s
                 )
-                handle = self.cache.acquire(kind, key, run.id, cfg_dict, upstream, bound)
-                run.handles[kind] = handle
+                stage_cfg = cfg_dict if builder is None else builder.to_dict()
+                handle = self.cache.acquire(kind, key, run.id, stage_cfg, upstream, bound)
+                run.handles[name] = handle
                 if isinstance(handle, StageOutput):
-                    run.outputs[kind] = handle
+                    run.outputs[name] = handle
         except Exception:
             self._fail(run, f"could not start its stages:\n{traceback.format_exc()}")
             return
@@ -382,8 +387,8 @@ class Dispatcher:
     def _release(self, run: LiveRun) -> None:
         """Forget `run` and cancel the builds only it waits on (downstream first)."""
         self.live.pop(run.id, None)
-        for kind in reversed(STAGE_KINDS):
-            handle = run.handles.get(kind)
+        for name, _ in reversed(run.plan.stages):
+            handle = run.handles.get(name)
             if isinstance(handle, StageBuild):
                 self.cache.release(handle.kind, handle.key, run.id)
 
@@ -446,8 +451,11 @@ class Dispatcher:
                 ",".join(str(r.id) for r in users) or "-",
             )
             for run in users:
-                run.outputs[build.kind] = outcome
-                run.handles[build.kind] = outcome
+                # the stage(s) of its chain this artifact is: its own, or one another config
+                # builds (a HiGoC evaluation's task critic is a CQL run's policy)
+                for name in run.plan.names(build.kind, build.key):
+                    run.outputs[name] = outcome
+                    run.handles[name] = outcome
 
     def _complete_ready(self) -> None:
         for run in [r for r in self.live.values() if r.done()]:
@@ -459,8 +467,10 @@ class Dispatcher:
         evaluation = run.outputs["evaluation"]
         result = evaluation.result or {}
         metrics: list[Metric] = []
-        for kind, _ in run.plan.stages:
-            metrics.extend(Metric(step, name, value) for name, step, value in run.outputs[kind].metrics)
+        for stage, _ in run.plan.stages:
+            if stage in run.plan.configs:
+                continue  # another run's curve (the task critic's training): that run's to show
+            metrics.extend(Metric(step, name, value) for name, step, value in run.outputs[stage].metrics)
         extra = {k: v for k, v in result.items() if k not in RESULT_FIELDS}
         extra["stage_keys"] = {kind: key for kind, key in run.plan.stages}
         extra["reused"] = [kind for kind, _ in run.plan.stages if not run.outputs[kind].built]

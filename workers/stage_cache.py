@@ -91,10 +91,24 @@ class BatchMember:
 
 @dataclass(frozen=True)
 class StagePlan:
-    """What one run needs: (kind, key) per stage in order, and each stage's inputs."""
+    """What one run needs: (name, key) per stage in order, and each stage's inputs.
+
+    A stage's name is its artifact kind (STAGE_KINDS) for the run's own stages; a stage another
+    config builds has its own name (higoc.artifacts.NAMED_INPUTS: "task_critic", a policy
+    artifact), its artifact kind in ``kinds`` and its config in ``configs``."""
 
     stages: tuple[tuple[str, str], ...]
-    inputs: dict[str, tuple[str, ...]]  # kind -> upstream kinds it reads
+    inputs: dict[str, tuple[str, ...]]  # name -> upstream names it reads
+    kinds: dict[str, str] = field(default_factory=dict)  # name -> artifact kind, where they differ
+    configs: dict[str, ExperimentConfig] = field(default_factory=dict)  # name -> the other config building it
+
+    def kind(self, name: str) -> str:
+        """The artifact kind of the stage ``name`` (what the store and the cache key it by)."""
+        return self.kinds.get(name, name)
+
+    def names(self, kind: str, key: str) -> list[str]:
+        """The stages of this plan that are the artifact (kind, key): one, or none."""
+        return [name for name, k in self.stages if k == key and self.kind(name) == kind]
 
 
 def plan_run(cfg: ExperimentConfig) -> StagePlan:
@@ -102,13 +116,19 @@ def plan_run(cfg: ExperimentConfig) -> StagePlan:
 
     The policy reads the goal model only where its key includes it (HiGoC with eta > 0, or a
     learning curve evaluated through the planner), so otherwise HiGoC-no-noise and IRIS
-    policies train beside their goal model, not after it.
+    policies train beside their goal model, not after it. A HiGoC evaluation with a terminal
+    value also waits on its task critic: the policy stage of the flat CQL config beside it
+    (ExperimentConfig.task_critic_config), reused by key where that run built it.
     """
     keys = cfg.stage_keys()
     inputs = cfg.stage_inputs()  # which upstream artifacts each stage reads (higoc.config)
-    stages = tuple((kind, key) for kind, key in keys.items() if key is not None)
-    assert tuple(kind for kind, _ in stages) == tuple(inputs)
-    return StagePlan(stages, inputs)
+    artifacts = cfg.stage_artifacts()  # name -> (artifact kind, key, the config building it)
+    stages = tuple((name, key) for name, (_, key, _) in artifacts.items())
+    assert tuple(name for name, _ in stages) == tuple(inputs)
+    assert all(artifacts[kind][1] == key for kind, key in keys.items() if key is not None)
+    kinds = {name: kind for name, (kind, _, _) in artifacts.items() if kind != name}
+    configs = {name: c for name, (_, _, c) in artifacts.items() if c is not cfg}
+    return StagePlan(stages, inputs, kinds, configs)
 
 
 # Pessimistic per-unit costs of the stages on one core of the 2-core machine, 2-8x the
@@ -245,6 +265,7 @@ class StageCache:
             args.get("dataset"),
             args.get("goal_model"),
             args.get("policy"),
+            args.get("task_critic"),
         )
         build = StageBuild(kind, key, str(path), ref, run_id, {run_id}, bound_s, time.monotonic() + bound_s)
         self.in_flight[(kind, key)] = build

@@ -26,7 +26,7 @@ apply_ray_env()
 import ray  # noqa: E402  (after the loopback variables are set)
 
 MetricSink = Callable[[str, int, float], None]
-StageInputs = dict[str, str | None]  # kind -> artifact path of an upstream stage, or None
+StageInputs = dict[str, str | None]  # stage name -> artifact path of an upstream stage, or None
 
 
 class Pipeline(Protocol):
@@ -104,7 +104,9 @@ class RealPipeline:
             return {}
         if kind == "evaluation":
             policy = Path(_need(inputs, "policy", kind))
-            result = pipeline.run_evaluation(config, dataset, goal_model, policy, on_metric)
+            critic_input = inputs.get("task_critic")
+            critic = Path(critic_input) if critic_input else None
+            result = pipeline.run_evaluation(config, dataset, goal_model, policy, on_metric, task_critic_path=critic)
             write_evaluation(out, result, config.to_dict())
             return {"result": result}
         raise ValueError(f"kind: unknown stage {kind!r}; known: {', '.join(STAGE_KINDS)}")
@@ -164,8 +166,10 @@ def _run_stage(
     dataset: dict[str, Any] | None,
     goal_model: dict[str, Any] | None,
     policy: dict[str, Any] | None,
+    task_critic: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Build one stage. Upstream outputs arrive resolved (Ray passes a finished ref's value)."""
+    """Build one stage. Upstream outputs arrive resolved (Ray passes a finished ref's value);
+    ``task_critic``: the policy artifact an evaluation with a terminal value reads."""
     for name, value in RAY_ENV.items():
         os.environ.setdefault(name, value)
     pipeline.prepare()
@@ -181,6 +185,7 @@ def _run_stage(
         "dataset": _input_path(dataset),
         "goal_model": _input_path(goal_model),
         "policy": _input_path(policy),
+        "task_critic": _input_path(task_critic),
     }
     summary = pipeline.build(kind, cfg, out_path, inputs, on_metric)
     if not out.exists():

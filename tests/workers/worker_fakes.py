@@ -70,6 +70,8 @@ class FakePipeline:
         for step in (0, 10, 20):
             on_metric(f"{'critic' if kind == 'policy' else kind}/loss", step, 1.0 / (step + 1))
         if kind == "evaluation":
+            # what it read, so a test sees which artifact each named input was
+            (marker / f"inputs-{Path(out_path).stem}.json").write_text(json.dumps(inputs))
             returns = [float(cfg["seed"]), float(cfg["seed"]) + 2.0]
             result = {
                 "normalized_score": 10.0 * cfg["seed"] + (cfg.get("horizon") or 0),
