@@ -31,9 +31,9 @@ def locate_run(run: str) -> RunFiles:
         cfg = ExperimentConfig.model_validate(detail["config"])
         queue = RunQueue(engine)
         paths: dict[str, Path | None] = {}
-        for kind, key in cfg.stage_keys().items():
-            info = queue.find_artifact(kind, key) if key is not None else None
-            paths[kind] = Path(info.path) if info is not None else None
+        for name, (kind, key, _) in cfg.stage_artifacts().items():
+            info = queue.find_artifact(kind, key)
+            paths[name] = Path(info.path) if info is not None else None
         return service_run(cfg, settings.artifacts, paths)
     finally:
         engine.dispose()

@@ -197,8 +197,16 @@ def render_episode(run: RunFiles, episode: int = 0, progress: bool = False) -> R
         )
     gm = run.need("goal_model") if cfg.uses_goal_model else None
     rec = EpisodeRecorder(episode)
+    critic = run.need("task_critic") if cfg.reads_task_critic else None
     evaluation_episodes(
-        cfg, run.need("dataset"), gm, run.need("policy"), episodes=episode + 1, observer=rec, progress=progress
+        cfg,
+        run.need("dataset"),
+        gm,
+        run.need("policy"),
+        episodes=episode + 1,
+        observer=rec,
+        progress=progress,
+        task_critic_path=critic,
     )
     assert rec.out is not None
     return rec.out

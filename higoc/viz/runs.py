@@ -29,6 +29,7 @@ class RunFiles:
     policy: Path
     evaluation: Path  # the stored result (may not exist yet: a run not evaluated)
     media_dir: Path
+    task_critic: Path | None = None  # the cql run's policy a terminal value reads (planner.terminal_value > 0)
 
     def stored_result(self) -> dict[str, Any]:
         """The evaluation stage's result (per-episode returns, lengths, crashes, successes)."""
@@ -38,7 +39,12 @@ class RunFiles:
             raise RunNotFound(str(exc)) from exc
 
     def need(self, kind: str) -> Path:
-        path = {"dataset": self.dataset, "goal_model": self.goal_model, "policy": self.policy}[kind]
+        path = {
+            "dataset": self.dataset,
+            "goal_model": self.goal_model,
+            "policy": self.policy,
+            "task_critic": self.task_critic,
+        }[kind]
         if path is None:
             raise RunNotFound(f"algo {self.cfg.algo!r} has no {kind.replace('_', ' ')}")
         if not path.is_file():
@@ -65,7 +71,12 @@ def service_run(cfg: ExperimentConfig, root: Path, paths: dict[str, Path | None]
 
     dataset, policy, evaluation = at("dataset"), at("policy"), at("evaluation")
     assert dataset is not None and policy is not None and evaluation is not None
-    return RunFiles(cfg, dataset, at("goal_model"), policy, evaluation, media_dir(root, cfg.evaluation_key()))
+    critic_key = cfg.task_critic_key()
+    critic = (
+        None if critic_key is None else recorded.get("task_critic") or store_artifact_path(root, "policy", critic_key)
+    )
+    media = media_dir(root, cfg.evaluation_key())
+    return RunFiles(cfg, dataset, at("goal_model"), policy, evaluation, media, critic)
 
 
 def local_run(path: Path) -> RunFiles:
@@ -95,4 +106,6 @@ def local_run(path: Path) -> RunFiles:
 
     dataset, policy = at("dataset"), at("policy")
     assert dataset is not None and policy is not None
-    return RunFiles(cfg, dataset, at("goal_model"), policy, path, media_dir(workdir, cfg.evaluation_key()))
+    critic_key = cfg.task_critic_key()
+    critic = None if critic_key is None else local_artifact_path(workdir, "policy", critic_key)
+    return RunFiles(cfg, dataset, at("goal_model"), policy, path, media_dir(workdir, cfg.evaluation_key()), critic)
