@@ -576,7 +576,9 @@ def study_tables(
     bad = [f for f in [*row_fields, *col_fields] if f not in TABLE_FIELDS]
     if bad or not row_fields or not col_fields:
         _fail(f"--rows/--cols: unknown or missing field {bad[0] if bad else ''!r}")
-    if metric not in ("normalized_score", "mean_return", "collision_rate", "success_rate"):
+    from higoc.artifacts import RESULT_SCORES
+
+    if metric not in RESULT_SCORES:
         _fail(f"--metric: unknown metric {metric!r}")
     if format not in ("json", "csv", "markdown", "latex") or interval not in ("std", "ci"):
         _fail("--format: json | csv | markdown | latex; --interval: std | ci")
