@@ -223,6 +223,7 @@ class DrivingTask(Task):
             truncated=truncated and not terminated,
             crashed=crashed,
             success=self._success(),
+            off_road=left_road,
         )
 
     def _arrived(self) -> bool:

@@ -46,6 +46,10 @@ class EvalResult:
     env_steps: int
     wall_time_s: float
     lengths: list[int] = field(default_factory=list)
+    # episodes that left the road (driving): a part of the collisions, which count leaving the
+    # road as a crash; reported beside collision_rate so that the two can be told apart
+    off_roads: list[bool] = field(default_factory=list)
+    off_road_rate: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -104,6 +108,7 @@ def evaluate(
     returns: list[float] = []
     crashes: list[bool] = []
     successes: list[bool] = []
+    off_roads: list[bool] = []
     lengths: list[int] = []
     steps = 0
     start = time.perf_counter()
@@ -118,11 +123,12 @@ def evaluate(
             agent.reset(obs)
             if observer is not None:
                 observer.episode_start(i, env, agent, obs)
-            ret, crashed, n = 0.0, False, 0
+            ret, crashed, left_road, n = 0.0, False, False, 0
             while True:
                 step = env.step(np.asarray(agent.act(obs), dtype=np.float32))
                 ret += step.reward
                 crashed = crashed or step.crashed
+                left_road = left_road or step.off_road
                 if observer is not None:
                     observer.step(i, n, env, agent, step, ret)
                 n += 1
@@ -132,6 +138,7 @@ def evaluate(
             returns.append(ret)
             crashes.append(crashed)
             successes.append(bool(step.success))
+            off_roads.append(left_road)
             lengths.append(n)
             steps += n
             if bar is not None:
@@ -158,4 +165,6 @@ def evaluate(
         env_steps=steps,
         wall_time_s=time.perf_counter() - start,
         lengths=lengths,
+        off_roads=off_roads,
+        off_road_rate=float(np.mean(off_roads)),
     )

@@ -53,8 +53,9 @@ class Step:
     reward: float
     terminated: bool  # the MDP ended (crash, or a maze goal reached): no bootstrap
     truncated: bool  # time limit
-    crashed: bool
+    crashed: bool  # a collision, or leaving the road (which the driving tasks count as one)
     success: bool
+    off_road: bool = False  # the crash was leaving the road (driving; never in a maze)
 
 
 class TaskError(ValueError):

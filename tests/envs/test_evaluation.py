@@ -55,3 +55,22 @@ def test_evaluate_is_reproducible_and_scores_the_expert_near_100() -> None:
     assert expert.success_rate == 1.0
     assert 90.0 < expert.normalized_score < 110.0
     assert not math.isnan(runs[0].normalized_score)
+
+
+class _FullLock:
+    """Speeds up at full steering lock: off the road sideways, hitting no vehicle."""
+
+    def reset(self, obs: np.ndarray) -> None:
+        pass
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        return np.array([0.5, 1.0], dtype=np.float32)
+
+
+def test_leaving_the_road_is_a_collision_and_counted_apart_as_off_road() -> None:
+    res = evaluate(_FullLock(), "roundabout", episodes=2, seed=0, random_return=0.0, expert_return=1.0)
+    assert res.crashes == [True, True] and res.off_roads == [True, True]
+    assert res.collision_rate == 1.0 and res.off_road_rate == 1.0
+    still = evaluate(_Still(), "pointmaze-umaze", episodes=2, seed=0, random_return=-300.0, expert_return=-100.0)
+    assert still.off_roads == [False, False] and still.off_road_rate == 0.0
+    assert {"off_roads", "off_road_rate"} <= set(res.to_dict())

@@ -120,6 +120,7 @@ def test_leaving_the_road_ends_the_episode_as_a_collision(name: str) -> None:
                 break
         # it ends early, as a collision, once the centre is past the edge by the margin ...
         assert step.terminated and step.crashed and not step.truncated and not step.success
+        assert step.off_road  # told apart from hitting a vehicle (the evaluation's off_roads)
         assert len(beyond) < task.info.max_episode_steps
         assert not ego.crashed  # no vehicle was hit: the road was left
         assert beyond[-1] > OFF_ROAD_MARGIN
