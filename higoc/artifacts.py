@@ -51,6 +51,12 @@ def store_artifact_path(root: Path, kind: str, key: str) -> Path:
     return Path(root) / kind / f"{key}{EXTENSIONS[kind]}"
 
 
+def store_behaviour_path(root: Path, key: str) -> Path:
+    """Where the service's datasets keep the SAC behaviour run they were recorded with:
+    ``<root>/behaviour/<key>.pt`` (higoc.pipeline.behaviour; no stage record of its own)."""
+    return Path(root) / "behaviour" / f"{key}.pt"
+
+
 def local_artifact_path(workdir: Path, kind: str, key: str) -> Path:
     """Where `higoc run` keeps an artifact: ``<workdir>/<kind>-<key><ext>``."""
     return Path(workdir) / f"{kind}-{key}{EXTENSIONS[kind]}"

@@ -13,7 +13,8 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from datetime import datetime
-from typing import Any, TypedDict
+from pathlib import Path
+from typing import Any, Literal, TypedDict
 
 from sqlalchemy import Engine, func, select
 from sqlalchemy.orm import Session
@@ -22,6 +23,7 @@ from higoc.artifacts import RESULT_SCALARS
 from service.errors import NotFound
 from service.failures import failure_cause, strip_ansi
 from service.fields import TABLE_FIELDS, config_value
+from service.progress import ProgressRecord, stage_progress
 from service.status import RunStatus
 from service.store import (
     RUN_CONFIG_COLUMNS,
@@ -67,15 +69,27 @@ class RunRecord(RunConfigRecord):
     created_at: datetime
     started_at: datetime | None
     finished_at: datetime | None
+    # the result's scores, None without one; off_road_rate also for results recorded before
+    # evaluations told leaving the road apart from the other collisions
+    normalized_score: float | None
+    collision_rate: float | None
+    off_road_rate: float | None
+    success_rate: float | None
+    progress: ProgressRecord | None  # the stage at work while the run runs (service.progress)
+
+
+Outcome = Literal["crash", "off_road", "success", "time_up"]
 
 
 class ResultRecord(TypedDict):
     normalized_score: float
     mean_return: float
     collision_rate: float
+    off_road_rate: float | None
     success_rate: float
     episodes: int
     returns: list[float]
+    outcomes: list[Outcome] | None  # how each episode ended, None where the result lacks the lists
     extra: dict[str, Any]
     created_at: datetime
 
@@ -114,7 +128,40 @@ class QueueRecord(TypedDict):
     leases: list[LeaseRecord]
 
 
-def _run_record(run: Run) -> RunRecord:
+def off_road_rate(extra: Mapping[str, Any] | None) -> float | None:
+    """The share of episodes that left the road, from a result's extra (higoc's EvalResult:
+    off_road_rate, or its per-episode off_roads); None for a result recorded without them."""
+    if not isinstance(extra, Mapping):
+        return None
+    rate = extra.get("off_road_rate")
+    if isinstance(rate, int | float) and not isinstance(rate, bool):
+        return float(rate)
+    flags = extra.get("off_roads")
+    if isinstance(flags, list) and flags:
+        return sum(bool(f) for f in flags) / len(flags)
+    return None
+
+
+def episode_outcomes(extra: Mapping[str, Any] | None, episodes: int) -> list[Outcome] | None:
+    """How each evaluation episode ended: off_road (left the road, which the collision rate
+    counts too), crash (any other collision), success, or time_up (the time limit, neither);
+    None when the result does not hold the per-episode crashes and successes."""
+    if not isinstance(extra, Mapping):
+        return None
+    crashes, successes, off = extra.get("crashes"), extra.get("successes"), extra.get("off_roads")
+    if not (isinstance(crashes, list) and isinstance(successes, list) and len(crashes) == len(successes) == episodes):
+        return None
+    if not (isinstance(off, list) and len(off) == episodes):
+        off = [False] * episodes
+    out: list[Outcome] = []
+    for crashed, success, left in zip(crashes, successes, off, strict=True):
+        out.append("off_road" if left else "crash" if crashed else "success" if success else "time_up")
+    return out
+
+
+def _run_record(run: Run, res: Result | None = None, artifacts: Path | None = None) -> RunRecord:
+    scored = res is not None and run.status == RunStatus.SUCCEEDED
+    running = artifacts is not None and run.status == RunStatus.RUNNING
     return RunRecord(
         id=run.id,
         sweep_id=run.sweep_id,
@@ -141,16 +188,31 @@ def _run_record(run: Run) -> RunRecord:
         goal_model=run.goal_model,
         preset=run.preset,
         seed=run.seed,
+        normalized_score=res.normalized_score if scored and res is not None else None,
+        collision_rate=res.collision_rate if scored and res is not None else None,
+        off_road_rate=off_road_rate(res.extra) if scored and res is not None else None,
+        success_rate=res.success_rate if scored and res is not None else None,
+        progress=stage_progress(artifacts, run.config) if running and artifacts is not None else None,
     )
 
 
-def list_runs(engine: Engine, filters: Mapping[str, Any], limit: int, offset: int) -> tuple[list[RunRecord], int]:
-    """Runs matching every given filter (sweep_id, status, any top-level config field)."""
+def list_runs(
+    engine: Engine, filters: Mapping[str, Any], limit: int, offset: int, artifacts: Path | None = None
+) -> tuple[list[RunRecord], int]:
+    """Runs matching every given filter (sweep_id, status, any top-level config field), with
+    their result's scores and, given the artifact root, each running run's stage progress."""
     conds = [getattr(Run, k) == v for k, v in filters.items() if v is not None]
     with Session(engine) as s:
         total = int(s.scalar(select(func.count()).select_from(Run).where(*conds)) or 0)
-        runs = s.scalars(select(Run).where(*conds).order_by(Run.id).limit(limit).offset(offset))
-        return [_run_record(r) for r in runs], total
+        rows = s.execute(
+            select(Run, Result)
+            .outerjoin(Result, Result.run_id == Run.id)
+            .where(*conds)
+            .order_by(Run.id)
+            .limit(limit)
+            .offset(offset)
+        ).tuples()
+        return [_run_record(r, res, artifacts) for r, res in rows], total
 
 
 def _result_record(res: Result | None) -> ResultRecord | None:
@@ -160,15 +222,19 @@ def _result_record(res: Result | None) -> ResultRecord | None:
         normalized_score=res.normalized_score,
         mean_return=res.mean_return,
         collision_rate=res.collision_rate,
+        off_road_rate=off_road_rate(res.extra),
         success_rate=res.success_rate,
         episodes=res.episodes,
         returns=res.returns,
+        outcomes=episode_outcomes(res.extra, res.episodes),
         extra=res.extra,
         created_at=res.created_at,
     )
 
 
-def run_detail(engine: Engine, run_id: int) -> RunDetailRecord:
+def run_detail(engine: Engine, run_id: int, artifacts: Path | None = None) -> RunDetailRecord:
+    """A run with its result, curves and the artifacts it used; given the artifact root, the
+    stage progress of a running run (service.progress)."""
     with Session(engine) as s:
         run = s.get(Run, run_id)
         if run is None:
@@ -190,7 +256,7 @@ def run_detail(engine: Engine, run_id: int) -> RunDetailRecord:
             ).tuples()
         )
         return RunDetailRecord(
-            **_run_record(run),
+            **_run_record(run, res, artifacts),
             config=run.config,
             lease_owner=run.lease_owner,
             lease_expires_at=run.lease_expires_at,

@@ -107,6 +107,25 @@ class SweepPage(BaseModel):
     offset: int
 
 
+class ProgressOut(BaseModel):
+    """The stage a running run is building, from the progress file it writes beside its artifact
+    (higoc.artifacts.progress_path, every 10 s while a loop trains)."""
+
+    stage: str = Field(
+        description="the stage at work: behaviour (the SAC run behind the data) | dataset | goal_model | policy | evaluation"
+    )
+    key: str = Field(description="the stage's artifact key")
+    loop: int = Field(description="which of the stage's training loops runs (1: the first)")
+    step: int = Field(description="steps done in this loop")
+    steps: int = Field(description="the loop's steps in all")
+    fraction: float = Field(description="step / steps")
+    steps_per_s: float | None = Field(description="this attempt's rate; null before it has one")
+    eta_s: float | None = Field(description="estimated seconds left in this loop at that rate")
+    resumed_at: list[int] | None = Field(description="[loop index, step] of the checkpoint this attempt resumed from")
+    updated: datetime = Field(description="when the stage last wrote its progress")
+    age_s: float = Field(description="seconds since then; a file older than 300 s is not reported")
+
+
 class RunBrief(BaseModel):
     id: int
     sweep_id: int | None
@@ -133,6 +152,14 @@ class RunBrief(BaseModel):
     goal_model: str | None
     preset: str
     seed: int
+    normalized_score: float | None = Field(description="the result's NS; null without a result")
+    collision_rate: float | None = Field(description="share of episodes with a crash, leaving the road included")
+    off_road_rate: float | None = Field(
+        description="share of episodes that left the road (a part of collision_rate); null for results recorded "
+        "before evaluations told it apart"
+    )
+    success_rate: float | None
+    progress: ProgressOut | None = Field(description="the stage at work while the run runs; null otherwise")
 
 
 class RunPage(BaseModel):
@@ -145,10 +172,15 @@ class RunPage(BaseModel):
 class ResultOut(BaseModel):
     normalized_score: float
     mean_return: float
-    collision_rate: float
+    collision_rate: float = Field(description="share of episodes with a crash, leaving the road included")
+    off_road_rate: float | None = Field(description="share of episodes that left the road (a part of collision_rate)")
     success_rate: float
     episodes: int
     returns: list[float]
+    outcomes: list[Literal["crash", "off_road", "success", "time_up"]] | None = Field(
+        description="how each episode ended: off_road, crash (another collision), success or time_up (neither); "
+        "null where the result lacks the per-episode lists"
+    )
     extra: dict[str, Any]
     created_at: datetime
 

@@ -27,6 +27,7 @@ router = Router(prefix="/runs", tags=["runs"])
 @router.get("", response_model=RunPage)
 def list_runs(
     engine: EngineDep,
+    settings: SettingsDep,
     sweep_id: IntFilter = None,
     status: RunStatus | None = None,
     task: TextFilter = None,
@@ -44,7 +45,8 @@ def list_runs(
     limit: Limit = 100,
     offset: Offset = 0,
 ) -> RunPage:
-    """Runs, oldest first, filtered by sweep, status and any top-level config field."""
+    """Runs, oldest first, filtered by sweep, status and any top-level config field; with each
+    one's scores and a running run's stage progress."""
     filters = {
         "sweep_id": sweep_id,
         "status": status,
@@ -61,14 +63,15 @@ def list_runs(
         "preset": preset,
         "seed": seed,
     }
-    items, total = records.list_runs(engine, filters, limit, offset)
+    items, total = records.list_runs(engine, filters, limit, offset, settings.artifacts)
     return RunPage.model_validate({"items": items, "total": total, "limit": limit, "offset": offset})
 
 
 @router.get("/{run_id}", response_model=RunDetail, responses=ERRORS)
-def get_run(run_id: IdPath, engine: EngineDep) -> RunDetail:
-    """Config, status, attempts, error, result and learning curves (name -> [[step, value]])."""
-    return RunDetail.model_validate(records.run_detail(engine, run_id))
+def get_run(run_id: IdPath, engine: EngineDep, settings: SettingsDep) -> RunDetail:
+    """Config, status, attempts, error, result, learning curves (name -> [[step, value]]) and,
+    while it runs, its stage's progress."""
+    return RunDetail.model_validate(records.run_detail(engine, run_id, settings.artifacts))
 
 
 @router.post("/{run_id}/cancel", response_model=CancelOut, responses=ERRORS)

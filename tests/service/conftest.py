@@ -40,6 +40,7 @@ class Server:
     url: str
     db_url: str
     token: str
+    artifacts: Path = Path("artifacts")  # the service's artifact root (HIGOC_ARTIFACTS)
 
     def client(self, token: str | None = TOKEN) -> httpx.Client:
         headers = {"Authorization": f"Bearer {token}"} if token else {}
@@ -83,7 +84,7 @@ def running_api(
             raise RuntimeError("uvicorn did not start")
         time.sleep(0.02)
     try:
-        yield Server(f"http://127.0.0.1:{port}", db_url, token or "")
+        yield Server(f"http://127.0.0.1:{port}", db_url, token or "", settings.artifacts)
     finally:
         srv.should_exit = True
         thread.join(timeout=10)
@@ -244,3 +245,23 @@ def finish_sweep(client: httpx.Client, queue: RunQueue, name: str) -> int:
         )
         assert queue.complete(c.id, owner, result, curve)
     return sweep_id
+
+
+def write_progress(
+    artifacts: Path, config: dict[str, Any], kind: str = "policy", age_s: float = 0.0, **fields: Any
+) -> Path:
+    """The progress file a running stage of ``kind`` writes beside its artifact (as
+    higoc.pipeline.resume does), for the run of ``config``, last updated ``age_s`` ago."""
+    import json
+
+    from higoc.artifacts import progress_path, store_artifact_path
+    from higoc.config import ExperimentConfig
+
+    key = ExperimentConfig.model_validate(config).stage_keys()[kind]
+    assert key is not None
+    path = progress_path(store_artifact_path(artifacts, kind, key))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = {"loop": 1, "step": 1200, "steps": 3000, "steps_per_s": 25.0, "eta_s": 72.0, "resumed_at": None}
+    data.update(fields, updated=time.time() - age_s)
+    path.write_text(json.dumps(data), encoding="utf-8")
+    return path
