@@ -134,14 +134,46 @@ def sweep_submit(
     typer.echo(json.dumps({"id": out["id"], "runs": out["runs"]}))
 
 
+def duration_text(seconds: float) -> str:
+    """A time left as a person reads it: 45 s, 12 min, 3.2 h."""
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 90 * 60:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+def progress_text(p: dict[str, Any]) -> str:
+    """A running stage's progress (the API's ProgressOut) on one line:
+    ``policy 1200/3000 steps (40 %), 25.0 steps/s, about 72 s left``."""
+    loop = f" loop {p['loop']}" if p["loop"] > 1 else ""
+    text = f"{p['stage']}{loop} {p['step']}/{p['steps']} steps ({100 * p['fraction']:.0f} %)"
+    if p["steps_per_s"] is not None:
+        text += f", {p['steps_per_s']:.3g} steps/s"
+    if p["eta_s"] is not None:
+        text += f", about {duration_text(p['eta_s'])} left"
+    if p["resumed_at"] is not None:
+        text += f" (resumed at step {p['resumed_at'][1]})"
+    return text
+
+
+def running_progress(c: Any, sweep_id: int) -> list[str]:
+    """``run ID: <progress>`` for each running run of the sweep (those whose stage reports one)."""
+    page = _check(c.get("/runs", params={"sweep_id": sweep_id, "status": "running", "limit": 1000})).json()
+    return [f"run {r['id']}: {progress_text(r['progress'])}" for r in page["items"] if r["progress"] is not None]
+
+
 @sweep_app.command("show")
 def sweep_show(sweep_id: int) -> None:
-    """A sweep's run counts by status."""
+    """A sweep's run counts by status, and the progress of its running runs' stages."""
     with _client() as c:
         out = _check(c.get(f"/sweeps/{sweep_id}")).json()
+        running = running_progress(c, sweep_id) if out["counts"]["running"] else []
     typer.echo(f"sweep {out['id']} {out['name']!r}: {out['runs']} runs")
     for status, n in out["counts"].items():
         typer.echo(f"  {status:<10} {n}")
+    for line in running:
+        typer.echo(f"  {line}")
 
 
 def table(
@@ -221,6 +253,41 @@ def _id_list(ids: list[int], shown: int = 20) -> str:
     return text + (f", ... ({len(ids) - shown} more)" if len(ids) > shown else "")
 
 
+# what `higoc runs list --sort` orders by: a column of its table (ns for normalized_score)
+SORT_FIELDS: dict[str, str] = {
+    "id": "id",
+    "sweep": "sweep_id",
+    "status": "status",
+    "task": "task",
+    "quality": "quality",
+    "algo": "algo",
+    "label": "label",
+    "horizon": "horizon",
+    "goal_period": "goal_period",
+    "seed": "seed",
+    "ns": "normalized_score",
+    "normalized_score": "normalized_score",
+    "collision_rate": "collision_rate",
+    "off_road_rate": "off_road_rate",
+    "success_rate": "success_rate",
+}
+
+
+def sort_runs(items: list[dict[str, Any]], sort: str) -> list[dict[str, Any]]:
+    """``items`` ordered by a SORT_FIELDS name, descending with a leading ``-``; runs without a
+    value (no result yet, no horizon) last either way, then by id."""
+    name = sort.removeprefix("-")
+    field = SORT_FIELDS[name]
+    have = [r for r in items if r[field] is not None]
+    have.sort(key=lambda r: r["id"])
+    have.sort(key=lambda r: r[field], reverse=sort.startswith("-"))
+    return have + sorted((r for r in items if r[field] is None), key=lambda r: r["id"])
+
+
+def _rate(value: float | None) -> str:
+    return "-" if value is None else f"{value:.2f}"
+
+
 @runs_app.command("list")
 def runs_list(
     sweep: Annotated[int | None, typer.Option("--sweep", help="sweep id")] = None,
@@ -231,11 +298,21 @@ def runs_list(
             "--where", help="FIELD=VALUE on a top-level config field (task, label, horizon, seed, ...); repeatable"
         ),
     ] = None,
+    sort: Annotated[
+        str | None,
+        typer.Option(
+            "--sort",
+            help="order the runs listed by FIELD, descending with a leading '-' (--sort=-ns): "
+            + ", ".join(SORT_FIELDS),
+        ),
+    ] = None,
     limit: Annotated[int, typer.Option(min=1, max=1000)] = 100,
     offset: Annotated[int, typer.Option(min=0)] = 0,
     as_json: Annotated[bool, typer.Option("--json", help="the API's JSON")] = False,
 ) -> None:
-    """Runs, oldest first, with the API's filters (GET /runs)."""
+    """Runs with the API's filters (GET /runs): oldest first, or by --sort (of the runs fetched:
+    --limit, --offset). NS, collision (leaving the road included), off-road and success rates
+    from each result; a running run's stage progress."""
     params: dict[str, Any] = {"limit": limit, "offset": offset}
     if sweep is not None:
         params["sweep_id"] = sweep
@@ -248,27 +325,64 @@ def runs_list(
         if not sep or field not in RUN_CONFIG_COLUMNS:
             _fail(f"--where {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(RUN_CONFIG_COLUMNS)}")
         params[field] = value
+    if sort is not None and sort.removeprefix("-") not in SORT_FIELDS:
+        _fail(f"--sort {sort!r}: expected FIELD or -FIELD with FIELD one of {', '.join(SORT_FIELDS)}")
     with _client() as c:
         out = _check(c.get("/runs", params=params)).json()
+    items = out["items"] if sort is None else sort_runs(out["items"], sort)
     if as_json:
-        typer.echo(json.dumps(out, indent=1))
+        typer.echo(json.dumps({**out, "items": items}, indent=1))
         return
     typer.echo(
         f"{'id':>6} {'sweep':>5}  {'status':<9} {'tries':>5}  {'task':<12} {'quality':<7} {'label':<14} "
-        f"{'H':>3} {'N':>3} {'seed':>5}"
+        f"{'H':>3} {'N':>3} {'seed':>5} {'NS':>7} {'coll':>5} {'offrd':>5} {'succ':>5}  progress"
     )
-    for r in out["items"]:
+    for r in items:
         tries = f"{r['attempts']}/{r['max_attempts']}"
+        ns = "-" if r["normalized_score"] is None else f"{r['normalized_score']:.1f}"
+        progress = "" if r["progress"] is None else progress_text(r["progress"])
         typer.echo(
             f"{r['id']:>6} {r['sweep_id'] if r['sweep_id'] is not None else '-':>5}  {r['status']:<9} "
             f"{tries:>5}  {r['task']:<12} {r['quality']:<7} {r['label']:<14} {_dash(r['horizon']):>3} "
-            f"{_dash(r['goal_period']):>3} {r['seed']:>5}"
+            f"{_dash(r['goal_period']):>3} {r['seed']:>5} {ns:>7} {_rate(r['collision_rate']):>5} "
+            f"{_rate(r['off_road_rate']):>5} {_rate(r['success_rate']):>5}  {progress}".rstrip()
         )
-    typer.echo(f"{len(out['items'])} of {out['total']} runs")
+    typer.echo(f"{len(items)} of {out['total']} runs")
 
 
 def _dash(value: Any) -> str:
     return "-" if value is None else str(value)
+
+
+OUTCOME_MARKS = {"crash": "x", "off_road": "o", "success": "+", "time_up": "."}
+OUTCOME_KEY = "x crash, o off-road, + success, . time up"
+
+
+def outcome_strip(outcomes: list[str]) -> str:
+    """Each episode's end as one character (OUTCOME_MARKS), ten to a group."""
+    marks = "".join(OUTCOME_MARKS[o] for o in outcomes)
+    return " ".join(marks[i : i + 10] for i in range(0, len(marks), 10))
+
+
+def _rate3(value: float | None) -> str:
+    return "-" if value is None else f"{value:.3f}"
+
+
+def run_identity(run: dict[str, Any]) -> str:
+    """What the run is, on one line: algo and label, task, data (behaviour and quality), H, N,
+    eta, seed, precision (the config's compute dtype and the CPU kind the evaluation ran on)
+    and gradient steps, as the dashboard's run header shows them."""
+    cfg = run["config"]
+    data = cfg.get("data") or {}
+    policy = cfg.get("policy") or {}
+    extra = (run["result"] or {}).get("extra") or {}
+    cpu = (extra.get("precision") or {}).get("cpu")
+    precision = str(policy.get("compute_dtype", "-")) + (f" on {cpu}" if cpu else "")
+    return (
+        f"{run['algo']} {run['label']!r}: task {run['task']}, data {data.get('behaviour', '-')} {run['quality']}, "
+        f"H {_dash(run['horizon'])}, N {_dash(run['goal_period'])}, eta {_dash(run['goal_noise_prob'])}, "
+        f"seed {run['seed']}, precision {precision}, steps {_dash(policy.get('steps'))}"
+    )
 
 
 @runs_app.command("show")
@@ -287,6 +401,9 @@ def runs_show(
         f"run {out['id']} (sweep {_dash(out['sweep_id'])}): {out['status']}, attempt "
         f"{out['attempts']} of {out['max_attempts']}" + (", cancel requested" if out["cancel_requested"] else "")
     )
+    typer.echo(run_identity(out))
+    if out["progress"] is not None:
+        typer.echo(f"progress: {progress_text(out['progress'])}")
     if out["error"]:
         # the cause first: the traceback below it is long, and its first line is the dispatcher's
         typer.echo(f"error: {out['cause'] or '-'}")
@@ -295,9 +412,11 @@ def runs_show(
     if res is not None:
         typer.echo(
             f"result: normalized_score {res['normalized_score']:.2f}, mean_return {res['mean_return']:.2f}, "
-            f"collision_rate {res['collision_rate']:.3f}, success_rate {res['success_rate']:.3f} "
-            f"({res['episodes']} episodes)"
+            f"collision_rate {res['collision_rate']:.3f} (off_road_rate {_rate3(res['off_road_rate'])}), "
+            f"success_rate {res['success_rate']:.3f} ({res['episodes']} episodes)"
         )
+        if res["outcomes"] is not None:
+            typer.echo(f"episodes: {outcome_strip(res['outcomes'])}  ({OUTCOME_KEY})")
     for a in out["artifacts"]:
         how = f"reused (built by run {a['built_by_run_id']})" if a["reused"] else "built by this run"
         typer.echo(f"artifact {a['kind']:<11} {a['key']}  {how}")
@@ -575,7 +694,9 @@ def study_tables(
     bad = [f for f in [*row_fields, *col_fields] if f not in TABLE_FIELDS]
     if bad or not row_fields or not col_fields:
         _fail(f"--rows/--cols: unknown or missing field {bad[0] if bad else ''!r}")
-    if metric not in ("normalized_score", "mean_return", "collision_rate", "success_rate"):
+    from higoc.artifacts import RESULT_SCORES
+
+    if metric not in RESULT_SCORES:
         _fail(f"--metric: unknown metric {metric!r}")
     if format not in ("json", "csv", "markdown", "latex") or interval not in ("std", "ci"):
         _fail("--format: json | csv | markdown | latex; --interval: std | ci")

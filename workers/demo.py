@@ -81,6 +81,19 @@ def _counts_line(elapsed: float, counts: dict[str, int]) -> str:
     return f"[{elapsed:6.0f} s] {parts}"
 
 
+PROGRESS_EVERY_S = 30.0  # how often the demo prints its running stages' progress
+
+
+def progress_lines(c: httpx.Client, sweep_id: int) -> list[str]:
+    """``run ID: <stage progress>`` for the sweep's running runs that report one (service.cli)."""
+    from service.cli import progress_text
+
+    resp = c.get("/runs", params={"sweep_id": sweep_id, "status": "running", "limit": 1000})
+    if resp.status_code != 200:  # a busy store: the next poll shows it
+        return []
+    return [f"run {r['id']}: {progress_text(r['progress'])}" for r in resp.json()["items"] if r["progress"] is not None]
+
+
 def stop_service(proc: subprocess.Popen[bytes], out: TextIO) -> None:
     """SIGINT (what Ctrl-C sends `higoc serve`), then SIGTERM, then SIGKILL of its group."""
     if proc.poll() is not None:
@@ -181,14 +194,19 @@ def _drive(
 
         last: dict[str, int] | None = None
         t0 = time.monotonic()
+        shown_at = t0
         while True:
             if proc.poll() is not None:
                 print(f"the service exited with code {proc.returncode} mid-sweep", file=out)
                 return 1
             counts = c.get(f"/sweeps/{sweep_id}").json()["counts"]
-            if counts != last:
-                print(_counts_line(time.monotonic() - t0, counts), file=out, flush=True)
-                last = counts
+            now = time.monotonic()
+            if counts != last or (counts["running"] and now - shown_at >= PROGRESS_EVERY_S):
+                print(_counts_line(now - t0, counts), file=out, flush=True)
+                # the stages at work: steps done of total and the time left
+                for line in progress_lines(c, sweep_id) if counts["running"] else []:
+                    print(f"           {line}", file=out, flush=True)
+                last, shown_at = counts, now
             if sum(counts[s] for s in FINISHED_STATUSES) >= n_runs:
                 break
             if time.monotonic() - started > timeout_s:

@@ -15,7 +15,7 @@ from service.queue import RunQueue
 from service.store import make_engine
 from workers.cli import app
 
-from .conftest import TOKEN, Server, finish_sweep
+from .conftest import FINISHED_SCORES, TOKEN, Server, finish_sweep, write_progress
 
 
 @pytest.fixture()
@@ -90,6 +90,47 @@ def test_runs_list_show_cancel(cli_env: None, finished: int, server_queue: RunQu
     assert f"run {run_id}: cancelled" in _run("runs", "cancel", run_id)
     again = CliRunner().invoke(app, ["runs", "cancel", run_id])
     assert again.exit_code == 1 and "HTTP 409" in again.output
+
+
+def test_runs_list_has_metric_columns_and_sorts_by_them(cli_env: None, finished: int) -> None:
+    out = _run("runs", "list", "--sweep", str(finished), "--sort=-ns")
+    head, *rows, last = out.splitlines()
+    assert head.split()[-5:] == ["NS", "coll", "offrd", "succ", "progress"]
+    assert last == "12 of 12 runs"
+    scores = [float(ln.split()[10]) for ln in rows if ln.split()[2] == "succeeded"]
+    assert scores == sorted(FINISHED_SCORES.values(), reverse=True)  # best first
+    assert rows[-1].split()[2] == "cancelled" and rows[-1].split()[10] == "-"  # no result: last
+    # collision 0.1 as recorded; off-road "-": these results were recorded without it
+    assert rows[0].split()[11:14] == ["0.10", "-", "0.00"]
+    up = [
+        float(ln.split()[10])
+        for ln in _run("runs", "list", "--sweep", str(finished), "--sort", "ns").splitlines()[1:-2]
+    ]
+    assert up == sorted(FINISHED_SCORES.values())
+    labels = [
+        ln.split()[6] for ln in _run("runs", "list", "--sweep", str(finished), "--sort", "label").splitlines()[1:-1]
+    ]
+    assert labels == ["CQL"] * 6 + ["HiGoC"] * 6
+    bad = CliRunner().invoke(app, ["runs", "list", "--sort", "nope"])
+    assert bad.exit_code == 1 and "--sort 'nope'" in bad.output
+
+
+def test_runs_show_and_sweep_show_print_a_running_stages_progress(
+    cli_env: None, server: Server, server_queue: RunQueue
+) -> None:
+    sweep_id = _submit(2)
+    owner = f"cli-progress-{uuid.uuid4().hex}"
+    a, b = server_queue.claim(owner, 600, limit=2, sweep_id=sweep_id)
+    write_progress(server.artifacts, a.config, step=1200, steps=3000, steps_per_s=25.0, eta_s=300.0)
+    shown = _run("runs", "show", str(a.id))
+    assert "progress: policy 1200/3000 steps (40 %), 25 steps/s, about 5 min left" in shown
+    assert "roundabout" in shown.splitlines()[1] and "seed 0" in shown.splitlines()[1]  # what the run is
+    assert "progress:" not in _run("runs", "show", str(b.id))  # no file: nothing to say
+    sweep = _run("sweep", "show", str(sweep_id))
+    assert f"run {a.id}: policy 1200/3000 steps (40 %)" in sweep and f"run {b.id}:" not in sweep
+    listed = _run("runs", "list", "--sweep", str(sweep_id))
+    (line,) = [ln for ln in listed.splitlines() if ln.split()[:1] == [str(a.id)]]
+    assert line.endswith("about 5 min left")
 
 
 def test_compare_and_iqm(cli_env: None, finished: int) -> None:
