@@ -9,7 +9,7 @@ const API = "/api/v1";
 const DATA = JSON.parse(document.getElementById("page-data").textContent);
 const TOKEN_KEY = "higoc-token";
 const STATUSES = ["queued", "running", "succeeded", "failed", "cancelled"];
-const DIGITS = { normalized_score: 1, mean_return: 1, collision_rate: 3, success_rate: 3 };
+const DIGITS = { normalized_score: 1, mean_return: 1, collision_rate: 3, off_road_rate: 3, success_rate: 3 };
 const COLORS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf"];
 const REFRESH_MS = 3000;
 const PAGE_REPS = 2000;  // bootstrap resamples on the page, so that it answers fast under big sweeps (the CLI and API default to 10,000)
@@ -129,6 +129,46 @@ function progressBar(counts, total) {
 }
 
 function countCells(counts) { return STATUSES.map((s) => el("td", { class: "num", "data-status": s }, counts[s])); }
+
+// a running stage's progress (the API's ProgressOut), as `higoc runs show` prints it
+function durationText(sec) {
+  if (sec < 90) return `${sec.toFixed(0)} s`;
+  if (sec < 90 * 60) return `${(sec / 60).toFixed(0)} min`;
+  return `${(sec / 3600).toFixed(1)} h`;
+}
+
+function progressText(p) {
+  let text = `${p.stage}${p.loop > 1 ? ` loop ${p.loop}` : ""} ${p.step}/${p.steps} steps (${(100 * p.fraction).toFixed(0)} %)`;
+  if (p.steps_per_s !== null) text += `, ${p.steps_per_s.toPrecision(3)} steps/s`;
+  if (p.eta_s !== null) text += `, about ${durationText(p.eta_s)} left`;
+  if (p.resumed_at !== null) text += ` (resumed at step ${p.resumed_at[1]})`;
+  return text;
+}
+
+// the same, short, for a table cell (the whole line in its title)
+function progressShort(p) {
+  return `${p.stage} ${p.step}/${p.steps}` + (p.eta_s !== null ? ` · ${durationText(p.eta_s)} left` : "");
+}
+
+function stepBar(p) {
+  return el("div", { class: "bar step-bar", title: progressText(p) },
+    el("span", { class: "s-running", style: `width:${(100 * p.fraction).toFixed(1)}%` }));
+}
+
+// how each evaluation episode ended (ResultOut.outcomes), one small cell each
+const OUTCOMES = { crash: "crash", off_road: "off-road", success: "success", time_up: "time up" };
+
+function episodeStrip(res) {
+  const counts = {};
+  for (const o of res.outcomes) counts[o] = (counts[o] || 0) + 1;
+  const strip = el("div", { class: "episodes", id: "run-episodes" }, res.outcomes.map((o, k) => el("span", {
+    class: "ep ep-" + o, "data-outcome": o,
+    title: `episode ${k}: ${OUTCOMES[o]}` + (res.returns[k] !== undefined ? `, return ${fmt(res.returns[k], 2)}` : ""),
+  })));
+  const key = el("p", { class: "muted episode-key", id: "run-episode-key" }, Object.keys(OUTCOMES).flatMap((o) => [
+    el("span", { class: "ep ep-" + o }), ` ${OUTCOMES[o]} ${counts[o] || 0}  `]));
+  return [strip, key];
+}
 
 function statusSpan(status) { return el("span", { class: "status " + status }, status); }
 
@@ -367,21 +407,82 @@ async function sweepPage(main, id) {
       el("p", { class: "muted" }, `${r.metric}, paired by seed; the interval resamples seeds; P(improvement): share of seeds where ${r.a.value} beats ${r.b.value}`));
   }
 
-  let runsOffset = 0;
+  // the runs table: sortable by a click on a header (again: the other way), filtered by the
+  // text above it (words match anywhere in a row; field=value matches that column exactly)
+  const RUN_COLUMNS = [
+    { key: "id", head: "run", num: true, cell: (r) => link(`/ui/runs/${r.id}`, r.id) },
+    { key: "status", head: "status", cell: (r) => statusSpan(r.status) },
+    { key: "progress", head: "progress", value: (r) => (r.progress ? r.progress.fraction : null),
+      cell: (r) => (r.progress ? el("span", { title: progressText(r.progress) }, stepBar(r.progress), el("span", { class: "muted" }, progressShort(r.progress))) : "") },
+    { key: "attempts", head: "attempts", num: true, cell: (r) => `${r.attempts}/${r.max_attempts}` },
+    { key: "task", head: "task" }, { key: "quality", head: "quality" }, { key: "algo", head: "algo" },
+    { key: "label", head: "label" },
+    { key: "horizon", head: "H", num: true }, { key: "goal_period", head: "N", num: true }, { key: "seed", head: "seed", num: true },
+    { key: "normalized_score", head: "NS", num: true, digits: 1 },
+    { key: "collision_rate", head: "collision", num: true, digits: 2, title: "share of episodes with a crash, leaving the road included" },
+    { key: "off_road_rate", head: "off-road", num: true, digits: 2, title: "share of episodes that left the road (a part of the collisions)" },
+    { key: "success_rate", head: "success", num: true, digits: 2 },
+    { key: "cause", head: "error", cls: "error-text", cell: (r) => (r.cause ? r.cause.slice(0, 160) : "") },
+  ];
+  const runFilter = el("input", { id: "run-filter", size: 36, spellcheck: "false", placeholder: "filter: HiGoC, label=CQL, status=failed" });
+  const runsTableBox = el("div", {});
+  const runsNote = el("p", { class: "muted" });
+  const runsNav = el("div", { class: "controls" });
+  runsBox.append(el("div", { class: "controls" }, control("filter runs", runFilter)), runsTableBox, runsNote, runsNav);
+  let runsOffset = 0, runItems = [], runsTotal = 0, runSort = { key: "id", dir: 1 };
+  const colValue = (c, r) => (c.value ? c.value(r) : r[c.key]);
+  const colText = (c, r) => {
+    const v = colValue(c, r);
+    if (c.key === "progress") return r.progress ? progressText(r.progress) : "";
+    return c.digits !== undefined ? fmt(v, c.digits) : label(v);
+  };
+  function runMatches(r) {
+    const words = runFilter.value.trim().toLowerCase().split(/\s+/).filter(Boolean);
+    return words.every((w) => {
+      const eq = w.indexOf("=");
+      if (eq > 0) {
+        const c = RUN_COLUMNS.find((x) => x.key === w.slice(0, eq) || x.head.toLowerCase() === w.slice(0, eq));
+        return c ? colText(c, r).toLowerCase() === w.slice(eq + 1) : false;
+      }
+      return RUN_COLUMNS.some((c) => colText(c, r).toLowerCase().includes(w));
+    });
+  }
+  function compareRuns(a, b) {
+    const c = RUN_COLUMNS.find((x) => x.key === runSort.key);
+    const va = colValue(c, a), vb = colValue(c, b);
+    if (va === null || va === undefined || va === "") return vb === null || vb === undefined || vb === "" ? a.id - b.id : 1;
+    if (vb === null || vb === undefined || vb === "") return -1;  // no value (no result yet): last either way
+    const d = typeof va === "number" && typeof vb === "number" ? va - vb : String(va).localeCompare(String(vb));
+    return d ? d * runSort.dir : a.id - b.id;
+  }
+  function renderRuns() {
+    const shown = runItems.filter(runMatches).sort(compareRuns);
+    const head = el("tr", {}, RUN_COLUMNS.map((c) => el("th", {
+      class: "sortable" + (c.num ? " num" : ""), "data-sort": c.key, title: c.title || "sort by " + c.head,
+      "aria-sort": runSort.key === c.key ? (runSort.dir > 0 ? "ascending" : "descending") : null,
+      onclick: () => { runSort = { key: c.key, dir: runSort.key === c.key ? -runSort.dir : 1 }; renderRuns(); },
+    }, c.head, runSort.key === c.key ? (runSort.dir > 0 ? " ▲" : " ▼") : "")));
+    const body = el("tbody", {}, shown.map((r) => el("tr", { "data-run": r.id }, RUN_COLUMNS.map((c) => {
+      const v = colValue(c, r);
+      const content = c.cell ? c.cell(r) : c.digits !== undefined ? fmt(v, c.digits) : label(v);
+      return el("td", { class: [c.num ? "num" : "", c.cls || ""].join(" ").trim() || null, "data-col": c.key,
+                        "data-value": v === null || v === undefined ? "" : v, "data-cause": c.key === "cause" ? r.cause || "" : null }, content);
+    }))));
+    put(runsTableBox, el("table", { id: "run-list" }, el("thead", {}, head), body));
+    runsNote.textContent = `runs ${runsTotal ? runsOffset + 1 : 0}–${runsOffset + runItems.length} of ${runsTotal}` +
+      (shown.length < runItems.length ? `; ${shown.length} match the filter` : "") +
+      (runsTotal > runItems.length ? " (sorted and filtered within these)" : "");
+  }
   async function loadRuns() {
     const page = await get("/runs", { sweep_id: id, limit: 200, offset: runsOffset });
-    const head = el("tr", {}, ["run", "status", "attempts", "task", "quality", "label", "H", "N", "seed", "error"].map((h) => el("th", {}, h)));
-    const body = el("tbody", {}, page.items.map((r) => el("tr", {},
-      el("td", { class: "num" }, link(`/ui/runs/${r.id}`, r.id)), el("td", {}, statusSpan(r.status)), el("td", { class: "num" }, `${r.attempts}/${r.max_attempts}`),
-      el("td", {}, r.task), el("td", {}, r.quality), el("td", {}, r.label), el("td", { class: "num" }, label(r.horizon)),
-      el("td", { class: "num" }, label(r.goal_period)), el("td", { class: "num" }, r.seed),
-      el("td", { class: "error-text", "data-cause": r.cause || "" }, r.cause ? r.cause.slice(0, 160) : ""))));
-    const nav = el("div", { class: "controls" });
-    if (runsOffset > 0) nav.append(el("button", { type: "button", onclick: () => { runsOffset = Math.max(runsOffset - 200, 0); loadRuns(); } }, "previous 200"));
-    if (runsOffset + page.items.length < page.total) nav.append(el("button", { type: "button", onclick: () => { runsOffset += 200; loadRuns(); } }, "next 200"));
-    clear(runsBox).append(el("table", { id: "run-list" }, el("thead", {}, head), body),
-      el("p", { class: "muted" }, `runs ${page.total ? runsOffset + 1 : 0}–${runsOffset + page.items.length} of ${page.total}`), nav);
+    runItems = page.items; runsTotal = page.total;
+    clear(runsNav);
+    if (runsOffset > 0) runsNav.append(el("button", { type: "button", onclick: () => { runsOffset = Math.max(runsOffset - 200, 0); loadRuns(); } }, "previous 200"));
+    if (runsOffset + page.items.length < page.total) runsNav.append(el("button", { type: "button", onclick: () => { runsOffset += 200; loadRuns(); } }, "next 200"));
+    renderRuns();
+    return page.items.some((r) => r.status === "running");
   }
+  runFilter.addEventListener("input", renderRuns);
 
   showTable.addEventListener("click", loadTable);
   for (const input of [rows, cols]) input.addEventListener("keydown", (ev) => { if (ev.key === "Enter") loadTable(); });
@@ -401,7 +502,10 @@ async function sweepPage(main, id) {
   every(async () => {
     const sw = await get(`/sweeps/${id}`);
     const now = JSON.stringify(sw.counts);
-    if (now === last) return;
+    if (now === last) {
+      if (sw.counts.running) await loadRuns();  // the running stages' progress moves on
+      return;
+    }
     last = now;
     renderHeader(sw);
     await Promise.all([loadTable(), loadCurves(), loadValues(), loadRuns()]);
@@ -429,6 +533,20 @@ async function runPage(main, id) {
     });
   }
 
+  // what the run is, at the top: the fields a reader tells runs apart by
+  function identity(r) {
+    const cfg = r.config || {}, data = cfg.data || {}, policy = cfg.policy || {};
+    const cpu = r.result && r.result.extra && r.result.extra.precision ? r.result.extra.precision.cpu : null;
+    const facts = [
+      ["algo", r.algo], ["label", r.label], ["task", r.task], ["data", `${label(data.behaviour)} ${r.quality}`],
+      ["H", label(r.horizon)], ["N", label(r.goal_period)], ["eta", label(r.goal_noise_prob)], ["seed", r.seed],
+      ["precision", label(policy.compute_dtype) + (cpu ? ` on ${cpu}` : "")], ["steps", label(policy.steps)],
+      ["preset", r.preset],
+    ];
+    return el("dl", { class: "facts", id: "run-head" }, facts.map(([k, v]) =>
+      el("div", { "data-field": k }, el("dt", {}, k), el("dd", {}, v))));
+  }
+
   async function load() {
     const r = await get(`/runs/${id}`);
     const rows = [
@@ -439,21 +557,34 @@ async function runPage(main, id) {
       ["config hash", r.config_hash], ["cell (group key)", r.group_key],
     ];
     const parts = [
-      el("h1", {}, `run ${r.id}`, r.sweep_id !== null ? el("span", { class: "muted" }, " · sweep ", link(`/ui/sweeps/${r.sweep_id}`, r.sweep_id)) : null),
+      el("h1", {}, `run ${r.id} · ${r.label}`, r.sweep_id !== null ? el("span", { class: "muted" }, " · sweep ", link(`/ui/sweeps/${r.sweep_id}`, r.sweep_id)) : null),
+      identity(r),
+      r.progress ? el("div", { class: "progress", id: "run-progress", "data-fraction": r.progress.fraction, "data-stage": r.progress.stage },
+        stepBar(r.progress), el("span", {}, progressText(r.progress))) : null,
       r.status === "queued" || r.status === "running"
         ? el("div", { class: "controls" }, writeButton("cancel run", `Cancel run ${r.id}?`, `/runs/${r.id}/cancel`, (x) => `run ${x.id}: ${x.status}`))
         : null,
-      el("table", { class: "kv", id: "run-info" }, el("tbody", {}, rows.map(([k, v]) => el("tr", {}, el("td", {}, k), el("td", {}, v))))),
     ];
+    const info = el("table", { class: "kv", id: "run-info" }, el("tbody", {}, rows.map(([k, v]) => el("tr", {}, el("td", {}, k), el("td", {}, v)))));
+    const resultBox = el("div", {});
+    parts.push(el("div", { class: "run-top" }, info, resultBox));
     if (r.error) parts.push(el("h2", {}, "error"), el("p", { class: "error-text", id: "run-cause" }, r.cause || ""),
       el("pre", { class: "error", id: "run-error" }, r.error));
+    let details = null;
     if (r.result) {
       const res = r.result;
-      parts.push(el("h2", {}, "result"), el("table", { class: "kv", id: "run-result" }, el("tbody", {},
-        ["normalized_score", "mean_return", "collision_rate", "success_rate", "episodes"].map((k) =>
-          el("tr", {}, el("td", {}, k), el("td", { class: "num", [`data-${k}`]: res[k] }, k === "episodes" ? res[k] : fmt(res[k], DIGITS[k])))))));
-      if (Object.keys(res.extra || {}).length) parts.push(el("pre", { id: "run-extra" }, JSON.stringify(res.extra, null, 2)));
+      const shown = ["normalized_score", "mean_return", "collision_rate", "off_road_rate", "success_rate", "episodes"];
+      const notes = { collision_rate: "a crash, leaving the road included", off_road_rate: "left the road (a part of the collisions)" };
+      resultBox.append(el("h2", { class: "top" }, "result"), el("table", { class: "kv", id: "run-result" }, el("tbody", {},
+        shown.map((k) => el("tr", {}, el("td", { title: notes[k] || null }, k),
+          el("td", { class: "num", [`data-${k}`]: res[k] ?? "" }, k === "episodes" ? res[k] : fmt(res[k], DIGITS[k] ?? 3)))))));
+      if (res.outcomes) resultBox.append(el("h2", {}, "episodes"), ...episodeStrip(res));
+      // the rest of the result, without the per-episode lists the strip shows
+      const PER_EPISODE = ["crashes", "successes", "off_roads", "lengths", "returns"];
+      const rest = Object.fromEntries(Object.entries(res.extra || {}).filter(([k]) => !PER_EPISODE.includes(k)));
+      if (Object.keys(rest).length) details = el("pre", { id: "run-extra" }, JSON.stringify(rest, null, 1));
     }
+    parts.push(el("h2", {}, "resolved config"), el("pre", { id: "run-config" }, JSON.stringify(r.config, null, 2)));
     parts.push(el("h2", {}, "artifacts (stages)"));
     if (r.artifacts.length) {
       parts.push(el("table", { id: "run-artifacts" },
@@ -478,7 +609,7 @@ async function runPage(main, id) {
       parts.push(el("div", { class: "controls" }, control("left chart", curveSel[0]), control("right chart", curveSel[1])),
                  el("div", { class: "charts" }, ...charts));
     } else parts.push(el("p", { class: "muted" }, "no learning curve logged"));
-    parts.push(el("h2", {}, "resolved config"), el("pre", { id: "run-config" }, JSON.stringify(r.config, null, 2)));
+    if (details) parts.push(el("h2", {}, "result details"), details);
     put(box, parts);
     drawCurves(r);
     return r.status === "queued" || r.status === "running";

@@ -426,3 +426,160 @@ def test_the_docs_page_renders_swagger_ui_from_this_origin_alone(page: Any, serv
     assert page.text_content(".swagger-ui .info .title").startswith("higoc")
     assert page.locator(".swagger-ui .authorize").count() == 1  # the bearer scheme of the write routes
     assert not elsewhere, elsewhere
+
+
+def test_the_run_page_leads_with_what_the_run_is_and_strips_its_episodes(
+    page: Any, server: Server, server_queue: RunQueue
+) -> None:
+    from service.queue import RunResult
+
+    body = {
+        "name": f"dash-head-{uuid.uuid4().hex[:6]}",
+        "base": {
+            "task": "roundabout",
+            "preset": "smoke",
+            "quality": "expert",
+            "algo": "higoc",
+            "label": "HiGoC-x",
+            "horizon": 3,
+            "goal_period": 4,
+            "goal_noise_prob": 0.5,
+            "policy": {"steps": 321},
+        },
+        "grid": {"seed": [7]},
+    }
+    (run_id,) = server.client().post("/sweeps", json=body).json()["run_ids"]
+    owner = f"head-{uuid.uuid4().hex}"
+    (c,) = server_queue.claim(owner, 600, limit=1, sweep_id=server.client().get(f"/runs/{run_id}").json()["sweep_id"])
+    outcomes = ["crash", "off_road", "success", "time_up", "success"] * 8  # 40 episodes
+    extra = {
+        "crashes": [o in ("crash", "off_road") for o in outcomes],
+        "successes": [o == "success" for o in outcomes],
+        "off_roads": [o == "off_road" for o in outcomes],
+        "off_road_rate": 0.2,
+        "lengths": [50] * 40,
+        "precision": {"compute_dtype": "float32", "cpu": "avx512"},
+    }
+    result = RunResult(33.0, 2.0, 0.4, 0.4, 40, [1.0] * 40, extra=extra)
+    assert server_queue.complete(c.id, owner, result)
+
+    _open(page, f"{server.url}/ui/runs/{run_id}")
+    facts = page.evaluate(
+        "() => Object.fromEntries([...document.querySelectorAll('#run-head [data-field]')]"
+        ".map((d) => [d.dataset.field, d.querySelector('dd').textContent]))"
+    )
+    data = server.client().get(f"/runs/{run_id}").json()["config"]["data"]["behaviour"]
+    assert facts == {
+        "algo": "higoc",
+        "label": "HiGoC-x",
+        "task": "roundabout",
+        "data": f"{data} expert",
+        "H": "3",
+        "N": "4",
+        "eta": "0.5",
+        "seed": "7",
+        "precision": "float32 on avx512",
+        "steps": "321",
+        "preset": "smoke",
+    }
+    # the header is the first thing under the title, and the episodes are on the first screen too
+    box = page.locator("#run-head").bounding_box()
+    assert box is not None and box["y"] < 200
+    strip = page.locator("#run-episodes").bounding_box()
+    assert strip is not None and strip["y"] + strip["height"] < 900
+    # one small cell per episode, in order, coloured by how it ended
+    shown = page.eval_on_selector_all("#run-episodes .ep", "cells => cells.map((c) => c.dataset.outcome)")
+    assert shown == outcomes
+    cells = page.locator("#run-episodes .ep")
+    first, fifth = cells.nth(0).bounding_box(), cells.nth(4).bounding_box()
+    assert (
+        first is not None and fifth is not None and first["height"] <= 16 and abs(first["y"] - fifth["y"]) < 1
+    )  # a strip
+    colours = page.eval_on_selector_all(
+        "#run-episodes .ep", "cells => cells.slice(0, 4).map((c) => getComputedStyle(c).backgroundColor)"
+    )
+    assert len(set(colours)) == 4
+    assert "off-road 8" in page.text_content("#run-episode-key") and "crash 8" in page.text_content("#run-episode-key")
+    # off-road beside the collision rate; the per-episode lists are not printed one value a line
+    assert page.get_attribute("#run-result td[data-off_road_rate]", "data-off_road_rate") == "0.2"
+    assert page.get_attribute("#run-result td[data-collision_rate]", "data-collision_rate") == "0.4"
+    extra_text = page.text_content("#run-extra")
+    assert "crashes" not in extra_text and "avx512" in extra_text
+    # the config is on the page, above the artifacts and pictures
+    config_y = page.locator("#run-config").bounding_box()["y"]
+    assert config_y < page.locator("h2", has_text="artifacts (stages)").bounding_box()["y"]
+    page.screenshot(path=os.environ.get("HIGOC_SHOTS", "/tmp") + "/run-page.png", full_page=True)
+
+
+def test_the_sweep_runs_table_sorts_filters_and_shows_metrics(page: Any, server: Server, finished: int) -> None:
+    _open(page, f"{server.url}/ui/sweeps/{finished}")
+    heads = page.eval_on_selector_all("#run-list thead th", "ths => ths.map((t) => t.dataset.sort)")
+    assert {"normalized_score", "collision_rate", "off_road_rate", "success_rate", "progress"} <= set(heads)
+
+    def column(key: str) -> list[str]:
+        return page.eval_on_selector_all(
+            f"#run-list tbody td[data-col='{key}']", "tds => tds.map((t) => t.dataset.value)"
+        )
+
+    assert [int(x) for x in column("id")] == sorted(int(x) for x in column("id"))  # oldest first
+    page.click("#run-list th[data-sort='normalized_score']")
+    scores = column("normalized_score")
+    have = [float(x) for x in scores if x]
+    assert have == sorted(have) and len(have) == 11 and scores[-1] == ""  # ascending; no result last
+    page.click("#run-list th[data-sort='normalized_score']")
+    scores = column("normalized_score")
+    have = [float(x) for x in scores if x]
+    assert have == sorted(have, reverse=True) and scores[-1] == ""
+    assert page.get_attribute("#run-list th[data-sort='normalized_score']", "aria-sort") == "descending"
+    assert page.text_content("#run-list tbody tr td[data-col='normalized_score']") == "92.0"
+    assert page.text_content("#run-list tbody tr td[data-col='collision_rate']") == "0.10"
+
+    page.fill("#run-filter", "label=cql")
+    page.wait_for_function("() => document.querySelectorAll('#run-list tbody tr').length === 6")
+    assert set(page.eval_on_selector_all("#run-list td[data-col='label']", "tds => tds.map((t) => t.textContent)")) == {
+        "CQL"
+    }
+    page.fill("#run-filter", "higoc 92.0")
+    page.wait_for_function("() => document.querySelectorAll('#run-list tbody tr').length === 1")
+    page.fill("#run-filter", "")
+    page.wait_for_function("() => document.querySelectorAll('#run-list tbody tr').length === 12")
+
+
+def test_running_runs_show_their_stages_progress_on_the_sweep_and_run_pages(
+    page: Any, server: Server, server_queue: RunQueue
+) -> None:
+    from .conftest import write_progress
+
+    body = {
+        "name": f"dash-progress-{uuid.uuid4().hex[:6]}",
+        "base": {"task": "roundabout", "preset": "smoke"},
+        "grid": {"seed": [0, 1]},
+    }
+    created = server.client().post("/sweeps", json=body).json()
+    owner = f"progress-{uuid.uuid4().hex}"
+    a, b = server_queue.claim(owner, 600, limit=2, sweep_id=created["id"])
+    write_progress(server.artifacts, a.config, step=1200, steps=3000, steps_per_s=25.0, eta_s=300.0)
+
+    _open(page, f"{server.url}/ui/sweeps/{created['id']}")
+    cell = page.locator(f"#run-list tr[data-run='{a.id}'] td[data-col='progress']")
+    assert cell.text_content() == "policy 1200/3000 · 5 min left"
+    assert "policy 1200/3000 steps (40 %), 25.0 steps/s" in (cell.locator("span").first.get_attribute("title") or "")
+    assert cell.get_attribute("data-value") == "0.4"
+    bar = cell.locator(".step-bar span").bounding_box()
+    whole = cell.locator(".step-bar").bounding_box()
+    assert bar is not None and whole is not None and abs(bar["width"] / whole["width"] - 0.4) < 0.02
+    assert page.text_content(f"#run-list tr[data-run='{b.id}'] td[data-col='progress']") == ""
+    # the page follows the stage: a newer write shows without a reload
+    write_progress(server.artifacts, a.config, step=2700, steps=3000, steps_per_s=25.0, eta_s=12.0)
+    page.wait_for_function(
+        f"() => document.querySelector(\"#run-list tr[data-run='{a.id}'] td[data-col='progress']\")"
+        ".textContent.includes('2700/3000')",
+        timeout=15_000,
+    )
+    page.screenshot(path=os.environ.get("HIGOC_SHOTS", "/tmp") + "/sweep-progress.png", full_page=True)
+
+    _open(page, f"{server.url}/ui/runs/{a.id}")
+    assert page.get_attribute("#run-progress", "data-stage") == "policy"
+    assert "2700/3000 steps (90 %)" in page.text_content("#run-progress")
+    _open(page, f"{server.url}/ui/runs/{b.id}")
+    assert page.locator("#run-progress").count() == 0
