@@ -131,6 +131,28 @@ def test_runs_show_and_sweep_show_print_a_running_stages_progress(
     listed = _run("runs", "list", "--sweep", str(sweep_id))
     (line,) = [ln for ln in listed.splitlines() if ln.split()[:1] == [str(a.id)]]
     assert line.endswith("about 5 min left")
+    # the demo's progress line is the same
+    import httpx
+
+    from workers.demo import progress_lines
+
+    with httpx.Client(base_url=server.url + "/api/v1") as c:
+        assert progress_lines(c, sweep_id) == [
+            f"run {a.id}: policy 1200/3000 steps (40 %), 25 steps/s, about 5 min left"
+        ]
+
+    # finished: each episode's end as a strip, off-road beside the collisions
+    from service.queue import RunResult
+
+    extra = {
+        "crashes": [True, True, False, False],
+        "successes": [False, False, True, False],
+        "off_roads": [False, True, False, False],
+    }
+    assert server_queue.complete(b.id, owner, RunResult(10.0, 1.0, 0.5, 0.25, 4, [0.0] * 4, extra=extra))
+    shown = _run("runs", "show", str(b.id))
+    assert "collision_rate 0.500 (off_road_rate 0.250)" in shown
+    assert "episodes: xo+.  (x crash, o off-road, + success, . time up)" in shown
 
 
 def test_compare_and_iqm(cli_env: None, finished: int) -> None:
