@@ -4,6 +4,7 @@ HIGOC_TEST_POSTGRES_URL is set."""
 
 from __future__ import annotations
 
+import itertools
 import os
 import socket
 import threading
@@ -245,6 +246,15 @@ def finish_sweep(client: httpx.Client, queue: RunQueue, name: str) -> int:
         )
         assert queue.complete(c.id, owner, result, curve)
     return sweep_id
+
+
+_DATA_SEEDS = itertools.count(5000)
+
+
+def own_data_seed() -> int:
+    """A data seed no other test of this session uses: a run of it shares no stage key (and so no
+    progress file under the session's artifact root) with another test's runs."""
+    return next(_DATA_SEEDS)
 
 
 def write_progress(

@@ -15,7 +15,7 @@ from service.queue import RunQueue
 from service.store import make_engine
 from workers.cli import app
 
-from .conftest import FINISHED_SCORES, TOKEN, Server, finish_sweep, write_progress
+from .conftest import FINISHED_SCORES, TOKEN, Server, finish_sweep, own_data_seed, write_progress
 
 
 @pytest.fixture()
@@ -118,7 +118,12 @@ def test_runs_list_has_metric_columns_and_sorts_by_them(cli_env: None, finished:
 def test_runs_show_and_sweep_show_print_a_running_stages_progress(
     cli_env: None, server: Server, server_queue: RunQueue
 ) -> None:
-    sweep_id = _submit(2)
+    body = {
+        "name": "cli-progress",
+        "base": {"task": "roundabout", "preset": "smoke", "data": {"seed": own_data_seed()}},
+        "grid": {"seed": [0, 1]},
+    }
+    sweep_id = int(server.client().post("/sweeps", json=body).json()["id"])
     owner = f"cli-progress-{uuid.uuid4().hex}"
     a, b = server_queue.claim(owner, 600, limit=2, sweep_id=sweep_id)
     write_progress(server.artifacts, a.config, step=1200, steps=3000, steps_per_s=25.0, eta_s=300.0)

@@ -548,11 +548,11 @@ def test_the_sweep_runs_table_sorts_filters_and_shows_metrics(page: Any, server:
 def test_running_runs_show_their_stages_progress_on_the_sweep_and_run_pages(
     page: Any, server: Server, server_queue: RunQueue
 ) -> None:
-    from .conftest import write_progress
+    from .conftest import own_data_seed, write_progress
 
     body = {
         "name": f"dash-progress-{uuid.uuid4().hex[:6]}",
-        "base": {"task": "roundabout", "preset": "smoke"},
+        "base": {"task": "roundabout", "preset": "smoke", "data": {"seed": own_data_seed()}},
         "grid": {"seed": [0, 1]},
     }
     created = server.client().post("/sweeps", json=body).json()

@@ -13,13 +13,14 @@ import httpx
 from service.progress import STALE_AFTER_S
 from service.queue import RunQueue, RunResult
 
-from .conftest import Server, write_progress
+from .conftest import Server, own_data_seed, write_progress
 
 
 def _claimed(api: httpx.Client, queue: RunQueue, n: int) -> tuple[list[dict[str, Any]], str]:
     """``n`` running runs; the last on data of its own (another data seed, so another dataset key)."""
-    grid = [{"seed": list(range(n - 1))}, {"seed": n - 1, "data.seed": 9}]
-    body = {"name": f"progress-{uuid.uuid4().hex[:6]}", "base": {"task": "roundabout", "preset": "smoke"}, "grid": grid}
+    grid = [{"seed": list(range(n - 1))}, {"seed": n - 1, "data.seed": own_data_seed()}]
+    base = {"task": "roundabout", "preset": "smoke", "data": {"seed": own_data_seed()}}
+    body = {"name": f"progress-{uuid.uuid4().hex[:6]}", "base": base, "grid": grid}
     created = api.post("/sweeps", json=body).json()
     owner = f"progress-{uuid.uuid4().hex}"
     assert len(queue.claim(owner, 600, limit=n, sweep_id=created["id"])) == n
