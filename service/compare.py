@@ -22,6 +22,17 @@ import numpy as np
 
 Episodes = Mapping[int, Sequence[float]]  # seed -> that seed's per-episode scores
 
+# The fewest paired seeds a comparison calls "holds" or "does not hold" from. Below it the
+# interval is still given, but a percentile bootstrap over 2-4 seeds is little more than the
+# range of the per-seed differences, and its coverage falls far short of its level (Agarwal
+# et al. 2021, rliable: report intervals, and do not read a verdict off a handful of runs).
+MIN_SEEDS_TO_CALL = 5
+
+
+def too_few_seeds(seeds: int) -> str:
+    """The verdict of a comparison over fewer than MIN_SEEDS_TO_CALL paired seeds."""
+    return f"n = {seeds}: too few seeds to call"
+
 
 @dataclass(frozen=True)
 class PairedDifference:
@@ -36,7 +47,10 @@ class PairedDifference:
 
     @property
     def verdict(self) -> str:
-        """'holds' when the interval lies above 0, 'does not hold' below, else 'cannot tell'."""
+        """'holds' when the interval lies above 0, 'does not hold' below, else 'cannot tell';
+        with fewer than MIN_SEEDS_TO_CALL paired seeds, no call: "n = 2: too few seeds to call"."""
+        if self.seeds < MIN_SEEDS_TO_CALL:
+            return too_few_seeds(self.seeds)
         if self.low > 0:
             return "holds"
         if self.high < 0:

@@ -29,11 +29,20 @@ def test_a_clear_gain_holds_and_its_interval_covers_the_truth() -> None:
 
 
 def test_no_difference_cannot_tell_and_a_loss_does_not_hold() -> None:
-    b = _cell([50, 60, 40], 100, 20.0, 0)
-    same = _cell([50, 60, 40], 100, 20.0, 1)
+    b = _cell([50, 60, 40, 55, 45], 100, 20.0, 0)
+    same = _cell([50, 60, 40, 55, 45], 100, 20.0, 1)
     assert paired_difference(same, b, reps=2000).verdict == "cannot tell"
     worse = {s: [x - 15.0 for x in v] for s, v in same.items()}
     assert paired_difference(worse, b, reps=2000).verdict == "does not hold"
+
+
+def test_fewer_than_five_seeds_call_nothing_whatever_the_interval() -> None:
+    a = {s: [x + 10.0 for x in v] for s, v in _cell([50, 60, 40, 55], 100, 1.0, 1).items()}
+    d = paired_difference(a, _cell([50, 60, 40, 55], 100, 1.0, 0), reps=500)
+    assert d.low > 0 and d.seeds == 4 and d.verdict == "n = 4: too few seeds to call"
+    assert paired_seed_difference({0: 3.0, 1: 4.0}, {0: 1.0, 1: 1.0}, reps=200).verdict == (
+        "n = 2: too few seeds to call"
+    )
 
 
 def test_pairing_uses_common_seeds_only_and_refuses_none() -> None:
