@@ -8,16 +8,17 @@ in the API's shapes. The statistics themselves live in `service.compare`.
 
 from __future__ import annotations
 
+import json
 import math
 import statistics
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from service.compare import paired_seed_difference, stratified_bootstrap_iqm
-from service.fields import Key, order_values, ordered_keys
+from service.compare import MIN_SEEDS_TO_CALL, paired_seed_difference, stratified_bootstrap_iqm
+from service.fields import NONE_TEXT, TABLE_FIELDS, Key, order_values, ordered_keys
 from service.tables import csv_text
 
-NONE_LABEL = "-"  # how a missing value (e.g. the horizon of CQL) is written in a query and on the page
+NONE_LABEL = NONE_TEXT  # how a missing value (e.g. the horizon of CQL) is written in a query and on the page
 
 
 def value_label(value: Any) -> str:
@@ -38,8 +39,10 @@ def curve_groups(
 ) -> list[dict[str, Any]]:
     """One entry per value of ``group_by`` among runs with points: at each logged step, the
     mean over the runs (seeds) that logged it, the sample std (ddof=1; None with one run)
-    and n. The band drawn is mean ± std."""
+    and n; ``seeds`` counts the group's distinct seeds (a legend's n: a group spanning
+    qualities has more runs than seeds). The band drawn is mean ± std."""
     members: dict[Key, list[int]] = {}
+    seed_of = {int(run["id"]): run.get("seed") for run in runs}
     for run in runs:
         if int(run["id"]) in points:
             members.setdefault(tuple(run.get(f) for f in group_by), []).append(int(run["id"]))
@@ -60,12 +63,44 @@ def curve_groups(
                 "key": list(key),
                 "label": group_label(group_by, key),
                 "runs": len(members[key]),
+                "seeds": len({seed_of[rid] for rid in members[key]}),
                 "steps": steps,
                 "mean": means,
                 "std": stds,
                 "n": [len(at[s]) for s in steps],
             }
         )
+    return out
+
+
+# The score a learning curve's page and `higoc plot` show first: the evaluation score logged
+# during training, else the one measured once after it.
+SCORE_CURVES = ("curve/normalized_score", "eval/normalized_score")
+EVAL_PREFIX = "eval/"  # measured by the evaluation stage, logged at step = its episode count
+EVAL_NOTE = "eval/* is measured once, after training: drawn at the policy's last gradient step (policy.steps)"
+
+
+def default_curve(names: Sequence[str]) -> str | None:
+    """The curve shown when none is asked for: an evaluation score when the sweep logged one,
+    else the first training curve, else the first name (None: nothing logged)."""
+    for name in SCORE_CURVES:
+        if name in names:
+            return name
+    return next((n for n in names if not n.startswith(EVAL_PREFIX)), names[0] if names else None)
+
+
+def at_last_gradient_step(
+    runs: Sequence[Mapping[str, Any]], points: Mapping[int, Sequence[tuple[int, float]]]
+) -> dict[int, list[tuple[int, float]]]:
+    """An eval/* curve's points moved to the x of a gradient-steps axis: the evaluation stage
+    logs them at step = its episode count, after the policy's last gradient step, so each
+    run's last value is drawn at its ``policy.steps``. Runs without policy.steps are dropped."""
+    steps = {int(r["id"]): r.get("policy.steps") for r in runs}
+    out = {}
+    for rid, pts in points.items():
+        last = steps.get(rid)
+        if pts and isinstance(last, int):
+            out[rid] = [(last, pts[-1][1])]
     return out
 
 
@@ -131,6 +166,41 @@ def iqm_by(rows: Sequence[Mapping[str, Any]], field: str, metric: str, reps: int
     return out
 
 
+# Fields a pairing never matches on: the seed pairs runs by itself, and a metric or a run's id
+# is no config.
+_NOT_CONTEXT = ("seed",)
+
+
+def _hashable(value: Any) -> Any:
+    """A config value as a dict key: a nested group (data.sac) as its sorted JSON."""
+    if isinstance(value, dict | list):
+        return json.dumps(value, sort_keys=True)
+    return value
+
+
+def _roles(sides: Sequence[Sequence[Mapping[str, Any]]], field: str) -> tuple[list[str], list[str]]:
+    """The config fields that pair cells (context) and those that change with ``field``.
+
+    Context: a field with more than one value within a side (among its runs with a result):
+    the grid around the comparison (quality, a horizon, a label), matched exactly. It travels
+    with ``field`` instead (``differs_with``) when it has one value on each side and they
+    differ (HiGoC-no-noise's goal_noise_prob against HiGoC's), or when one side leaves it unset
+    (a flat algo's horizon): then that side's runs at a seed average over it."""
+    context, differs = [], []
+    for f in TABLE_FIELDS:
+        if f == field or f in _NOT_CONTEXT:
+            continue
+        values = [{_hashable(r.get(f)) for r in side} for side in sides]
+        if all(len(v) == 1 for v in values):
+            if values[0] != values[1]:
+                differs.append(f)
+        elif any(v == {None} for v in values):
+            differs.append(f)
+        else:
+            context.append(f)
+    return context, differs
+
+
 def compare(
     rows: Sequence[Mapping[str, Any]],
     field: str,
@@ -139,10 +209,15 @@ def compare(
     metric: str,
     reps: int,
     level: float,
+    pool: bool = False,
 ) -> dict[str, Any]:
     """a - b on ``metric`` between the runs whose ``field`` reads ``a`` and those reading ``b``,
-    paired by seed; plus each side's IQM. ValueError (naming 'a' or 'b') when a side has no
-    result or the sides share no seed."""
+    paired within cells: a run of a and one of b pair when they have the same seed and agree
+    on every context field (`_roles`: every config field that varies within a side), so
+    H = 3 against H = 1 compares HiGoC with HiGoC, never IRIS at H = 3 with HiGoC at H = 1.
+    A seed's difference is the mean over the paired cells that have it. Pairs that span
+    several labels or algos are refused unless ``pool``. Rows hold every config field
+    (TABLE_FIELDS). ValueError naming 'a', 'b' or 'pool' when there is nothing to pair."""
     sides = {}
     for name, value in (("a", a), ("b", b)):
         side = _side(rows, field, value, metric)
@@ -150,26 +225,66 @@ def compare(
             present = ", ".join(values_of(rows, field)) or "none"
             raise ValueError(f"{name}: no succeeded run has {field} = {value!r} (values in this sweep: {present})")
         sides[name] = side
-    try:
-        d = paired_seed_difference(_per_seed(sides["a"], metric), _per_seed(sides["b"], metric), reps=reps, level=level)
-    except ValueError:
-        raise ValueError(f"b: {field} = {a!r} and {field} = {b!r} have no seed in common to pair") from None
-    seeds = sorted(set(_per_seed(sides["a"], metric)) & set(_per_seed(sides["b"], metric)))
+    context, differs = _roles([sides["a"], sides["b"]], field)
+
+    def cells(side: Sequence[Mapping[str, Any]]) -> dict[Key, list[Mapping[str, Any]]]:
+        out: dict[Key, list[Mapping[str, Any]]] = {}
+        for r in side:
+            out.setdefault(tuple(_hashable(r.get(f)) for f in context), []).append(r)
+        return out
+
+    cells_a, cells_b = cells(sides["a"]), cells(sides["b"])
+    at_seed: dict[int, list[float]] = {}  # seed -> one difference per paired cell
+    paired: list[Key] = []
+    for key in ordered_keys(k for k in cells_a if k in cells_b):
+        sa, sb = _per_seed(cells_a[key], metric), _per_seed(cells_b[key], metric)
+        common = sorted(set(sa) & set(sb))
+        if common:
+            paired.append(key)
+        for s in common:
+            at_seed.setdefault(s, []).append(sa[s] - sb[s])
+    if not at_seed:
+        held = "; ".join(
+            f"{f}: {', '.join(values_of(sides['a'], f))} against {', '.join(values_of(sides['b'], f))}" for f in context
+        )
+        raise ValueError(
+            f"b: no run of {field} = {a!r} has a partner at {field} = {b!r} with the same seed"
+            + (f" and the same {', '.join(context)} ({held})" if context else "")
+            + "; runs pair only within cells otherwise equal: narrow the sides with --where (the API's where)"
+        )
+    matched_a = [r for k in paired for r in cells_a[k]]
+    matched_b = [r for k in paired for r in cells_b[k]]
+    labels = [value_label(v) for v in order_values(r.get("label") for r in [*matched_a, *matched_b])]
+    algos = [value_label(v) for v in order_values(r.get("algo") for r in [*matched_a, *matched_b])]
+    spans = ("label" in context and len(labels) > 1) or ("algo" in context and len(algos) > 1)
+    if spans and not pool:
+        raise ValueError(
+            f"pool: {field} = {a!r} against {b!r} pairs runs of several labels ({', '.join(labels)}; algos "
+            f"{', '.join(algos)}); compare within one with --where label={labels[0]} (the API's "
+            f"where=label={labels[0]}), or average the labels' differences with --pool (pool=true)"
+        )
+    diffs = {s: math.fsum(v) / len(v) for s, v in sorted(at_seed.items())}
+    d = paired_seed_difference(diffs, dict.fromkeys(diffs, 0.0), reps=reps, level=level)
     return {
         "field": field,
         "metric": metric,
         "level": level,
         "reps": reps,
-        "a": {"value": a, **iqm_summary(sides["a"], metric, reps, level)},
-        "b": {"value": b, **iqm_summary(sides["b"], metric, reps, level)},
+        "pool": pool,
+        "a": {"value": a, **iqm_summary(matched_a, metric, reps, level)},
+        "b": {"value": b, **iqm_summary(matched_b, metric, reps, level)},
         "difference": {
             "mean": d.mean,
             "low": d.low,
             "high": d.high,
             "seeds": d.seeds,
-            "per_seed": [{"seed": s, "difference": x} for s, x in zip(seeds, d.per_seed, strict=True)],
+            "per_seed": [{"seed": s, "difference": x} for s, x in zip(diffs, d.per_seed, strict=True)],
             "prob_improvement": d.prob_improvement,
             "verdict": d.verdict,
+            "min_seeds": MIN_SEEDS_TO_CALL,
+            "cells": len(paired),
+            "labels": labels,
+            "differs_with": differs,
         },
     }
 

@@ -144,6 +144,27 @@ def sweep_show(sweep_id: int) -> None:
         typer.echo(f"  {status:<10} {n}")
 
 
+WhereOption = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--where",
+        help="FIELD=VALUE: only runs whose config has it (label=HiGoC, policy.steps=2000, data.behaviour=sac, "
+        "horizon=- for none); values read as a config file reads them; repeatable",
+    ),
+]
+
+
+def _where_params(where: list[str] | None) -> dict[str, Any]:
+    """The API's where query (repeated), checked here first so a typo fails before any request."""
+    from service.fields import parse_where
+
+    try:
+        parse_where(where or [])
+    except ValueError as exc:
+        _fail(f"--where {exc}")
+    return {"where": list(where)} if where else {}
+
+
 def table(
     sweep_id: int,
     rows: Annotated[str, typer.Option(help="comma-separated config fields")] = "quality,horizon",
@@ -157,11 +178,19 @@ def table(
     mix_precisions: Annotated[
         bool, typer.Option("--mix-precisions", help="allow runs of different policy.compute_dtype in one table")
     ] = False,
+    where: WhereOption = None,
 ) -> None:
     """An ablation table of a sweep: mean ± sample std (ddof=1) and n over seeds.
 
     Rows and columns: any config field, group fields as policy.steps."""
-    params: dict[str, Any] = {"rows": rows, "cols": cols, "metric": metric, "format": format, "interval": interval}
+    params: dict[str, Any] = {
+        "rows": rows,
+        "cols": cols,
+        "metric": metric,
+        "format": format,
+        "interval": interval,
+        **_where_params(where),
+    }
     if mix_precisions:
         params["mix_precisions"] = "true"
     if digits is not None:
@@ -325,13 +354,20 @@ def compare(
     ] = "normalized_score",
     reps: Annotated[int, typer.Option(min=100, max=100_000, help="bootstrap resamples")] = 10_000,
     level: Annotated[float, typer.Option(min=0.5, max=0.999, help="interval coverage")] = 0.95,
+    where: WhereOption = None,
+    pool: Annotated[
+        bool, typer.Option("--pool", help="allow pairs of several labels or algos (their differences averaged)")
+    ] = False,
     as_json: Annotated[bool, typer.Option("--json", help="the API's JSON")] = False,
 ) -> None:
-    """A - B paired by seed: bootstrap interval, P(improvement), IQMs; or the IQM per value.
+    """A - B paired within cells: bootstrap interval, P(improvement), IQMs; or the IQM per value.
 
-    With A and B: the mean per-seed difference, its bootstrap interval, P(improvement) and each
-    side's IQM (stratified bootstrap). Without them: the IQM of every value of FIELD."""
-    params: dict[str, Any] = {"field": field, "metric": metric, "reps": reps, "level": level}
+    With A and B: runs pair when they share the seed and every config field that varies within
+    a side (so --field horizon compares HiGoC with HiGoC), never across labels or algos unless
+    --pool; the mean per-seed difference, its bootstrap interval, P(improvement), each side's IQM
+    (stratified bootstrap), and a verdict from 5 paired seeds up. Without them: the IQM of every
+    value of FIELD."""
+    params: dict[str, Any] = {"field": field, "metric": metric, "reps": reps, "level": level, **_where_params(where)}
     pct = f"{100 * level:g} %"
     if (a is None) != (b is None):
         _fail("give both A and B, or neither (for the IQM of every value)")
@@ -339,10 +375,13 @@ def compare(
         if a is None:
             out = _check(c.get(f"/sweeps/{sweep_id}/iqm", params=params)).json()
         else:
-            out = _check(c.get(f"/sweeps/{sweep_id}/compare", params={**params, "a": a, "b": b})).json()
+            extra = {"a": a, "b": b, **({"pool": "true"} if pool else {})}
+            out = _check(c.get(f"/sweeps/{sweep_id}/compare", params={**params, **extra})).json()
     if as_json:
         typer.echo(json.dumps(out, indent=1))
         return
+    if out["where"]:
+        typer.echo(f"runs with {', '.join(out['where'])}")
     sides = out["items"] if a is None else [out["a"], out["b"]]
     typer.echo(
         f"{field:<16} {'IQM':>9}  {pct + ' interval (stratified bootstrap)':<34} {'mean':>9} {'runs':>5} {'cells':>5}"
@@ -355,18 +394,24 @@ def compare(
     if a is not None:
         d = out["difference"]
         seeds = ", ".join(f"{x['seed']}: {x['difference']:+.2f}" for x in d["per_seed"])
+        cells = f"{d['cells']} cell{'s' if d['cells'] != 1 else ''} ({', '.join(d['labels'])})"
         typer.echo(
-            f"{a} - {b} on {metric}, paired over {d['seeds']} seeds: {d['mean']:+.2f}, "
-            f"{pct} interval [{d['low']:+.2f}, {d['high']:+.2f}]; P(improvement) {d['prob_improvement']:.2f}; "
-            f"{d['verdict']}"
+            f"{a} - {b} on {metric}, paired over {d['seeds']} seeds in {cells}: {d['mean']:+.2f}, "
+            f"{pct} interval [{d['low']:+.2f}, {d['high']:+.2f}] (n = {d['seeds']}); "
+            f"P(improvement) {d['prob_improvement']:.2f}; {d['verdict']}"
         )
+        if d["seeds"] < d["min_seeds"]:
+            typer.echo(f"(a verdict needs {d['min_seeds']} paired seeds: the interval of fewer says little)")
         typer.echo(f"per seed: {seeds}")
+        if d["differs_with"]:
+            typer.echo(f"changes with {field} too: {', '.join(d['differs_with'])}")
 
 
 def export(
     sweep_id: int,
     out: Annotated[Path, typer.Option("--out", "-o", help="FILE.csv or FILE.parquet")],
     format: Annotated[str | None, typer.Option("--format", help="csv | parquet (default: from --out's suffix)")] = None,
+    where: WhereOption = None,
 ) -> None:
     """One line per run of a sweep (every config field, status, every metric) for pandas."""
     fmt = format or out.suffix.lower().lstrip(".")
@@ -379,7 +424,7 @@ def export(
         except ImportError:
             _fail("Parquet needs pandas and pyarrow (pip install pyarrow); write a .csv instead")
     with _client() as c:
-        resp = _check(c.get(f"/sweeps/{sweep_id}/export", params={"format": "csv"}))
+        resp = _check(c.get(f"/sweeps/{sweep_id}/export", params={"format": "csv", **_where_params(where)}))
     import csv
     import io
 
@@ -402,13 +447,14 @@ def plot(
     metric: Annotated[
         str | None,
         typer.Option(
-            help="curves: a logged curve (default curve/normalized_score); bars: normalized_score | mean_return | "
-            "collision_rate | success_rate"
+            help="curves: a logged curve (default: the evaluation score, curve/normalized_score else "
+            "eval/normalized_score, when logged); bars: normalized_score | mean_return | collision_rate | success_rate"
         ),
     ] = None,
     rows: Annotated[str, typer.Option(help="bars: the table's rows, one group of bars each")] = "quality",
     interval: Annotated[str, typer.Option(help="bars: error bars std | ci")] = "std",
     title: Annotated[str | None, typer.Option(help="title (default: what is drawn)")] = None,
+    where: WhereOption = None,
 ) -> None:
     """A paper-ready picture of a sweep (PNG, SVG or PDF): learning curves or bars.
 
@@ -422,12 +468,19 @@ def plot(
         _fail(str(exc))
     if kind not in ("curves", "bars"):
         _fail(f"--kind: curves or bars, not {kind!r}")
+    filters = _where_params(where)
     with _client() as c:
         if kind == "curves":
-            params = {"group_by": group_by, **({"metric": metric} if metric else {})}
+            params = {"group_by": group_by, **({"metric": metric} if metric else {}), **filters}
             data = _check(c.get(f"/sweeps/{sweep_id}/curves", params=params)).json()
         else:
-            params = {"rows": rows, "cols": group_by, "metric": metric or "normalized_score", "interval": interval}
+            params = {
+                "rows": rows,
+                "cols": group_by,
+                "metric": metric or "normalized_score",
+                "interval": interval,
+                **filters,
+            }
             data = _check(c.get(f"/sweeps/{sweep_id}/table", params=params)).json()
     try:
         if kind == "curves":

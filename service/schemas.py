@@ -234,12 +234,14 @@ class TableOut(BaseModel):
     )
     references_missing: int = Field(0, description="results whose references were not recorded")
     references_note: str | None = Field(None, description="what NS is relative to, in words (normalized_score)")
+    where: list[str] = Field(default_factory=list, description="the filters the runs passed (field=value)")
 
 
 class CurveGroup(BaseModel):
     key: list[Scalar]
     label: str
     runs: int
+    seeds: int = Field(description="distinct seeds among the group's runs: the n of its legend")
     steps: list[int]
     mean: list[float]
     std: list[float | None] = Field(description="sample std over seeds (ddof=1) at each step; null when n = 1")
@@ -251,6 +253,8 @@ class CurvesOut(BaseModel):
     group_by: list[str]
     names: list[str] = Field(description="every curve the sweep's runs logged")
     groups: list[CurveGroup]
+    where: list[str] = Field(description="the filters the runs passed (field=value)")
+    note: str | None = Field(None, description="how the steps of this metric are placed (eval/*: see service.analysis)")
 
 
 class IqmOut(BaseModel):
@@ -275,11 +279,23 @@ class DifferenceOut(BaseModel):
     seeds: int
     per_seed: list[SeedDifference]
     prob_improvement: float = Field(description="share of common seeds where a beats b")
-    verdict: Literal["holds", "does not hold", "cannot tell"]
+    verdict: str = Field(
+        description="'holds' (interval above 0), 'does not hold' (below), 'cannot tell'; with fewer than "
+        "min_seeds paired seeds no call: 'n = 2: too few seeds to call'"
+    )
+    min_seeds: int = Field(description="the fewest paired seeds a verdict is called from (service.compare)")
+    cells: int = Field(description="pairs of cells (otherwise equal configs) the per-seed differences average over")
+    labels: list[str] = Field(description="the labels of the paired cells (more than one only with pool)")
+    differs_with: list[str] = Field(
+        description="config fields with one value on each side, different between them: they change with field "
+        "(a label's own settings), so the difference is theirs too"
+    )
 
 
 class CompareOut(BaseModel):
     field: str
+    where: list[str] = Field(description="the filters the runs passed (field=value)")
+    pool: bool = Field(description="pairs across labels and algos allowed")
     metric: str
     level: float
     reps: int
@@ -290,6 +306,7 @@ class CompareOut(BaseModel):
 
 class IqmPage(BaseModel):
     field: str
+    where: list[str] = Field(description="the filters the runs passed (field=value)")
     metric: str
     level: float
     reps: int

@@ -12,7 +12,7 @@ from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from service import analysis, records, sweep_records, tables
 from service.deps import ERRORS, EngineDep, HeavyRead, IdPath, Router, SettingsDep, check_bootstrap_work
 from service.errors import RequestInvalid
-from service.fields import TABLE_FIELDS
+from service.fields import TABLE_FIELDS, Where, filter_rows, parse_where
 from service.schemas import CompareOut, CurvesOut, IqmPage, TableOut
 
 router = Router(prefix="/sweeps", tags=["sweeps"])
@@ -25,6 +25,27 @@ FieldsQuery = Annotated[
 Reps = Annotated[int, Query(ge=100, le=100_000, description="bootstrap resamples")]
 Level = Annotated[float, Query(ge=0.5, le=0.999, description="interval coverage")]
 _TOP_FIELDS = ", ".join(f for f in TABLE_FIELDS if "." not in f)
+WhereQuery = Annotated[
+    list[str],
+    Query(
+        max_length=20,
+        description="field=value, repeatable: only runs whose config has that value (label=HiGoC, "
+        "policy.steps=2000, horizon=- for none); values read as a config file reads them",
+    ),
+]
+
+
+def _where(items: list[str]) -> list[Where]:
+    try:
+        return parse_where(items)
+    except ValueError as exc:
+        raise RequestInvalid([{"loc": ["query", "where"], "msg": str(exc), "type": "value_error"}]) from None
+
+
+def _filtered(engine: Any, sweep_id: int, metric: str, fields: list[str], where: list[Where]) -> list[dict[str, Any]]:
+    """The sweep's table rows (``fields`` and the filters' fields read) that pass every filter."""
+    names = list(dict.fromkeys([*fields, *(w.field for w in where)]))
+    return filter_rows(records.table_rows(engine, sweep_id, metric, names), where)
 
 
 def _fields(param: str, text: str) -> list[str]:
@@ -77,6 +98,7 @@ def sweep_table(
             "unless policy.compute_dtype is a row or column)"
         ),
     ] = False,
+    where: WhereQuery = [],  # noqa: B006 (FastAPI copies a query list's default)
 ) -> Any:
     """Mean ± one sample standard deviation (ddof=1) and n over seeds per cell; cells with no
     result are missing (null, "-", empty), never zero. Rows and columns: any config field.
@@ -87,7 +109,8 @@ def sweep_table(
         raise RequestInvalid(
             [{"loc": ["query", "cols"], "msg": "a field cannot be both a row and a column", "type": "value_error"}]
         )
-    runs = records.table_rows(engine, sweep_id, metric, [*row_fields, *col_fields, tables.PRECISION_FIELD])
+    filters = _where(where)
+    runs = _filtered(engine, sweep_id, metric, [*row_fields, *col_fields, tables.PRECISION_FIELD], filters)
     mixed = tables.mixed_precisions(runs, metric, row_fields, col_fields)
     if mixed and not mix_precisions:
         raise RequestInvalid(
@@ -110,7 +133,7 @@ def sweep_table(
     )
     out = tables.render(table, format, digits)
     if isinstance(out, dict):
-        return TableOut.model_validate(out)
+        return TableOut.model_validate({**out, "where": [str(w) for w in filters]})
     return PlainTextResponse(out, media_type=TABLE_MEDIA[format])
 
 
@@ -127,14 +150,18 @@ def sweep_curves(
         ),
     ] = None,
     group_by: FieldsQuery = "label",
+    where: WhereQuery = [],  # noqa: B006 (FastAPI copies a query list's default)
 ) -> CurvesOut:
     """Learning curves of the sweep's runs grouped by config fields: at each gradient step the
-    mean over seeds, the sample std (the band is mean ± std) and n."""
+    mean over seeds, the sample std (the band is mean ± std) and n. The default curve is the
+    evaluation score (curve/normalized_score, else eval/normalized_score) when one was logged;
+    eval/* points sit at each run's last gradient step (policy.steps), not at their episode count."""
     fields = _fields("group_by", group_by)
+    filters = _where(where)
     sweep_records.sweep_exists(engine, sweep_id)
     names = records.metric_names(engine, sweep_id)
     if metric is None:
-        metric = "curve/normalized_score" if "curve/normalized_score" in names else (names[0] if names else None)
+        metric = analysis.default_curve(names)
     elif metric not in names:
         raise RequestInvalid(
             [
@@ -145,16 +172,24 @@ def sweep_curves(
                 }
             ]
         )
-    groups = (
-        []
-        if metric is None
-        else analysis.curve_groups(
-            records.table_rows(engine, sweep_id, "normalized_score", fields),
-            records.curve_points(engine, sweep_id, metric),
-            fields,
-        )
+    groups = []
+    note = None
+    if metric is not None:
+        runs = _filtered(engine, sweep_id, "normalized_score", [*fields, "policy.steps"], filters)
+        points = records.curve_points(engine, sweep_id, metric)
+        if metric.startswith(analysis.EVAL_PREFIX):
+            points, note = analysis.at_last_gradient_step(runs, points), analysis.EVAL_NOTE
+        groups = analysis.curve_groups(runs, points, fields)
+    return CurvesOut.model_validate(
+        {
+            "metric": metric,
+            "group_by": fields,
+            "names": names,
+            "groups": groups,
+            "where": [str(w) for w in filters],
+            "note": note,
+        }
     )
-    return CurvesOut.model_validate({"metric": metric, "group_by": fields, "names": names, "groups": groups})
 
 
 def _one_field(param: str, text: str) -> str:
@@ -180,23 +215,30 @@ def sweep_compare(
     metric: MetricName = "normalized_score",
     reps: Reps = 10_000,
     level: Level = 0.95,
+    where: WhereQuery = [],  # noqa: B006 (FastAPI copies a query list's default)
+    pool: Annotated[
+        bool, Query(description="allow pairs of several labels or algos, their differences averaged per seed")
+    ] = False,
 ) -> CompareOut:
-    """a - b on a metric, paired by seed (a side spanning several cells averages them per seed):
-    the mean difference, its percentile bootstrap interval over seeds, P(improvement) (share of
-    seeds where a beats b), and each side's IQM with a stratified bootstrap interval."""
+    """a - b on a metric, paired within cells: same seed and every config field that varies
+    within a side equal (service.analysis.compare), refused across labels or algos unless
+    pool: the mean difference, its percentile bootstrap interval over seeds, P(improvement)
+    (share of seeds where a beats b), each side's IQM with a stratified bootstrap interval,
+    and no verdict below service.compare.MIN_SEEDS_TO_CALL paired seeds."""
     name = _one_field("field", field)
     if a == b:
         raise RequestInvalid([{"loc": ["query", "b"], "msg": "a and b must differ", "type": "value_error"}])
-    rows = records.table_rows(engine, sweep_id, metric, [name])
+    filters = _where(where)
+    rows = _filtered(engine, sweep_id, metric, list(TABLE_FIELDS), filters)
     check_bootstrap_work(settings, reps, analysis.resampled_runs(rows, name, metric, (a, b)))
     try:
-        out = analysis.compare(rows, name, a, b, metric, reps, level)
+        out = analysis.compare(rows, name, a, b, metric, reps, level, pool=pool)
     except ValueError as exc:
         side = str(exc).split(":", 1)[0]
         raise RequestInvalid(
-            [{"loc": ["query", side if side in ("a", "b") else "b"], "msg": str(exc), "type": "value_error"}]
+            [{"loc": ["query", side if side in ("a", "b", "pool") else "b"], "msg": str(exc), "type": "value_error"}]
         ) from None
-    return CompareOut.model_validate(out)
+    return CompareOut.model_validate({**out, "where": [str(w) for w in filters]})
 
 
 @router.get("/{sweep_id}/iqm", response_model=IqmPage, responses=HEAVY, dependencies=[HeavyRead])
@@ -208,15 +250,18 @@ def sweep_iqm(
     metric: MetricName = "normalized_score",
     reps: Reps = 10_000,
     level: Level = 0.95,
+    where: WhereQuery = [],  # noqa: B006 (FastAPI copies a query list's default)
 ) -> IqmPage:
     """Interquartile mean of the metric for each value of a field (rliable), with a stratified
     bootstrap interval: runs are resampled within their cell (runs that differ only by seed)."""
     name = _one_field("field", field)
-    rows = records.table_rows(engine, sweep_id, metric, [name])
+    filters = _where(where)
+    rows = _filtered(engine, sweep_id, metric, [name], filters)
     check_bootstrap_work(settings, reps, analysis.resampled_runs(rows, name, metric))
     return IqmPage.model_validate(
         {
             "field": name,
+            "where": [str(w) for w in filters],
             "metric": metric,
             "level": level,
             "reps": reps,
@@ -226,10 +271,16 @@ def sweep_iqm(
 
 
 @router.get("/{sweep_id}/export", responses={**ERRORS, 200: {"content": {"text/csv": {"schema": {"type": "string"}}}}})
-def sweep_export(sweep_id: IdPath, engine: EngineDep, format: Literal["csv", "json"] = "csv") -> Response:
+def sweep_export(
+    sweep_id: IdPath,
+    engine: EngineDep,
+    format: Literal["csv", "json"] = "csv",
+    where: WhereQuery = [],  # noqa: B006 (FastAPI copies a query list's default)
+) -> Response:
     """One line per run: run_id, status, attempts, cause, error, every config field (group fields as
-    group.field), the result's metrics and each learning curve's last value (final:<name>)."""
-    rows = records.export_rows(engine, sweep_id)
+    group.field), the result's metrics and each learning curve's last value (final:<name>); with
+    where, only the runs that pass every filter."""
+    rows = filter_rows(records.export_rows(engine, sweep_id), _where(where))
     if format == "json":
         return JSONResponse(rows)
     return PlainTextResponse(

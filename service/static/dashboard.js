@@ -64,7 +64,10 @@ function detailText(body, status) {
 
 async function get(path, params) {
   const url = new URL(API + path, location.origin);
-  for (const [k, v] of Object.entries(params || {})) if (v !== null && v !== undefined && v !== "") url.searchParams.set(k, v);
+  for (const [k, v] of Object.entries(params || {})) {
+    if (Array.isArray(v)) v.forEach((x) => url.searchParams.append(k, x));  // a repeated parameter (where)
+    else if (v !== null && v !== undefined && v !== "") url.searchParams.set(k, v);
+  }
   const resp = await fetch(url, { headers: { Accept: "application/json" }, credentials: "omit" });
   const body = await resp.json().catch(() => null);
   if (!resp.ok) throw new Error(detailText(body, resp.status));
@@ -161,7 +164,7 @@ function bandTraces(groups, yTitle) {
       });
     }
     traces.push({
-      x: g.steps, y: g.mean, name: `${plotText(g.label)} (n=${g.runs})`, legendgroup: g.label, type: "scatter",
+      x: g.steps, y: g.mean, name: `${plotText(g.label)} (n=${g.seeds})`, legendgroup: g.label, type: "scatter",
       mode: g.steps.length < 30 ? "lines+markers" : "lines", line: { color, width: 2 }, marker: { size: 5 },
       customdata: g.n,
       hovertemplate: `${plotText(g.label)}<br>step %{x}<br>${plotText(yTitle)} %{y:.4g}<br>seeds %{customdata}<extra></extra>`,
@@ -176,7 +179,7 @@ function draw(div, traces, yTitle, title) {
   const layout = {
     title: { text: plotText(title), font: { size: 14 } }, margin: { l: 60, r: 20, t: 40, b: 45 },
     xaxis: { title: { text: "gradient steps" }, zeroline: false }, yaxis: { title: { text: plotText(yTitle) }, zeroline: false },
-    legend: { orientation: "h", y: -0.2 }, hovermode: "closest",
+    legend: { x: 1.02, y: 1, xanchor: "left" }, hovermode: "closest",  // right of the plot: clear of the x-axis title
   };
   if (!window.Plotly) { clear(div).append(el("p", { class: "error-text" }, "plotly.js did not load")); return; }
   window.Plotly.react(div, traces, layout, { displaylogo: false, responsive: true }).then(() => {
@@ -220,6 +223,11 @@ async function sweepPage(main, id) {
   const metric = metricSelect("metric", "normalized_score");
   const interval = el("select", { id: "interval" }, el("option", { value: "std" }, "± std"), el("option", { value: "ci" }, "95 % bootstrap interval"));
   const groupBy = fieldInput("group-by", "label");
+  // field=value filters, comma-separated (label=HiGoC, policy.steps=2000): the API's where, on every view below
+  const where = el("input", { id: "where", value: "", size: 40, spellcheck: "false", placeholder: "label=HiGoC, quality=medium" });
+  const whereNote = el("span", { class: "muted", id: "where-note" });
+  const filters = () => where.value.split(",").map((x) => x.trim()).filter((x) => x);
+  const pool = el("input", { type: "checkbox", id: "cmp-pool" });
   const chartA = el("div", { class: "chart", id: "chart-score" });
   const chartB = el("div", { class: "chart", id: "chart-loss" });
   const curveA = el("select", { id: "curve-score" });
@@ -239,6 +247,7 @@ async function sweepPage(main, id) {
 
   clear(main).append(
     fieldList(), header,
+    el("div", { class: "controls" }, control("runs with", where), whereNote),
     el("h2", {}, "ablation table"),
     el("div", { class: "controls" }, control("rows", rows), control("columns", cols), control("metric", metric),
        control("spread", interval), showTable, textLinks),
@@ -248,7 +257,7 @@ async function sweepPage(main, id) {
     el("div", { class: "charts" }, chartA, chartB), curvesNote,
     el("h2", {}, "compare two values"),
     el("div", { class: "controls" }, control("field", cmpField), control("a", cmpA), control("b", cmpB),
-       control("metric", cmpMetric), compareBtn),
+       control("metric", cmpMetric), control("pool labels", pool), compareBtn),
     el("div", { class: "grid2" }, cmpOut, iqmBox),
     el("h2", {}, "runs"), runsBox,
   );
@@ -273,7 +282,7 @@ async function sweepPage(main, id) {
   }
 
   async function loadTable() {
-    const params = { rows: rows.value, cols: cols.value, metric: metric.value, interval: interval.value };
+    const params = { rows: rows.value, cols: cols.value, metric: metric.value, interval: interval.value, where: filters() };
     let t;
     try { t = await get(`/sweeps/${id}/table`, params); } catch (err) {
       clear(tableBox).append(el("p", { class: "error-text", id: "table-error" }, err.message));
@@ -298,7 +307,8 @@ async function sweepPage(main, id) {
     tableNote.textContent = t.interval === "ci"
       ? `${t.metric}: mean [95 % percentile bootstrap interval over seeds] (n seeds); "-": no result`
       : `${t.metric}: mean ± sample std (ddof=1) over seeds (n); std missing when n = 1; "-": no result`;
-    const q = new URLSearchParams(params);
+    const q = new URLSearchParams();
+    for (const [k, v] of Object.entries(params)) (Array.isArray(v) ? v : [v]).forEach((x) => q.append(k, x));
     clear(textLinks).append("as ", ...["csv", "markdown", "latex"].flatMap((f, k) => {
       q.set("format", f);
       return [k ? " · " : "", link(`${API}/sweeps/${id}/table?${q}`, f)];
@@ -308,7 +318,7 @@ async function sweepPage(main, id) {
   async function loadCurves() {
     const group = groupBy.value;
     let a;
-    try { a = await get(`/sweeps/${id}/curves`, { group_by: group, metric: curveA.value || null }); } catch (err) {
+    try { a = await get(`/sweeps/${id}/curves`, { group_by: group, metric: curveA.value || null, where: filters() }); } catch (err) {
       curvesNote.textContent = err.message; curvesNote.className = "error-text"; return;
     }
     curvesNote.className = "muted";
@@ -320,16 +330,17 @@ async function sweepPage(main, id) {
     const loss = a.names.find((n) => n.includes("loss")) || a.names[a.names.length - 1];
     fill(curveA, a.metric);
     fill(curveB, loss);
-    const b = await get(`/sweeps/${id}/curves`, { group_by: group, metric: curveB.value });
+    const b = await get(`/sweeps/${id}/curves`, { group_by: group, metric: curveB.value, where: filters() });
     draw(chartA, bandTraces(a.groups, a.metric), a.metric, `${a.metric} by ${a.group_by.join(", ")}`);
     draw(chartB, bandTraces(b.groups, b.metric), b.metric, `${b.metric} by ${b.group_by.join(", ")}`);
-    curvesNote.textContent = "lines: mean over seeds at each gradient step; bands: ± one sample std (where two or more seeds logged the step)";
+    curvesNote.textContent = "lines: mean over seeds at each gradient step; bands: ± one sample std (where two or more seeds logged the step); n: seeds"
+      + [a.note, b.note].filter((x) => x).map((x) => "; " + x).slice(0, 1).join("");
   }
 
   let valuesOf = null;
   async function loadValues() {
     let page;
-    try { page = await get(`/sweeps/${id}/iqm`, { field: cmpField.value, metric: cmpMetric.value, reps: PAGE_REPS }); } catch (err) {
+    try { page = await get(`/sweeps/${id}/iqm`, { field: cmpField.value, metric: cmpMetric.value, reps: PAGE_REPS, where: filters() }); } catch (err) {
       clear(iqmBox).append(el("p", { class: "error-text" }, err.message)); return;
     }
     const values = page.items.map((x) => x.value);
@@ -353,18 +364,21 @@ async function sweepPage(main, id) {
     if (!cmpA.value || !cmpB.value) { cmpOut.append(el("p", { class: "muted" }, "pick two values with results")); return; }
     let r;
     try {
-      r = await get(`/sweeps/${id}/compare`, { field: cmpField.value, a: cmpA.value, b: cmpB.value, metric: cmpMetric.value, reps: PAGE_REPS });
+      r = await get(`/sweeps/${id}/compare`, { field: cmpField.value, a: cmpA.value, b: cmpB.value, metric: cmpMetric.value,
+                                               reps: PAGE_REPS, where: filters(), pool: pool.checked ? "true" : null });
     } catch (err) { cmpOut.append(el("p", { class: "error-text", id: "compare-error" }, err.message)); return; }
     const x = r.difference, d = DIGITS[r.metric] ?? 2;
     const sign = (v) => (v >= 0 ? "+" : "") + fmt(v, d);
     cmpOut.append(el("table", { class: "kv", id: "compare-table" }, el("tbody", {},
       el("tr", {}, el("td", {}, `${r.a.value} − ${r.b.value}`), el("td", { class: "num", id: "cmp-mean" }, sign(x.mean))),
-      el("tr", {}, el("td", {}, "95 % bootstrap interval"), el("td", { class: "num" }, `[${sign(x.low)}, ${sign(x.high)}]`)),
+      el("tr", {}, el("td", {}, "95 % bootstrap interval"), el("td", { class: "num", id: "cmp-interval" }, `[${sign(x.low)}, ${sign(x.high)}] (n = ${x.seeds})`)),
       el("tr", {}, el("td", {}, "P(improvement)"), el("td", { class: "num", id: "cmp-prob" }, fmt(x.prob_improvement, 2))),
-      el("tr", {}, el("td", {}, "seeds paired"), el("td", { class: "num" }, x.seeds)),
+      el("tr", {}, el("td", {}, "seeds paired"), el("td", { class: "num", id: "cmp-seeds" }, x.seeds)),
+      el("tr", {}, el("td", {}, "cells paired"), el("td", { id: "cmp-cells" }, `${x.cells} (${x.labels.join(", ")})`)),
+      x.differs_with.length ? el("tr", {}, el("td", {}, `changes with ${r.field} too`), el("td", {}, x.differs_with.join(", "))) : null,
       el("tr", {}, el("td", {}, "per seed"), el("td", {}, x.per_seed.map((p) => `${p.seed}: ${sign(p.difference)}`).join(", "))),
       el("tr", {}, el("td", {}, "verdict"), el("td", { class: "verdict", id: "cmp-verdict" }, x.verdict)))),
-      el("p", { class: "muted" }, `${r.metric}, paired by seed; the interval resamples seeds; P(improvement): share of seeds where ${r.a.value} beats ${r.b.value}`));
+      el("p", { class: "muted" }, `${r.metric}, paired by seed within cells otherwise equal; the interval resamples seeds; P(improvement): share of seeds where ${r.a.value} beats ${r.b.value}; a verdict needs ${x.min_seeds} paired seeds`));
   }
 
   let runsOffset = 0;
@@ -392,6 +406,14 @@ async function sweepPage(main, id) {
   cmpField.addEventListener("change", () => { if (cmpField.value.trim() !== valuesOf) loadValues(); });
   cmpMetric.addEventListener("change", loadValues);
   compareBtn.addEventListener("click", runCompare);
+  pool.addEventListener("change", runCompare);
+  async function applyWhere() {
+    whereNote.textContent = filters().length ? `only runs with ${filters().join(" and ")}` : "";
+    await Promise.all([loadTable(), loadCurves()]);
+    await loadValues().then(runCompare);
+  }
+  where.addEventListener("keydown", (ev) => { if (ev.key === "Enter") applyWhere(); });
+  where.addEventListener("change", applyWhere);
 
   renderHeader(info);
   let last = JSON.stringify(info.counts);

@@ -94,8 +94,9 @@ def test_runs_list_show_cancel(cli_env: None, finished: int, server_queue: RunQu
 
 def test_compare_and_iqm(cli_env: None, finished: int) -> None:
     out = _run("compare", str(finished), "3", "1", "--field", "horizon", "--reps", "2000")
-    assert "3 - 1 on normalized_score, paired over 3 seeds: +11.00" in out
-    assert "P(improvement) 1.00; holds" in out and "per seed: 0: +10.00, 1: +11.00, 2: +12.00" in out
+    assert "3 - 1 on normalized_score, paired over 3 seeds in 1 cell (HiGoC): +11.00" in out
+    assert "(n = 3); P(improvement) 1.00; n = 3: too few seeds to call" in out
+    assert "per seed: 0: +10.00, 1: +11.00, 2: +12.00" in out
     iqms = _run("compare", str(finished), "--reps", "500")
     (higoc,) = [ln for ln in iqms.splitlines() if ln.startswith("HiGoC")]
     assert higoc.split()[1] == "75.25"
@@ -141,7 +142,7 @@ def test_plot_curves_and_bars(cli_env: None, finished: int, tmp_path: Path) -> N
     svg = tmp_path / "curves.svg"
     _run("plot", str(finished), "--out", str(svg), "--group-by", "label,horizon", "--metric", "critic/loss")
     text = svg.read_text()
-    for label in ("gradient steps", "critic/loss", "label=HiGoC, horizon=3 (n=3)", "label=CQL, horizon=- (n=5)"):
+    for label in ("gradient steps", "critic/loss", "label=HiGoC, horizon=3 (n=3)", "label=CQL, horizon=- (n=3)"):
         assert label in text, label
 
     bars = tmp_path / "bars.svg"

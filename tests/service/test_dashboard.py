@@ -181,7 +181,14 @@ def test_sweep_page_table_equals_the_api_and_the_charts_draw(page: Any, server: 
     )
     assert len(lines) >= 2 and all(d.startswith("M") and "L" in d for d in lines[:2])
     legend = page.text_content("#chart-score .legend")
-    assert "HiGoC (n=6)" in legend and "CQL (n=5)" in legend
+    assert "HiGoC (n=3)" in legend and "CQL (n=3)" in legend  # seeds, not runs (HiGoC: 6 runs over 3 seeds)
+    # the legend stands right of the plot, clear of the x-axis title
+    legend_box = page.locator("#chart-score .legend").bounding_box()
+    title_box = page.locator("#chart-score .xtitle").bounding_box()
+    assert legend_box["x"] >= title_box["x"] + title_box["width"] or (
+        legend_box["y"] >= title_box["y"] + title_box["height"]
+        or title_box["y"] >= legend_box["y"] + legend_box["height"]
+    ), (legend_box, title_box)
     assert page.text_content("#chart-loss .gtitle") == "critic/loss by label"
     from PIL import Image
 
@@ -190,10 +197,11 @@ def test_sweep_page_table_equals_the_api_and_the_charts_draw(page: Any, server: 
     assert blue > 200, blue  # the first group's line is on screen
 
     # the comparison the page shows is the API's
-    page.wait_for_selector("#cmp-verdict")
-    cmp = api.get(f"/sweeps/{finished}/compare", params={"a": "HiGoC", "b": "CQL"}).json()
-    assert page.text_content("#cmp-verdict") == cmp["difference"]["verdict"] == "holds"
-    assert page.text_content("#cmp-prob") == f"{cmp['difference']['prob_improvement']:.2f}"
+    # HiGoC (policy.steps 30) against CQL (20 and 40): no cell otherwise equal, so no comparison
+    page.wait_for_selector("#compare-error")
+    cmp = api.get(f"/sweeps/{finished}/compare", params={"a": "HiGoC", "b": "CQL"})
+    assert page.text_content("#compare-error").endswith(cmp.json()["detail"][0]["msg"])
+    assert "policy.steps: 30 against 20, 40" in page.text_content("#compare-error")
     page.fill("#cmp-field", "horizon")
     page.dispatch_event("#cmp-field", "change")
     page.wait_for_function("() => document.querySelector('#cmp-a').value === '1'")
@@ -203,8 +211,41 @@ def test_sweep_page_table_equals_the_api_and_the_charts_draw(page: Any, server: 
     page.wait_for_function(
         "() => document.querySelector('#cmp-mean') && document.querySelector('#cmp-mean').textContent === '+11.0'"
     )
-    assert page.text_content("#cmp-verdict") == "holds"
+    # three seeds: the interval with its n, and no verdict
+    assert page.text_content("#cmp-verdict") == "n = 3: too few seeds to call"
+    assert page.text_content("#cmp-interval").endswith("(n = 3)")
+    assert page.text_content("#cmp-prob") == "1.00"
     assert len(page.query_selector_all("#run-list tbody tr")) == 12
+    api.close()
+
+
+def test_the_filter_narrows_table_curves_and_comparison(page: Any, server: Server, finished: int) -> None:
+    _open(page, f"{server.url}/ui/sweeps/{finished}")
+    page.wait_for_selector("#chart-score[data-drawn]")
+    page.fill("#where", "label=CQL")
+    page.press("#where", "Enter")
+    page.wait_for_function("() => document.querySelectorAll('#ablation thead th').length === 3")
+    api = server.client(token=None)
+    only = api.get(
+        f"/sweeps/{finished}/table", params={"rows": "quality,horizon", "cols": "label", "where": "label=CQL"}
+    ).json()
+    _assert_same_table(_page_table(page), only)
+    assert only["col_values"] == [["CQL"]]
+    assert page.text_content("#where-note") == "only runs with label=CQL"
+    page.wait_for_function("() => document.querySelector('#chart-score .legend').textContent.includes('CQL (n=3)')")
+    assert "HiGoC" not in page.text_content("#chart-score .legend")
+    # the comparison is filtered too: within CQL, 40 against 20 steps (seeds 0 and 1)
+    page.fill("#cmp-field", "policy.steps")
+    page.dispatch_event("#cmp-field", "change")
+    page.wait_for_function("() => document.querySelector('#cmp-a').options.length === 2")
+    page.select_option("#cmp-a", "40")
+    page.select_option("#cmp-b", "20")
+    page.click("#compare")
+    page.wait_for_function(
+        "() => document.querySelector('#cmp-mean') && document.querySelector('#cmp-mean').textContent === '+5.0'"
+    )
+    assert page.text_content("#cmp-verdict") == "n = 2: too few seeds to call"
+    assert page.text_content("#cmp-cells") == "1 (CQL)"
     api.close()
 
 

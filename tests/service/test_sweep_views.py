@@ -130,10 +130,15 @@ def test_paired_comparison_of_two_values(api: httpx.Client, finished: int) -> No
         {"seed": 2, "difference": 12.0},
     ]
     assert d["mean"] == 11.0 and 10.0 <= d["low"] < 11.0 < d["high"] <= 12.0
-    assert d["prob_improvement"] == 1.0 and d["verdict"] == "holds" and d["seeds"] == 3
+    assert d["prob_improvement"] == 1.0 and d["seeds"] == 3 and d["verdict"] == "n = 3: too few seeds to call"
     assert js["a"]["iqm"] == 81.0 and js["b"]["iqm"] == 70.0 and js["a"]["strata"] == 1
-    lab = api.get(f"/sweeps/{finished}/compare", params={"a": "CQL", "b": "HiGoC"}).json()
-    assert lab["difference"]["verdict"] == "does not hold" and lab["difference"]["prob_improvement"] == 0.0
+    # CQL varies policy.steps (20, 40), HiGoC has 30: no cell of one is otherwise equal to one of the other
+    lab = api.get(f"/sweeps/{finished}/compare", params={"a": "CQL", "b": "HiGoC"})
+    assert lab.status_code == 422 and "policy.steps: 20, 40 against 30" in lab.json()["detail"][0]["msg"]
+    steps = api.get(
+        f"/sweeps/{finished}/compare", params={"field": "policy.steps", "a": "40", "b": "20", "reps": 500}
+    ).json()
+    assert [p["difference"] for p in steps["difference"]["per_seed"]] == [5.0, 5.0]
 
 
 def test_comparison_refusals_name_the_field(api: httpx.Client, finished: int) -> None:
