@@ -40,35 +40,55 @@ def _label(value: Any) -> str:
     return "-" if value is None else str(value)
 
 
-def plot_curves(curves: Mapping[str, Any], out: Path, title: str | None = None) -> Path:
-    """One line per group (the mean over seeds at each gradient step) and a shaded band of
-    mean ± one sample std where two or more seeds logged the step."""
-    fmt = _format(out)
+def _pyplot() -> Any:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    return plt
+
+
+def curves_figure(curves: Mapping[str, Any], title: str | None = None) -> Any:
+    """The figure `plot_curves` writes (a matplotlib Figure; call inside plt.rc_context(STYLE)):
+    one line per group (the mean over seeds at each gradient step) and a shaded band of
+    mean ± one sample std where two or more seeds logged the step. The legend's n is the
+    group's distinct seeds; it sits right of the axes, clear of the x-axis title."""
+    plt = _pyplot()
     if not curves.get("groups"):
         raise ValueError("the sweep has no learning curves to draw")
-    with plt.rc_context(cast(Any, STYLE)):  # matplotlib types the keys as a Literal of every rc name
-        fig, ax = plt.subplots(layout="constrained")
-        for g in curves["groups"]:
-            steps, mean = g["steps"], g["mean"]
-            (line,) = ax.plot(
-                steps, mean, marker="o" if len(steps) < 12 else None, ms=3, label=f"{g['label']} (n={g['runs']})"
-            )
-            band = [(s, m - d, m + d) for s, m, d in zip(steps, mean, g["std"], strict=True) if d is not None]
-            if band:
-                xs, lo, hi = zip(*band, strict=True)
-                ax.fill_between(xs, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
-        from matplotlib.ticker import MaxNLocator
+    fig, ax = plt.subplots(layout="constrained")
+    for g in curves["groups"]:
+        steps, mean = g["steps"], g["mean"]
+        (line,) = ax.plot(
+            steps, mean, marker="o" if len(steps) < 12 else None, ms=3, label=f"{g['label']} (n={g['seeds']})"
+        )
+        band = [(s, m - d, m + d) for s, m, d in zip(steps, mean, g["std"], strict=True) if d is not None]
+        if band:
+            xs, lo, hi = zip(*band, strict=True)
+            ax.fill_between(xs, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
+    from matplotlib.ticker import MaxNLocator
 
-        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-        ax.set_xlabel("gradient steps")
-        ax.set_ylabel(str(curves["metric"]))
-        ax.legend(title=", ".join(curves["group_by"]), fontsize=8)
-        ax.set_title(title or f"{curves['metric']}: mean ± std over seeds", fontsize=10)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    # eval/* is measured once after training: its points sit at the policy's last gradient step
+    ax.set_xlabel("gradient steps" + (" (eval/*: at the policy's last step)" if curves.get("note") else ""))
+    ax.set_ylabel(str(curves["metric"]))
+    # outside the axes, on the right: constrained layout makes room for it, so it covers
+    # neither the lines nor the x-axis title
+    ax.legend(
+        title=", ".join(curves["group_by"]) + " (n seeds)", fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0)
+    )
+    where = f" ({', '.join(curves['where'])})" if curves.get("where") else ""
+    ax.set_title(title or f"{curves['metric']}: mean ± std over seeds{where}", fontsize=10)
+    return fig
+
+
+def plot_curves(curves: Mapping[str, Any], out: Path, title: str | None = None) -> Path:
+    """`curves_figure` written to ``out`` (PNG, SVG or PDF)."""
+    fmt = _format(out)
+    plt = _pyplot()
+    with plt.rc_context(cast(Any, STYLE)):  # matplotlib types the keys as a Literal of every rc name
+        fig = curves_figure(curves, title)
         out.parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(out, format=fmt)
         plt.close(fig)
@@ -111,7 +131,7 @@ def plot_bars(table: Mapping[str, Any], out: Path, title: str | None = None) -> 
         ax.set_xticks(x, [", ".join(_label(v) for v in r) for r in rows])
         ax.set_xlabel(", ".join(table["rows"]))
         ax.set_ylabel(str(table["metric"]))
-        ax.legend(title=", ".join(table["cols"]), fontsize=8)
+        ax.legend(title=", ".join(table["cols"]), fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
         ax.grid(axis="x", visible=False)
         what = "and its 95 % bootstrap interval" if intervals is not None else "± std"
         ax.set_title(title or f"{table['metric']}: mean {what} over seeds", fontsize=10)
