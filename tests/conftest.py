@@ -8,5 +8,9 @@ import tempfile
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+# torch's default, a thread per core, is the slow case on a machine with other work (6x for
+# `higoc run`, BENCHMARKS.md "Threads of higoc run"); set before anything imports torch, and
+# inherited by the subprocesses tests start. A test that wants more calls torch.set_num_threads.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 # gymnasium-robotics writes a maze XML into the temp dir on every gym.make
 os.environ.setdefault("TMPDIR", tempfile.mkdtemp(prefix="higoc-tests-"))

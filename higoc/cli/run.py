@@ -54,6 +54,13 @@ def apply_overrides(values: dict[str, Any], overrides: list[str]) -> dict[str, A
     return out
 
 
+# torch's own default is one thread per core; the networks here are small, so on a machine with
+# other work its threads wait on each other: 324 s against 47 s for the same smoke run on the
+# 2-core machine, policy stage 275 s against 15 s (BENCHMARKS.md, "Threads of higoc run").
+# One thread was never the slow case there; --threads N for a machine of one's own.
+DEFAULT_THREADS = 1
+
+
 def _json_number(x: Any) -> Any:
     return None if isinstance(x, float) and not math.isfinite(x) else x
 
@@ -67,9 +74,13 @@ def register(app: typer.Typer) -> None:
         set_: list[str] = typer.Option([], "--set", help="override a field: --set policy.steps=2000"),
         workdir: Path | None = typer.Option(None, "--workdir", help="default ./var/runs/<config_hash>"),
         progress: bool = typer.Option(True, "--progress/--no-progress", help="progress bars on stderr"),
+        threads: int = typer.Option(
+            DEFAULT_THREADS, "--threads", min=1, help="torch intra-op threads (1: never the slow case, BENCHMARKS.md)"
+        ),
     ) -> None:
         """Train and evaluate one config locally; the last line is the result as JSON. Stopped
-        (SIGTERM, a kill), the same command with the same --workdir resumes its policy stage."""
+        (SIGTERM, a kill), the same command with the same --workdir resumes its policy stage.
+        Torch runs on --threads threads (default 1, whatever OMP_NUM_THREADS says)."""
         from pydantic import ValidationError
 
         try:
@@ -82,11 +93,15 @@ def register(app: typer.Typer) -> None:
             typer.echo(f"invalid config: {exc}", err=True)
             raise typer.Exit(2) from None
 
+        import torch
+
+        torch.set_num_threads(threads)
         from higoc.pipeline import Diverged, run_local
         from higoc.pipeline.resume import StageInterrupted
 
         wd = workdir if workdir is not None else Path("var") / "runs" / cfg.config_hash()
         typer.echo(f"run {cfg.config_hash()} ({cfg.algo} on {cfg.task}, preset {cfg.preset}) in {wd}", err=True)
+        typer.echo(f"torch threads: {torch.get_num_threads()}", err=True)
         try:
             result = run_local(cfg, wd, progress=progress)
         except Diverged as exc:

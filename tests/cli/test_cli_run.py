@@ -13,8 +13,11 @@ import yaml
 REPO = Path(__file__).resolve().parents[2]
 
 
-def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+def _run(args: list[str], cwd: Path, omp: str | None = "1") -> subprocess.CompletedProcess[str]:
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    env["PYTHONPATH"] = str(REPO)
+    if omp is not None:
+        env["OMP_NUM_THREADS"] = omp
     return subprocess.run(
         [sys.executable, "-m", "workers.cli", "run", *args],
         cwd=cwd,
@@ -51,6 +54,25 @@ def test_higoc_run_prints_the_json_result(tmp_path: Path) -> None:
     assert len(runs) == 1
     kinds = sorted(p.name.split("-")[0] for p in runs[0].iterdir() if p.name != "metrics.jsonl")
     assert kinds == ["dataset", "evaluation", "goal_model", "policy"]
+
+
+def test_higoc_run_uses_one_torch_thread_unless_told(tmp_path: Path) -> None:
+    """Torch's default (a thread per core) is the slow case on a busy machine (BENCHMARKS.md,
+    "Threads of higoc run"): `higoc run` takes one thread whatever OMP_NUM_THREADS says, and
+    --threads N when given."""
+    cfg = tmp_path / "smoke.yaml"
+    cfg.write_text(yaml.safe_dump({"task": "roundabout", "algo": "bc", "preset": "smoke"}))
+    args = [str(cfg), "--set", "policy.steps=5", "--set", "evaluation.episodes=1", "--no-progress"]
+    args += ["--workdir", str(tmp_path / "wd")]
+    proc = _run(args, tmp_path, omp="2")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "torch threads: 1\n" in proc.stderr
+    again = _run([*args, "--threads", "2"], tmp_path, omp=None)  # every stage reused from wd
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert "torch threads: 2\n" in again.stderr
+    assert json.loads(again.stdout.strip().splitlines()[-1]) == json.loads(proc.stdout.strip().splitlines()[-1])
+    bad = _run([*args, "--threads", "0"], tmp_path)
+    assert bad.returncode == 2 and "--threads" in bad.stderr
 
 
 def test_higoc_run_names_the_bad_field(tmp_path: Path) -> None:
