@@ -178,7 +178,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                     "curves_score": lambda: get(f"{api}/curves", group_by="label"),
                     "curves_loss": lambda: get(f"{api}/curves", group_by="label", metric="critic/loss"),
                     "iqm": lambda: get(f"{api}/iqm", field="label", reps=2000),  # PAGE_REPS
-                    "compare": lambda: get(f"{api}/compare", field="label", a="HiGoC", b="CQL", reps=2000),
+                    # the page pairs runs within cells otherwise equal: HiGoC at H = 3 against H = 1 (its N cells)
+                    "compare": lambda: get(f"{api}/compare", field="horizon", a="3", b="1", reps=2000),
                     "runs": lambda: get("/api/v1/runs", sweep_id=sweep_id, limit=200),
                 }
                 for fn in loads.values():

@@ -438,9 +438,10 @@ def capped_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Se
 def test_the_work_of_one_read_is_capped(capped_server: tuple[Server, FastAPI, int]) -> None:
     srv, _, sweep_id = capped_server
     with srv.client(token=None) as c:
-        # HiGoC 6 runs, CQL 5: 11 resampled, plus at most 5 common seeds
+        # H = 3 and H = 1 (HiGoC) 3 runs each: 6 resampled, plus at most 3 common seeds
+        h = {"field": "horizon", "a": "3", "b": "1"}
         for path, params, ok in (
-            ("compare", {"a": "HiGoC", "b": "CQL", "reps": 1000}, {"a": "HiGoC", "b": "CQL", "reps": 600}),
+            ("compare", {**h, "reps": 1200}, {**h, "reps": 1100}),
             ("iqm", {"reps": 1000}, {"reps": 900}),
         ):
             resp = c.get(f"/sweeps/{sweep_id}/{path}", params=params)
