@@ -1,6 +1,6 @@
 """Where a driving policy's score goes: train one config's policy (the pipeline's own stages)
 and roll it out, reporting per episode what the normalized score hides: length, collisions,
-steps off the road, mean speed, success. The measurements of docs/results.md, "Diagnosis".
+steps off the road, mean speed, success. The measurements of docs/results-scripted.md, "Diagnosis".
 
     .venv/bin/python -m bench.diagnose --dataset D.npz --algo cql --steps 10000 --seed 0
         [--set policy.backup_entropy=true] [--episodes 40] [--behaviour medium]

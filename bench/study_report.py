@@ -1,4 +1,4 @@
-"""The evidence behind docs/results.md, from a running service: per cell the standard error
+"""The evidence behind docs/results-scripted.md, from a running service: per cell the standard error
 over evaluation episodes, the paper's claims as paired per-seed differences with a
 hierarchical bootstrap interval (service.compare), and learning curves as PNG pictures.
 

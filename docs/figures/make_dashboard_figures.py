@@ -3,7 +3,7 @@
     .venv/bin/python docs/figures/make_dashboard_figures.py [--out docs/figures]
         [--db var/study/higoc.db --sweep 7]
 
-With --db, a copy of that SQLite store (the results study's, docs/results.md) is served and
+With --db, a copy of that SQLite store (the results study's, docs/results-scripted.md) is served and
 its sweep drawn: real numbers. Without it, a demo sweep whose numbers are made up (written
 straight into a temporary store through the queue, as a dispatcher would) shows what the
 pages and plots look like, not a result. A real uvicorn on 127.0.0.1 serves them; Debian's

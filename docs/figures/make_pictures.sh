@@ -1,5 +1,5 @@
 #!/bin/bash
-# The pictures docs/results.md shows beside its findings ("Watching the policies"): one
+# The pictures docs/results-scripted.md shows beside its findings ("Watching the policies"): one
 # evaluation episode per method on roundabout (the same episode, 0, for each), and the value
 # map and the CVAE-against-VAE sub-goals of one HiGoC run on roundabout and on pointmaze-large.
 #

@@ -149,7 +149,7 @@ for _kind in ("driving", "maze"):
 # precision per study: BENCHMARKS.md's learning check found bf16 widens flat CQL's spread over
 # seeds about threefold, 55.6 ± 2.1 in fp32 against 55.8 ± 6.5 in bf16, and bf16 is native only
 # on CPUs with AMX or AVX512-BF16: elsewhere it is 3.5x (AVX-512F) to 50x (AVX2) slower than
-# fp32, or refused; higoc.kernels.check_precision), 10,000 gradient steps (docs/results.md, "Budgets": the
+# fp32, or refused; higoc.kernels.check_precision), 10,000 gradient steps (docs/results-scripted.md, "Budgets": the
 # curves of every learner flatten by then on roundabout medium data; at 3,000 steps the flat
 # critic's Q was a third of its way up), learning curves every 2,000 steps on 10 episodes,
 # and 100 evaluation episodes (one episode's normalized score has a std of about 50 on medium

@@ -52,7 +52,7 @@ episodes end when the ego leaves the road (higoc.envs.driving, OFF_ROAD_MARGIN; 
 at the intersection), so the random driver no longer scores by crossing the island or
 driving straight across the verge: it leaves the road in nearly every episode. Measured
 2026-12-15 with that rule; the standard roundabout dataset's references (seed 0;
-docs/results.md) were expert 91.0 and random 13.6 over 50 episodes under that day's reward.
+docs/results-scripted.md) were expert 91.0 and random 13.6 over 50 episodes under that day's reward.
 The roundabout rows (and roundabout-lane's, the same episodes) re-measured 2026-12-16 under
 task version 2's reward, which pays speed up to the lane's limit (higoc.envs.driving): the
 episodes are the same, the returns lower (a surviving step pays 0.25 to 1 by speed, where it

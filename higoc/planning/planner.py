@@ -104,7 +104,7 @@ def plan_objective(
 
     a sum of named terms. The bracketed terminal term (``terminal``, planner.terminal_value = w)
     is ours, not the paper's: eq. (4) has no value past the last sub-goal, so a task's reward
-    further than H x N steps away never enters it (docs/results.md, Table III); V_task is the
+    further than H x N steps away never enters it (docs/results-scripted.md, Table III); V_task is the
     flat task critic on r_env. None (w = 0) is the paper's objective, without the term.
     z (P, H, zd), s0_n (obs,) normalised -> (J (P,), terms {name: (P,)}).
     """
