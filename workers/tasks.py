@@ -92,7 +92,7 @@ class RealPipeline:
         config = ExperimentConfig.model_validate(cfg)
         out = Path(out_path)
         if kind == "dataset":
-            return {"meta": pipeline.build_dataset(config, out)}
+            return {"meta": pipeline.build_dataset(config, out, on_metric=on_metric)}
         dataset = Path(_need(inputs, "dataset", kind))
         gm_input = inputs.get("goal_model")
         goal_model = Path(gm_input) if gm_input else None

@@ -17,24 +17,32 @@ conservative term. ``SACTrainer.update`` is the only place that steps optimisers
 
 from __future__ import annotations
 
+import contextlib
+import copy
 import math
+import signal
+import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from higoc.algos.cql import ActorCriticSteps, CQLNets, CQLSpec, TrainBatch
+from higoc.algos.cql import CQLNets, CQLSpec, TrainBatch, actor_loss
 from higoc.algos.nets import (
+    MetricSink,
     Normalizer,
     TanhGaussianActor,
     check_finite,
     module_from_state,
+    polyak_update,
     state_dict_cpu,
 )
+from higoc.atomic import write_atomic
 from higoc.config import SAC_RULE_FIELDS, SACSettings
 from higoc.data.datasets import FORMAT_VERSION, REFERENCE_SEED_OFFSET, Dataset, DatasetMeta, Recording, record_episodes
 from higoc.envs.behaviour import make_behaviour
@@ -99,9 +107,24 @@ def sac_critic_loss(
 class ReplayBuffer:
     """Every transition of the run, in order (capacity = the run's env steps, nothing is dropped):
     sampled uniformly for the updates, and kept whole for medium-replay (D4RL's replay buffer
-    "up to the medium checkpoint")."""
+    "up to the medium checkpoint").
 
-    def __init__(self, capacity: int, obs_dim: int, act_dim: int) -> None:
+    ``sample`` gathers into one preallocated batch (numpy ``take`` into arrays that the batch's
+    tensors share): the batch it returns is overwritten by the next call, so an update consumes
+    it before the next is drawn (as ``train_sac`` does)."""
+
+    FIELDS = (
+        "observations",
+        "actions",
+        "rewards",
+        "next_observations",
+        "terminals",
+        "timeouts",
+        "collisions",
+        "successes",
+    )
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, batch_size: int = 0) -> None:
         self.observations = np.zeros((capacity, obs_dim), dtype=np.float32)
         self.actions = np.zeros((capacity, act_dim), dtype=np.float32)
         self.rewards = np.zeros(capacity, dtype=np.float32)
@@ -110,7 +133,19 @@ class ReplayBuffer:
         self.timeouts = np.zeros(capacity, dtype=np.bool_)
         self.collisions = np.zeros(capacity, dtype=np.bool_)
         self.successes = np.zeros(capacity, dtype=np.bool_)  # the task's success flag (for the meta)
+        self._dones = np.zeros(capacity, dtype=np.float32)  # terminals as the TD target's 0/1
         self.size = 0
+        self._out: tuple[np.ndarray, ...] = ()
+        self._batch: TrainBatch | None = None
+        if batch_size > 0:
+            self._out = (
+                np.zeros((batch_size, obs_dim), dtype=np.float32),
+                np.zeros((batch_size, act_dim), dtype=np.float32),
+                np.zeros((batch_size, obs_dim), dtype=np.float32),
+                np.zeros(batch_size, dtype=np.float32),
+                np.zeros(batch_size, dtype=np.float32),
+            )
+            self._batch = TrainBatch(*(torch.from_numpy(a) for a in self._out))
 
     def add(self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, step: Any) -> None:
         i = self.size
@@ -119,6 +154,7 @@ class ReplayBuffer:
         self.rewards[i] = reward
         self.next_observations[i] = next_obs
         self.terminals[i] = step.terminated
+        self._dones[i] = float(step.terminated)
         self.timeouts[i] = step.truncated
         self.collisions[i] = step.crashed
         self.successes[i] = step.success
@@ -126,26 +162,34 @@ class ReplayBuffer:
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> TrainBatch:
         idx = rng.integers(0, self.size, size=batch_size)
-        return TrainBatch.from_numpy(
-            self.observations[idx],
-            self.actions[idx],
-            self.next_observations[idx],
-            self.rewards[idx],
-            self.terminals[idx].astype(np.float32),
-        )
+        if self._batch is None or batch_size != self._out[0].shape[0]:
+            return TrainBatch.from_numpy(
+                self.observations[idx],
+                self.actions[idx],
+                self.next_observations[idx],
+                self.rewards[idx],
+                self._dones[idx],
+            )
+        obs, act, next_obs, rew, done = self._out
+        np.take(self.observations, idx, axis=0, out=obs)
+        np.take(self.actions, idx, axis=0, out=act)
+        np.take(self.next_observations, idx, axis=0, out=next_obs)
+        np.take(self.rewards, idx, out=rew)
+        np.take(self._dones, idx, out=done)
+        return self._batch
 
-    def arrays(self) -> dict[str, np.ndarray]:
-        n = self.size
-        return {
-            "observations": self.observations[:n],
-            "actions": self.actions[:n],
-            "rewards": self.rewards[:n],
-            "next_observations": self.next_observations[:n],
-            "terminals": self.terminals[:n],
-            "timeouts": self.timeouts[:n],
-            "collisions": self.collisions[:n],
-            "successes": self.successes[:n],
-        }
+    def arrays(self, size: int | None = None) -> dict[str, np.ndarray]:
+        """The first ``size`` (default: all) transitions, as views."""
+        n = self.size if size is None else size
+        return {name: getattr(self, name)[:n] for name in self.FIELDS}
+
+    def restore(self, arrays: dict[str, np.ndarray]) -> None:
+        """Refill from ``arrays`` (a prefix of a run's buffer, as ``arrays`` gave it)."""
+        n = int(arrays["observations"].shape[0])
+        for name in self.FIELDS:
+            getattr(self, name)[:n] = arrays[name]
+        self._dones[:n] = self.terminals[:n]
+        self.size = n
 
 
 # -- the learner -------------------------------------------------------------------------------
@@ -163,27 +207,69 @@ def make_sac_nets(obs_dim: int, act_dim: int, settings: SACSettings) -> CQLNets:
     return nets
 
 
-class SACTrainer(ActorCriticSteps):
-    """Owns the optimisers of one SAC learner; ``update(batch, step)`` is one gradient step."""
+class SACTrainer:
+    """Owns the optimisers of one SAC learner; ``update(batch, step)`` is one gradient step.
+
+    The steps are those of higoc.algos.cql.ActorCriticSteps (critic, actor against the updated
+    critic, temperature, polyak), with two shortcuts that leave every number as it was: the
+    temperature's gradient is written out (``temperature_grad``) instead of taken by autograd,
+    and the temperature is one more parameter of the actor's Adam (same lr; Adam is per
+    element, and foreach Adam equals the single-tensor one bit for bit)."""
 
     def __init__(self, nets: CQLNets, settings: SACSettings, generator: torch.Generator) -> None:
         self.nets = nets
         self.settings = settings
         self.generator = generator
         self.critic_opt = torch.optim.Adam(nets.critic.parameters(), lr=settings.lr, foreach=True)
-        self.actor_opt = torch.optim.Adam(nets.actor.parameters(), lr=settings.lr, foreach=True)
-        self.alpha_opt = torch.optim.Adam([nets.log_alpha], lr=settings.lr)
-        self.target_entropy = -float(nets.spec.act_dim)  # Haarnoja et al. 2018
         self._critic_params = list(nets.critic.parameters())
         self._actor_params = list(nets.actor.parameters())
+        self.actor_opt = torch.optim.Adam([*self._actor_params, nets.log_alpha], lr=settings.lr, foreach=True)
+        self.target_entropy = -float(nets.spec.act_dim)  # Haarnoja et al. 2018
+
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {"critic_opt": self.critic_opt, "actor_opt": self.actor_opt}
 
     def update(self, batch: TrainBatch, step: int) -> dict[str, Tensor]:
-        """Critic step, actor step (against the updated critic), temperature step, polyak."""
+        """Critic step, actor and temperature step (against the updated critic), polyak."""
         nets, s = self.nets, self.settings
         c_loss, metrics = sac_critic_loss(batch, nets, s.discount, self.generator)
         check_finite(c_loss, step)
-        self._critic_step(c_loss)
-        return {**metrics, **self._policy_steps(batch, step, "float32", s.tau)}
+        grads = torch.autograd.grad(c_loss, self._critic_params)
+        for p, g in zip(self._critic_params, grads, strict=True):
+            p.grad = g
+        self.critic_opt.step()
+
+        a_loss, logp, a_metrics = actor_loss(batch, nets, self.generator)
+        check_finite(a_loss, step)
+        # gradients for the actor only: the critic is read, not trained, by this loss
+        grads = torch.autograd.grad(a_loss, self._actor_params)
+        for p, g in zip(self._actor_params, grads, strict=True):
+            p.grad = g
+        log_alpha = nets.log_alpha.detach()
+        t_metrics = {  # temperature_loss's, before the step
+            "actor/alpha": log_alpha.exp(),
+            "actor/alpha_loss": -(log_alpha * (logp + self.target_entropy)).mean(),
+        }
+        nets.log_alpha.grad = temperature_grad(logp, self.target_entropy)
+        self.actor_opt.step()
+        polyak_update(nets.target_critic, nets.critic, s.tau)
+        return {**metrics, **a_metrics, **t_metrics}
+
+
+def temperature_grad(logp: Tensor, target_entropy: float) -> Tensor:
+    """d/d log_alpha of temperature_loss (higoc.algos.cql): -(log pi + target_entropy) averaged,
+    computed as autograd computes it (mean's backward -1/B times each term, then the sum), so
+    the step is the same to the bit."""
+    return (torch.tensor(-1.0) / logp.shape[0] * (logp + target_entropy)).sum()
+
+
+def sample_action(actor: TanhGaussianActor, x: Tensor, generator: torch.Generator | None) -> Tensor:
+    """One action of ``actor.sample(x, 1, generator)`` without its log-probability: the same
+    draw and the same arithmetic, (B, act_dim)."""
+    mean, log_std = actor._dist(x)
+    eps = torch.randn((x.shape[0], 1, actor.act_dim), generator=generator, dtype=mean.dtype)
+    u = mean.unsqueeze(1) + log_std.exp().unsqueeze(1) * eps  # (B, 1, act_dim)
+    return torch.tanh(u)[:, 0]
 
 
 class ActorAgent:
@@ -199,12 +285,11 @@ class ActorAgent:
     def reset(self, obs: np.ndarray) -> None:
         pass
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def act(self, obs: np.ndarray) -> np.ndarray:
         x = torch.as_tensor(np.asarray(obs, dtype=np.float32)).unsqueeze(0)  # (1, obs_dim)
         if self.stochastic:
-            a, _ = self.actor.sample(x, 1, self.generator)  # (1, 1, act_dim)
-            return a[0, 0].numpy()
+            return sample_action(self.actor, x, self.generator)[0].numpy()
         return self.actor.mean_action(x)[0].numpy()
 
 
@@ -217,7 +302,171 @@ class CurvePoint:
     mean_return: float
     collision_rate: float
     success_rate: float
-    wall_s: float  # seconds since the run started
+    wall_s: float  # seconds since the run started (its resumed parts summed)
+
+
+# -- resuming a run ----------------------------------------------------------------------------
+
+# Env steps between resumable checkpoints of a run (and one on SIGTERM). When a run checkpoints
+# does not change what it computes, so this is no SAC setting and enters no key. A checkpoint
+# holds the replay buffer so far (73 floats a step at roundabout's 35-d observation: 300 MB at
+# 1M steps), so it is written at this interval, not every episode.
+RESUME_EVERY_STEPS = 10_000
+RESUME_FORMAT = 1
+# env steps between sac/env_steps progress metrics
+PROGRESS_EVERY_STEPS = 1_000
+
+
+class SACInterrupted(BaseException):
+    """A run stopped by SIGTERM after saving its resumable checkpoint at ``env_steps``. A
+    BaseException, so no ``except Exception`` on the way out keeps the process alive."""
+
+    def __init__(self, env_steps: int) -> None:
+        super().__init__(f"SAC run interrupted by SIGTERM; resumable from env step {env_steps}")
+        self.env_steps = env_steps
+
+
+@dataclass(frozen=True)
+class ResumeFile:
+    """Where a run keeps its resumable checkpoint and whose it is: ``key`` (the run's behaviour
+    key) is written into it, and a checkpoint of another key is never read. Every ``every`` env
+    steps (at the first episode end from then on) and on SIGTERM."""
+
+    path: Path
+    key: str
+    every: int = RESUME_EVERY_STEPS
+
+
+def _clone(value: Any) -> Any:
+    """A deep copy of plain data and tensors (a state_dict, an optimiser's state)."""
+    if isinstance(value, Tensor):
+        return value.detach().clone()
+    if isinstance(value, dict):
+        return {k: _clone(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_clone(v) for v in value]
+    if isinstance(value, tuple):
+        return tuple(_clone(v) for v in value)
+    return copy.deepcopy(value)
+
+
+class _Run:
+    """The state of a run's loop that a resumable checkpoint saves besides the learner's."""
+
+    def __init__(self) -> None:
+        self.t = 0  # env steps done
+        self.episode = 0  # the training episode in progress (reset with train_seed(seed, episode))
+        self.episode_starts = [0]
+        self.curve: list[CurvePoint] = []
+        self.actors: list[dict[str, Tensor]] = []
+        self.metrics: dict[str, float] = {}  # the last update's
+        self.metric_log: list[tuple[str, int, float]] = []  # every metric reported, replayed on resume
+        self.random_return = 0.0
+        self.wall_s = 0.0  # seconds of the run's earlier processes
+
+
+def _boundary_state(
+    run: _Run, nets: CQLNets, trainer: SACTrainer, generator: torch.Generator, rng: np.random.Generator, wall_s: float
+) -> dict[str, Any]:
+    """Everything a run needs to continue from where it stands, an episode boundary (the next
+    episode resets from its seed, so no simulator state is needed), except the buffer's arrays,
+    which only grow: their length is kept, and the arrays are cut to it when written."""
+    return {
+        "t": run.t,
+        "episode": run.episode,
+        "episode_starts": list(run.episode_starts),
+        "curve": [asdict(p) for p in run.curve],
+        "actors": list(run.actors),  # each already a copy
+        "metrics": dict(run.metrics),
+        "metric_log": [list(m) for m in run.metric_log],
+        "random_return": run.random_return,
+        "wall_s": wall_s,
+        "nets": _clone(nets.state_dict()),
+        "optimizers": {name: _clone(opt.state_dict()) for name, opt in trainer.optimizers().items()},
+        "generator": generator.get_state(),
+        "rng": copy.deepcopy(rng.bit_generator.state),
+        "torch_rng": torch.get_rng_state(),
+        "buffer_size": run.t,
+    }
+
+
+def _write_resume(
+    resume: ResumeFile, state: dict[str, Any], buffer: ReplayBuffer, task: str, seed: int, s: SACSettings
+) -> None:
+    n = int(state["buffer_size"])
+    ckpt = {
+        "kind": "behaviour-resume",
+        "format": RESUME_FORMAT,
+        "key": resume.key,
+        "task": task,
+        "seed": seed,
+        "settings": s.model_dump(mode="json"),
+        **state,
+        # copies: a view of the whole buffer would be saved whole
+        "buffer": {k: torch.from_numpy(v.copy()) for k, v in buffer.arrays(n).items()},
+    }
+    write_atomic(resume.path, lambda fh: torch.save(ckpt, fh))
+
+
+def _read_resume(resume: ResumeFile, task: str, seed: int, s: SACSettings) -> dict[str, Any] | None:
+    """The checkpoint at ``resume.path`` if it is one of this very run, else None."""
+    try:
+        ckpt: dict[str, Any] = torch.load(resume.path, map_location="cpu", weights_only=True)
+    except Exception:  # missing, truncated, another format
+        return None
+    if not isinstance(ckpt, dict) or ckpt.get("kind") != "behaviour-resume" or ckpt.get("format") != RESUME_FORMAT:
+        return None
+    if (ckpt.get("key"), ckpt.get("task"), ckpt.get("seed")) != (resume.key, task, seed):
+        return None
+    if ckpt.get("settings") != s.model_dump(mode="json"):
+        return None
+    return ckpt
+
+
+def _restore(
+    ckpt: dict[str, Any],
+    run: _Run,
+    nets: CQLNets,
+    trainer: SACTrainer,
+    generator: torch.Generator,
+    rng: np.random.Generator,
+    buffer: ReplayBuffer,
+) -> None:
+    run.t = int(ckpt["t"])
+    run.episode = int(ckpt["episode"])
+    run.episode_starts = [int(i) for i in ckpt["episode_starts"]]
+    run.curve = [CurvePoint(**p) for p in ckpt["curve"]]
+    run.actors = list(ckpt["actors"])
+    run.metrics = {str(k): float(v) for k, v in ckpt["metrics"].items()}
+    run.metric_log = [(str(n), int(st), float(v)) for n, st, v in ckpt["metric_log"]]
+    run.random_return = float(ckpt["random_return"])
+    run.wall_s = float(ckpt["wall_s"])
+    nets.load_state_dict(ckpt["nets"])
+    for name, opt in trainer.optimizers().items():
+        opt.load_state_dict(ckpt["optimizers"][name])
+    generator.set_state(ckpt["generator"])
+    rng.bit_generator.state = ckpt["rng"]
+    torch.set_rng_state(ckpt["torch_rng"])
+    buffer.restore({k: v.numpy() for k, v in ckpt["buffer"].items()})
+
+
+@contextlib.contextmanager
+def _sigterm_flag(enabled: bool) -> Iterator[list[bool]]:
+    """A flag that SIGTERM sets (Python runs handlers in the main thread only: elsewhere, and
+    when not ``enabled``, SIGTERM keeps its handler)."""
+    flag = [False]
+    if not enabled or threading.current_thread() is not threading.main_thread():
+        yield flag
+        return
+
+    def handler(signum: int, frame: Any) -> None:
+        flag[0] = True
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield flag
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def train_sac(
@@ -226,6 +475,8 @@ def train_sac(
     seed: int,
     progress: bool = False,
     on_point: Callable[[CurvePoint], None] | None = None,
+    on_metric: MetricSink | None = None,
+    resume: ResumeFile | None = None,
 ) -> dict[str, Any]:
     """Online SAC on ``task`` for ``settings.env_steps`` env steps; returns the run as a plain
     checkpoint dict (``run_from_dict`` reads it back).
@@ -237,11 +488,26 @@ def train_sac(
     ``checkpoint_seed(seed)``); the uniform policy's return on the same episodes is the run's
     ``random_return``. All randomness comes from ``seed``: the initial weights, the action
     noise and the batches.
+
+    ``on_metric`` gets ``sac/env_steps`` every PROGRESS_EVERY_STEPS env steps and at the end,
+    and each checkpoint's ``sac/return`` and ``sac/collision_rate`` (step: env steps).
+
+    With ``resume``, the run writes a resumable checkpoint there (``ResumeFile``) and, started
+    again, continues from it (its metrics replayed into ``on_metric`` first): the returned run
+    equals an uninterrupted one's except in its wall times. On SIGTERM it saves the state at
+    the last episode end and raises SACInterrupted.
     """
     env = make_task(task)
     eval_env = make_task(task)  # the checkpoints' episodes leave the training episode where it is
     info = env.info
+    sink = on_metric or (lambda name, step, value: None)
     t0 = time.perf_counter()
+    run = _Run()
+
+    def report(name: str, step: int, value: float) -> None:
+        run.metric_log.append((name, step, value))
+        sink(name, step, value)
+
     try:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
@@ -249,58 +515,89 @@ def train_sac(
         generator = torch.Generator().manual_seed(seed)
         rng = np.random.default_rng(seed)
         trainer = SACTrainer(nets, settings, generator)
-        buffer = ReplayBuffer(settings.env_steps, info.obs_dim, info.act_dim)
+        buffer = ReplayBuffer(settings.env_steps, info.obs_dim, info.act_dim, settings.batch_size)
         eval_seed = checkpoint_seed(seed)
-        random_res = evaluate(
-            make_behaviour(eval_env, "random", eval_seed), eval_env, settings.checkpoint_episodes, eval_seed, 0, 1
-        )
-        curve: list[CurvePoint] = []
-        actors: list[dict[str, Tensor]] = []
-        episode_starts = [0]
+
+        def elapsed() -> float:
+            return run.wall_s + time.perf_counter() - t0
 
         def checkpoint(steps: int) -> None:
             nets.eval()
             res = evaluate(ActorAgent(nets.actor), eval_env, settings.checkpoint_episodes, eval_seed, 0, 1)
             nets.train()
-            point = CurvePoint(steps, res.mean_return, res.collision_rate, res.success_rate, time.perf_counter() - t0)
-            curve.append(point)
-            actors.append(state_dict_cpu(nets.actor))
+            point = CurvePoint(steps, res.mean_return, res.collision_rate, res.success_rate, elapsed())
+            run.curve.append(point)
+            run.actors.append(state_dict_cpu(nets.actor))
+            report("sac/return", steps, point.mean_return)
+            report("sac/collision_rate", steps, point.collision_rate)
             if on_point is not None:
                 on_point(point)
 
-        checkpoint(0)
-        episode = 0
-        obs = env.reset(train_seed(seed, episode))
+        ckpt = _read_resume(resume, task, seed, settings) if resume is not None else None
+        if ckpt is not None:
+            _restore(ckpt, run, nets, trainer, generator, rng, buffer)
+            for name, step, value in run.metric_log:
+                sink(name, step, value)
+            del ckpt
+        else:
+            run.random_return = evaluate(
+                make_behaviour(eval_env, "random", eval_seed), eval_env, settings.checkpoint_episodes, eval_seed, 0, 1
+            ).mean_return
+            checkpoint(0)
+        obs = env.reset(train_seed(seed, run.episode))
+        # the state at the last episode end (or the start), what SIGTERM saves; written every
+        # resume.every env steps
+        boundary = _boundary_state(run, nets, trainer, generator, rng, elapsed()) if resume is not None else None
+        written = run.t
         bar = None
         if progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=settings.env_steps, desc=f"sac {task}", unit="step")
+            bar = tqdm(total=settings.env_steps, initial=run.t, desc=f"sac {task}", unit="step")
         metrics: dict[str, Tensor] = {}
-        for t in range(1, settings.env_steps + 1):
-            if t <= settings.warmup_steps:
-                action = rng.uniform(-1.0, 1.0, size=info.act_dim).astype(np.float32)
-            else:
-                with torch.no_grad():
-                    x = torch.as_tensor(obs).unsqueeze(0)  # (1, obs_dim)
-                    a, _ = nets.actor.sample(x, 1, generator)  # (1, 1, act_dim)
-                action = a[0, 0].numpy()
-            step = env.step(action)
-            buffer.add(obs, action, step.reward, step.obs, step)
-            obs = step.obs
-            if step.terminated or step.truncated:
-                episode_starts.append(buffer.size)
-                episode += 1
-                obs = env.reset(train_seed(seed, episode))
-            if t >= settings.warmup_steps:
-                for _ in range(settings.updates_per_step):
-                    metrics = trainer.update(buffer.sample(settings.batch_size, rng), t)
-            if t % settings.checkpoint_every == 0:
-                checkpoint(t)
+        with _sigterm_flag(resume is not None) as stopped:
+            for t in range(run.t + 1, settings.env_steps + 1):
+                if stopped[0]:
+                    assert resume is not None and boundary is not None
+                    if boundary["t"] != written:
+                        _write_resume(resume, boundary, buffer, task, seed, settings)
+                    raise SACInterrupted(int(boundary["t"]))
+                if t <= settings.warmup_steps:
+                    action = rng.uniform(-1.0, 1.0, size=info.act_dim).astype(np.float32)
+                else:
+                    with torch.inference_mode():
+                        x = torch.as_tensor(obs).unsqueeze(0)  # (1, obs_dim)
+                        action = sample_action(nets.actor, x, generator)[0].numpy()
+                step = env.step(action)
+                buffer.add(obs, action, step.reward, step.obs, step)
+                obs = step.obs
+                episode_end = step.terminated or step.truncated
+                if episode_end:
+                    run.episode_starts.append(buffer.size)
+                    run.episode += 1
+                    obs = env.reset(train_seed(seed, run.episode))
+                if t >= settings.warmup_steps:
+                    for _ in range(settings.updates_per_step):
+                        metrics = trainer.update(buffer.sample(settings.batch_size, rng), t)
+                run.t = t
+                if t % settings.checkpoint_every == 0:
+                    checkpoint(t)
+                    if bar is not None:
+                        bar.set_postfix(
+                            ret=f"{run.curve[-1].mean_return:.1f}", crash=f"{run.curve[-1].collision_rate:.2f}"
+                        )
+                if t % PROGRESS_EVERY_STEPS == 0 or t == settings.env_steps:
+                    report("sac/env_steps", t, float(t))
                 if bar is not None:
-                    bar.set_postfix(ret=f"{curve[-1].mean_return:.1f}", crash=f"{curve[-1].collision_rate:.2f}")
-            if bar is not None:
-                bar.update(1)
+                    bar.update(1)
+                if resume is not None and episode_end and t < settings.env_steps:
+                    run.metrics = {k: float(v) for k, v in metrics.items()}
+                    boundary = _boundary_state(run, nets, trainer, generator, rng, elapsed())
+                    if t - written >= resume.every:
+                        _write_resume(resume, boundary, buffer, task, seed, settings)
+                        written = t
+        if metrics:
+            run.metrics = {k: float(v) for k, v in metrics.items()}
         if bar is not None:
             bar.close()
     finally:
@@ -313,13 +610,13 @@ def train_sac(
         "seed": seed,
         "settings": settings.model_dump(mode="json"),
         "spec": asdict(nets.spec),
-        "random_return": random_res.mean_return,
-        "curve": [asdict(p) for p in curve],
-        "actors": actors,
-        "last_metrics": {k: float(v) for k, v in metrics.items()},
-        "episode_starts": torch.as_tensor(np.asarray(episode_starts, dtype=np.int64)),
+        "random_return": run.random_return,
+        "curve": [asdict(p) for p in run.curve],
+        "actors": run.actors,
+        "last_metrics": dict(run.metrics),
+        "episode_starts": torch.as_tensor(np.asarray(run.episode_starts, dtype=np.int64)),
         "buffer": {k: torch.from_numpy(v.copy()) for k, v in buffer.arrays().items()},
-        "wall_s": time.perf_counter() - t0,
+        "wall_s": elapsed(),
     }
 
 

@@ -9,6 +9,12 @@ runs land at ``<artifacts>/behaviour/<key>.pt``; ``run_local`` passes ``<workdir
 The dataset key hashes the run's key, so a dataset is never reused for another run. Two
 dataset builds that need the same run at once train it once: the second waits on a lock file
 beside it, then reads what the first wrote (written atomically, higoc.atomic).
+
+A run resumes: it keeps a resumable checkpoint beside its artifact (``resume_path``:
+``<key>.pt.resume.pt``, the name a study bundle carries along with unfinished stages' checkpoints)
+every ``resume_every`` env steps and on SIGTERM, and a build that finds one of the same key
+continues from it to the run an uninterrupted build writes (higoc.algos.sac.train_sac). The
+checkpoint is removed once the run's artifact is written.
 """
 
 from __future__ import annotations
@@ -19,7 +25,8 @@ from typing import Any
 
 import torch
 
-from higoc.algos.sac import SACRun, run_from_dict, sac_dataset, train_sac
+from higoc.algos.nets import MetricSink
+from higoc.algos.sac import RESUME_EVERY_STEPS, ResumeFile, SACRun, run_from_dict, sac_dataset, train_sac
 from higoc.atomic import write_atomic
 from higoc.config import ExperimentConfig
 from higoc.data.datasets import Dataset
@@ -34,6 +41,11 @@ def behaviour_path(cfg: ExperimentConfig, dataset_path: Path, behaviour_dir: Pat
     return folder / f"{key}.pt"
 
 
+def resume_path(run_path: Path) -> Path:
+    """The resumable checkpoint of the run whose artifact is ``run_path``."""
+    return run_path.with_name(run_path.name + ".resume.pt")
+
+
 def _read_run(path: Path, key: str) -> SACRun | None:
     """The run at ``path`` if it is a whole run of ``key``, else None (then it is retrained)."""
     try:
@@ -45,8 +57,15 @@ def _read_run(path: Path, key: str) -> SACRun | None:
         return None
 
 
-def load_or_train_run(cfg: ExperimentConfig, path: Path, progress: bool = False) -> SACRun:
-    """The SAC run of ``cfg`` from ``path``, trained and written there first if it is missing."""
+def load_or_train_run(
+    cfg: ExperimentConfig,
+    path: Path,
+    progress: bool = False,
+    on_metric: MetricSink | None = None,
+    resume_every: int = RESUME_EVERY_STEPS,
+) -> SACRun:
+    """The SAC run of ``cfg`` from ``path``, trained and written there first if it is missing
+    (from its resumable checkpoint where one of the same key lies beside it; module docstring)."""
     assert cfg.data is not None and cfg.data.sac is not None
     key = cfg.behaviour_key()
     assert key is not None
@@ -59,19 +78,26 @@ def load_or_train_run(cfg: ExperimentConfig, path: Path, progress: bool = False)
         run = _read_run(path, key)  # another build may have written it while we waited
         if run is not None:
             return run
-        ckpt = train_sac(cfg.task, cfg.data.sac, cfg.data.seed, progress=progress)
+        resume = ResumeFile(resume_path(path), key, resume_every)
+        ckpt = train_sac(cfg.task, cfg.data.sac, cfg.data.seed, progress=progress, on_metric=on_metric, resume=resume)
         ckpt["key"] = key
         write_atomic(path, lambda fh: torch.save(ckpt, fh))
+        resume.path.unlink(missing_ok=True)
     return run_from_dict(ckpt)
 
 
 def build_sac_dataset(
-    cfg: ExperimentConfig, dataset_path: Path, behaviour_dir: Path | None = None, progress: bool = False
+    cfg: ExperimentConfig,
+    dataset_path: Path,
+    behaviour_dir: Path | None = None,
+    progress: bool = False,
+    on_metric: MetricSink | None = None,
 ) -> Dataset:
-    """The cfg.quality dataset recorded from cfg's SAC run (trained first if not cached)."""
+    """The cfg.quality dataset recorded from cfg's SAC run (trained first if not cached; its
+    progress and checkpoint returns through ``on_metric``)."""
     assert cfg.data is not None and cfg.data.sac is not None
     path = behaviour_path(cfg, dataset_path, behaviour_dir)
-    run = load_or_train_run(cfg, path, progress)
+    run = load_or_train_run(cfg, path, progress, on_metric)
     key = cfg.behaviour_key()
     assert key is not None
     return sac_dataset(

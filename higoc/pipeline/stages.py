@@ -103,12 +103,17 @@ def _load_dataset(path: Path) -> Dataset:
 
 
 def build_dataset(
-    cfg: ExperimentConfig, out_path: Path, progress: bool = False, behaviour_dir: Path | None = None
+    cfg: ExperimentConfig,
+    out_path: Path,
+    progress: bool = False,
+    behaviour_dir: Path | None = None,
+    on_metric: MetricSink | None = None,
 ) -> dict[str, Any]:
     """Collect cfg.data.episodes of the cfg.quality behaviour policy; returns DatasetMeta as a dict.
 
-    data.behaviour "sac": recorded from the task's SAC run, read from (or trained into)
-    ``behaviour_dir`` (default: the ``behaviour`` folder beside out_path's; higoc.pipeline.behaviour).
+    data.behaviour "sac": recorded from the task's SAC run, read from (or trained into, resumably)
+    ``behaviour_dir`` (default: the ``behaviour`` folder beside out_path's; higoc.pipeline.behaviour);
+    a run trained here reports ``sac/env_steps`` (and its checkpoints' returns) to ``on_metric``.
     """
     from higoc.data.datasets import collect_dataset, save_dataset
 
@@ -116,7 +121,7 @@ def build_dataset(
     if cfg.data.behaviour == "sac":
         from higoc.pipeline.behaviour import build_sac_dataset
 
-        ds = build_sac_dataset(cfg, Path(out_path), behaviour_dir, progress)
+        ds = build_sac_dataset(cfg, Path(out_path), behaviour_dir, progress, on_metric)
     else:  # scripted, and the mazes' undirected diverse and play (config checks the task kind)
         ds = collect_dataset(
             cfg.task,
@@ -376,7 +381,13 @@ def run_local(cfg: ExperimentConfig, workdir: Path, progress: bool = True) -> di
         times[kind] = round(time.perf_counter() - t0, 3)
         built.append(kind)
 
-    stage("dataset", lambda p: (build_dataset(cfg, p, progress=progress, behaviour_dir=workdir / "behaviour"), None)[1])
+    stage(
+        "dataset",
+        lambda p: (
+            build_dataset(cfg, p, progress, workdir / "behaviour", sink_for("dataset")),
+            None,
+        )[1],
+    )
     ds_path = paths["dataset"]
     assert ds_path is not None
     gm_path = paths["goal_model"]

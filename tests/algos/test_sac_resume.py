@@ -1,0 +1,180 @@
+"""A SAC behaviour run resumes (issue 31, item 1): killed with kill -9 after a resumable checkpoint,
+or sent SIGTERM, a run started again with the same key continues from its checkpoint (it steps
+the training env only for the env steps left) and writes the run an uninterrupted one writes,
+tensor for tensor (fp32, one thread), its wall times aside."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+
+import higoc.algos.sac as sac
+from higoc.config import ExperimentConfig
+from higoc.pipeline.behaviour import behaviour_path, load_or_train_run, resume_path
+
+torch.set_num_threads(1)
+
+ENV_STEPS = 1200
+_SAC = {
+    "env_steps": ENV_STEPS,
+    "warmup_steps": 100,
+    "hidden_dim": 16,
+    "batch_size": 32,
+    "checkpoint_every": 300,
+    "checkpoint_episodes": 1,
+}
+
+# the run in its own process, as a dataset build runs it; its checkpoint returns on stdout
+_CHILD = """
+import json, sys
+from pathlib import Path
+import torch
+torch.set_num_threads(1)
+from higoc.config import ExperimentConfig
+from higoc.pipeline.behaviour import load_or_train_run
+cfg = ExperimentConfig.model_validate(json.loads(sys.argv[1]))
+def sink(name, step, value):
+    if name == "sac/return":
+        print("checkpoint", step, flush=True)
+load_or_train_run(cfg, Path(sys.argv[2]), on_metric=sink, resume_every=int(sys.argv[3]))
+"""
+
+
+def _cfg() -> ExperimentConfig:
+    return ExperimentConfig(
+        task="roundabout",
+        algo="bc",
+        preset="smoke",
+        quality="expert",
+        data={"behaviour": "sac", "episodes": 2, "reference_episodes": 1, "sac": _SAC},
+    )
+
+
+def _start(cfg: ExperimentConfig, path: Path, resume_every: int) -> subprocess.Popen[str]:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "SDL_VIDEODRIVER": "dummy"}
+    args = [sys.executable, "-c", _CHILD, json.dumps(cfg.to_dict()), str(path), str(resume_every)]
+    return subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _same(a: Any, b: Any, where: str = "run") -> None:
+    """Equal to the bit, wall times aside."""
+    if isinstance(a, dict):
+        assert set(a) == set(b), where
+        for k in a:
+            if k != "wall_s":
+                _same(a[k], b[k], f"{where}.{k}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            _same(x, y, f"{where}[{i}]")
+    elif isinstance(a, torch.Tensor):
+        assert a.dtype == b.dtype and torch.equal(a, b), where
+    else:
+        assert a == b, where
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """The uninterrupted run, through the same build."""
+    cfg = _cfg()
+    path = behaviour_path(cfg, tmp_path_factory.mktemp("reference") / "dataset" / "x.npz")
+    load_or_train_run(cfg, path)
+    assert not resume_path(path).exists()
+    return dict(torch.load(path, weights_only=True))
+
+
+def _resume_counting(
+    cfg: ExperimentConfig, path: Path, monkeypatch: pytest.MonkeyPatch
+) -> tuple[dict[str, Any], int, list[str]]:
+    """Finish the run in this process; returns it, the training env's steps and the metric names
+    the sink received (the replayed ones included)."""
+    made: list[Any] = []
+    real = sac.make_task
+
+    def counting(name: str) -> Any:
+        task = real(name)
+        task.steps = 0
+        step = task.step
+
+        def counted(action: Any) -> Any:
+            task.steps += 1
+            return step(action)
+
+        task.step = counted
+        made.append(task)
+        return task
+
+    monkeypatch.setattr(sac, "make_task", counting)
+    names: list[str] = []
+    load_or_train_run(cfg, path, on_metric=lambda n, s, v: names.append(f"{n}@{s}"))
+    return dict(torch.load(path, weights_only=True)), made[0].steps, names
+
+
+def test_kill_9_after_a_checkpoint_resumes_to_the_uninterrupted_run(
+    tmp_path: Path, reference: dict[str, Any], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    cfg = _cfg()
+    path = behaviour_path(cfg, tmp_path / "dataset" / "x.npz")
+    ckpt = resume_path(path)
+    child = _start(cfg, path, resume_every=150)
+    deadline = time.monotonic() + 300
+    while not ckpt.exists() and child.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    child.kill()  # SIGKILL: nothing runs after it
+    child.wait()
+    assert child.returncode == -signal.SIGKILL, child.stderr.read() if child.stderr else ""
+    assert not path.exists()
+    saved = torch.load(ckpt, weights_only=True)
+    done = int(saved["t"])
+    assert 150 <= done < ENV_STEPS - 300, done  # a real part of the run is left to do
+    assert saved["buffer"]["observations"].shape[0] == done
+    assert done in saved["episode_starts"]  # an episode boundary
+    # a checkpoint of another run is never read
+    other = sac.ResumeFile(ckpt, "another-key")
+    assert sac._read_resume(other, cfg.task, cfg.data.seed, cfg.data.sac) is None  # type: ignore[union-attr]
+
+    run, stepped, names = _resume_counting(cfg, path, monkeypatch)
+    assert stepped == ENV_STEPS - done  # it continued from the checkpoint, not from step 0
+    _same(run, reference)
+    assert not ckpt.exists() and path.exists()
+    # the curve's metrics of the killed process were replayed: every checkpoint's return once
+    assert [n for n in names if n.startswith("sac/return")] == [f"sac/return@{s}" for s in range(0, ENV_STEPS + 1, 300)]
+    assert names[-1] == f"sac/env_steps@{ENV_STEPS}"
+
+
+def test_sigterm_saves_the_last_episode_end_and_exits_then_resumes(
+    tmp_path: Path, reference: dict[str, Any], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    cfg = _cfg()
+    path = behaviour_path(cfg, tmp_path / "dataset" / "x.npz")
+    ckpt = resume_path(path)
+    child = _start(cfg, path, resume_every=10**6)  # no periodic checkpoint: SIGTERM's is the only one
+    assert child.stdout is not None
+    for line in child.stdout:  # the checkpoint at 300 env steps is evaluated
+        if line.strip() == "checkpoint 300":
+            break
+    assert not ckpt.exists()
+    sent = time.monotonic()
+    child.send_signal(signal.SIGTERM)
+    _, err = child.communicate(timeout=60)
+    assert time.monotonic() - sent < 20  # promptly: within a step, not at the run's end
+    assert child.returncode == 1 and "SACInterrupted" in err, err
+    assert not path.exists()
+    saved = torch.load(ckpt, weights_only=True)
+    done = int(saved["t"])
+    assert 100 < done <= 300 + 150, done  # the last episode end before the signal
+    assert done in saved["episode_starts"]
+
+    run, stepped, _ = _resume_counting(cfg, path, monkeypatch)
+    assert stepped == ENV_STEPS - done
+    _same(run, reference)
+    assert not ckpt.exists()
