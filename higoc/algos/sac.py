@@ -207,26 +207,73 @@ def make_sac_nets(obs_dim: int, act_dim: int, settings: SACSettings) -> CQLNets:
     return nets
 
 
+class ForeachAdam:
+    """Adam over a fixed list of fp32 parameters, stepped on a list of gradients: the ops of
+    torch.optim.Adam's foreach path (no weight decay, no amsgrad) on the same values, so equal to
+    ``torch.optim.Adam(params, lr, foreach=True)`` to the bit (tests/algos/test_sac_resume.py),
+    without the Optimizer machinery around them (hooks, grouping by device, a step count per
+    tensor read back with ``.item()``), which costs a SAC update at batch 256 about as much as
+    its arithmetic. Every parameter shares one step count."""
+
+    def __init__(
+        self, params: Sequence[Tensor], lr: float, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8
+    ):
+        self.params = list(params)
+        self.lr = float(lr)
+        self.beta1, self.beta2 = float(betas[0]), float(betas[1])
+        self.eps = float(eps)
+        self.exp_avgs = [torch.zeros_like(p, memory_format=torch.preserve_format) for p in self.params]
+        self.exp_avg_sqs = [torch.zeros_like(p, memory_format=torch.preserve_format) for p in self.params]
+        self.steps = 0
+
+    @torch.no_grad()
+    def step(self, grads: Sequence[Tensor]) -> None:
+        grads = list(grads)
+        self.steps += 1
+        torch._foreach_lerp_(self.exp_avgs, grads, 1 - self.beta1)
+        torch._foreach_mul_(self.exp_avg_sqs, self.beta2)
+        torch._foreach_addcmul_(self.exp_avg_sqs, grads, grads, 1 - self.beta2)
+        step = float(self.steps)  # torch keeps it as a float tensor and reads it back
+        bias_correction1 = 1 - self.beta1**step
+        bias_correction2 = 1 - self.beta2**step
+        step_size = (self.lr / bias_correction1) * -1
+        denom = torch._foreach_sqrt(self.exp_avg_sqs)
+        torch._foreach_div_(denom, bias_correction2**0.5)
+        torch._foreach_add_(denom, self.eps)
+        torch._foreach_addcdiv_(self.params, self.exp_avgs, denom, step_size)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"steps": self.steps, "exp_avgs": list(self.exp_avgs), "exp_avg_sqs": list(self.exp_avg_sqs)}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        with torch.no_grad():
+            for mine, saved in zip(
+                self.exp_avgs + self.exp_avg_sqs, state["exp_avgs"] + state["exp_avg_sqs"], strict=True
+            ):
+                mine.copy_(saved)
+        self.steps = int(state["steps"])
+
+
 class SACTrainer:
     """Owns the optimisers of one SAC learner; ``update(batch, step)`` is one gradient step.
 
     The steps are those of higoc.algos.cql.ActorCriticSteps (critic, actor against the updated
-    critic, temperature, polyak), with two shortcuts that leave every number as it was: the
-    temperature's gradient is written out (``temperature_grad``) instead of taken by autograd,
-    and the temperature is one more parameter of the actor's Adam (same lr; Adam is per
-    element, and foreach Adam equals the single-tensor one bit for bit)."""
+    critic, temperature, polyak), with shortcuts that leave every number as it was: Adam is
+    ``ForeachAdam``, the temperature's gradient is written out (``temperature_grad``) instead of
+    taken by autograd, and the temperature is one more parameter of the actor's Adam (same lr;
+    Adam is per element)."""
 
     def __init__(self, nets: CQLNets, settings: SACSettings, generator: torch.Generator) -> None:
         self.nets = nets
         self.settings = settings
         self.generator = generator
-        self.critic_opt = torch.optim.Adam(nets.critic.parameters(), lr=settings.lr, foreach=True)
         self._critic_params = list(nets.critic.parameters())
         self._actor_params = list(nets.actor.parameters())
-        self.actor_opt = torch.optim.Adam([*self._actor_params, nets.log_alpha], lr=settings.lr, foreach=True)
+        self.critic_opt = ForeachAdam(self._critic_params, settings.lr)
+        self.actor_opt = ForeachAdam([*self._actor_params, nets.log_alpha], settings.lr)
         self.target_entropy = -float(nets.spec.act_dim)  # Haarnoja et al. 2018
 
-    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+    def optimizers(self) -> dict[str, ForeachAdam]:
         return {"critic_opt": self.critic_opt, "actor_opt": self.actor_opt}
 
     def update(self, batch: TrainBatch, step: int) -> dict[str, Tensor]:
@@ -234,24 +281,18 @@ class SACTrainer:
         nets, s = self.nets, self.settings
         c_loss, metrics = sac_critic_loss(batch, nets, s.discount, self.generator)
         check_finite(c_loss, step)
-        grads = torch.autograd.grad(c_loss, self._critic_params)
-        for p, g in zip(self._critic_params, grads, strict=True):
-            p.grad = g
-        self.critic_opt.step()
+        self.critic_opt.step(torch.autograd.grad(c_loss, self._critic_params))
 
         a_loss, logp, a_metrics = actor_loss(batch, nets, self.generator)
         check_finite(a_loss, step)
         # gradients for the actor only: the critic is read, not trained, by this loss
         grads = torch.autograd.grad(a_loss, self._actor_params)
-        for p, g in zip(self._actor_params, grads, strict=True):
-            p.grad = g
         log_alpha = nets.log_alpha.detach()
         t_metrics = {  # temperature_loss's, before the step
             "actor/alpha": log_alpha.exp(),
             "actor/alpha_loss": -(log_alpha * (logp + self.target_entropy)).mean(),
         }
-        nets.log_alpha.grad = temperature_grad(logp, self.target_entropy)
-        self.actor_opt.step()
+        self.actor_opt.step([*grads, temperature_grad(logp, self.target_entropy)])
         polyak_update(nets.target_critic, nets.critic, s.tau)
         return {**metrics, **a_metrics, **t_metrics}
 
@@ -536,8 +577,8 @@ def train_sac(
         ckpt = _read_resume(resume, task, seed, settings) if resume is not None else None
         if ckpt is not None:
             _restore(ckpt, run, nets, trainer, generator, rng, buffer)
-            for name, step, value in run.metric_log:
-                sink(name, step, value)
+            for name, at, value in run.metric_log:
+                sink(name, at, value)
             del ckpt
         else:
             run.random_return = evaluate(

@@ -174,3 +174,26 @@ def test_sac_learns_to_drive_the_roundabout_longer_than_the_random_policy() -> N
     untrained, final = run["curve"][0]["mean_return"], run["curve"][-1]["mean_return"]
     assert final > run["random_return"] + 8.0, (final, run["random_return"])
     assert final > untrained + 8.0, (final, untrained)
+
+
+def test_foreach_adam_and_the_written_out_temperature_gradient_step_as_torch_does() -> None:
+    # SACTrainer's shortcuts leave every number as it was (the behaviour key does not change)
+    from higoc.algos.sac import ForeachAdam, temperature_grad
+
+    gen = torch.Generator().manual_seed(0)
+    params = [torch.randn(2, 35, 16, generator=gen), torch.randn(2, 1, 16, generator=gen), torch.zeros(())]
+    ours = [p.clone() for p in params]
+    theirs = [torch.nn.Parameter(p.clone()) for p in params]
+    mine, adam = ForeachAdam(ours, 3e-4), torch.optim.Adam(theirs, lr=3e-4, foreach=True)
+    for it in range(60):
+        logp = torch.randn(37, generator=gen) * 2.0
+        grads = [torch.randn(p.shape, generator=gen) * (it % 7 != 3) for p in params[:2]]
+        for p, g in zip(theirs[:2], grads, strict=True):
+            p.grad = g.clone()
+        loss = -(theirs[2] * (logp + -2.0)).mean()  # higoc.algos.cql.temperature_loss
+        theirs[2].grad = torch.autograd.grad(loss, [theirs[2]])[0]
+        adam.step()
+        mine.step([*grads, temperature_grad(logp, -2.0)])
+    for a, b in zip(ours, theirs, strict=True):
+        assert torch.equal(a, b.detach())
+    assert mine.steps == 60

@@ -23,7 +23,7 @@ from higoc.pipeline.behaviour import behaviour_path, load_or_train_run, resume_p
 
 torch.set_num_threads(1)
 
-ENV_STEPS = 1200
+ENV_STEPS = 900
 _SAC = {
     "env_steps": ENV_STEPS,
     "warmup_steps": 100,
