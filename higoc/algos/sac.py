@@ -124,7 +124,7 @@ class ReplayBuffer:
         "successes",
     )
 
-    def __init__(self, capacity: int, obs_dim: int, act_dim: int, batch_size: int = 0) -> None:
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, batch_size: int) -> None:
         self.observations = np.zeros((capacity, obs_dim), dtype=np.float32)
         self.actions = np.zeros((capacity, act_dim), dtype=np.float32)
         self.rewards = np.zeros(capacity, dtype=np.float32)
@@ -135,17 +135,14 @@ class ReplayBuffer:
         self.successes = np.zeros(capacity, dtype=np.bool_)  # the task's success flag (for the meta)
         self._dones = np.zeros(capacity, dtype=np.float32)  # terminals as the TD target's 0/1
         self.size = 0
-        self._out: tuple[np.ndarray, ...] = ()
-        self._batch: TrainBatch | None = None
-        if batch_size > 0:
-            self._out = (
-                np.zeros((batch_size, obs_dim), dtype=np.float32),
-                np.zeros((batch_size, act_dim), dtype=np.float32),
-                np.zeros((batch_size, obs_dim), dtype=np.float32),
-                np.zeros(batch_size, dtype=np.float32),
-                np.zeros(batch_size, dtype=np.float32),
-            )
-            self._batch = TrainBatch(*(torch.from_numpy(a) for a in self._out))
+        self._out = (  # the batch's arrays, which its tensors share
+            np.zeros((batch_size, obs_dim), dtype=np.float32),
+            np.zeros((batch_size, act_dim), dtype=np.float32),
+            np.zeros((batch_size, obs_dim), dtype=np.float32),
+            np.zeros(batch_size, dtype=np.float32),
+            np.zeros(batch_size, dtype=np.float32),
+        )
+        self._batch = TrainBatch(*(torch.from_numpy(a) for a in self._out))
 
     def add(self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, step: Any) -> None:
         i = self.size
@@ -162,7 +159,7 @@ class ReplayBuffer:
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> TrainBatch:
         idx = rng.integers(0, self.size, size=batch_size)
-        if self._batch is None or batch_size != self._out[0].shape[0]:
+        if batch_size != self._out[0].shape[0]:
             return TrainBatch.from_numpy(
                 self.observations[idx],
                 self.actions[idx],
