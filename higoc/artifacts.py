@@ -25,6 +25,10 @@ from higoc.atomic import write_json_atomic
 # a run's stages in build order: dataset -> goal model -> policy -> evaluation
 STAGE_KINDS: tuple[str, ...] = ("dataset", "goal_model", "policy", "evaluation")
 EXTENSIONS: dict[str, str] = {"dataset": ".npz", "goal_model": ".pt", "policy": ".pt", "evaluation": ".json"}
+# the stages of a run's chain that another config builds, by name, and the kind of artifact each
+# is (higoc.config.ExperimentConfig.stage_inputs, stage_artifacts): "task_critic", HiGoC's
+# terminal value V_task (planner.terminal_value > 0), is the policy artifact of a flat CQL run
+NAMED_INPUTS: dict[str, str] = {"task_critic": "policy"}
 
 # the scores of an evaluation result: what a table aggregates over seeds, finite or not stored
 RESULT_SCORES: tuple[str, ...] = ("normalized_score", "mean_return", "collision_rate", "success_rate")
@@ -51,9 +55,34 @@ def store_artifact_path(root: Path, kind: str, key: str) -> Path:
     return Path(root) / kind / f"{key}{EXTENSIONS[kind]}"
 
 
+def store_behaviour_path(root: Path, key: str) -> Path:
+    """Where the service's datasets keep the SAC behaviour run they were recorded with:
+    ``<root>/behaviour/<key>.pt`` (higoc.pipeline.behaviour; no stage record of its own)."""
+    return Path(root) / "behaviour" / f"{key}.pt"
+
+
 def local_artifact_path(workdir: Path, kind: str, key: str) -> Path:
     """Where `higoc run` keeps an artifact: ``<workdir>/<kind>-<key><ext>``."""
     return Path(workdir) / f"{kind}-{key}{EXTENSIONS[kind]}"
+
+
+PROGRESS_SUFFIX = ".progress.json"
+
+
+def progress_path(artifact: Path) -> Path:
+    """A running stage's progress beside its artifact (higoc.pipeline.resume writes it): the
+    loop, steps done of total, the rate and the time left; gone once the artifact is written."""
+    artifact = Path(artifact)
+    return artifact.with_name(artifact.name + PROGRESS_SUFFIX)
+
+
+def read_progress(artifact: Path) -> dict[str, Any] | None:
+    """The progress of the stage building ``artifact``, or None (not running, or not a loop)."""
+    try:
+        data = json.loads(progress_path(artifact).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
 
 
 def evaluation_artifact(result: Mapping[str, Any], config: Mapping[str, Any]) -> dict[str, Any]:

@@ -1,9 +1,9 @@
 """Service commands of the `higoc` script: api, db upgrade, sweep submit/show/list/cancel/retry,
-runs list/show/cancel, table, compare, export and plot (a sweep; `plot` is a group the science
+runs list/show/cancel, table, compare, export, study save/load/tables and plot (a sweep; `plot` is a group the science
 layer adds the pictures of one run to).
 
 Client commands talk to the REST API at HIGOC_URL (default http://127.0.0.1:8000) with
-HIGOC_API_TOKEN; `api` and `db` open the database themselves. Heavy imports stay inside the
+HIGOC_API_TOKEN; `api`, `db` and `study` open the database themselves. Heavy imports stay inside the
 command bodies so `higoc --help` is quick.
 """
 
@@ -12,6 +12,7 @@ from __future__ import annotations
 import ipaddress
 import json
 import os
+import re
 import socket
 from pathlib import Path
 from typing import Annotated, Any
@@ -37,6 +38,11 @@ class PlotGroup(TyperGroup):
         return super().parse_args(ctx, args)
 
 
+study_app = typer.Typer(
+    no_args_is_help=True,
+    help="A study as a folder: save sweeps with their results and artifacts, load them into another store, "
+    "print their tables (service/study.py).",
+)
 plot_app = typer.Typer(
     cls=PlotGroup,
     no_args_is_help=True,
@@ -129,14 +135,46 @@ def sweep_submit(
     typer.echo(json.dumps({"id": out["id"], "runs": out["runs"]}))
 
 
+def duration_text(seconds: float) -> str:
+    """A time left as a person reads it: 45 s, 12 min, 3.2 h."""
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 90 * 60:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+def progress_text(p: dict[str, Any]) -> str:
+    """A running stage's progress (the API's ProgressOut) on one line:
+    ``policy 1200/3000 steps (40 %), 25.0 steps/s, about 72 s left``."""
+    loop = f" loop {p['loop']}" if p["loop"] > 1 else ""
+    text = f"{p['stage']}{loop} {p['step']}/{p['steps']} steps ({100 * p['fraction']:.0f} %)"
+    if p["steps_per_s"] is not None:
+        text += f", {p['steps_per_s']:.3g} steps/s"
+    if p["eta_s"] is not None:
+        text += f", about {duration_text(p['eta_s'])} left"
+    if p["resumed_at"] is not None:
+        text += f" (resumed at step {p['resumed_at'][1]})"
+    return text
+
+
+def running_progress(c: Any, sweep_id: int) -> list[str]:
+    """``run ID: <progress>`` for each running run of the sweep (those whose stage reports one)."""
+    page = _check(c.get("/runs", params={"sweep_id": sweep_id, "status": "running", "limit": 1000})).json()
+    return [f"run {r['id']}: {progress_text(r['progress'])}" for r in page["items"] if r["progress"] is not None]
+
+
 @sweep_app.command("show")
 def sweep_show(sweep_id: int) -> None:
-    """A sweep's run counts by status."""
+    """A sweep's run counts by status, and the progress of its running runs' stages."""
     with _client() as c:
         out = _check(c.get(f"/sweeps/{sweep_id}")).json()
+        running = running_progress(c, sweep_id) if out["counts"]["running"] else []
     typer.echo(f"sweep {out['id']} {out['name']!r}: {out['runs']} runs")
     for status, n in out["counts"].items():
         typer.echo(f"  {status:<10} {n}")
+    for line in running:
+        typer.echo(f"  {line}")
 
 
 def table(
@@ -216,6 +254,41 @@ def _id_list(ids: list[int], shown: int = 20) -> str:
     return text + (f", ... ({len(ids) - shown} more)" if len(ids) > shown else "")
 
 
+# what `higoc runs list --sort` orders by: a column of its table (ns for normalized_score)
+SORT_FIELDS: dict[str, str] = {
+    "id": "id",
+    "sweep": "sweep_id",
+    "status": "status",
+    "task": "task",
+    "quality": "quality",
+    "algo": "algo",
+    "label": "label",
+    "horizon": "horizon",
+    "goal_period": "goal_period",
+    "seed": "seed",
+    "ns": "normalized_score",
+    "normalized_score": "normalized_score",
+    "collision_rate": "collision_rate",
+    "off_road_rate": "off_road_rate",
+    "success_rate": "success_rate",
+}
+
+
+def sort_runs(items: list[dict[str, Any]], sort: str) -> list[dict[str, Any]]:
+    """``items`` ordered by a SORT_FIELDS name, descending with a leading ``-``; runs without a
+    value (no result yet, no horizon) last either way, then by id."""
+    name = sort.removeprefix("-")
+    field = SORT_FIELDS[name]
+    have = [r for r in items if r[field] is not None]
+    have.sort(key=lambda r: r["id"])
+    have.sort(key=lambda r: r[field], reverse=sort.startswith("-"))
+    return have + sorted((r for r in items if r[field] is None), key=lambda r: r["id"])
+
+
+def _rate(value: float | None) -> str:
+    return "-" if value is None else f"{value:.2f}"
+
+
 @runs_app.command("list")
 def runs_list(
     sweep: Annotated[int | None, typer.Option("--sweep", help="sweep id")] = None,
@@ -226,11 +299,21 @@ def runs_list(
             "--where", help="FIELD=VALUE on a top-level config field (task, label, horizon, seed, ...); repeatable"
         ),
     ] = None,
+    sort: Annotated[
+        str | None,
+        typer.Option(
+            "--sort",
+            help="order the runs listed by FIELD, descending with a leading '-' (--sort=-ns): "
+            + ", ".join(SORT_FIELDS),
+        ),
+    ] = None,
     limit: Annotated[int, typer.Option(min=1, max=1000)] = 100,
     offset: Annotated[int, typer.Option(min=0)] = 0,
     as_json: Annotated[bool, typer.Option("--json", help="the API's JSON")] = False,
 ) -> None:
-    """Runs, oldest first, with the API's filters (GET /runs)."""
+    """Runs with the API's filters (GET /runs): oldest first, or by --sort (of the runs fetched:
+    --limit, --offset). NS, collision (leaving the road included), off-road and success rates
+    from each result; a running run's stage progress."""
     params: dict[str, Any] = {"limit": limit, "offset": offset}
     if sweep is not None:
         params["sweep_id"] = sweep
@@ -243,27 +326,64 @@ def runs_list(
         if not sep or field not in RUN_CONFIG_COLUMNS:
             _fail(f"--where {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(RUN_CONFIG_COLUMNS)}")
         params[field] = value
+    if sort is not None and sort.removeprefix("-") not in SORT_FIELDS:
+        _fail(f"--sort {sort!r}: expected FIELD or -FIELD with FIELD one of {', '.join(SORT_FIELDS)}")
     with _client() as c:
         out = _check(c.get("/runs", params=params)).json()
+    items = out["items"] if sort is None else sort_runs(out["items"], sort)
     if as_json:
-        typer.echo(json.dumps(out, indent=1))
+        typer.echo(json.dumps({**out, "items": items}, indent=1))
         return
     typer.echo(
         f"{'id':>6} {'sweep':>5}  {'status':<9} {'tries':>5}  {'task':<12} {'quality':<7} {'label':<14} "
-        f"{'H':>3} {'N':>3} {'seed':>5}"
+        f"{'H':>3} {'N':>3} {'seed':>5} {'NS':>7} {'coll':>5} {'offrd':>5} {'succ':>5}  progress"
     )
-    for r in out["items"]:
+    for r in items:
         tries = f"{r['attempts']}/{r['max_attempts']}"
+        ns = "-" if r["normalized_score"] is None else f"{r['normalized_score']:.1f}"
+        progress = "" if r["progress"] is None else progress_text(r["progress"])
         typer.echo(
             f"{r['id']:>6} {r['sweep_id'] if r['sweep_id'] is not None else '-':>5}  {r['status']:<9} "
             f"{tries:>5}  {r['task']:<12} {r['quality']:<7} {r['label']:<14} {_dash(r['horizon']):>3} "
-            f"{_dash(r['goal_period']):>3} {r['seed']:>5}"
+            f"{_dash(r['goal_period']):>3} {r['seed']:>5} {ns:>7} {_rate(r['collision_rate']):>5} "
+            f"{_rate(r['off_road_rate']):>5} {_rate(r['success_rate']):>5}  {progress}".rstrip()
         )
-    typer.echo(f"{len(out['items'])} of {out['total']} runs")
+    typer.echo(f"{len(items)} of {out['total']} runs")
 
 
 def _dash(value: Any) -> str:
     return "-" if value is None else str(value)
+
+
+OUTCOME_MARKS = {"crash": "x", "off_road": "o", "success": "+", "time_up": "."}
+OUTCOME_KEY = "x crash, o off-road, + success, . time up"
+
+
+def outcome_strip(outcomes: list[str]) -> str:
+    """Each episode's end as one character (OUTCOME_MARKS), ten to a group."""
+    marks = "".join(OUTCOME_MARKS[o] for o in outcomes)
+    return " ".join(marks[i : i + 10] for i in range(0, len(marks), 10))
+
+
+def _rate3(value: float | None) -> str:
+    return "-" if value is None else f"{value:.3f}"
+
+
+def run_identity(run: dict[str, Any]) -> str:
+    """What the run is, on one line: algo and label, task, data (behaviour and quality), H, N,
+    eta, seed, precision (the config's compute dtype and the CPU kind the evaluation ran on)
+    and gradient steps, as the dashboard's run header shows them."""
+    cfg = run["config"]
+    data = cfg.get("data") or {}
+    policy = cfg.get("policy") or {}
+    extra = (run["result"] or {}).get("extra") or {}
+    cpu = (extra.get("precision") or {}).get("cpu")
+    precision = str(policy.get("compute_dtype", "-")) + (f" on {cpu}" if cpu else "")
+    return (
+        f"{run['algo']} {run['label']!r}: task {run['task']}, data {data.get('behaviour', '-')} {run['quality']}, "
+        f"H {_dash(run['horizon'])}, N {_dash(run['goal_period'])}, eta {_dash(run['goal_noise_prob'])}, "
+        f"seed {run['seed']}, precision {precision}, steps {_dash(policy.get('steps'))}"
+    )
 
 
 @runs_app.command("show")
@@ -271,7 +391,8 @@ def runs_show(
     run_id: int,
     as_json: Annotated[bool, typer.Option("--json", help="the API's JSON, curves included")] = False,
 ) -> None:
-    """A run: status and attempts, error, result, artifacts (built or reused), resolved config."""
+    """A run: status and attempts, why it failed (then every attempt's error), result, artifacts
+    (built or reused), resolved config."""
     with _client() as c:
         out = _check(c.get(f"/runs/{run_id}")).json()
     if as_json:
@@ -281,15 +402,22 @@ def runs_show(
         f"run {out['id']} (sweep {_dash(out['sweep_id'])}): {out['status']}, attempt "
         f"{out['attempts']} of {out['max_attempts']}" + (", cancel requested" if out["cancel_requested"] else "")
     )
+    typer.echo(run_identity(out))
+    if out["progress"] is not None:
+        typer.echo(f"progress: {progress_text(out['progress'])}")
     if out["error"]:
-        typer.echo("error:\n  " + out["error"].rstrip().replace("\n", "\n  "))
+        # the cause first: the traceback below it is long, and its first line is the dispatcher's
+        typer.echo(f"error: {out['cause'] or '-'}")
+        typer.echo("every attempt's error:\n  " + out["error"].rstrip().replace("\n", "\n  "))
     res = out["result"]
     if res is not None:
         typer.echo(
             f"result: normalized_score {res['normalized_score']:.2f}, mean_return {res['mean_return']:.2f}, "
-            f"collision_rate {res['collision_rate']:.3f}, success_rate {res['success_rate']:.3f} "
-            f"({res['episodes']} episodes)"
+            f"collision_rate {res['collision_rate']:.3f} (off_road_rate {_rate3(res['off_road_rate'])}), "
+            f"success_rate {res['success_rate']:.3f} ({res['episodes']} episodes)"
         )
+        if res["outcomes"] is not None:
+            typer.echo(f"episodes: {outcome_strip(res['outcomes'])}  ({OUTCOME_KEY})")
     for a in out["artifacts"]:
         how = f"reused (built by run {a['built_by_run_id']})" if a["reused"] else "built by this run"
         typer.echo(f"artifact {a['kind']:<11} {a['key']}  {how}")
@@ -451,6 +579,194 @@ def api(
     uvicorn.run(create_app(settings), host=host, port=port, log_level="info")
 
 
+def _size(n: int) -> str:
+    for unit in ("B", "kB", "MB", "GB"):
+        if n < 1000 or unit == "GB":
+            return f"{n} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000  # type: ignore[assignment]
+    raise AssertionError
+
+
+def _ranges(pairs: list[tuple[int, int]]) -> list[str]:
+    """``a -> b`` per source/target id pair, runs of consecutive pairs written ``a-a' -> b-b'``."""
+    out: list[str] = []
+    i = 0
+    while i < len(pairs):
+        j = i
+        while j + 1 < len(pairs) and pairs[j + 1][0] == pairs[j][0] + 1 and pairs[j + 1][1] == pairs[j][1] + 1:
+            j += 1
+        (a, b), (a2, b2) = pairs[i], pairs[j]
+        out.append(f"{a} -> {b}" if i == j else f"{a}-{a2} -> {b}-{b2}")
+        i = j + 1
+    return out
+
+
+@study_app.command("save")
+def study_save(
+    out: Annotated[Path, typer.Argument(help="the bundle's folder (created; studies/<name>/ in the repository)")],
+    sweep: Annotated[list[int], typer.Option("--sweep", help="a sweep id of the store; repeatable")],
+    with_policies: Annotated[
+        bool, typer.Option("--with-policies", help="also the goal models' and policies' files (large)")
+    ] = False,
+    force: Annotated[bool, typer.Option("--force", help="replace a bundle already at OUT")] = False,
+) -> None:
+    """Save sweeps of HIGOC_DATABASE_URL with their runs, results, curves and stage records, and the
+    artifact files of HIGOC_ARTIFACTS dear to rebuild (datasets, SAC behaviour runs, evaluations,
+    checkpoints of unfinished stages), to a folder another machine loads with `higoc study load`."""
+    from service.settings import Settings
+    from service.store import make_engine
+    from service.study import StudyError, save_study
+
+    settings = Settings()
+    engine = make_engine(settings.database_url)
+    try:
+        saved = save_study(engine, settings.artifacts, out, sweep, with_policies=with_policies, force=force)
+    except StudyError as exc:
+        _fail(str(exc))
+    finally:
+        engine.dispose()
+    typer.echo(f"saved sweeps {', '.join(map(str, saved.sweeps))} ({saved.rows['runs']} runs) to {saved.path}")
+    rows = ", ".join(f"{name} {n}" for name, n in saved.rows.items())
+    for kind, n in saved.weights.items():
+        typer.echo(f"  {kind:<11} {_size(n):>10}" + (f"  ({rows})" if kind == "rows" else ""))
+    typer.echo(f"  {'total':<11} {_size(saved.total_bytes):>10}  ({saved.files} artifact files)")
+
+
+@study_app.command("load")
+def study_load(
+    bundle: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="a folder `higoc study save` wrote")],
+) -> None:
+    """Import a study into HIGOC_DATABASE_URL and HIGOC_ARTIFACTS: all or nothing, again adds
+    nothing; a key the target holds otherwise is refused. Unfinished runs come in queued."""
+    from service.settings import Settings
+    from service.store import make_engine, upgrade
+    from service.study import StudyError, load_study
+
+    settings = Settings()
+    upgrade(settings.database_url)
+    engine = make_engine(settings.database_url)
+    try:
+        loaded = load_study(engine, settings.artifacts, bundle)
+    except StudyError as exc:
+        _fail(f"{exc} (nothing was imported)")
+    finally:
+        engine.dispose()
+    typer.echo(f"loaded {bundle} into {settings.database_shown} (artifacts {settings.artifacts})")
+    typer.echo("sweeps (bundle -> store): " + ", ".join(_ranges(sorted(loaded.sweep_ids.items()))))
+    typer.echo("runs (bundle -> store): " + ", ".join(_ranges(sorted(loaded.run_ids.items()))))
+    if loaded.nothing_added:
+        typer.echo("nothing added: the store already holds this study")
+        return
+    typer.echo(
+        "added: "
+        + ", ".join(f"{name} {n}" for name, n in loaded.added.items())
+        + f"; {loaded.files_written} files ({_size(loaded.bytes_written)})"
+    )
+    if loaded.requeued:
+        n = len(loaded.requeued)
+        typer.echo(f"queued for the dispatcher: {n} run{'s' if n != 1 else ''} ({_id_list(loaded.requeued)})")
+
+
+@study_app.command("tables")
+def study_tables(
+    bundle: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="a folder `higoc study save` wrote")],
+    sweep: Annotated[
+        list[int] | None, typer.Option("--sweep", help="a sweep id as the bundle keeps it (default: every sweep)")
+    ] = None,
+    rows: Annotated[str, typer.Option(help="comma-separated config fields")] = "quality,horizon",
+    cols: Annotated[str, typer.Option(help="comma-separated config fields")] = "label",
+    metric: Annotated[
+        str, typer.Option(help="normalized_score | mean_return | collision_rate | success_rate")
+    ] = "normalized_score",
+    format: Annotated[str, typer.Option("--format", help="json | csv | markdown | latex")] = "markdown",
+    digits: Annotated[int | None, typer.Option(help="decimals")] = None,
+    interval: Annotated[str, typer.Option(help="std | ci (95 % bootstrap interval of the mean over seeds)")] = "std",
+    mix_precisions: Annotated[
+        bool, typer.Option("--mix-precisions", help="allow runs of different policy.compute_dtype in one table")
+    ] = False,
+) -> None:
+    """A bundle's ablation tables, as `higoc table` prints them, without a service: the bundle is
+    loaded into a temporary SQLite store (docs print their tables from studies/<name>/)."""
+    from service.fields import TABLE_FIELDS
+    from service.study import StudyError, bundle_tables
+
+    row_fields = [f.strip() for f in rows.split(",") if f.strip()]
+    col_fields = [f.strip() for f in cols.split(",") if f.strip()]
+    bad = [f for f in [*row_fields, *col_fields] if f not in TABLE_FIELDS]
+    if bad or not row_fields or not col_fields:
+        _fail(f"--rows/--cols: unknown or missing field {bad[0] if bad else ''!r}")
+    from higoc.artifacts import RESULT_SCORES
+
+    if metric not in RESULT_SCORES:
+        _fail(f"--metric: unknown metric {metric!r}")
+    if format not in ("json", "csv", "markdown", "latex") or interval not in ("std", "ci"):
+        _fail("--format: json | csv | markdown | latex; --interval: std | ci")
+    try:
+        out = bundle_tables(
+            bundle, row_fields, col_fields, metric, format, digits, interval, mix_precisions, sweep or ()
+        )
+    except StudyError as exc:
+        _fail(str(exc))
+    if format == "json":
+        typer.echo(json.dumps([{"sweep": t.sweep_id, "name": t.name, "table": t.table} for t in out], indent=1))
+        return
+    for i, t in enumerate(out):
+        if len(out) > 1:
+            if i:
+                typer.echo("")
+            heading = f"sweep {t.sweep_id}: {t.name}"
+            typer.echo(f"### {heading}\n" if format == "markdown" else f"% {heading}" if format == "latex" else heading)
+        assert isinstance(t.table, str)
+        typer.echo(t.table.rstrip("\n"))
+
+
+DOC_BLOCK = re.compile(r"(<!-- higoc (study tables [^\n]*?) -->\n)(.*?)(<!-- end higoc -->)", re.DOTALL)
+
+
+def render_doc_tables(text: str) -> str:
+    """``text`` with every block between ``<!-- higoc study tables ARGS -->`` and ``<!-- end higoc -->``
+    replaced by what `higoc study tables ARGS` prints now (paths relative to the working directory)."""
+    import shlex
+
+    from typer.testing import CliRunner
+
+    runner = CliRunner()
+
+    def block(m: re.Match[str]) -> str:
+        args = shlex.split(m.group(2))[1:]  # after "study"
+        res = runner.invoke(study_app, args)
+        if res.exit_code != 0:
+            raise ValueError(f"`higoc {m.group(2)}` failed: {res.output.strip()}")
+        return f"{m.group(1)}{res.output.rstrip()}\n{m.group(4)}"
+
+    return DOC_BLOCK.sub(block, text)
+
+
+@study_app.command("docs")
+def study_docs(
+    files: Annotated[list[Path], typer.Argument(exists=True, dir_okay=False, help="Markdown files to refresh")],
+    check: Annotated[bool, typer.Option("--check", help="change nothing; exit 1 where a table is stale")] = False,
+) -> None:
+    """Refresh the tables a Markdown page prints from studies/: each block between
+    `<!-- higoc study tables ARGS -->` and `<!-- end higoc -->` becomes what that command prints,
+    so a page cannot drift from its data (--check: say which page is stale, exit 1)."""
+    stale = []
+    for f in files:
+        text = f.read_text(encoding="utf-8")
+        try:
+            fresh = render_doc_tables(text)
+        except ValueError as exc:
+            _fail(f"{f}: {exc}")
+        if fresh != text:
+            stale.append(f)
+            if not check:
+                f.write_text(fresh, encoding="utf-8")
+    for f in stale:
+        typer.echo(f"{f}: {'stale (run `higoc study docs` on it)' if check else 'refreshed'}")
+    if check and stale:
+        raise typer.Exit(1)
+
+
 def register(app: typer.Typer) -> None:
     """Add this layer's commands to the top-level app (workers/cli.py)."""
     app.command("api")(api)
@@ -462,3 +778,4 @@ def register(app: typer.Typer) -> None:
     app.add_typer(db_app, name="db")
     app.add_typer(sweep_app, name="sweep")
     app.add_typer(runs_app, name="runs")
+    app.add_typer(study_app, name="study")

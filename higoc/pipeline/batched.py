@@ -1,12 +1,15 @@
 """The policy stage for several seeds at once: the members of one study cell train as one
 stacked program (higoc.algos.stacked) and each writes the artifact it would have written alone.
 
-`build_policies(cfgs, ...)` takes configs that differ only in seed (`batch_key` equal) and
-returns one outcome per member: None (its artifact is written at its path) or the error that
-stopped it (a member whose loss stopped being finite gets ``Diverged`` at that step; the others
-go on). Each member keeps its own initial weights, data order, RNG streams, optimiser state,
-learning curve and metrics, as `build_policy` gives them; the artifact's checkpoint holds the
-same entries, with ``critic_path`` naming the stacked critic. Configs with one
+`build_policies(cfgs, ...)` takes configs of one batch key (`check_batch`: distinct policy
+stages, whatever their seeds) and returns one outcome per member: None (its artifact is
+written at its path) or the error that stopped it (a member whose loss stopped being finite
+gets ``Diverged`` at that step; the others go on). Each member keeps its own initial weights,
+data order, RNG streams, optimiser state, learning curve and metrics, as `build_policy` gives
+them, all by its place in the batch and built from its own config: members that share a seed
+(HiGoC and HiGoC-no-noise, a CVAE and a VAE goal model) start from the same weights and draw
+the same streams, as they do alone, and part where their configs part. The artifact's
+checkpoint holds the same entries, with ``critic_path`` naming the stacked critic. Configs with one
 `ExperimentConfig.policy_batch_key` (an algorithm with a stacked learner, the registry's
 ``trains_stacked``, in fp32) train stacked; a config without one trains alone through
 `build_policy`, so a caller never has to ask. ``STACKED_LEARNERS`` (at the end) registers the
@@ -29,7 +32,7 @@ from higoc.algos.cql import CQLNets, cql_checkpoint, make_cql_nets
 from higoc.algos.goal_models import GoalModel
 from higoc.algos.iql import iql_checkpoint, make_iql_nets
 from higoc.algos.iris import MAX_GOAL_SEGMENTS, FutureGoalSampler, GCBCPolicy, GCBCSpec, gcbc_checkpoint
-from higoc.algos.nets import Diverged, MetricSink, Normalizer, train_loop
+from higoc.algos.nets import Diverged, LoopCheckpoint, MetricSink, Normalizer, loop_checkpoint, train_loop
 from higoc.algos.stacked import (
     StackedBC,
     StackedBCTrainer,
@@ -42,6 +45,7 @@ from higoc.algos.stacked import (
 from higoc.config import ExperimentConfig
 from higoc.pipeline import learners
 from higoc.pipeline.inputs import LoadedPolicy, PolicyInputs
+from higoc.pipeline.resume import Checkpointer, ResumeEvery, batch_resume_path
 from higoc.pipeline.stages import (
     CHECKPOINT_FORMAT,
     _load_dataset,
@@ -51,15 +55,33 @@ from higoc.pipeline.stages import (
     load_goal_model,
 )
 
-# what a stacked policy checkpoint records as the code that computed its critic
-STACKED_CRITIC_PATH = "float32, stacked"
-
 Outcome = BaseException | None
 
 
 def batch_key(cfg: ExperimentConfig) -> str | None:
     """ExperimentConfig.policy_batch_key: configs with one key train together here; None alone."""
     return cfg.policy_batch_key()
+
+
+def check_batch(cfgs: Sequence[ExperimentConfig]) -> bool:
+    """Whether ``cfgs`` train as one stacked program (True) or one by one (False: a single
+    config, or configs without a batch key); ValueError where they may do neither.
+
+    A batch is one batch key and distinct policy stages (one policy key each, so no artifact
+    is written twice). Seeds may repeat: the stacked learners keep nothing by seed, every
+    member's state is its own slice, built from its own config. The checks hold for any part
+    of a batch that passes, so every batch the dispatcher cuts from one batch key's distinct
+    policy keys passes too."""
+    keys = {batch_key(c) for c in cfgs}
+    if len(cfgs) > 1 and len(keys) > 1:
+        raise ValueError(
+            "cfgs: members of one batch must share a policy batch key (algo, dataset, policy settings, goal period)"
+        )
+    if len(cfgs) <= 1 or keys == {None}:
+        return False
+    if len({c.policy_key() for c in cfgs}) != len(cfgs):
+        raise ValueError("cfgs: members of one batch must be distinct policy stages (one policy key each)")
+    return True
 
 
 def build_policies(
@@ -69,43 +91,48 @@ def build_policies(
     out_paths: Sequence[Path],
     on_metrics: Sequence[MetricSink | None] | None = None,
     progress: bool = False,
+    resume: ResumeEvery | None = None,
 ) -> list[Outcome]:
-    """The policy stages of ``cfgs`` (one batch key), trained together; one outcome each."""
+    """The policy stages of ``cfgs`` (one batch key), trained together; one outcome each. The
+    batch resumes as `build_policy` does, from one checkpoint of the whole stack (beside the
+    first member's artifact, for exactly these members: another batch of them starts afresh)."""
     n = len(cfgs)
     if not (len(goal_model_paths) == len(out_paths) == n) or (on_metrics is not None and len(on_metrics) != n):
         raise ValueError("cfgs, goal_model_paths, out_paths, on_metrics: one entry per member")
     sinks = [(s or _no_metric) for s in (on_metrics or [None] * n)]
-    keys = {batch_key(c) for c in cfgs}
-    if n == 1 or None in keys:
-        if n > 1 and keys != {None}:
-            raise ValueError(
-                "cfgs: members of one batch must share a policy batch key (algo, dataset, policy settings, goal period)"
-            )
+    if not check_batch(cfgs):
         return [
-            _alone(c, dataset_path, g, o, s, progress)
+            _alone(c, dataset_path, g, o, s, progress, resume)
             for c, g, o, s in zip(cfgs, goal_model_paths, out_paths, sinks, strict=True)
         ]
-    if len(keys) != 1:
-        raise ValueError(
-            "cfgs: members of one batch must share a policy batch key (algo, dataset, policy settings, goal period)"
-        )
-    if len({c.seed for c in cfgs}) != n:
-        raise ValueError("cfgs: members of one batch must have distinct seeds")
     cfg0 = cfgs[0]
     assert cfg0.policy is not None
     kernels.check_precision(cfg0.policy.compute_dtype)
     ds = _load_dataset(dataset_path)
     normalizer = Normalizer.from_data(ds.observations)
+    every = resume or ResumeEvery()
+    identity = "batch:" + ",".join(c.policy_key() for c in cfgs)
+    rngs = [np.random.default_rng(c.seed) for c in cfgs]
+    checkpointer = Checkpointer(
+        batch_resume_path(Path(out_paths[0]), identity),
+        identity,
+        every.steps,
+        every.seconds,
+        rngs,
+        sinks,
+        [Path(p) for p in out_paths],
+    )
     inputs = []
-    for cfg, gm_path, sink in zip(cfgs, goal_model_paths, sinks, strict=True):
+    for k, (cfg, gm_path) in enumerate(zip(cfgs, goal_model_paths, strict=True)):
         gm: GoalModel | None = None
         if cfg.policy_reads_goal_model:
             if gm_path is None:
                 raise ValueError(f"goal_model_paths: algo {cfg.algo!r} with this config needs the goal model")
             gm = load_goal_model(gm_path)
-        inputs.append(PolicyInputs(cfg, ds, normalizer, np.random.default_rng(cfg.seed), sink, progress, gm))
+        inputs.append(PolicyInputs(cfg, ds, normalizer, rngs[k], checkpointer.sink(k), progress, gm, checkpointer))
     train = STACKED_LEARNERS[cfg0.algo]
-    results: list[dict[str, Any] | BaseException] = train(inputs)
+    with checkpointer.on_sigterm():
+        results: list[dict[str, Any] | BaseException] = train(inputs)
     outcomes: list[Outcome] = []
     for cfg, out, res in zip(cfgs, out_paths, results, strict=True):
         if isinstance(res, BaseException):
@@ -121,14 +148,21 @@ def build_policies(
         }
         _save_torch_atomic(ckpt, Path(out))
         outcomes.append(None)
+    checkpointer.finish()
     return outcomes
 
 
 def _alone(
-    cfg: ExperimentConfig, dataset: Path, gm: Path | None, out: Path, sink: MetricSink, progress: bool
+    cfg: ExperimentConfig,
+    dataset: Path,
+    gm: Path | None,
+    out: Path,
+    sink: MetricSink,
+    progress: bool,
+    resume: ResumeEvery | None,
 ) -> Outcome:
     try:
-        build_policy(cfg, dataset, gm, out, sink, progress)
+        build_policy(cfg, dataset, gm, out, sink, progress, resume)
     except Exception as exc:  # one member's failure is its own
         return exc
     return None
@@ -165,9 +199,11 @@ def _loop(
     curves: Sequence[Callable[[int], None] | None],
     progress: bool,
     desc: str,
+    checkpoint: LoopCheckpoint | None,
 ) -> None:
     """train_loop over the stacked update: member k's metrics to inputs[k].sink, its curve hook
-    after each step, nothing more for a member once it has diverged."""
+    after each step, nothing more for a member once it has diverged; the loop's objects in the
+    batch's ``checkpoint``."""
     holder: dict[str, dict[str, torch.Tensor]] = {}
 
     def one(step: int) -> dict[str, torch.Tensor]:
@@ -187,7 +223,7 @@ def _loop(
             if hook is not None:
                 hook(step)
 
-    train_loop(steps, one, metrics_every, None, progress, desc, after)
+    train_loop(steps, one, metrics_every, None, progress, desc, after, checkpoint)
 
 
 def _cql_curves(
@@ -219,7 +255,8 @@ def _lazy_holder() -> dict[str, StackedCQL]:
 
 
 def _cql_entries(nets: CQLNets) -> dict[str, Any]:
-    return {"cql": cql_checkpoint(nets), "critic_path": STACKED_CRITIC_PATH}
+    # what a stacked policy checkpoint records as the code that computed its critic
+    return {"cql": cql_checkpoint(nets), "critic_path": kernels.stacked_critic_path(nets.spec.hidden_dim)}
 
 
 def _outcomes(
@@ -284,6 +321,7 @@ def _fit_stacked(
         curves,
         inputs[0].progress,
         desc,
+        loop_checkpoint(inputs[0].checkpoints, trainer),
     )
     stacked.eval()
 
@@ -342,7 +380,17 @@ def _fit_stacked_imitation(
         return trainer.update(obs, act, step, goals)
 
     stacked.train()
-    _loop(s.steps, update, s.metrics_every, inputs, trainer.diverged, curves, inputs[0].progress, desc)
+    _loop(
+        s.steps,
+        update,
+        s.metrics_every,
+        inputs,
+        trainer.diverged,
+        curves,
+        inputs[0].progress,
+        desc,
+        loop_checkpoint(inputs[0].checkpoints, trainer, rngs),
+    )
     stacked.eval()
     return stacked, trainer
 
@@ -464,7 +512,7 @@ def train_iris_stacked(inputs: Sequence[PolicyInputs]) -> list[dict[str, Any] | 
                 results[k] = {
                     "cql": cql_checkpoint(values[k]),
                     "gcbc": gcbc_checkpoint(g_stacked.member(j, gcbcs[k])),
-                    "critic_path": STACKED_CRITIC_PATH,
+                    "critic_path": kernels.stacked_critic_path(values[k].spec.hidden_dim),
                 }
     return [results[k] for k in range(len(inputs))]
 
@@ -472,7 +520,8 @@ def train_iris_stacked(inputs: Sequence[PolicyInputs]) -> list[dict[str, Any] | 
 def _iris_curve_agent(
     sub: Sequence[PolicyInputs], values: Sequence[CQLNets], inp: PolicyInputs, gcbc: GCBCPolicy
 ) -> Any:
-    j = list(sub).index(inp)
+    # the member by identity, not by equality: members are told apart by their place alone
+    j = next(i for i, x in enumerate(sub) if x is inp)
     return learners.iris_agent(inp.cfg, LoadedPolicy("iris", cql=values[j], gcbc=gcbc), inp.goal_model)
 
 

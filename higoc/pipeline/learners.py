@@ -43,7 +43,7 @@ from higoc.planning.agents import (
     cql_task_value,
     goal_value_fn,
 )
-from higoc.planning.planner import SubgoalPlanner
+from higoc.planning.planner import SubgoalPlanner, TerminalValue, flat_task_value
 
 
 def _scales_reward(s: PolicySettings) -> bool:
@@ -99,7 +99,13 @@ def train_higoc(inputs: PolicyInputs) -> dict[str, Any]:
             else None
         )
         IQLTrainer(iql, s).fit(
-            batch, s.steps, inputs.sink, inputs.progress, desc="goal-conditioned IQL", after_step=curve
+            batch,
+            s.steps,
+            inputs.sink,
+            inputs.progress,
+            desc="goal-conditioned IQL",
+            after_step=curve,
+            checkpoints=inputs.checkpoints,
         )
         return {"iql": iql_checkpoint(iql)}  # no critic_path: IQL's critics score the data's actions only
     nets = make_cql_nets(
@@ -121,6 +127,7 @@ def train_higoc(inputs: PolicyInputs) -> dict[str, Any]:
         inputs.progress,
         desc="goal-conditioned CQL",
         after_step=hooks,
+        checkpoints=inputs.checkpoints,
     )
     return _cql_entries(inputs, nets)
 
@@ -139,6 +146,7 @@ def _flat_cql(inputs: PolicyInputs, desc: str, curve: Callable[[CQLNets], Callab
         inputs.progress,
         desc=desc,
         after_step=curve(nets),
+        checkpoints=inputs.checkpoints,
     )
     return nets
 
@@ -164,6 +172,7 @@ def _bcq_value(inputs: PolicyInputs) -> BCQNets:
         inputs.sink,
         inputs.progress,
         desc="IRIS task value (BCQ)",
+        checkpoints=inputs.checkpoints,
     )
     return nets
 
@@ -207,6 +216,7 @@ def train_iris(inputs: PolicyInputs) -> dict[str, Any]:
         progress=inputs.progress,
         after_step=hooks,
         compute_dtype=s.compute_dtype,
+        checkpoints=inputs.checkpoints,
     )
     return {**entries, "gcbc": gcbc_checkpoint(gcbc)}
 
@@ -234,6 +244,7 @@ def train_bc(inputs: PolicyInputs) -> dict[str, Any]:
         progress=inputs.progress,
         after_step=inputs.curve(lambda: bc_agent(cfg, LoadedPolicy("bc", bc=bc), None), [bc]),
         compute_dtype=s.compute_dtype,
+        checkpoints=inputs.checkpoints,
     )
     return {"bc": bc_checkpoint(bc)}
 
@@ -251,6 +262,7 @@ def train_iql(inputs: PolicyInputs) -> dict[str, Any]:
         inputs.progress,
         desc="IQL",
         after_step=inputs.curve(lambda: iql_agent(cfg, LoadedPolicy("iql", iql=nets), None), [nets]),
+        checkpoints=inputs.checkpoints,
     )
     # no critic_path: IQL's critics score the data's actions only, never CQL's sampled ones
     return {"iql": iql_checkpoint(nets)}
@@ -267,7 +279,9 @@ def _needs(value: Any, what: str) -> Any:
 
 def higoc_agent(cfg: ExperimentConfig, policy: LoadedPolicy, goal_model: GoalModel | None) -> Agent:
     """Alg. 2: the CEM sub-goal planner over the goal model, the goal-conditioned CQL (or IQL,
-    policy.low_level "iql") actor below, its value V(s, g) at k = N the planner's."""
+    policy.low_level "iql") actor below, its value V(s, g) at k = N the planner's; with
+    planner.terminal_value = w > 0, w * V_task(g_H) too, V_task the flat CQL critic of
+    ``policy.task_critic`` (another run's artifact), and the reference objective (no kernel)."""
     assert cfg.planner is not None and cfg.goal_period is not None and cfg.horizon is not None
     assert cfg.policy is not None and cfg.prior_weight is not None
     iql = cfg.policy.low_level == "iql"
@@ -276,6 +290,10 @@ def higoc_agent(cfg: ExperimentConfig, policy: LoadedPolicy, goal_model: GoalMod
     p = cfg.planner
     value = goal_value_fn(nets, gm, cfg.goal_period)
     prior_weight = cfg.prior_weight
+    terminal = None
+    if cfg.reads_task_critic:
+        critic: CQLNets = _needs(policy.task_critic, "task critic (planner.terminal_value > 0)")
+        terminal = TerminalValue(flat_task_value(critic, gm), p.terminal_value)
     planner = SubgoalPlanner(
         gm,
         value,
@@ -287,7 +305,8 @@ def higoc_agent(cfg: ExperimentConfig, policy: LoadedPolicy, goal_model: GoalMod
         prior_weight,
         seed=cfg.seed,
         compute_dtype=cfg.policy.compute_dtype,
-        kernel=kernels.plan_kernel(gm, value, prior_weight),
+        kernel=kernels.plan_kernel(gm, value, prior_weight, terminal),
+        terminal=terminal,
     )
     return HierarchicalAgent(nets, gm, planner, cfg.goal_period)
 
