@@ -515,6 +515,7 @@ def train_sac(
     on_point: Callable[[CurvePoint], None] | None = None,
     on_metric: MetricSink | None = None,
     resume: ResumeFile | None = None,
+    on_step: Callable[[int], None] | None = None,
 ) -> dict[str, Any]:
     """Online SAC on ``task`` for ``settings.env_steps`` env steps; returns the run as a plain
     checkpoint dict (``run_from_dict`` reads it back).
@@ -528,7 +529,8 @@ def train_sac(
     noise and the batches.
 
     ``on_metric`` gets ``sac/env_steps`` every PROGRESS_EVERY_STEPS env steps and at the end,
-    and each checkpoint's ``sac/return`` and ``sac/collision_rate`` (step: env steps).
+    and each checkpoint's ``sac/return`` and ``sac/collision_rate`` (step: env steps);
+    ``on_step(t)`` follows every env step t (a progress file's writer).
 
     With ``resume``, the run writes a resumable checkpoint there (``ResumeFile``) and, started
     again, continues from it (its metrics replayed into ``on_metric`` first): the returned run
@@ -628,6 +630,8 @@ def train_sac(
                     report("sac/env_steps", t, float(t))
                 if bar is not None:
                     bar.update(1)
+                if on_step is not None:
+                    on_step(t)
                 if resume is not None and episode_end and t < settings.env_steps:
                     run.metrics = {k: float(v) for k, v in metrics.items()}
                     boundary = _boundary_state(run, nets, trainer, generator, rng, elapsed())

@@ -14,12 +14,16 @@ A run resumes: it keeps a resumable checkpoint beside its artifact (``resume_pat
 ``<key>.pt.resume.pt``, the name a study bundle carries along with unfinished stages' checkpoints)
 every ``resume_every`` env steps and on SIGTERM, and a build that finds one of the same key
 continues from it to the run an uninterrupted build writes (higoc.algos.sac.train_sac). The
-checkpoint is removed once the run's artifact is written.
+checkpoint is removed once the run's artifact is written. While it trains, the run's progress
+(env steps done of total, the rate, the time left) is in ``progress_path`` of its artifact,
+rewritten every PROGRESS_EVERY_S, where the service looks for it (service.progress).
 """
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
+import time
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +31,8 @@ import torch
 
 from higoc.algos.nets import MetricSink
 from higoc.algos.sac import RESUME_EVERY_STEPS, ResumeFile, SACRun, run_from_dict, sac_dataset, train_sac
-from higoc.atomic import write_atomic
+from higoc.artifacts import progress_path
+from higoc.atomic import write_atomic, write_json_atomic
 from higoc.config import ExperimentConfig
 from higoc.data.datasets import Dataset
 
@@ -44,6 +49,47 @@ def behaviour_path(cfg: ExperimentConfig, dataset_path: Path, behaviour_dir: Pat
 def resume_path(run_path: Path) -> Path:
     """The resumable checkpoint of the run whose artifact is ``run_path``."""
     return run_path.with_name(run_path.name + ".resume.pt")
+
+
+PROGRESS_EVERY_S = 10.0  # as the policy stage's progress file (higoc.pipeline.resume)
+
+
+class _ProgressFile:
+    """The running run's progress in the policy stage's format (one loop: the env steps)."""
+
+    def __init__(self, path: Path, steps: int) -> None:
+        self.path = path
+        self.steps = steps
+        self.started = time.monotonic()
+        self.first: int | None = None  # the first env step this process ran
+        self.written = 0.0
+
+    def __call__(self, step: int) -> None:
+        if self.first is None:
+            self.first = step
+        now = time.monotonic()
+        if now - self.written < PROGRESS_EVERY_S and step != self.steps:
+            return
+        self.written = now
+        done = step - self.first + 1
+        rate = done / (now - self.started) if now > self.started else None
+        resumed = self.first - 1
+        write_json_atomic(
+            self.path,
+            {
+                "loop": 1,
+                "step": step,
+                "steps": self.steps,
+                "steps_per_s": rate,
+                "eta_s": (self.steps - step) / rate if rate else None,
+                "resumed_at": [0, resumed] if resumed > 0 else None,
+                "updated": time.time(),
+            },
+        )
+
+    def finish(self) -> None:
+        with contextlib.suppress(FileNotFoundError):
+            self.path.unlink()
 
 
 def _read_run(path: Path, key: str) -> SACRun | None:
@@ -79,10 +125,22 @@ def load_or_train_run(
         if run is not None:
             return run
         resume = ResumeFile(resume_path(path), key, resume_every)
-        ckpt = train_sac(cfg.task, cfg.data.sac, cfg.data.seed, progress=progress, on_metric=on_metric, resume=resume)
-        ckpt["key"] = key
-        write_atomic(path, lambda fh: torch.save(ckpt, fh))
-        resume.path.unlink(missing_ok=True)
+        steps = _ProgressFile(progress_path(path), cfg.data.sac.env_steps)
+        try:
+            ckpt = train_sac(
+                cfg.task,
+                cfg.data.sac,
+                cfg.data.seed,
+                progress=progress,
+                on_metric=on_metric,
+                resume=resume,
+                on_step=steps,
+            )
+            ckpt["key"] = key
+            write_atomic(path, lambda fh: torch.save(ckpt, fh))
+            resume.path.unlink(missing_ok=True)
+        finally:
+            steps.finish()
     return run_from_dict(ckpt)
 
 

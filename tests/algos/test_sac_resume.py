@@ -18,6 +18,7 @@ import pytest
 import torch
 
 import higoc.algos.sac as sac
+from higoc.artifacts import progress_path, read_progress
 from higoc.config import ExperimentConfig
 from higoc.pipeline.behaviour import behaviour_path, load_or_train_run, resume_path
 
@@ -163,6 +164,10 @@ def test_sigterm_saves_the_last_episode_end_and_exits_then_resumes(
         if line.strip() == "checkpoint 300":
             break
     assert not ckpt.exists()
+    # the running run's progress, where the service reads it (service.progress)
+    now = read_progress(path)
+    assert now is not None and now["steps"] == ENV_STEPS and 1 <= now["step"] <= 300
+    assert now["loop"] == 1 and now["resumed_at"] is None
     sent = time.monotonic()
     child.send_signal(signal.SIGTERM)
     _, err = child.communicate(timeout=60)
@@ -174,7 +179,9 @@ def test_sigterm_saves_the_last_episode_end_and_exits_then_resumes(
     assert 100 < done <= 300 + 150, done  # the last episode end before the signal
     assert done in saved["episode_starts"]
 
+    assert not progress_path(path).exists()  # not running any more
+
     run, stepped, _ = _resume_counting(cfg, path, monkeypatch)
     assert stepped == ENV_STEPS - done
     _same(run, reference)
-    assert not ckpt.exists()
+    assert not ckpt.exists() and not progress_path(path).exists()
