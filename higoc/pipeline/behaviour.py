@@ -30,11 +30,20 @@ from typing import Any
 import torch
 
 from higoc.algos.nets import MetricSink
-from higoc.algos.sac import RESUME_EVERY_STEPS, ResumeFile, SACRun, run_from_dict, sac_dataset, train_sac
+from higoc.algos.sac import (
+    RESUME_EVERY_STEPS,
+    ResumeFile,
+    SACInterrupted,
+    SACRun,
+    run_from_dict,
+    sac_dataset,
+    train_sac,
+)
 from higoc.artifacts import progress_path
 from higoc.atomic import write_atomic, write_json_atomic
 from higoc.config import ExperimentConfig
 from higoc.data.datasets import Dataset
+from higoc.pipeline.resume import StageInterrupted
 
 
 def behaviour_path(cfg: ExperimentConfig, dataset_path: Path, behaviour_dir: Path | None = None) -> Path:
@@ -139,6 +148,8 @@ def load_or_train_run(
             ckpt["key"] = key
             write_atomic(path, lambda fh: torch.save(ckpt, fh))
             resume.path.unlink(missing_ok=True)
+        except SACInterrupted as exc:  # as every stage stopped by SIGTERM (higoc run says how to resume)
+            raise StageInterrupted(exc.env_steps) from exc
         finally:
             steps.finish()
     return run_from_dict(ckpt)

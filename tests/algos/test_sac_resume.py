@@ -172,7 +172,7 @@ def test_sigterm_saves_the_last_episode_end_and_exits_then_resumes(
     child.send_signal(signal.SIGTERM)
     _, err = child.communicate(timeout=60)
     assert time.monotonic() - sent < 20  # promptly: within a step, not at the run's end
-    assert child.returncode == 1 and "SACInterrupted" in err, err
+    assert child.returncode == 1 and "StageInterrupted: interrupted by SIGTERM" in err, err
     assert not path.exists()
     saved = torch.load(ckpt, weights_only=True)
     done = int(saved["t"])
