@@ -9,20 +9,41 @@ runs land at ``<artifacts>/behaviour/<key>.pt``; ``run_local`` passes ``<workdir
 The dataset key hashes the run's key, so a dataset is never reused for another run. Two
 dataset builds that need the same run at once train it once: the second waits on a lock file
 beside it, then reads what the first wrote (written atomically, higoc.atomic).
+
+A run resumes: it keeps a resumable checkpoint beside its artifact (``resume_path``:
+``<key>.pt.resume.pt``, the name a study bundle carries along with unfinished stages' checkpoints)
+every ``resume_every`` env steps and on SIGTERM, and a build that finds one of the same key
+continues from it to the run an uninterrupted build writes (higoc.algos.sac.train_sac). The
+checkpoint is removed once the run's artifact is written. While it trains, the run's progress
+(env steps done of total, the rate, the time left) is in ``progress_path`` of its artifact,
+rewritten every PROGRESS_EVERY_S, where the service looks for it (service.progress).
 """
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
+import time
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from higoc.algos.sac import SACRun, run_from_dict, sac_dataset, train_sac
-from higoc.atomic import write_atomic
+from higoc.algos.nets import MetricSink
+from higoc.algos.sac import (
+    RESUME_EVERY_STEPS,
+    ResumeFile,
+    SACInterrupted,
+    SACRun,
+    run_from_dict,
+    sac_dataset,
+    train_sac,
+)
+from higoc.artifacts import progress_path
+from higoc.atomic import write_atomic, write_json_atomic
 from higoc.config import ExperimentConfig
 from higoc.data.datasets import Dataset
+from higoc.pipeline.resume import StageInterrupted
 
 
 def behaviour_path(cfg: ExperimentConfig, dataset_path: Path, behaviour_dir: Path | None = None) -> Path:
@@ -32,6 +53,52 @@ def behaviour_path(cfg: ExperimentConfig, dataset_path: Path, behaviour_dir: Pat
         raise ValueError(f"data.behaviour: {cfg.data.behaviour if cfg.data else None!r} has no SAC run")
     folder = Path(behaviour_dir) if behaviour_dir is not None else Path(dataset_path).parent.parent / "behaviour"
     return folder / f"{key}.pt"
+
+
+def resume_path(run_path: Path) -> Path:
+    """The resumable checkpoint of the run whose artifact is ``run_path``."""
+    return run_path.with_name(run_path.name + ".resume.pt")
+
+
+PROGRESS_EVERY_S = 10.0  # as the policy stage's progress file (higoc.pipeline.resume)
+
+
+class _ProgressFile:
+    """The running run's progress in the policy stage's format (one loop: the env steps)."""
+
+    def __init__(self, path: Path, steps: int) -> None:
+        self.path = path
+        self.steps = steps
+        self.started = time.monotonic()
+        self.first: int | None = None  # the first env step this process ran
+        self.written = 0.0
+
+    def __call__(self, step: int) -> None:
+        if self.first is None:
+            self.first = step
+        now = time.monotonic()
+        if now - self.written < PROGRESS_EVERY_S and step != self.steps:
+            return
+        self.written = now
+        done = step - self.first + 1
+        rate = done / (now - self.started) if now > self.started else None
+        resumed = self.first - 1
+        write_json_atomic(
+            self.path,
+            {
+                "loop": 1,
+                "step": step,
+                "steps": self.steps,
+                "steps_per_s": rate,
+                "eta_s": (self.steps - step) / rate if rate else None,
+                "resumed_at": [0, resumed] if resumed > 0 else None,
+                "updated": time.time(),
+            },
+        )
+
+    def finish(self) -> None:
+        with contextlib.suppress(FileNotFoundError):
+            self.path.unlink()
 
 
 def _read_run(path: Path, key: str) -> SACRun | None:
@@ -45,8 +112,15 @@ def _read_run(path: Path, key: str) -> SACRun | None:
         return None
 
 
-def load_or_train_run(cfg: ExperimentConfig, path: Path, progress: bool = False) -> SACRun:
-    """The SAC run of ``cfg`` from ``path``, trained and written there first if it is missing."""
+def load_or_train_run(
+    cfg: ExperimentConfig,
+    path: Path,
+    progress: bool = False,
+    on_metric: MetricSink | None = None,
+    resume_every: int = RESUME_EVERY_STEPS,
+) -> SACRun:
+    """The SAC run of ``cfg`` from ``path``, trained and written there first if it is missing
+    (from its resumable checkpoint where one of the same key lies beside it; module docstring)."""
     assert cfg.data is not None and cfg.data.sac is not None
     key = cfg.behaviour_key()
     assert key is not None
@@ -59,19 +133,40 @@ def load_or_train_run(cfg: ExperimentConfig, path: Path, progress: bool = False)
         run = _read_run(path, key)  # another build may have written it while we waited
         if run is not None:
             return run
-        ckpt = train_sac(cfg.task, cfg.data.sac, cfg.data.seed, progress=progress)
-        ckpt["key"] = key
-        write_atomic(path, lambda fh: torch.save(ckpt, fh))
+        resume = ResumeFile(resume_path(path), key, resume_every)
+        steps = _ProgressFile(progress_path(path), cfg.data.sac.env_steps)
+        try:
+            ckpt = train_sac(
+                cfg.task,
+                cfg.data.sac,
+                cfg.data.seed,
+                progress=progress,
+                on_metric=on_metric,
+                resume=resume,
+                on_step=steps,
+            )
+            ckpt["key"] = key
+            write_atomic(path, lambda fh: torch.save(ckpt, fh))
+            resume.path.unlink(missing_ok=True)
+        except SACInterrupted as exc:  # as every stage stopped by SIGTERM (higoc run says how to resume)
+            raise StageInterrupted(exc.env_steps) from exc
+        finally:
+            steps.finish()
     return run_from_dict(ckpt)
 
 
 def build_sac_dataset(
-    cfg: ExperimentConfig, dataset_path: Path, behaviour_dir: Path | None = None, progress: bool = False
+    cfg: ExperimentConfig,
+    dataset_path: Path,
+    behaviour_dir: Path | None = None,
+    progress: bool = False,
+    on_metric: MetricSink | None = None,
 ) -> Dataset:
-    """The cfg.quality dataset recorded from cfg's SAC run (trained first if not cached)."""
+    """The cfg.quality dataset recorded from cfg's SAC run (trained first if not cached; its
+    progress and checkpoint returns through ``on_metric``)."""
     assert cfg.data is not None and cfg.data.sac is not None
     path = behaviour_path(cfg, dataset_path, behaviour_dir)
-    run = load_or_train_run(cfg, path, progress)
+    run = load_or_train_run(cfg, path, progress, on_metric)
     key = cfg.behaviour_key()
     assert key is not None
     return sac_dataset(
