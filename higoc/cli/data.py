@@ -165,7 +165,51 @@ def _maze_free_cells(task: str) -> int:
         env.close()
 
 
+behaviour_app = typer.Typer(help="the SAC behaviour runs behind data.behaviour 'sac'", no_args_is_help=True)
+
+
+@behaviour_app.command("train")
+def behaviour_train(
+    config: Annotated[Path, typer.Argument(help="an experiment config (.yaml or .json) with data.behaviour sac")],
+    set_: Annotated[list[str], typer.Option("--set", help="override a field: --set data.sac.env_steps=1000000")] = [],  # noqa: B006
+    artifacts: Annotated[
+        Path,
+        typer.Option(
+            help="the service's artifact root (HIGOC_ARTIFACTS): the run goes where its dataset stage reads it"
+        ),
+    ] = Path("var/artifacts"),
+    progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
+) -> None:
+    """Train (or resume) the SAC run a config's datasets are recorded from, at the path the
+    service's dataset stage reads it (<artifacts>/behaviour/<behaviour key>.pt), ahead of the
+    study that needs it: a sweep's dataset stages then find it built. Resumable like the stage
+    itself; stopped by SIGTERM, the same command carries on."""
+    from higoc.artifacts import store_artifact_path
+    from higoc.cli.run import apply_overrides, load_config_file
+    from higoc.config import ExperimentConfig
+    from higoc.pipeline.behaviour import behaviour_path, load_or_train_run
+    from higoc.pipeline.resume import StageInterrupted
+
+    try:
+        cfg = ExperimentConfig.model_validate(apply_overrides(load_config_file(config), set_))
+    except ValueError as exc:
+        typer.echo(f"invalid config: {exc}", err=True)
+        raise typer.Exit(2) from None
+    if cfg.behaviour_key() is None:
+        typer.echo("data.behaviour: must be 'sac' (only SAC runs are trained ahead)", err=True)
+        raise typer.Exit(2)
+    path = behaviour_path(cfg, store_artifact_path(artifacts, "dataset", cfg.dataset_key()))
+    typer.echo(f"SAC run {cfg.behaviour_key()} for {cfg.task} at {path}", err=True)
+    try:
+        run = load_or_train_run(cfg, path, progress=progress)
+    except StageInterrupted as exc:
+        typer.echo(f"stopped by SIGTERM after env step {exc.step}; the same command resumes it", err=True)
+        raise typer.Exit(128 + 15) from None
+    typer.echo(f"done: {len(run.curve)} checkpoints, {run.settings.env_steps} env steps, at {path}", err=True)
+
+
 def register(app: typer.Typer) -> None:
     """Add this module's commands to the top-level app."""
     app.command("collect")(collect)
     app.add_typer(data_app, name="data")
+    app.add_typer(behaviour_app, name="behaviour")
