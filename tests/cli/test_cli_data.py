@@ -90,3 +90,33 @@ def test_inspect_prints_the_header_and_coverage_of_a_collected_dataset(tmp_path:
 def test_inspect_names_a_file_that_is_not_a_dataset(tmp_path: Path) -> None:
     proc = _higoc(["data", "inspect", str(tmp_path / "missing.npz")], tmp_path)
     assert proc.returncode == 2 and "no such file" in proc.stderr
+
+
+def test_behaviour_train_puts_the_sac_run_where_the_dataset_stage_reads_it(tmp_path: Path) -> None:
+    """`higoc behaviour train CONFIG --artifacts ROOT` trains the config's SAC run at
+    ROOT/behaviour/<behaviour key>.pt; the dataset stage at the service's path then records from
+    it without training again (the run file is read, not rewritten)."""
+    import json
+
+    from higoc import pipeline
+    from higoc.artifacts import store_artifact_path
+    from higoc.config import ExperimentConfig
+
+    values = {"task": "roundabout", "preset": "smoke", "algo": "bc", "quality": "expert", "data": {"behaviour": "sac"}}
+    cfg_file = tmp_path / "c.json"
+    cfg_file.write_text(json.dumps(values))
+    root = tmp_path / "artifacts"
+    proc = _higoc(["behaviour", "train", str(cfg_file), "--artifacts", str(root), "--no-progress"], tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    cfg = ExperimentConfig.model_validate(values)
+    run = root / "behaviour" / f"{cfg.behaviour_key()}.pt"
+    assert run.is_file() and "done:" in proc.stderr
+    before = run.stat().st_mtime_ns, run.read_bytes()
+    dataset = store_artifact_path(root, "dataset", cfg.dataset_key())
+    pipeline.build_dataset(cfg, dataset)
+    assert load_dataset(dataset).meta.behaviour.startswith("SAC stochastic policy")
+    assert (run.stat().st_mtime_ns, run.read_bytes()) == before
+    bad = tmp_path / "scripted.json"
+    bad.write_text(json.dumps({**values, "data": {"behaviour": "scripted"}}))
+    refused = _higoc(["behaviour", "train", str(bad), "--artifacts", str(root)], tmp_path)
+    assert refused.returncode == 2 and "data.behaviour: must be 'sac'" in refused.stderr
