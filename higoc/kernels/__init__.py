@@ -1,7 +1,7 @@
 """Code that exists only for speed, and where it plugs in.
 
-The AMX C kernels and their builder (amx.c, amx.py, native.py), the fp32 critic kernel for
-AVX2/AVX-512 (critic_fp32.c, critic_fp32.py), the oneDNN fast paths of the
+The AMX C kernels and their builder (amx.c, amx.py, native.py), the fp32 critic and planner
+kernels for AVX2/AVX-512 (critic_fp32.c/.py, planner_fp32.c/.py), the oneDNN fast paths of the
 networks (onednn.py), the fused planner objective (fused_planner.py) and the allocator tuning
 (allocator.py). Each computes what a readable reference in higoc.algos or higoc.planning
 computes, and is tested against it. The science never imports this package: the pipeline

@@ -25,6 +25,9 @@ decides a bf16 plan's latency. Here:
   (higoc.kernels.amx.PackedMLP) bound once per plan to the buffer's columns, instead of one oneDNN
   call per layer (about 18 us each before any arithmetic): H = 7 plans in about 5 ms instead
   of 10 (BENCHMARKS.md);
+- in fp32 on a CPU with AVX2+FMA (or AVX-512F), the whole batch (the chain, the actor and every
+  critic at every step) is one call of higoc/kernels/planner_fp32.c, which runs each block of
+  48 candidates through all of it with its activations in cache (higoc.kernels.planner_fp32);
 - the actor's last layer keeps only its mean rows (the value reads tanh(mean) alone);
 - the best sequence's sub-goals are kept from the batch that scored it (no decode afterwards).
 """
@@ -40,7 +43,7 @@ from torch import Tensor, nn
 from higoc.algos.cql import CQLNets
 from higoc.algos.goal_models import GoalModel
 from higoc.algos.nets import MLP, EnsembleCritic, TanhGaussianActor
-from higoc.kernels import amx
+from higoc.kernels import amx, planner_fp32
 from higoc.kernels.onednn import HAS_FUSED_LINEAR, FastEnsembleCritic, fused_bf16_runs, mlp_layers
 from higoc.planning.cem import CEMResult, cem_maximize
 from higoc.planning.planner import GoalValue, SubgoalPlanner, same_normalizer
@@ -102,6 +105,8 @@ class _Folded:
     critics: list[list[Layer]]  # per member: folded first layer, hidden layers, output layer
     critic_cols: slice
     values_amx: tuple[amx.PackedMLP, list[amx.PackedMLP]] | None  # actor and critics for higoc/kernels/amx.c
+    # fp32 where higoc/kernels/planner_fp32.c runs: the chain and every value in one C call a batch
+    values_fp32: planner_fp32.PlanValues | None = None
 
 
 @dataclass(frozen=True)
@@ -278,6 +283,20 @@ class FusedObjective:
         values_amx = None
         if use_amx:
             values_amx = (amx.PackedMLP(actor_fp32), [amx.PackedMLP(layers) for layers in critics_fp32])
+        values_fp32 = None
+        if dtype == torch.float32 and planner_fp32.supports(decoder, actor_fp32, critics_fp32, a_dim):
+            values_fp32 = planner_fp32.PlanValues(
+                decoder,
+                decoder_cols.start,
+                actor_fp32,
+                actor_cols.start,
+                critics_fp32,
+                critic_cols.start,
+                obs_dim=d,
+                latent_dim=zd,
+                act_dim=a_dim,
+                conditional=gm.spec.conditional,
+            )
         return _Folded(
             decoder=decoder,
             decoder_cols=decoder_cols,
@@ -287,6 +306,7 @@ class FusedObjective:
             values_amx=values_amx,
             critics=critics,
             critic_cols=critic_cols,
+            values_fp32=values_fp32,
         )
 
     # -- the objective ----------------------------------------------------------------------
@@ -405,9 +425,14 @@ class FusedObjective:
         with torch.autocast("cpu", enabled=False):
             fw = weights if weights is not None else self.weights(dtype, p, h)
             sc = scratch if scratch is not None else self.scratch(fw, p, h)
-            sc.latents.copy_(z.transpose(0, 1))
-            self._decode(fw, sc, s0_n)
-            v = self._values(fw, sc)  # (H, P)
+            if fw.values_fp32 is not None:
+                # a fresh (H, P): the returned terms are views of it and outlive the next call
+                v = torch.empty((h, p))
+                fw.values_fp32(s0_n, z, v, sc.goals)
+            else:
+                sc.latents.copy_(z.transpose(0, 1))
+                self._decode(fw, sc, s0_n)
+                v = self._values(fw, sc)  # (H, P)
         # lambda * sum_i log N(z_i; 0, I) = -lambda/2 (|z|^2 + H zd log 2 pi), in one rsub
         z_flat = z.reshape(p, h * zd)
         prior = torch.rsub(

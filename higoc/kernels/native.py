@@ -48,7 +48,8 @@ _CPU_FLAGS = {"amx": ("avx512f", "avx512bw", "avx512vl", "avx512_bf16", "amx_til
 @dataclass(frozen=True)
 class Variant:
     """A library built from a source of another name with its own flags: the fp32 critic
-    (critic_fp32.c) for AVX2+FMA and, the same source at twice the vector width, AVX-512F."""
+    (critic_fp32.c) and planner objective (planner_fp32.c) for AVX2+FMA and, the same source at
+    twice the vector width, AVX-512F."""
 
     source: str  # higoc/kernels/<source>.c
     cpu: tuple[str, ...]  # the /proc/cpuinfo flags it needs
@@ -59,6 +60,11 @@ _BASE = ["-O3", "-std=c11", "-fPIC", "-shared", "-Wall", "-Wextra", "-fopenmp"]
 VARIANTS = {
     "critic_fp32_avx2": Variant("critic_fp32", ("avx2", "fma"), [*_BASE, "-mavx2", "-mfma"]),
     "critic_fp32_avx512f": Variant("critic_fp32", ("avx512f", "fma"), [*_BASE, "-mavx512f", "-mfma", "-DHIGOC_AVX512"]),
+    # the planner's objective (planner_fp32.c), the same two widths
+    "planner_fp32_avx2": Variant("planner_fp32", ("avx2", "fma"), [*_BASE, "-mavx2", "-mfma"]),
+    "planner_fp32_avx512f": Variant(
+        "planner_fp32", ("avx512f", "fma"), [*_BASE, "-mavx512f", "-mfma", "-DHIGOC_AVX512"]
+    ),
 }
 
 _loaded: dict[str, ctypes.CDLL | None] = {}

@@ -1,0 +1,296 @@
+/* The CEM planner's objective in fp32 on AVX2+FMA (or AVX-512F, -DHIGOC_AVX512): the segment
+ * values V(g_{i-1}, g_i) of paper eq. (4) for every candidate latent sequence, in one call per
+ * CEM iteration.
+ *
+ * Built and loaded by higoc/kernels/native.py (gcc, ctypes); the Python side is
+ * higoc.kernels.planner_fp32, which FusedObjective (higoc.kernels.fused_planner) calls in fp32
+ * where this kernel runs. The weights are FusedObjective's folded fp32 layers: every first layer
+ * reads a column range of one row buffer [a_i | g_{i-1} | g_i | z_{i+1}], so
+ *
+ *   decoder step i + 1 reads [g_i, z_{i+1}] (the VAE: z_{i+1} alone) and gives
+ *                g_{i+1} = g_i + f(g_i, z_{i+1})  (the VAE: g_{i+1} = f(z_{i+1})),
+ *   the actor    reads [g_{i-1}, g_i] and gives a_i = tanh(mean),
+ *   each critic  reads [a_i, g_{i-1}, g_i] and gives Q_e;  V = min_e Q_e.
+ *
+ * Rows (candidates) go in blocks of rb: a block runs the whole chain i = 1..H and all three
+ * networks at every step with its activations (rb x hidden) in L1/L2, so the only traffic to
+ * memory is the latents in and the values and goals out. The weights (about 400 KB at the
+ * standard 2x128 sizes) stay in L2 across blocks.
+ *
+ * Every product goes through one register tile: MR rows x NR = 2 vectors, the K loop
+ * broadcasting one element of A per row and loading two vectors of a packed weight panel
+ * (the tile of higoc/kernels/critic_fp32.c, with a bias-only epilogue for output layers).
+ * Layers of at most 4 outputs (the actor's mean, the critic's Q) are dot products instead.
+ */
+#include <immintrin.h>
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
+
+#ifdef HIGOC_AVX512
+#define VL 16
+typedef __m512 vf;
+#define vload _mm512_loadu_ps
+#define vstore _mm512_storeu_ps
+#define vset1 _mm512_set1_ps
+#define vzero _mm512_setzero_ps
+#define vfma _mm512_fmadd_ps
+#define vadd _mm512_add_ps
+#define vmax _mm512_max_ps
+static inline float vsum(vf v) { return _mm512_reduce_add_ps(v); }
+#else
+#define VL 8
+typedef __m256 vf;
+#define vload _mm256_loadu_ps
+#define vstore _mm256_storeu_ps
+#define vset1 _mm256_set1_ps
+#define vzero _mm256_setzero_ps
+#define vfma _mm256_fmadd_ps
+#define vadd _mm256_add_ps
+#define vmax _mm256_max_ps
+static inline float vsum(vf v) {
+    __m128 s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+    s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+    s = _mm_add_ss(s, _mm_movehdup_ps(s));
+    return _mm_cvtss_f32(s);
+}
+#endif
+
+#define NR (2 * VL)
+#define MR 6
+#define MAX_LAYERS 8
+#define MAX_MEMBERS 8
+#define MAX_DOT 4
+/* relu that keeps a NaN (max returns its second operand when either is NaN), as torch.relu */
+#define vrelu(x) vmax(vzero(), (x))
+
+int higoc_plan_panel(void) { return NR; }
+int higoc_plan_max_layers(void) { return MAX_LAYERS; }
+int higoc_plan_max_members(void) { return MAX_MEMBERS; }
+int higoc_plan_max_dot(void) { return MAX_DOT; }
+
+/* One MR x NR tile of C = A B (+ bias, relu if relu) over k < K: A's element (i, k) at
+ * A[i * lda + k], B a packed panel (K x NR). Inlined with constant mr and relu. */
+static inline __attribute__((always_inline)) void tile(const int mr, const int relu, int K, const float *A, long lda,
+                                                       const float *B, float *C, long ldc, const float *bias) {
+    vf c0[MR], c1[MR];
+    for (int i = 0; i < mr; i++) {
+        c0[i] = vzero();
+        c1[i] = vzero();
+    }
+    for (int k = 0; k < K; k++) {
+        const vf b0 = vload(B + k * NR), b1 = vload(B + k * NR + VL);
+        const float *a = A + k;
+        for (int i = 0; i < mr; i++) {
+            const vf ai = vset1(a[i * lda]);
+            c0[i] = vfma(ai, b0, c0[i]);
+            c1[i] = vfma(ai, b1, c1[i]);
+        }
+    }
+    const vf bb0 = vload(bias), bb1 = vload(bias + VL);
+    for (int i = 0; i < mr; i++) {
+        vf u = vadd(c0[i], bb0), v = vadd(c1[i], bb1);
+        if (relu) {
+            u = vrelu(u);
+            v = vrelu(v);
+        }
+        vstore(C + i * ldc, u);
+        vstore(C + i * ldc + VL, v);
+    }
+}
+
+#define TILE_CASES(RELU, ...)                  \
+    switch (mr) {                              \
+    case 6: tile(6, RELU, __VA_ARGS__); break; \
+    case 5: tile(5, RELU, __VA_ARGS__); break; \
+    case 4: tile(4, RELU, __VA_ARGS__); break; \
+    case 3: tile(3, RELU, __VA_ARGS__); break; \
+    case 2: tile(2, RELU, __VA_ARGS__); break; \
+    default: tile(1, RELU, __VA_ARGS__); break; \
+    }
+
+/* C (M x N, row stride ldc) = A (M x K, row stride lda) Bp + bias, relu'd if relu; Bp in panels
+ * of NR columns (P[p][k][c] = W[k][p NR + c]), N a multiple of NR. */
+static void gemm_rows(int relu, int M, int N, int K, const float *A, long lda, const float *Bp, const float *bias,
+                      float *C, long ldc) {
+    for (int p = 0; p < N / NR; p++) {
+        const float *bp = Bp + (long)p * K * NR;
+        for (int i0 = 0; i0 < M; i0 += MR) {
+            const int mr = M - i0 < MR ? M - i0 : MR;
+            const float *a = A + (long)i0 * lda;
+            float *c = C + (long)i0 * ldc + p * NR;
+            if (relu) {
+                TILE_CASES(1, K, a, lda, bp, c, ldc, bias + p * NR)
+            } else {
+                TILE_CASES(0, K, a, lda, bp, c, ldc, bias + p * NR)
+            }
+        }
+    }
+}
+
+/* out[i * ldo + o] = A_i . W_o + b_o for o < N <= MAX_DOT: W row-major (N x K), K a multiple of
+ * 2 VL. Two accumulators per output break the FMA latency chain. */
+static void dot_rows(int M, int N, int K, const float *A, long lda, const float *W, const float *b, float *out,
+                     long ldo) {
+    for (int i = 0; i < M; i++) {
+        const float *a = A + (long)i * lda;
+        vf s0[MAX_DOT], s1[MAX_DOT];
+        for (int o = 0; o < N; o++) {
+            s0[o] = vzero();
+            s1[o] = vzero();
+        }
+        for (int k = 0; k < K; k += 2 * VL) {
+            const vf x0 = vload(a + k), x1 = vload(a + k + VL);
+            for (int o = 0; o < N; o++) {
+                s0[o] = vfma(x0, vload(W + (long)o * K + k), s0[o]);
+                s1[o] = vfma(x1, vload(W + (long)o * K + k + VL), s1[o]);
+            }
+        }
+        for (int o = 0; o < N; o++) out[(long)i * ldo + o] = vsum(vadd(s0[o], s1[o])) + b[o];
+    }
+}
+
+typedef struct {
+    int layers;             /* linear layers; relu after each but the last */
+    int col;                /* the first column of the row buffer the first layer reads */
+    int k[MAX_LAYERS];      /* inputs per layer */
+    int n[MAX_LAYERS];      /* outputs per layer: a multiple of NR, or <= MAX_DOT for a dot last layer */
+    int dot_last;           /* the last layer as dot products (W row-major (n, k)) */
+    const float *w[MAX_LAYERS]; /* packed panels, (n / NR, k, NR); the dot layer (n, k) */
+    const float *b[MAX_LAYERS]; /* (n) */
+} mlp_t;
+
+typedef struct {
+    int P;       /* candidates */
+    int H;       /* segments */
+    int d;       /* observation (goal) dimensions */
+    int zd;      /* latent dimensions */
+    int da;      /* action dimensions */
+    int hidden;  /* the widest layer (scratch width), a multiple of NR */
+    int rb;      /* rows per block */
+    int threads;
+    int conditional; /* 1: CVAE, g_{i+1} = g_i + f(g_i, z); 0: VAE, g_{i+1} = f(z) */
+    int members;
+    const float *s0;  /* (d) */
+    const float *z;   /* (P, H, zd) */
+    mlp_t decoder;    /* its last layer's n: d rounded up to NR */
+    mlp_t actor;      /* the mean rows of its last layer: n = da, a dot layer */
+    mlp_t critic[MAX_MEMBERS]; /* n = 1, a dot layer */
+    float *v;         /* (H, P): V(g_{i-1}, g_i), segment i in row i - 1 */
+    float *goals;     /* (H + 1, P, d): g_0 = s_0, g_1 .. g_H */
+} plan_call;
+
+static float *alloc_floats(long count) {
+    long bytes = ((count * (long)sizeof(float) + 63) / 64) * 64;
+    return (float *)aligned_alloc(64, bytes > 0 ? bytes : 64);
+}
+
+/* The MLP m on rows < M of the row buffer X (stride ldx) from its column m->col; hidden layers
+ * through h0 / h1 (M x hidden); the last layer's outputs into out (stride ldo). */
+static void mlp_forward(const mlp_t *m, int M, const float *X, long ldx, float *h0, float *h1, long ldh, float *out,
+                        long ldo) {
+    const float *in = X + m->col;
+    long ld = ldx;
+    for (int l = 0; l < m->layers - 1; l++) {
+        float *h = (l % 2) ? h1 : h0;
+        gemm_rows(1, M, m->n[l], m->k[l], in, ld, m->w[l], m->b[l], h, ldh);
+        in = h;
+        ld = ldh;
+    }
+    const int l = m->layers - 1;
+    if (m->dot_last)
+        dot_rows(M, m->n[l], m->k[l], in, ld, m->w[l], m->b[l], out, ldo);
+    else
+        gemm_rows(0, M, m->n[l], m->k[l], in, ld, m->w[l], m->b[l], out, ldo);
+}
+
+static int run_block(const plan_call *c, int p0, int rows) {
+    const int d = c->d, zd = c->zd, da = c->da, H = c->H, P = c->P;
+    const long width = da + 2 * d + zd; /* [a | g_prev | g | z_next] */
+    const long gp = da, gc = da + d, zc = da + 2 * d;
+    const int dec_out = c->decoder.n[c->decoder.layers - 1];
+    float *X = alloc_floats((long)rows * width);
+    float *h0 = alloc_floats((long)rows * c->hidden);
+    float *h1 = alloc_floats((long)rows * c->hidden);
+    float *f = alloc_floats((long)rows * dec_out);
+    float *act = alloc_floats((long)rows * MAX_DOT);
+    float *q = alloc_floats((long)rows);
+    float *qm = alloc_floats((long)rows);
+    if (!X || !h0 || !h1 || !f || !act || !q || !qm) {
+        free(X), free(h0), free(h1), free(f), free(act), free(q), free(qm);
+        return 1;
+    }
+    /* row i = 0: g = s_0, z_next = z_1 */
+    for (int r = 0; r < rows; r++) {
+        float *x = X + r * width;
+        memset(x, 0, sizeof(float) * (size_t)(da + d));
+        memcpy(x + gc, c->s0, sizeof(float) * (size_t)d);
+        memcpy(x + zc, c->z + ((long)(p0 + r) * H) * zd, sizeof(float) * (size_t)zd);
+        memcpy(c->goals + (long)(p0 + r) * d, c->s0, sizeof(float) * (size_t)d);
+    }
+    for (int i = 1; i <= H; i++) {
+        /* g_i from [g_{i-1}, z_i] */
+        mlp_forward(&c->decoder, rows, X, width, h0, h1, c->hidden, f, dec_out);
+        for (int r = 0; r < rows; r++) {
+            float *x = X + r * width;
+            const float *fr = f + (long)r * dec_out;
+            float *goal = c->goals + ((long)i * P + p0 + r) * d;
+            for (int j = 0; j < d; j++) {
+                const float g = c->conditional ? x[gc + j] + fr[j] : fr[j];
+                x[gp + j] = x[gc + j];
+                x[gc + j] = g;
+                goal[j] = g;
+            }
+            if (i < H) memcpy(x + zc, c->z + ((long)(p0 + r) * H + i) * zd, sizeof(float) * (size_t)zd);
+        }
+        /* a_i = tanh(pi's mean) from [g_{i-1}, g_i] */
+        mlp_forward(&c->actor, rows, X, width, h0, h1, c->hidden, act, MAX_DOT);
+        for (int r = 0; r < rows; r++)
+            for (int j = 0; j < da; j++) X[r * width + j] = tanhf(act[r * MAX_DOT + j]);
+        /* V = min_e Q_e(g_{i-1}, a_i, g_i), NaN kept as torch.minimum keeps it */
+        for (int e = 0; e < c->members; e++) {
+            mlp_forward(&c->critic[e], rows, X, width, h0, h1, c->hidden, e ? qm : q, 1);
+            if (e)
+                for (int r = 0; r < rows; r++) q[r] = (qm[r] < q[r] || qm[r] != qm[r]) ? qm[r] : q[r];
+        }
+        memcpy(c->v + (long)(i - 1) * P + p0, q, sizeof(float) * (size_t)rows);
+    }
+    free(X), free(h0), free(h1), free(f), free(act), free(q), free(qm);
+    return 0;
+}
+
+static int check_mlp(const mlp_t *m, int hidden) {
+    if (m->layers < 1 || m->layers > MAX_LAYERS) return 1;
+    for (int l = 0; l < m->layers; l++) {
+        const int last = l == m->layers - 1;
+        if (m->k[l] <= 0 || m->n[l] <= 0) return 1;
+        if (l > 0 && m->k[l] != m->n[l - 1]) return 1;
+        if (last && m->dot_last) {
+            if (m->n[l] > MAX_DOT || m->k[l] % (2 * VL)) return 1;
+        } else if (m->n[l] % NR || (!last && m->n[l] > hidden)) {
+            return 1;
+        }
+    }
+    return 0;
+}
+
+/* Every segment value and goal of the batch. 0 on success. */
+int higoc_plan_values(const plan_call *c) {
+    if (c->P < 1 || c->H < 1 || c->rb < 1 || c->members < 1 || c->members > MAX_MEMBERS || c->da > MAX_DOT ||
+        c->hidden % NR)
+        return 2;
+    if (check_mlp(&c->decoder, c->hidden) || c->decoder.dot_last || c->decoder.n[c->decoder.layers - 1] < c->d)
+        return 3;
+    if (check_mlp(&c->actor, c->hidden) || !c->actor.dot_last || c->actor.n[c->actor.layers - 1] != c->da) return 4;
+    for (int e = 0; e < c->members; e++)
+        if (check_mlp(&c->critic[e], c->hidden) || !c->critic[e].dot_last || c->critic[e].n[c->critic[e].layers - 1] != 1)
+            return 5;
+    const int blocks = (c->P + c->rb - 1) / c->rb;
+    int rc = 0;
+#pragma omp parallel for num_threads(c->threads > 0 ? c->threads : 1) schedule(static) reduction(| : rc)
+    for (int blk = 0; blk < blocks; blk++) {
+        const int p0 = blk * c->rb;
+        rc |= run_block(c, p0, c->P - p0 < c->rb ? c->P - p0 : c->rb);
+    }
+    return rc;
+}

@@ -1,0 +1,229 @@
+"""The CEM planner's segment values in fp32 on AVX2+FMA or AVX-512F (higoc/kernels/planner_fp32.c):
+the goal chain g_i = D(g_{i-1}, z_i), the actor's mean action and min_e Q_e over every candidate
+and segment of a CEM batch in one C call, on the folded fp32 layers of
+higoc.kernels.fused_planner (which uses it where ``available()``).
+
+On one core of the Zen 3 kind the torch path spends most of a plan in MKL's small matmuls
+(1,792 x 128 x 128 at about 37 GFLOP/s) and in per-op dispatch between the H sequential
+decoder steps; the kernel runs each block of candidates through the whole chain and all three
+networks with its activations in cache (BENCHMARKS.md, "CEM planner in fp32"). The mathematics
+is the reference objective's, in another order of sums: tests/kernels/test_planner_fp32.py.
+"""
+
+from __future__ import annotations
+
+import ctypes
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from higoc.kernels import native
+
+SOURCE = "higoc/kernels/planner_fp32.c"
+_I, _P = ctypes.c_int, ctypes.c_void_p
+_MAX_LAYERS = 8
+_MAX_MEMBERS = 8
+_MAX_DOT = 4
+# rows per block: a block's two (rows, 128) activation buffers (48 KB) in L1/L2 beside the
+# weights; measured on the Zen 3 kind (one thread): 48 rows 2-3 % faster than 24 or 96
+ROWS_PER_BLOCK = 48
+
+
+class _MLP(ctypes.Structure):
+    """mlp_t of higoc/kernels/planner_fp32.c."""
+
+    _fields_ = [
+        ("layers", _I),
+        ("col", _I),
+        ("k", _I * _MAX_LAYERS),
+        ("n", _I * _MAX_LAYERS),
+        ("dot_last", _I),
+        ("w", _P * _MAX_LAYERS),
+        ("b", _P * _MAX_LAYERS),
+    ]
+
+
+class _Call(ctypes.Structure):
+    """plan_call of higoc/kernels/planner_fp32.c."""
+
+    _fields_ = [
+        (name, _I) for name in ("P", "H", "d", "zd", "da", "hidden", "rb", "threads", "conditional", "members")
+    ] + [
+        ("s0", _P),
+        ("z", _P),
+        ("decoder", _MLP),
+        ("actor", _MLP),
+        ("critic", _MLP * _MAX_MEMBERS),
+        ("v", _P),
+        ("goals", _P),
+    ]
+
+
+_lib: ctypes.CDLL | None = None
+_variant: str | None = None
+_tried = False
+_enabled = True
+
+
+def _library() -> ctypes.CDLL | None:
+    global _lib, _tried, _variant
+    if not _tried:
+        _tried = True
+        flags = native.cpu_flags()
+        names = ["planner_fp32_avx512f", "planner_fp32_avx2"] if "avx512f" in flags else ["planner_fp32_avx2"]
+        for name in names:
+            lib = native.load(name)
+            if lib is not None:
+                lib.higoc_plan_values.argtypes = [ctypes.POINTER(_Call)]
+                lib.higoc_plan_values.restype = _I
+                lib.higoc_plan_panel.restype = _I
+                _lib, _variant = lib, name
+                break
+    return _lib
+
+
+def variant() -> str | None:
+    """Which build runs here: "avx2" or "avx512f" (None where none does)."""
+    _library()
+    return None if _variant is None else _variant.removeprefix("planner_fp32_")
+
+
+def why_not() -> str | None:
+    """Why the kernel is not in use on this machine (None when it is)."""
+    if _library() is not None and _enabled:
+        return None
+    if not _enabled:
+        return "turned off (use_kernel(False))"
+    return native.why_not.get("planner_fp32_avx2", "not built")
+
+
+def use_kernel(enabled: bool) -> bool:
+    """Turn the kernel on or off for planners folded from now on (a benchmark's A/B within one
+    run); returns the previous setting. HIGOC_NATIVE=0 turns it off for good."""
+    global _enabled
+    before, _enabled = _enabled, enabled
+    return before
+
+
+def panel() -> int:
+    """The packed panel's width: 16 columns on AVX2, 32 on AVX-512 (0 where it does not run)."""
+    lib = _library()
+    return 0 if lib is None else int(lib.higoc_plan_panel())
+
+
+# (weight (out, in), bias (out,), relu) fp32, as higoc.kernels.fused_planner folds them
+Layer = tuple[Tensor, Tensor, bool]
+
+
+def supports(decoder: list[Layer], actor: list[Layer], critics: list[list[Layer]], act_dim: int) -> bool:
+    """Whether the kernel runs here for these folded layers: relu between layers and none after
+    the last, every hidden width a multiple of the panel, at most 8 layers and 8 members, the
+    actor's and critics' last layers at most 4 outputs over a width of whole vector pairs."""
+    if not _enabled or _library() is None:
+        return False
+    nr = panel()
+    if not critics or len(critics) > _MAX_MEMBERS or act_dim > _MAX_DOT:
+        return False
+    for layers, narrow in [(decoder, False), (actor, True), *((c, True) for c in critics)]:
+        if not 1 < len(layers) <= _MAX_LAYERS:
+            return False
+        if any(relu != (j < len(layers) - 1) for j, (_, _, relu) in enumerate(layers)):
+            return False
+        if any(w.dtype != torch.float32 for w, _, _ in layers):
+            return False
+        if any(w.shape[0] % nr for w, _, _ in layers[:-1]):
+            return False
+        if narrow and (layers[-1][0].shape[0] > _MAX_DOT or layers[-1][0].shape[1] % nr):
+            return False
+    return actor[-1][0].shape[0] == act_dim and all(c[-1][0].shape[0] == 1 for c in critics)
+
+
+def _panels(w: Tensor, nr: int) -> Tensor:
+    """A layer's weight (out, in) as the kernel's panels (ceil(out / nr), in, nr), zero-padded."""
+    out, k = w.shape
+    n = -(-out // nr) * nr
+    wt = torch.zeros((k, n))
+    wt[:, :out] = w.t()
+    return wt.view(k, n // nr, nr).permute(1, 0, 2).contiguous()
+
+
+@dataclass
+class _Bound:
+    call: _Call
+    keep: list[Tensor]  # the packed weights the call points at
+
+
+class PlanValues:
+    """The segment values and goals of a CEM batch by higoc/kernels/planner_fp32.c, for one set
+    of folded fp32 layers: ``decoder`` on buffer columns ``decoder_col``.., ``actor`` (its last
+    layer the mean rows) and each of ``critics``, every first layer over the row buffer
+    [a | g_prev | g | z_next] from the given column (the layout of fused_planner's buffer)."""
+
+    def __init__(
+        self,
+        decoder: list[Layer],
+        decoder_col: int,
+        actor: list[Layer],
+        actor_col: int,
+        critics: list[list[Layer]],
+        critic_col: int,
+        obs_dim: int,
+        latent_dim: int,
+        act_dim: int,
+        conditional: bool,
+    ) -> None:
+        assert supports(decoder, actor, critics, act_dim)
+        nr = panel()
+        keep: list[Tensor] = []
+
+        def mlp(layers: list[Layer], col: int, dot_last: bool) -> _MLP:
+            m = _MLP(layers=len(layers), col=col, dot_last=int(dot_last))
+            for j, (w, b, _) in enumerate(layers):
+                w, b = w.detach().float(), b.detach().float()
+                if dot_last and j == len(layers) - 1:
+                    packed, bias = w.contiguous(), b.contiguous()
+                    m.n[j] = w.shape[0]
+                else:
+                    packed = _panels(w, nr)
+                    bias = torch.zeros(packed.shape[0] * nr)
+                    bias[: b.shape[0]] = b
+                    m.n[j] = packed.shape[0] * nr
+                m.k[j] = w.shape[1]
+                keep.extend([packed, bias])
+                m.w[j], m.b[j] = packed.data_ptr(), bias.data_ptr()
+            return m
+
+        hidden = max(int(w.shape[0]) for layers in (decoder, actor, *critics) for w, _, _ in layers[:-1])
+        call = _Call(
+            d=obs_dim,
+            zd=latent_dim,
+            da=act_dim,
+            hidden=hidden,
+            rb=ROWS_PER_BLOCK,
+            conditional=int(conditional),
+            members=len(critics),
+            decoder=mlp(decoder, decoder_col, False),
+            actor=mlp(actor, actor_col, True),
+        )
+        for e, layers in enumerate(critics):
+            call.critic[e] = mlp(layers, critic_col, True)
+        self._bound = _Bound(call, keep)
+        self.obs_dim = obs_dim
+
+    def __call__(self, s0_n: Tensor, z: Tensor, values: Tensor, goals: Tensor) -> None:
+        """values (H, P) and goals (H + 1, P, obs) (g_0 = s_0, then g_1..g_H), both fp32 and
+        contiguous, for latents z (P, H, zd) from s0_n (obs,)."""
+        lib = _library()
+        assert lib is not None
+        p, h, _ = z.shape
+        z = z.detach().float().contiguous()
+        s0 = s0_n.detach().float().contiguous()
+        assert values.shape == (h, p) and goals.shape == (h + 1, p, self.obs_dim)
+        assert values.is_contiguous() and goals.is_contiguous()
+        call = self._bound.call
+        call.P, call.H, call.threads = p, h, torch.get_num_threads()
+        call.s0, call.z, call.v, call.goals = s0.data_ptr(), z.data_ptr(), values.data_ptr(), goals.data_ptr()
+        rc = lib.higoc_plan_values(ctypes.byref(call))
+        if rc != 0:
+            raise RuntimeError(f"higoc_plan_values returned {rc} (candidates {p}, segments {h})")
