@@ -150,6 +150,119 @@ static void dot_rows(int M, int N, int K, const float *A, long lda, const float 
     }
 }
 
+/* For a 4-bit mask: the positions of its set bits, packed first (left-pack), and their count. */
+static const int PACK4[16][4] = {{0, 0, 0, 0}, {0, 0, 0, 0}, {1, 0, 0, 0}, {0, 1, 0, 0}, {2, 0, 0, 0}, {0, 2, 0, 0},
+                                 {1, 2, 0, 0}, {0, 1, 2, 0}, {3, 0, 0, 0}, {0, 3, 0, 0}, {1, 3, 0, 0}, {0, 1, 3, 0},
+                                 {2, 3, 0, 0}, {0, 2, 3, 0}, {1, 2, 3, 0}, {0, 1, 2, 3}};
+static const int COUNT4[16] = {0, 1, 1, 2, 1, 2, 2, 3, 1, 2, 2, 3, 2, 3, 3, 4};
+
+/* The nonzero columns of each row of A (M x K, row stride lda; K a multiple of 8) into idx (row
+ * i from idx[i * K], as offsets k * NR into a packed panel) and their counts into nnz; returns
+ * the nonzeros in all. Four columns at a time: a compare, a 4-bit mask, a left-pack table. */
+static long compact_rows(int M, int K, const float *A, long lda, int *idx, int *nnz) {
+    long total = 0;
+    const __m128 zero = _mm_setzero_ps();
+    for (int i = 0; i < M; i++) {
+        const float *a = A + (long)i * lda;
+        int *out = idx + (long)i * K, n = 0;
+        for (int k = 0; k < K; k += 4) {
+            const int m = _mm_movemask_ps(_mm_cmpneq_ps(_mm_loadu_ps(a + k), zero));
+            __m128i pos = _mm_add_epi32(_mm_loadu_si128((const __m128i *)PACK4[m]), _mm_set1_epi32(k));
+            _mm_storeu_si128((__m128i *)(out + n), _mm_mullo_epi32(pos, _mm_set1_epi32(NR)));
+            n += COUNT4[m];
+        }
+        nnz[i] = n;
+        total += n;
+    }
+    return total;
+}
+
+/* Row i of C over np panels (np * NR columns from panel Bp) = A_i Bp + bias (relu'd if relu),
+ * from the row's nonzeros only: an exact zero of a relu'd input adds nothing to a finite
+ * product. ch independent chains of accumulators (the nonzeros taken round-robin) keep
+ * np * 2 * ch FMAs in flight; they are added at the end (another order of sums). */
+static inline __attribute__((always_inline)) void sparse_row(const int np, const int ch, const int relu, int K,
+                                                             const float *a, const int *idx, int n, const float *Bp,
+                                                             const float *bias, float *c) {
+    vf acc[4][2][4];
+    for (int q = 0; q < ch; q++)
+        for (int p = 0; p < np; p++) acc[q][p][0] = acc[q][p][1] = vzero();
+    int t = 0;
+    for (; t + ch <= n; t += ch) {
+        for (int q = 0; q < ch; q++) {
+            const int off = idx[t + q];
+            const vf x = vset1(a[off / NR]);
+            for (int p = 0; p < np; p++) {
+                const float *b = Bp + (long)p * K * NR + off;
+                acc[q][p][0] = vfma(x, vload(b), acc[q][p][0]);
+                acc[q][p][1] = vfma(x, vload(b + VL), acc[q][p][1]);
+            }
+        }
+    }
+    for (; t < n; t++) {
+        const int off = idx[t];
+        const vf x = vset1(a[off / NR]);
+        for (int p = 0; p < np; p++) {
+            const float *b = Bp + (long)p * K * NR + off;
+            acc[0][p][0] = vfma(x, vload(b), acc[0][p][0]);
+            acc[0][p][1] = vfma(x, vload(b + VL), acc[0][p][1]);
+        }
+    }
+    for (int p = 0; p < np; p++) {
+        vf u = acc[0][p][0], v = acc[0][p][1];
+        for (int q = 1; q < ch; q++) {
+            u = vadd(u, acc[q][p][0]);
+            v = vadd(v, acc[q][p][1]);
+        }
+        u = vadd(u, vload(bias + p * NR));
+        v = vadd(v, vload(bias + p * NR + VL));
+        if (relu) {
+            u = vrelu(u);
+            v = vrelu(v);
+        }
+        vstore(c + p * NR, u);
+        vstore(c + p * NR + VL, v);
+    }
+}
+
+/* gemm_rows for an A of relu outputs, from each row's nonzeros (compact_rows) where they are
+ * few enough to pay for the row-wise product: its B loads are not shared between rows, so it
+ * is bound by loads (two vectors a cycle) where the tile is bound by FMAs. */
+static void gemm_relu_input(int relu, int M, int N, int K, const float *A, long lda, const float *Bp,
+                            const float *bias, float *C, long ldc, int *idx, int *nnz) {
+    /* the density from the first rows: above 0.45 nonzero the shared-B tile wins (measured on
+     * the Zen 3 kind: at 0.5 the two are level, at 0.35 the row-wise product is 20 % faster) */
+    const int sample = M < 8 ? M : 8;
+    if (compact_rows(sample, K, A, lda, idx, nnz) * 20 > (long)sample * K * 9) {
+        gemm_rows(relu, M, N, K, A, lda, Bp, bias, C, ldc);
+        return;
+    }
+    compact_rows(M - sample, K, A + (long)sample * lda, lda, idx + (long)sample * K, nnz + sample);
+    int p = 0;
+    for (; p + 2 <= N / NR; p += 2) {
+        const float *bp = Bp + (long)p * K * NR;
+        for (int i = 0; i < M; i++) {
+            const float *a = A + (long)i * lda;
+            float *c = C + (long)i * ldc + p * NR;
+            if (relu)
+                sparse_row(2, 2, 1, K, a, idx + (long)i * K, nnz[i], bp, bias + p * NR, c);
+            else
+                sparse_row(2, 2, 0, K, a, idx + (long)i * K, nnz[i], bp, bias + p * NR, c);
+        }
+    }
+    for (; p < N / NR; p++) {
+        const float *bp = Bp + (long)p * K * NR;
+        for (int i = 0; i < M; i++) {
+            const float *a = A + (long)i * lda;
+            float *c = C + (long)i * ldc + p * NR;
+            if (relu)
+                sparse_row(1, 4, 1, K, a, idx + (long)i * K, nnz[i], bp, bias + p * NR, c);
+            else
+                sparse_row(1, 4, 0, K, a, idx + (long)i * K, nnz[i], bp, bias + p * NR, c);
+        }
+    }
+}
+
 typedef struct {
     int layers;             /* linear layers; relu after each but the last */
     int col;                /* the first column of the row buffer the first layer reads */
@@ -188,12 +301,15 @@ static float *alloc_floats(long count) {
 /* The MLP m on rows < M of the row buffer X (stride ldx) from its column m->col; hidden layers
  * through h0 / h1 (M x hidden); the last layer's outputs into out (stride ldo). */
 static void mlp_forward(const mlp_t *m, int M, const float *X, long ldx, float *h0, float *h1, long ldh, float *out,
-                        long ldo) {
+                        long ldo, int *idx, int *nnz) {
     const float *in = X + m->col;
     long ld = ldx;
     for (int l = 0; l < m->layers - 1; l++) {
         float *h = (l % 2) ? h1 : h0;
-        gemm_rows(1, M, m->n[l], m->k[l], in, ld, m->w[l], m->b[l], h, ldh);
+        if (l == 0) /* the first layer's inputs are goals, latents, actions: dense */
+            gemm_rows(1, M, m->n[l], m->k[l], in, ld, m->w[l], m->b[l], h, ldh);
+        else
+            gemm_relu_input(1, M, m->n[l], m->k[l], in, ld, m->w[l], m->b[l], h, ldh, idx, nnz);
         in = h;
         ld = ldh;
     }
@@ -201,7 +317,7 @@ static void mlp_forward(const mlp_t *m, int M, const float *X, long ldx, float *
     if (m->dot_last)
         dot_rows(M, m->n[l], m->k[l], in, ld, m->w[l], m->b[l], out, ldo);
     else
-        gemm_rows(0, M, m->n[l], m->k[l], in, ld, m->w[l], m->b[l], out, ldo);
+        gemm_relu_input(0, M, m->n[l], m->k[l], in, ld, m->w[l], m->b[l], out, ldo, idx, nnz);
 }
 
 static int run_block(const plan_call *c, int p0, int rows) {
@@ -216,8 +332,10 @@ static int run_block(const plan_call *c, int p0, int rows) {
     float *act = alloc_floats((long)rows * MAX_DOT);
     float *q = alloc_floats((long)rows);
     float *qm = alloc_floats((long)rows);
-    if (!X || !h0 || !h1 || !f || !act || !q || !qm) {
-        free(X), free(h0), free(h1), free(f), free(act), free(q), free(qm);
+    int *idx = (int *)alloc_floats((long)rows * c->hidden);
+    int *nnz = (int *)alloc_floats((long)rows);
+    if (!X || !h0 || !h1 || !f || !act || !q || !qm || !idx || !nnz) {
+        free(X), free(h0), free(h1), free(f), free(act), free(q), free(qm), free(idx), free(nnz);
         return 1;
     }
     /* row i = 0: g = s_0, z_next = z_1 */
@@ -230,7 +348,7 @@ static int run_block(const plan_call *c, int p0, int rows) {
     }
     for (int i = 1; i <= H; i++) {
         /* g_i from [g_{i-1}, z_i] */
-        mlp_forward(&c->decoder, rows, X, width, h0, h1, c->hidden, f, dec_out);
+        mlp_forward(&c->decoder, rows, X, width, h0, h1, c->hidden, f, dec_out, idx, nnz);
         for (int r = 0; r < rows; r++) {
             float *x = X + r * width;
             const float *fr = f + (long)r * dec_out;
@@ -244,18 +362,18 @@ static int run_block(const plan_call *c, int p0, int rows) {
             if (i < H) memcpy(x + zc, c->z + ((long)(p0 + r) * H + i) * zd, sizeof(float) * (size_t)zd);
         }
         /* a_i = tanh(pi's mean) from [g_{i-1}, g_i] */
-        mlp_forward(&c->actor, rows, X, width, h0, h1, c->hidden, act, MAX_DOT);
+        mlp_forward(&c->actor, rows, X, width, h0, h1, c->hidden, act, MAX_DOT, idx, nnz);
         for (int r = 0; r < rows; r++)
             for (int j = 0; j < da; j++) X[r * width + j] = tanhf(act[r * MAX_DOT + j]);
         /* V = min_e Q_e(g_{i-1}, a_i, g_i), NaN kept as torch.minimum keeps it */
         for (int e = 0; e < c->members; e++) {
-            mlp_forward(&c->critic[e], rows, X, width, h0, h1, c->hidden, e ? qm : q, 1);
+            mlp_forward(&c->critic[e], rows, X, width, h0, h1, c->hidden, e ? qm : q, 1, idx, nnz);
             if (e)
                 for (int r = 0; r < rows; r++) q[r] = (qm[r] < q[r] || qm[r] != qm[r]) ? qm[r] : q[r];
         }
         memcpy(c->v + (long)(i - 1) * P + p0, q, sizeof(float) * (size_t)rows);
     }
-    free(X), free(h0), free(h1), free(f), free(act), free(q), free(qm);
+    free(X), free(h0), free(h1), free(f), free(act), free(q), free(qm), free(idx), free(nnz);
     return 0;
 }
 

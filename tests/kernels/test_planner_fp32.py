@@ -180,3 +180,26 @@ def test_plan_kernel_chooses_it_here_and_falls_back_where_it_does_not_apply() ->
         assert isinstance(off, FusedObjective) and off.weights(torch.float32, 256, 3).values_fp32 is None
     finally:
         planner_fp32.use_kernel(before)
+
+
+@needs_kernel
+@pytest.mark.parametrize("kind", ["driving", "maze"])
+def test_kernel_objective_with_sparse_activations(kind: str) -> None:
+    """Hidden biases lowered: most relu outputs are zero (as in trained nets, where they are
+    sparser than at initialisation), so the kernel takes its row-wise product over each row's
+    nonzeros instead of the dense tile; the objective is the reference's all the same."""
+    nets, gm = _models(kind)
+    with torch.no_grad():
+        for mlp in (gm.decoder, nets.actor.trunk):
+            for layer in list(mlp.children())[:-1]:
+                if isinstance(layer, torch.nn.Linear):
+                    layer.bias.sub_(0.25)
+        nets.critic.b0.sub_(0.25)
+        for b in nets.critic.biases:
+            b.sub_(0.25)
+    planner = _planner(nets, gm, 7, fused=True)
+    gen = torch.Generator().manual_seed(9)
+    s0 = torch.randn(SHAPES[kind], generator=gen)
+    z = torch.randn((planner.population, 7, gm.latent_dim), generator=gen)
+    ref, fast, _, _ = _objectives(planner, s0, z)
+    assert torch.allclose(fast, ref, atol=_tol(ref), rtol=0)
