@@ -76,6 +76,14 @@ MEASUREMENTS: tuple[Measurement, ...] = (
         180.0,
     ),
     Measurement(
+        "planner_bench",
+        "the CEM planner in fp32: ms per plan at H = 1, 3, 5, 7, driving and maze shapes, the readable "
+        "objective, the fused torch objective and higoc/kernels/planner_fp32.c side by side, 1 thread (issue 32)",
+        (),
+        (),
+        600.0,
+    ),
+    Measurement(
         "batched_bench",
         "seeds trained together: per-policy steps/s at 2, 3, 5, 10 members over one at a time, "
         "CQL, HiGoC, IRIS, BC, IQL at 2x128 and 3x256, fp32, 1 thread (issue 26)",
@@ -188,6 +196,15 @@ TARGETS: tuple[Target, ...] = (
         10.0,
         "ms",
         "one CEM plan, H=7, population 256, 5 iterations, one thread, fp32",
+    ),
+    Target(
+        "cem_fp32_kernel_ms_h7_driving",
+        "planner_bench",
+        ("driving_h7_kernel_ms",),
+        "<=",
+        15.0,
+        "ms",
+        "one fp32 CEM plan through the planner's C kernel, H=7, driving shapes, standard preset, one thread",
     ),
     Target(
         "cem_ms_h7_bf16",

@@ -128,6 +128,7 @@ class Scratch:
     actions: Tensor  # (H*P, act)
     critic_in: Tensor  # (H*P, read)
     values_calls: tuple[amx.MLPCall, list[amx.MLPCall]] | None  # actor (the mean before tanh), critics: fp32 outs
+    values: Tensor  # (H, P) fp32: the segment values of higoc/kernels/planner_fp32.c
 
 
 def _params_key(modules: tuple[nn.Module, ...]) -> tuple[object, ...]:
@@ -352,6 +353,7 @@ class FusedObjective:
             actions=rows[:, :a_dim],
             critic_in=critic_in,
             values_calls=values_calls,
+            values=torch.empty((h, p)),
         )
 
     def _decode(self, fw: _Folded, sc: Scratch, s0_n: Tensor) -> None:
@@ -425,14 +427,13 @@ class FusedObjective:
         with torch.autocast("cpu", enabled=False):
             fw = weights if weights is not None else self.weights(dtype, p, h)
             sc = scratch if scratch is not None else self.scratch(fw, p, h)
-            if fw.values_fp32 is not None:
-                # a fresh (H, P): the returned terms are views of it and outlive the next call
-                v = torch.empty((h, p))
-                fw.values_fp32(s0_n, z, v, sc.goals)
-            else:
-                sc.latents.copy_(z.transpose(0, 1))
-                self._decode(fw, sc, s0_n)
-                v = self._values(fw, sc)  # (H, P)
+            if fw.values_fp32 is not None:  # the terms too, in the C kernel
+                out = fw.values_fp32(s0_n, z, self.prior_weight, sc.values, sc.goals)  # (4, P)
+                names = ("first_segment_value", "later_segment_values", "latent_prior")
+                return out[3], dict(zip(names, out[:3], strict=True)), sc.goals
+            sc.latents.copy_(z.transpose(0, 1))
+            self._decode(fw, sc, s0_n)
+            v = self._values(fw, sc)  # (H, P)
         # lambda * sum_i log N(z_i; 0, I) = -lambda/2 (|z|^2 + H zd log 2 pi), in one rsub
         z_flat = z.reshape(p, h * zd)
         prior = torch.rsub(

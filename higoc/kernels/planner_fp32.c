@@ -291,6 +291,9 @@ typedef struct {
     mlp_t critic[MAX_MEMBERS]; /* n = 1, a dot layer */
     float *v;         /* (H, P): V(g_{i-1}, g_i), segment i in row i - 1 */
     float *goals;     /* (H + 1, P, d): g_0 = s_0, g_1 .. g_H */
+    float prior_weight; /* lambda */
+    float prior_const;  /* -lambda / 2 * H zd log(2 pi) */
+    float *terms;     /* (4, P): J's named terms and J itself, see finish_block */
 } plan_call;
 
 static float *alloc_floats(long count) {
@@ -377,6 +380,26 @@ static int run_block(const plan_call *c, int p0, int rows) {
     return 0;
 }
 
+/* The objective's terms for the block's rows, as plan_objective names and adds them:
+ * first_segment_value V(s_0, g_1), later_segment_values sum_{i >= 2} V(g_{i-1}, g_i),
+ * latent_prior lambda sum_i log N(z_i; 0, I) = -lambda / 2 |z|^2 - lambda / 2 H zd log 2 pi,
+ * and J = first + later + prior. */
+static void finish_block(const plan_call *c, int p0, int rows) {
+    const int H = c->H, P = c->P, n = H * c->zd;
+    for (int r = 0; r < rows; r++) {
+        const int p = p0 + r;
+        float later = 0.0f, sq = 0.0f;
+        for (int i = 1; i < H; i++) later += c->v[(long)i * P + p];
+        const float *z = c->z + (long)p * n;
+        for (int j = 0; j < n; j++) sq += z[j] * z[j];
+        const float first = c->v[p], prior = c->prior_const - 0.5f * c->prior_weight * sq;
+        c->terms[p] = first;
+        c->terms[P + p] = later;
+        c->terms[2L * P + p] = prior;
+        c->terms[3L * P + p] = first + later + prior;
+    }
+}
+
 static int check_mlp(const mlp_t *m, int hidden) {
     if (m->layers < 1 || m->layers > MAX_LAYERS) return 1;
     for (int l = 0; l < m->layers; l++) {
@@ -408,7 +431,10 @@ int higoc_plan_values(const plan_call *c) {
 #pragma omp parallel for num_threads(c->threads > 0 ? c->threads : 1) schedule(static) reduction(| : rc)
     for (int blk = 0; blk < blocks; blk++) {
         const int p0 = blk * c->rb;
-        rc |= run_block(c, p0, c->P - p0 < c->rb ? c->P - p0 : c->rb);
+        const int rows = c->P - p0 < c->rb ? c->P - p0 : c->rb;
+        const int failed = run_block(c, p0, rows);
+        if (!failed) finish_block(c, p0, rows);
+        rc |= failed;
     }
     return rc;
 }

@@ -13,6 +13,7 @@ is the reference objective's, in another order of sums: tests/kernels/test_plann
 from __future__ import annotations
 
 import ctypes
+import math
 from dataclasses import dataclass
 
 import torch
@@ -57,6 +58,9 @@ class _Call(ctypes.Structure):
         ("critic", _MLP * _MAX_MEMBERS),
         ("v", _P),
         ("goals", _P),
+        ("prior_weight", ctypes.c_float),
+        ("prior_const", ctypes.c_float),
+        ("terms", _P),
     ]
 
 
@@ -211,19 +215,26 @@ class PlanValues:
         self._bound = _Bound(call, keep)
         self.obs_dim = obs_dim
 
-    def __call__(self, s0_n: Tensor, z: Tensor, values: Tensor, goals: Tensor) -> None:
-        """values (H, P) and goals (H + 1, P, obs) (g_0 = s_0, then g_1..g_H), both fp32 and
-        contiguous, for latents z (P, H, zd) from s0_n (obs,)."""
+    def __call__(self, s0_n: Tensor, z: Tensor, prior_weight: float, values: Tensor, goals: Tensor) -> Tensor:
+        """The objective of plan_objective for latents z (P, H, zd) from s0_n (obs,) with the
+        prior's weight lambda: (4, P) fp32, its terms first_segment_value, later_segment_values,
+        latent_prior and J. Writes the segment values into ``values`` (H, P) and the goals into
+        ``goals`` (H + 1, P, obs) (g_0 = s_0, then g_1..g_H), both fp32 and contiguous."""
         lib = _library()
         assert lib is not None
-        p, h, _ = z.shape
+        p, h, zd = z.shape
         z = z.detach().float().contiguous()
         s0 = s0_n.detach().float().contiguous()
         assert values.shape == (h, p) and goals.shape == (h + 1, p, self.obs_dim)
         assert values.is_contiguous() and goals.is_contiguous()
+        terms = torch.empty((4, p))
         call = self._bound.call
         call.P, call.H, call.threads = p, h, torch.get_num_threads()
         call.s0, call.z, call.v, call.goals = s0.data_ptr(), z.data_ptr(), values.data_ptr(), goals.data_ptr()
+        call.terms = terms.data_ptr()
+        call.prior_weight = prior_weight
+        call.prior_const = -0.5 * prior_weight * h * zd * math.log(2 * math.pi)
         rc = lib.higoc_plan_values(ctypes.byref(call))
         if rc != 0:
             raise RuntimeError(f"higoc_plan_values returned {rc} (candidates {p}, segments {h})")
+        return terms
