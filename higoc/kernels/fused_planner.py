@@ -288,11 +288,11 @@ class FusedObjective:
         if dtype == torch.float32 and planner_fp32.supports(decoder, actor_fp32, critics_fp32, a_dim):
             values_fp32 = planner_fp32.PlanValues(
                 decoder,
-                decoder_cols.start,
+                decoder_cols,
                 actor_fp32,
-                actor_cols.start,
+                actor_cols,
                 critics_fp32,
-                critic_cols.start,
+                critic_cols,
                 obs_dim=d,
                 latent_dim=zd,
                 act_dim=a_dim,

@@ -4,13 +4,18 @@
  *
  * Built and loaded by higoc/kernels/native.py (gcc, ctypes); the Python side is
  * higoc.kernels.planner_fp32, which FusedObjective (higoc.kernels.fused_planner) calls in fp32
- * where this kernel runs. The weights are FusedObjective's folded fp32 layers: every first layer
- * reads a column range of one row buffer [a_i | g_{i-1} | g_i | z_{i+1}], so
+ * where this kernel runs. The weights are FusedObjective's folded fp32 layers, their first
+ * layers' columns laid out anew (higoc.kernels.planner_fp32.PlanValues) so that each reads one
+ * column range of a row buffer [g_{i-1} | a_i | g_i | z_{i+1}]:
  *
  *   decoder step i + 1 reads [g_i, z_{i+1}] (the VAE: z_{i+1} alone) and gives
  *                g_{i+1} = g_i + f(g_i, z_{i+1})  (the VAE: g_{i+1} = f(z_{i+1})),
- *   the actor    reads [g_{i-1}, g_i] and gives a_i = tanh(mean),
- *   each critic  reads [a_i, g_{i-1}, g_i] and gives Q_e;  V = min_e Q_e.
+ *   the actor    reads [g_{i-1}, a_i, g_i] (zero weights on a_i) and gives a_i = tanh(mean),
+ *   each critic  reads [g_{i-1}, a_i, g_i] and gives Q_e;  V = min_e Q_e.
+ *
+ * At the first step the leading columns (the decoder's g_0, the values' g_{i-1}) are s_0 for
+ * every candidate: their share b + s_0 W is computed once a call and those columns skipped
+ * (11 % of an H = 1 batch on the driving shapes, 2.5 % at H = 7).
  *
  * Rows (candidates) go in blocks of rb: a block runs the whole chain i = 1..H and all three
  * networks at every step with its activations (rb x hidden) in L1/L2, so the only traffic to
@@ -110,11 +115,11 @@ static inline __attribute__((always_inline)) void tile(const int mr, const int r
     }
 
 /* C (M x N, row stride ldc) = A (M x K, row stride lda) Bp + bias, relu'd if relu; Bp in panels
- * of NR columns (P[p][k][c] = W[k][p NR + c]), N a multiple of NR. */
-static void gemm_rows(int relu, int M, int N, int K, const float *A, long lda, const float *Bp, const float *bias,
-                      float *C, long ldc) {
+ * of NR columns (P[p][k][c] = W[k][p NR + c]) pstride floats apart, N a multiple of NR. */
+static void gemm_rows_strided(int relu, int M, int N, int K, const float *A, long lda, const float *Bp, long pstride,
+                              const float *bias, float *C, long ldc) {
     for (int p = 0; p < N / NR; p++) {
-        const float *bp = Bp + (long)p * K * NR;
+        const float *bp = Bp + (long)p * pstride;
         for (int i0 = 0; i0 < M; i0 += MR) {
             const int mr = M - i0 < MR ? M - i0 : MR;
             const float *a = A + (long)i0 * lda;
@@ -126,6 +131,11 @@ static void gemm_rows(int relu, int M, int N, int K, const float *A, long lda, c
             }
         }
     }
+}
+
+static void gemm_rows(int relu, int M, int N, int K, const float *A, long lda, const float *Bp, const float *bias,
+                      float *C, long ldc) {
+    gemm_rows_strided(relu, M, N, K, A, lda, Bp, (long)K * NR, bias, C, ldc);
 }
 
 /* out[i * ldo + o] = A_i . W_o + b_o for o < N <= MAX_DOT: W row-major (N x K), K a multiple of
@@ -269,6 +279,7 @@ typedef struct {
     int k[MAX_LAYERS];      /* inputs per layer */
     int n[MAX_LAYERS];      /* outputs per layer: a multiple of NR, or <= MAX_DOT for a dot last layer */
     int dot_last;           /* the last layer as dot products (W row-major (n, k)) */
+    int head;               /* the first layer's leading columns that hold s_0 at the first step (or 0) */
     const float *w[MAX_LAYERS]; /* packed panels, (n / NR, k, NR); the dot layer (n, k) */
     const float *b[MAX_LAYERS]; /* (n) */
 } mlp_t;
@@ -304,12 +315,15 @@ static float *alloc_floats(long count) {
 /* The MLP m on rows < M of the row buffer X (stride ldx) from its column m->col; hidden layers
  * through h0 / h1 (M x hidden); the last layer's outputs into out (stride ldo). */
 static void mlp_forward(const mlp_t *m, int M, const float *X, long ldx, float *h0, float *h1, long ldh, float *out,
-                        long ldo, int *idx, int *nnz) {
+                        long ldo, int *idx, int *nnz, const float *head_bias) {
     const float *in = X + m->col;
     long ld = ldx;
     for (int l = 0; l < m->layers - 1; l++) {
         float *h = (l % 2) ? h1 : h0;
-        if (l == 0) /* the first layer's inputs are goals, latents, actions: dense */
+        if (l == 0 && head_bias) /* the first step: s_0's part is in head_bias, once per call */
+            gemm_rows_strided(1, M, m->n[0], m->k[0] - m->head, in + m->head, ld, m->w[0] + (long)m->head * NR,
+                              (long)m->k[0] * NR, head_bias, h, ldh);
+        else if (l == 0) /* the first layer's inputs are goals, latents, actions: dense */
             gemm_rows(1, M, m->n[l], m->k[l], in, ld, m->w[l], m->b[l], h, ldh);
         else
             gemm_relu_input(1, M, m->n[l], m->k[l], in, ld, m->w[l], m->b[l], h, ldh, idx, nnz);
@@ -323,10 +337,22 @@ static void mlp_forward(const mlp_t *m, int M, const float *X, long ldx, float *
         gemm_relu_input(0, M, m->n[l], m->k[l], in, ld, m->w[l], m->b[l], out, ldo, idx, nnz);
 }
 
-static int run_block(const plan_call *c, int p0, int rows) {
+/* b + s_0 W[:head] for m's first layer (n[0] floats into out): what its first `head` inputs
+ * add at the first step, where they are s_0 for every candidate. */
+static void head_bias(const mlp_t *m, const float *s0, float *out) {
+    const int K = m->k[0];
+    for (int p = 0; p < m->n[0] / NR; p++)
+        for (int c = 0; c < NR; c++) {
+            float acc = 0.0f;
+            for (int k = 0; k < m->head; k++) acc += s0[k] * m->w[0][((long)p * K + k) * NR + c];
+            out[p * NR + c] = m->b[0][p * NR + c] + acc;
+        }
+}
+
+static int run_block(const plan_call *c, const float *const *heads, int p0, int rows) {
     const int d = c->d, zd = c->zd, da = c->da, H = c->H, P = c->P;
-    const long width = da + 2 * d + zd; /* [a | g_prev | g | z_next] */
-    const long gp = da, gc = da + d, zc = da + 2 * d;
+    const long width = da + 2 * d + zd; /* [g_prev | a | g | z_next] */
+    const long gp = 0, ac = d, gc = da + d, zc = da + 2 * d;
     const int dec_out = c->decoder.n[c->decoder.layers - 1];
     float *X = alloc_floats((long)rows * width);
     float *h0 = alloc_floats((long)rows * c->hidden);
@@ -344,14 +370,14 @@ static int run_block(const plan_call *c, int p0, int rows) {
     /* row i = 0: g = s_0, z_next = z_1 */
     for (int r = 0; r < rows; r++) {
         float *x = X + r * width;
-        memset(x, 0, sizeof(float) * (size_t)(da + d));
+        memset(x, 0, sizeof(float) * (size_t)(d + da));
         memcpy(x + gc, c->s0, sizeof(float) * (size_t)d);
         memcpy(x + zc, c->z + ((long)(p0 + r) * H) * zd, sizeof(float) * (size_t)zd);
         memcpy(c->goals + (long)(p0 + r) * d, c->s0, sizeof(float) * (size_t)d);
     }
     for (int i = 1; i <= H; i++) {
         /* g_i from [g_{i-1}, z_i] */
-        mlp_forward(&c->decoder, rows, X, width, h0, h1, c->hidden, f, dec_out, idx, nnz);
+        mlp_forward(&c->decoder, rows, X, width, h0, h1, c->hidden, f, dec_out, idx, nnz, i == 1 ? heads[0] : NULL);
         for (int r = 0; r < rows; r++) {
             float *x = X + r * width;
             const float *fr = f + (long)r * dec_out;
@@ -365,12 +391,12 @@ static int run_block(const plan_call *c, int p0, int rows) {
             if (i < H) memcpy(x + zc, c->z + ((long)(p0 + r) * H + i) * zd, sizeof(float) * (size_t)zd);
         }
         /* a_i = tanh(pi's mean) from [g_{i-1}, g_i] */
-        mlp_forward(&c->actor, rows, X, width, h0, h1, c->hidden, act, MAX_DOT, idx, nnz);
+        mlp_forward(&c->actor, rows, X, width, h0, h1, c->hidden, act, MAX_DOT, idx, nnz, i == 1 ? heads[1] : NULL);
         for (int r = 0; r < rows; r++)
-            for (int j = 0; j < da; j++) X[r * width + j] = tanhf(act[r * MAX_DOT + j]);
+            for (int j = 0; j < da; j++) X[r * width + ac + j] = tanhf(act[r * MAX_DOT + j]);
         /* V = min_e Q_e(g_{i-1}, a_i, g_i), NaN kept as torch.minimum keeps it */
         for (int e = 0; e < c->members; e++) {
-            mlp_forward(&c->critic[e], rows, X, width, h0, h1, c->hidden, e ? qm : q, 1, idx, nnz);
+            mlp_forward(&c->critic[e], rows, X, width, h0, h1, c->hidden, e ? qm : q, 1, idx, nnz, i == 1 ? heads[2 + e] : NULL);
             if (e)
                 for (int r = 0; r < rows; r++) q[r] = (qm[r] < q[r] || qm[r] != qm[r]) ? qm[r] : q[r];
         }
@@ -401,7 +427,7 @@ static void finish_block(const plan_call *c, int p0, int rows) {
 }
 
 static int check_mlp(const mlp_t *m, int hidden) {
-    if (m->layers < 1 || m->layers > MAX_LAYERS) return 1;
+    if (m->layers < 1 || m->layers > MAX_LAYERS || m->head < 0 || m->head > m->k[0]) return 1;
     for (int l = 0; l < m->layers; l++) {
         const int last = l == m->layers - 1;
         if (m->k[l] <= 0 || m->n[l] <= 0) return 1;
@@ -426,15 +452,30 @@ int higoc_plan_values(const plan_call *c) {
     for (int e = 0; e < c->members; e++)
         if (check_mlp(&c->critic[e], c->hidden) || !c->critic[e].dot_last || c->critic[e].n[c->critic[e].layers - 1] != 1)
             return 5;
+    /* s_0's share of each first layer at the first step: once per call, not per candidate */
+    float *head_store = alloc_floats((long)(2 + c->members) * c->hidden);
+    if (!head_store) return 1;
+    const float *heads[2 + MAX_MEMBERS];
+    const mlp_t *firsts[2 + MAX_MEMBERS] = {&c->decoder, &c->actor};
+    for (int e = 0; e < c->members; e++) firsts[2 + e] = &c->critic[e];
+    for (int j = 0; j < 2 + c->members; j++) {
+        float *hb = head_store + (long)j * c->hidden;
+        heads[j] = NULL;
+        if (firsts[j]->head > 0 && firsts[j]->layers > 1) {
+            head_bias(firsts[j], c->s0, hb);
+            heads[j] = hb;
+        }
+    }
     const int blocks = (c->P + c->rb - 1) / c->rb;
     int rc = 0;
 #pragma omp parallel for num_threads(c->threads > 0 ? c->threads : 1) schedule(static) reduction(| : rc)
     for (int blk = 0; blk < blocks; blk++) {
         const int p0 = blk * c->rb;
         const int rows = c->P - p0 < c->rb ? c->P - p0 : c->rb;
-        const int failed = run_block(c, p0, rows);
+        const int failed = run_block(c, heads, p0, rows);
         if (!failed) finish_block(c, p0, rows);
         rc |= failed;
     }
+    free(head_store);
     return rc;
 }

@@ -40,6 +40,7 @@ class _MLP(ctypes.Structure):
         ("k", _I * _MAX_LAYERS),
         ("n", _I * _MAX_LAYERS),
         ("dot_last", _I),
+        ("head", _I),
         ("w", _P * _MAX_LAYERS),
         ("b", _P * _MAX_LAYERS),
     ]
@@ -159,19 +160,23 @@ class _Bound:
 
 
 class PlanValues:
-    """The segment values and goals of a CEM batch by higoc/kernels/planner_fp32.c, for one set
-    of folded fp32 layers: ``decoder`` on buffer columns ``decoder_col``.., ``actor`` (its last
-    layer the mean rows) and each of ``critics``, every first layer over the row buffer
-    [a | g_prev | g | z_next] from the given column (the layout of fused_planner's buffer)."""
+    """The objective of a CEM batch by higoc/kernels/planner_fp32.c, for one set of folded fp32
+    layers: ``decoder``, ``actor`` (its last layer the mean rows) and each of ``critics``, every
+    first layer over the columns ``*_cols`` of fused_planner's row buffer [a | g_prev | g | z_next].
+
+    The kernel's own buffer puts g_prev first, [g_prev | a | g | z_next]: the actor and the
+    critics then read one column range from g_prev (the actor with zero weights on a), and at
+    the first step, where g_prev (the decoder: g) is s_0 for every candidate, the kernel skips
+    those columns and starts from b + s_0 W, computed once a call."""
 
     def __init__(
         self,
         decoder: list[Layer],
-        decoder_col: int,
+        decoder_cols: slice,
         actor: list[Layer],
-        actor_col: int,
+        actor_cols: slice,
         critics: list[list[Layer]],
-        critic_col: int,
+        critic_cols: slice,
         obs_dim: int,
         latent_dim: int,
         act_dim: int,
@@ -179,10 +184,24 @@ class PlanValues:
     ) -> None:
         assert supports(decoder, actor, critics, act_dim)
         nr = panel()
+        d, da, zd = obs_dim, act_dim, latent_dim
+        width = da + 2 * d + zd
+        # the kernel's column j holds fused_planner's column perm[j]
+        perm = torch.tensor([da + j for j in range(d)] + list(range(da)) + list(range(da + d, width)))
         keep: list[Tensor] = []
 
-        def mlp(layers: list[Layer], col: int, dot_last: bool) -> _MLP:
-            m = _MLP(layers=len(layers), col=col, dot_last=int(dot_last))
+        def relaid(layers: list[Layer], cols: slice) -> tuple[list[Layer], int]:
+            """The first layer over the kernel's columns, from the first it reads -> (layers, col)."""
+            w, b, relu = layers[0]
+            full = torch.zeros((w.shape[0], width))
+            full[:, cols] = w.detach().float()
+            used = [j for j in range(width) if cols.start <= int(perm[j]) < cols.stop]
+            lo, hi = used[0], used[-1] + 1
+            return [(full[:, perm][:, lo:hi].contiguous(), b, relu), *layers[1:]], lo
+
+        def mlp(layers: list[Layer], cols: slice, dot_last: bool, head_at: int) -> _MLP:
+            layers, col = relaid(layers, cols)
+            m = _MLP(layers=len(layers), col=col, dot_last=int(dot_last), head=d if col == head_at else 0)
             for j, (w, b, _) in enumerate(layers):
                 w, b = w.detach().float(), b.detach().float()
                 if dot_last and j == len(layers) - 1:
@@ -200,18 +219,19 @@ class PlanValues:
 
         hidden = max(int(w.shape[0]) for layers in (decoder, actor, *critics) for w, _, _ in layers[:-1])
         call = _Call(
-            d=obs_dim,
-            zd=latent_dim,
-            da=act_dim,
+            d=d,
+            zd=zd,
+            da=da,
             hidden=hidden,
             rb=ROWS_PER_BLOCK,
             conditional=int(conditional),
             members=len(critics),
-            decoder=mlp(decoder, decoder_col, False),
-            actor=mlp(actor, actor_col, True),
+            # the decoder's first step reads g = s_0 (the CVAE; the VAE reads z alone), the values' g_prev = s_0
+            decoder=mlp(decoder, decoder_cols, False, head_at=d + da),
+            actor=mlp(actor, actor_cols, True, head_at=0),
         )
         for e, layers in enumerate(critics):
-            call.critic[e] = mlp(layers, critic_col, True)
+            call.critic[e] = mlp(layers, critic_cols, True, head_at=0)
         self._bound = _Bound(call, keep)
         self.obs_dim = obs_dim
 
