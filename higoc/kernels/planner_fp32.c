@@ -190,11 +190,13 @@ static long compact_rows(int M, int K, const float *A, long lda, int *idx, int *
 /* Row i of C over np panels (np * NR columns from panel Bp) = A_i Bp + bias (relu'd if relu),
  * from the row's nonzeros only: an exact zero of a relu'd input adds nothing to a finite
  * product. ch independent chains of accumulators (the nonzeros taken round-robin) keep
- * np * 2 * ch FMAs in flight; they are added at the end (another order of sums). */
+ * np * 2 * ch FMAs in flight; they are added at the end (another order of sums). Four panels
+ * and one chain where there are four: two scalar loads (the offset, the input) for eight
+ * vectors of B, where two panels in two chains took two for four (measured 7-12 % faster). */
 static inline __attribute__((always_inline)) void sparse_row(const int np, const int ch, const int relu, int K,
                                                              const float *a, const int *idx, int n, const float *Bp,
                                                              const float *bias, float *c) {
-    vf acc[4][2][4];
+    vf acc[4][4][2];
     for (int q = 0; q < ch; q++)
         for (int p = 0; p < np; p++) acc[q][p][0] = acc[q][p][1] = vzero();
     int t = 0;
@@ -237,18 +239,30 @@ static inline __attribute__((always_inline)) void sparse_row(const int np, const
 
 /* gemm_rows for an A of relu outputs, from each row's nonzeros (compact_rows) where they are
  * few enough to pay for the row-wise product: its B loads are not shared between rows, so it
- * is bound by loads (two vectors a cycle) where the tile is bound by FMAs. */
+ * is bound by loads (two vectors a cycle) where the tile is bound by FMAs. By four panels, then
+ * two, then one. */
 static void gemm_relu_input(int relu, int M, int N, int K, const float *A, long lda, const float *Bp,
                             const float *bias, float *C, long ldc, int *idx, int *nnz) {
-    /* the density from the first rows: above 0.45 nonzero the shared-B tile wins (measured on
-     * the Zen 3 kind: at 0.5 the two are level, at 0.35 the row-wise product is 20 % faster) */
+    /* the density from the first rows: above 0.6 nonzero the shared-B tile (measured on the Zen 3
+     * kind, one thread, the driving shapes: at 0.5 the two are level, at a third 25 % apart) */
     const int sample = M < 8 ? M : 8;
-    if (compact_rows(sample, K, A, lda, idx, nnz) * 20 > (long)sample * K * 9) {
+    if (compact_rows(sample, K, A, lda, idx, nnz) * 5 > (long)sample * K * 3) {
         gemm_rows(relu, M, N, K, A, lda, Bp, bias, C, ldc);
         return;
     }
     compact_rows(M - sample, K, A + (long)sample * lda, lda, idx + (long)sample * K, nnz + sample);
     int p = 0;
+    for (; p + 4 <= N / NR; p += 4) {
+        const float *bp = Bp + (long)p * K * NR;
+        for (int i = 0; i < M; i++) {
+            const float *a = A + (long)i * lda;
+            float *c = C + (long)i * ldc + p * NR;
+            if (relu)
+                sparse_row(4, 1, 1, K, a, idx + (long)i * K, nnz[i], bp, bias + p * NR, c);
+            else
+                sparse_row(4, 1, 0, K, a, idx + (long)i * K, nnz[i], bp, bias + p * NR, c);
+        }
+    }
     for (; p + 2 <= N / NR; p += 2) {
         const float *bp = Bp + (long)p * K * NR;
         for (int i = 0; i < M; i++) {

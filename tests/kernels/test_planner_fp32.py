@@ -184,19 +184,21 @@ def test_plan_kernel_chooses_it_here_and_falls_back_where_it_does_not_apply() ->
 
 @needs_kernel
 @pytest.mark.parametrize("kind", ["driving", "maze"])
-def test_kernel_objective_with_sparse_activations(kind: str) -> None:
-    """Hidden biases lowered: most relu outputs are zero (as in trained nets, where they are
-    sparser than at initialisation), so the kernel takes its row-wise product over each row's
-    nonzeros instead of the dense tile; the objective is the reference's all the same."""
+@pytest.mark.parametrize("bias_shift", [-0.25, 0.5])
+def test_kernel_objective_with_sparse_and_dense_activations(kind: str, bias_shift: float) -> None:
+    """Hidden biases lowered by 0.25: about a third or less of the relu outputs nonzero (trained
+    nets tend to be sparser than at initialisation), where the kernel multiplies each row's
+    nonzeros; raised by 0.5: two thirds and more nonzero, where it takes the dense tile
+    (the switch is at 0.6). The objective is the reference's either way."""
     nets, gm = _models(kind)
     with torch.no_grad():
         for mlp in (gm.decoder, nets.actor.trunk):
             for layer in list(mlp.children())[:-1]:
                 if isinstance(layer, torch.nn.Linear):
-                    layer.bias.sub_(0.25)
-        nets.critic.b0.sub_(0.25)
+                    layer.bias.add_(bias_shift)
+        nets.critic.b0.add_(bias_shift)
         for b in nets.critic.biases:
-            b.sub_(0.25)
+            b.add_(bias_shift)
     planner = _planner(nets, gm, 7, fused=True)
     gen = torch.Generator().manual_seed(9)
     s0 = torch.randn(SHAPES[kind], generator=gen)
