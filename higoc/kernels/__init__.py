@@ -57,11 +57,19 @@ def install(*modules: nn.Module) -> None:
                 m.__class__ = FastStackedCritic
 
 
-def plan_kernel(goal_model: object, value: object, prior_weight: float) -> PlanKernel | None:
+def plan_kernel(goal_model: object, value: object, prior_weight: float, **other_terms: object) -> PlanKernel | None:
     """The fused search of SubgoalPlanner's objective (higoc.kernels.fused_planner) where it
-    computes exactly the reference objective for this goal model and value, else None."""
+    computes exactly the reference objective for this goal model and value, else None. In fp32
+    on a CPU with AVX2+FMA or AVX-512F it evaluates each CEM batch in one call of
+    higoc/kernels/planner_fp32.c (where its shapes allow; the torch path elsewhere).
+
+    ``other_terms``: any further term of the objective by name (a terminal value, say), None
+    where the objective has none. The fused search computes eq. (4)'s terms only, so any term
+    given returns None and the planner runs the reference objective."""
     from higoc.kernels.fused_planner import FusedObjective
 
+    if any(term is not None for term in other_terms.values()):
+        return None
     tune_allocator()  # every CEM iteration allocates (P*H, hidden) activations afresh
     return FusedObjective.for_planner(goal_model, value, prior_weight)
 

@@ -172,6 +172,9 @@ def test_plan_kernel_chooses_it_here_and_falls_back_where_it_does_not_apply() ->
     s0, z = torch.randn(SHAPES["maze"]), torch.randn((planner.population, 3, gm.latent_dim))
     ref, fast, _, _ = _objectives(planner, s0, z)
     assert torch.allclose(fast, ref, atol=1e-4, rtol=0)
+    # an objective term the fused search does not compute (a terminal value): the reference path
+    assert kernels.plan_kernel(gm, goal_value_fn(nets, gm, N), 0.1, terminal_value=lambda g: g.sum(-1)) is None
+    assert kernels.plan_kernel(gm, goal_value_fn(nets, gm, N), 0.1, terminal_value=None) is not None
     # turned off: the torch path
     before = planner_fp32.use_kernel(False)
     try:
