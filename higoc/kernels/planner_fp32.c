@@ -160,26 +160,35 @@ static void dot_rows(int M, int N, int K, const float *A, long lda, const float 
     }
 }
 
-/* For a 4-bit mask: the positions of its set bits, packed first (left-pack), and their count. */
-static const int PACK4[16][4] = {{0, 0, 0, 0}, {0, 0, 0, 0}, {1, 0, 0, 0}, {0, 1, 0, 0}, {2, 0, 0, 0}, {0, 2, 0, 0},
-                                 {1, 2, 0, 0}, {0, 1, 2, 0}, {3, 0, 0, 0}, {0, 3, 0, 0}, {1, 3, 0, 0}, {0, 1, 3, 0},
-                                 {2, 3, 0, 0}, {0, 2, 3, 0}, {1, 2, 3, 0}, {0, 1, 2, 3}};
-static const int COUNT4[16] = {0, 1, 1, 2, 1, 2, 2, 3, 1, 2, 2, 3, 2, 3, 3, 4};
+/* For an 8-bit mask: the positions of its set bits, packed first (a left-pack table, 2 KB). */
+static unsigned char PACK8[256][8];
+static int pack8_ready;
+
+static void pack8_init(void) {
+    for (int m = 0; m < 256; m++) {
+        int n = 0;
+        for (int j = 0; j < 8; j++)
+            if (m >> j & 1) PACK8[m][n++] = (unsigned char)j;
+        for (; n < 8; n++) PACK8[m][n] = 0;
+    }
+    pack8_ready = 1;
+}
 
 /* The nonzero columns of each row of A (M x K, row stride lda; K a multiple of 8) into idx (row
  * i from idx[i * K], as offsets k * NR into a packed panel) and their counts into nnz; returns
- * the nonzeros in all. Four columns at a time: a compare, a 4-bit mask, a left-pack table. */
+ * the nonzeros in all. Eight columns at a time: a compare, an 8-bit mask, a left-pack table. */
 static long compact_rows(int M, int K, const float *A, long lda, int *idx, int *nnz) {
     long total = 0;
-    const __m128 zero = _mm_setzero_ps();
+    const __m256 zero = _mm256_setzero_ps();
     for (int i = 0; i < M; i++) {
         const float *a = A + (long)i * lda;
         int *out = idx + (long)i * K, n = 0;
-        for (int k = 0; k < K; k += 4) {
-            const int m = _mm_movemask_ps(_mm_cmpneq_ps(_mm_loadu_ps(a + k), zero));
-            __m128i pos = _mm_add_epi32(_mm_loadu_si128((const __m128i *)PACK4[m]), _mm_set1_epi32(k));
-            _mm_storeu_si128((__m128i *)(out + n), _mm_mullo_epi32(pos, _mm_set1_epi32(NR)));
-            n += COUNT4[m];
+        for (int k = 0; k < K; k += 8) {
+            const int m = _mm256_movemask_ps(_mm256_cmp_ps(_mm256_loadu_ps(a + k), zero, _CMP_NEQ_UQ));
+            const __m256i pos = _mm256_add_epi32(_mm256_cvtepu8_epi32(_mm_loadl_epi64((const __m128i *)PACK8[m])),
+                                                 _mm256_set1_epi32(k));
+            _mm256_storeu_si256((__m256i *)(out + n), _mm256_mullo_epi32(pos, _mm256_set1_epi32(NR)));
+            n += __builtin_popcount((unsigned)m);
         }
         nnz[i] = n;
         total += n;
@@ -261,6 +270,17 @@ static void gemm_relu_input(int relu, int M, int N, int K, const float *A, long 
                 sparse_row(4, 1, 1, K, a, idx + (long)i * K, nnz[i], bp, bias + p * NR, c);
             else
                 sparse_row(4, 1, 0, K, a, idx + (long)i * K, nnz[i], bp, bias + p * NR, c);
+        }
+    }
+    for (; p + 3 <= N / NR; p += 3) { /* the driving decoder's 48 outputs (35 padded) */
+        const float *bp = Bp + (long)p * K * NR;
+        for (int i = 0; i < M; i++) {
+            const float *a = A + (long)i * lda;
+            float *c = C + (long)i * ldc + p * NR;
+            if (relu)
+                sparse_row(3, 1, 1, K, a, idx + (long)i * K, nnz[i], bp, bias + p * NR, c);
+            else
+                sparse_row(3, 1, 0, K, a, idx + (long)i * K, nnz[i], bp, bias + p * NR, c);
         }
     }
     for (; p + 2 <= N / NR; p += 2) {
@@ -457,6 +477,7 @@ static int check_mlp(const mlp_t *m, int hidden) {
 
 /* Every segment value and goal of the batch. 0 on success. */
 int higoc_plan_values(const plan_call *c) {
+    if (!pack8_ready) pack8_init(); /* idempotent: a race writes the same bytes */
     if (c->P < 1 || c->H < 1 || c->rb < 1 || c->members < 1 || c->members > MAX_MEMBERS || c->da > MAX_DOT ||
         c->hidden % NR)
         return 2;
