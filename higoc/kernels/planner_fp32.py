@@ -3,11 +3,12 @@ the goal chain g_i = D(g_{i-1}, z_i), the actor's mean action and min_e Q_e over
 and segment of a CEM batch in one C call, on the folded fp32 layers of
 higoc.kernels.fused_planner (which uses it where ``available()``).
 
-On one core of the Zen 3 kind the torch path spends most of a plan in MKL's small matmuls
-(1,792 x 128 x 128 at about 37 GFLOP/s) and in per-op dispatch between the H sequential
-decoder steps; the kernel runs each block of candidates through the whole chain and all three
-networks with its activations in cache (BENCHMARKS.md, "CEM planner in fp32"). The mathematics
-is the reference objective's, in another order of sums: tests/kernels/test_planner_fp32.py.
+On one core of the Zen 3 kind the torch path spends a plan in about 60 MKL/oneDNN calls per CEM
+iteration (the H sequential decoder steps at 256 rows, the values at 256 H rows) and the torch
+ops around them; the kernel runs each block of candidates through the whole chain and all three
+networks with its activations in cache, and skips the exact zeros of relu outputs where they
+are most of a row (BENCHMARKS.md, "The CEM planner in fp32"). The mathematics is the reference
+objective's in another order of sums: tests/kernels/test_planner_fp32.py.
 """
 
 from __future__ import annotations
@@ -27,7 +28,8 @@ _MAX_LAYERS = 8
 _MAX_MEMBERS = 8
 _MAX_DOT = 4
 # rows per block: a block's two (rows, 128) activation buffers (48 KB) in L1/L2 beside the
-# weights; measured on the Zen 3 kind (one thread): 48 rows 2-3 % faster than 24 or 96
+# weights; on the Zen 3 kind (one thread, H = 7) 24, 48, 96 and 128 rows came within 3 % of
+# each other (4.39, 4.34, 4.28, 4.33 ms a driving batch), inside the machine's noise
 ROWS_PER_BLOCK = 48
 
 
