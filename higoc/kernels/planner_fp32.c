@@ -175,19 +175,22 @@ static void pack8_init(void) {
 }
 
 /* The nonzero columns of each row of A (M x K, row stride lda; K a multiple of 8) into idx (row
- * i from idx[i * K], as offsets k * NR into a packed panel) and their counts into nnz; returns
- * the nonzeros in all. Eight columns at a time: a compare, an 8-bit mask, a left-pack table. */
-static long compact_rows(int M, int K, const float *A, long lda, int *idx, int *nnz) {
+ * i from idx[i * K], as offsets k * NR into a packed panel), their values into vals (likewise)
+ * and their counts into nnz; returns the nonzeros in all. Eight columns at a time: a compare, an 8-bit mask, a left-pack table. */
+static long compact_rows(int M, int K, const float *A, long lda, int *idx, float *vals, int *nnz) {
     long total = 0;
     const __m256 zero = _mm256_setzero_ps();
     for (int i = 0; i < M; i++) {
         const float *a = A + (long)i * lda;
         int *out = idx + (long)i * K, n = 0;
+        float *val = vals + (long)i * K;
         for (int k = 0; k < K; k += 8) {
-            const int m = _mm256_movemask_ps(_mm256_cmp_ps(_mm256_loadu_ps(a + k), zero, _CMP_NEQ_UQ));
-            const __m256i pos = _mm256_add_epi32(_mm256_cvtepu8_epi32(_mm_loadl_epi64((const __m128i *)PACK8[m])),
-                                                 _mm256_set1_epi32(k));
+            const __m256 x = _mm256_loadu_ps(a + k);
+            const int m = _mm256_movemask_ps(_mm256_cmp_ps(x, zero, _CMP_NEQ_UQ));
+            const __m256i perm = _mm256_cvtepu8_epi32(_mm_loadl_epi64((const __m128i *)PACK8[m]));
+            const __m256i pos = _mm256_add_epi32(perm, _mm256_set1_epi32(k));
             _mm256_storeu_si256((__m256i *)(out + n), _mm256_mullo_epi32(pos, _mm256_set1_epi32(NR)));
+            _mm256_storeu_ps(val + n, _mm256_permutevar8x32_ps(x, perm));
             n += __builtin_popcount((unsigned)m);
         }
         nnz[i] = n;
@@ -203,28 +206,30 @@ static long compact_rows(int M, int K, const float *A, long lda, int *idx, int *
  * and one chain where there are four: two scalar loads (the offset, the input) for eight
  * vectors of B, where two panels in two chains took two for four (measured 7-12 % faster). */
 static inline __attribute__((always_inline)) void sparse_row(const int np, const int ch, const int relu, int K,
-                                                             const float *a, const int *idx, int n, const float *Bp,
+                                                             const float *val, const int *idx, int n, const float *Bp,
                                                              const float *bias, float *c) {
     vf acc[4][4][2];
+    const float *bp[4];
+    for (int p = 0; p < np; p++) bp[p] = Bp + (long)p * K * NR;
     for (int q = 0; q < ch; q++)
         for (int p = 0; p < np; p++) acc[q][p][0] = acc[q][p][1] = vzero();
     int t = 0;
     for (; t + ch <= n; t += ch) {
         for (int q = 0; q < ch; q++) {
-            const int off = idx[t + q];
-            const vf x = vset1(a[off / NR]);
+            const long off = idx[t + q];
+            const vf x = vset1(val[t + q]);
             for (int p = 0; p < np; p++) {
-                const float *b = Bp + (long)p * K * NR + off;
+                const float *b = bp[p] + off;
                 acc[q][p][0] = vfma(x, vload(b), acc[q][p][0]);
                 acc[q][p][1] = vfma(x, vload(b + VL), acc[q][p][1]);
             }
         }
     }
     for (; t < n; t++) {
-        const int off = idx[t];
-        const vf x = vset1(a[off / NR]);
+        const long off = idx[t];
+        const vf x = vset1(val[t]);
         for (int p = 0; p < np; p++) {
-            const float *b = Bp + (long)p * K * NR + off;
+            const float *b = bp[p] + off;
             acc[0][p][0] = vfma(x, vload(b), acc[0][p][0]);
             acc[0][p][1] = vfma(x, vload(b + VL), acc[0][p][1]);
         }
@@ -251,58 +256,55 @@ static inline __attribute__((always_inline)) void sparse_row(const int np, const
  * is bound by loads (two vectors a cycle) where the tile is bound by FMAs. By four panels, then
  * two, then one. */
 static void gemm_relu_input(int relu, int M, int N, int K, const float *A, long lda, const float *Bp,
-                            const float *bias, float *C, long ldc, int *idx, int *nnz) {
+                            const float *bias, float *C, long ldc, int *idx, float *vals, int *nnz) {
     /* the density from the first rows: above 0.6 nonzero the shared-B tile (measured on the Zen 3
      * kind, one thread, the driving shapes: at 0.5 the two are level, at a third 25 % apart) */
     const int sample = M < 8 ? M : 8;
-    if (compact_rows(sample, K, A, lda, idx, nnz) * 5 > (long)sample * K * 3) {
+    if (compact_rows(sample, K, A, lda, idx, vals, nnz) * 5 > (long)sample * K * 3) {
         gemm_rows(relu, M, N, K, A, lda, Bp, bias, C, ldc);
         return;
     }
-    compact_rows(M - sample, K, A + (long)sample * lda, lda, idx + (long)sample * K, nnz + sample);
+    compact_rows(M - sample, K, A + (long)sample * lda, lda, idx + (long)sample * K, vals + (long)sample * K,
+                 nnz + sample);
     int p = 0;
     for (; p + 4 <= N / NR; p += 4) {
         const float *bp = Bp + (long)p * K * NR;
         for (int i = 0; i < M; i++) {
-            const float *a = A + (long)i * lda;
             float *c = C + (long)i * ldc + p * NR;
             if (relu)
-                sparse_row(4, 1, 1, K, a, idx + (long)i * K, nnz[i], bp, bias + p * NR, c);
+                sparse_row(4, 1, 1, K, vals + (long)i * K, idx + (long)i * K, nnz[i], bp, bias + p * NR, c);
             else
-                sparse_row(4, 1, 0, K, a, idx + (long)i * K, nnz[i], bp, bias + p * NR, c);
+                sparse_row(4, 1, 0, K, vals + (long)i * K, idx + (long)i * K, nnz[i], bp, bias + p * NR, c);
         }
     }
     for (; p + 3 <= N / NR; p += 3) { /* the driving decoder's 48 outputs (35 padded) */
         const float *bp = Bp + (long)p * K * NR;
         for (int i = 0; i < M; i++) {
-            const float *a = A + (long)i * lda;
             float *c = C + (long)i * ldc + p * NR;
             if (relu)
-                sparse_row(3, 1, 1, K, a, idx + (long)i * K, nnz[i], bp, bias + p * NR, c);
+                sparse_row(3, 1, 1, K, vals + (long)i * K, idx + (long)i * K, nnz[i], bp, bias + p * NR, c);
             else
-                sparse_row(3, 1, 0, K, a, idx + (long)i * K, nnz[i], bp, bias + p * NR, c);
+                sparse_row(3, 1, 0, K, vals + (long)i * K, idx + (long)i * K, nnz[i], bp, bias + p * NR, c);
         }
     }
     for (; p + 2 <= N / NR; p += 2) {
         const float *bp = Bp + (long)p * K * NR;
         for (int i = 0; i < M; i++) {
-            const float *a = A + (long)i * lda;
             float *c = C + (long)i * ldc + p * NR;
             if (relu)
-                sparse_row(2, 2, 1, K, a, idx + (long)i * K, nnz[i], bp, bias + p * NR, c);
+                sparse_row(2, 2, 1, K, vals + (long)i * K, idx + (long)i * K, nnz[i], bp, bias + p * NR, c);
             else
-                sparse_row(2, 2, 0, K, a, idx + (long)i * K, nnz[i], bp, bias + p * NR, c);
+                sparse_row(2, 2, 0, K, vals + (long)i * K, idx + (long)i * K, nnz[i], bp, bias + p * NR, c);
         }
     }
     for (; p < N / NR; p++) {
         const float *bp = Bp + (long)p * K * NR;
         for (int i = 0; i < M; i++) {
-            const float *a = A + (long)i * lda;
             float *c = C + (long)i * ldc + p * NR;
             if (relu)
-                sparse_row(1, 4, 1, K, a, idx + (long)i * K, nnz[i], bp, bias + p * NR, c);
+                sparse_row(1, 4, 1, K, vals + (long)i * K, idx + (long)i * K, nnz[i], bp, bias + p * NR, c);
             else
-                sparse_row(1, 4, 0, K, a, idx + (long)i * K, nnz[i], bp, bias + p * NR, c);
+                sparse_row(1, 4, 0, K, vals + (long)i * K, idx + (long)i * K, nnz[i], bp, bias + p * NR, c);
         }
     }
 }
@@ -349,7 +351,7 @@ static float *alloc_floats(long count) {
 /* The MLP m on rows < M of the row buffer X (stride ldx) from its column m->col; hidden layers
  * through h0 / h1 (M x hidden); the last layer's outputs into out (stride ldo). */
 static void mlp_forward(const mlp_t *m, int M, const float *X, long ldx, float *h0, float *h1, long ldh, float *out,
-                        long ldo, int *idx, int *nnz, const float *head_bias) {
+                        long ldo, int *idx, float *vals, int *nnz, const float *head_bias) {
     const float *in = X + m->col;
     long ld = ldx;
     for (int l = 0; l < m->layers - 1; l++) {
@@ -360,7 +362,7 @@ static void mlp_forward(const mlp_t *m, int M, const float *X, long ldx, float *
         else if (l == 0) /* the first layer's inputs are goals, latents, actions: dense */
             gemm_rows(1, M, m->n[l], m->k[l], in, ld, m->w[l], m->b[l], h, ldh);
         else
-            gemm_relu_input(1, M, m->n[l], m->k[l], in, ld, m->w[l], m->b[l], h, ldh, idx, nnz);
+            gemm_relu_input(1, M, m->n[l], m->k[l], in, ld, m->w[l], m->b[l], h, ldh, idx, vals, nnz);
         in = h;
         ld = ldh;
     }
@@ -368,7 +370,7 @@ static void mlp_forward(const mlp_t *m, int M, const float *X, long ldx, float *
     if (m->dot_last)
         dot_rows(M, m->n[l], m->k[l], in, ld, m->w[l], m->b[l], out, ldo);
     else
-        gemm_relu_input(0, M, m->n[l], m->k[l], in, ld, m->w[l], m->b[l], out, ldo, idx, nnz);
+        gemm_relu_input(0, M, m->n[l], m->k[l], in, ld, m->w[l], m->b[l], out, ldo, idx, vals, nnz);
 }
 
 /* b + s_0 W[:head] for m's first layer (n[0] floats into out): what its first `head` inputs
@@ -397,8 +399,9 @@ static int run_block(const plan_call *c, const float *const *heads, int p0, int 
     float *qm = alloc_floats((long)rows);
     int *idx = (int *)alloc_floats((long)rows * c->hidden);
     int *nnz = (int *)alloc_floats((long)rows);
-    if (!X || !h0 || !h1 || !f || !act || !q || !qm || !idx || !nnz) {
-        free(X), free(h0), free(h1), free(f), free(act), free(q), free(qm), free(idx), free(nnz);
+    float *vals = alloc_floats((long)rows * c->hidden);
+    if (!X || !h0 || !h1 || !f || !act || !q || !qm || !idx || !nnz || !vals) {
+        free(X), free(h0), free(h1), free(f), free(act), free(q), free(qm), free(idx), free(nnz), free(vals);
         return 1;
     }
     /* row i = 0: g = s_0, z_next = z_1 */
@@ -411,7 +414,7 @@ static int run_block(const plan_call *c, const float *const *heads, int p0, int 
     }
     for (int i = 1; i <= H; i++) {
         /* g_i from [g_{i-1}, z_i] */
-        mlp_forward(&c->decoder, rows, X, width, h0, h1, c->hidden, f, dec_out, idx, nnz, i == 1 ? heads[0] : NULL);
+        mlp_forward(&c->decoder, rows, X, width, h0, h1, c->hidden, f, dec_out, idx, vals, nnz, i == 1 ? heads[0] : NULL);
         for (int r = 0; r < rows; r++) {
             float *x = X + r * width;
             const float *fr = f + (long)r * dec_out;
@@ -425,18 +428,18 @@ static int run_block(const plan_call *c, const float *const *heads, int p0, int 
             if (i < H) memcpy(x + zc, c->z + ((long)(p0 + r) * H + i) * zd, sizeof(float) * (size_t)zd);
         }
         /* a_i = tanh(pi's mean) from [g_{i-1}, g_i] */
-        mlp_forward(&c->actor, rows, X, width, h0, h1, c->hidden, act, MAX_DOT, idx, nnz, i == 1 ? heads[1] : NULL);
+        mlp_forward(&c->actor, rows, X, width, h0, h1, c->hidden, act, MAX_DOT, idx, vals, nnz, i == 1 ? heads[1] : NULL);
         for (int r = 0; r < rows; r++)
             for (int j = 0; j < da; j++) X[r * width + ac + j] = tanhf(act[r * MAX_DOT + j]);
         /* V = min_e Q_e(g_{i-1}, a_i, g_i), NaN kept as torch.minimum keeps it */
         for (int e = 0; e < c->members; e++) {
-            mlp_forward(&c->critic[e], rows, X, width, h0, h1, c->hidden, e ? qm : q, 1, idx, nnz, i == 1 ? heads[2 + e] : NULL);
+            mlp_forward(&c->critic[e], rows, X, width, h0, h1, c->hidden, e ? qm : q, 1, idx, vals, nnz, i == 1 ? heads[2 + e] : NULL);
             if (e)
                 for (int r = 0; r < rows; r++) q[r] = (qm[r] < q[r] || qm[r] != qm[r]) ? qm[r] : q[r];
         }
         memcpy(c->v + (long)(i - 1) * P + p0, q, sizeof(float) * (size_t)rows);
     }
-    free(X), free(h0), free(h1), free(f), free(act), free(q), free(qm), free(idx), free(nnz);
+    free(X), free(h0), free(h1), free(f), free(act), free(q), free(qm), free(idx), free(nnz), free(vals);
     return 0;
 }
 
