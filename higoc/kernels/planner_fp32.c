@@ -258,7 +258,8 @@ static inline __attribute__((always_inline)) void sparse_row(const int np, const
 static void gemm_relu_input(int relu, int M, int N, int K, const float *A, long lda, const float *Bp,
                             const float *bias, float *C, long ldc, int *idx, float *vals, int *nnz) {
     /* the density from the first rows: above 0.6 nonzero the shared-B tile (measured on the Zen 3
-     * kind, one thread, the driving shapes: at 0.5 the two are level, at a third 25 % apart) */
+     * kind, one thread, the driving shapes: at 0.5 the two are level, at a third the row-wise
+     * product is 20-30 % faster) */
     const int sample = M < 8 ? M : 8;
     if (compact_rows(sample, K, A, lda, idx, vals, nnz) * 5 > (long)sample * K * 3) {
         gemm_rows(relu, M, N, K, A, lda, Bp, bias, C, ldc);
