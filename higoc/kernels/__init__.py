@@ -1,7 +1,7 @@
 """Code that exists only for speed, and where it plugs in.
 
-The AMX C kernels and their builder (amx.c, amx.py, native.py), the fp32 critic kernel for
-AVX2/AVX-512 (critic_fp32.c, critic_fp32.py), the oneDNN fast paths of the
+The AMX C kernels and their builder (amx.c, amx.py, native.py), the fp32 critic and planner
+kernels for AVX2/AVX-512 (critic_fp32.c/.py, planner_fp32.c/.py), the oneDNN fast paths of the
 networks (onednn.py), the fused planner objective (fused_planner.py) and the allocator tuning
 (allocator.py). Each computes what a readable reference in higoc.algos or higoc.planning
 computes, and is tested against it. The science never imports this package: the pipeline
@@ -61,9 +61,13 @@ def plan_kernel(
     goal_model: object, value: object, prior_weight: float, terminal: object | None = None
 ) -> PlanKernel | None:
     """The fused search of SubgoalPlanner's objective (higoc.kernels.fused_planner) where it
-    computes exactly the reference objective for this goal model and value, else None. None
-    with a ``terminal`` value (higoc.planning.planner.TerminalValue, planner.terminal_value > 0):
-    the fused objective has no w * V_task(g_H) term."""
+    computes exactly the reference objective for this goal model and value, else None. In fp32
+    on a CPU with AVX2+FMA or AVX-512F it evaluates each CEM batch in one call of
+    higoc/kernels/planner_fp32.c (where its shapes allow; the torch path elsewhere).
+
+    None with a ``terminal`` value (higoc.planning.planner.TerminalValue, planner.terminal_value
+    > 0): the fused search computes eq. (4)'s terms only, so the planner runs the reference
+    objective."""
     if terminal is not None:
         return None
     from higoc.kernels.fused_planner import FusedObjective

@@ -25,6 +25,9 @@ decides a bf16 plan's latency. Here:
   (higoc.kernels.amx.PackedMLP) bound once per plan to the buffer's columns, instead of one oneDNN
   call per layer (about 18 us each before any arithmetic): H = 7 plans in about 5 ms instead
   of 10 (BENCHMARKS.md);
+- in fp32 on a CPU with AVX2+FMA (or AVX-512F), the whole batch (the chain, the actor and every
+  critic at every step) is one call of higoc/kernels/planner_fp32.c, which runs each block of
+  48 candidates through all of it with its activations in cache (higoc.kernels.planner_fp32);
 - the actor's last layer keeps only its mean rows (the value reads tanh(mean) alone);
 - the best sequence's sub-goals are kept from the batch that scored it (no decode afterwards).
 """
@@ -40,7 +43,7 @@ from torch import Tensor, nn
 from higoc.algos.cql import CQLNets
 from higoc.algos.goal_models import GoalModel
 from higoc.algos.nets import MLP, EnsembleCritic, TanhGaussianActor
-from higoc.kernels import amx
+from higoc.kernels import amx, planner_fp32
 from higoc.kernels.onednn import HAS_FUSED_LINEAR, FastEnsembleCritic, fused_bf16_runs, mlp_layers
 from higoc.planning.cem import CEMResult, cem_maximize
 from higoc.planning.planner import GoalValue, SubgoalPlanner, same_normalizer
@@ -102,6 +105,8 @@ class _Folded:
     critics: list[list[Layer]]  # per member: folded first layer, hidden layers, output layer
     critic_cols: slice
     values_amx: tuple[amx.PackedMLP, list[amx.PackedMLP]] | None  # actor and critics for higoc/kernels/amx.c
+    # fp32 where higoc/kernels/planner_fp32.c runs: the chain and every value in one C call a batch
+    values_fp32: planner_fp32.PlanValues | None = None
 
 
 @dataclass(frozen=True)
@@ -123,6 +128,7 @@ class Scratch:
     actions: Tensor  # (H*P, act)
     critic_in: Tensor  # (H*P, read)
     values_calls: tuple[amx.MLPCall, list[amx.MLPCall]] | None  # actor (the mean before tanh), critics: fp32 outs
+    values: Tensor  # (H, P) fp32: the segment values of higoc/kernels/planner_fp32.c
 
 
 def _params_key(modules: tuple[nn.Module, ...]) -> tuple[object, ...]:
@@ -278,6 +284,20 @@ class FusedObjective:
         values_amx = None
         if use_amx:
             values_amx = (amx.PackedMLP(actor_fp32), [amx.PackedMLP(layers) for layers in critics_fp32])
+        values_fp32 = None
+        if dtype == torch.float32 and planner_fp32.supports(decoder, actor_fp32, critics_fp32, a_dim):
+            values_fp32 = planner_fp32.PlanValues(
+                decoder,
+                decoder_cols,
+                actor_fp32,
+                actor_cols,
+                critics_fp32,
+                critic_cols,
+                obs_dim=d,
+                latent_dim=zd,
+                act_dim=a_dim,
+                conditional=gm.spec.conditional,
+            )
         return _Folded(
             decoder=decoder,
             decoder_cols=decoder_cols,
@@ -287,6 +307,7 @@ class FusedObjective:
             values_amx=values_amx,
             critics=critics,
             critic_cols=critic_cols,
+            values_fp32=values_fp32,
         )
 
     # -- the objective ----------------------------------------------------------------------
@@ -332,6 +353,7 @@ class FusedObjective:
             actions=rows[:, :a_dim],
             critic_in=critic_in,
             values_calls=values_calls,
+            values=torch.empty((h, p)),
         )
 
     def _decode(self, fw: _Folded, sc: Scratch, s0_n: Tensor) -> None:
@@ -405,6 +427,10 @@ class FusedObjective:
         with torch.autocast("cpu", enabled=False):
             fw = weights if weights is not None else self.weights(dtype, p, h)
             sc = scratch if scratch is not None else self.scratch(fw, p, h)
+            if fw.values_fp32 is not None:  # the terms too, in the C kernel
+                out = fw.values_fp32(s0_n, z, self.prior_weight, sc.values, sc.goals)  # (4, P)
+                names = ("first_segment_value", "later_segment_values", "latent_prior")
+                return out[3], dict(zip(names, out[:3], strict=True)), sc.goals
             sc.latents.copy_(z.transpose(0, 1))
             self._decode(fw, sc, s0_n)
             v = self._values(fw, sc)  # (H, P)
