@@ -309,7 +309,8 @@ async function sweepPage(main, id) {
       el("table", { id: "counts" }, el("thead", {}, el("tr", {}, el("th", {}, "progress"), STATUSES.map((s) => el("th", {}, s)))),
          el("tbody", {}, el("tr", {}, el("td", {}, progressBar(sw.counts, sw.runs)), countCells(sw.counts)))),
       el("div", { class: "controls" },
-        writeButton("cancel sweep", `Cancel the unfinished runs of sweep ${sw.id}?`, `/sweeps/${sw.id}/cancel`,
+        // a finished sweep has nothing left to cancel: the button only while runs are queued or running
+        finished(sw.counts) ? null : writeButton("cancel sweep", `Cancel the unfinished runs of sweep ${sw.id}?`, `/sweeps/${sw.id}/cancel`,
           (r) => `${r.cancelled.length} queued runs cancelled, ${r.flagged.length} running runs flagged`),
         writeButton("retry failed and cancelled", null, `/sweeps/${sw.id}/retry`, (r) => `${r.requeued.length} runs queued again`, "plain")),
     );
@@ -389,7 +390,7 @@ async function sweepPage(main, id) {
     const keepA = same && values.includes(cmpA.value) ? cmpA.value : null;
     const keepB = same && values.includes(cmpB.value) ? cmpB.value : null;
     clear(cmpA).append(...values.map((v, k) => el("option", { value: v, selected: keepA ? v === keepA : k === 0 }, v)));
-    clear(cmpB).append(...values.map((v, k) => el("option", { value: v, selected: keepB ? v === keepB : k === 1 }, v)));
+    clear(cmpB).append(...values.map((v, k) => el("option", { value: v, selected: keepB ? v === keepB : k === Math.min(1, values.length - 1) }, v)));
     const d = DIGITS[page.metric] ?? 2;
     clear(iqmBox).append(el("table", { id: "iqm-table" },
       el("thead", {}, el("tr", {}, [page.field, "IQM", "95 % stratified bootstrap", "mean", "runs", "cells"].map((h) => el("th", {}, h)))),
@@ -402,6 +403,13 @@ async function sweepPage(main, id) {
   async function runCompare() {
     clear(cmpOut);
     if (!cmpA.value || !cmpB.value) { cmpOut.append(el("p", { class: "muted" }, "pick two values with results")); return; }
+    if (cmpA.value === cmpB.value) {  // one value only (a sweep of one label), or the same one picked twice
+      const n = cmpA.options.length;
+      cmpOut.append(el("p", { class: "muted", id: "compare-none" }, n < 2
+        ? `${cmpField.value} has one value with results in this sweep (${cmpA.value}): pick a field with two to compare`
+        : "pick two different values to compare"));
+      return;
+    }
     let r;
     try {
       r = await get(`/sweeps/${id}/compare`, { field: cmpField.value, a: cmpA.value, b: cmpB.value, metric: cmpMetric.value,

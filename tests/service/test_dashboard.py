@@ -624,3 +624,28 @@ def test_running_runs_show_their_stages_progress_on_the_sweep_and_run_pages(
     assert "2700/3000 steps (90 %)" in page.text_content("#run-progress")
     _open(page, f"{server.url}/ui/runs/{b.id}")
     assert page.locator("#run-progress").count() == 0
+
+
+def test_a_finished_sweep_of_one_label_loads_without_an_error_or_a_cancel_button(
+    page: Any, server: Server, server_queue: RunQueue
+) -> None:
+    """One label (the compare field's default) has nothing to compare it with: the page says so
+    instead of showing the API's "a and b must differ"; a finished sweep offers no cancel."""
+    body = {
+        "name": f"dash-one-{uuid.uuid4().hex[:6]}",
+        "base": {"task": "roundabout", "preset": "smoke", "label": "only"},
+        "grid": {"seed": [0, 1]},
+    }
+    sweep_id = server.client().post("/sweeps", json=body).json()["id"]
+    from service.queue import RunResult
+
+    owner = f"one-{uuid.uuid4().hex}"
+    for c in server_queue.claim(owner, 600, limit=2, sweep_id=sweep_id):
+        assert server_queue.complete(c.id, owner, RunResult(40.0 + c.config["seed"], 1.0, 0.0, 0.0, 2, [1.0, 1.0]))
+    _open(page, f"{server.url}/ui/sweeps/{sweep_id}")
+    page.wait_for_selector("#comparison p", timeout=20_000)
+    assert page.locator("#compare-error").count() == 0
+    assert page.locator("#sweep-head .error-text, #comparison .error-text").count() == 0
+    assert "one value" in page.text_content("#compare-none")
+    assert page.locator("button:has-text('cancel sweep')").count() == 0
+    assert page.locator("button:has-text('retry failed and cancelled')").count() == 1
