@@ -194,6 +194,19 @@ def load_dataset(path: str | os.PathLike[str]) -> Dataset:
     """Load and check a dataset file; DatasetError names the file and what is wrong."""
     where = str(path)
     try:
+        with open(path, "rb") as fh:
+            magic = fh.read(6)
+    except FileNotFoundError:
+        raise DatasetError(f"{where}: no such file") from None
+    except IsADirectoryError:
+        raise DatasetError(f"{where}: a directory, not a higoc dataset (.npz)") from None
+    except OSError as exc:
+        raise DatasetError(f"{where}: cannot be read ({exc})") from None
+    # an .npz is a zip archive; anything else (a text file, a pickle) would reach numpy's
+    # pickle refusal, which names neither the file nor what was expected
+    if not magic.startswith((b"PK\x03\x04", b"PK\x05\x06", b"\x93NUMPY")):
+        raise DatasetError(f"{where}: not a higoc dataset (a .npz archive, as higoc collect writes)")
+    try:
         npz = np.load(path, allow_pickle=False)
     except FileNotFoundError:
         raise DatasetError(f"{where}: no such file") from None

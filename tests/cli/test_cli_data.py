@@ -92,6 +92,15 @@ def test_inspect_names_a_file_that_is_not_a_dataset(tmp_path: Path) -> None:
     assert proc.returncode == 2 and "no such file" in proc.stderr
 
 
+def test_inspect_of_a_text_file_says_it_is_not_a_dataset(tmp_path: Path) -> None:
+    """A file that is no .npz at all (the README) gets a message naming it, not numpy's
+    "Cannot load file containing pickled data"."""
+    proc = _higoc(["data", "inspect", str(REPO / "README.md")], tmp_path)
+    assert proc.returncode == 2, proc.stderr
+    assert "README.md: not a higoc dataset" in proc.stderr
+    assert "pickle" not in proc.stderr and "Traceback" not in proc.stderr
+
+
 def test_behaviour_train_puts_the_sac_run_where_the_dataset_stage_reads_it(tmp_path: Path) -> None:
     """`higoc behaviour train CONFIG --artifacts ROOT` trains the config's SAC run at
     ROOT/behaviour/<behaviour key>.pt; the dataset stage at the service's path then records from
