@@ -158,9 +158,18 @@ def register(app: typer.Typer, locate: RunLocator | None = None) -> None:
             figures.check_format(path)
             if other is not None and other.cfg.task != files.cfg.task:
                 raise ValueError(f"--against: a run on {other.cfg.task}, not {files.cfg.task}")
+            shared = figures.shared_goal_model(files, other) if other is not None else None
+            if shared is not None:
+                typer.echo(
+                    f"note: runs {run} and {against} share one goal model (goal_model stage {shared[:12]}): "
+                    "both panels draw the same model; pick a run with another goal_model (or seed) to compare"
+                )
             t, state, future = figures.state_for(files, index, h * n, seed)
             sets = [figures.sample_subgoals(r, state, samples, h, seed) for r in (files, other) if r is not None]
-            figures.plot_subgoals(files.cfg.task, state, future, sets, path, title=f"{files.cfg.task}, t = {t}")
+            title = f"{files.cfg.task}, t = {t}"
+            if shared is not None:
+                title += f"\nboth panels: one goal model (stage {shared[:12]}), shared by the two runs"
+            figures.plot_subgoals(files.cfg.task, state, future, sets, path, title=title)
         except (RunNotFound, ValueError) as exc:
             _fail(str(exc))
         typer.echo(f"wrote {path} ({path.stat().st_size} bytes)")

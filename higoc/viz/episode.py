@@ -6,9 +6,11 @@ chosen episode: episode K of the drawing is episode K of the stored result, the 
 and the same outcome. Episodes before K are run again too (not drawn), since the planner's
 generator carries on from one episode to the next.
 
-Driving: highway-env's own renderer, off screen (pygame's dummy video driver). Mazes: walls,
-agent, goal and the agent's trail drawn from positions with Pillow (MuJoCo needs a GL context
-to render). Overlaid on both: the planner's current sub-goals (its H decoded positions; IRIS:
+Driving: highway-env's own renderer, off screen (pygame's dummy video driver), world y down
+the screen (the roundabout's ego approaches the ring from below). Mazes: walls, agent, goal and
+the agent's trail drawn from positions with Pillow (MuJoCo needs a GL context to render), +y up
+the image as gymnasium-robotics' render has it (the maze map's row 0 at the top). The value map
+and sub-goal plots (higoc.viz.figures) are drawn the same way up. Overlaid on both: the planner's current sub-goals (its H decoded positions; IRIS:
 its chosen goal), the step, the return so far, and at a collision or off-road end a marker.
 """
 

@@ -10,6 +10,15 @@
 
 Drawn with matplotlib (Agg) as PNG, SVG or PDF, over the scene: a maze's walls, a road's lanes
 and the other cars of the state.
+
+Which way up: every picture of a scene shows it as `higoc render`'s GIF does, so that the three
+side by side on a run page agree (tests/viz/test_figures.py checks it against a rendered frame):
+- driving: highway-env's renderer (the GIF) draws world y down the screen (pixel row grows with
+  y): on the roundabout the ego starts at y = 45 m driving to -y, so it approaches the ring (at
+  y = 0) from below. The plots invert their y axis to match (``y_points_down``);
+- mazes: gymnasium-robotics' own render (MuJoCo's free camera at azimuth 90 degrees, looking
+  along +y) and the GIF (higoc.viz.episode) both draw +y up the image, the maze map's row 0
+  (largest y) at the top; the plots keep matplotlib's y up.
 """
 
 from __future__ import annotations
@@ -182,6 +191,12 @@ def sample_subgoals(run: RunFiles, state: np.ndarray, samples: int, horizon: int
     return SubgoalSamples(f"{kind} ({run.cfg.label or run.cfg.algo}, seed {run.cfg.seed})", chains)
 
 
+def shared_goal_model(a: RunFiles, b: RunFiles) -> str | None:
+    """The goal-model stage key two runs share (one trained model drawn twice), else None."""
+    ka, kb = a.cfg.goal_model_key(), b.cfg.goal_model_key()
+    return ka if ka is not None and ka == kb else None
+
+
 def state_for(run: RunFiles, index: int | None, ahead: int, seed: int = 0) -> tuple[int, np.ndarray, np.ndarray]:
     """The dataset index drawn, its state and the data's states every N steps after it up to
     ``ahead`` steps (within its episode): (t, s_t (obs,), future (m, obs))."""
@@ -222,14 +237,21 @@ def draw_scene(ax: Any, task: str, env: Task, state: np.ndarray) -> None:
         ax.scatter(cars[:, 0], cars[:, 1], marker="s", s=30, color="tab:cyan", edgecolor="k", zorder=4, label="cars")
 
 
-def _frame(ax: Any, task: str, extent: tuple[float, float, float, float]) -> None:
+def y_points_down(task: str) -> bool:
+    """Whether the task's GIF (and so its plots) draw world y down the screen: driving yes
+    (highway-env's renderer), mazes no (gymnasium-robotics' render and ours: y up)."""
+    return task_info(task).kind == "driving"
+
+
+def frame_axes(ax: Any, task: str, extent: tuple[float, float, float, float]) -> None:
+    """Limits, equal aspect and labels of a scene's axes, the y axis the GIF's way up."""
     ax.set_xlim(extent[0], extent[1])
     ax.set_ylim(extent[2], extent[3])
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    if task_info(task).kind == "driving":
-        ax.invert_yaxis()  # highway-env's y points down the screen
+    ax.set_ylabel("y (m), down the screen as in the GIF" if y_points_down(task) else "y (m)")
+    if y_points_down(task):
+        ax.invert_yaxis()
 
 
 def plot_value_map(vm: ValueMap, out: Path, title: str | None = None) -> Path:
@@ -252,7 +274,7 @@ def plot_value_map(vm: ValueMap, out: Path, title: str | None = None) -> Path:
             ax.scatter(s_xy[0], s_xy[1], marker="o", s=60, color="tab:blue", edgecolor="w", zorder=5, label="s_t")
             ax.scatter(g_xy[0], g_xy[1], marker="*", s=180, color="w", edgecolor="k", zorder=6, label="data's s_{t+N}")
             ax.scatter(vm.peak[0], vm.peak[1], marker="x", s=80, color="tab:red", zorder=6, label="peak of V")
-            _frame(ax, vm.task, extent)
+            frame_axes(ax, vm.task, extent)
             ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
             ax.set_title(title or f"{vm.task}: V(s_t, g) over goal positions (t = {vm.index})")
             Path(out).parent.mkdir(parents=True, exist_ok=True)
@@ -303,7 +325,7 @@ def plot_subgoals(
                     ax.plot(*np.concatenate([s_xy[None], f]).T, "k--", lw=1, zorder=4)
                     ax.scatter(f[:, 0], f[:, 1], s=16, color="k", zorder=4, label="data every N steps")
                 ax.scatter(s_xy[0], s_xy[1], marker="o", s=60, color="tab:blue", edgecolor="w", zorder=5, label="s")
-                _frame(ax, task, extent)
+                frame_axes(ax, task, extent)
                 k, h = samples.subgoals.shape[:2]
                 ax.set_title(f"{samples.label}: {k} x {h} sub-goals")
                 ax.legend(loc="upper right", fontsize=7, framealpha=0.8)

@@ -111,6 +111,13 @@ def test_cli_draws_value_map_and_subgoals(smoke_runs: dict[str, Path], tmp_path:
     res = CliRunner().invoke(app, ["plot", "subgoals", cvae, "--against", vae, "--samples", "4", "--out", str(out)])
     assert res.exit_code == 0, res.output
     assert out.read_bytes()[:4] == b"%PDF"
+    assert "share one goal model" not in res.output  # a CVAE beside a VAE: two models
+    same = tmp_path / "same.svg"
+    res = CliRunner().invoke(app, ["plot", "subgoals", cvae, "--against", cvae, "--samples", "4", "--out", str(same)])
+    assert res.exit_code == 0, res.output
+    key = local_run(smoke_runs["cvae"]).cfg.goal_model_key()
+    assert key is not None and f"share one goal model (goal_model stage {key[:12]})" in res.output
+    assert "one goal model (stage" in same.read_text()  # the figure's title says so too
     bad = CliRunner().invoke(app, ["plot", "value-map", cvae, "--out", str(tmp_path / "x.jpg")])
     assert bad.exit_code == 1 and ".png, .svg or .pdf" in bad.output
 
@@ -136,3 +143,64 @@ def test_maze_layout_matches_the_tasks_cells() -> None:
         assert not layout.is_free(env.cell_center((2, 2)))  # the U's inner wall
     finally:
         env.close()
+
+
+@pytest.mark.parametrize("task", ["roundabout", "pointmaze-umaze"])
+def test_plots_show_the_scene_the_way_up_the_gif_does(task: str) -> None:
+    """A point 2 m further along +y than the agent: drawn in a GIF frame (higoc render's own
+    drawer, the sub-goal marker's pixels) and in a plot's axes (figures.frame_axes, which the
+    value map and the sub-goal plot use), it lies on the same side of the agent."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from higoc.viz.episode import SUBGOAL, _Drawer
+
+    env = make_task(task)
+    try:
+        obs = env.reset(0)
+        obs = np.asarray(getattr(obs, "obs", obs[0] if isinstance(obs, tuple) else obs))
+        drawer = _Drawer(env)
+        here = scene.positions(task, obs)
+        ahead = here + np.array([0.0, 2.0])
+        img = drawer.frame(obs, 0, 0.0, ahead[None], None)
+        drawer.close()
+    finally:
+        env.close()
+    rows, _ = np.nonzero(np.all(img == np.array(SUBGOAL, dtype=np.uint8), axis=-1))
+    assert len(rows) > 20  # the marker and its line were drawn
+    ego_row = drawer.to_px(here)[1]
+    gif_down = float(rows.mean()) > ego_row  # +y further down the frame than the agent
+    assert gif_down == (task == "roundabout")  # highway-env: y down the screen; mazes: y up
+
+    fig, ax = plt.subplots()
+    figures.frame_axes(ax, task, (here[0] - 10, here[0] + 10, here[1] - 10, here[1] + 10))
+    (_, ego_y), (_, ahead_y) = ax.transData.transform([here, ahead])  # display y grows upwards
+    plt.close(fig)
+    assert (ahead_y < ego_y) == gif_down
+    assert ax.yaxis_inverted() == gif_down == figures.y_points_down(task)
+
+
+def test_gymnasium_robotics_draws_a_maze_y_up_as_the_gif_does() -> None:
+    """gymnasium-robotics' own render of PointMaze (MuJoCo, off screen): the goal (red) and the
+    agent (green) stand in the image as their x, y say with +y up, as higoc's maze GIF draws."""
+    gym = pytest.importorskip("gymnasium")
+    gymnasium_robotics = pytest.importorskip("gymnasium_robotics")
+    gym.register_envs(gymnasium_robotics)
+    try:
+        env = gym.make("PointMaze_UMaze-v3", render_mode="rgb_array")
+        obs, _ = env.reset(seed=0)
+        img = np.asarray(env.render()).astype(int)
+    except Exception as exc:  # no GL context on this machine (MUJOCO_GL=egl needs libEGL)
+        pytest.skip(f"MuJoCo cannot render here: {exc}")
+    env.close()
+    agent, goal = obs["observation"][:2], obs["desired_goal"]
+    red = np.nonzero(img[..., 0] - img[..., 1] - img[..., 2] > 100)
+    green = np.nonzero(img[..., 1] - np.maximum(img[..., 0], img[..., 2]) > 60)
+    assert len(red[0]) > 20 and len(green[0]) > 20
+    (gr, gc), (ar, ac) = (float(red[0].mean()), float(red[1].mean())), (float(green[0].mean()), float(green[1].mean()))
+    assert abs(goal[1] - agent[1]) > 0.2 and abs(goal[0] - agent[0]) > 0.2  # apart on both axes
+    assert (gr < ar) == (goal[1] > agent[1])  # larger y: higher up the image
+    assert (gc > ac) == (goal[0] > agent[0])  # larger x: further right
+    assert not figures.y_points_down("pointmaze-umaze")
