@@ -18,12 +18,17 @@ from pathlib import Path
 from typing import Any, TextIO
 
 import httpx
+import numpy as np
 
 from service.status import FINISHED_STATUSES, RUN_STATUSES
 
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT_SWEEP = "examples/demo-sweep.json"
 
+RANKING_NOTE = (
+    "\nA smoke-sized run: its ranking of the methods is not the finding (the finding, at the standard"
+    "\npreset over 5 seeds, is in docs/results.md and docs/results-scripted.md)."
+)
 SMOKE_NOTE = (
     "\nThese tables come from a smoke-sized run (30 episodes of data, 2x64 networks, 500 gradient\n"
     "steps, 10 evaluation episodes, 2 seeds): the spread over episodes alone is +-15 points a cell and no\n"
@@ -160,6 +165,48 @@ def run_demo(
     return code
 
 
+def _cell_text(values: list[float]) -> str:
+    """mean ± sample std (ddof=1) (n=k), as the service's markdown tables print a rate."""
+    arr = np.asarray(values, dtype=np.float64)
+    if len(arr) < 2:
+        return f"{arr.mean():.2f} (n={len(arr)})"
+    return f"{arr.mean():.2f} ± {arr.std(ddof=1):.2f} (n={len(arr)})"
+
+
+def off_road_table(
+    runs: list[dict[str, Any]], rows: tuple[str, ...] = ("quality", "horizon"), col: str = "label"
+) -> str:
+    """A markdown table of the runs' off_road_rate (the part of collision_rate that left the road),
+    mean ± std over seeds per cell, laid out as the demo's other tables; from GET /runs items."""
+    cells: dict[tuple[str, ...], dict[str, list[float]]] = {}
+    cols: list[str] = []
+    for r in runs:
+        if r.get("off_road_rate") is None:
+            continue
+        key = tuple("-" if r.get(f) is None else str(r.get(f)) for f in rows)
+        c = "-" if r.get(col) is None else str(r.get(col))
+        if c not in cols:
+            cols.append(c)
+        cells.setdefault(key, {}).setdefault(c, []).append(float(r["off_road_rate"]))
+    if not cells:
+        return "(no run recorded an off-road rate)"
+
+    def order(v: str) -> tuple[int, float | str]:
+        try:
+            return (0, float(v))
+        except ValueError:
+            return (1, v)
+
+    lines = [
+        "| " + " | ".join([*rows, *cols]) + " |",
+        "|" + "---|" * len(rows) + "---:|" * len(cols),
+    ]
+    for key in sorted(cells, key=lambda k: tuple(order(v) for v in k)):
+        row = cells[key]
+        lines.append("| " + " | ".join([*key, *(_cell_text(row[c]) if c in row else "-" for c in cols)]) + " |")
+    return "\n".join(lines)
+
+
 def _drive(
     proc: subprocess.Popen[bytes],
     base: str,
@@ -221,10 +268,15 @@ def _drive(
                 params={"rows": "quality,horizon", "cols": "label", "metric": metric, "format": "markdown"},
             )
             print(f"\n## {title} (mean ± std over seeds)\n\n{table.text.rstrip()}", file=out, flush=True)
+        runs = c.get("/runs", params={"sweep_id": sweep_id, "limit": 1000}).json()["items"]
+        print(
+            "\n## Off-road rate (mean ± std over seeds; a part of the collision rate above)\n\n" + off_road_table(runs),
+            file=out,
+            flush=True,
+        )
+        print(RANKING_NOTE, file=out, flush=True)
         print(SMOKE_NOTE, file=out, flush=True)
-        failed = [
-            r for r in c.get("/runs", params={"sweep_id": sweep_id, "status": "failed", "limit": 1000}).json()["items"]
-        ]
+        failed = [r for r in runs if r["status"] == "failed"]
         if failed:
             print(f"\n{len(failed)} run(s) failed; see GET /api/v1/runs/<id> for the error", file=out)
             return 1
