@@ -49,6 +49,9 @@ def test_demo_on_a_fresh_directory_then_again_reusing_everything(short_tmp: Path
     assert "| higoc" in out or "higoc |" in out  # the label column
     assert "stopped the service" in out and "higoc serve" in out
     assert "smoke-sized run" in out and "docs/results.md" in out  # the demo does not pass for a study
+    assert "## Off-road rate" in out  # leaving the road, apart from the collisions it counts in
+    assert "ranking of the methods is not the finding" in out
+    assert out.index("## Off-road rate") < out.index("ranking of the methods is not the finding")
     assert str((cwd / "var" / "artifacts").resolve()) in out
     assert f"database:  {(cwd / 'var' / 'higoc.db').resolve()} (SQLite)" in out
     db = cwd / "var" / "higoc.db"
