@@ -191,11 +191,18 @@ def off_road_table(
     if not cells:
         return "(no run recorded an off-road rate)"
 
-    def order(v: str) -> tuple[int, float | str]:
+    seen: dict[str, int] = {}  # the service's table order: a value's first run first, numbers by size, "-" last
+    for r in sorted(runs, key=lambda r: int(r.get("id") or 0)):
+        for f in rows:
+            seen.setdefault("-" if r.get(f) is None else str(r.get(f)), len(seen))
+
+    def order(v: str) -> tuple[int, float]:
+        if v == "-":
+            return (2, 0.0)
         try:
             return (0, float(v))
         except ValueError:
-            return (1, v)
+            return (1, float(seen.get(v, 0)))
 
     lines = [
         "| " + " | ".join([*rows, *cols]) + " |",

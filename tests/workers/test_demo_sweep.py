@@ -48,5 +48,6 @@ def test_the_off_road_table_sits_beside_collision_and_the_ranking_note_says_what
     assert "| expert | 3 | 0.30 ± 0.14 (n=2) | - |" in table
     assert "| expert | - | - | 0.00 (n=1) |" in table
     assert len(table) == 4  # the failed run without a result adds no row
+    assert table[2].startswith("| expert | 3 |") and table[3].startswith("| expert | - |")  # numbers, then "-"
     assert "ranking of the methods is not the finding" in demo.RANKING_NOTE
     assert "docs/results.md" in demo.RANKING_NOTE
