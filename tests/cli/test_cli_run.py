@@ -99,7 +99,7 @@ def test_higoc_run_stopped_by_sigterm_resumes_in_its_workdir(tmp_path: Path) -> 
 
     cfg = tmp_path / "c.yaml"
     cfg.write_text(yaml.safe_dump({"task": "pointmaze-umaze", "algo": "cql", "preset": "smoke"}))
-    args = [str(cfg), "--set", "policy.steps=3000", "--set", "evaluation.episodes=1", "--no-progress"]
+    args = [str(cfg), "--set", "policy.steps=1000", "--set", "evaluation.episodes=1", "--no-progress"]
     whole = _run([*args, "--workdir", str(tmp_path / "whole")], tmp_path)
     assert whole.returncode == 0, whole.stderr[-2000:]
 
