@@ -198,19 +198,31 @@ def _where_params(where: list[str] | None) -> dict[str, Any]:
     return {"where": list(where)} if where else {}
 
 
+# the options of an ablation table, shared by `higoc table` and `higoc study tables`
+TableRows = Annotated[str, typer.Option("--rows", help="comma-separated config fields")]
+TableCols = Annotated[str, typer.Option("--cols", help="comma-separated config fields")]
+TableMetric = Annotated[
+    str, typer.Option("--metric", help="normalized_score | mean_return | collision_rate | success_rate")
+]
+TableFormat = Annotated[str, typer.Option("--format", help="json | csv | markdown | latex")]
+TableDigits = Annotated[int | None, typer.Option("--digits", help="decimals")]
+TableInterval = Annotated[
+    str, typer.Option("--interval", help="std | ci (95 % bootstrap interval of the mean over seeds)")
+]
+MixPrecisions = Annotated[
+    bool, typer.Option("--mix-precisions", help="allow runs of different policy.compute_dtype in one table")
+]
+
+
 def table(
     sweep_id: int,
-    rows: Annotated[str, typer.Option(help="comma-separated config fields")] = "quality,horizon",
-    cols: Annotated[str, typer.Option(help="comma-separated config fields")] = "label",
-    metric: Annotated[
-        str, typer.Option(help="normalized_score | mean_return | collision_rate | success_rate")
-    ] = "normalized_score",
-    format: Annotated[str, typer.Option("--format", help="json | csv | markdown | latex")] = "markdown",
-    digits: Annotated[int | None, typer.Option(help="decimals")] = None,
-    interval: Annotated[str, typer.Option(help="std | ci (95 % bootstrap interval of the mean over seeds)")] = "std",
-    mix_precisions: Annotated[
-        bool, typer.Option("--mix-precisions", help="allow runs of different policy.compute_dtype in one table")
-    ] = False,
+    rows: TableRows = "quality,horizon",
+    cols: TableCols = "label",
+    metric: TableMetric = "normalized_score",
+    format: TableFormat = "markdown",
+    digits: TableDigits = None,
+    interval: TableInterval = "std",
+    mix_precisions: MixPrecisions = False,
     where: WhereOption = None,
 ) -> None:
     """An ablation table of a sweep: mean ± sample std (ddof=1) and n over seeds.
@@ -431,12 +443,13 @@ def runs_show(
         f"run {out['id']} (sweep {_dash(out['sweep_id'])}): {out['status']}, attempt "
         f"{out['attempts']} of {out['max_attempts']}" + (", cancel requested" if out["cancel_requested"] else "")
     )
+    if out["error"]:
+        # the cause right under the status: the traceback below is long, and its first line is the dispatcher's
+        typer.echo(f"error: {out['cause'] or '-'}")
     typer.echo(run_identity(out))
     if out["progress"] is not None:
         typer.echo(f"progress: {progress_text(out['progress'])}")
     if out["error"]:
-        # the cause first: the traceback below it is long, and its first line is the dispatcher's
-        typer.echo(f"error: {out['cause'] or '-'}")
         typer.echo("every attempt's error:\n  " + out["error"].rstrip().replace("\n", "\n  "))
     res = out["result"]
     if res is not None:
@@ -726,17 +739,13 @@ def study_tables(
     sweep: Annotated[
         list[int] | None, typer.Option("--sweep", help="a sweep id as the bundle keeps it (default: every sweep)")
     ] = None,
-    rows: Annotated[str, typer.Option(help="comma-separated config fields")] = "quality,horizon",
-    cols: Annotated[str, typer.Option(help="comma-separated config fields")] = "label",
-    metric: Annotated[
-        str, typer.Option(help="normalized_score | mean_return | collision_rate | success_rate")
-    ] = "normalized_score",
-    format: Annotated[str, typer.Option("--format", help="json | csv | markdown | latex")] = "markdown",
-    digits: Annotated[int | None, typer.Option(help="decimals")] = None,
-    interval: Annotated[str, typer.Option(help="std | ci (95 % bootstrap interval of the mean over seeds)")] = "std",
-    mix_precisions: Annotated[
-        bool, typer.Option("--mix-precisions", help="allow runs of different policy.compute_dtype in one table")
-    ] = False,
+    rows: TableRows = "quality,horizon",
+    cols: TableCols = "label",
+    metric: TableMetric = "normalized_score",
+    format: TableFormat = "markdown",
+    digits: TableDigits = None,
+    interval: TableInterval = "std",
+    mix_precisions: MixPrecisions = False,
 ) -> None:
     """A bundle's ablation tables, as `higoc table` prints them, without a service: the bundle is
     loaded into a temporary SQLite store (docs print their tables from studies/<name>/)."""
