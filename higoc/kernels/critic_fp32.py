@@ -49,42 +49,26 @@ class _Call(ctypes.Structure):
     ]
 
 
-_lib: ctypes.CDLL | None = None
-_variant: str | None = None
-_tried = False
+def _bind(lib: ctypes.CDLL) -> None:
+    for f in (lib.higoc_fp32_critic_forward, lib.higoc_fp32_critic_backward):
+        f.argtypes = [ctypes.POINTER(_Call)]
+        f.restype = _I
+    lib.higoc_fp32_panel.restype = _I
+
+
+_KERNEL = native.VectorKernel("critic_fp32", _bind)
+_library = _KERNEL.library
 _enabled = True
-
-
-def _library() -> ctypes.CDLL | None:
-    global _lib, _tried, _variant
-    if not _tried:
-        _tried = True
-        # the widest the CPU runs; AVX-512F cannot be tried on an AVX2-only machine, so it is
-        # kept to the same C at twice the width
-        names = ["critic_fp32_avx512f", "critic_fp32_avx2"] if "avx512f" in native.cpu_flags() else ["critic_fp32_avx2"]
-        for name in names:
-            lib = native.load(name)
-            if lib is not None:
-                for f in (lib.higoc_fp32_critic_forward, lib.higoc_fp32_critic_backward):
-                    f.argtypes = [ctypes.POINTER(_Call)]
-                    f.restype = _I
-                lib.higoc_fp32_panel.restype = _I
-                _lib, _variant = lib, name
-                break
-    return _lib
 
 
 def variant() -> str | None:
     """Which build runs here: "avx2" or "avx512f" (None where none does)."""
-    _library()
-    return None if _variant is None else _variant.removeprefix("critic_fp32_")
+    return _KERNEL.variant()
 
 
 def why_not() -> str | None:
     """Why the kernel is not in use on this machine (None when it is)."""
-    if _library() is not None:
-        return None
-    return native.why_not.get("critic_fp32_avx2", "not built")
+    return _KERNEL.why_not()
 
 
 def use_kernel(enabled: bool) -> bool:

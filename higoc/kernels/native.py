@@ -19,6 +19,7 @@ import os
 import shutil
 import subprocess
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -139,3 +140,40 @@ def load(name: str) -> ctypes.CDLL | None:
             lib = None
     _loaded[name] = lib
     return lib
+
+
+class VectorKernel:
+    """A C kernel built twice, for AVX-512F and for AVX2 (``<stem>_avx512f``, ``<stem>_avx2`` in
+    VARIANTS), loaded once at the widest the CPU runs; ``bind(lib)`` declares its functions'
+    signatures. AVX-512F cannot be tried on an AVX2-only machine, so it is the same C at twice
+    the width."""
+
+    def __init__(self, stem: str, bind: Callable[[ctypes.CDLL], None]) -> None:
+        self.stem = stem
+        self.bind = bind
+        self._lib: ctypes.CDLL | None = None
+        self._name: str | None = None
+        self._tried = False
+
+    def library(self) -> ctypes.CDLL | None:
+        if not self._tried:
+            self._tried = True
+            widths = ["avx512f", "avx2"] if "avx512f" in cpu_flags() else ["avx2"]
+            for name in (f"{self.stem}_{w}" for w in widths):
+                lib = load(name)
+                if lib is not None:
+                    self.bind(lib)
+                    self._lib, self._name = lib, name
+                    break
+        return self._lib
+
+    def variant(self) -> str | None:
+        """Which build runs here: "avx2" or "avx512f" (None where none does)."""
+        self.library()
+        return None if self._name is None else self._name.removeprefix(f"{self.stem}_")
+
+    def why_not(self) -> str | None:
+        """Why no build runs here (None when one does)."""
+        if self.library() is not None:
+            return None
+        return why_not.get(f"{self.stem}_avx2", "not built")

@@ -67,42 +67,27 @@ class _Call(ctypes.Structure):
     ]
 
 
-_lib: ctypes.CDLL | None = None
-_variant: str | None = None
-_tried = False
+def _bind(lib: ctypes.CDLL) -> None:
+    lib.higoc_plan_values.argtypes = [ctypes.POINTER(_Call)]
+    lib.higoc_plan_values.restype = _I
+    lib.higoc_plan_panel.restype = _I
+
+
+_KERNEL = native.VectorKernel("planner_fp32", _bind)
+_library = _KERNEL.library
 _enabled = True
-
-
-def _library() -> ctypes.CDLL | None:
-    global _lib, _tried, _variant
-    if not _tried:
-        _tried = True
-        flags = native.cpu_flags()
-        names = ["planner_fp32_avx512f", "planner_fp32_avx2"] if "avx512f" in flags else ["planner_fp32_avx2"]
-        for name in names:
-            lib = native.load(name)
-            if lib is not None:
-                lib.higoc_plan_values.argtypes = [ctypes.POINTER(_Call)]
-                lib.higoc_plan_values.restype = _I
-                lib.higoc_plan_panel.restype = _I
-                _lib, _variant = lib, name
-                break
-    return _lib
 
 
 def variant() -> str | None:
     """Which build runs here: "avx2" or "avx512f" (None where none does)."""
-    _library()
-    return None if _variant is None else _variant.removeprefix("planner_fp32_")
+    return _KERNEL.variant()
 
 
 def why_not() -> str | None:
     """Why the kernel is not in use on this machine (None when it is)."""
-    if _library() is not None and _enabled:
-        return None
     if not _enabled:
         return "turned off (use_kernel(False))"
-    return native.why_not.get("planner_fp32_avx2", "not built")
+    return _KERNEL.why_not()
 
 
 def use_kernel(enabled: bool) -> bool:
