@@ -356,12 +356,17 @@ async function sweepPage(main, id) {
     }));
   }
 
+  // a newer load (another filter, another metric) wins: an older answer arriving late is dropped
+  let curvesLoad = 0;
   async function loadCurves() {
+    const mine = ++curvesLoad;
     const group = groupBy.value;
     let a;
     try { a = await get(`/sweeps/${id}/curves`, { group_by: group, metric: curveA.value || null, where: filters() }); } catch (err) {
+      if (mine !== curvesLoad) return;
       curvesNote.textContent = err.message; curvesNote.className = "error-text"; return;
     }
+    if (mine !== curvesLoad) return;
     curvesNote.className = "muted";
     if (!a.names.length) { curvesNote.textContent = "no run of this sweep has logged a learning curve yet"; return; }
     const fill = (sel, value) => {
@@ -372,6 +377,7 @@ async function sweepPage(main, id) {
     fill(curveA, a.metric);
     fill(curveB, loss);
     const b = await get(`/sweeps/${id}/curves`, { group_by: group, metric: curveB.value, where: filters() });
+    if (mine !== curvesLoad) return;
     draw(chartA, bandTraces(a.groups, a.metric), a.metric, `${a.metric} by ${a.group_by.join(", ")}`);
     draw(chartB, bandTraces(b.groups, b.metric), b.metric, `${b.metric} by ${b.group_by.join(", ")}`);
     curvesNote.textContent = "lines: mean over seeds at each gradient step; bands: ± one sample std (where two or more seeds logged the step); n: seeds"

@@ -232,7 +232,8 @@ def test_the_filter_narrows_table_curves_and_comparison(page: Any, server: Serve
     _assert_same_table(_page_table(page), only)
     assert only["col_values"] == [["CQL"]]
     assert page.text_content("#where-note") == "only runs with label=CQL"
-    page.wait_for_function("() => document.querySelector('#chart-score .legend').textContent.includes('CQL (n=3)')")
+    # the unfiltered chart's legend holds 'CQL (n=3)' too: wait for the legend to be CQL's alone
+    page.wait_for_function("() => document.querySelector('#chart-score .legend').textContent === 'CQL (n=3)'")
     assert "HiGoC" not in page.text_content("#chart-score .legend")
     # the comparison is filtered too: within CQL, 40 against 20 steps (seeds 0 and 1)
     page.fill("#cmp-field", "policy.steps")
