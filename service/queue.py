@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta
@@ -400,6 +400,55 @@ class RunQueue:
             )
             s.execute(update(Run).where(Run.id == run_id).values(**values).execution_options(synchronize_session=False))
         return RunStatus(values["status"])
+
+    def release_orphans(self, host: str, alive: Callable[[int], bool]) -> list[int]:
+        """Runs leased to a dispatcher on ``host`` whose process is gone (the machine was stopped,
+        the service killed with -9), given back as `release` gives them: 'queued' at once with
+        that attempt not counted, or 'cancelled' if a cancel was pending. Their leases need not
+        have expired: the owner that holds them cannot renew them.
+
+        A lease owner is ``host:pid:nonce`` (workers.dispatcher.default_owner); ``alive(pid)``
+        says whether that process still runs. A run of a study that spans many stops of its
+        machine is not failed as "worker lost" on its third stop: a stage it was building
+        resumes from its checkpoint. A dispatcher of another host is left to its lease, and a
+        pid that is alive (or reused) is left too, so the worst case is the lease's expiry,
+        which counts the attempt as before. Returns the ids given back."""
+        prefix = f"{host}:"
+        with self._tx() as s:
+            now = db_now(s)
+            held = s.execute(
+                select(Run.id, Run.lease_owner, Run.cancel_requested)
+                .where(Run.status == RunStatus.RUNNING, Run.lease_owner.startswith(prefix, autoescape=True))
+                .order_by(Run.id)
+                .with_for_update(skip_locked=True)
+            ).all()
+            released: list[int] = []
+            for r in held:
+                parts = str(r.lease_owner)[len(prefix) :].split(":")
+                if len(parts) != 2 or not parts[0].isdigit() or alive(int(parts[0])):
+                    continue
+                values: dict[str, Any] = (
+                    {"status": RunStatus.CANCELLED, "lease_expires_at": None, "finished_at": now}
+                    if r.cancel_requested
+                    else {
+                        "status": RunStatus.QUEUED,
+                        "lease_owner": None,
+                        "lease_expires_at": None,
+                        "run_after": now,
+                        "attempts": Run.attempts - 1,
+                    }
+                )
+                n = _rowcount(
+                    s.execute(
+                        update(Run)
+                        .where(Run.id == r.id, Run.status == RunStatus.RUNNING, Run.lease_owner == r.lease_owner)
+                        .values(**values)
+                        .execution_options(synchronize_session=False)
+                    )
+                )
+                if n:
+                    released.append(r.id)
+        return released
 
     def mark_cancelled(self, run_id: int, owner: str, attempt: int | None = None) -> bool:
         with self._tx() as s:

@@ -107,6 +107,19 @@ class LiveRun:
         return all(kind in self.outputs for kind, _ in self.plan.stages)
 
 
+def _pid_alive(pid: int) -> bool:
+    """Whether a process of this pid runs on this host (one of another user counts as alive)."""
+    if pid <= 0:
+        return True  # not a pid we can ask about: leave its runs to their leases
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def default_owner() -> str:
     return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
 
@@ -150,6 +163,7 @@ class Dispatcher:
         another dispatcher (or this one, restarted) takes the runs over.
         """
         log.info("dispatcher %s started", self.owner)
+        self.adopt_orphans()
         while not stop.is_set():
             try:
                 self.step(stop)
@@ -160,6 +174,22 @@ class Dispatcher:
                 stop.wait(min(5.0, self.settings.lease_s / 6))
         log.info("dispatcher %s stopping; giving back %d run(s) in flight", self.owner, len(self.live))
         self.give_back()
+
+    def adopt_orphans(self) -> list[int]:
+        """Give back, uncounted, the runs an earlier dispatcher on this host held when it died
+        (`RunQueue.release_orphans`): a machine stopped mid-study costs its running runs no
+        attempt, and they are claimable at once instead of after their leases expire."""
+        try:
+            ids = self.queue.release_orphans(socket.gethostname(), _pid_alive)
+        except Exception:
+            log.exception("could not give back the runs of dead dispatchers; their leases will expire")
+            return []
+        if ids:
+            log.info(
+                "run(s) %s given back: their dispatcher on this host is gone (attempt not counted)",
+                ",".join(map(str, ids)),
+            )
+        return ids
 
     def give_back(self) -> None:
         """Cancel the builds of every run held and return the runs to the queue unfinished;

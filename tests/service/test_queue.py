@@ -346,6 +346,37 @@ def test_leases_follow_the_database_clock_not_the_claimers(db_url: str, engine: 
     assert queue.renew(rid, "w1", 60)
 
 
+def test_release_orphans_gives_back_only_the_runs_of_dead_local_dispatchers(engine: Engine, queue: RunQueue) -> None:
+    import os
+    import subprocess
+    import sys
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()  # a real pid that no longer runs
+    mine, gone, remote, odd, cancelled = add_runs(engine, 5)
+    queue.claim(f"box:{os.getpid()}:a1", 600, limit=1)  # alive: this process
+    queue.claim(f"box:{dead.pid}:b2", 600, limit=1)
+    queue.claim(f"other-box:{dead.pid}:c3", 600, limit=1)  # another host: its lease decides
+    queue.claim("box:not-a-pid", 600, limit=1)
+    queue.claim(f"box:{dead.pid}:e5", 600, limit=1)
+    queue.request_cancel(cancelled)
+
+    def alive(pid: int) -> bool:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        return True
+
+    assert queue.release_orphans("box", alive) == [gone, cancelled]
+    runs = {i: _run(engine, i) for i in (mine, gone, remote, odd, cancelled)}
+    assert runs[gone].status == "queued" and runs[gone].attempts == 0 and runs[gone].lease_owner is None
+    assert runs[cancelled].status == "cancelled"
+    assert {runs[i].status for i in (mine, remote, odd)} == {"running"}
+    assert [c.id for c in queue.claim("w2", 60, limit=5)] == [gone]  # at once, no lease to wait out
+    assert queue.release_orphans("box", alive) == []
+
+
 def test_release_gives_a_run_back_unfinished(engine: Engine, queue: RunQueue) -> None:
     a, b = add_runs(engine, 2)
     claimed = {c.id: c for c in queue.claim("w1", 600, limit=2)}

@@ -279,6 +279,40 @@ def test_a_process_killed_mid_write_leaves_no_artifact_under_its_name(store: Sto
     assert cache.lookup("dataset", "k" * 32) is None
 
 
+def test_a_dispatcher_killed_with_its_machine_costs_its_runs_no_attempt(ray_session: Any, store: Store) -> None:
+    # a machine stopped mid-study (kill -9, no SIGTERM handler runs): the next dispatcher on the
+    # host gives the dead one's runs back at once and uncounted, instead of waiting out a 600 s
+    # lease and then charging an attempt (max_attempts 1: a charged attempt would fail them)
+    ids = store.add_sweep([smoke(seed=s) for s in (0, 1)], max_attempts=1)
+    address = ray_session.gcs_address
+    first = start_dispatcher(
+        store, "k1.log", [*FAKE_ARGS, "--lease", "600"], RAY_ADDRESS=address, HIGOC_FAKE_DELAY="60"
+    )
+    try:
+        wait_for(
+            lambda: all(r.status == "running" for r in store.runs(ids).values()),
+            90,
+            "the first dispatcher to hold both runs",
+        )
+    finally:
+        os.killpg(first.pid, signal.SIGKILL)
+        first.wait(30)
+    assert {r.status for r in store.runs(ids).values()} == {"running"}  # nothing gave them back
+    second = start_dispatcher(
+        store, "k2.log", [*FAKE_ARGS, "--lease", "600"], RAY_ADDRESS=address, HIGOC_FAKE_DELAY="0.1"
+    )
+    try:
+        wait_for(
+            lambda: {r.status for r in store.runs(ids).values()} == {"succeeded"},
+            90,
+            "the second dispatcher to finish them",
+        )
+    finally:
+        assert stop(second) == 0
+    assert {r.attempts for r in store.runs(ids).values()} == {1}
+    assert "their dispatcher on this host is gone" in (store.root / "k2.log").read_text()
+
+
 def test_a_stopped_dispatcher_gives_its_runs_back_without_charging_an_attempt(ray_session: Any, store: Store) -> None:
     # a deploy or restart (SIGTERM) must not cost a run an attempt, nor make it wait out a lease
     ids = store.add_sweep([smoke(seed=s) for s in (0, 1)], max_attempts=1)
