@@ -401,6 +401,7 @@ class _Run:
         self.metric_log: list[tuple[str, int, float]] = []  # every metric reported, replayed on resume
         self.random_return = 0.0
         self.wall_s = 0.0  # seconds of the run's earlier processes
+        self.stopped_flat: int | None = None  # the env step where stop_when_flat ended it
 
 
 def _boundary_state(
@@ -456,7 +457,12 @@ def _read_resume(resume: ResumeFile, task: str, seed: int, s: SACSettings) -> di
         return None
     if (ckpt.get("key"), ckpt.get("task"), ckpt.get("seed")) != (resume.key, task, seed):
         return None
-    if ckpt.get("settings") != s.model_dump(mode="json"):
+    try:
+        # read through the model, so a checkpoint written before a field with a default existed
+        # (stop_when_flat) still resumes the run it is
+        if SACSettings.model_validate(ckpt.get("settings")) != s:
+            return None
+    except ValueError:
         return None
     return ckpt
 
@@ -620,14 +626,19 @@ def train_sac(
                     for _ in range(settings.updates_per_step):
                         metrics = trainer.update(buffer.sample(settings.batch_size, rng), t)
                 run.t = t
+                flat = False
                 if t % settings.checkpoint_every == 0:
                     checkpoint(t)
                     if bar is not None:
                         bar.set_postfix(
                             ret=f"{run.curve[-1].mean_return:.1f}", crash=f"{run.curve[-1].collision_rate:.2f}"
                         )
-                if t % PROGRESS_EVERY_STEPS == 0 or t == settings.env_steps:
+                    flat = settings.stop_when_flat and curve_flattened(run, settings)
+                if t % PROGRESS_EVERY_STEPS == 0 or t == settings.env_steps or flat:
                     report("sac/env_steps", t, float(t))
+                if flat:
+                    run.stopped_flat = t
+                    break
                 if bar is not None:
                     bar.update(1)
                 if on_step is not None:
@@ -659,7 +670,16 @@ def train_sac(
         "episode_starts": torch.as_tensor(np.asarray(run.episode_starts, dtype=np.int64)),
         "buffer": {k: torch.from_numpy(v.copy()) for k, v in buffer.arrays().items()},
         "wall_s": elapsed(),
+        # the env step where stop_when_flat ended the run (None: it ran its env_steps)
+        "stopped_flat": run.stopped_flat,
     }
+
+
+def curve_flattened(run: _Run, settings: SACSettings) -> bool:
+    """Whether the expert rule (``select_expert``) finds the run's curve so far flattened, the test
+    that ends a ``stop_when_flat`` run at a checkpoint."""
+    returns = [p.mean_return for p in run.curve]
+    return select_expert(returns, settings.expert_window, settings.expert_tolerance, run.random_return)[1]
 
 
 # -- which checkpoints: the rules (pure functions of the curve) ------------------------------
@@ -731,6 +751,7 @@ class SACRun:
     actors: tuple[dict[str, Tensor], ...]  # the actor's state at each curve point
     buffer: dict[str, np.ndarray]  # every transition, in order (ReplayBuffer.arrays)
     episode_starts: np.ndarray  # (E + 1,) or (E,): where each training episode began
+    stopped_flat: int | None = None  # the env step where stop_when_flat ended the run, if it did
 
     def actor(self, index: int) -> TanhGaussianActor:
         spec = self.spec
@@ -755,6 +776,7 @@ def run_from_dict(ckpt: dict[str, Any]) -> SACRun:
         actors=tuple(ckpt["actors"]),
         buffer={k: v.numpy() for k, v in ckpt["buffer"].items()},
         episode_starts=ckpt["episode_starts"].numpy(),
+        stopped_flat=None if ckpt.get("stopped_flat") is None else int(ckpt["stopped_flat"]),
     )
 
 
@@ -861,6 +883,7 @@ def sac_dataset(
             "kind": "sac",
             "run_key": run_key,
             "run_env_steps": run.settings.env_steps,
+            "run_stopped_flat": run.stopped_flat,  # stop_when_flat ended the run here (None: it did not)
             "env_steps": point.env_steps,  # the checkpoint this dataset used (medium-replay: up to)
             "checkpoint_return": point.mean_return,  # its deterministic return on the run's checkpoint episodes
             "expert_env_steps": expert_point.env_steps,

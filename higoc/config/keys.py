@@ -104,14 +104,21 @@ class Keyed(Protocol):
 
 def behaviour_key(cfg: Keyed) -> str | None:
     """The key of the SAC run a sac dataset is recorded from (None for other behaviours):
-    task and its version, the run's settings (data.sac without SAC_RULE_FIELDS) and the data
-    seed. The expert, medium and medium-replay datasets of one task share it."""
+    task and its version, the run's settings (data.sac without SAC_RULE_FIELDS; with
+    ``stop_when_flat``, the run's own and the flattening test's expert_window and
+    expert_tolerance) and the data seed. The expert, medium and medium-replay datasets of one task share it."""
     assert cfg.data is not None
     if cfg.data.sac is None:
         return None
     run = cfg.data.sac.model_dump(mode="json")
-    for name in SAC_RULE_FIELDS:
-        del run[name]
+    if run["stop_when_flat"]:
+        # the flattening test then ends the run: its two fields decide what it computes
+        del run["medium_band"]
+    else:
+        # a run to its budget, as every run before the field: its key stays
+        del run["stop_when_flat"]
+        for name in SAC_RULE_FIELDS:
+            del run[name]
     fields: dict[str, Any] = {
         "stage": "behaviour",
         "version": STAGE_VERSIONS["behaviour"],

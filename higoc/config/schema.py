@@ -154,6 +154,11 @@ class SACSettings(_Frozen):
         description="x (rule): the flattening test's margin, a share of the span between the random return "
         "and the best checkpoint's (recorded as converged in the dataset meta; the expert is chosen either way)",
     )
+    stop_when_flat: bool = Field(
+        False,
+        description="end the run at the first checkpoint where the expert rule finds its curve flattened "
+        "(expert_window, expert_tolerance; then part of the run's key), env_steps then only a cap",
+    )
     medium_band: float = Field(
         0.15,
         ge=0,

@@ -143,6 +143,38 @@ def test_sac_datasets_share_one_cached_run_and_medium_replay_is_its_buffer(tmp_p
     assert other.dataset_key() != medium_cfg.dataset_key()
 
 
+def test_stop_when_flat_ends_the_run_at_the_first_flattened_checkpoint_and_only_then() -> None:
+    # the same run to its budget and stopped by the rule: one curve up to the stop, one buffer
+    # prefix, and the stop at the first checkpoint whose curve so far the rule calls flattened
+    rule = {"expert_window": 1, "expert_tolerance": 1.0}
+    full = train_sac("roundabout", SACSettings(**{**_TINY_SAC, "checkpoint_every": 100, **rule}), seed=3)
+    stopped = train_sac(
+        "roundabout", SACSettings(**{**_TINY_SAC, "checkpoint_every": 100, **rule, "stop_when_flat": True}), seed=3
+    )
+    returns = [p["mean_return"] for p in full["curve"]]
+    flat_at = [k for k in range(1, len(returns)) if select_expert(returns[: k + 1], 1, 1.0, full["random_return"])[1]]
+    assert flat_at and flat_at[0] * 100 < 600, (returns, full["random_return"])  # it stops early here
+    k = flat_at[0]
+    assert full["stopped_flat"] is None
+    assert stopped["stopped_flat"] == stopped["curve"][-1]["env_steps"] == 100 * k
+
+    def no_clock(curve: list[dict[str, float]]) -> list[dict[str, float]]:
+        return [{n: v for n, v in p.items() if n != "wall_s"} for p in curve]
+
+    assert no_clock(stopped["curve"]) == no_clock(full["curve"][: k + 1])
+    rows = stopped["buffer"]["observations"].shape[0]
+    assert rows == 100 * k
+    torch.testing.assert_close(stopped["buffer"]["observations"], full["buffer"]["observations"][:rows])
+    # the rule's fields are the run's own then: another tolerance is another run
+    off, on = _cfg("expert", **rule), _cfg("expert", **rule, stop_when_flat=True)
+    assert off.behaviour_key() == _cfg("expert").behaviour_key()  # default: the key of every earlier run
+    assert on.behaviour_key() != off.behaviour_key()
+    assert (
+        _cfg("expert", expert_window=1, expert_tolerance=0.5, stop_when_flat=True).behaviour_key() != on.behaviour_key()
+    )
+    assert _cfg("expert", **rule, stop_when_flat=True, medium_band=0.3).behaviour_key() == on.behaviour_key()
+
+
 def test_sac_settings_mean_nothing_for_scripted_data() -> None:
     with pytest.raises(ValueError, match="data.sac"):
         ExperimentConfig(task="roundabout", algo="bc", data={"sac": _TINY_SAC})

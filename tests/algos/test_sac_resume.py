@@ -139,6 +139,10 @@ def test_kill_9_after_a_checkpoint_resumes_to_the_uninterrupted_run(
     assert 150 <= done < ENV_STEPS - 300, done  # a real part of the run is left to do
     assert saved["buffer"]["observations"].shape[0] == done
     assert done in saved["episode_starts"]  # an episode boundary
+    # as a checkpoint written before data.sac.stop_when_flat existed (the settings without it):
+    # still this run's, so it resumes
+    del saved["settings"]["stop_when_flat"]
+    torch.save(saved, ckpt)
     # a checkpoint of another run is never read
     other = sac.ResumeFile(ckpt, "another-key")
     assert sac._read_resume(other, cfg.task, cfg.data.seed, cfg.data.sac) is None  # type: ignore[union-attr]
