@@ -208,6 +208,64 @@ def behaviour_train(
     typer.echo(f"done: {len(run.curve)} checkpoints, {run.settings.env_steps} env steps, at {path}", err=True)
 
 
+@behaviour_app.command("show")
+def behaviour_show(
+    config: Annotated[Path, typer.Argument(help="the experiment config the run was trained for")],
+    set_: Annotated[list[str], typer.Option("--set", help="override a field, as for train")] = [],  # noqa: B006
+    artifacts: Annotated[Path, typer.Option(help="the artifact root the run lives in")] = Path("var/artifacts"),
+    plot: Annotated[Path | None, typer.Option(help="draw the curves to this PNG, SVG or PDF")] = None,
+    json_out: Annotated[
+        Path | None, typer.Option("--json", help="write the curve and the rules' choice as JSON")
+    ] = None,
+) -> None:
+    """A SAC run's curve: every checkpoint's env steps, deterministic return and collision rate,
+    and where the rules put the expert and the medium checkpoint (with the config's rules). Read
+    from the finished run or, while it trains, from its resumable checkpoint (the curve so far)."""
+    from higoc.artifacts import store_artifact_path
+    from higoc.cli.run import apply_overrides, load_config_file
+    from higoc.config import ExperimentConfig
+    from higoc.pipeline.behaviour import behaviour_path, resume_path
+    from higoc.viz.behaviour import plot_sac_curve, read_sac_curve
+
+    try:
+        cfg = ExperimentConfig.model_validate(apply_overrides(load_config_file(config), set_))
+    except ValueError as exc:
+        typer.echo(f"invalid config: {exc}", err=True)
+        raise typer.Exit(2) from None
+    key = cfg.behaviour_key()
+    if key is None or cfg.data is None or cfg.data.sac is None:
+        typer.echo("data.behaviour: must be 'sac' (only SAC runs have a curve)", err=True)
+        raise typer.Exit(2)
+    path = behaviour_path(cfg, store_artifact_path(artifacts, "dataset", cfg.dataset_key()))
+    try:
+        curve = read_sac_curve(path, resume_path(path), key, cfg.data.sac)
+    except FileNotFoundError as exc:
+        typer.echo(str(exc), err=True)
+        raise typer.Exit(1) from None
+    state = "finished" if curve.finished else "running (from its resumable checkpoint)"
+    typer.echo(f"SAC run {key} on {curve.task}: {state}, {curve.env_steps_done:,} of {curve.env_steps:,} env steps")
+    typer.echo(f"random policy return {curve.random_return:.2f} on the checkpoints' episodes")
+    typer.echo(f"{'env steps':>10} {'return':>8} {'collisions':>10} {'hours':>6}")
+    for i, (st, r, c, w) in enumerate(
+        zip(curve.steps, curve.returns, curve.collision_rates, curve.wall_s, strict=True)
+    ):
+        mark = " expert" if i == curve.expert else (" medium" if i == curve.medium else "")
+        typer.echo(f"{st:>10,} {r:>8.2f} {c:>10.2f} {w / 3600:>6.2f}{mark}")
+    typer.echo(
+        f"expert: checkpoint {curve.expert} ({curve.steps[curve.expert]:,} steps); curve flattened: "
+        f"{'yes' if curve.converged else 'no'}; medium: checkpoint {curve.medium} "
+        f"({curve.steps[curve.medium]:,} steps, {'in' if curve.medium_in_band else 'outside'} the band)"
+    )
+    if json_out is not None:
+        import json
+
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(curve.to_dict(), indent=1) + "\n")
+        typer.echo(f"wrote {json_out}", err=True)
+    if plot is not None:
+        typer.echo(f"wrote {plot_sac_curve(curve, plot)}", err=True)
+
+
 def register(app: typer.Typer) -> None:
     """Add this module's commands to the top-level app."""
     app.command("collect")(collect)

@@ -139,6 +139,12 @@ def test_kill_9_after_a_checkpoint_resumes_to_the_uninterrupted_run(
     assert 150 <= done < ENV_STEPS - 300, done  # a real part of the run is left to do
     assert saved["buffer"]["observations"].shape[0] == done
     assert done in saved["episode_starts"]  # an episode boundary
+    # the curve so far, as `higoc behaviour show` reads it from the checkpoint while the run trains
+    from higoc.viz.behaviour import read_sac_curve
+
+    shown = read_sac_curve(path, ckpt, cfg.behaviour_key() or "", cfg.data.sac)  # type: ignore[union-attr]
+    assert not shown.finished and shown.env_steps_done == done and shown.env_steps == ENV_STEPS
+    assert shown.steps == [p["env_steps"] for p in saved["curve"]] and shown.steps[0] == 0
     # as a checkpoint written before data.sac.stop_when_flat existed (the settings without it):
     # still this run's, so it resumes
     del saved["settings"]["stop_when_flat"]

@@ -129,3 +129,25 @@ def test_behaviour_train_puts_the_sac_run_where_the_dataset_stage_reads_it(tmp_p
     bad.write_text(json.dumps({**values, "data": {"behaviour": "scripted"}}))
     refused = _higoc(["behaviour", "train", str(bad), "--artifacts", str(root)], tmp_path)
     assert refused.returncode == 2 and "data.behaviour: must be 'sac'" in refused.stderr
+
+    # `higoc behaviour show`: the run's curve as the artifact holds it, the rules' marks, a figure
+    out, fig = tmp_path / "curve.json", tmp_path / "curve.png"
+    shown = _higoc(
+        ["behaviour", "show", str(cfg_file), "--artifacts", str(root), "--json", str(out), "--plot", str(fig)], tmp_path
+    )
+    assert shown.returncode == 0, shown.stderr[-2000:]
+    import torch
+
+    stored = torch.load(run, weights_only=True)
+    curve = json.loads(out.read_text())
+    assert curve["finished"] and curve["key"] == cfg.behaviour_key()
+    assert curve["steps"] == [p["env_steps"] for p in stored["curve"]]
+    assert curve["returns"] == [p["mean_return"] for p in stored["curve"]]
+    rows = [line for line in shown.stdout.splitlines() if line.strip()[:1].isdigit()]
+    assert len(rows) == len(stored["curve"])
+    assert sum(" expert" in r for r in rows) == 1 and f"expert: checkpoint {curve['expert']}" in shown.stdout
+    assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    missing = _higoc(["behaviour", "show", str(cfg_file), "--artifacts", str(tmp_path / "empty")], tmp_path)
+    assert missing.returncode == 1 and f"no SAC run {cfg.behaviour_key()}" in missing.stderr
+    refused = _higoc(["behaviour", "show", str(bad), "--artifacts", str(root)], tmp_path)
+    assert refused.returncode == 2 and "data.behaviour: must be 'sac'" in refused.stderr
