@@ -22,6 +22,7 @@ import argparse
 import json
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -84,12 +85,48 @@ def _planner(nets: CQLNets, gm: GoalModel, planner: PlannerSettings, horizon: in
     return p
 
 
-def measure(kind: str, preset: str, horizons: list[int], repeats: int, sparse: bool) -> dict[str, float]:
-    nets, gm = _models(kind, preset, sparse)
+def _trained(policy: str, goal_model: str, dataset: str) -> tuple[CQLNets, GoalModel, torch.Tensor]:
+    """A trained HiGoC run's networks (its policy and goal model artifacts) and 32 states of the
+    data it trained on, spread over the dataset, to plan from."""
+    from higoc.data.datasets import load_dataset
+    from higoc.pipeline.stages import load_goal_model, load_policy
+
+    pol = load_policy(Path(policy))
+    if pol.cql is None:
+        raise SystemExit(f"--trained: {policy} holds no CQL networks (algo {pol.algo!r}); a HiGoC policy has them")
+    ds = load_dataset(Path(dataset))
+    rows = torch.linspace(0, ds.num_transitions - 1, 32).long()
+    return pol.cql.eval(), load_goal_model(Path(goal_model)).eval(), torch.as_tensor(ds.observations)[rows]
+
+
+def _density(nets: CQLNets, gm: GoalModel, states: torch.Tensor) -> float:
+    """The share of nonzero relu outputs of the actor's first hidden layer over the data's states
+    and goals the CVAE decodes from them: what the kernel's sparse product skips the rest of."""
+    with torch.inference_mode():
+        z = torch.randn(states.shape[0], gm.latent_dim, generator=torch.Generator().manual_seed(0))
+        goals = gm.decode(states, z)
+        left = torch.full((states.shape[0],), float(nets.spec.goal_period))
+        first = next(m for m in nets.actor.trunk.children() if isinstance(m, torch.nn.Linear))
+        return float((first(nets.features(states, goals, left)) > 0).float().mean())
+
+
+def measure(
+    kind: str,
+    preset: str,
+    horizons: list[int],
+    repeats: int,
+    sparse: bool,
+    trained: tuple[CQLNets, GoalModel, torch.Tensor] | None = None,
+    tag: str | None = None,
+) -> dict[str, float]:
+    if trained is None:
+        nets, gm = _models(kind, preset, sparse)
+        states = torch.randn(1, OBS[kind], generator=torch.Generator().manual_seed(1))
+    else:
+        nets, gm, states = trained
     settings = PlannerSettings(**PRESETS[(preset, kind)]["planner"])
-    s0 = torch.randn(OBS[kind], generator=torch.Generator().manual_seed(1))
     out: dict[str, float] = {}
-    tag = f"{kind}{'_sparse' if sparse else ''}"
+    tag = tag or f"{kind}{'_sparse' if sparse else ''}"
     for h in horizons:
         planners = {way: _planner(nets, gm, settings, h, way) for way in WAYS}
         kernel = planners["kernel"].kernel
@@ -98,9 +135,10 @@ def measure(kind: str, preset: str, horizons: list[int], repeats: int, sparse: b
         cpu: dict[str, list[float]] = {w: [] for w in WAYS}
         with torch.inference_mode():
             for p in planners.values():
-                p.plan(s0)
-                p.plan(s0)
-            for _ in range(repeats):
+                p.plan(states[0])
+                p.plan(states[0])
+            for i in range(repeats):
+                s0 = states[i % states.shape[0]]
                 for way, p in planners.items():
                     t0, c0 = time.perf_counter(), time.thread_time()
                     p.plan(s0)
@@ -121,6 +159,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--small", action="store_true", help="smoke sizes, H = 1 and 3 (a test of the script)")
     ap.add_argument("--repeats", type=int, default=21)
+    ap.add_argument(
+        "--trained",
+        nargs=3,
+        metavar=("POLICY", "GOAL_MODEL", "DATASET"),
+        help="a trained HiGoC run's policy and goal model artifacts and its dataset: plan with its "
+        "networks from the data's states (--kind says which preset's planner), instead of random weights",
+    )
+    ap.add_argument("--kind", choices=sorted(OBS), default="maze", help="with --trained: the task's kind")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     preset = "smoke" if args.small else "standard"
@@ -133,6 +179,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "preset": preset,
         "repeats": repeats,
     }
+    if args.trained:
+        trained = _trained(*args.trained)
+        out["trained"] = list(args.trained)
+        out["actor_layer1_density"] = round(_density(trained[0], trained[1], trained[2]), 3)
+        print(f"trained nets: actor layer 1 density {out['actor_layer1_density']}", file=sys.stderr)
+        out.update(measure(args.kind, preset, horizons, repeats, False, trained, f"trained_{args.kind}"))
+        print(json.dumps(out))
+        return out
     for kind in ("driving", "maze"):
         for sparse in (False, True):
             out.update(measure(kind, preset, horizons, repeats, sparse))
