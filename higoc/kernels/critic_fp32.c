@@ -23,111 +23,14 @@
  * block. The forward writes H_1 .. H_{L-1} for the backward (one pass to memory and back);
  * H_0 is recomputed there from S and the actions (da + 1 multiply-adds per element).
  *
- * Every product goes through one register tile: MR rows x NR = 2 vectors, the K loop
- * broadcasting one element of A per row and loading two vectors of B (BLIS's 6 x 16 for
- * Haswell-class cores). H must be a multiple of NR (higoc_fp32_panel()).
+ * Every product goes through one register tile (higoc/kernels/vec_fp32.h): MR rows x NR = 2
+ * vectors, the K loop broadcasting one element of A per row and loading two vectors of B
+ * (BLIS's 6 x 16 for Haswell-class cores). H must be a multiple of NR (higoc_fp32_panel()).
  */
-#include <immintrin.h>
-#include <stdlib.h>
-#include <string.h>
-
-#ifdef HIGOC_AVX512
-#define VL 16
-typedef __m512 vf;
-#define vload _mm512_loadu_ps
-#define vstore _mm512_storeu_ps
-#define vset1 _mm512_set1_ps
-#define vzero _mm512_setzero_ps
-#define vfma _mm512_fmadd_ps
-#define vadd _mm512_add_ps
-#define vmul _mm512_mul_ps
-#define vmax _mm512_max_ps
-static inline vf vkeep_pos(vf g, vf h) {
-    return _mm512_maskz_mov_ps(_mm512_cmp_ps_mask(h, _mm512_setzero_ps(), _CMP_GT_OQ), g);
-}
-static inline float vsum(vf v) { return _mm512_reduce_add_ps(v); }
-#else
-#define VL 8
-typedef __m256 vf;
-#define vload _mm256_loadu_ps
-#define vstore _mm256_storeu_ps
-#define vset1 _mm256_set1_ps
-#define vzero _mm256_setzero_ps
-#define vfma _mm256_fmadd_ps
-#define vadd _mm256_add_ps
-#define vmul _mm256_mul_ps
-#define vmax _mm256_max_ps
-static inline vf vkeep_pos(vf g, vf h) { return _mm256_and_ps(g, _mm256_cmp_ps(h, _mm256_setzero_ps(), _CMP_GT_OQ)); }
-static inline float vsum(vf v) {
-    __m128 s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
-    s = _mm_add_ps(s, _mm_movehl_ps(s, s));
-    s = _mm_add_ss(s, _mm_movehdup_ps(s));
-    return _mm_cvtss_f32(s);
-}
-#endif
-
-#define NR (2 * VL)
-#define MR 6
-/* relu that keeps a NaN (max returns its second operand when either is NaN), so a diverged
- * critic still fails the trainer's finiteness check as the reference's torch.relu does */
-#define vrelu(x) vmax(vzero(), (x))
+#include "vec_fp32.h"
 
 int higoc_fp32_panel(void) { return NR; }
 int higoc_fp32_vector_bits(void) { return 32 * VL; }
-
-enum { EP_BIAS_RELU, EP_MASK, EP_ACCUMULATE };
-
-/* One MR x NR tile of C from A (element (i, k) at A[i * ars + k * aks]) times B (element
- * (k, c) at B[k * bks + c]) over k < K, and the epilogue ep as it is stored:
- *   EP_BIAS_RELU   C = relu(AB + bias)
- *   EP_MASK        C = AB * [M > 0]  (M with C's row stride)
- *   EP_ACCUMULATE  C += AB
- * Always inlined with constant mr, ep and strides, so the accumulators live in registers. */
-static inline __attribute__((always_inline)) void tile(const int mr, const int ep, int K, const float *A, long ars,
-                                                       long aks, const float *B, long bks, float *C, long ldc,
-                                                       const float *bias, const float *M) {
-    vf c0[MR], c1[MR];
-    for (int i = 0; i < mr; i++) {
-        if (ep == EP_ACCUMULATE) {
-            c0[i] = vload(C + i * ldc);
-            c1[i] = vload(C + i * ldc + VL);
-        } else {
-            c0[i] = vzero();
-            c1[i] = vzero();
-        }
-    }
-    for (int k = 0; k < K; k++) {
-        const vf b0 = vload(B + k * bks), b1 = vload(B + k * bks + VL);
-        const float *a = A + k * aks;
-        for (int i = 0; i < mr; i++) {
-            const vf ai = vset1(a[i * ars]);
-            c0[i] = vfma(ai, b0, c0[i]);
-            c1[i] = vfma(ai, b1, c1[i]);
-        }
-    }
-    for (int i = 0; i < mr; i++) {
-        vf u = c0[i], v = c1[i];
-        if (ep == EP_BIAS_RELU) {
-            u = vrelu(vadd(u, vload(bias)));
-            v = vrelu(vadd(v, vload(bias + VL)));
-        } else if (ep == EP_MASK) {
-            u = vkeep_pos(u, vload(M + i * ldc));
-            v = vkeep_pos(v, vload(M + i * ldc + VL));
-        }
-        vstore(C + i * ldc, u);
-        vstore(C + i * ldc + VL, v);
-    }
-}
-
-#define TILE_CASES(EP, ...)                 \
-    switch (mr) {                           \
-    case 6: tile(6, EP, __VA_ARGS__); break; \
-    case 5: tile(5, EP, __VA_ARGS__); break; \
-    case 4: tile(4, EP, __VA_ARGS__); break; \
-    case 3: tile(3, EP, __VA_ARGS__); break; \
-    case 2: tile(2, EP, __VA_ARGS__); break; \
-    default: tile(1, EP, __VA_ARGS__); break; \
-    }
 
 /* C (M x N, row stride ldc) = ep(A (M x K, row stride lda) Bp), Bp packed in panels of NR
  * columns (pack_panels); bias (N) for EP_BIAS_RELU, M (mask, row stride ldc) for EP_MASK. */
@@ -198,11 +101,6 @@ typedef struct {
     float *const *db;       /* L - 1 of (members, 1, H) */
     float *dw_out;          /* (members, H, 1) */
 } fp32_call;
-
-static float *alloc_floats(long count) {
-    long bytes = ((count * (long)sizeof(float) + 63) / 64) * 64;
-    return (float *)aligned_alloc(64, bytes > 0 ? bytes : 64);
-}
 
 /* H_0 of rows r0 .. r0 + rows - 1 of member j into out (rows x H). */
 static void layer0(const fp32_call *c, int j, int r0, int rows, float *out) {

@@ -7,7 +7,7 @@ Anything else leaves ``load`` returning None with the reason in ``why_not``, and
 their PyTorch path. ``HIGOC_NATIVE=0`` turns every kernel off (the A side of an A/B run).
 
 The shared object lands in ``$HIGOC_NATIVE_CACHE`` (default ``~/.cache/higoc/native``), named
-by a hash of the source and the flags, so a changed source is rebuilt and concurrent workers
+by a hash of the source, the headers beside it and the flags, so a changed source is rebuilt and concurrent workers
 never see a half-written file (each builds to a temp name and renames it into place).
 """
 
@@ -99,7 +99,9 @@ def build(name: str) -> Path:
     cc = os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
     if cc is None:
         raise RuntimeError("no C compiler (gcc or cc) on PATH")
-    digest = hashlib.sha256(source.read_bytes() + " ".join([cc, *flags]).encode()).hexdigest()[:16]
+    # the headers the sources include (vec_fp32.h) are hashed too: a changed header rebuilds
+    headers = b"".join(h.read_bytes() for h in sorted(HERE.glob("*.h")))
+    digest = hashlib.sha256(source.read_bytes() + headers + " ".join([cc, *flags]).encode()).hexdigest()[:16]
     out = cache_dir() / f"{name}-{digest}.so"
     if out.exists():
         return out

@@ -24,95 +24,19 @@
  *
  * Every product goes through one register tile: MR rows x NR = 2 vectors, the K loop
  * broadcasting one element of A per row and loading two vectors of a packed weight panel
- * (the tile of higoc/kernels/critic_fp32.c, with a bias-only epilogue for output layers).
+ * (higoc/kernels/vec_fp32.h, the critic kernel's too; a bias-only epilogue for output layers).
  * Layers of at most 4 outputs (the actor's mean, the critic's Q) are dot products instead.
  */
-#include <immintrin.h>
-#include <math.h>
-#include <stdlib.h>
-#include <string.h>
+#include "vec_fp32.h"
 
-#ifdef HIGOC_AVX512
-#define VL 16
-typedef __m512 vf;
-#define vload _mm512_loadu_ps
-#define vstore _mm512_storeu_ps
-#define vset1 _mm512_set1_ps
-#define vzero _mm512_setzero_ps
-#define vfma _mm512_fmadd_ps
-#define vadd _mm512_add_ps
-#define vmax _mm512_max_ps
-static inline float vsum(vf v) { return _mm512_reduce_add_ps(v); }
-#else
-#define VL 8
-typedef __m256 vf;
-#define vload _mm256_loadu_ps
-#define vstore _mm256_storeu_ps
-#define vset1 _mm256_set1_ps
-#define vzero _mm256_setzero_ps
-#define vfma _mm256_fmadd_ps
-#define vadd _mm256_add_ps
-#define vmax _mm256_max_ps
-static inline float vsum(vf v) {
-    __m128 s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
-    s = _mm_add_ps(s, _mm_movehl_ps(s, s));
-    s = _mm_add_ss(s, _mm_movehdup_ps(s));
-    return _mm_cvtss_f32(s);
-}
-#endif
-
-#define NR (2 * VL)
-#define MR 6
 #define MAX_LAYERS 8
 #define MAX_MEMBERS 8
 #define MAX_DOT 4
-/* relu that keeps a NaN (max returns its second operand when either is NaN), as torch.relu */
-#define vrelu(x) vmax(vzero(), (x))
 
 int higoc_plan_panel(void) { return NR; }
 int higoc_plan_max_layers(void) { return MAX_LAYERS; }
 int higoc_plan_max_members(void) { return MAX_MEMBERS; }
 int higoc_plan_max_dot(void) { return MAX_DOT; }
-
-/* One MR x NR tile of C = A B (+ bias, relu if relu) over k < K: A's element (i, k) at
- * A[i * lda + k], B a packed panel (K x NR). Inlined with constant mr and relu. */
-static inline __attribute__((always_inline)) void tile(const int mr, const int relu, int K, const float *A, long lda,
-                                                       const float *B, float *C, long ldc, const float *bias) {
-    vf c0[MR], c1[MR];
-    for (int i = 0; i < mr; i++) {
-        c0[i] = vzero();
-        c1[i] = vzero();
-    }
-    for (int k = 0; k < K; k++) {
-        const vf b0 = vload(B + k * NR), b1 = vload(B + k * NR + VL);
-        const float *a = A + k;
-        for (int i = 0; i < mr; i++) {
-            const vf ai = vset1(a[i * lda]);
-            c0[i] = vfma(ai, b0, c0[i]);
-            c1[i] = vfma(ai, b1, c1[i]);
-        }
-    }
-    const vf bb0 = vload(bias), bb1 = vload(bias + VL);
-    for (int i = 0; i < mr; i++) {
-        vf u = vadd(c0[i], bb0), v = vadd(c1[i], bb1);
-        if (relu) {
-            u = vrelu(u);
-            v = vrelu(v);
-        }
-        vstore(C + i * ldc, u);
-        vstore(C + i * ldc + VL, v);
-    }
-}
-
-#define TILE_CASES(RELU, ...)                  \
-    switch (mr) {                              \
-    case 6: tile(6, RELU, __VA_ARGS__); break; \
-    case 5: tile(5, RELU, __VA_ARGS__); break; \
-    case 4: tile(4, RELU, __VA_ARGS__); break; \
-    case 3: tile(3, RELU, __VA_ARGS__); break; \
-    case 2: tile(2, RELU, __VA_ARGS__); break; \
-    default: tile(1, RELU, __VA_ARGS__); break; \
-    }
 
 /* C (M x N, row stride ldc) = A (M x K, row stride lda) Bp + bias, relu'd if relu; Bp in panels
  * of NR columns (P[p][k][c] = W[k][p NR + c]) pstride floats apart, N a multiple of NR. */
@@ -125,9 +49,9 @@ static void gemm_rows_strided(int relu, int M, int N, int K, const float *A, lon
             const float *a = A + (long)i0 * lda;
             float *c = C + (long)i0 * ldc + p * NR;
             if (relu) {
-                TILE_CASES(1, K, a, lda, bp, c, ldc, bias + p * NR)
+                TILE_CASES(EP_BIAS_RELU, K, a, lda, 1, bp, NR, c, ldc, bias + p * NR, NULL)
             } else {
-                TILE_CASES(0, K, a, lda, bp, c, ldc, bias + p * NR)
+                TILE_CASES(EP_BIAS, K, a, lda, 1, bp, NR, c, ldc, bias + p * NR, NULL)
             }
         }
     }
@@ -343,11 +267,6 @@ typedef struct {
     float prior_const;  /* -lambda / 2 * H zd log(2 pi) */
     float *terms;     /* (4, P): J's named terms and J itself, see finish_block */
 } plan_call;
-
-static float *alloc_floats(long count) {
-    long bytes = ((count * (long)sizeof(float) + 63) / 64) * 64;
-    return (float *)aligned_alloc(64, bytes > 0 ? bytes : 64);
-}
 
 /* The MLP m on rows < M of the row buffer X (stride ldx) from its column m->col; hidden layers
  * through h0 / h1 (M x hidden); the last layer's outputs into out (stride ldo). */
