@@ -278,6 +278,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     kernel = amx.why_not()
     out["critic_kernel"] = "higoc/kernels/amx.c (AMX)" if kernel is None else f"oneDNN (the AMX kernel: {kernel})"
+    from higoc.kernels import critic_fp32
+
+    # the fp32 rows' critic over the sampled actions (kernels.critic_path's choice in fp32)
+    out["fp32_critic"] = (
+        f"{critic_fp32.SOURCE} ({critic_fp32.variant()})"
+        if critic_fp32.available(HIDDEN_DIM)
+        else "pytorch, layer 1 split (the C kernel does not run here)"
+    )
+    print(f"fp32 critic: {out['fp32_critic']}; bf16 critic: {out['critic_kernel']}", file=sys.stderr)
     # (name, goal-conditioned, dtype, AMX kernel); the kernel-off variant only where it is on
     variants = [
         ("higoc", True, "bfloat16", True),
