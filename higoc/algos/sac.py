@@ -19,11 +19,13 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import hashlib
+import logging
 import math
 import signal
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -58,6 +60,8 @@ from higoc.envs.tasks import make_task
 CHECKPOINT_SEED_OFFSET = 1_100_000
 TRAIN_SEED_BASE = 1_200_000_000
 TRAIN_EPISODES_PER_SEED = 60_000
+
+_log = logging.getLogger(__name__)
 RUN_FORMAT = 1
 
 
@@ -475,6 +479,8 @@ def _restore(
     generator: torch.Generator,
     rng: np.random.Generator,
     buffer: ReplayBuffer,
+    env: Any,
+    seed: int,
 ) -> None:
     run.t = int(ckpt["t"])
     run.episode = int(ckpt["episode"])
@@ -491,7 +497,106 @@ def _restore(
     generator.set_state(ckpt["generator"])
     rng.bit_generator.state = ckpt["rng"]
     torch.set_rng_state(ckpt["torch_rng"])
-    buffer.restore({k: v.numpy() for k, v in ckpt["buffer"].items()})
+    arrays = {k: v.numpy() for k, v in ckpt["buffer"].items()}
+    if is_packed(ckpt):
+        arrays = replay_buffer(env, seed, run.episode_starts, arrays["actions"], str(ckpt["buffer_sha256"]))
+    buffer.restore(arrays)
+
+
+# -- packed runs: the buffer as its actions ----------------------------------------------------
+#
+# A run's replay buffer is 73 floats an env step at roundabout's 35-d observation (300 MB at 1M
+# steps), too large to carry between machines in a repository; its actions are 2 floats a step.
+# The training env is deterministic given its reset seeds (train_seed) and the actions, so a
+# packed checkpoint or run keeps only the actions and the sha256 of the whole buffer, and the
+# buffer is rebuilt by stepping a fresh env through them (about 1 ms an env step at roundabout),
+# checked against that digest: a resumed packed run is the run an uninterrupted one writes.
+
+
+class SACReplayError(ValueError):
+    """A packed run whose actions do not step this machine's env to the buffer it recorded."""
+
+
+def buffer_sha256(arrays: Mapping[str, np.ndarray]) -> str:
+    """The digest of a buffer's arrays (``ReplayBuffer.arrays``): names, dtypes, shapes, bytes."""
+    h = hashlib.sha256()
+    for name in ReplayBuffer.FIELDS:
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}:{a.dtype.str}:{a.shape};".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def is_packed(ckpt: Mapping[str, Any]) -> bool:
+    """Whether a resumable checkpoint or a run holds its buffer as actions only (``pack_run``)."""
+    return "buffer_sha256" in ckpt and "observations" not in ckpt["buffer"]
+
+
+def pack_run(ckpt: dict[str, Any]) -> dict[str, Any]:
+    """A resumable checkpoint (kind behaviour-resume) or a finished run (kind behaviour) with its
+    buffer cut to the actions and the whole buffer's sha256; ``replay_buffer`` rebuilds it."""
+    if ckpt.get("kind") not in ("behaviour", "behaviour-resume"):
+        raise ValueError(f"not a SAC run or resumable checkpoint (kind {ckpt.get('kind')!r})")
+    if is_packed(ckpt):
+        return dict(ckpt)
+    arrays = {k: v.numpy() for k, v in ckpt["buffer"].items()}
+    return {**ckpt, "buffer": {"actions": ckpt["buffer"]["actions"]}, "buffer_sha256": buffer_sha256(arrays)}
+
+
+def unpack_run(ckpt: dict[str, Any]) -> dict[str, Any]:
+    """The checkpoint or run ``pack_run`` packed, its buffer rebuilt by replay and checked."""
+    if not is_packed(ckpt):
+        return dict(ckpt)
+    env = make_task(str(ckpt["task"]))
+    try:
+        starts = [int(i) for i in ckpt["episode_starts"]]
+        arrays = replay_buffer(env, int(ckpt["seed"]), starts, ckpt["buffer"]["actions"].numpy(), ckpt["buffer_sha256"])
+    finally:
+        env.close()
+    out = {k: v for k, v in ckpt.items() if k != "buffer_sha256"}
+    out["buffer"] = {k: torch.from_numpy(v) for k, v in arrays.items()}
+    return out
+
+
+def replay_buffer(
+    env: Any, seed: int, episode_starts: Sequence[int], actions: np.ndarray, sha256: str
+) -> dict[str, np.ndarray]:
+    """The buffer a run recorded, from its actions: episode e (starting at ``episode_starts[e]``)
+    reset with ``train_seed(seed, e)`` and stepped through its actions; the last segment may be an
+    unfinished episode (a run that ended mid-episode). Raises SACReplayError when an episode ends
+    elsewhere than the run's did or the rebuilt buffer's sha256 is not ``sha256``."""
+    n = int(actions.shape[0])
+    bounds = [int(i) for i in episode_starts]
+    if bounds[-1] != n:
+        bounds.append(n)  # an unfinished last episode
+    if bounds[0] != 0 or any(b <= a for a, b in zip(bounds, bounds[1:], strict=False)) or bounds[-1] != n:
+        raise SACReplayError(f"episode starts {bounds[:3]}...{bounds[-3:]} do not cut {n} actions into episodes")
+    info = env.info
+    buffer = ReplayBuffer(n, info.obs_dim, info.act_dim, 1)
+    t0 = time.perf_counter()
+    finished = len(episode_starts) - 1  # episodes that ended; a segment after them is unfinished
+    for e, (a, b) in enumerate(zip(bounds, bounds[1:], strict=False)):
+        obs = env.reset(train_seed(seed, e))
+        for i in range(a, b):
+            step = env.step(actions[i])
+            buffer.add(obs, actions[i], step.reward, step.obs, step)
+            obs = step.obs
+            if (step.terminated or step.truncated) != (i == b - 1 and e < finished):
+                raise SACReplayError(
+                    f"replaying episode {e}: the env {'ended' if step.terminated or step.truncated else 'went on'} "
+                    f"at step {i}, where the recorded run {'went on' if i < b - 1 else 'ended'}; this env "
+                    "steps differently from the one that recorded the run"
+                )
+        if e % 2000 == 0 and e:
+            _log.info("replayed %d of %d env steps (%.0f s)", b, n, time.perf_counter() - t0)
+    arrays = buffer.arrays()
+    got = buffer_sha256(arrays)
+    if got != sha256:
+        raise SACReplayError(
+            f"the replayed buffer's sha256 {got[:12]}... differs from the recorded run's {sha256[:12]}...: this env "
+            "steps differently from the one that recorded the run"
+        )
+    return arrays
 
 
 @contextlib.contextmanager
@@ -581,7 +686,7 @@ def train_sac(
 
         ckpt = _read_resume(resume, task, seed, settings) if resume is not None else None
         if ckpt is not None:
-            _restore(ckpt, run, nets, trainer, generator, rng, buffer)
+            _restore(ckpt, run, nets, trainer, generator, rng, buffer, env, seed)
             for name, at, value in run.metric_log:
                 sink(name, at, value)
             del ckpt

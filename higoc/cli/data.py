@@ -208,6 +208,69 @@ def behaviour_train(
     typer.echo(f"done: {len(run.curve)} checkpoints, {run.settings.env_steps} env steps, at {path}", err=True)
 
 
+@behaviour_app.command("pack")
+def behaviour_pack(
+    config: Annotated[Path, typer.Argument(help="the experiment config the run is trained for")],
+    out: Annotated[Path, typer.Option(help="folder to write the packed file to (a study's, say)")],
+    set_: Annotated[list[str], typer.Option("--set", help="override a field, as for train")] = [],  # noqa: B006
+    artifacts: Annotated[Path, typer.Option(help="the artifact root the run lives in")] = Path("var/artifacts"),
+) -> None:
+    """Pack a SAC run, or the resumable checkpoint of one still training, to carry it to another
+    machine: its replay buffer is kept as the actions alone (some 8 bytes an env step at
+    roundabout, where the buffer is 300) with the whole buffer's sha256. `higoc behaviour unpack`
+    lays it into a store there, where `train` carries on from it (rebuilding the buffer by
+    stepping the env through the actions, about 1 ms an env step, checked against the digest)."""
+    from higoc.artifacts import store_artifact_path
+    from higoc.cli.run import apply_overrides, load_config_file
+    from higoc.config import ExperimentConfig
+    from higoc.pipeline.behaviour import behaviour_path, pack_behaviour
+
+    try:
+        cfg = ExperimentConfig.model_validate(apply_overrides(load_config_file(config), set_))
+    except ValueError as exc:
+        typer.echo(f"invalid config: {exc}", err=True)
+        raise typer.Exit(2) from None
+    if cfg.behaviour_key() is None:
+        typer.echo("data.behaviour: must be 'sac' (only SAC runs are packed)", err=True)
+        raise typer.Exit(2)
+    path = behaviour_path(cfg, store_artifact_path(artifacts, "dataset", cfg.dataset_key()))
+    try:
+        packed = pack_behaviour(path, out)
+    except FileNotFoundError as exc:
+        typer.echo(str(exc), err=True)
+        raise typer.Exit(1) from None
+    what = "run" if packed.finished else "resumable checkpoint"
+    size = packed.path.stat().st_size / 2**20
+    typer.echo(
+        f"packed the {what} of SAC run {packed.key} ({packed.env_steps:,} env steps) to {packed.path} ({size:.1f} MiB)"
+    )
+
+
+@behaviour_app.command("unpack")
+def behaviour_unpack(
+    packed: Annotated[list[Path], typer.Argument(help="files `higoc behaviour pack` wrote")],
+    artifacts: Annotated[Path, typer.Option(help="the artifact root to lay them into")] = Path("var/artifacts"),
+) -> None:
+    """Lay packed SAC runs or checkpoints into a store's artifact root, where a dataset stage or
+    `higoc behaviour train` finds them: a checkpoint as it is (the run rebuilds its buffer when it
+    resumes), a finished run replayed into the whole run and checked against its digest. A store
+    that already holds the run, or a checkpoint as far along, keeps its own."""
+    from higoc.algos.sac import SACReplayError
+    from higoc.pipeline.behaviour import unpack_behaviour
+
+    for file in packed:
+        try:
+            placed = unpack_behaviour(file, artifacts / "behaviour")
+        except (FileNotFoundError, SACReplayError, ValueError) as exc:
+            typer.echo(f"{file}: {exc}", err=True)
+            raise typer.Exit(1) from None
+        what = "run" if placed.finished else "resumable checkpoint"
+        if placed.placed:
+            typer.echo(f"{file}: the {what} of SAC run {placed.key} ({placed.env_steps:,} env steps) at {placed.path}")
+        else:
+            typer.echo(f"{file}: kept the store's {what} of SAC run {placed.key} ({placed.env_steps:,} env steps)")
+
+
 @behaviour_app.command("show")
 def behaviour_show(
     config: Annotated[Path, typer.Argument(help="the experiment config the run was trained for")],

@@ -17,6 +17,12 @@ continues from it to the run an uninterrupted build writes (higoc.algos.sac.trai
 checkpoint is removed once the run's artifact is written. While it trains, the run's progress
 (env steps done of total, the rate, the time left) is in ``progress_path`` of its artifact,
 rewritten every PROGRESS_EVERY_S, where the service looks for it (service.progress).
+
+A run or its checkpoint travels between machines packed (``pack_behaviour``; higoc.algos.sac,
+"packed runs"): its buffer as the actions alone, some 10 MB where the buffer is 300 MB, and
+``unpack_behaviour`` lays it back where a build finds it. A packed checkpoint is placed as it is
+(the run rebuilds its buffer when it resumes); a packed finished run is replayed into the whole
+run first. Either way the replayed buffer is checked against the recorded one's sha256.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -35,9 +42,12 @@ from higoc.algos.sac import (
     ResumeFile,
     SACInterrupted,
     SACRun,
+    is_packed,
+    pack_run,
     run_from_dict,
     sac_dataset,
     train_sac,
+    unpack_run,
 )
 from higoc.artifacts import progress_path
 from higoc.atomic import write_atomic, write_json_atomic
@@ -179,3 +189,61 @@ def build_sac_dataset(
         key,
         progress=progress,
     )
+
+
+@dataclass(frozen=True)
+class PackedFile:
+    """What ``pack_behaviour`` wrote or ``unpack_behaviour`` placed."""
+
+    path: Path
+    key: str
+    finished: bool  # a whole run (else a resumable checkpoint)
+    env_steps: int  # env steps it holds
+    placed: bool = True  # unpack: False when the store already held as much or more
+
+
+def pack_behaviour(run_path: Path, out_dir: Path) -> PackedFile:
+    """Write the run at ``run_path`` packed to ``out_dir/<name>``, or, while it trains, its
+    resumable checkpoint packed to ``out_dir/<name>.resume.pt`` (module docstring)."""
+    resume = resume_path(run_path)
+    source = run_path if run_path.is_file() else resume
+    if not source.is_file():
+        raise FileNotFoundError(f"no SAC run at {run_path} and no resumable checkpoint at {resume}")
+    ckpt: dict[str, Any] = torch.load(source, map_location="cpu", weights_only=True)
+    packed = pack_run(ckpt)
+    finished = packed.get("kind") == "behaviour"
+    key = str(packed.get("key"))
+    steps = int(packed["buffer"]["actions"].shape[0])
+    out = Path(out_dir) / source.name
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(out, lambda fh: torch.save(packed, fh))
+    return PackedFile(out, key, finished, steps)
+
+
+def unpack_behaviour(packed_path: Path, behaviour_dir: Path) -> PackedFile:
+    """Lay the packed run or checkpoint at ``packed_path`` into ``behaviour_dir`` (the store's
+    ``<artifacts>/behaviour``) under its key, unless the store holds the run already or a
+    checkpoint at least as far along; a finished run is replayed and checked first."""
+    ckpt: dict[str, Any] = torch.load(packed_path, map_location="cpu", weights_only=True)
+    kind = ckpt.get("kind")
+    if kind not in ("behaviour", "behaviour-resume") or not is_packed(ckpt) or not ckpt.get("key"):
+        raise ValueError(f"{packed_path}: not a packed SAC run or checkpoint (higoc behaviour pack writes them)")
+    key = str(ckpt["key"])
+    finished = kind == "behaviour"
+    steps = int(ckpt["buffer"]["actions"].shape[0])
+    run_path = Path(behaviour_dir) / f"{key}.pt"
+    if _read_run(run_path, key) is not None:
+        return PackedFile(run_path, key, True, steps, placed=False)
+    dest = run_path if finished else resume_path(run_path)
+    if not finished:
+        try:
+            have = torch.load(dest, map_location="cpu", weights_only=True)
+            if isinstance(have, dict) and have.get("key") == key and int(have.get("t", -1)) >= steps:
+                return PackedFile(dest, key, False, int(have["t"]), placed=False)
+        except Exception:  # missing or unreadable: the packed one goes in
+            pass
+    else:
+        ckpt = unpack_run(ckpt)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(dest, lambda fh: torch.save(ckpt, fh))
+    return PackedFile(dest, key, finished, steps)

@@ -195,3 +195,69 @@ def test_sigterm_saves_the_last_episode_end_and_exits_then_resumes(
     assert stepped == ENV_STEPS - done
     _same(run, reference)
     assert not ckpt.exists() and not progress_path(path).exists()
+
+
+def test_a_packed_checkpoint_resumes_on_a_fresh_store_to_the_uninterrupted_run(
+    tmp_path: Path, reference: dict[str, Any], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The run's checkpoint moves to another machine packed (its buffer as its actions): laid into
+    an empty store, the run rebuilds its buffer by replaying them and ends as the uninterrupted
+    run, tensor for tensor."""
+    from higoc.pipeline.behaviour import pack_behaviour, unpack_behaviour
+
+    cfg = _cfg()
+    path = behaviour_path(cfg, tmp_path / "a" / "dataset" / "x.npz")
+    child = _start(cfg, path, resume_every=150)
+    deadline = time.monotonic() + 300
+    while not resume_path(path).exists() and child.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    child.kill()
+    child.wait()
+    full = torch.load(resume_path(path), weights_only=True)
+    done = int(full["t"])
+    assert 150 <= done < ENV_STEPS - 300, done
+
+    packed = pack_behaviour(path, tmp_path / "study")
+    assert packed.path.name == resume_path(path).name and not packed.finished and packed.env_steps == done
+    obs_bytes = full["buffer"]["observations"].nbytes  # the observations and next observations are left out
+    assert resume_path(path).stat().st_size - packed.path.stat().st_size >= 2 * obs_bytes
+    small = torch.load(packed.path, weights_only=True)
+    assert set(small["buffer"]) == {"actions"} and sac.is_packed(small)
+
+    # a fresh machine's store: nothing but the packed checkpoint
+    fresh = behaviour_path(cfg, tmp_path / "b" / "dataset" / "x.npz")
+    placed = unpack_behaviour(packed.path, fresh.parent)
+    assert placed.placed and placed.path == resume_path(fresh)
+    # a second unpack keeps what the store has (as far along)
+    assert not unpack_behaviour(packed.path, fresh.parent).placed
+
+    run, stepped, _ = _resume_counting(cfg, fresh, monkeypatch)
+    assert stepped == ENV_STEPS  # the first `done` steps replayed, the rest trained
+    _same(run, reference)
+
+
+def test_a_packed_run_unpacks_to_the_same_run_and_a_changed_action_is_refused(
+    tmp_path: Path, reference: dict[str, Any]
+) -> None:
+    from higoc.pipeline.behaviour import pack_behaviour, unpack_behaviour
+
+    cfg = _cfg()
+    src = behaviour_path(cfg, tmp_path / "a" / "dataset" / "x.npz")
+    src.parent.mkdir(parents=True)
+    torch.save(reference, src)
+    packed = pack_behaviour(src, tmp_path / "study")
+    assert packed.finished and packed.env_steps == ENV_STEPS
+    fresh = tmp_path / "b" / "behaviour"
+    placed = unpack_behaviour(packed.path, fresh)
+    assert placed.placed and placed.path == fresh / src.name
+    _same(dict(torch.load(placed.path, weights_only=True)), reference)
+
+    # one action changed by a float32 step: the replay no longer gives the recorded buffer
+    bad = torch.load(packed.path, weights_only=True)
+    bad["buffer"]["actions"][ENV_STEPS // 2, 0] = torch.nextafter(
+        bad["buffer"]["actions"][ENV_STEPS // 2, 0], torch.tensor(2.0)
+    )
+    torch.save(bad, tmp_path / "bad.pt")
+    with pytest.raises(sac.SACReplayError, match="steps differently"):
+        unpack_behaviour(tmp_path / "bad.pt", tmp_path / "c" / "behaviour")
+    assert not (tmp_path / "c" / "behaviour" / src.name).exists()

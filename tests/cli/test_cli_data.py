@@ -151,3 +151,27 @@ def test_behaviour_train_puts_the_sac_run_where_the_dataset_stage_reads_it(tmp_p
     assert missing.returncode == 1 and f"no SAC run {cfg.behaviour_key()}" in missing.stderr
     refused = _higoc(["behaviour", "show", str(bad), "--artifacts", str(root)], tmp_path)
     assert refused.returncode == 2 and "data.behaviour: must be 'sac'" in refused.stderr
+
+    # `higoc behaviour pack` / `unpack`: the run moves to another store with its buffer as its
+    # actions, and is laid back whole (replayed and checked), where the dataset stage reads it
+    packed = _higoc(
+        ["behaviour", "pack", str(cfg_file), "--artifacts", str(root), "--out", str(tmp_path / "study")], tmp_path
+    )
+    assert packed.returncode == 0, packed.stderr[-2000:]
+    small = tmp_path / "study" / run.name
+    assert "packed the run of SAC run" in packed.stdout and small.stat().st_size < run.stat().st_size
+    other = tmp_path / "other"
+    laid = _higoc(["behaviour", "unpack", str(small), "--artifacts", str(other)], tmp_path)
+    assert laid.returncode == 0 and f"at {other / 'behaviour' / run.name}" in laid.stdout, laid.stderr[-2000:]
+    again = torch.load(other / "behaviour" / run.name, weights_only=True)
+    for name, values_ in stored["buffer"].items():
+        assert torch.equal(again["buffer"][name], values_), name
+    kept = _higoc(["behaviour", "unpack", str(small), "--artifacts", str(other)], tmp_path)
+    assert kept.returncode == 0 and "kept the store's run" in kept.stdout
+    nothing = _higoc(
+        ["behaviour", "pack", str(cfg_file), "--artifacts", str(tmp_path / "empty"), "--out", str(tmp_path / "x")],
+        tmp_path,
+    )
+    assert nothing.returncode == 1 and "no SAC run at" in nothing.stderr
+    notpacked = _higoc(["behaviour", "unpack", str(run), "--artifacts", str(other)], tmp_path)
+    assert notpacked.returncode == 1 and "not a packed SAC run" in notpacked.stderr
