@@ -509,7 +509,7 @@ def _restore(
 # steps), too large to carry between machines in a repository; its actions are 2 floats a step.
 # The training env is deterministic given its reset seeds (train_seed) and the actions, so a
 # packed checkpoint or run keeps only the actions and the sha256 of the whole buffer, and the
-# buffer is rebuilt by stepping a fresh env through them (about 1 ms an env step at roundabout),
+# buffer is rebuilt by stepping a fresh env through them (roundabout: 1 to 3 ms an env step),
 # checked against that digest: a resumed packed run is the run an uninterrupted one writes.
 
 

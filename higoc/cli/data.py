@@ -219,7 +219,7 @@ def behaviour_pack(
     machine: its replay buffer is kept as the actions alone (some 8 bytes an env step at
     roundabout, where the buffer is 300) with the whole buffer's sha256. `higoc behaviour unpack`
     lays it into a store there, where `train` carries on from it (rebuilding the buffer by
-    stepping the env through the actions, about 1 ms an env step, checked against the digest)."""
+    stepping the env through the actions, 1 to 3 ms an env step at roundabout, checked against the digest)."""
     from higoc.artifacts import store_artifact_path
     from higoc.cli.run import apply_overrides, load_config_file
     from higoc.config import ExperimentConfig
