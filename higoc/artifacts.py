@@ -76,6 +76,16 @@ def progress_path(artifact: Path) -> Path:
     return artifact.with_name(artifact.name + PROGRESS_SUFFIX)
 
 
+def packed_path(path: Path) -> Path:
+    """The packed copy beside a SAC run's file or its resumable checkpoint (higoc.algos.sac,
+    "packed runs": the replay buffer as its actions): ``<key>.pt`` -> ``<key>.packed.pt``,
+    ``<key>.pt.resume.pt`` -> ``<key>.pt.resume.packed.pt``. A study bundle carries it in place of
+    the file it packs."""
+    path = Path(path)
+    stem = path.name[:-3] if path.name.endswith(".pt") else path.name
+    return path.with_name(stem + ".packed.pt")
+
+
 def read_progress(artifact: Path) -> dict[str, Any] | None:
     """The progress of the stage building ``artifact``, or None (not running, or not a loop)."""
     try:

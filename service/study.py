@@ -11,7 +11,8 @@ A bundle::
                          object per row, the source's ids kept, gzip'd (mtime 0: the same study
                          saves to the same bytes)
     artifacts/<kind>/... the files, as laid out under the artifact root: datasets, the SAC
-                         behaviour runs (behaviour/), evaluations, with --with-policies goal models
+                         behaviour runs (behaviour/; packed, their buffers as the actions, where
+                         the run has its packed copy: higoc.artifacts.packed_path), evaluations, with --with-policies goal models
                          and policies, and every file beside an artifact whose name starts with its
                          key (its curve, checkpoints of an unfinished stage; resume/ likewise)
 
@@ -46,7 +47,7 @@ from typing import Any
 from sqlalchemy import Engine, Table, insert, or_, select, text
 from sqlalchemy.orm import Session
 
-from higoc.artifacts import EXTENSIONS, RESULT_FIELDS, store_artifact_path
+from higoc.artifacts import EXTENSIONS, RESULT_FIELDS, packed_path, store_artifact_path
 from higoc.config import ExperimentConfig
 from service.status import RunStatus
 from service.store import (
@@ -263,7 +264,10 @@ def _plan_files(
         if behaviour is not None:
             folder = root / BEHAVIOUR
             main = folder / f"{behaviour}.pt"
-            if main.is_file():
+            small = packed_path(main)  # the run with its buffer as its actions, where there is one
+            if small.is_file():
+                add(small, folder, BEHAVIOUR, behaviour, True)
+            elif main.is_file():
                 add(main, folder, BEHAVIOUR, behaviour, True)
             wanted.setdefault(BEHAVIOUR, {})[behaviour] = folder
         if run["status"] in UNFINISHED:
@@ -276,7 +280,10 @@ def _plan_files(
             folders.setdefault(folder, set()).add(key)
         for folder, keys in folders.items():
             for key, paths in _companions(folder, keys).items():
+                have = set(paths)
                 for path in paths:
+                    if kind == BEHAVIOUR and packed_path(path) in have:
+                        continue  # a SAC run's file or checkpoint travels packed, not its buffer
                     add(path, folder, kind, key, False)
     # checkpoints kept in a resume/ folder of the root, under a part named by the stage's key
     kind_of = {key: kind for kind, by_key in wanted.items() for key in by_key}

@@ -377,6 +377,9 @@ class ResumeFile:
     path: Path
     key: str
     every: int = RESUME_EVERY_STEPS
+    # where a packed copy goes beside it (its buffer as the actions: what a study bundle carries),
+    # read when ``path`` is missing; None: none is written
+    packed: Path | None = None
 
 
 def _clone(value: Any) -> Any:
@@ -449,26 +452,41 @@ def _write_resume(
         "buffer": {k: torch.from_numpy(v.copy()) for k, v in buffer.arrays(n).items()},
     }
     write_atomic(resume.path, lambda fh: torch.save(ckpt, fh))
+    if resume.packed is not None:
+        small = pack_run(ckpt)
+        write_atomic(resume.packed, lambda fh: torch.save(small, fh))
 
 
 def _read_resume(resume: ResumeFile, task: str, seed: int, s: SACSettings) -> dict[str, Any] | None:
-    """The checkpoint at ``resume.path`` if it is one of this very run, else None."""
-    try:
-        ckpt: dict[str, Any] = torch.load(resume.path, map_location="cpu", weights_only=True)
-    except Exception:  # missing, truncated, another format
-        return None
+    """The checkpoint of this very run at ``resume.path`` or its packed copy, the further on of
+    the two (the whole one on a tie: no replay), else None."""
+    best: dict[str, Any] | None = None
+    for path in (resume.path, resume.packed):
+        if path is None:
+            continue
+        try:
+            ckpt: dict[str, Any] = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception:  # missing, truncated, another format
+            continue
+        if _resume_of(ckpt, resume, task, seed, s) and (best is None or int(ckpt["t"]) > int(best["t"])):
+            best = ckpt
+    return best
+
+
+def _resume_of(ckpt: Any, resume: ResumeFile, task: str, seed: int, s: SACSettings) -> bool:
+    """Whether ``ckpt`` is a resumable checkpoint of this very run."""
     if not isinstance(ckpt, dict) or ckpt.get("kind") != "behaviour-resume" or ckpt.get("format") != RESUME_FORMAT:
-        return None
+        return False
     if (ckpt.get("key"), ckpt.get("task"), ckpt.get("seed")) != (resume.key, task, seed):
-        return None
+        return False
     try:
         # read through the model, so a checkpoint written before a field with a default existed
         # (stop_when_flat) still resumes the run it is
         if SACSettings.model_validate(ckpt.get("settings")) != s:
-            return None
+            return False
     except ValueError:
-        return None
-    return ckpt
+        return False
+    return True
 
 
 def _restore(

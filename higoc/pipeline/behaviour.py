@@ -49,7 +49,7 @@ from higoc.algos.sac import (
     train_sac,
     unpack_run,
 )
-from higoc.artifacts import progress_path
+from higoc.artifacts import packed_path, progress_path
 from higoc.atomic import write_atomic, write_json_atomic
 from higoc.config import ExperimentConfig
 from higoc.data.datasets import Dataset
@@ -143,7 +143,10 @@ def load_or_train_run(
         run = _read_run(path, key)  # another build may have written it while we waited
         if run is not None:
             return run
-        resume = ResumeFile(resume_path(path), key, resume_every)
+        whole = _unpack_beside(path, key)  # a run that came packed (a study bundle's)
+        if whole is not None:
+            return run_from_dict(whole)
+        resume = ResumeFile(resume_path(path), key, resume_every, packed_path(resume_path(path)))
         steps = _ProgressFile(progress_path(path), cfg.data.sac.env_steps)
         try:
             ckpt = train_sac(
@@ -157,12 +160,29 @@ def load_or_train_run(
             )
             ckpt["key"] = key
             write_atomic(path, lambda fh: torch.save(ckpt, fh))
+            small = pack_run(ckpt)
+            write_atomic(packed_path(path), lambda fh: torch.save(small, fh))
             resume.path.unlink(missing_ok=True)
+            packed_path(resume.path).unlink(missing_ok=True)
         except SACInterrupted as exc:  # as every stage stopped by SIGTERM (higoc run says how to resume)
             raise StageInterrupted(exc.env_steps) from exc
         finally:
             steps.finish()
     return run_from_dict(ckpt)
+
+
+def _unpack_beside(path: Path, key: str) -> dict[str, Any] | None:
+    """The run of ``key`` rebuilt from its packed copy beside ``path`` and written to ``path``,
+    or None when there is none (or it is not this run's)."""
+    try:
+        ckpt: dict[str, Any] = torch.load(packed_path(path), map_location="cpu", weights_only=True)
+    except Exception:  # missing, truncated, another format
+        return None
+    if not isinstance(ckpt, dict) or ckpt.get("kind") != "behaviour" or ckpt.get("key") != key or not is_packed(ckpt):
+        return None
+    whole = unpack_run(ckpt)
+    write_atomic(path, lambda fh: torch.save(whole, fh))
+    return whole
 
 
 def build_sac_dataset(
@@ -203,8 +223,8 @@ class PackedFile:
 
 
 def pack_behaviour(run_path: Path, out_dir: Path) -> PackedFile:
-    """Write the run at ``run_path`` packed to ``out_dir/<name>``, or, while it trains, its
-    resumable checkpoint packed to ``out_dir/<name>.resume.pt`` (module docstring)."""
+    """Write the run at ``run_path`` packed to ``out_dir`` (``packed_path``'s name), or, while it
+    trains, its resumable checkpoint packed (module docstring)."""
     resume = resume_path(run_path)
     source = run_path if run_path.is_file() else resume
     if not source.is_file():
@@ -214,36 +234,41 @@ def pack_behaviour(run_path: Path, out_dir: Path) -> PackedFile:
     finished = packed.get("kind") == "behaviour"
     key = str(packed.get("key"))
     steps = int(packed["buffer"]["actions"].shape[0])
-    out = Path(out_dir) / source.name
+    out = Path(out_dir) / packed_path(source).name
     out.parent.mkdir(parents=True, exist_ok=True)
     write_atomic(out, lambda fh: torch.save(packed, fh))
     return PackedFile(out, key, finished, steps)
 
 
-def unpack_behaviour(packed_path: Path, behaviour_dir: Path) -> PackedFile:
-    """Lay the packed run or checkpoint at ``packed_path`` into ``behaviour_dir`` (the store's
-    ``<artifacts>/behaviour``) under its key, unless the store holds the run already or a
-    checkpoint at least as far along; a finished run is replayed and checked first."""
-    ckpt: dict[str, Any] = torch.load(packed_path, map_location="cpu", weights_only=True)
+def unpack_behaviour(packed_file: Path, behaviour_dir: Path) -> PackedFile:
+    """Lay the packed run or checkpoint at ``packed_file`` into ``behaviour_dir`` (the store's
+    ``<artifacts>/behaviour``) beside where its run goes, unless the store holds the run already
+    or a checkpoint at least as far along. A checkpoint goes in packed (the run rebuilds its
+    buffer when it resumes); a finished run is also replayed into the whole run and checked."""
+    ckpt: dict[str, Any] = torch.load(packed_file, map_location="cpu", weights_only=True)
     kind = ckpt.get("kind")
     if kind not in ("behaviour", "behaviour-resume") or not is_packed(ckpt) or not ckpt.get("key"):
-        raise ValueError(f"{packed_path}: not a packed SAC run or checkpoint (higoc behaviour pack writes them)")
+        raise ValueError(f"{packed_file}: not a packed SAC run or checkpoint (higoc behaviour pack writes them)")
     key = str(ckpt["key"])
     finished = kind == "behaviour"
     steps = int(ckpt["buffer"]["actions"].shape[0])
     run_path = Path(behaviour_dir) / f"{key}.pt"
     if _read_run(run_path, key) is not None:
         return PackedFile(run_path, key, True, steps, placed=False)
-    dest = run_path if finished else resume_path(run_path)
-    if not finished:
+    if finished:
+        whole = unpack_run(ckpt)
+        run_path.parent.mkdir(parents=True, exist_ok=True)
+        write_atomic(packed_path(run_path), lambda fh: torch.save(ckpt, fh))
+        write_atomic(run_path, lambda fh: torch.save(whole, fh))
+        return PackedFile(run_path, key, True, steps)
+    dest = packed_path(resume_path(run_path))
+    for have_path in (resume_path(run_path), dest):
         try:
-            have = torch.load(dest, map_location="cpu", weights_only=True)
-            if isinstance(have, dict) and have.get("key") == key and int(have.get("t", -1)) >= steps:
-                return PackedFile(dest, key, False, int(have["t"]), placed=False)
-        except Exception:  # missing or unreadable: the packed one goes in
-            pass
-    else:
-        ckpt = unpack_run(ckpt)
+            have = torch.load(have_path, map_location="cpu", weights_only=True)
+        except Exception:  # missing or unreadable
+            continue
+        if isinstance(have, dict) and have.get("key") == key and int(have.get("t", -1)) >= steps:
+            return PackedFile(have_path, key, False, int(have["t"]), placed=False)
     dest.parent.mkdir(parents=True, exist_ok=True)
     write_atomic(dest, lambda fh: torch.save(ckpt, fh))
-    return PackedFile(dest, key, finished, steps)
+    return PackedFile(dest, key, False, steps)

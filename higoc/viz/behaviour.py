@@ -13,6 +13,7 @@ from typing import Any
 import torch
 
 from higoc.algos.sac import select_expert, select_medium
+from higoc.artifacts import packed_path
 from higoc.config import SACSettings
 
 
@@ -42,8 +43,8 @@ class SACCurve:
 
 def read_sac_curve(run_path: Path, resume_path: Path, key: str, rules: SACSettings) -> SACCurve:
     """The curve of the run of ``key``: its artifact at ``run_path`` when written, else its
-    resumable checkpoint at ``resume_path``. FileNotFoundError when neither is this run's."""
-    for path, finished in ((run_path, True), (resume_path, False)):
+    resumable checkpoint at ``resume_path`` (or that checkpoint's packed copy). FileNotFoundError when neither is this run's."""
+    for path, finished in ((run_path, True), (resume_path, False), (packed_path(resume_path), False)):
         try:
             ckpt: dict[str, Any] = torch.load(path, map_location="cpu", weights_only=True)
         except FileNotFoundError:

@@ -18,7 +18,7 @@ import pytest
 import torch
 
 import higoc.algos.sac as sac
-from higoc.artifacts import progress_path, read_progress
+from higoc.artifacts import packed_path, progress_path, read_progress
 from higoc.config import ExperimentConfig
 from higoc.pipeline.behaviour import behaviour_path, load_or_train_run, resume_path
 
@@ -217,8 +217,12 @@ def test_a_packed_checkpoint_resumes_on_a_fresh_store_to_the_uninterrupted_run(
     done = int(full["t"])
     assert 150 <= done < ENV_STEPS - 300, done
 
+    # the run wrote a packed copy beside its checkpoint, the one a study bundle carries
+    beside = packed_path(resume_path(path))
+    assert sac.is_packed(torch.load(beside, weights_only=True))
     packed = pack_behaviour(path, tmp_path / "study")
-    assert packed.path.name == resume_path(path).name and not packed.finished and packed.env_steps == done
+    assert packed.path.name == beside.name and not packed.finished and packed.env_steps == done
+    assert packed.path.read_bytes() == beside.read_bytes()
     obs_bytes = full["buffer"]["observations"].nbytes  # the observations and next observations are left out
     assert resume_path(path).stat().st_size - packed.path.stat().st_size >= 2 * obs_bytes
     small = torch.load(packed.path, weights_only=True)
@@ -227,13 +231,16 @@ def test_a_packed_checkpoint_resumes_on_a_fresh_store_to_the_uninterrupted_run(
     # a fresh machine's store: nothing but the packed checkpoint
     fresh = behaviour_path(cfg, tmp_path / "b" / "dataset" / "x.npz")
     placed = unpack_behaviour(packed.path, fresh.parent)
-    assert placed.placed and placed.path == resume_path(fresh)
+    assert placed.placed and placed.path == packed_path(resume_path(fresh)) and not resume_path(fresh).exists()
     # a second unpack keeps what the store has (as far along)
     assert not unpack_behaviour(packed.path, fresh.parent).placed
 
     run, stepped, _ = _resume_counting(cfg, fresh, monkeypatch)
     assert stepped == ENV_STEPS  # the first `done` steps replayed, the rest trained
     _same(run, reference)
+    # done: the checkpoints are gone and the run has its packed copy beside it
+    assert not resume_path(fresh).exists() and not packed_path(resume_path(fresh)).exists()
+    assert sac.is_packed(torch.load(packed_path(fresh), weights_only=True))
 
 
 def test_a_packed_run_unpacks_to_the_same_run_and_a_changed_action_is_refused(
@@ -246,11 +253,19 @@ def test_a_packed_run_unpacks_to_the_same_run_and_a_changed_action_is_refused(
     src.parent.mkdir(parents=True)
     torch.save(reference, src)
     packed = pack_behaviour(src, tmp_path / "study")
-    assert packed.finished and packed.env_steps == ENV_STEPS
+    assert packed.finished and packed.env_steps == ENV_STEPS and packed.path.name == packed_path(src).name
     fresh = tmp_path / "b" / "behaviour"
     placed = unpack_behaviour(packed.path, fresh)
-    assert placed.placed and placed.path == fresh / src.name
+    assert placed.placed and placed.path == fresh / src.name and packed_path(placed.path).is_file()
     _same(dict(torch.load(placed.path, weights_only=True)), reference)
+
+    # a store that holds only the packed run (as a study bundle lays it): the build rebuilds the
+    # whole run from it instead of training
+    only = behaviour_path(cfg, tmp_path / "d" / "dataset" / "x.npz")
+    only.parent.mkdir(parents=True)
+    (only.parent / packed_path(only).name).write_bytes(packed.path.read_bytes())
+    load_or_train_run(cfg, only)
+    _same(dict(torch.load(only, weights_only=True)), reference)
 
     # one action changed by a float32 step: the replay no longer gives the recorded buffer
     bad = torch.load(packed.path, weights_only=True)

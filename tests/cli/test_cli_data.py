@@ -158,7 +158,7 @@ def test_behaviour_train_puts_the_sac_run_where_the_dataset_stage_reads_it(tmp_p
         ["behaviour", "pack", str(cfg_file), "--artifacts", str(root), "--out", str(tmp_path / "study")], tmp_path
     )
     assert packed.returncode == 0, packed.stderr[-2000:]
-    small = tmp_path / "study" / run.name
+    small = tmp_path / "study" / f"{cfg.behaviour_key()}.packed.pt"
     assert "packed the run of SAC run" in packed.stdout and small.stat().st_size < run.stat().st_size
     other = tmp_path / "other"
     laid = _higoc(["behaviour", "unpack", str(small), "--artifacts", str(other)], tmp_path)

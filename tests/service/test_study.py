@@ -18,7 +18,7 @@ from sqlalchemy import Engine, func, select
 from sqlalchemy.orm import Session
 from typer.testing import CliRunner
 
-from higoc.artifacts import store_artifact_path
+from higoc.artifacts import packed_path, store_artifact_path
 from higoc.config import ExperimentConfig
 from service import records, tables
 from service.queue import Metric, RunQueue, RunResult
@@ -415,3 +415,42 @@ def test_study_docs_prints_a_pages_tables_from_the_bundle(
     page.write_text("<!-- higoc study tables missing-bundle -->\nx\n<!-- end higoc -->\n", encoding="utf-8")
     broken = runner.invoke(app, ["study", "docs", str(page)])
     assert broken.exit_code == 1 and "missing-bundle" in broken.output
+
+
+def test_a_sac_run_travels_packed_where_it_has_a_packed_copy(source: Source, tmp_path: Path) -> None:
+    """A SAC run's file holds its whole replay buffer (300 MB at 1M env steps); where the run has
+    its packed copy (the buffer as its actions, higoc.artifacts.packed_path), the bundle carries
+    that instead, and of a run still training, its packed checkpoint instead of the whole one."""
+    behaviour = source.cfgs[source.run_ids[0]].behaviour_key()
+    folder = source.root / "behaviour"
+    whole = folder / f"{behaviour}.pt"
+    _write(packed_path(whole), b"packed run " + os.urandom(200))
+    values = source.cfgs[source.run_ids[3]].to_dict()
+    other = ExperimentConfig.model_validate({**values, "data": {**values["data"], "seed": 7}})
+    training = other.behaviour_key()
+    assert training is not None and training != behaviour
+    resume = folder / f"{training}.pt.resume.pt"
+    _write(resume, b"whole checkpoint " + os.urandom(5000))
+    _write(packed_path(resume), b"packed checkpoint " + os.urandom(100))
+    _write(folder / f"{training}.pt.progress.json", b"{}")
+    # the sweep's queued run now on data recorded from the SAC run still training
+    with Session(source.engine) as s, s.begin():
+        run = s.get(Run, source.run_ids[3])
+        assert run is not None
+        run.config = other.to_dict()
+
+    bundle = tmp_path / "b"
+    save_study(source.engine, source.root, bundle, [source.sweep_id])
+    names = {n.removeprefix("artifacts/behaviour/") for n in read_manifest(bundle)["files"] if "/behaviour/" in n}
+    assert names == {
+        f"{behaviour}.packed.pt",
+        f"{training}.pt.resume.packed.pt",
+        f"{training}.pt.progress.json",
+    }
+    target_root = tmp_path / "target-artifacts"
+    load_study(fresh_store(tmp_path, "target"), target_root, bundle)
+    assert (target_root / "behaviour" / f"{behaviour}.packed.pt").read_bytes() == packed_path(whole).read_bytes()
+    assert (target_root / "behaviour" / f"{training}.pt.resume.packed.pt").read_bytes() == packed_path(
+        resume
+    ).read_bytes()
+    assert not (target_root / "behaviour" / f"{behaviour}.pt").exists()
