@@ -14,3 +14,7 @@ os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 # gymnasium-robotics writes a maze XML into the temp dir on every gym.make
 os.environ.setdefault("TMPDIR", tempfile.mkdtemp(prefix="higoc-tests-"))
+# Minari's datasets (data.behaviour "minari", `higoc data export --minari`) under a root of the
+# session's own, never the user's ~/.minari or their MINARI_DATASETS_PATH; set before Ray starts,
+# so its workers (the service tests' dataset stages) read the same root
+os.environ["MINARI_DATASETS_PATH"] = tempfile.mkdtemp(prefix="higoc-minari-")

@@ -1,5 +1,6 @@
 """`higoc collect`: record a dataset from a behaviour policy (stage 1, by hand); `higoc data
-inspect PATH`: what a dataset file holds (its header and coverage figures).
+inspect PATH`: what a dataset file holds (its header and coverage figures); `higoc data export
+PATH --minari ID`: a dataset written as a Minari dataset (higoc.data.minari_io).
 
 Heavy imports (highway-env, gymnasium-robotics) stay inside the command body, so the `higoc`
 script starts without them.
@@ -152,6 +153,63 @@ def inspect(
     width = max(len(name) for name, _ in rows)
     for name, value in rows:
         typer.echo(f"{name:<{width}}  {value}")
+
+
+def stage_key_of(path: Path) -> str | None:
+    """The dataset stage key a dataset artifact's name carries: ``dataset-<key>.npz`` (a `higoc
+    run` workdir) or ``dataset/<key>.npz`` (the service's artifact root); None for other names
+    (a `higoc collect` file)."""
+    import re
+
+    m = re.fullmatch(r"(?:dataset-)?([0-9a-f]{32})\.npz", path.name)
+    if m is None or (not path.name.startswith("dataset-") and path.parent.name != "dataset"):
+        return None
+    return m.group(1)
+
+
+@data_app.command("export")
+def export(
+    path: Annotated[Path, typer.Argument(help="a dataset .npz (higoc collect, or a run's dataset artifact)")],
+    minari: Annotated[
+        str, typer.Option("--minari", help="the Minari dataset id to write, (namespace/)name-v<version>")
+    ],
+    root: Annotated[
+        Optional[Path],
+        typer.Option(help="the Minari root to write into (default: $MINARI_DATASETS_PATH, else ~/.minari/datasets)"),
+    ] = None,
+    stage_key: Annotated[
+        Optional[str],
+        typer.Option(help="the dataset's stage key for its metadata (default: read from an artifact's file name)"),
+    ] = None,
+) -> None:
+    """Write a dataset (SAC, scripted or undirected data alike) as a Minari dataset: flat Box
+    observations, [-1, 1] actions, collisions in infos/collision, ref_min_score / ref_max_score
+    = its random and expert returns, and a higoc metadata entry (task, task version, stage key,
+    the dataset's header and references). d3rlpy, TorchRL and every Minari reader train on it;
+    data.behaviour "minari" reads it back (higoc.data.minari_io). Never overwrites an id."""
+    from higoc.config.minari_root import MinariDatasetError, minari_root
+    from higoc.data.datasets import DatasetError, load_dataset
+    from higoc.data.minari_io import export_minari
+
+    key = stage_key if stage_key is not None else stage_key_of(path)
+    if key is not None and not (len(key) == 32 and all(c in "0123456789abcdef" for c in key)):
+        raise typer.BadParameter(f"must be a stage key (32 hex digits), got {key!r}", param_hint="--stage-key")
+    try:
+        ds = load_dataset(path)
+        dest = export_minari(ds, minari, root, key)
+    except (DatasetError, MinariDatasetError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    m = ds.meta
+    where = root if root is not None else minari_root()
+    typer.echo(
+        f"wrote Minari dataset {minari} at {dest} ({ds.num_episodes} episodes, {ds.num_transitions} steps; "
+        f"{m.task} {m.quality}, {m.behaviour_source} behaviour; stage key {key or 'not known'})"
+    )
+    typer.echo(
+        f"ref_min_score {m.random_return:.3f} (random), ref_max_score {m.expert_return:.3f} (expert); "
+        f"read it with data.behaviour minari, data.minari_dataset {minari} (MINARI_DATASETS_PATH={where})"
+    )
 
 
 def _maze_free_cells(task: str) -> int:

@@ -12,6 +12,8 @@ One job per module, each importing only those below it (the import contracts in 
 - ``presets``: PRESETS per (preset, task kind), SAC_PRESETS, CQL's published settings,
   IQL_MAZE and the defaults of the hierarchical knobs (HIERARCHICAL_DEFAULTS): the only place a
   default of the science lives, besides the fields' own defaults in ``schema``.
+- ``minari_root``: a Minari dataset on this machine (data.behaviour "minari"): the local root,
+  its metadata, the hash of its files and the task of its environment, standard library only.
 - ``schema``: the task names and kinds (TASKS, TaskKind), the Literal choices, the limits, the
   free-text rule and the settings groups (SACSettings, DataSettings, GoalModelSettings,
   PolicySettings, PlannerSettings, EvalSettings; GROUPS).
@@ -48,6 +50,7 @@ from higoc.config.schema import (
     MAX_WIDTH,
     MEDIA_DIR,
     MEDIA_NAME_PATTERN,
+    MINARI_FIELDS,
     RELEVANT_FIELDS,
     SAC_RULE_FIELDS,
     TASKS,
@@ -98,6 +101,7 @@ __all__ = [
     "MAX_WIDTH",
     "MEDIA_DIR",
     "MEDIA_NAME_PATTERN",
+    "MINARI_FIELDS",
     "RELEVANT_FIELDS",
     "SAC_RULE_FIELDS",
     "TASKS",

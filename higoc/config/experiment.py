@@ -15,7 +15,7 @@ from typing import Any
 
 from pydantic import BaseModel, Field, ValidationInfo, field_validator, model_validator
 
-from higoc.config import keys
+from higoc.config import keys, minari_root
 from higoc.config.keys import canonical_json, stable_hash
 from higoc.config.presets import HIERARCHICAL_DEFAULTS, PRESETS, SAC_PRESETS
 from higoc.config.schema import (
@@ -106,6 +106,7 @@ class ExperimentConfig(_Frozen):
         if not isinstance(values, dict):
             return values
         values = dict(values)
+        _resolve_minari(values)
         task = values.get("task")
         algo = values.get("algo", "higoc")
         if not isinstance(task, str) or not isinstance(algo, str):
@@ -345,6 +346,24 @@ class ExperimentConfig(_Frozen):
 
     def stage_keys(self) -> dict[str, str | None]:
         return keys.stage_keys(self)
+
+
+def _resolve_minari(values: dict[str, Any]) -> None:
+    """data.behaviour "minari" without data.minari_hash: the dataset in the local Minari root
+    fills in the hash of its files, its episodes (unless data.episodes says how many of the
+    first to read) and the task (from its environment; a task given must be that one). A config
+    that carries its hash (a stored one) is not read from disk: it validates anywhere, and the
+    dataset stage checks the files against it (higoc.data.minari_io)."""
+    data = values.get("data")
+    if isinstance(data, BaseModel):
+        data = data.model_dump()
+    if not isinstance(data, dict) or data.get("behaviour") != "minari" or data.get("minari_hash") is not None:
+        return
+    task = values.get("task")
+    resolved, found_task = minari_root.resolve_data(data, task if isinstance(task, str) else None)
+    values["data"] = resolved
+    if task is None:
+        values["task"] = found_task
 
 
 def set_dotted(target: dict[str, Any], dotted: str, value: Any) -> None:

@@ -14,7 +14,16 @@ import types
 import typing
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SerializerFunctionWrapHandler,
+    ValidationInfo,
+    field_validator,
+    model_serializer,
+    model_validator,
+)
 from pydantic_core import PydanticCustomError
 
 from higoc.registry import ALGORITHMS
@@ -41,9 +50,23 @@ Quality = Literal["expert", "medium", "medium-replay"]
 # task, as the paper did (expert = the converged policy, medium = an early-stopped checkpoint,
 # medium-replay = the replay buffer up to it). "diverse" / "play": undirected maze navigation
 # as D4RL's antmaze (a goal-reaching controller commanded to random goals, or to a few fixed
-# ones, from random starts; never the task's own start-to-goal path on purpose).
-Behaviour = Literal["scripted", "sac", "diverse", "play"]
-BEHAVIOURS: dict[str, tuple[str, ...]] = {"driving": ("scripted", "sac"), "maze": ("scripted", "diverse", "play")}
+# ones, from random starts; never the task's own start-to-goal path on purpose). "minari": a
+# Minari dataset on this machine (data.minari_dataset; D4RL's antmaze files, or one higoc
+# exported), read by higoc.data.minari_io, its task from its environment (higoc.config.minari_root).
+Behaviour = Literal["scripted", "sac", "diverse", "play", "minari"]
+BEHAVIOURS: dict[str, tuple[str, ...]] = {
+    "driving": ("scripted", "sac", "minari"),
+    "maze": ("scripted", "diverse", "play", "minari"),
+}
+# the data fields of behaviour "minari" only, left out of a config's JSON (and so of every hash
+# and key) where unset: the configs and keys of every other behaviour stay as they were
+MINARI_FIELDS: tuple[str, ...] = ("minari_dataset", "minari_hash")
+# a Minari dataset id, (namespace/)name-v<version>: Minari's DATASET_ID_RE (a namespace of two
+# characters or more), ASCII, with the version its parser needs, no empty path segment. No "."
+# anywhere, so an id never leads out of the Minari root
+MINARI_DATASET_ID_PATTERN = (
+    r"^(?:(?:[-_A-Za-z0-9]{2,}(?:/[-_A-Za-z0-9]+)*|[-_A-Za-z0-9](?:/[-_A-Za-z0-9]+)+)/)?[-_A-Za-z0-9]+-v[0-9]+$"
+)
 
 # Pictures of a run (higoc.viz: `higoc render`, `higoc plot value-map | subgoals`) lie in
 # <artifact root>/media/<evaluation key>/ under these names; the API serves only such files.
@@ -194,6 +217,42 @@ class DataSettings(_Frozen):
         description="the SAC run and its checkpoint rules (behaviour sac only, then completed from the preset's "
         "SAC_PRESETS entry; None for every other behaviour)",
     )
+    minari_dataset: str | None = Field(
+        None,
+        max_length=200,
+        pattern=MINARI_DATASET_ID_PATTERN,
+        description="behaviour minari only: the Minari dataset id ((namespace/)name-v<version>, e.g. "
+        "D4RL/antmaze/umaze-v1) in the local Minari root ($MINARI_DATASETS_PATH or ~/.minari/datasets); "
+        "never downloaded at run time (`minari download ID` on a machine with internet)",
+    )
+    minari_hash: str | None = Field(
+        None,
+        pattern=r"^[0-9a-f]{32}$",
+        description="behaviour minari only: sha256 (32 hex digits) of the dataset's files, filled in from the "
+        "local root when the config is resolved (give it to pin the files: nothing is read until the dataset "
+        "stage, which refuses files whose hash differs); in the dataset key, so changed files rebuild",
+    )
+
+    @model_validator(mode="after")
+    def _minari_fields_fit(self) -> DataSettings:
+        if self.behaviour == "minari":
+            if self.minari_dataset is None:
+                raise ValueError("data.minari_dataset: behaviour 'minari' needs the Minari dataset id")
+            if self.minari_hash is None:
+                raise ValueError("data.minari_hash: unset (it is filled in when the config is resolved)")
+        else:
+            for name in MINARI_FIELDS:
+                if getattr(self, name) is not None:
+                    raise ValueError(f"data.{name}: means nothing unless data.behaviour is 'minari'; leave it unset")
+        return self
+
+    @model_serializer(mode="wrap")
+    def _without_unset_minari(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        out: dict[str, Any] = handler(self)
+        for name in MINARI_FIELDS:
+            if out.get(name, 0) is None:
+                del out[name]
+        return out
 
 
 class GoalModelSettings(_Frozen):

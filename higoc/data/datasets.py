@@ -66,9 +66,11 @@ class DatasetMeta:
     observation: str = ""
     # how the behaviour was made, beyond its name: for data.behaviour "sac" the run's key, which
     # checkpoint (env steps) the data used and its return, and where the rules put the expert
-    # and medium checkpoints (higoc.algos.sac.sac_dataset); empty for the scripted controllers
+    # and medium checkpoints (higoc.algos.sac.sac_dataset); for "minari" the dataset's id, the
+    # hash of its files, its environment and where the references came from
+    # (higoc.data.minari_io); empty for the scripted controllers
     source: dict[str, Any] = field(default_factory=dict)
-    # where the behaviour came from (config data.behaviour): scripted | sac | diverse | play
+    # where the behaviour came from (config data.behaviour): scripted | sac | diverse | play | minari
     behaviour_source: str = "scripted"
     # coverage (mazes; None for driving and for files written before these were recorded):
     # the share of episodes that pass within the success radius of the task's goal at some step
@@ -86,24 +88,37 @@ class DatasetMeta:
         and the policies that made them, and the data's own policy's return and NS. NS is always
         relative to the task's expert, on medium data too, never to the data's own policy
         (divide by behaviour_ns / 100 for that reading). Every evaluation result carries it."""
+        random = _BEHAVIOUR_NAMES[("driving", "random")]
+        extra: dict[str, Any] = {}
         if self.behaviour_source == "sac":
             steps = self.source.get("expert_env_steps")
             expert = f"the SAC run's expert checkpoint at {steps} env steps, deterministic actions"
+        elif self.behaviour_source == "minari":
+            # higoc.data.minari_io: the Minari dataset's own ref_min_score / ref_max_score, or
+            # measured on the task as below, the words saying which and why
+            random, expert = str(self.source.get("random", random)), str(self.source.get("expert", ""))
+            extra = {
+                "minari_dataset": self.source.get("minari_dataset"),
+                "references_from": self.source.get("references_from"),
+            }
         else:  # collect_dataset's reference_returns: the scripted expert, whatever the data's source
             expert = f"{_BEHAVIOUR_NAMES[(task_info(self.task).kind, 'expert')]} (higoc.envs.behaviour's expert)"
         span = self.expert_return - self.random_return
+        own_ns = abs(span) >= 1e-12 and self.source.get("rewards_as_task", True) is not False
         return {
             "task": self.task,
             "quality": self.quality,
             "behaviour_source": self.behaviour_source,
             "random_return": float(self.random_return),
-            "random": _BEHAVIOUR_NAMES[("driving", "random")],
+            "random": random,
             "expert_return": float(self.expert_return),
             "expert": expert,
             "reference_episodes": int(self.reference_episodes),
             "relative_to": "expert",
             "behaviour_return": float(self.behaviour_return),
-            "behaviour_ns": None if abs(span) < 1e-12 else 100.0 * (self.behaviour_return - self.random_return) / span,
+            # None where the data's rewards are not the task's (a Minari dataset of PointMaze's own reward)
+            "behaviour_ns": 100.0 * (self.behaviour_return - self.random_return) / span if own_ns else None,
+            **extra,
         }
 
 

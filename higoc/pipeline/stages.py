@@ -123,6 +123,8 @@ def build_dataset(
     data.behaviour "sac": recorded from the task's SAC run, read from (or trained into, resumably)
     ``behaviour_dir`` (default: the ``behaviour`` folder beside out_path's; higoc.pipeline.behaviour);
     a run trained here reports ``sac/env_steps`` (and its checkpoints' returns) to ``on_metric``.
+    data.behaviour "minari": data.minari_dataset read from the local Minari root, its files
+    checked against data.minari_hash (higoc.data.minari_io); nothing is written when they differ.
     """
     from higoc.data.datasets import collect_dataset, save_dataset
 
@@ -131,6 +133,10 @@ def build_dataset(
         from higoc.pipeline.behaviour import build_sac_dataset
 
         ds = build_sac_dataset(cfg, Path(out_path), behaviour_dir, progress, on_metric)
+    elif cfg.data.behaviour == "minari":
+        from higoc.data.minari_io import minari_dataset
+
+        ds = minari_dataset(cfg.task, cfg.quality, cfg.data)
     else:  # scripted, and the mazes' undirected diverse and play (config checks the task kind)
         ds = collect_dataset(
             cfg.task,
