@@ -12,9 +12,15 @@ imitation there; if one does and ours do not, our learners are why.
 What runs where:
 
 - The dataset is the one higoc's data stage builds for (task, quality, data.behaviour, preset):
-  ``build_dataset`` into ``<workdir>/dataset-<key>.npz``, the name ``run_local`` gives it, so our
-  own learners (``--ours``) train on the very same file. ``export_for_d3rlpy`` writes the arrays
-  d3rlpy's MDPDataset reads (observations, actions, rewards, terminals, timeouts).
+  ``build_dataset`` into ``<workdir>/dataset-<key>.npz``, the name ``run_local`` gives it.
+  ``export_for_d3rlpy`` writes it as a Minari dataset (`higoc data export --minari`'s writer,
+  higoc.data.minari_io) under ``<workdir>/minari`` as ``anchor_dataset_id``'s id, and both sides
+  train on that one file: d3rlpy's learners read it with minari's reader in d3rlpy's venv
+  (bench/d3rlpy_train.minari_arrays, as d3rlpy's get_minari reads a Box dataset), ours
+  (``--ours``) through data.behaviour "minari" (``minari_config``; MINARI_DATASETS_PATH is set
+  to ``<workdir>/minari`` for the run). The round trip is exact (tests/data/test_minari.py), so
+  ours train on the arrays of the .npz, with its random and expert returns as the Minari
+  dataset's ref_min_score / ref_max_score.
 - Each d3rlpy learner trains in d3rlpy's own virtualenv (var/d3rlpy-venv, bench/setup_d3rlpy.sh;
   d3rlpy pins a gymnasium that breaks gymnasium-robotics, so it is never imported here) by
   bench/d3rlpy_train.py, a subprocess: d3rlpy's defaults for the learner except network sizes,
@@ -67,47 +73,66 @@ OUR_NAMES: dict[str, str] = {"bc": "BC", "iql": "IQL", "cql": "CQL", "iris": "IR
 Z95 = 1.96
 
 
+MINARI_STAMP = ".installed-minari-0.5.4"  # bench/setup_d3rlpy.sh: minari beside d3rlpy in its venv
+
+
+def anchor_python() -> Path | None:
+    """The d3rlpy venv's python where it also has minari (the anchor's data are Minari datasets)."""
+    python = d3rlpy_python()
+    return python if python is not None and (D3RLPY_VENV / MINARI_STAMP).exists() else None
+
+
 # -- the dataset, both sides -----------------------------------------------------------------
 
 
-def export_for_d3rlpy(ds: Dataset, path: Path) -> dict[str, Any]:
-    """Write ``ds`` as the arrays d3rlpy's MDPDataset takes: observations, actions, rewards,
-    terminals and timeouts, one row a step, float32. d3rlpy cuts episodes where terminals or
-    timeouts is 1 and takes a step's next observation from the following row, so the export
-    checks that our next_observations are that row inside every episode and that every episode
-    ends on a terminal or a timeout (a last step that is neither is marked a timeout: our
-    episodes end there). Returns what it wrote, in numbers."""
-    starts = ds.episode_starts
-    ends = starts[1:] - 1
-    inside = np.ones(ds.num_transitions, dtype=bool)
-    inside[ends] = False  # (T,): steps whose next observation is the next row
-    if not np.array_equal(ds.next_observations[inside], ds.observations[1:][inside[:-1]]):
-        raise ValueError("dataset: next_observations differ from the following row inside an episode")
-    terminals = ds.terminals.astype(np.float32)
-    timeouts = ds.timeouts.astype(np.float32)
-    open_ends = ends[(terminals[ends] == 0) & (timeouts[ends] == 0)]
-    timeouts[open_ends] = 1.0
-    if np.any((terminals + timeouts)[inside] > 0):
-        raise ValueError("dataset: an episode has a terminal or timeout before its last step")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(
-        tmp,
-        observations=ds.observations.astype(np.float32),
-        actions=ds.actions.astype(np.float32),
-        rewards=ds.rewards.astype(np.float32),
-        terminals=terminals,
-        timeouts=timeouts,
-    )
-    os.replace(tmp, path)
+def anchor_dataset_id(cfg: ExperimentConfig) -> str:
+    """The Minari id the anchor exports a dataset under: its task, behaviour, quality and key."""
+    assert cfg.data is not None
+    return f"higoc-anchor/{cfg.task}/{cfg.data.behaviour}-{cfg.quality}-{cfg.dataset_key()[:16]}-v0"
+
+
+def export_for_d3rlpy(ds: Dataset, root: Path, dataset_id: str, stage_key: str) -> dict[str, Any]:
+    """``ds`` as Minari dataset ``dataset_id`` under the Minari root ``root`` (written once: an
+    export of this stage key found there is reused), the file both sides of the anchor read.
+    d3rlpy cuts episodes where terminals or timeouts is 1 and takes a step's next observation
+    from the following row; a Minari episode holds T + 1 observations, so the writer refuses a
+    dataset whose next_observations differ from the following row inside an episode, and our
+    episodes end on a terminal or a timeout (Dataset.validate). Returns what it wrote, in numbers."""
+    from higoc.config.minari_root import HIGOC_METADATA
+    from higoc.data.minari_io import export_minari
+
+    path = Path(root) / dataset_id
+    meta_file = path / "data" / "metadata.json"
+    if meta_file.is_file():
+        written = json.loads(meta_file.read_text(encoding="utf-8")).get(HIGOC_METADATA, {})
+        if written.get("stage_key") != stage_key:
+            raise ValueError(f"{path}: holds stage key {written.get('stage_key')!r}, not {stage_key!r}")
+    else:
+        export_minari(ds, dataset_id, root, stage_key)
+    ends = ds.episode_starts[1:] - 1
     return {
+        "root": str(root),
+        "dataset_id": dataset_id,
         "path": str(path),
         "transitions": int(ds.num_transitions),
         "episodes": int(ds.num_episodes),
-        "terminal_episodes": int(terminals[ends].sum()),
-        "timeouts_added": int(len(open_ends)),
+        "terminal_episodes": int(ds.terminals[ends].sum()),
     }
+
+
+def minari_config(cfg: ExperimentConfig, dataset_id: str) -> ExperimentConfig:
+    """The config whose data stage reads the anchor's Minari export of ``cfg``'s dataset (the
+    local Minari root must be the export's: MINARI_DATASETS_PATH)."""
+    from higoc.config import ExperimentConfig
+
+    assert cfg.data is not None
+    data = {
+        "behaviour": "minari",
+        "minari_dataset": dataset_id,
+        "seed": cfg.data.seed,
+        "reference_episodes": cfg.data.reference_episodes,
+    }
+    return ExperimentConfig(task=cfg.task, quality=cfg.quality, algo="bc", preset=cfg.preset, data=data)
 
 
 def dataset_config(
@@ -180,7 +205,7 @@ def evaluate_agent(agent: Any, task: str, meta: DatasetMeta, episodes: int, seed
 
 def train_d3rlpy(
     python: Path,
-    data: Path,
+    export: Mapping[str, Any],
     learner: str,
     out: Path,
     steps: int,
@@ -194,8 +219,10 @@ def train_d3rlpy(
     cmd = [
         str(python),
         str(TRAIN_SCRIPT),
-        "--data",
-        str(data),
+        "--minari-root",
+        str(export["root"]),
+        "--dataset-id",
+        str(export["dataset_id"]),
         "--learner",
         learner,
         "--out",
@@ -247,8 +274,12 @@ def run_ours(
     batch_size: int,
     episodes: int,
     workdir: Path,
+    row_cfg: ExperimentConfig | None = None,
 ) -> dict[str, Any]:
-    """One of our learners through run_local at the anchor's budget, on the anchor's dataset file."""
+    """One of our learners through run_local at the anchor's budget, on the anchor's dataset file
+    (``data_cfg``: `minari_config`'s, reading the Minari export). ``row_cfg``: the config whose
+    task, quality and behaviour name the row (default ``data_cfg``), so a row trained on the
+    export sits beside d3rlpy's on the same data."""
     from higoc.config import ExperimentConfig
     from higoc.pipeline.stages import run_local
 
@@ -272,7 +303,7 @@ def run_ours(
     assert cfg.dataset_key() == data_cfg.dataset_key()
     t0 = time.perf_counter()
     res = run_local(cfg, workdir, progress=False)
-    row = _row("higoc", OUR_NAMES.get(algo, algo), cfg, seed, res)
+    row = _row("higoc", OUR_NAMES.get(algo, algo), row_cfg or cfg, seed, res)
     row["train_s"] = round(time.perf_counter() - t0, 1)
     return row
 
@@ -548,20 +579,26 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         ap.error(f"--learners: unknown {bad[0]!r}; known: {', '.join(D3RLPY_LEARNERS)}")
     seeds = _ints(args.seeds)
     hidden = [args.hidden_dim] * args.hidden_layers
-    python = d3rlpy_python()
+    python = anchor_python()
     if python is None and args.build_d3rlpy:
         python = build_d3rlpy()
     if python is None and learners and _names(args.qualities):
-        msg = f"not available: {D3RLPY_VENV} absent (bash bench/setup_d3rlpy.sh builds it)"
+        msg = (
+            f"not available: {D3RLPY_VENV} absent or without minari (bash bench/setup_d3rlpy.sh builds it, "
+            "or adds minari to one built before)"
+        )
         print(f"d3rlpy side: {msg}", file=sys.stderr)
         out: dict[str, Any] = {"d3rlpy": msg}
         print(json.dumps(out))
         return out
 
+    from higoc.config.minari_root import ROOT_ENV
     from higoc.data.datasets import load_dataset
     from higoc.envs.evaluation import normalized_score
 
     workdir = Path(args.workdir)
+    minari_root = workdir / "minari"
+    os.environ[ROOT_ENV] = str(minari_root)  # ours read the exports through data.behaviour minari
     data_overrides: dict[str, Any] = {}
     if args.data_episodes is not None:
         data_overrides["episodes"] = args.data_episodes
@@ -577,7 +614,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         path = ensure_dataset(cfg, workdir)
         ds = load_dataset(path)
         m = ds.meta
-        export = export_for_d3rlpy(ds, workdir / "d3rlpy" / f"data-{key}.npz")
+        export = export_for_d3rlpy(ds, minari_root, anchor_dataset_id(cfg), key)
+        ours_cfg = minari_config(cfg, export["dataset_id"])
         name = f"{args.task} {quality}"
         datasets[name] = {
             "dataset_key": key,
@@ -610,7 +648,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 )
                 trained = train_d3rlpy(
                     python,
-                    Path(export["path"]),
+                    export,
                     learner,
                     policy,
                     args.steps,
@@ -634,7 +672,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             for algo in _names(args.ours):
                 row = run_ours(
                     algo,
-                    cfg,
+                    ours_cfg,
                     seed,
                     args.steps,
                     args.hidden_dim,
@@ -642,6 +680,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     args.batch_size,
                     args.episodes,
                     workdir,
+                    row_cfg=cfg,
                 )
                 rows.append(row)
                 print(

@@ -2,10 +2,12 @@
 the d3rlpy side of bench/d3rlpy_anchor.py.
 
 Runs INSIDE var/d3rlpy-venv (built by bench/setup_d3rlpy.sh), never in the project's .venv,
-so it imports nothing from higoc. The dataset is the .npz bench.d3rlpy_anchor.export_for_d3rlpy
-writes (observations, actions, rewards, terminals, timeouts: one row a step, episodes in order).
-The policy file is ``save_policy``'s TorchScript (the observation scaler traced into it), which
-the project side loads with torch.jit.load (the same torch, 2.13.0) and evaluates in our tasks.
+so it imports nothing from higoc. The dataset is a Minari dataset, the one our own learners of
+the anchor train on (bench.d3rlpy_anchor.export_for_d3rlpy writes it with `higoc data export
+--minari`'s writer), read by minari's own reader in that venv (`minari_arrays`): one file
+format for the outside check and ours. The policy file is ``save_policy``'s TorchScript (the
+observation scaler traced into it), which the project side loads with torch.jit.load (the same
+torch, 2.13.0) and evaluates in our tasks.
 
 Every setting is d3rlpy's default for the learner except those given as flags: the network
 sizes (every encoder of the learner: actor, critics, IQL's value), the batch size, the number
@@ -20,13 +22,47 @@ import argparse
 import json
 import sys
 import time
+from typing import Any
 
 LEARNERS = ("cql", "iql", "td3bc", "bc")
 
 
+def minari_arrays(root: str, dataset_id: str) -> dict[str, Any]:
+    """The arrays d3rlpy's MDPDataset takes (observations, actions, rewards, terminals, timeouts:
+    one row a step, episodes in order, float32) from the Minari dataset ``dataset_id`` under the
+    Minari root ``root``, read as d3rlpy's own ``get_minari`` reads a Box dataset: each episode's
+    observations but its last (Minari keeps T + 1, the final one is only a next observation),
+    terminals its terminations, timeouts its truncations, plus a timeout on a last step that is
+    neither (d3rlpy would run that episode into the next). Unlike ``get_minari`` it neither
+    downloads nor recovers an environment: higoc's tasks are no gymnasium ids, so its exports carry
+    no env spec. Its own helper, no d3rlpy needed (the project's tests call it)."""
+    from pathlib import Path
+
+    import minari
+    import numpy as np
+
+    data = minari.MinariDataset(Path(root) / dataset_id / "data")
+    cols: dict[str, list[Any]] = {k: [] for k in ("observations", "actions", "rewards", "terminals", "timeouts")}
+    for ep in data.iterate_episodes():
+        obs = np.asarray(ep.observations, dtype=np.float32)
+        if obs.ndim != 2:
+            raise ValueError(f"{dataset_id}: episode {ep.id} has observations of shape {obs.shape}, not flat vectors")
+        terminals = np.asarray(ep.terminations, dtype=np.float32)
+        timeouts = np.asarray(ep.truncations, dtype=np.float32)
+        if terminals[-1] == 0 and timeouts[-1] == 0:
+            timeouts[-1] = 1.0
+        cols["observations"].append(obs[:-1])
+        cols["actions"].append(np.asarray(ep.actions, dtype=np.float32))
+        cols["rewards"].append(np.asarray(ep.rewards, dtype=np.float32))
+        cols["terminals"].append(terminals)
+        cols["timeouts"].append(timeouts)
+    return {k: np.concatenate(v) for k, v in cols.items()}
+
+
 def main(argv: list[str] | None = None) -> dict[str, object]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data", required=True, help="the exported dataset .npz")
+    parser.add_argument("--minari-root", required=True, help="the Minari root the dataset lies in")
+    parser.add_argument("--dataset-id", required=True, help="the Minari dataset id (export_for_d3rlpy's)")
     parser.add_argument("--learner", required=True, choices=LEARNERS)
     parser.add_argument("--out", required=True, help="where the TorchScript policy goes (.pt)")
     parser.add_argument("--steps", type=int, default=5000, help="gradient steps")
@@ -46,8 +82,7 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     from d3rlpy.models.encoders import VectorEncoderFactory
     from d3rlpy.preprocessing import StandardObservationScaler
 
-    with np.load(args.data) as f:
-        arrays = {k: f[k] for k in ("observations", "actions", "rewards", "terminals", "timeouts")}
+    arrays = minari_arrays(args.minari_root, args.dataset_id)
     dataset = d3rlpy.dataset.MDPDataset(
         observations=arrays["observations"].astype(np.float32),
         actions=arrays["actions"].astype(np.float32),
@@ -100,6 +135,7 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         "hidden_units": hidden,
         "observation_scaler": args.observation_scaler,
         "seed": args.seed,
+        "dataset": args.dataset_id,
         "transitions": int(dataset.transition_count),
         "episodes": len(dataset.episodes),
         "settings": settings,

@@ -2,9 +2,10 @@
 policy wrapper evaluated through our protocol, and the verdict.
 
 CI does not build d3rlpy's venv (var/d3rlpy-venv: about 70 s and 1.2 GB here, from the package
-registry), so these tests stop at the process boundary: the exported file is checked against
-what d3rlpy 2.8.1's MDPDataset does with it (episodes cut where terminals or timeouts is 1, a
-step's next observation the following row), and the policy is a TorchScript traced here the
+registry), so these tests stop at the process boundary: the exported Minari dataset is read by
+d3rlpy_train.py's own reader (minari's, which this venv has too) and checked against what d3rlpy
+2.8.1's MDPDataset does with it (episodes cut where terminals or timeouts is 1, a step's next
+observation the following row), and the policy is a TorchScript traced here the
 way d3rlpy's ``save_policy`` traces one (observation scaler, then the actor). The end-to-end
 run with d3rlpy is `make bench-anchor` (BENCHMARKS.md)."""
 
@@ -23,14 +24,17 @@ sys.path.insert(0, str(ROOT))  # bench/ is scripts beside the packages, not an i
 
 from bench.d3rlpy_anchor import (  # noqa: E402
     TorchScriptAgent,
+    anchor_dataset_id,
     dataset_config,
     ensure_dataset,
     evaluate_agent,
     export_for_d3rlpy,
     merge_results,
+    minari_config,
     summary_rows,
     verdict,
 )
+from bench.d3rlpy_train import minari_arrays  # noqa: E402
 from higoc.data.datasets import load_dataset  # noqa: E402
 from higoc.envs.evaluation import evaluate  # noqa: E402
 
@@ -48,11 +52,23 @@ def dataset_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-def test_the_export_is_the_dataset_as_d3rlpy_cuts_it(dataset_path: Path, tmp_path: Path) -> None:
+def test_the_export_is_the_dataset_as_d3rlpy_cuts_it(
+    dataset_path: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Both sides read one Minari file: d3rlpy's venv through bench/d3rlpy_train.minari_arrays
+    (minari's reader, as d3rlpy's get_minari reads a Box dataset), ours through data.behaviour
+    minari; each gets the dataset's very arrays."""
     ds = load_dataset(dataset_path)
-    info = export_for_d3rlpy(ds, tmp_path / "d3rlpy.npz")
-    with np.load(tmp_path / "d3rlpy.npz") as f:
-        arrays = {k: f[k] for k in f.files}
+    key = dataset_path.name.removeprefix("dataset-").removesuffix(".npz")
+    cfg = dataset_config("roundabout", "medium", "scripted", "smoke")
+    root = tmp_path / "minari"
+    info = export_for_d3rlpy(ds, root, anchor_dataset_id(cfg), key)
+    assert info["dataset_id"].startswith("higoc-anchor/roundabout/scripted-medium-") and info["root"] == str(root)
+    assert export_for_d3rlpy(ds, root, anchor_dataset_id(cfg), key) == info  # written once, then reused
+    with pytest.raises(ValueError, match="stage key"):
+        export_for_d3rlpy(ds, root, anchor_dataset_id(cfg), "0" * 32)
+
+    arrays = minari_arrays(str(root), info["dataset_id"])  # what d3rlpy_train.py hands MDPDataset
     assert sorted(arrays) == ["actions", "observations", "rewards", "terminals", "timeouts"]
     assert all(a.dtype == np.float32 and len(a) == ds.num_transitions for a in arrays.values())
     np.testing.assert_array_equal(arrays["observations"], ds.observations)
@@ -65,10 +81,21 @@ def test_the_export_is_the_dataset_as_d3rlpy_cuts_it(dataset_path: Path, tmp_pat
     np.testing.assert_array_equal(arrays["terminals"] > 0, ds.terminals)
     assert info["episodes"] == ds.num_episodes == len(ends) and info["terminal_episodes"] == int(ds.terminals.sum())
 
+    # our learners' data stage on the same file: the arrays and the references of the .npz
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    ours = minari_config(cfg, info["dataset_id"])
+    built = ensure_dataset(ours, tmp_path / "ours")
+    mine = load_dataset(built)
+    for name in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts", "collisions"):
+        np.testing.assert_array_equal(getattr(mine, name), getattr(ds, name))
+    assert (mine.meta.random_return, mine.meta.expert_return) == (ds.meta.random_return, ds.meta.expert_return)
+    assert mine.meta.references()["references_from"] == "dataset"
+
     broken = load_dataset(dataset_path)
     broken.next_observations[0] += 1.0  # d3rlpy would read the next row instead: refused
-    with pytest.raises(ValueError, match="next_observations"):
-        export_for_d3rlpy(broken, tmp_path / "broken.npz")
+    with pytest.raises(ValueError, match="next observation"):
+        export_for_d3rlpy(broken, tmp_path / "broken", "higoc-anchor/broken-v0", key)
+    assert not (tmp_path / "broken" / "higoc-anchor").exists()
 
 
 class _Actor(torch.nn.Module):
