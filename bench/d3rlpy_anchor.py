@@ -216,6 +216,7 @@ def train_d3rlpy(
     timeout_s: float = 3600.0,
 ) -> dict[str, Any]:
     """bench/d3rlpy_train.py in d3rlpy's venv; its JSON line."""
+    Path(out).parent.mkdir(parents=True, exist_ok=True)  # d3rlpy's save_policy makes no folder
     cmd = [
         str(python),
         str(TRAIN_SCRIPT),

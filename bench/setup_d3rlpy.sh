@@ -14,7 +14,8 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="${D3RLPY_VENV:-$ROOT/var/d3rlpy-venv}"
 STAMP="$VENV/.installed-d3rlpy-2.8.1"
 # the anchor's datasets are Minari datasets (higoc data export --minari), read there by minari's
-# own reader; minari 0.5.4 and d3rlpy 2.8.1 resolve together (gymnasium 1.0.0, numpy 2)
+# own reader; minari 0.5.4 and d3rlpy 2.8.1 resolve together (gymnasium 1.0.0, numpy 2). Its HDF5
+# storage imports PIL whatever the data (for JPEG frames) without declaring it: pillow too
 MINARI_STAMP="$VENV/.installed-minari-0.5.4"
 PYTHON="${PYTHON:-python3}"
 
@@ -33,7 +34,7 @@ else
 fi
 
 if [[ ! -f "$MINARI_STAMP" ]]; then
-    "$VENV/bin/python" -m pip install -q "minari[hdf5]==0.5.4" "d3rlpy==2.8.1" "torch==2.13.0"
-    "$VENV/bin/python" -c "import minari, h5py; print('minari', minari.__version__, 'h5py', h5py.__version__)"
+    "$VENV/bin/python" -m pip install -q "minari[hdf5]==0.5.4" pillow "d3rlpy==2.8.1" "torch==2.13.0"
+    "$VENV/bin/python" -c "import minari, h5py, PIL; from minari.dataset._storages.hdf5_storage import HDF5Storage; print('minari', minari.__version__, 'h5py', h5py.__version__)"
     touch "$MINARI_STAMP"
 fi
