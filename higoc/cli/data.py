@@ -107,10 +107,13 @@ def inspect(
         raise typer.Exit(2) from None
     m = ds.meta
     kind = task_info(m.task).kind
+    refs = m.references()
     try:
         ns = f"{normalized_score(m.behaviour_return, m.random_return, m.expert_return):.1f}"
     except ValueError:
         ns = "undefined (equal references)"
+    if refs["behaviour_ns"] is None and ns[0] != "u":
+        ns = "undefined (the data's rewards are not the task's: a Minari dataset of its env's own reward)"
     k = min(neighbours, ds.num_transitions - 1)
     spread = action_spread(ds.observations, ds.actions, np.random.default_rng(seed), k=k, samples=samples)
     per_dim = ", ".join(f"{v:.3f}" for v in spread)
@@ -145,8 +148,8 @@ def inspect(
         ),
         ("coverage", coverage),
         ("reference episodes", str(m.reference_episodes)),
-        ("random return", f"{m.random_return:.3f}  (uniform random actions)"),
-        ("expert return", f"{m.expert_return:.3f}  (the task's expert behaviour policy, higoc.envs.behaviour)"),
+        ("random return", f"{m.random_return:.3f}  ({refs['random']})"),
+        ("expert return", f"{m.expert_return:.3f}  ({refs['expert']})"),
         ("observation", m.observation or "not recorded"),
         ("format version", str(m.format_version)),
     ]

@@ -165,8 +165,8 @@ def _task_of(dataset_id: str, metadata: dict[str, Any]) -> tuple[str, str]:
     eval_id = env_spec_id(metadata.get("eval_env_spec"))
     if eval_id is not None:
         tasks[eval_id] = task_for_env(eval_id)
-    for eid, task in tasks.items():
-        if task is None or task not in TASKS:
+    for eid, mapped in tasks.items():
+        if mapped is None or mapped not in TASKS:
             raise MinariDatasetError(
                 f"data.minari_dataset: {dataset_id!r} was recorded on environment {eid!r}, which higoc has no "
                 f"task for (known tasks: {_known()}; a gymnasium-robotics maze maps by name, "

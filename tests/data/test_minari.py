@@ -261,3 +261,40 @@ def test_our_sac_scripted_and_undirected_data_round_trip_through_minari(root: Pa
     assert not (root / "tests" / "ours" / "broken-v0").exists()
     with pytest.raises(MinariDatasetError, match="not a Minari dataset id"):
         export_minari(ds, "broken", None, None)
+
+
+D4RL_ANTMAZE = {
+    "D4RL/antmaze/umaze-v1": "antmaze-umaze",
+    "D4RL/antmaze/umaze-diverse-v1": "antmaze-umaze",
+    "D4RL/antmaze/medium-play-v1": "antmaze-medium",
+    "D4RL/antmaze/medium-diverse-v1": "antmaze-medium",
+    "D4RL/antmaze/large-play-v1": "antmaze-large",
+    "D4RL/antmaze/large-diverse-v1": "antmaze-large",
+}
+
+
+def test_the_d4rl_sweep_is_table_iii_on_the_six_datasets_the_readme_downloads(root: Path) -> None:
+    """examples/sweeps/table3-d4rl.json: BC, CQL, IQL, IRIS and HiGoC x the six antmaze datasets
+    x 5 seeds, each dataset on its maze's task; the README downloads exactly those six. Without
+    the files here, its configs are refused naming the download command."""
+    sweep = json.loads((REPO / "examples" / "sweeps" / "table3-d4rl.json").read_text())
+    cells = {}
+    for entry in sweep["grid"]:
+        assert entry["data.behaviour"] == "minari" and entry["seed"] == [0, 1, 2, 3, 4]
+        assert D4RL_ANTMAZE[entry["data.minari_dataset"]] == entry["task"]
+        cells[(entry["data.minari_dataset"], entry["label"])] = entry["algo"]
+    assert len(cells) == len(sweep["grid"]) == 30
+    assert {label for _, label in cells} == {"BC", "CQL", "IQL", "IRIS", "HiGoC"}
+    assert {d for d, _ in cells} == set(D4RL_ANTMAZE)
+    readme = (REPO / "README.md").read_text()
+    assert [f"minari download {d}" for d in D4RL_ANTMAZE] == [
+        line for line in readme.splitlines() if line.startswith("minari download ")
+    ]
+    entry = sweep["grid"][0]
+    with pytest.raises(ValueError, match=f"`minari download {entry['data.minari_dataset']}`"):
+        ExperimentConfig(
+            **sweep["base"],
+            algo=entry["algo"],
+            task=entry["task"],
+            data={"behaviour": "minari", "minari_dataset": entry["data.minari_dataset"]},
+        )
