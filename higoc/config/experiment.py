@@ -357,7 +357,15 @@ def _resolve_minari(values: dict[str, Any]) -> None:
     data = values.get("data")
     if isinstance(data, BaseModel):
         data = data.model_dump()
-    if not isinstance(data, dict) or data.get("behaviour") != "minari" or data.get("minari_hash") is not None:
+    if not isinstance(data, dict) or data.get("behaviour") != "minari":
+        return
+    if data.get("minari_hash") is not None:
+        if data.get("episodes") is None:
+            # the preset's number would silently read only the first ones: say how many
+            raise minari_root.MinariDatasetError(
+                "data.episodes: a config that pins data.minari_hash must say how many of the dataset's "
+                "episodes to read (resolving it without the hash fills in all of them)"
+            )
         return
     task = values.get("task")
     resolved, found_task = minari_root.resolve_data(data, task if isinstance(task, str) else None)

@@ -151,20 +151,24 @@ def flat_observations(obs: Any, where: str) -> np.ndarray:
 
 
 def _check_layout(found: LocalMinari, task: str, first_obs: Any, first_flat: np.ndarray) -> None:
-    """Where the task's class flattens the env's goal dict itself (the maze tasks' ``_flat``),
-    its flattening of the dataset's first observation must be ours."""
+    """Where the task flattens its env's goal dict itself (the maze tasks' ``_flat``), its
+    flattening of the dataset's first observation must be ours. A flattening that does not take
+    one observation dict (a TypeError) is left to the width check; one that takes it but fails
+    on the dataset's (a key it lacks, a part of another width) is a mismatch, refused."""
     if not isinstance(first_obs, dict):
         return
     from higoc.envs.tasks import make_task
 
     env = make_task(task)
     try:
-        flat = getattr(type(env), "_flat", None)
+        flat = getattr(env, "_flat", None)
         if not callable(flat):
             return
         try:
             theirs = np.asarray(flat({k: np.asarray(v)[0] for k, v in first_obs.items()}), dtype=np.float32)
-        except (KeyError, ValueError, TypeError, IndexError):
+        except TypeError:
+            return
+        except (KeyError, ValueError, IndexError):
             theirs = None
     finally:
         env.close()

@@ -94,6 +94,24 @@ def test_a_pointmaze_dataset_reads_as_the_maze_task_lays_it_out(root: Path) -> N
     assert first.num_episodes == 2 and np.array_equal(first.observations, ds.observations[: ds.episode_starts[2]])
 
 
+def test_a_layout_the_task_flattens_otherwise_is_refused(root: Path) -> None:
+    """The reader's flat rows are checked against the task's own flattening of the env's
+    observation dict: rows it would lay out otherwise, or a dict it cannot flatten, are refused."""
+    from higoc.config.minari_root import locate
+    from higoc.data.minari_io import _check_layout, flat_observations
+
+    rec = record_pointmaze("tests/pointmaze/umaze-v0", root, [Episode(5)])
+    found = locate("tests/pointmaze/umaze-v0")
+    obs = rec.observations[0]
+    flat = flat_observations(obs, "here")
+    _check_layout(found, "pointmaze-umaze", obs, flat[0])  # the maze task's layout: accepted
+    swapped = np.concatenate([flat[0, 4:], flat[0, :4]])  # the goal first: same width, another layout
+    with pytest.raises(MinariDatasetError, match="own flattening .* differs"):
+        _check_layout(found, "pointmaze-umaze", obs, swapped)
+    with pytest.raises(MinariDatasetError, match="own flattening .* differs"):
+        _check_layout(found, "pointmaze-umaze", {"observation": obs["observation"]}, flat[0])
+
+
 def test_missing_unknown_and_mismatched_datasets_are_refused_and_nothing_is_written(root: Path, tmp_path: Path) -> None:
     with pytest.raises(ValueError) as missing:
         _cfg("D4RL/antmaze/umaze-v1")
@@ -122,6 +140,13 @@ def test_missing_unknown_and_mismatched_datasets_are_refused_and_nothing_is_writ
         )
     with pytest.raises(ValueError, match="data.episodes: 5, but .* holds 2 episodes"):
         _cfg("tests/pointmaze/umaze-v0", episodes=5)
+    # a config that pins the files' hash is not read from disk (a stored one validates anywhere),
+    # and must then say how many episodes it reads (else the preset's number would)
+    pinned = {"behaviour": "minari", "minari_dataset": "D4RL/antmaze/umaze-v1", "minari_hash": "0" * 32}
+    cfg = ExperimentConfig(task="pointmaze-umaze", preset="smoke", data={**pinned, "episodes": 7})
+    assert cfg.data is not None and cfg.data.episodes == 7 and not root.joinpath("D4RL").exists()
+    with pytest.raises(ValueError, match="data.episodes: a config that pins data.minari_hash"):
+        ExperimentConfig(task="pointmaze-umaze", preset="smoke", data=pinned)
     with pytest.raises(ValueError, match="means nothing unless data.behaviour is 'minari'"):
         ExperimentConfig(task="pointmaze-umaze", preset="smoke", data={"minari_dataset": "tests/pointmaze/umaze-v0"})
     # the CLI says the same and writes nothing
