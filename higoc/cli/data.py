@@ -188,8 +188,9 @@ def export(
     """Write a dataset (SAC, scripted or undirected data alike) as a Minari dataset: flat Box
     observations, [-1, 1] actions, collisions in infos/collision, ref_min_score / ref_max_score
     = its random and expert returns, and a higoc metadata entry (task, task version, stage key,
-    the dataset's header and references). d3rlpy, TorchRL and every Minari reader train on it;
-    data.behaviour "minari" reads it back (higoc.data.minari_io). Never overwrites an id."""
+    the dataset's header and references). Every reader of a Minari dataset's episodes trains on
+    it (d3rlpy through its arrays: it has no env spec for get_minari to recover); data.behaviour
+    "minari" reads it back (higoc.data.minari_io). Never overwrites an id."""
     from higoc.config.minari_root import MinariDatasetError, minari_root
     from higoc.data.datasets import DatasetError, load_dataset
     from higoc.data.minari_io import export_minari
