@@ -20,7 +20,7 @@ sys.path.insert(0, str(REPO / "tests" / "workers"))  # minari_support, shared wi
 
 from minari_support import Episode, record_pointmaze  # noqa: E402
 
-from higoc.config import ExperimentConfig  # noqa: E402
+from higoc.config import TASKS, ExperimentConfig  # noqa: E402
 from higoc.config.minari_root import MinariDatasetError, files_hash  # noqa: E402
 from higoc.data.datasets import DatasetError, collect_dataset, load_dataset, save_dataset  # noqa: E402
 from higoc.data.minari_io import MinariFilesChanged, export_minari, minari_dataset, read_export  # noqa: E402
@@ -128,7 +128,7 @@ def test_missing_unknown_and_mismatched_datasets_are_refused_and_nothing_is_writ
         _cfg("tests/pointmaze/open-v0")
     text = str(unknown.value)
     assert "'PointMaze_Open-v3'" in text and "no task for" in text
-    assert "known tasks: intersection, pointmaze-large, pointmaze-medium, pointmaze-umaze, roundabout" in text
+    assert f"known tasks: {', '.join(sorted(TASKS))}" in text and "pointmaze-umaze, roundabout" in text
 
     record_pointmaze("tests/pointmaze/umaze-v0", root, [Episode(10), Episode(10)])
     with pytest.raises(ValueError, match="task 'pointmaze-umaze'.*config's task is 'pointmaze-large'"):
