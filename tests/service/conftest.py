@@ -199,6 +199,27 @@ def add_runs(engine: Engine, n: int, name: str = "t", max_attempts: int = 3, **b
     return ids
 
 
+def run_with_media(server: Server) -> tuple[int, str, Path]:
+    """A queued run of a new sweep whose evaluation artifact is recorded under a fresh key: its
+    id, that key and its media folder's path (not created)."""
+    with server.client() as c:
+        resp = c.post(
+            "/sweeps",
+            json={"name": f"m-{uuid.uuid4().hex[:6]}", "base": {"task": "roundabout", "preset": "smoke"}, "grid": {}},
+        )
+        assert resp.status_code == 201, resp.text
+        run_id = int(resp.json()["run_ids"][0])
+    key = uuid.uuid4().hex
+    engine = make_engine(server.db_url)
+    try:
+        queue = RunQueue(engine)
+        queue.record_artifact("evaluation", key, f"evaluation/{key}.json", 1, run_id)
+        queue.mark_artifact_used("evaluation", key, run_id)
+    finally:
+        engine.dispose()
+    return run_id, key, server.artifacts / "media" / key
+
+
 # -- a small finished sweep, its results written through the queue as a dispatcher would ----
 
 # (label, horizon, policy.steps, seed) -> normalized score; CQL at 40 steps seed 2 is cancelled

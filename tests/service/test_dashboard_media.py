@@ -24,8 +24,9 @@ from service.queue import RunQueue, RunResult
 from service.store import make_engine
 from workers.cli import app
 
-from .conftest import TOKEN, Server, running_api
+from .conftest import TOKEN, Server, run_with_media, running_api
 from .test_dashboard import _open, browser, page  # noqa: F401  (fixtures)
+from .test_media_safety import SVG_FORM
 
 EXT = {"dataset": ".npz", "goal_model": ".pt", "policy": ".pt", "evaluation": ".json"}
 
@@ -115,3 +116,75 @@ def test_the_run_page_shows_what_the_cli_drew(
         "#run-media"
     )
     anon.close()
+
+
+def _png(width: int, height: int) -> bytes:
+    buf = io.BytesIO()
+    Image.new("RGB", (width, height), (31, 119, 180)).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def test_the_run_page_shows_an_svg_sent_as_an_attachment_which_opened_alone_is_a_download(
+    media_server: tuple[Server, Path],
+    page: Any,  # noqa: F811
+) -> None:
+    """An SVG is sent with Content-Disposition: attachment and the sandboxing CSP: Chromium
+    still draws it in the run page's <img> (the disposition governs navigation only), and its
+    URL opened on its own is a download, not a page whose form posts to the service."""
+    server, _ = media_server
+    run_id, _, folder = run_with_media(server)
+    folder.mkdir(parents=True)
+    (folder / "value-map.svg").write_text(SVG_FORM.replace("/api/v1/sweeps/1/cancel", f"/api/v1/runs/{run_id}/cancel"))
+    (folder / "subgoals.png").write_bytes(_png(64, 48))
+    _open(page, f"{server.url}/ui/runs/{run_id}")
+    page.wait_for_function("() => [...document.querySelectorAll('#run-media img')].every((i) => i.complete)")
+    sizes = page.evaluate(
+        "() => Object.fromEntries([...document.querySelectorAll('#run-media img')]"
+        ".map((i) => [i.alt, [i.naturalWidth, i.naturalHeight]]))"
+    )
+    assert sizes == {"subgoals.png": [64, 48], "value-map.svg": [120, 80]}, sizes
+    # drawn, not blank: the SVG's blue rectangle is on screen
+    shot = Image.open(io.BytesIO(page.locator("#run-media figure[data-name='value-map.svg'] img").screenshot()))
+    blue = sum(1 for px in shot.convert("RGB").getdata() if all(abs(a - b) < 30 for a, b in zip(px, (31, 119, 180))))
+    assert blue > 0.8 * shot.width * shot.height, (blue, shot.size)
+
+    from playwright.sync_api import Error as PlaywrightError
+
+    with page.expect_download() as download:
+        try:
+            page.goto(f"{server.url}/api/v1/runs/{run_id}/media/value-map.svg")
+        except PlaywrightError as exc:  # chromium ends the navigation as the download starts
+            assert "Download is starting" in str(exc), exc
+    assert download.value.suggested_filename == "value-map.svg"
+    assert httpx.get(f"{server.url}/api/v1/runs/{run_id}", timeout=30).json()["status"] == "queued"
+
+
+@pytest.mark.parametrize("failure", ["500", "network"])
+def test_the_run_page_keeps_the_rest_when_the_media_listing_fails(
+    media_server: tuple[Server, Path],
+    page: Any,  # noqa: F811
+    failure: str,
+) -> None:
+    """The listing answers a 500 (or the connection drops): the run page shows "no pictures"
+    with the reason, and its config, artifacts and the rest as before."""
+    server, _ = media_server
+    run_id, _, folder = run_with_media(server)
+    folder.mkdir(parents=True)
+    (folder / "value-map.png").write_bytes(_png(8, 8))
+
+    def fail(route: Any) -> None:
+        if failure == "500":
+            route.fulfill(status=500, content_type="application/json", body='{"detail": "listing failed"}')
+        else:
+            route.abort("connectionreset")
+
+    page.route(f"**/api/v1/runs/{run_id}/media", fail)
+    _open(page, f"{server.url}/ui/runs/{run_id}")
+    assert page.locator("#run-media img").count() == 0
+    shown = page.text_content("#run-media-none")
+    assert shown is not None and shown.startswith("no pictures"), shown
+    if failure == "500":
+        assert "listing failed" in shown
+    assert page.locator("#page-error").count() == 0
+    assert '"task": "roundabout"' in (page.text_content("#run-config") or "")
+    assert page.locator("#run-head").count() == 1 and page.locator("#run-info").count() == 1

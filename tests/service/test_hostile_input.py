@@ -376,12 +376,50 @@ def test_a_foreign_host_is_refused_on_every_route(server: Server, host: str, pat
         )
 
 
-@pytest.mark.parametrize("host", ["127.0.0.1", "localhost:8000", "LOCALHOST.", "[::1]:9", "127.1.2.3"])
+@pytest.mark.parametrize(
+    "host", ["127.0.0.1", "localhost:8000", "LOCALHOST.", "[::1]:9", "[::1]", "127.1.2.3", "localhost:65535"]
+)
 def test_loopback_names_are_served(server: Server, host: str) -> None:
     with httpx.Client(base_url=server.url, timeout=30.0) as c:
         assert c.get("/api/v1/sweeps", headers={"Host": host}).status_code == 200
         redirect = c.get("/api/v1/sweeps/", headers={"Host": host})
         assert redirect.status_code == 307 and redirect.headers["location"].split("/")[2] == host
+
+
+BAD_HOSTS = [
+    "127.0.0.1:1@evil.example",  # issue 35: the text before the first colon was all the guard read
+    "localhost:@evil.example",
+    "[::1]evil.example",
+    "localhost:80/evil",
+    "localhost:8000:9",
+    "127.0.0.1:",
+    "127.0.0.1:99999",
+    "127.0.0.1:+80",
+    "[::1",
+    "[evil.example]",
+    "[::1]:80x",
+    "127.0.0.1 :80",
+    "user@localhost",
+    "localhost?x",
+    "localhost#x",
+]
+
+
+@pytest.mark.parametrize("host", BAD_HOSTS)
+def test_a_host_that_is_not_host_and_port_is_refused(server: Server, host: str) -> None:
+    """The Host header is RFC 3986's host and optional port only: a bracketed IPv6 address,
+    an IPv4 address or a name, then ``:`` and digits; anything else is a 400, for reads and
+    for writes, token or not."""
+    with httpx.Client(base_url=server.url, timeout=30.0) as c:
+        resp = c.get("/api/v1/sweeps", headers={"Host": host})
+        assert resp.status_code == 400, (host, resp.status_code)
+        assert "this service's names" in resp.text
+        write = c.post(
+            "/api/v1/sweeps",
+            json={"name": _name(), "base": {"task": "roundabout"}, "grid": {}},
+            headers={"Host": host, "Authorization": f"Bearer {server.token}"},
+        )
+        assert write.status_code == 400, (host, write.status_code)
 
 
 # -- bounded reads: the work of one request, and how many run at once ---------------------------

@@ -77,6 +77,35 @@ def test_writes_from_another_local_origin_are_refused(open_server: Server) -> No
         assert ok.status_code == 200, ok.text
 
 
+def test_a_write_from_the_same_host_and_port_but_another_scheme_or_a_non_origin_is_refused(
+    open_server: Server,
+) -> None:
+    """The Origin check compares scheme, host and port with the request's own: an https page
+    on the same host:port is another origin, and an Origin that is not scheme://host[:port]
+    (a path, user info, a bad port) is no origin of this service."""
+    port = int(open_server.url.rsplit(":", 1)[1])
+    with _client(open_server) as c:
+        run_id = c.post("/sweeps", json={**SWEEP, "name": "guard-scheme"}).json()["run_ids"][0]
+        for origin in (
+            f"https://127.0.0.1:{port}",
+            f"http://127.0.0.1:{port}/",
+            f"http://127.0.0.1:{port}/evil",
+            f"http://127.0.0.1:{port}@evil.example",
+            f"http://x@127.0.0.1:{port}",
+            f"http://127.0.0.1:{port}x",
+            f"ftp://127.0.0.1:{port}",
+            "127.0.0.1",
+        ):
+            resp = c.post(f"/runs/{run_id}/cancel", headers={"Origin": origin})
+            assert resp.status_code == 403, (origin, resp.status_code)
+        assert c.get(f"/runs/{run_id}").json()["status"] == "queued"
+        # the default port written or left out is the same origin
+        for k, (host, origin) in enumerate((("127.0.0.1:80", "http://127.0.0.1"), ("127.0.0.1", "http://127.0.0.1:80"))):
+            other = c.post("/sweeps", json={**SWEEP, "name": f"guard-port-{k}"}).json()["run_ids"][0]
+            ok = c.post(f"/runs/{other}/cancel", headers={"Host": host, "Origin": origin})
+            assert ok.status_code == 200, (host, origin, ok.text)
+
+
 def test_a_token_lifts_the_guard_but_not_the_host_check(tmp_path: Any) -> None:
     """With a token, writes from anywhere need it; the Host must still be one of the
     service's names: a configured one (HIGOC_ALLOWED_HOSTS) answers, others do not."""
