@@ -1,7 +1,8 @@
 """The service's ASGI middlewares, which answer before any route is found or any body parsed.
 
-- ``HostGuard``: a Host header that is not one of the service's own names (its loopback names,
-  the address the request arrived on, HIGOC_ALLOWED_HOSTS) is a 400, token or not;
+- ``HostGuard``: a Host header that is not RFC 3986's host and optional port, or does not name
+  one of the service's own names (its loopback names, the address the request arrived on,
+  HIGOC_ALLOWED_HOSTS), is a 400, token or not;
 - ``BodyLimit``: a request body over HIGOC_MAX_BODY_BYTES is a 413, whether or not the
   client sent Content-Length;
 - ``LoopbackGuard``: without HIGOC_API_TOKEN the service answers this machine only (bound
@@ -14,6 +15,7 @@ All are added by `service.app.create_app`.
 from __future__ import annotations
 
 import ipaddress
+import re
 from collections.abc import Awaitable, Callable, MutableMapping
 from typing import Any
 
@@ -83,33 +85,75 @@ class BodyLimit:
         await self.app(scope, replay, send)
 
 
-def _host_name(host: str) -> str:
-    """The name of a Host header (or a URL's host), without its port, lowercased: ``[::1]:8000``
-    gives ``::1``, ``localhost.:8000`` gives ``localhost``."""
-    host = host.strip().lower()
-    if host.startswith("["):  # [::1]:8000
-        host = host[1:].split("]", 1)[0]
-    elif host.count(":") == 1:  # 127.0.0.1:8000, localhost:8000
-        host = host.split(":", 1)[0]
-    return host.rstrip(".") if host != "." else host
+# RFC 3986 section 3.2.2-3.2.3: host = IP-literal / IPv4address / reg-name, then ":" port.
+# An IP literal is an IPv6 address in brackets (no zone, no IPvFuture); a reg-name is written
+# here as the letters, digits, "-", "." and "_" a name of this service can hold (the rest of
+# RFC 3986's reg-name, sub-delimiters and %-escapes, names no host this service answers to);
+# a port is one to five digits up to 65535. Nothing else: no user info, path, query or space.
+_HOST_PORT = re.compile(r"(?:\[(?P<ip6>[0-9A-Fa-f:.]+)\]|(?P<name>[A-Za-z0-9._-]+))(?::(?P<port>[0-9]{1,5}))?")
+_ORIGIN = re.compile(r"(?P<scheme>https?)://(?P<hostport>[^/?#@\s]+)")
+DEFAULT_PORTS = {"http": 80, "https": 443}
 
 
-def _host_is_loopback(host: str) -> bool:
-    """``host`` (a Host header or a URL's host, maybe with a port) names this machine only.
-    Names are never resolved, unlike the CLI's `is_loopback`: a rebinding name resolves to
-    127.0.0.1 by design."""
-    host = _host_name(host)
-    if host == "localhost":
+def parse_host(host: str) -> tuple[str, int | None] | None:
+    """A Host header (or an Origin's host) as (name, port), the name lowercased without a
+    final dot and an IPv6 address without its brackets: ``[::1]:8000`` gives ``("::1", 8000)``,
+    ``localhost.`` gives ``("localhost", None)``. None for anything that is not RFC 3986's host
+    and optional port alone (``127.0.0.1:1@evil.example``, ``[::1]evil.example``,
+    ``localhost:80/evil``, ``localhost:``)."""
+    m = _HOST_PORT.fullmatch(host)
+    if m is None:
+        return None
+    port = int(m["port"]) if m["port"] is not None else None
+    if port is not None and port > 65535:
+        return None
+    if m["ip6"] is not None:
+        try:
+            return str(ipaddress.IPv6Address(m["ip6"])), port
+        except ValueError:
+            return None
+    name = m["name"].lower()
+    name = name.rstrip(".") if name.strip(".") else name
+    return (name, port) if name else None
+
+
+def parse_origin(origin: str) -> tuple[str, str, int] | None:
+    """An Origin header as (scheme, name, port), the port its scheme's default when left out;
+    None for anything that is not ``http[s]://host[:port]`` (a path, user info, another scheme,
+    "null")."""
+    m = _ORIGIN.fullmatch(origin)
+    if m is None:
+        return None
+    parsed = parse_host(m["hostport"])
+    if parsed is None:
+        return None
+    scheme = m["scheme"]
+    return scheme, parsed[0], parsed[1] if parsed[1] is not None else DEFAULT_PORTS[scheme]
+
+
+def _name_is_loopback(name: str) -> bool:
+    """``name`` (a parsed host name or an address, no port) names this machine only. Names
+    are never resolved, unlike the CLI's `is_loopback`: a rebinding name resolves to 127.0.0.1
+    by design."""
+    if name == "localhost":
         return True
     try:
-        return ipaddress.ip_address(host).is_loopback
+        return ipaddress.ip_address(name).is_loopback
     except ValueError:
         return False
 
 
+def _host_is_loopback(host: str) -> bool:
+    """The Host header ``host`` is well formed and names this machine only."""
+    parsed = parse_host(host)
+    return parsed is not None and _name_is_loopback(parsed[0])
+
+
 class HostGuard:
     """Answer only requests addressed to one of the service's own names (400 otherwise, as
-    Starlette's TrustedHostMiddleware, which cannot read ``[::1]:8000``). A page on
+    Starlette's TrustedHostMiddleware, which cannot read ``[::1]:8000``). The header must be
+    a host and optional port alone (`parse_host`): ``127.0.0.1:1@evil.example`` or
+    ``localhost:80/evil`` is no name of this service, whatever its first characters. A page on
     evil.example whose name an attacker rebinds to 127.0.0.1 sends ``Host: evil.example``:
     without this it could read every sweep, config and error, token or not (reads need none),
     and a trailing-slash redirect would echo its name into Location.
@@ -127,13 +171,16 @@ class HostGuard:
         self.suffixes = tuple(a[1:] for a in allowed if a.startswith("*."))
 
     def own(self, host: str, server: Any) -> bool:
-        """Whether the Host header ``host`` names this service, reached at ``server``."""
+        """Whether the Host header ``host`` is a host and optional port (RFC 3986) naming this
+        service, reached at ``server``. ``*`` in HIGOC_ALLOWED_HOSTS takes any name, never a
+        malformed header."""
+        parsed = parse_host(host)
+        if parsed is None:
+            return False
         if self.any:
             return True
-        name = _host_name(host)
-        if not name:
-            return False
-        if _host_is_loopback(name) or name in self.names or any(name.endswith(s) for s in self.suffixes):
+        name = parsed[0]
+        if _name_is_loopback(name) or name in self.names or any(name.endswith(s) for s in self.suffixes):
             return True
         return server is not None and name == str(server[0]).lower()
 
@@ -162,8 +209,9 @@ class LoopbackGuard:
       name resolves to 127.0.0.1 would otherwise read every GET): 403;
     - a write (POST, PUT, PATCH, DELETE) a browser sends from another site (its Origin, or
       Sec-Fetch-Site: cross-site; a plain HTML form can POST a cancel): 403;
-    - a write from another origin of this machine (an Origin whose host:port is not the Host
-      header's, or Sec-Fetch-Site: same-site): 403, so that only the dashboard's own pages
+    - a write from another origin of this machine (an Origin whose scheme, host and port are
+      not the request's own: the scheme it came over and its Host header, default ports
+      filled in; or Sec-Fetch-Site: same-site): 403, so that only the dashboard's own pages
       can press its cancel and retry buttons.
 
     With a token, writes need it and the service may listen anywhere; this guard stands aside.
@@ -186,7 +234,7 @@ class LoopbackGuard:
 
     def _refusal(self, scope: Scope) -> str | None:
         server = scope.get("server")
-        if server is not None and not _host_is_loopback(str(server[0])):
+        if server is not None and not _name_is_loopback(str(server[0])):
             return "this service has no HIGOC_API_TOKEN and answers on loopback only; set a token to listen on " + str(
                 server[0]
             )
@@ -197,15 +245,25 @@ class LoopbackGuard:
         if scope["method"] in WRITES:
             origin = headers.get("origin")
             if origin is not None and origin != "null":
-                origin_host = origin.split("://", 1)[-1].split("/", 1)[0]
-                if not _host_is_loopback(origin_host):
+                seen = parse_origin(origin)
+                if seen is None or not _name_is_loopback(seen[1]):
                     return f"cross-site request from {origin!r} refused (set HIGOC_API_TOKEN for remote clients)"
-                if host is not None and origin_host.lower() != host.strip().lower():
-                    # another port of this machine is another web app (a notebook, a dev
-                    # server): its pages may not press the dashboard's buttons either
+                if host is not None and seen != self._own_origin(scope, host):
+                    # another scheme or port of this machine is another web app (a notebook, a
+                    # dev server): its pages may not press the dashboard's buttons either
                     return f"cross-origin request from {origin!r} refused: only this service's own pages may write"
             elif origin == "null" or headers.get("sec-fetch-site") == "cross-site":
                 return "cross-site request refused (set HIGOC_API_TOKEN for remote clients)"
             if headers.get("sec-fetch-site") in ("cross-site", "same-site"):
                 return "cross-origin request refused: only this service's own pages may write"
         return None
+
+    @staticmethod
+    def _own_origin(scope: Scope, host: str) -> tuple[str, str, int] | None:
+        """(scheme, name, port) of this request's own origin: the scheme it arrived over and
+        its Host header, the port the scheme's default when the header names none."""
+        parsed = parse_host(host)
+        scheme = str(scope.get("scheme", "http"))
+        if parsed is None or scheme not in DEFAULT_PORTS:
+            return None
+        return scheme, parsed[0], parsed[1] if parsed[1] is not None else DEFAULT_PORTS[scheme]

@@ -47,8 +47,9 @@ BEHAVIOURS: dict[str, tuple[str, ...]] = {"driving": ("scripted", "sac"), "maze"
 
 # Pictures of a run (higoc.viz: `higoc render`, `higoc plot value-map | subgoals`) lie in
 # <artifact root>/media/<evaluation key>/ under these names; the API serves only such files.
+# The pattern is matched against the whole name (re.fullmatch: a `$` would take a final newline).
 MEDIA_DIR = "media"
-MEDIA_NAME_PATTERN = r"^[a-z0-9][a-z0-9._-]{0,80}\.(gif|mp4|png|svg|pdf)$"
+MEDIA_NAME_PATTERN = r"[a-z0-9][a-z0-9._-]{0,80}\.(gif|mp4|png|svg|pdf)"
 Algo = Literal["higoc", "cql", "iris", "bc", "iql"]
 GoalModelKind = Literal["cvae", "vae"]
 Preset = Literal["smoke", "standard", "paper", "cql-published"]

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from fastapi.responses import FileResponse
+from fastapi import Request, Response
 
 from service import media, records
+from service.filestream import descriptor_response
 from service.deps import (
     ERRORS,
     EngineDep,
@@ -99,10 +100,37 @@ def list_run_media(run_id: IdPath, engine: EngineDep, settings: SettingsDep) -> 
     return MediaPage(items=items, evaluation_key=key, how=MEDIA_HOW)
 
 
-@router.get("/{run_id}/media/{name}", response_class=FileResponse, responses=ERRORS)
-def get_run_media(run_id: IdPath, name: str, engine: EngineDep, settings: SettingsDep) -> FileResponse:
-    """One picture of the run (404 for a name its media folder does not hold)."""
-    path, media_type = media.media_file(settings.artifacts, records.run_evaluation_key(engine, run_id), name)
-    # a picture, not a page: an SVG opened on its own runs no script
-    headers = {"Cache-Control": "no-cache", "Content-Security-Policy": "default-src 'none'; style-src 'unsafe-inline'"}
-    return FileResponse(path, media_type=media_type, headers=headers)
+# A picture, not a page (issue 35): an SVG or a PDF opened on its own would be a document of
+# this origin (an SVG's form could post to the service). The CSP sandboxes whatever a browser
+# makes of it (no script, no form, no frame around it), nosniff keeps it the type it is sent
+# as, and those two types come as attachments, so that their URL opened alone is a download;
+# an <img> on the run page still draws the SVG (the disposition governs navigation only).
+MEDIA_CSP = "default-src 'none'; style-src 'unsafe-inline'; sandbox; form-action 'none'; frame-ancestors 'none'"
+
+
+@router.get(
+    "/{run_id}/media/{name}",
+    response_class=Response,
+    responses={**ERRORS, 200: {"content": {t: {} for t in media.MEDIA_TYPES.values()}}},
+)
+def get_run_media(
+    run_id: IdPath, name: str, request: Request, engine: EngineDep, settings: SettingsDep
+) -> Response:
+    """One picture of the run (404 for a name its media folder does not hold, or reached
+    through a link); one byte range is a 206."""
+    picture = media.open_media(settings.artifacts, records.run_evaluation_key(engine, run_id), name)
+    disposition = "attachment" if picture.media_type in media.DOCUMENT_TYPES else "inline"
+    headers = {
+        "Cache-Control": "no-cache",
+        "Content-Security-Policy": MEDIA_CSP,
+        "X-Content-Type-Options": "nosniff",
+        "Content-Disposition": f'{disposition}; filename="{picture.name}"',  # the name is [a-z0-9._-] only
+    }
+    return descriptor_response(
+        picture.fd,
+        picture.size_bytes,
+        picture.mtime,
+        picture.media_type,
+        request.headers,
+        headers,
+    )

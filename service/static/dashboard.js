@@ -629,17 +629,21 @@ async function runPage(main, id) {
           el("td", {}, a.built_by_run_id === null ? "-" : link(`/ui/runs/${a.built_by_run_id}`, `run ${a.built_by_run_id}`)),
           el("td", { "data-reused": a.reused ? "1" : "0" }, a.reused ? "reused" : "built here"))))));
     } else parts.push(el("p", { class: "muted" }, "none recorded yet"));
-    // pictures drawn of this run from the CLI (higoc render / plot value-map / plot subgoals)
-    const m = await get(`/runs/${id}/media`);
+    // pictures drawn of this run from the CLI (higoc render / plot value-map / plot subgoals);
+    // a listing that fails costs the pictures only, never the rest of the page
+    let m = null, mediaError = null;
+    try { m = await get(`/runs/${id}/media`); } catch (err) { mediaError = err.message || String(err); }
     parts.push(el("h2", {}, "episode and pictures"));
-    if (m.items.length) {
+    if (mediaError !== null) {
+      parts.push(el("p", { class: "muted", id: "run-media-none" }, `no pictures: the media listing failed (${mediaError})`));
+    } else if (m.items.length) {
       parts.push(el("div", { class: "media", id: "run-media" }, m.items.map((x) => el("figure", { "data-name": x.name },
         x.media_type === "video/mp4" ? el("video", { src: x.url, controls: true, loop: true, muted: true })
           : x.media_type === "application/pdf" ? link(x.url, x.name)
           : el("img", { src: x.url, alt: x.name }),
         el("figcaption", {}, x.name)))));
-    } else parts.push(el("p", { class: "muted" }, "none drawn yet"));
-    parts.push(el("p", { class: "muted", id: "run-media-how" }, m.how));
+    } else parts.push(el("p", { class: "muted", id: "run-media-none" }, "no pictures drawn yet"));
+    if (m) parts.push(el("p", { class: "muted", id: "run-media-how" }, m.how));
     parts.push(el("h2", {}, "learning curves"));
     if (Object.keys(r.curve).length) {
       parts.push(el("div", { class: "controls" }, control("left chart", curveSel[0]), control("right chart", curveSel[1])),

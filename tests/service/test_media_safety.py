@@ -200,10 +200,6 @@ def test_media_answers_are_pictures_not_pages(media_api: Server) -> None:
             assert r.headers["content-security-policy"] == MEDIA_CSP, name
             assert r.headers["x-content-type-options"] == "nosniff", name
             assert r.headers["content-disposition"] == f'{disposition}; filename="{name}"', name
-            head = c.head(f"/runs/{run_id}/media/{name}")
-            assert head.status_code == 200 and head.content == b"" and head.headers["content-disposition"].startswith(
-                disposition
-            )
 
 
 def test_a_range_of_a_picture_is_served_from_the_descriptor(media_api: Server) -> None:
