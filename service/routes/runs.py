@@ -5,7 +5,6 @@ from __future__ import annotations
 from fastapi import Request, Response
 
 from service import media, records
-from service.filestream import descriptor_response
 from service.deps import (
     ERRORS,
     EngineDep,
@@ -19,6 +18,7 @@ from service.deps import (
     SettingsDep,
     TextFilter,
 )
+from service.filestream import descriptor_response
 from service.schemas import CancelOut, MediaOut, MediaPage, RunDetail, RunPage
 from service.status import RunStatus
 
@@ -113,9 +113,7 @@ MEDIA_CSP = "default-src 'none'; style-src 'unsafe-inline'; sandbox; form-action
     response_class=Response,
     responses={**ERRORS, 200: {"content": {t: {} for t in media.MEDIA_TYPES.values()}}},
 )
-def get_run_media(
-    run_id: IdPath, name: str, request: Request, engine: EngineDep, settings: SettingsDep
-) -> Response:
+def get_run_media(run_id: IdPath, name: str, request: Request, engine: EngineDep, settings: SettingsDep) -> Response:
     """One picture of the run (404 for a name its media folder does not hold, or reached
     through a link); one byte range is a 206."""
     picture = media.open_media(settings.artifacts, records.run_evaluation_key(engine, run_id), name)

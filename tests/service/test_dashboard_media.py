@@ -145,7 +145,11 @@ def test_the_run_page_shows_an_svg_sent_as_an_attachment_which_opened_alone_is_a
     assert sizes == {"subgoals.png": [64, 48], "value-map.svg": [120, 80]}, sizes
     # drawn, not blank: the SVG's blue rectangle is on screen
     shot = Image.open(io.BytesIO(page.locator("#run-media figure[data-name='value-map.svg'] img").screenshot()))
-    blue = sum(1 for px in shot.convert("RGB").getdata() if all(abs(a - b) < 30 for a, b in zip(px, (31, 119, 180))))
+    blue = sum(
+        1
+        for px in shot.convert("RGB").getdata()
+        if all(abs(a - b) < 30 for a, b in zip(px, (31, 119, 180), strict=True))
+    )
     assert blue > 0.8 * shot.width * shot.height, (blue, shot.size)
 
     from playwright.sync_api import Error as PlaywrightError

@@ -100,7 +100,9 @@ def test_a_write_from_the_same_host_and_port_but_another_scheme_or_a_non_origin_
             assert resp.status_code == 403, (origin, resp.status_code)
         assert c.get(f"/runs/{run_id}").json()["status"] == "queued"
         # the default port written or left out is the same origin
-        for k, (host, origin) in enumerate((("127.0.0.1:80", "http://127.0.0.1"), ("127.0.0.1", "http://127.0.0.1:80"))):
+        for k, (host, origin) in enumerate(
+            (("127.0.0.1:80", "http://127.0.0.1"), ("127.0.0.1", "http://127.0.0.1:80"))
+        ):
             other = c.post("/sweeps", json={**SWEEP, "name": f"guard-port-{k}"}).json()["run_ids"][0]
             ok = c.post(f"/runs/{other}/cancel", headers={"Host": host, "Origin": origin})
             assert ok.status_code == 200, (host, origin, ok.text)

@@ -67,9 +67,7 @@ def test_a_linked_media_root_is_refused(tmp_path: Path) -> None:
             assert got.status_code == 404 and OUTSIDE not in got.content
 
 
-def test_a_file_swapped_with_a_link_while_read_never_serves_the_outside_file(
-    media_api: Server, tmp_path: Path
-) -> None:
+def test_a_file_swapped_with_a_link_while_read_never_serves_the_outside_file(media_api: Server, tmp_path: Path) -> None:
     """A thread swaps value-map.png between a regular file and a link to a file outside the
     root by atomic renames while the route is read 300 times: each answer is the inside file or
     a 404, never the outside bytes (issue 35 saw 67 of 300 before)."""
