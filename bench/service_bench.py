@@ -29,6 +29,7 @@ from sqlalchemy import insert, select, update  # noqa: E402
 from sqlalchemy.orm import Session  # noqa: E402
 
 from service.app import create_app  # noqa: E402
+from service.server import server_config  # noqa: E402
 from service.settings import Settings  # noqa: E402
 from service.store import Result, Run, make_engine, utcnow  # noqa: E402
 
@@ -41,7 +42,7 @@ def serve(settings: Settings) -> tuple[uvicorn.Server, threading.Thread, str]:
     sock = socket.socket()
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
-    server = uvicorn.Server(uvicorn.Config(create_app(settings), log_level="warning"))
+    server = uvicorn.Server(server_config(create_app(settings), settings, log_level="warning"))  # as `higoc api`
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
     thread.start()
     deadline = time.monotonic() + 30

@@ -641,8 +641,9 @@ def api(
     import uvicorn
 
     from service.app import create_app
+    from service.server import server_config
 
-    uvicorn.run(create_app(settings), host=host, port=port, log_level="info")
+    uvicorn.Server(server_config(create_app(settings), settings, host=host, port=port, log_level="info")).run()
 
 
 def _size(n: int) -> str:

@@ -47,6 +47,20 @@ class Settings(BaseSettings):
     max_heavy_reads: int = Field(
         2, ge=1, le=64, description="/compare and /iqm requests computed at once; the others get 503 with Retry-After"
     )
+    request_timeout_s: float = Field(
+        10.0,
+        gt=0,
+        le=600,
+        description="seconds a client has to send a request's headers and body, from the moment the server "
+        "waits for it (the connection opened, or the answer before it sent); then 408 and the connection "
+        "closed (service/server.py: `higoc api`, `higoc serve`)",
+    )
+    max_connections: int = Field(
+        100,
+        ge=1,
+        le=100_000,
+        description="connections served at once; a request on one more is answered 503 until others close",
+    )
     busy_timeout_s: float = Field(
         5.0,
         gt=0,

@@ -111,6 +111,7 @@ def run_serve(
 
     from service.app import create_app
     from service.cli import is_loopback
+    from service.server import server_config
     from service.settings import Settings
     from service.store import upgrade
     from workers import ray_runtime
@@ -133,7 +134,7 @@ def run_serve(
         settings.database_shown,
         settings.artifacts.resolve(),
     )
-    server = uvicorn.Server(uvicorn.Config(create_app(settings), host=host, port=port, log_level="warning"))
+    server = uvicorn.Server(server_config(create_app(settings), settings, host=host, port=port, log_level="warning"))
     try:
         server.run()  # returns on SIGINT / SIGTERM (uvicorn's own handlers)
     finally:

@@ -24,6 +24,7 @@ from sqlalchemy import Engine, create_engine, text
 
 from service.app import create_app
 from service.queue import RunQueue
+from service.server import server_config
 from service.settings import Settings
 from service.store import make_engine, upgrade
 from service.sweep_records import create_sweep
@@ -75,7 +76,7 @@ def running_api(
     app = create_app(settings)
     if hook is not None:
         hook(app)
-    config = uvicorn.Config(app, log_level="warning", lifespan="on")
+    config = server_config(app, settings, log_level="warning", lifespan="on")  # as `higoc api` starts it
     srv = uvicorn.Server(config)
     thread = threading.Thread(target=srv.run, kwargs={"sockets": [sock]}, daemon=True)
     thread.start()

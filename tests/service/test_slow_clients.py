@@ -144,3 +144,48 @@ def test_the_numbers_are_in_docs_cluster(tmp_path: Path) -> None:
     assert f"HIGOC_REQUEST_TIMEOUT_S` ({s.request_timeout_s:g} s" in text
     assert f"HIGOC_MAX_CONNECTIONS` ({s.max_connections}" in text
     assert "reverse proxy" in text
+
+
+def test_higoc_api_serves_with_these_bounds(tmp_path: Path) -> None:
+    """`higoc api` itself (a subprocess, as a user starts it) cuts an idle connection with a
+    408 within HIGOC_REQUEST_TIMEOUT_S."""
+    import os
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[2]
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    env = {
+        **os.environ,
+        "HIGOC_DATABASE_URL": f"sqlite:///{tmp_path / 'higoc.db'}",
+        "HIGOC_ARTIFACTS": str(tmp_path / "artifacts"),
+        "HIGOC_REQUEST_TIMEOUT_S": str(BOUND_S),
+        "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")]),
+    }
+    env.pop("HIGOC_API_TOKEN", None)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "workers.cli", "api", "--port", str(port)],
+        env=env,
+        cwd=tmp_path,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        deadline = time.monotonic() + 90
+        while True:
+            try:
+                if httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=2).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            assert proc.poll() is None and time.monotonic() < deadline, "higoc api did not start"
+            time.sleep(0.3)
+        with socket.create_connection(("127.0.0.1", port), timeout=5) as sock:
+            closed, answer = _trickle(sock, b"", every_s=0.1, give_up_s=BOUND_S + 6)
+        assert closed is not None and closed < BOUND_S + SLACK_S, closed
+        assert answer.startswith(b"HTTP/1.1 408 "), answer[:100]
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
