@@ -134,7 +134,8 @@ MEASUREMENTS: tuple[Measurement, ...] = (
     Measurement(
         "soak",
         "8 claimers over 500 runs (SQLite, PostgreSQL), 20 kill -9s of a dispatcher mid-sweep, "
-        "1,000+ generated and hostile requests (issue 14)",
+        "1,000+ generated and hostile requests (issue 14), the run media routes over links, races "
+        "and odd files, and 12 slow clients (issue 35)",
         (),
         # the tiny run leaves out the kill trials (a Ray start and 3 sweeps: ~60 s)
         ("--parts", "claimers,requests"),
@@ -305,6 +306,24 @@ TARGETS: tuple[Target, ...] = (
         "responses",
         "generated (schemathesis) and hostile requests answered 5xx",
     ),
+    Target(
+        "soak_media_outside_served",
+        "soak",
+        ("media_outside_served",),
+        "<=",
+        0,
+        "responses",
+        "run media answers carrying a file from outside the artifact root (links, a swap race; issue 35)",
+    ),
+    Target(
+        "soak_slow_clients_not_cut",
+        "soak",
+        ("slow_clients_not_cut",),
+        "<=",
+        0,
+        "connections",
+        "slow-header and slow-body connections still open 3 s past the API's request bound (issue 35)",
+    ),
 )
 
 # headline figures copied to the top level of results.json: (key there, source, keys in source)
@@ -351,6 +370,12 @@ def derive(name: str, result: dict[str, Any]) -> None:
                 result[key] = kills[key]
         if "status_5xx" in (result.get("requests") or {}):
             result["status_5xx"] = result["requests"]["status_5xx"]
+        media = (result.get("requests") or {}).get("media") or {}
+        if "outside_served" in media:
+            result["media_outside_served"] = media["outside_served"]
+        slow = (result.get("requests") or {}).get("slow_clients") or {}
+        if "cut_in_time" in slow:
+            result["slow_clients_not_cut"] = slow["connections"] - slow["cut_in_time"]
 
 
 def machine_info() -> dict[str, Any]:

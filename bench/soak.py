@@ -19,7 +19,12 @@
   foreign Host headers, comparisons at the largest reps, every table and export format of a
   sweep with hostile labels, markup in labels, the /docs page and its assets) and the heaviest
   reads: /compare and /iqm at the most reps the work cap allows on a 5,000-run sweep (2 labels
-  x 2,500 seeds, every run finished), one after another. 5xx must be 0. The API runs in this
+  x 2,500 seeds, every run finished), one after another. And issue 35's: the run media routes
+  over real links under the artifact root (a linked media folder, a file swapped with a link
+  by a thread while read 300 times, a final-newline name, files vanishing while the listing is
+  read 150 times, a FIFO, a 256 MiB sparse file streamed and ranged), malformed Host headers,
+  and 4 slow-header and 8 slow-body connections, which must be cut within the API's request
+  bound (2 s here). 5xx and answers carrying the outside file's bytes must be 0. The API runs in this
   process (a uvicorn thread), whose resident memory is sampled every 5 ms: its peak during the
   hostile set and during the heaviest reads is reported beside the figure before them.
 
@@ -282,13 +287,18 @@ def soak_kills(trials: int, seed: int = 0) -> dict[str, Any]:
 # -- generated and hostile requests --------------------------------------------------------
 
 
-def soak_requests(requests: int) -> dict[str, Any]:
+def soak_requests(requests: int, small: bool = False) -> dict[str, Any]:
     from bench.service_bench import serve
     from service.settings import Settings
 
     token = "soak-token"
     tmp = Path(tempfile.mkdtemp(prefix="hgreq-"))
-    settings = Settings(database_url=f"sqlite:///{tmp / 'higoc.db'}", artifacts=tmp / "artifacts", api_token=token)
+    settings = Settings(
+        database_url=f"sqlite:///{tmp / 'higoc.db'}",
+        artifacts=tmp / "artifacts",
+        api_token=token,
+        request_timeout_s=SLOW_BOUND_S,  # the slow clients below are cut within seconds, not the default 10
+    )
     server, thread, base = serve(settings)
     statuses: Counter[int] = Counter()
     failures: list[str] = []
@@ -298,6 +308,8 @@ def soak_requests(requests: int) -> dict[str, Any]:
         big = _big_finished_sweep(settings.database_url, seeds=2500)  # 5,000 runs: the default max_runs
         with RssPeak() as during_hostile:
             hostile = _hostile_requests(base, token, statuses, failures)
+            media = _media_requests(base, settings, tmp, statuses, failures, *((100, 50) if small else (300, 150)))
+            slow = _slow_clients(base)
         with RssPeak() as during_heaviest:
             heaviest = _heaviest_reads(base, big, statuses, failures)
     finally:
@@ -306,6 +318,8 @@ def soak_requests(requests: int) -> dict[str, Any]:
     return {
         "generated": generated,
         "hostile": hostile,
+        "media": media,
+        "slow_clients": slow,
         "heaviest_reads": {"runs": 2 * 2500, **heaviest},
         "api_rss_mib": {
             "before_hostile": during_hostile.start_mib,
@@ -522,9 +536,207 @@ def _hostile_requests(base: str, token: str, statuses: Counter[int], failures: l
     return sent
 
 
+SLOW_BOUND_S = 2.0  # HIGOC_REQUEST_TIMEOUT_S of the soak's API
+
+
+def _media_requests(
+    base: str,
+    settings: Any,
+    tmp: Path,
+    statuses: Counter[int],
+    failures: list[str],
+    race_reads: int = 300,
+    list_reads: int = 150,
+) -> dict[str, Any]:
+    """Issue 35's media cases against the run media routes, over real files and links under the
+    soak API's artifact root: a media folder that is a link out of the root, a file swapped
+    with a link to an outside file by a thread while it is read 300 times, a name with a final
+    newline, files created and deleted while the listing is read 150 times (``race_reads``,
+    ``list_reads``), a FIFO, a 256 MiB sparse file streamed whole and by ranges, an SVG's
+    headers; then the malformed Host headers of issue 35. Counted: answers carrying the outside file's bytes (must be 0), what
+    each read of the swapped name got (the inside file, or a 404 when it met the link), the
+    malformed Host headers' statuses, and each answer's status in ``statuses``."""
+    import httpx
+
+    from service.queue import RunQueue
+    from service.store import make_engine
+
+    outside = tmp / "outside"
+    outside.mkdir()
+    secret = b"outside the artifact root"
+    (outside / "secret.png").write_bytes(secret)
+    engine = make_engine(settings.database_url)
+    queue = RunQueue(engine)
+    from service.sweep_records import create_sweep
+    from service.sweeps import expand
+
+    cells = expand({"task": "roundabout", "preset": "smoke"}, {"seed": list(range(6))}, 6)
+    _, ids, _ = create_sweep(engine, "media", {"name": "media", "uid": uuid.uuid4().hex}, cells, None, 3)
+    folders: list[tuple[int, Path]] = []
+    for run_id in ids:
+        key = uuid.uuid4().hex
+        queue.record_artifact("evaluation", key, f"evaluation/{key}.json", 1, run_id)
+        queue.mark_artifact_used("evaluation", key, run_id)
+        folders.append((run_id, settings.artifacts / "media" / key))
+    engine.dispose()
+    (linked_run, linked), (race_run, race), (odd_run, odd), (churn_run, churn), (big_run, big), _ = folders
+    linked.parent.mkdir(parents=True)
+    linked.symlink_to(outside, target_is_directory=True)
+    for folder in (race, odd, churn, big):
+        folder.mkdir()
+    (odd / "y.png\n").write_bytes(b"x")
+    (odd / "a.svg").write_text('<svg xmlns="http://www.w3.org/2000/svg" width="4" height="4"/>', encoding="utf-8")
+    os.mkfifo(odd / "pipe.png")
+    (odd / "linked.png").symlink_to(outside / "secret.png")
+    size = 256 * 2**20
+    with open(big / "episode-0.mp4", "wb") as f:
+        f.truncate(size)  # sparse: no disk, 256 MiB to stream
+    sent = outside_served = 0
+    svg_headers: dict[str, str] = {}
+    swap_reads: Counter[str] = Counter()
+
+    def get(c: httpx.Client, path: str, **kw: Any) -> httpx.Response:
+        nonlocal sent, outside_served
+        r = c.get(path, **kw)
+        sent += 1
+        statuses[r.status_code] += 1
+        if r.status_code >= 500:
+            failures.append(f"GET {path} {kw} -> {r.status_code}")
+        if secret in r.content:
+            outside_served += 1
+        return r
+
+    def swap(stop: threading.Event) -> None:
+        name, regular, link = race / "value-map.png", race / ".r.tmp", race / ".l.tmp"
+        for _ in range(1_000_000):
+            if stop.is_set():
+                return
+            regular.write_bytes(b"inside")
+            os.replace(regular, name)
+            link.symlink_to(outside / "secret.png")
+            os.replace(link, name)
+
+    def vanish(stop: threading.Event) -> None:
+        for _ in range(1_000_000):
+            if stop.is_set():
+                return
+            for i in range(40):
+                (churn / f"v-{i}.png").write_bytes(b"x")
+            for i in range(40):
+                (churn / f"v-{i}.png").unlink()
+
+    t0 = time.monotonic()
+    with httpx.Client(base_url=base + "/api/v1", timeout=120) as c:
+        get(c, f"/runs/{linked_run}/media")
+        get(c, f"/runs/{linked_run}/media/secret.png")
+        for name in ("y.png%0A", "a.svg", "pipe.png", "linked.png", "..%2Flinked.png", "a.svg%00"):
+            r = get(c, f"/runs/{odd_run}/media/{name}")
+            if name == "a.svg":
+                svg_headers = {k: r.headers.get(k, "") for k in ("content-security-policy", "content-disposition")}
+        get(c, f"/runs/{odd_run}/media")
+        # each race alone (the API shares this process, and so its interpreter, with the racing thread)
+        for racer, path, reads in (
+            (swap, f"/runs/{race_run}/media/value-map.png", race_reads),
+            (vanish, f"/runs/{churn_run}/media", list_reads),
+        ):
+            stop = threading.Event()
+            thread = threading.Thread(target=racer, args=(stop,), daemon=True)
+            thread.start()
+            try:
+                for _ in range(reads):
+                    r = get(c, path)
+                    if racer is swap:  # what each read of the swapped name got
+                        got = "outside" if secret in r.content else "inside" if r.content == b"inside" else "other"
+                        swap_reads[got if r.status_code == 200 else str(r.status_code)] += 1
+            finally:
+                stop.set()
+                thread.join(10)
+        t_big = time.monotonic()
+        whole = 0
+        with c.stream("GET", f"/runs/{big_run}/media/episode-0.mp4") as r:
+            statuses[r.status_code] += 1
+            sent += 1
+            for chunk in r.iter_bytes():
+                whole += len(chunk)
+        big_s = time.monotonic() - t_big
+        for spec in ("0-1023", f"{size - 10}-", "-1", f"{size}-"):
+            get(c, f"/runs/{big_run}/media/episode-0.mp4", headers={"Range": f"bytes={spec}"})
+        # several ranges are the whole file: its first block read, then the client hangs up
+        with c.stream("GET", f"/runs/{big_run}/media/episode-0.mp4", headers={"Range": "bytes=0-1,4-5"}) as r:
+            statuses[r.status_code] += 1
+            sent += 1
+            next(r.iter_bytes())
+        hosts = ("127.0.0.1:1@evil.example", "localhost:@evil.example", "[::1]evil.example", "localhost:80/evil")
+        host_statuses = {h: get(c, f"/runs/{odd_run}/media/a.svg", headers={"Host": h}).status_code for h in hosts}
+    return {
+        "requests": sent,
+        "malformed_host_statuses": host_statuses,
+        "swap_reads": dict(swap_reads),
+        "outside_served": outside_served,
+        "streamed_mib": round(whole / 2**20, 1),
+        "streamed_s": round(big_s, 2),
+        "svg_headers": svg_headers,
+        "wall_s": round(time.monotonic() - t0, 1),
+    }
+
+
+def _slow_clients(base: str, header_conns: int = 4, body_conns: int = 8) -> dict[str, Any]:
+    """Slow-header and slow-body connections (a byte every 0.2 s, as issue 35's) opened at
+    once: how many the API cut off within its bound and 3 s, and the longest any stayed open."""
+    import selectors
+    import socket
+
+    host, port = base.removeprefix("http://").split(":")
+    heads = [b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Slow: " + b"a" * 400] * header_conns
+    body = b'{"name": "slow", "base": {"task": "roundabout"}, "grid": {}}' * 4
+    head = f"POST /api/v1/sweeps HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: {len(body)}\r\n\r\n".encode()
+    plans = heads + [head + body] * body_conns
+    sel = selectors.DefaultSelector()
+    socks = []
+    for i, data in enumerate(plans):
+        sock = socket.create_connection((host, int(port)), timeout=5)
+        first = len(head) if i >= header_conns else data.index(b"X-Slow")
+        sock.sendall(data[:first])
+        sock.setblocking(False)
+        sel.register(sock, selectors.EVENT_READ, i)
+        socks.append([sock, data, first, None])
+    t0 = time.monotonic()
+    give_up = t0 + SLOW_BOUND_S + 20
+    while time.monotonic() < give_up and any(s[3] is None for s in socks):
+        for key, _ in sel.select(timeout=0.2):
+            entry = socks[key.data]
+            try:
+                more = entry[0].recv(65536)
+            except (ConnectionResetError, BlockingIOError):
+                more = b""
+            if not more:
+                entry[3] = time.monotonic() - t0
+                sel.unregister(entry[0])
+        for entry in socks:
+            if entry[3] is None and entry[2] < len(entry[1]):
+                try:
+                    entry[0].send(entry[1][entry[2] : entry[2] + 1])
+                    entry[2] += 1
+                except (BrokenPipeError, ConnectionResetError, BlockingIOError):
+                    pass
+        time.sleep(0.2)
+    for entry in socks:
+        entry[0].close()
+    open_for = [s[3] for s in socks]
+    cut = [t for t in open_for if t is not None and t <= SLOW_BOUND_S + 3]
+    return {
+        "connections": len(socks),
+        "bound_s": SLOW_BOUND_S,
+        "cut_in_time": len(cut),
+        "longest_open_s": round(max((t if t is not None else float("inf")) for t in open_for), 2),
+    }
+
+
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--small", action="store_true", help="100 runs, 4 claimers, 3 kills, 200 requests")
+    ap.add_argument(
+        "--small", action="store_true", help="100 runs, 4 claimers, 3 kills, 200 requests, 100 and 50 media race reads"
+    )
     ap.add_argument("--parts", default="claimers,kills,requests")
     ap.add_argument("--postgres", default=os.environ.get("HIGOC_TEST_POSTGRES_URL"))
     ap.add_argument("--runs", type=int, default=500)
@@ -550,7 +762,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     if "kills" in parts:
         out["kills"] = soak_kills(args.kills)
     if "requests" in parts:
-        out["requests"] = soak_requests(args.requests)
+        out["requests"] = soak_requests(args.requests, args.small)
     print(json.dumps(out))
     return out
 
