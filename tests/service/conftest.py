@@ -24,6 +24,7 @@ from sqlalchemy import Engine, create_engine, text
 
 from service.app import create_app
 from service.queue import RunQueue
+from service.server import server_config
 from service.settings import Settings
 from service.store import make_engine, upgrade
 from service.sweep_records import create_sweep
@@ -75,7 +76,7 @@ def running_api(
     app = create_app(settings)
     if hook is not None:
         hook(app)
-    config = uvicorn.Config(app, log_level="warning", lifespan="on")
+    config = server_config(app, settings, log_level="warning", lifespan="on")  # as `higoc api` starts it
     srv = uvicorn.Server(config)
     thread = threading.Thread(target=srv.run, kwargs={"sockets": [sock]}, daemon=True)
     thread.start()
@@ -197,6 +198,27 @@ def add_runs(engine: Engine, n: int, name: str = "t", max_attempts: int = 3, **b
         engine, name, {"name": name, "n": n, "uid": uuid.uuid4().hex}, cells, None, max_attempts=max_attempts
     )
     return ids
+
+
+def run_with_media(server: Server) -> tuple[int, str, Path]:
+    """A queued run of a new sweep whose evaluation artifact is recorded under a fresh key: its
+    id, that key and its media folder's path (not created)."""
+    with server.client() as c:
+        resp = c.post(
+            "/sweeps",
+            json={"name": f"m-{uuid.uuid4().hex[:6]}", "base": {"task": "roundabout", "preset": "smoke"}, "grid": {}},
+        )
+        assert resp.status_code == 201, resp.text
+        run_id = int(resp.json()["run_ids"][0])
+    key = uuid.uuid4().hex
+    engine = make_engine(server.db_url)
+    try:
+        queue = RunQueue(engine)
+        queue.record_artifact("evaluation", key, f"evaluation/{key}.json", 1, run_id)
+        queue.mark_artifact_used("evaluation", key, run_id)
+    finally:
+        engine.dispose()
+    return run_id, key, server.artifacts / "media" / key
 
 
 # -- a small finished sweep, its results written through the queue as a dispatcher would ----
