@@ -1,6 +1,6 @@
 """The driving tasks: highway-env scenes (higoc.envs.scenes) behind the Task interface
-(higoc.envs.tasks), with continuous acceleration + steering at 10 Hz, a 0.1 s step as in the
-paper.
+(higoc.envs.base; the registry, higoc.envs.tasks, gathers `FAMILY`), with continuous
+acceleration + steering at 10 Hz, a 0.1 s step as in the paper.
 
 - ``roundabout``: roundabout-v0's scene (ego enters from the south and leaves to the north).
   Observation: Kinematics of the ego and the 4 nearest vehicles, features
@@ -58,16 +58,63 @@ from typing import Any
 
 import numpy as np
 
-from higoc.envs.tasks import (
-    DRIVING_FEATURES,
-    INTERSECTION_VEHICLES,
-    POLICY_HZ,
-    ROUNDABOUT_VEHICLES,
-    Step,
-    Task,
-    TaskError,
-    task_info,
-)
+from higoc.envs.base import Step, Task, TaskError, TaskFamily, TaskInfo
+
+DRIVING_FEATURES = ("presence", "x", "y", "vx", "vy", "cos_h", "sin_h")
+N_FEATURES = len(DRIVING_FEATURES)
+# appended after the vehicle rows by the "-lane" variants: the ego's lateral offset from its
+# lane's centre (by the lane's half width, clipped to [-2, 2]), the sine of its heading
+# against the lane's, and the sine of the lane's heading 10 m ahead against the ego's (the
+# bend to come). In the plain scenes a policy must infer all three from x, y scaled by 100 m.
+LANE_FEATURES = ("lat_off", "sin_heading_off", "sin_bend_10m")
+ROUNDABOUT_VEHICLES = 5
+INTERSECTION_VEHICLES = 8
+POLICY_HZ = 10
+
+
+def _driving_weights(vehicles: int, speed_range: float, extra: int = 0) -> tuple[float, ...]:
+    """Weights on the ego row's x, y (normalised by 100 m) and vx, vy (by ``speed_range``)
+    such that d = 1 means 10 m off in position or 5 m/s off in velocity: the same order as
+    the per-step env reward (0..1), so beta = 1 weighs goal reaching and driving alike.
+    ``extra`` appended features (LANE_FEATURES) weigh 0."""
+    w = np.zeros(vehicles * N_FEATURES + extra)
+    w[1:3] = 100.0 / 10.0
+    w[3:5] = speed_range / 5.0
+    return tuple(float(v) for v in w)
+
+
+INFOS: dict[str, TaskInfo] = {
+    "roundabout": TaskInfo(
+        name="roundabout",
+        kind="driving",
+        obs_dim=ROUNDABOUT_VEHICLES * N_FEATURES,
+        act_dim=2,
+        step_period_s=1.0 / POLICY_HZ,
+        max_episode_steps=11 * POLICY_HZ,
+        distance_weights=_driving_weights(ROUNDABOUT_VEHICLES, 15.0),
+    ),
+    # the same scene, episodes and behaviour policies as "roundabout", with LANE_FEATURES
+    "roundabout-lane": TaskInfo(
+        name="roundabout-lane",
+        kind="driving",
+        obs_dim=ROUNDABOUT_VEHICLES * N_FEATURES + len(LANE_FEATURES),
+        act_dim=2,
+        step_period_s=1.0 / POLICY_HZ,
+        max_episode_steps=11 * POLICY_HZ,
+        distance_weights=_driving_weights(ROUNDABOUT_VEHICLES, 15.0, len(LANE_FEATURES)),
+        scene="roundabout",
+        lane_features=True,
+    ),
+    "intersection": TaskInfo(
+        name="intersection",
+        kind="driving",
+        obs_dim=INTERSECTION_VEHICLES * N_FEATURES,
+        act_dim=2,
+        step_period_s=1.0 / POLICY_HZ,
+        max_episode_steps=20 * POLICY_HZ,
+        distance_weights=_driving_weights(INTERSECTION_VEHICLES, 20.0),
+    ),
+}
 
 _LANE_AHEAD_M = 10.0  # LANE_FEATURES' bend to come, this far along the lane
 
@@ -183,7 +230,7 @@ class DrivingTask(Task):
     """A highway-env scene behind the Task interface (``env`` is the raw highway-env env)."""
 
     def __init__(self, name: str, observation: str | None = None) -> None:
-        super().__init__(task_info(name))
+        super().__init__(INFOS[name])
         self.observation = observation_impl(observation)
         from higoc.envs.scenes import SCENES  # loads highway-env
 
@@ -248,3 +295,6 @@ class DrivingTask(Task):
 
     def close(self) -> None:
         self.env.close()
+
+
+FAMILY = TaskFamily(infos=INFOS, make=DrivingTask)

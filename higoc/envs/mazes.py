@@ -1,8 +1,8 @@
 """The navigation tasks: gymnasium-robotics PointMaze v3 (continuing_task=False, sparse reward)
-behind the Task interface (higoc.envs.tasks, where MAZES names each maze's start and goal).
+behind the Task interface (higoc.envs.base; MAZES below names each maze's start and goal).
 
 - ``pointmaze-umaze`` / ``-medium`` / ``-large``: fixed evaluation start and goal cells per
-  maze (higoc.envs.tasks.MAZES; the env adds its uniform +-0.25 cell noise to both, from the reset seed).
+  maze (MAZES; the env adds its uniform +-0.25 cell noise to both, from the reset seed).
   Observation = concat(observation (x, y, vx, vy), desired_goal (gx, gy)): 6 dims, in maze
   units (1 unit = 1 cell), so the task goal is visible to a policy trained on these
   observations. The episode ends when the point is within 0.45 of the goal (success), as in
@@ -21,17 +21,48 @@ from __future__ import annotations
 
 import warnings
 from collections import deque
+from dataclasses import dataclass
 
 import numpy as np
 
-from higoc.envs.tasks import MAZES, Step, Task, TaskError, task_info
+from higoc.envs.base import Step, Task, TaskError, TaskFamily, TaskInfo
+
+
+@dataclass(frozen=True)
+class MazeSpec:
+    env_id: str
+    start_cell: tuple[int, int]
+    goal_cell: tuple[int, int]
+    max_episode_steps: int
+
+
+# Start and goal in opposite corners, as D4RL's antmaze evaluation tasks; step limits about
+# 2.5x the expert's path time (expert steps measured: see higoc.envs.behaviour).
+MAZES: dict[str, MazeSpec] = {
+    "pointmaze-umaze": MazeSpec("PointMaze_UMaze-v3", (3, 1), (1, 1), 300),
+    "pointmaze-medium": MazeSpec("PointMaze_Medium-v3", (6, 1), (1, 6), 600),
+    "pointmaze-large": MazeSpec("PointMaze_Large-v3", (7, 1), (1, 10), 800),
+}
+
+INFOS: dict[str, TaskInfo] = {
+    name: TaskInfo(
+        name=name,
+        kind="maze",
+        obs_dim=6,
+        act_dim=2,
+        step_period_s=0.01,
+        max_episode_steps=spec.max_episode_steps,
+        distance_weights=(1.0, 1.0, 0.0, 0.0, 0.0, 0.0),
+    )
+    for name, spec in MAZES.items()
+}
 
 
 class MazeTask(Task):
     """A gymnasium-robotics PointMaze with a fixed start and goal (``env`` is the raw env)."""
 
     def __init__(self, name: str) -> None:
-        super().__init__(task_info(name))
+        super().__init__(INFOS[name])
         self.observation = "gymnasium-robotics"
         import gymnasium as gym
 
@@ -120,3 +151,6 @@ class MazeTask(Task):
 
     def close(self) -> None:
         self.env.close()
+
+
+FAMILY = TaskFamily(infos=INFOS, make=lambda name, observation: MazeTask(name))
