@@ -249,6 +249,8 @@ def test_the_cql_published_preset_resolves_for_every_task(task: str, algo: str) 
     assert (pol.actor_lr, pol.critic_lr, pol.discount, pol.tau, pol.n_action_samples) == (1e-4, 3e-4, 0.99, 0.005, 10)
     if config.TASKS[task] == "maze":  # antmaze's: the Lagrange form, tau 5, success reward centred
         assert (pol.cql_alpha, pol.cql_target_gap, pol.reward_scale, pol.reward_shift) == (1.0, 5.0, 4.0, 2.0)
+    elif config.TASKS[task] == "antmaze":  # the same on D4RL's own 0/1 reward: (r - 0.5) * 4
+        assert (pol.cql_alpha, pol.cql_target_gap, pol.reward_scale, pol.reward_shift) == (1.0, 5.0, 4.0, -2.0)
     else:  # gym-mujoco's: a fixed weight, the env reward
         assert (pol.cql_alpha, pol.cql_target_gap, pol.reward_scale, pol.reward_shift) == (10.0, None, 1.0, 0.0)
     # the paper preset: the same settings at the HiGoC paper's budget (500K driving, 1M mazes)

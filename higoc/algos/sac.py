@@ -715,6 +715,21 @@ def select_medium(
     return candidates[int(np.argmin(distance))], False
 
 
+def select_goal_reacher(
+    successes: Sequence[float], flips: Sequence[float], returns: Sequence[float], window: int
+) -> int:
+    """The checkpoint of a goal-reaching run (the antmaze data's ant, higoc.envs.ant) that the
+    data is recorded with: among the last ``window`` (M) trained checkpoints, the one of highest
+    success rate, then fewest flips, then highest return; the latest on full ties (the policy
+    where the budget stopped it). Checkpoint 0, the untrained actor, only when it is all there is."""
+    n = len(successes)
+    if n == 0 or not len(flips) == len(returns) == n:
+        raise ValueError("successes, flips, returns: one value per checkpoint, at least one")
+    first = 1 if n > 1 else 0
+    lo = max(first, n - window)
+    return max(range(lo, n), key=lambda i: (float(successes[i]), -float(flips[i]), float(returns[i]), i))
+
+
 # -- the datasets recorded from a run ---------------------------------------------------------
 
 

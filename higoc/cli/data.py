@@ -165,12 +165,20 @@ def _maze_free_cells(task: str) -> int:
         env.close()
 
 
-behaviour_app = typer.Typer(help="the SAC behaviour runs behind data.behaviour 'sac'", no_args_is_help=True)
+behaviour_app = typer.Typer(
+    help="the SAC behaviour runs behind data.behaviour 'sac' and the antmaze data's goal-reaching ant",
+    no_args_is_help=True,
+)
 
 
 @behaviour_app.command("train")
 def behaviour_train(
-    config: Annotated[Path, typer.Argument(help="an experiment config (.yaml or .json) with data.behaviour sac")],
+    config: Annotated[
+        Path,
+        typer.Argument(
+            help="an experiment config (.yaml or .json) with data.behaviour sac, or of an antmaze task (its ant)"
+        ),
+    ],
     set_: Annotated[list[str], typer.Option("--set", help="override a field: --set data.sac.env_steps=1000000")] = [],  # noqa: B006
     artifacts: Annotated[
         Path,
@@ -183,7 +191,8 @@ def behaviour_train(
     """Train (or resume) the SAC run a config's datasets are recorded from, at the path the
     service's dataset stage reads it (<artifacts>/behaviour/<behaviour key>.pt), ahead of the
     study that needs it: a sweep's dataset stages then find it built. Resumable like the stage
-    itself; stopped by SIGTERM, the same command carries on."""
+    itself; stopped by SIGTERM, the same command carries on. For an antmaze config it is the
+    goal-reaching ant's run (on ant-goal), the same for every maze and behaviour."""
     from higoc.artifacts import store_artifact_path
     from higoc.cli.run import apply_overrides, load_config_file
     from higoc.config import ExperimentConfig
@@ -195,11 +204,16 @@ def behaviour_train(
     except ValueError as exc:
         typer.echo(f"invalid config: {exc}", err=True)
         raise typer.Exit(2) from None
-    if cfg.behaviour_key() is None:
-        typer.echo("data.behaviour: must be 'sac' (only SAC runs are trained ahead)", err=True)
+    run_of = cfg.behaviour_run()
+    if run_of is None:
+        typer.echo(
+            "data.behaviour: must be 'sac', or the task an antmaze (its goal-reaching ant): only SAC runs "
+            "are trained ahead",
+            err=True,
+        )
         raise typer.Exit(2)
     path = behaviour_path(cfg, store_artifact_path(artifacts, "dataset", cfg.dataset_key()))
-    typer.echo(f"SAC run {cfg.behaviour_key()} for {cfg.task} at {path}", err=True)
+    typer.echo(f"SAC run {cfg.behaviour_key()} on {run_of[0]} (seed {run_of[1]}) at {path}", err=True)
     try:
         run = load_or_train_run(cfg, path, progress=progress)
     except StageInterrupted as exc:

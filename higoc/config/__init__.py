@@ -30,6 +30,7 @@ from higoc.config.keys import (
     stable_hash,
 )
 from higoc.config.presets import (
+    ANT_SAC_PRESETS,
     CQL_PUBLISHED_POLICY,
     HIERARCHICAL_DEFAULTS,
     IQL_MAZE,
@@ -38,6 +39,8 @@ from higoc.config.presets import (
 )
 from higoc.config.schema import (
     ALGOS,
+    ANT_GOAL_TASK,
+    ANT_RUN_SEED,
     BEHAVIOURS,
     FREE_TEXT_PATTERN,
     GOAL_MODEL_ALGOS,
@@ -81,6 +84,7 @@ __all__ = [
     "canonical_json",
     "stable_hash",
     # presets
+    "ANT_SAC_PRESETS",
     "CQL_PUBLISHED_POLICY",
     "HIERARCHICAL_DEFAULTS",
     "IQL_MAZE",
@@ -88,6 +92,8 @@ __all__ = [
     "SAC_PRESETS",
     # schema
     "ALGOS",
+    "ANT_GOAL_TASK",
+    "ANT_RUN_SEED",
     "BEHAVIOURS",
     "FREE_TEXT_PATTERN",
     "GOAL_MODEL_ALGOS",

@@ -17,7 +17,7 @@ from pydantic import BaseModel, Field, ValidationInfo, field_validator, model_va
 
 from higoc.config import keys
 from higoc.config.keys import canonical_json, stable_hash
-from higoc.config.presets import HIERARCHICAL_DEFAULTS, PRESETS, SAC_PRESETS
+from higoc.config.presets import ANT_SAC_PRESETS, HIERARCHICAL_DEFAULTS, PRESETS, SAC_PRESETS
 from higoc.config.schema import (
     BEHAVIOURS,
     MAX_SEED,
@@ -131,7 +131,10 @@ class ExperimentConfig(_Frozen):
                 raise ValueError(f"{group}: must be an object of overrides")
             values[group] = {**group_defaults, **given}
         data = values.get("data")
-        if isinstance(data, dict) and data.get("behaviour") == "sac" and isinstance(preset, str):
+        # the SAC run behind the data: the task's own (behaviour sac) or, on antmaze, the ant's
+        run_presets = ANT_SAC_PRESETS if TASKS[task] == "antmaze" else SAC_PRESETS
+        wants_run = TASKS[task] == "antmaze" or (isinstance(data, dict) and data.get("behaviour") == "sac")
+        if isinstance(data, dict) and wants_run and isinstance(preset, str):
             sac = data.get("sac")
             if isinstance(sac, BaseModel):
                 sac = sac.model_dump()
@@ -139,7 +142,7 @@ class ExperimentConfig(_Frozen):
                 sac = {}
             if not isinstance(sac, dict):
                 raise ValueError("data.sac: must be an object of overrides")
-            values["data"] = {**data, "sac": {**SAC_PRESETS.get(preset, {}), **sac}}
+            values["data"] = {**data, "sac": {**run_presets.get(preset, {}), **sac}}
         return values
 
     @field_validator("label")
@@ -163,10 +166,17 @@ class ExperimentConfig(_Frozen):
                 f"data.behaviour: {self.data.behaviour!r} is not a behaviour of {self.task_kind} tasks "
                 f"({self.task}); use one of {', '.join(allowed)}"
             )
-        if self.data.sac is not None and self.data.behaviour != "sac":
-            raise ValueError("data.sac: means nothing unless data.behaviour is 'sac'; leave it unset")
+        if self.data.sac is not None and self.data.behaviour != "sac" and self.task_kind != "antmaze":
+            raise ValueError(
+                "data.sac: means nothing unless data.behaviour is 'sac' (or the task is an antmaze, whose "
+                "data.sac is its goal-reaching ant); leave it unset"
+            )
         if self.quality == "medium-replay" and self.data.behaviour != "sac":
             raise ValueError("quality: medium-replay is the SAC replay buffer; it needs data.behaviour 'sac'")
+        if self.task_kind == "antmaze" and self.quality != "expert":
+            raise ValueError(
+                f"quality: antmaze data is D4RL's one kind, the goal-reaching ant's ('expert'), not {self.quality!r}"
+            )
         return self
 
     @model_validator(mode="after")
@@ -327,6 +337,11 @@ class ExperimentConfig(_Frozen):
 
     def behaviour_key(self) -> str | None:
         return keys.behaviour_key(self)
+
+    def behaviour_run(self) -> tuple[str, int] | None:
+        """The task and seed of the SAC run behind the data (None where there is none): the
+        config's task and data seed (behaviour sac), or on antmaze ANT_GOAL_TASK and ANT_RUN_SEED."""
+        return keys.behaviour_run(self)
 
     def dataset_key(self) -> str:
         return keys.dataset_key(self)

@@ -13,7 +13,10 @@ import json
 from typing import Any, Protocol
 
 from higoc.config.schema import (
+    ANT_GOAL_TASK,
+    ANT_RUN_SEED,
     SAC_RULE_FIELDS,
+    TASKS,
     DataSettings,
     EvalSettings,
     GoalModelSettings,
@@ -102,25 +105,40 @@ class Keyed(Protocol):
 # -- stage keys: each the hash of exactly what that stage's output depends on ---------
 
 
-def behaviour_key(cfg: Keyed) -> str | None:
-    """The key of the SAC run a sac dataset is recorded from (None for other behaviours):
-    task and its version, the run's settings (data.sac without SAC_RULE_FIELDS) and the data
-    seed. The expert, medium and medium-replay datasets of one task share it."""
+def behaviour_run(cfg: Keyed) -> tuple[str, int] | None:
+    """The task and seed of the SAC run behind a config's data (None where there is none): a
+    sac dataset's run is on the config's task with the data seed; an antmaze dataset's is the
+    goal-reaching ant's, on ANT_GOAL_TASK with ANT_RUN_SEED, whatever the maze and data seed."""
     assert cfg.data is not None
     if cfg.data.sac is None:
         return None
+    if TASKS[cfg.task] == "antmaze":
+        return ANT_GOAL_TASK, ANT_RUN_SEED
+    return cfg.task, cfg.data.seed
+
+
+def behaviour_key(cfg: Keyed) -> str | None:
+    """The key of the SAC run a dataset is recorded from (None for behaviours without one):
+    the run's task (`behaviour_run`) and its version, the run's settings (data.sac without
+    SAC_RULE_FIELDS) and its seed. The expert, medium and medium-replay datasets of one task
+    share it; so do every antmaze dataset of one ant (its task is ANT_GOAL_TASK)."""
+    run_of = behaviour_run(cfg)
+    if run_of is None:
+        return None
+    assert cfg.data is not None and cfg.data.sac is not None
+    task, seed = run_of
     run = cfg.data.sac.model_dump(mode="json")
     for name in SAC_RULE_FIELDS:
         del run[name]
     fields: dict[str, Any] = {
         "stage": "behaviour",
         "version": STAGE_VERSIONS["behaviour"],
-        "task": cfg.task,
+        "task": task,
         "sac": run,
-        "seed": cfg.data.seed,
+        "seed": seed,
     }
-    if cfg.task in TASK_VERSIONS:
-        fields["task_version"] = TASK_VERSIONS[cfg.task]
+    if task in TASK_VERSIONS:
+        fields["task_version"] = TASK_VERSIONS[task]
     return stable_hash(fields)
 
 

@@ -54,6 +54,35 @@ SAC_PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+# The goal-reaching ant's SAC run behind every antmaze dataset (data.sac of an antmaze config,
+# trained on higoc.config.ANT_GOAL_TASK; missing fields of data.sac come from here). smoke:
+# seconds, for CI (an ant that has not learnt to walk: the pipeline runs, the data is random
+# walking). standard and paper: SAC's usual MuJoCo setting (2x256, batch 256, one update per env
+# step, 10,000 uniform warm-up steps) for 1M env steps, the budget SAC needs on Ant; a checkpoint
+# every 20,000 env steps, each on 100 episodes: the success bar (reaches within 2 m in 90 % of
+# 100 tries, never flips; higoc.envs.ant) is read off every checkpoint. Measured cost:
+# docs/antmaze.md.
+ANT_SAC_PRESETS: dict[str, dict[str, Any]] = {
+    "smoke": {
+        "env_steps": 600,
+        "warmup_steps": 200,
+        "hidden_dim": 32,
+        "batch_size": 64,
+        "checkpoint_every": 200,
+        "checkpoint_episodes": 2,
+    },
+    "standard": {
+        "env_steps": 1_000_000,
+        "warmup_steps": 10_000,
+        "hidden_dim": 256,
+        "checkpoint_every": 20_000,
+        "checkpoint_episodes": 100,
+    },
+}
+ANT_SAC_PRESETS["paper"] = ANT_SAC_PRESETS["standard"]
+ANT_SAC_PRESETS["cql-published"] = ANT_SAC_PRESETS["standard"]
+
+
 # IQL's antmaze settings (the official code's configs/antmaze_config.py: expectile 0.9,
 # temperature 10), the presets' values on every maze; driving keeps the locomotion defaults.
 IQL_MAZE: dict[str, float] = {"iql_expectile": 0.9, "iql_temperature": 10.0}
@@ -128,7 +157,7 @@ def _preset(
     }
 
 
-for _kind in ("driving", "maze"):
+for _kind in ("driving", "maze", "antmaze"):
     PRESETS[("smoke", _kind)] = _preset(
         episodes=4,
         gm_steps=30,
@@ -143,7 +172,7 @@ for _kind in ("driving", "maze"):
         metrics_every=10,
         reference_episodes=3,
         batch_size=64,
-        iql=IQL_MAZE if _kind == "maze" else None,
+        iql=IQL_MAZE if _kind != "driving" else None,
     )
 # standard: a real study on a 2-core machine. 2x128 networks in fp32 for every method (one
 # precision per study: BENCHMARKS.md's learning check found bf16 widens flat CQL's spread over
@@ -187,6 +216,25 @@ PRESETS[("standard", "maze")] = _preset(
     curve_episodes=10,
     iql=IQL_MAZE,
 )
+# antmaze: the maze's study budget on the ant's 31-d observations (a dataset of 100 1,000-step
+# trajectories, 100,000 transitions; the policies 10,000 steps), on D4RL's sparse reward
+PRESETS[("standard", "antmaze")] = _preset(
+    episodes=100,
+    gm_steps=2000,
+    pol_steps=10_000,
+    hidden=128,
+    layers=2,
+    latent=8,
+    eval_episodes=100,
+    population=256,
+    elites=25,
+    iterations=5,
+    metrics_every=500,
+    reference_episodes=50,
+    eval_every=2000,
+    curve_episodes=10,
+    iql=IQL_MAZE,
+)
 # CQL's published settings, for the policy of every CQL-family learner (CQL, HiGoC's low level,
 # IRIS's task value; the temperature's lr and BC/GCBC follow actor_lr). Sources: the CQL authors'
 # code (github.com/aviralkumar2907/CQL, d4rl/examples/cql_antmaze_new.py and cql_mujoco_new.py,
@@ -215,6 +263,14 @@ CQL_PUBLISHED_POLICY: dict[str, dict[str, Any]] = {
         "cql_target_gap": 5.0,
         "reward_scale": 4.0,
         "reward_shift": 2.0,
+    },
+    # antmaze proper: D4RL's own 0/1 success reward, so the authors' centring (r - 0.5) * 4 as it is
+    "antmaze": {
+        **_CQL_PUBLISHED_COMMON,
+        "cql_alpha": 1.0,
+        "cql_target_gap": 5.0,
+        "reward_scale": 4.0,
+        "reward_shift": -2.0,
     },
     # gym-mujoco (locomotion-style, dense reward: the driving tasks): a fixed weight (authors' README:
     # lagrange_thresh -1, min_q_weight 5.0 or 10.0; CORL hopper/halfcheetah: cql_alpha 10, no Lagrange);
@@ -262,12 +318,33 @@ PRESETS[("paper", "maze")] = _preset(
     policy=CQL_PUBLISHED_POLICY["maze"],
     iql=IQL_MAZE,
 )
+PRESETS[("paper", "antmaze")] = _preset(
+    episodes=1000,
+    gm_steps=50_000,
+    pol_steps=1_000_000,
+    hidden=256,
+    layers=3,
+    latent=8,
+    eval_episodes=100,
+    population=512,
+    elites=50,
+    iterations=5,
+    metrics_every=5000,
+    reference_episodes=100,
+    eval_every=50_000,
+    curve_episodes=10,
+    policy=CQL_PUBLISHED_POLICY["antmaze"],
+    iql=IQL_MAZE,
+)
 # cql-published: CQL's published settings above at CQL's budget, 1M gradient steps on every task
 # (CORL: max_timesteps 1e6; the authors' scripts: 3,000 epochs of 1,000 steps), with the paper
 # preset's data, goal model, planner and evaluation, so HiGoC and IRIS run beside it unchanged.
-for _kind in ("driving", "maze"):
+for _kind in ("driving", "maze", "antmaze"):
     _paper = PRESETS[("paper", _kind)]
     PRESETS[("cql-published", _kind)] = {
         **_paper,
         "policy": {**_paper["policy"], "steps": 1_000_000},
     }
+# antmaze has no scripted behaviour: its datasets are D4RL's kinds, "diverse" unless a config says
+for _preset_name in ("smoke", "standard", "paper", "cql-published"):
+    PRESETS[(_preset_name, "antmaze")]["data"]["behaviour"] = "diverse"

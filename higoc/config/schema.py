@@ -23,7 +23,7 @@ from higoc.registry import ALGORITHMS
 # Task registry: names only, so configs validate without highway-env or gymnasium-robotics.
 # higoc.envs.tasks maps each name to its environment.
 
-TaskKind = Literal["driving", "maze"]
+TaskKind = Literal["driving", "maze", "antmaze"]
 
 TASKS: dict[str, TaskKind] = {
     "roundabout": "driving",
@@ -32,7 +32,18 @@ TASKS: dict[str, TaskKind] = {
     "pointmaze-umaze": "maze",
     "pointmaze-medium": "maze",
     "pointmaze-large": "maze",
+    # the ant on D4RL's antmaze maps (gymnasium-robotics AntMaze v5), D4RL's start, goal and
+    # sparse reward: higoc.envs.antmaze
+    "antmaze-umaze": "antmaze",
+    "antmaze-medium": "antmaze",
+    "antmaze-large": "antmaze",
 }
+# The task the antmaze data's goal-reaching ant is trained on by SAC (higoc.envs.ant: the ant on
+# an open plane commanded to goals a few metres away). No config names it as its task: an
+# antmaze config's data.sac is that run (ExperimentConfig.behaviour_key), trained with seed
+# ANT_RUN_SEED whatever the data seed, so every antmaze dataset of one ant shares the ant.
+ANT_GOAL_TASK = "ant-goal"
+ANT_RUN_SEED = 0
 
 Quality = Literal["expert", "medium", "medium-replay"]
 # Where a dataset's behaviour comes from (DataSettings.behaviour). "scripted": the hand-written
@@ -41,9 +52,16 @@ Quality = Literal["expert", "medium", "medium-replay"]
 # task, as the paper did (expert = the converged policy, medium = an early-stopped checkpoint,
 # medium-replay = the replay buffer up to it). "diverse" / "play": undirected maze navigation
 # as D4RL's antmaze (a goal-reaching controller commanded to random goals, or to a few fixed
-# ones, from random starts; never the task's own start-to-goal path on purpose).
-Behaviour = Literal["scripted", "sac", "diverse", "play"]
-BEHAVIOURS: dict[str, tuple[str, ...]] = {"driving": ("scripted", "sac"), "maze": ("scripted", "diverse", "play")}
+# ones, from random starts; never the task's own start-to-goal path on purpose). "directed"
+# (antmaze): the controller commanded from the task's start to its goal, as D4RL's
+# antmaze-umaze. On antmaze the controller is the goal-reaching ant of data.sac, commanded by
+# the maze's BFS waypoints (higoc.envs.antmaze_data); there is no scripted ant.
+Behaviour = Literal["scripted", "sac", "diverse", "play", "directed"]
+BEHAVIOURS: dict[str, tuple[str, ...]] = {
+    "driving": ("scripted", "sac"),
+    "maze": ("scripted", "diverse", "play"),
+    "antmaze": ("diverse", "play", "directed"),
+}
 
 # Pictures of a run (higoc.viz: `higoc render`, `higoc plot value-map | subgoals`) lie in
 # <artifact root>/media/<evaluation key>/ under these names; the API serves only such files.
@@ -183,16 +201,18 @@ class DataSettings(_Frozen):
     behaviour: Behaviour = Field(
         "scripted",
         description="where the behaviour policy comes from: scripted (higoc.envs.behaviour's controllers), "
-        "sac (driving: SAC trained online on the task), diverse | play (mazes: undirected navigation, "
-        "D4RL antmaze's kinds); higoc.config.BEHAVIOURS lists each task kind's",
+        "sac (driving: SAC trained online on the task), diverse | play (mazes and antmaze: undirected "
+        "navigation, D4RL antmaze's kinds), directed (antmaze: start to goal, D4RL's antmaze-umaze); "
+        "higoc.config.BEHAVIOURS lists each task kind's",
     )
     reference_episodes: int = Field(
         ge=1, le=MAX_EVAL_EPISODES, description="episodes of the random and expert policies for the normalized score"
     )
     sac: SACSettings | None = Field(
         None,
-        description="the SAC run and its checkpoint rules (behaviour sac only, then completed from the preset's "
-        "SAC_PRESETS entry; None for every other behaviour)",
+        description="the SAC run and its checkpoint rules: the task's own policy with behaviour sac (completed "
+        "from the preset's SAC_PRESETS entry), the goal-reaching ant the waypoints command on antmaze tasks "
+        "(from ANT_SAC_PRESETS; trained on higoc.config.ANT_GOAL_TASK); None for every other behaviour",
     )
 
 

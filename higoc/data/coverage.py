@@ -31,11 +31,17 @@ RANDOM_ACTION_SPREAD = 1.0 / np.sqrt(3.0)  # std of uniform actions in [-1, 1]
 # Where the agent's position sits in a task's flat observation (higoc.envs.tasks): driving, the
 # ego's row (the first) holds x, y normalised by 100 m in columns 1 and 2; a maze's point has
 # x, y in maze units (1 = one cell) in columns 0 and 1.
-_POSITION: dict[str, tuple[slice, float]] = {"driving": (slice(1, 3), 100.0), "maze": (slice(0, 2), 1.0)}
+# An antmaze's ant has x, y in metres in columns 0 and 1, a maze cell 4 m (higoc.envs.antmaze):
+# read in maze cells, as a PointMaze's.
+_POSITION: dict[str, tuple[slice, float]] = {
+    "driving": (slice(1, 3), 100.0),
+    "maze": (slice(0, 2), 1.0),
+    "antmaze": (slice(0, 2), 0.25),
+}
 # grid cell side: half a lane in driving (lanes are 4 m wide), a quarter cell in a maze (16 per
 # cell, aligned with the cells: a maze's cell edges lie on multiples of 0.5)
-CELL_SIZE: dict[str, float] = {"driving": 2.0, "maze": 0.25}
-POSITION_UNIT: dict[str, str] = {"driving": "m", "maze": "maze cells"}
+CELL_SIZE: dict[str, float] = {"driving": 2.0, "maze": 0.25, "antmaze": 0.25}
+POSITION_UNIT: dict[str, str] = {"driving": "m", "maze": "maze cells", "antmaze": "maze cells"}
 
 
 def action_spread(
@@ -108,7 +114,7 @@ class PositionCoverage:
 
 def position_coverage(observations: np.ndarray, kind: str, free_cells: int | None = None) -> PositionCoverage:
     """The grid cells over the agent's position that ``observations`` visit (task ``kind``:
-    "driving" or "maze"). ``free_cells``: a maze's free (non-wall) cells, to give the share
+    "driving", "maze" or "antmaze"). ``free_cells``: a maze's free (non-wall) cells, to give the share
     of its free area visited."""
     cell = CELL_SIZE[kind]
     n = occupied_cells(positions(observations, kind), cell)

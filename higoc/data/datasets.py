@@ -18,9 +18,13 @@ from typing import Any
 import numpy as np
 
 from higoc.atomic import write_atomic
+from higoc.data.coverage import position_coverage
+from higoc.envs.antmaze import D4RL_REFERENCES, AntMazeTask
+from higoc.envs.antmaze_data import ACTION_NOISE, AntPolicy, make_ant_undirected
+from higoc.envs.antmaze_data import describe as describe_ant
 from higoc.envs.behaviour import make_behaviour
 from higoc.envs.evaluation import Agent, EvalResult, evaluate
-from higoc.envs.mazes import MazeTask
+from higoc.envs.mazes import MazeBase
 from higoc.envs.tasks import Task, make_task, task_info
 from higoc.envs.undirected import EPISODE_STEPS, describe, make_undirected, within
 
@@ -86,9 +90,15 @@ class DatasetMeta:
         and the policies that made them, and the data's own policy's return and NS. NS is always
         relative to the task's expert, on medium data too, never to the data's own policy
         (divide by behaviour_ns / 100 for that reading). Every evaluation result carries it."""
+        random = _BEHAVIOUR_NAMES[("driving", "random")]
         if self.behaviour_source == "sac":
             steps = self.source.get("expert_env_steps")
             expert = f"the SAC run's expert checkpoint at {steps} env steps, deterministic actions"
+        elif task_info(self.task).kind == "antmaze":  # collect_antmaze_dataset: D4RL's fixed references
+            expert = (
+                f"D4RL's antmaze ref_max_score {self.expert_return:g}: the return of an episode that reaches the goal"
+            )
+            random = f"D4RL's antmaze ref_min_score {self.random_return:g}: the return of an episode that does not"
         else:  # collect_dataset's reference_returns: the scripted expert, whatever the data's source
             expert = f"{_BEHAVIOUR_NAMES[(task_info(self.task).kind, 'expert')]} (higoc.envs.behaviour's expert)"
         span = self.expert_return - self.random_return
@@ -97,7 +107,7 @@ class DatasetMeta:
             "quality": self.quality,
             "behaviour_source": self.behaviour_source,
             "random_return": float(self.random_return),
-            "random": _BEHAVIOUR_NAMES[("driving", "random")],
+            "random": random,
             "expert_return": float(self.expert_return),
             "expert": expert,
             "reference_episodes": int(self.reference_episodes),
@@ -410,6 +420,8 @@ def collect_dataset(
     if behaviour not in _SOURCES:
         raise ValueError(f"behaviour: this build collects {', '.join(_SOURCES)}, got {behaviour!r}")
     info = task_info(task)
+    if info.kind == "antmaze":
+        raise ValueError(f"task: {task} has no scripted ant; its data is collect_antmaze_dataset's (an ant policy's)")
     env = make_task(task)
     try:
         runner: Task = env
@@ -424,7 +436,7 @@ def collect_dataset(
     finally:
         env.close()
     goal_fraction, start_fraction = None, None
-    if isinstance(env, MazeTask):
+    if isinstance(env, MazeBase):
         near = [within(env.cell_of(obs[0:2]), env.spec.start_cell) for obs in rec.first_observations]
         goal_fraction, start_fraction = float(np.mean(rec.reached)), float(np.mean(near))
     meta = DatasetMeta(
@@ -442,5 +454,78 @@ def collect_dataset(
         behaviour_source=behaviour,
         goal_reached_fraction=goal_fraction,
         start_near_start_fraction=start_fraction,
+    )
+    return rec.dataset(meta)
+
+
+def collect_antmaze_dataset(
+    task: str | AntMazeTask,
+    behaviour: str,
+    policy: AntPolicy,
+    episodes: int,
+    seed: int,
+    *,
+    episode_steps: int = EPISODE_STEPS,
+    noise_std: float = ACTION_NOISE,
+    source: dict[str, Any] | None = None,
+    progress: bool = False,
+) -> Dataset:
+    """``episodes`` trajectories of the goal-reaching ``policy`` commanded through an antmaze
+    task's maze (a name, or an AntMazeTask, left open) by waypoints (higoc.envs.antmaze_data: ``behaviour`` diverse, play or
+    directed), D4RL's way. Trajectory i resets with seed ``collection_seed(seed, i)``; the
+    controller's randomness comes from ``seed``. Same arguments (and policy), same dataset.
+
+    The reference scores are D4RL's fixed antmaze ones (higoc.envs.antmaze.D4RL_REFERENCES:
+    0 and 1, so NS = 100 x the success rate); none is measured (reference_episodes 0). The
+    header's source holds ``source`` (which ant: higoc.pipeline.behaviour) and what the data
+    covers: the share of the maze's free area visited (higoc.data.coverage, quarter-cell grid),
+    the share of steps at the goal (reward 1), the share of commanded goals that were the task's
+    goal cell; goal_reached_fraction is the share of trajectories that pass the goal,
+    start_near_start_fraction the share that start within one cell of the task's start.
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes: must be >= 1, got {episodes}")
+    env = make_task(task) if isinstance(task, str) else task
+    name = env.info.name
+    try:
+        if not isinstance(env, AntMazeTask):
+            raise ValueError(f"task: {name} is no antmaze task")
+        runner, agent = make_ant_undirected(env, behaviour, policy, seed, episode_steps, noise_std)
+        rec = record_episodes(runner, agent, episodes, seed, desc=f"collect {name} {behaviour}" if progress else None)
+        near = [within(env.cell_of(obs[0:2]), env.spec.start_cell) for obs in rec.first_observations]
+        free = env.free_cells()
+        commanded_goal = float(np.mean([c == env.spec.goal_cell for c in agent.commanded]))
+        observation = env.observation
+    finally:
+        if isinstance(task, str):
+            env.close()
+    cov = position_coverage(rec.arrays["observations"], "antmaze", len(free))
+    random_return, expert_return = D4RL_REFERENCES
+    meta = DatasetMeta(
+        task=name,
+        quality="expert",
+        behaviour=describe_ant(behaviour, noise_std, episode_steps),
+        episodes=episodes,
+        seed=seed,
+        format_version=FORMAT_VERSION,
+        random_return=random_return,
+        expert_return=expert_return,
+        reference_episodes=0,
+        **rec.behaviour_fields(),
+        observation=observation,
+        behaviour_source=behaviour,
+        goal_reached_fraction=float(np.mean(rec.reached)),
+        start_near_start_fraction=float(np.mean(near)),
+        source={
+            **(source or {}),
+            "kind": "ant-waypoints",
+            "action_noise": float(noise_std),
+            "episode_steps": int(episode_steps),
+            "free_area_share": cov.free_share,
+            "visited_quarter_cells": cov.cells,
+            "goal_step_share": float(np.mean(rec.arrays["rewards"] > 0)),
+            "commanded": len(agent.commanded),
+            "commanded_task_goal_share": commanded_goal,
+        },
     )
     return rec.dataset(meta)

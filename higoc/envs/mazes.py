@@ -14,7 +14,9 @@ behind the Task interface (higoc.envs.base; MAZES below names each maze's start 
   d(s, g) weights xy only. ``MazeTask.reset(seed, start_cell)`` starts the same episode (the
   same goal) from another cell: undirected data (higoc.envs.undirected); evaluation never does.
 
-gymnasium-robotics is imported when a `MazeTask` is built.
+gymnasium-robotics is imported when a `MazeTask` is built. `MazeBase` is what PointMaze and
+AntMaze (higoc.envs.antmaze) share: the gymnasium-robotics maze env, its fixed start and goal
+cells, and the cell graph the waypoint controllers plan on.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from __future__ import annotations
 import warnings
 from collections import deque
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -58,26 +61,32 @@ INFOS: dict[str, TaskInfo] = {
 }
 
 
-class MazeTask(Task):
-    """A gymnasium-robotics PointMaze with a fixed start and goal (``env`` is the raw env)."""
+def make_maze_env(env_id: str, **kwargs: object) -> object:
+    """A gymnasium-robotics maze env (PointMaze or AntMaze), unwrapped: the time limit is ours,
+    and gymnasium's checker wrappers cost more than a point's physics step."""
+    import gymnasium as gym
 
-    def __init__(self, name: str) -> None:
-        super().__init__(INFOS[name])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        import gymnasium_robotics
+
+        gym.register_envs(gymnasium_robotics)
+    return gym.make(env_id, continuing_task=False, reset_target=False, **kwargs).unwrapped
+
+
+class MazeBase(Task):
+    """A gymnasium-robotics maze (its MazeEnv: PointMaze or AntMaze) with a fixed start and goal
+    cell (``spec``), and the maze's geometry for waypoint controllers: cells, their centres, BFS
+    paths. ``env`` is the raw env; subclasses say what a step and an observation are."""
+
+    def __init__(self, info: TaskInfo, spec: MazeSpec, **env_kwargs: object) -> None:
+        super().__init__(info)
         self.observation = "gymnasium-robotics"
-        import gymnasium as gym
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            import gymnasium_robotics
-
-            gym.register_envs(gymnasium_robotics)
-        self.spec = MAZES[name]
-        # the unwrapped env: the time limit is ours, and gymnasium's checker wrappers cost
-        # more than the physics step here
-        self.env = gym.make(self.spec.env_id, continuing_task=False, reset_target=False).unwrapped
+        self.spec = spec
+        self.env: Any = make_maze_env(spec.env_id, **env_kwargs)
         self.maze = self.env.maze
         self.maze_map: list[list[int]] = [[1 if c == 1 else 0 for c in row] for row in self.maze.maze_map]
-        self._options = {"reset_cell": np.array(self.spec.start_cell), "goal_cell": np.array(self.spec.goal_cell)}
+        self._options = {"reset_cell": np.array(spec.start_cell), "goal_cell": np.array(spec.goal_cell)}
 
     def reset(self, seed: int, start_cell: tuple[int, int] | None = None) -> np.ndarray:
         """The episode of ``seed``: the task's start cell, or ``start_cell`` (undirected data,
@@ -92,30 +101,8 @@ class MazeTask(Task):
         self._t = 0
         return self._flat(obs)
 
-    def step(self, action: np.ndarray) -> Step:
-        a = self._check_action(action)  # PointMaze's action space is already [-1, 1]^2
-        obs, _, terminated, _, info = self.env.step(a)
-        self._t += 1
-        success = bool(info.get("success", False))
-        terminated = bool(terminated)
-        reward = 0.0 if success else -1.0
-        truncated = (not terminated) and self._t >= self.info.max_episode_steps
-        return Step(
-            obs=self._flat(obs),
-            reward=float(reward),
-            terminated=terminated,
-            truncated=truncated,
-            crashed=False,
-            success=success,
-        )
-
-    @staticmethod
-    def _flat(obs: dict[str, np.ndarray]) -> np.ndarray:
-        # (x, y, vx, vy) ++ (gx, gy): (6,)
-        out = np.empty(6, dtype=np.float32)
-        out[:4] = obs["observation"]
-        out[4:] = obs["desired_goal"]
-        return out
+    def _flat(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        raise NotImplementedError
 
     # maze geometry, for the waypoint behaviour policies
 
@@ -127,6 +114,9 @@ class MazeTask(Task):
 
     def cell_center(self, cell: tuple[int, int]) -> np.ndarray:
         return np.asarray(self.maze.cell_rowcol_to_xy(np.array(cell)), dtype=np.float64)
+
+    def free_cells(self) -> list[tuple[int, int]]:
+        return [(i, j) for i, row in enumerate(self.maze_map) for j, c in enumerate(row) if c == 0]
 
     def shortest_path(self, start: tuple[int, int], goal: tuple[int, int]) -> list[tuple[int, int]]:
         """BFS over free cells (4-neighbour), start and goal included; [] if unreachable."""
@@ -151,6 +141,37 @@ class MazeTask(Task):
 
     def close(self) -> None:
         self.env.close()
+
+
+class MazeTask(MazeBase):
+    """A gymnasium-robotics PointMaze with a fixed start and goal (``env`` is the raw env)."""
+
+    def __init__(self, name: str) -> None:
+        super().__init__(INFOS[name], MAZES[name])
+
+    def step(self, action: np.ndarray) -> Step:
+        a = self._check_action(action)  # PointMaze's action space is already [-1, 1]^2
+        obs, _, terminated, _, info = self.env.step(a)
+        self._t += 1
+        success = bool(info.get("success", False))
+        terminated = bool(terminated)
+        reward = 0.0 if success else -1.0
+        truncated = (not terminated) and self._t >= self.info.max_episode_steps
+        return Step(
+            obs=self._flat(obs),
+            reward=float(reward),
+            terminated=terminated,
+            truncated=truncated,
+            crashed=False,
+            success=success,
+        )
+
+    def _flat(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        # (x, y, vx, vy) ++ (gx, gy): (6,)
+        out = np.empty(6, dtype=np.float32)
+        out[:4] = obs["observation"]
+        out[4:] = obs["desired_goal"]
+        return out
 
 
 FAMILY = TaskFamily(infos=INFOS, make=lambda name, observation: MazeTask(name))

@@ -26,7 +26,7 @@ from __future__ import annotations
 import os
 
 from higoc.config import TASKS
-from higoc.envs import driving, mazes
+from higoc.envs import ant, antmaze, driving, mazes
 from higoc.envs.base import Step, Task, TaskError, TaskFamily, TaskInfo, weighted_distance
 from higoc.envs.driving import (
     DRIVING_FEATURES,
@@ -58,7 +58,7 @@ __all__ = [
     "weighted_distance",
 ]
 
-FAMILIES: tuple[TaskFamily, ...] = (driving.FAMILY, mazes.FAMILY)
+FAMILIES: tuple[TaskFamily, ...] = (driving.FAMILY, mazes.FAMILY, antmaze.FAMILY, ant.FAMILY)
 
 _FAMILY_OF: dict[str, TaskFamily] = {}
 for _family in FAMILIES:

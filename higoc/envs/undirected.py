@@ -72,7 +72,7 @@ from dataclasses import replace
 import numpy as np
 
 from higoc.envs.behaviour import MazeWaypointAgent
-from higoc.envs.mazes import MazeTask
+from higoc.envs.mazes import MazeBase, MazeTask
 from higoc.envs.tasks import Step, Task
 
 Cell = tuple[int, int]
@@ -100,6 +100,17 @@ PLAY_GOALS: dict[str, tuple[Cell, ...]] = {
     "pointmaze-medium": ((1, 5), (2, 6), (5, 1), (6, 5)),
     # task: start (7, 1) bottom left, goal (1, 10) top right; D4RL's HARDEST_MAZE + (1, 9)
     "pointmaze-large": ((1, 6), (1, 9), (3, 5), (3, 10), (5, 2), (7, 4), (7, 6), (7, 9)),
+    # The antmaze tasks keep D4RL's own evaluation start (1, 1) and goal (higoc.envs.antmaze), so
+    # their play goals are D4RL's "G" cells as they are, less the task's goal where D4RL's set
+    # holds it (large: (7, 9)), which the dead end behind it stands in for (large (7, 10), reached
+    # only through (7, 9): D4RL's medium relation, its play goal (6, 5) reached only through its
+    # goal (6, 6)). umaze: the pointmaze-umaze set mirrored (its start and goal swap rows).
+    # task: start (1, 1) top arm's end, goal (3, 1) bottom arm's end
+    "antmaze-umaze": ((1, 1), (1, 3), (3, 3), (3, 2)),
+    # task: start (1, 1), goal (6, 6); D4RL's BIG_MAZE
+    "antmaze-medium": ((2, 6), (5, 1), (6, 5)),
+    # task: start (1, 1), goal (7, 9); D4RL's HARDEST_MAZE without (7, 9), with (7, 10)
+    "antmaze-large": ((1, 6), (3, 5), (3, 10), (5, 2), (7, 4), (7, 6), (7, 10)),
 }
 
 _BEHAVIOUR_WORDS = {
@@ -114,17 +125,17 @@ def within(a: Cell, b: Cell, cells: int = START_EXCLUSION) -> bool:
     return max(abs(a[0] - b[0]), abs(a[1] - b[1])) <= cells
 
 
-def free_cells(task: MazeTask) -> list[Cell]:
-    return [(i, j) for i, row in enumerate(task.maze_map) for j, c in enumerate(row) if c == 0]
+def free_cells(task: MazeBase) -> list[Cell]:
+    return task.free_cells()
 
 
-def start_cells(task: MazeTask) -> list[Cell]:
+def start_cells(task: MazeBase) -> list[Cell]:
     """The cells an undirected trajectory may start in: free, not within START_EXCLUSION of the
     task's start cell."""
     return [c for c in free_cells(task) if not within(c, task.spec.start_cell)]
 
 
-def commanded_goals(task: MazeTask, behaviour: str) -> list[Cell]:
+def commanded_goals(task: MazeBase, behaviour: str) -> list[Cell]:
     """The cells ``behaviour`` commands the controller to: every free cell (diverse) or
     PLAY_GOALS of the task (play)."""
     if behaviour == "diverse":
@@ -147,16 +158,18 @@ def describe(behaviour: str, quality: str) -> str:
 class UndirectedMaze(Task):
     """A maze task whose episodes start at a random start cell and run ``episode_steps`` steps
     whatever happens: the task's observations and rewards, no termination at its goal, and a
-    sticky success (the goal reached so far). ``env`` is the task's PointMaze."""
+    sticky success (the goal reached so far). ``env`` is the task's maze env (PointMaze, or
+    AntMaze: higoc.envs.antmaze_data). ``starts``: the cells drawn from (default
+    `start_cells`: none within START_EXCLUSION of the task's start)."""
 
-    def __init__(self, task: MazeTask, episode_steps: int = EPISODE_STEPS) -> None:
+    def __init__(self, task: MazeBase, episode_steps: int = EPISODE_STEPS, starts: list[Cell] | None = None) -> None:
         if episode_steps < 1:
             raise ValueError(f"episode_steps: must be >= 1, got {episode_steps}")
         super().__init__(replace(task.info, max_episode_steps=int(episode_steps)))
         self.task = task
         self.env = task.env
         self.observation = task.observation
-        self.starts = start_cells(task)
+        self.starts = list(starts) if starts is not None else start_cells(task)
         self.start_cell: Cell = self.starts[0]
         self._reached = False
 

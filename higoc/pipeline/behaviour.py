@@ -1,5 +1,7 @@
 """The SAC run behind data.behaviour "sac": a cached artifact of its own, shared by the expert,
-medium and medium-replay datasets of one task, SAC settings and data seed.
+medium and medium-replay datasets of one task, SAC settings and data seed; and, the same way,
+the goal-reaching ant's run behind every antmaze dataset (trained on higoc.config.ANT_GOAL_TASK,
+shared by every maze, behaviour and data seed of one ant: ExperimentConfig.behaviour_run).
 
 It is no stage of the store: the dataset stage finds it by its key
 (``ExperimentConfig.behaviour_key``) at ``<behaviour_dir>/<key>.pt`` and trains it when the file
@@ -24,9 +26,11 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from higoc.algos.nets import MetricSink
@@ -37,12 +41,14 @@ from higoc.algos.sac import (
     SACRun,
     run_from_dict,
     sac_dataset,
+    select_goal_reacher,
     train_sac,
 )
 from higoc.artifacts import progress_path
 from higoc.atomic import write_atomic, write_json_atomic
-from higoc.config import ExperimentConfig
-from higoc.data.datasets import Dataset
+from higoc.config import SAC_RULE_FIELDS, ExperimentConfig
+from higoc.data.datasets import Dataset, collect_antmaze_dataset
+from higoc.envs.ant import BAR_FLIP_RATE, BAR_SUCCESS_RATE
 from higoc.pipeline.resume import StageInterrupted
 
 
@@ -122,8 +128,9 @@ def load_or_train_run(
     """The SAC run of ``cfg`` from ``path``, trained and written there first if it is missing
     (from its resumable checkpoint where one of the same key lies beside it; module docstring)."""
     assert cfg.data is not None and cfg.data.sac is not None
-    key = cfg.behaviour_key()
-    assert key is not None
+    key, run_of = cfg.behaviour_key(), cfg.behaviour_run()
+    assert key is not None and run_of is not None
+    task, seed = run_of
     run = _read_run(path, key)
     if run is not None:
         return run
@@ -137,9 +144,9 @@ def load_or_train_run(
         steps = _ProgressFile(progress_path(path), cfg.data.sac.env_steps)
         try:
             ckpt = train_sac(
-                cfg.task,
+                task,
                 cfg.data.sac,
-                cfg.data.seed,
+                seed,
                 progress=progress,
                 on_metric=on_metric,
                 resume=resume,
@@ -177,5 +184,65 @@ def build_sac_dataset(
         cfg.data.reference_episodes,
         cfg.data.sac,
         key,
+        progress=progress,
+    )
+
+
+def ant_policy(run: SACRun, index: int) -> Callable[[np.ndarray], np.ndarray]:
+    """Checkpoint ``index`` of the ant's run as the waypoint follower's policy: the actor's
+    deterministic action (tanh of its mean, the checkpoints' evaluated policy) on one 29-d
+    observation (higoc.envs.ant); the follower adds D4RL's noise."""
+    actor = run.actor(index)
+
+    @torch.inference_mode()
+    def act(obs: np.ndarray) -> np.ndarray:
+        x = torch.as_tensor(np.asarray(obs, dtype=np.float32)).unsqueeze(0)
+        return actor.mean_action(x)[0].numpy()
+
+    return act
+
+
+def build_antmaze_dataset(
+    cfg: ExperimentConfig,
+    dataset_path: Path,
+    behaviour_dir: Path | None = None,
+    progress: bool = False,
+    on_metric: MetricSink | None = None,
+) -> Dataset:
+    """The antmaze dataset of cfg (data.behaviour diverse, play or directed), D4RL's way: the
+    goal-reaching ant of data.sac (its run read from, or trained into, the behaviour folder; on
+    higoc.config.ANT_GOAL_TASK) on the maze's BFS waypoints (higoc.envs.antmaze_data). The
+    ant is its run's checkpoint `select_goal_reacher` picks (data.sac.expert_window); the
+    header says which, its success and flip rates, and whether it met the bar (BAR_SUCCESS_RATE
+    of its checkpoint episodes reached within 2 m, none flipped: higoc.envs.ant)."""
+    assert cfg.data is not None and cfg.data.sac is not None
+    path = behaviour_path(cfg, dataset_path, behaviour_dir)
+    run = load_or_train_run(cfg, path, progress, on_metric)
+    curve = run.curve
+    index = select_goal_reacher(
+        [p.success_rate for p in curve],
+        [p.collision_rate for p in curve],
+        [p.mean_return for p in curve],
+        cfg.data.sac.expert_window,
+    )
+    point = curve[index]
+    source = {
+        "ant_run_key": cfg.behaviour_key(),
+        "ant_task": run.task,
+        "ant_run_env_steps": run.settings.env_steps,
+        "ant_env_steps": point.env_steps,
+        "ant_success_rate": point.success_rate,
+        "ant_flip_rate": point.collision_rate,
+        "ant_checkpoint_episodes": run.settings.checkpoint_episodes,
+        "ant_meets_bar": point.success_rate >= BAR_SUCCESS_RATE and point.collision_rate <= BAR_FLIP_RATE,
+        "rules": {name: getattr(cfg.data.sac, name) for name in SAC_RULE_FIELDS},
+    }
+    return collect_antmaze_dataset(
+        cfg.task,
+        cfg.data.behaviour,
+        ant_policy(run, index),
+        cfg.data.episodes,
+        cfg.data.seed,
+        source=source,
         progress=progress,
     )

@@ -123,6 +123,8 @@ def build_dataset(
     data.behaviour "sac": recorded from the task's SAC run, read from (or trained into, resumably)
     ``behaviour_dir`` (default: the ``behaviour`` folder beside out_path's; higoc.pipeline.behaviour);
     a run trained here reports ``sac/env_steps`` (and its checkpoints' returns) to ``on_metric``.
+    An antmaze task's data: its goal-reaching ant's run (data.sac, on ant-goal) found or trained
+    the same way, commanded through the maze by waypoints (higoc.envs.antmaze_data).
     """
     from higoc.data.datasets import collect_dataset, save_dataset
 
@@ -131,6 +133,10 @@ def build_dataset(
         from higoc.pipeline.behaviour import build_sac_dataset
 
         ds = build_sac_dataset(cfg, Path(out_path), behaviour_dir, progress, on_metric)
+    elif cfg.task_kind == "antmaze":  # the goal-reaching ant of data.sac on the maze's waypoints
+        from higoc.pipeline.behaviour import build_antmaze_dataset
+
+        ds = build_antmaze_dataset(cfg, Path(out_path), behaviour_dir, progress, on_metric)
     else:  # scripted, and the mazes' undirected diverse and play (config checks the task kind)
         ds = collect_dataset(
             cfg.task,

@@ -67,8 +67,10 @@ def test_maze_fixed_start_goal_and_distance() -> None:
 
 
 def test_unknown_task_names_the_known_ones() -> None:
-    with pytest.raises(TaskError, match="known tasks: intersection"):
-        make_task("antmaze-umaze")
+    with pytest.raises(
+        TaskError, match="known tasks: ant-goal, antmaze-large, antmaze-medium, antmaze-umaze, intersection"
+    ):
+        make_task("antmaze-huge")
 
 
 def test_driving_distance_is_ego_position_and_speed() -> None:
