@@ -61,7 +61,7 @@ INFOS: dict[str, TaskInfo] = {
 }
 
 
-def make_maze_env(env_id: str, **kwargs: object) -> object:
+def make_maze_env(env_id: str, **kwargs: Any) -> Any:
     """A gymnasium-robotics maze env (PointMaze or AntMaze), unwrapped: the time limit is ours,
     and gymnasium's checker wrappers cost more than a point's physics step."""
     import gymnasium as gym
@@ -79,7 +79,7 @@ class MazeBase(Task):
     cell (``spec``), and the maze's geometry for waypoint controllers: cells, their centres, BFS
     paths. ``env`` is the raw env; subclasses say what a step and an observation are."""
 
-    def __init__(self, info: TaskInfo, spec: MazeSpec, **env_kwargs: object) -> None:
+    def __init__(self, info: TaskInfo, spec: MazeSpec, **env_kwargs: Any) -> None:
         super().__init__(info)
         self.observation = "gymnasium-robotics"
         self.spec = spec

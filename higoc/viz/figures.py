@@ -139,7 +139,7 @@ def value_map(run: RunFiles, index: int | None = None, resolution: int = 61, see
     t = pick_state(ds, n, seed) if index is None else index
     _check_index(ds, t, n)
     s, g_true = ds.observations[t], ds.observations[t + n]
-    if task_info(cfg.task).kind == "maze":
+    if task_info(cfg.task).kind in ("maze", "antmaze"):
         env = make_task(cfg.task)
         try:
             layout = scene.maze_layout(env)
@@ -222,7 +222,7 @@ def draw_scene(ax: Any, task: str, env: Task, state: np.ndarray) -> None:
     """A maze's walls, or the road's lanes and the state's other cars, under a picture."""
     from matplotlib.patches import Rectangle
 
-    if task_info(task).kind == "maze":
+    if task_info(task).kind in ("maze", "antmaze"):
         layout = scene.maze_layout(env)
         x0, _, _, y1 = layout.extent
         for i, j in zip(*np.nonzero(layout.walls), strict=True):
@@ -298,7 +298,7 @@ def plot_subgoals(
     env = _scene_env(task)
     s_xy = scene.positions(task, state)
     try:
-        if task_info(task).kind == "maze":
+        if task_info(task).kind in ("maze", "antmaze"):
             extent = scene.maze_layout(env).extent
         else:
             pts = np.concatenate([scene.positions(task, x.subgoals).reshape(-1, 2) for x in sets] + [s_xy[None]])

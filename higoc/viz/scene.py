@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from higoc.envs.driving import DrivingTask
-from higoc.envs.mazes import MazeTask
+from higoc.envs.mazes import MazeBase
 from higoc.envs.tasks import Task, task_info
 
 DRIVING_POSITION_SCALE = 100.0  # m per unit of an observation's x, y (features_range [-100, 100])
@@ -24,7 +24,7 @@ _ROW = 7  # features per vehicle row
 def positions(task: str, obs: np.ndarray) -> np.ndarray:
     """The agent's x, y in metres (world frame) of observations (..., obs_dim) -> (..., 2)."""
     obs = np.asarray(obs, dtype=np.float64)
-    if task_info(task).kind == "maze":
+    if task_info(task).kind in ("maze", "antmaze"):
         return obs[..., 0:2]
     return obs[..., 1:3] * DRIVING_POSITION_SCALE
 
@@ -33,7 +33,7 @@ def with_position(task: str, obs: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """Copies of ``obs`` (obs_dim,) with the agent's x, y set to each of ``xy`` (..., 2) -> (..., obs_dim)."""
     xy = np.asarray(xy, dtype=np.float64)
     out = np.broadcast_to(np.asarray(obs, dtype=np.float32), (*xy.shape[:-1], obs.shape[-1])).copy()
-    if task_info(task).kind == "maze":
+    if task_info(task).kind in ("maze", "antmaze"):
         out[..., 0:2] = xy
     else:
         out[..., 1:3] = xy / DRIVING_POSITION_SCALE
@@ -42,7 +42,7 @@ def with_position(task: str, obs: np.ndarray, xy: np.ndarray) -> np.ndarray:
 
 def others(task: str, obs: np.ndarray) -> np.ndarray:
     """A driving observation's other vehicles present: world x, y (n, 2); none in a maze."""
-    if task_info(task).kind == "maze":
+    if task_info(task).kind in ("maze", "antmaze"):
         return np.zeros((0, 2))
     rows = np.asarray(obs, dtype=np.float64)[: (len(obs) // _ROW) * _ROW].reshape(-1, _ROW)
     rows = rows[: task_vehicles(task)]
@@ -86,7 +86,7 @@ class MazeLayout:
 
 
 def maze_layout(env: Task) -> MazeLayout:
-    assert isinstance(env, MazeTask)
+    assert isinstance(env, MazeBase)
     walls = np.asarray(env.maze_map, dtype=bool)
     cell = float(env.maze.maze_size_scaling)
     center = env.cell_center((0, 0))  # row 0, col 0

@@ -148,3 +148,18 @@ def test_a_start_cell_other_than_the_tasks_keeps_the_goal() -> None:
             task.reset(5, start_cell=(0, 0))
     finally:
         task.close()
+
+
+def test_the_pictures_read_an_antmazes_walls_in_metres(task: AntMazeTask) -> None:
+    from higoc.viz import scene
+
+    layout = scene.maze_layout(task)
+    assert layout.cell == CELL_M
+    rows, cols = np.asarray(task.maze_map).shape
+    x0, x1, y0, y1 = layout.extent
+    assert (x1 - x0, y1 - y0) == (cols * CELL_M, rows * CELL_M)
+    centres = layout.free_cell_centers()
+    assert len(centres) == len(task.free_cells()) and layout.is_free(centres).all()
+    obs = task.reset(0)
+    np.testing.assert_allclose(scene.positions(task.info.name, obs), obs[:2])
+    assert not layout.is_free(task.cell_center((0, 0)))
