@@ -43,6 +43,13 @@ def collect(
         raise typer.BadParameter(f"unknown task {task!r}; known tasks: {', '.join(TASKS)}", param_hint="--task")
     if quality not in ("expert", "medium", "random"):
         raise typer.BadParameter(f"must be expert, medium or random, got {quality!r}", param_hint="--quality")
+    if TASKS[task] == "antmaze":
+        raise typer.BadParameter(
+            f"{task} has no scripted behaviour: its data is the goal-reaching ant's on the maze's waypoints "
+            "(docs/antmaze.md), a config's dataset stage; train the ant with `higoc behaviour train "
+            "examples/behaviour/ant-goal-sac.json --artifacts DIR`, then `higoc run` or a sweep builds the dataset",
+            param_hint="--task",
+        )
     allowed = BEHAVIOURS[TASKS[task]]
     if behaviour not in allowed or behaviour == "sac":
         usable = ", ".join(b for b in allowed if b != "sac")
@@ -113,9 +120,9 @@ def inspect(
     k = min(neighbours, ds.num_transitions - 1)
     spread = action_spread(ds.observations, ds.actions, np.random.default_rng(seed), k=k, samples=samples)
     per_dim = ", ".join(f"{v:.3f}" for v in spread)
-    free = _maze_free_cells(m.task) if kind == "maze" else None
+    free = _maze_free_cells(m.task) if kind in ("maze", "antmaze") else None
     cov = position_coverage(ds.observations, kind, free)
-    if kind == "maze":
+    if kind in ("maze", "antmaze"):
         coverage = (
             f"{cov.cells} cells of {cov.cell_size:g} x {cov.cell_size:g} maze cells over the point's x, y "
             f"({cov.area:g} maze cells' area, {100 * (cov.free_share or 0.0):.1f} % of the maze's {free} free cells)"
@@ -144,8 +151,8 @@ def inspect(
         ),
         ("coverage", coverage),
         ("reference episodes", str(m.reference_episodes)),
-        ("random return", f"{m.random_return:.3f}  (uniform random actions)"),
-        ("expert return", f"{m.expert_return:.3f}  (the task's expert behaviour policy, higoc.envs.behaviour)"),
+        ("random return", f"{m.random_return:.3f}  ({m.references()['random']})"),
+        ("expert return", f"{m.expert_return:.3f}  ({m.references()['expert']})"),
         ("observation", m.observation or "not recorded"),
         ("format version", str(m.format_version)),
     ]
@@ -155,12 +162,14 @@ def inspect(
 
 
 def _maze_free_cells(task: str) -> int:
-    """Free (non-wall) cells of a maze task's map."""
-    from higoc.envs.mazes import MazeTask
+    """Free (non-wall) cells of a maze task's map (PointMaze or AntMaze)."""
+    from higoc.envs.mazes import MazeBase
+    from higoc.envs.tasks import make_task
 
-    env = MazeTask(task)
+    env = make_task(task)
     try:
-        return sum(c == 0 for row in env.maze_map for c in row)
+        assert isinstance(env, MazeBase)
+        return len(env.free_cells())
     finally:
         env.close()
 
@@ -220,6 +229,20 @@ def behaviour_train(
         typer.echo(f"stopped by SIGTERM after env step {exc.step}; the same command resumes it", err=True)
         raise typer.Exit(128 + 15) from None
     typer.echo(f"done: {len(run.curve)} checkpoints, {run.settings.env_steps} env steps, at {path}", err=True)
+    if cfg.task_kind == "antmaze":  # the goal-reaching ant: the checkpoint the data uses, and the bar
+        from higoc.envs.ant import BAR_SUCCESS_RATE
+        from higoc.pipeline.behaviour import goal_reacher
+
+        assert cfg.data is not None and cfg.data.sac is not None
+        index, meets = goal_reacher(run, cfg.data.sac.expert_window)
+        point = run.curve[index]
+        typer.echo(
+            f"the data's ant: the checkpoint at {point.env_steps} env steps, within 2 m of the goal in "
+            f"{100 * point.success_rate:.0f} % of {run.settings.checkpoint_episodes} episodes, flipped in "
+            f"{100 * point.collision_rate:.0f} %: "
+            + ("meets the bar" if meets else f"does not meet the bar ({100 * BAR_SUCCESS_RATE:.0f} %, no flips)"),
+            err=True,
+        )
 
 
 def register(app: typer.Typer) -> None:

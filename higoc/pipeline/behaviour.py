@@ -202,6 +202,19 @@ def ant_policy(run: SACRun, index: int) -> Callable[[np.ndarray], np.ndarray]:
     return act
 
 
+def goal_reacher(run: SACRun, window: int) -> tuple[int, bool]:
+    """The checkpoint of the ant's run the antmaze data is recorded with (`select_goal_reacher`
+    over its curve, the last ``window`` checkpoints) and whether it meets the bar of issue 36:
+    at least BAR_SUCCESS_RATE of its checkpoint episodes within 2 m of the goal, a flip rate of at
+    most BAR_FLIP_RATE (higoc.envs.ant)."""
+    curve = run.curve
+    index = select_goal_reacher(
+        [p.success_rate for p in curve], [p.collision_rate for p in curve], [p.mean_return for p in curve], window
+    )
+    point = curve[index]
+    return index, point.success_rate >= BAR_SUCCESS_RATE and point.collision_rate <= BAR_FLIP_RATE
+
+
 def build_antmaze_dataset(
     cfg: ExperimentConfig,
     dataset_path: Path,
@@ -218,14 +231,8 @@ def build_antmaze_dataset(
     assert cfg.data is not None and cfg.data.sac is not None
     path = behaviour_path(cfg, dataset_path, behaviour_dir)
     run = load_or_train_run(cfg, path, progress, on_metric)
-    curve = run.curve
-    index = select_goal_reacher(
-        [p.success_rate for p in curve],
-        [p.collision_rate for p in curve],
-        [p.mean_return for p in curve],
-        cfg.data.sac.expert_window,
-    )
-    point = curve[index]
+    index, meets_bar = goal_reacher(run, cfg.data.sac.expert_window)
+    point = run.curve[index]
     source = {
         "ant_run_key": cfg.behaviour_key(),
         "ant_task": run.task,
@@ -234,7 +241,7 @@ def build_antmaze_dataset(
         "ant_success_rate": point.success_rate,
         "ant_flip_rate": point.collision_rate,
         "ant_checkpoint_episodes": run.settings.checkpoint_episodes,
-        "ant_meets_bar": point.success_rate >= BAR_SUCCESS_RATE and point.collision_rate <= BAR_FLIP_RATE,
+        "ant_meets_bar": meets_bar,
         "rules": {name: getattr(cfg.data.sac, name) for name in SAC_RULE_FIELDS},
     }
     return collect_antmaze_dataset(

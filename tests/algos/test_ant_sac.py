@@ -134,6 +134,23 @@ def test_the_goal_reacher_is_the_best_success_of_the_last_checkpoints() -> None:
         select_goal_reacher([0.1], [0.0, 0.0], [0.0], window=3)
 
 
+def test_the_bar_is_90_percent_within_2_m_and_no_flip() -> None:
+    """goal_reacher: the checkpoint the data uses and whether it meets issue 36's bar."""
+    from types import SimpleNamespace
+
+    from higoc.algos.sac import CurvePoint
+    from higoc.pipeline.behaviour import goal_reacher
+
+    def run(*points: tuple[float, float]) -> Any:
+        curve = [CurvePoint(1000 * i, 0.0, flip, success, 0.0) for i, (success, flip) in enumerate(points)]
+        return SimpleNamespace(curve=curve)
+
+    assert goal_reacher(run((0.0, 0.0), (0.9, 0.0), (0.95, 0.01)), 3) == (2, False)  # best success, one flip
+    assert goal_reacher(run((0.0, 0.0), (0.9, 0.0), (0.89, 0.0)), 3) == (1, True)
+    assert goal_reacher(run((0.0, 0.0), (0.89, 0.0), (0.5, 0.0)), 3) == (1, False)
+    assert goal_reacher(run((0.0, 0.0)), 3) == (0, False)  # the untrained actor, all there is
+
+
 # -- resumable, through `higoc behaviour train` ----------------------------------------------
 
 
@@ -232,6 +249,9 @@ def test_sigterm_stops_the_cli_and_the_same_command_resumes_to_the_uninterrupted
     _, err = again.communicate(timeout=300)
     assert again.returncode == 0 and "done:" in err, err
     assert "on ant-goal (seed 0)" in err
+    # it says which checkpoint the data will use, and that 900 env steps teach no ant the bar
+    assert re.search(r"the data's ant: the checkpoint at (300|600|900) env steps", err), err
+    assert "does not meet the bar (90 %, no flips)" in err, err
     _same(dict(torch.load(path, weights_only=True)), reference)
     assert not resume_path(path).exists()
 

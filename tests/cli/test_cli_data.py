@@ -129,3 +129,13 @@ def test_behaviour_train_puts_the_sac_run_where_the_dataset_stage_reads_it(tmp_p
     bad.write_text(json.dumps({**values, "data": {"behaviour": "scripted"}}))
     refused = _higoc(["behaviour", "train", str(bad), "--artifacts", str(root)], tmp_path)
     assert refused.returncode == 2 and "data.behaviour: must be 'sac'" in refused.stderr
+
+
+def test_collect_sends_an_antmaze_to_its_ant_instead_of_a_traceback(tmp_path: Path) -> None:
+    """There is no scripted ant: `higoc collect` on an antmaze says where its data comes from."""
+    proc = _higoc(["collect", "--task", "antmaze-medium", "--behaviour", "diverse", "--no-progress"], tmp_path)
+    assert proc.returncode == 2, proc.stderr
+    said = " ".join(proc.stderr.replace("\u2502", " ").split())  # typer's error box, unwrapped
+    assert "antmaze-medium has no scripted behaviour" in said
+    assert "`higoc behaviour train examples/behaviour/ant-goal-sac.json --artifacts DIR`" in said
+    assert "Traceback" not in proc.stderr and not (tmp_path / "data").exists()

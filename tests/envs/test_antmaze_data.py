@@ -198,3 +198,20 @@ def test_an_antmaze_dataset_round_trips_and_its_header_says_what_it_covers(tmp_p
     assert m.source["goal_step_share"] == pytest.approx(float(np.mean(back.rewards)))
     refs = m.references()
     assert "ref_max_score" in refs["expert"] and "ref_min_score" in refs["random"]
+    # `higoc data inspect` reads it: the maze's free area in cells, D4RL's references
+    import os
+    import subprocess
+    import sys
+
+    repo = Path(__file__).resolve().parents[2]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(repo), "MUJOCO_GL": "egl"}
+    out = subprocess.run(
+        [sys.executable, "-m", "workers.cli", "data", "inspect", str(path)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "maze cells' area" in out.stdout and "of the maze's 7 free cells" in out.stdout
+    assert "ref_max_score" in out.stdout and "ref_min_score" in out.stdout
