@@ -46,6 +46,10 @@ def test_the_task_interface_loads_no_simulator() -> None:
     # make_task imports a task's simulator when it builds one (higoc.envs.scenes, gymnasium)
     statement = (
         "import higoc.envs.tasks, higoc.envs.driving, higoc.envs.mazes, higoc.envs.behaviour, "
-        "higoc.envs.undirected, higoc.envs.evaluation, higoc.data.datasets"
+        "higoc.envs.undirected, higoc.envs.evaluation, higoc.data.datasets, higoc.envs.antmaze, "
+        "higoc.envs.ant, higoc.envs.antmaze_data"
     )
-    assert _loaded_after(statement, ("highway_env", "gymnasium", "gymnasium_robotics", "higoc.envs.scenes")) == []
+    assert (
+        _loaded_after(statement, ("highway_env", "gymnasium", "gymnasium_robotics", "mujoco", "higoc.envs.scenes"))
+        == []
+    )

@@ -132,3 +132,23 @@ def test_higoc_run_stopped_by_sigterm_resumes_in_its_workdir(tmp_path: Path) -> 
     lines = [json.loads(x) for x in (wd / "metrics.jsonl").read_text().splitlines()]
     ref = [json.loads(x) for x in (tmp_path / "whole" / "metrics.jsonl").read_text().splitlines()]
     assert [x for x in lines if x["stage"] == "policy"] == [x for x in ref if x["stage"] == "policy"]
+
+
+def test_higoc_run_on_an_antmaze_trains_its_ant_and_scores_by_d4rls_references(tmp_path: Path) -> None:
+    """An antmaze run end to end at the smoke preset: the ant's SAC run (600 env steps, an ant that
+    cannot walk yet), play data on its waypoints, HiGoC, and an evaluation whose NS is 100 x its
+    success rate (D4RL's references 0 and 1)."""
+    cfg = tmp_path / "ant.yaml"
+    values = {"task": "antmaze-umaze", "algo": "higoc", "preset": "smoke", "data": {"behaviour": "play", "episodes": 1}}
+    cfg.write_text(yaml.safe_dump(values))
+    proc = _run(
+        [str(cfg), "--set", "evaluation.episodes=1", "--workdir", str(tmp_path / "w"), "--no-progress"], tmp_path
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert result["episodes"] == 1 and result["normalized_score"] == 100.0 * result["success_rate"]
+    assert result["mean_return"] == result["success_rate"]  # 1 at the goal, the episode ends there
+    runs = sorted(p.name for p in (tmp_path / "w" / "behaviour").iterdir() if p.suffix == ".pt")
+    from higoc.config import ExperimentConfig
+
+    assert runs == [f"{ExperimentConfig.model_validate(values).behaviour_key()}.pt"]  # the ant, by its key
