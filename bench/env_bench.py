@@ -37,7 +37,7 @@ from higoc.data.datasets import collect_dataset, save_dataset  # noqa: E402
 from higoc.envs.behaviour import make_behaviour  # noqa: E402
 from higoc.envs.driving import OBSERVATIONS  # noqa: E402
 from higoc.envs.evaluation import episode_seed  # noqa: E402
-from higoc.envs.tasks import Step, Task, make_task  # noqa: E402
+from higoc.envs.tasks import Step, Task, make_task, task_info  # noqa: E402
 
 
 class _TimedTask(Task):
@@ -107,7 +107,8 @@ def bench_task(name: str, steps: int, repeats: int = 3) -> dict[str, float]:
     tasks = {impl: _TimedTask(make_task(name, impl or None)) for impl in impls}
     best: dict[str, float] = {}
     try:
-        actions = np.random.default_rng(0).uniform(-1, 1, (steps, 2)).astype(np.float32)
+        act_dim = task_info(name).act_dim
+        actions = np.random.default_rng(0).uniform(-1, 1, (steps, act_dim)).astype(np.float32)
         for _ in range(repeats):
             for impl, task in tasks.items():
                 tag = f"_{impl.replace('-', '_')}" if impl else ""
@@ -213,7 +214,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for name, kind in TASKS.items():
         if "tasks" not in parts:
             break
-        steps = (300 if args.small else 2000) if kind == "driving" else (3000 if args.small else 50_000)
+        # the ant's MuJoCo steps are about 10x a point's: fewer of them (bench/ant_bench.py has the rest)
+        small, full = {"driving": (300, 2000), "maze": (3000, 50_000), "antmaze": (300, 5000)}[kind]
+        steps = small if args.small else full
         res = bench_task(name, steps)
         results["tasks"][name] = res
         if kind == "driving":
