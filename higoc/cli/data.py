@@ -44,6 +44,13 @@ def collect(
         raise typer.BadParameter(f"unknown task {task!r}; known tasks: {', '.join(TASKS)}", param_hint="--task")
     if quality not in ("expert", "medium", "random"):
         raise typer.BadParameter(f"must be expert, medium or random, got {quality!r}", param_hint="--quality")
+    if TASKS[task] == "antmaze":
+        raise typer.BadParameter(
+            f"{task} has no scripted behaviour: its data is the goal-reaching ant's on the maze's waypoints "
+            "(docs/antmaze.md), a config's dataset stage; train the ant with `higoc behaviour train "
+            "examples/behaviour/ant-goal-sac.json --artifacts DIR`, then `higoc run` or a sweep builds the dataset",
+            param_hint="--task",
+        )
     allowed = BEHAVIOURS[TASKS[task]]
     if behaviour not in allowed or behaviour == "sac":
         usable = ", ".join(b for b in allowed if b != "sac")
@@ -117,9 +124,9 @@ def inspect(
     k = min(neighbours, ds.num_transitions - 1)
     spread = action_spread(ds.observations, ds.actions, np.random.default_rng(seed), k=k, samples=samples)
     per_dim = ", ".join(f"{v:.3f}" for v in spread)
-    free = _maze_free_cells(m.task) if kind == "maze" else None
+    free = _maze_free_cells(m.task) if kind in ("maze", "antmaze") else None
     cov = position_coverage(ds.observations, kind, free)
-    if kind == "maze":
+    if kind in ("maze", "antmaze"):
         coverage = (
             f"{cov.cells} cells of {cov.cell_size:g} x {cov.cell_size:g} maze cells over the point's x, y "
             f"({cov.area:g} maze cells' area, {100 * (cov.free_share or 0.0):.1f} % of the maze's {free} free cells)"
@@ -217,22 +224,32 @@ def export(
 
 
 def _maze_free_cells(task: str) -> int:
-    """Free (non-wall) cells of a maze task's map."""
-    from higoc.envs.mazes import MazeTask
+    """Free (non-wall) cells of a maze task's map (PointMaze or AntMaze)."""
+    from higoc.envs.mazes import MazeBase
+    from higoc.envs.tasks import make_task
 
-    env = MazeTask(task)
+    env = make_task(task)
     try:
-        return sum(c == 0 for row in env.maze_map for c in row)
+        assert isinstance(env, MazeBase)
+        return len(env.free_cells())
     finally:
         env.close()
 
 
-behaviour_app = typer.Typer(help="the SAC behaviour runs behind data.behaviour 'sac'", no_args_is_help=True)
+behaviour_app = typer.Typer(
+    help="the SAC behaviour runs behind data.behaviour 'sac' and the antmaze data's goal-reaching ant",
+    no_args_is_help=True,
+)
 
 
 @behaviour_app.command("train")
 def behaviour_train(
-    config: Annotated[Path, typer.Argument(help="an experiment config (.yaml or .json) with data.behaviour sac")],
+    config: Annotated[
+        Path,
+        typer.Argument(
+            help="an experiment config (.yaml or .json) with data.behaviour sac, or of an antmaze task (its ant)"
+        ),
+    ],
     set_: Annotated[list[str], typer.Option("--set", help="override a field: --set data.sac.env_steps=1000000")] = [],  # noqa: B006
     artifacts: Annotated[
         Path,
@@ -245,7 +262,8 @@ def behaviour_train(
     """Train (or resume) the SAC run a config's datasets are recorded from, at the path the
     service's dataset stage reads it (<artifacts>/behaviour/<behaviour key>.pt), ahead of the
     study that needs it: a sweep's dataset stages then find it built. Resumable like the stage
-    itself; stopped by SIGTERM, the same command carries on."""
+    itself; stopped by SIGTERM, the same command carries on. For an antmaze config it is the
+    goal-reaching ant's run (on ant-goal), the same for every maze and behaviour."""
     from higoc.artifacts import store_artifact_path
     from higoc.cli.run import apply_overrides, load_config_file
     from higoc.config import ExperimentConfig
@@ -257,17 +275,36 @@ def behaviour_train(
     except ValueError as exc:
         typer.echo(f"invalid config: {exc}", err=True)
         raise typer.Exit(2) from None
-    if cfg.behaviour_key() is None:
-        typer.echo("data.behaviour: must be 'sac' (only SAC runs are trained ahead)", err=True)
+    run_of = cfg.behaviour_run()
+    if run_of is None:
+        typer.echo(
+            "data.behaviour: must be 'sac', or the task an antmaze (its goal-reaching ant): only SAC runs "
+            "are trained ahead",
+            err=True,
+        )
         raise typer.Exit(2)
     path = behaviour_path(cfg, store_artifact_path(artifacts, "dataset", cfg.dataset_key()))
-    typer.echo(f"SAC run {cfg.behaviour_key()} for {cfg.task} at {path}", err=True)
+    typer.echo(f"SAC run {cfg.behaviour_key()} on {run_of[0]} (seed {run_of[1]}) at {path}", err=True)
     try:
         run = load_or_train_run(cfg, path, progress=progress)
     except StageInterrupted as exc:
         typer.echo(f"stopped by SIGTERM after env step {exc.step}; the same command resumes it", err=True)
         raise typer.Exit(128 + 15) from None
     typer.echo(f"done: {len(run.curve)} checkpoints, {run.settings.env_steps} env steps, at {path}", err=True)
+    if cfg.task_kind == "antmaze":  # the goal-reaching ant: the checkpoint the data uses, and the bar
+        from higoc.envs.ant import BAR_SUCCESS_RATE
+        from higoc.pipeline.behaviour import goal_reacher
+
+        assert cfg.data is not None and cfg.data.sac is not None
+        index, meets = goal_reacher(run, cfg.data.sac.expert_window)
+        point = run.curve[index]
+        typer.echo(
+            f"the data's ant: the checkpoint at {point.env_steps} env steps, within 2 m of the goal in "
+            f"{100 * point.success_rate:.0f} % of {run.settings.checkpoint_episodes} episodes, flipped in "
+            f"{100 * point.collision_rate:.0f} %: "
+            + ("meets the bar" if meets else f"does not meet the bar ({100 * BAR_SUCCESS_RATE:.0f} %, no flips)"),
+            err=True,
+        )
 
 
 @behaviour_app.command("pack")

@@ -32,6 +32,7 @@ from higoc.config.keys import (
     stable_hash,
 )
 from higoc.config.presets import (
+    ANT_SAC_PRESETS,
     CQL_PUBLISHED_POLICY,
     HIERARCHICAL_DEFAULTS,
     IQL_MAZE,
@@ -40,6 +41,8 @@ from higoc.config.presets import (
 )
 from higoc.config.schema import (
     ALGOS,
+    ANT_GOAL_TASK,
+    ANT_RUN_SEED,
     BEHAVIOURS,
     FREE_TEXT_PATTERN,
     GOAL_MODEL_ALGOS,
@@ -84,6 +87,7 @@ __all__ = [
     "canonical_json",
     "stable_hash",
     # presets
+    "ANT_SAC_PRESETS",
     "CQL_PUBLISHED_POLICY",
     "HIERARCHICAL_DEFAULTS",
     "IQL_MAZE",
@@ -91,6 +95,8 @@ __all__ = [
     "SAC_PRESETS",
     # schema
     "ALGOS",
+    "ANT_GOAL_TASK",
+    "ANT_RUN_SEED",
     "BEHAVIOURS",
     "FREE_TEXT_PATTERN",
     "GOAL_MODEL_ALGOS",

@@ -1,8 +1,8 @@
 """The navigation tasks: gymnasium-robotics PointMaze v3 (continuing_task=False, sparse reward)
-behind the Task interface (higoc.envs.tasks, where MAZES names each maze's start and goal).
+behind the Task interface (higoc.envs.base; MAZES below names each maze's start and goal).
 
 - ``pointmaze-umaze`` / ``-medium`` / ``-large``: fixed evaluation start and goal cells per
-  maze (higoc.envs.tasks.MAZES; the env adds its uniform +-0.25 cell noise to both, from the reset seed).
+  maze (MAZES; the env adds its uniform +-0.25 cell noise to both, from the reset seed).
   Observation = concat(observation (x, y, vx, vy), desired_goal (gx, gy)): 6 dims, in maze
   units (1 unit = 1 cell), so the task goal is visible to a policy trained on these
   observations. The episode ends when the point is within 0.45 of the goal (success), as in
@@ -14,39 +14,79 @@ behind the Task interface (higoc.envs.tasks, where MAZES names each maze's start
   d(s, g) weights xy only. ``MazeTask.reset(seed, start_cell)`` starts the same episode (the
   same goal) from another cell: undirected data (higoc.envs.undirected); evaluation never does.
 
-gymnasium-robotics is imported when a `MazeTask` is built.
+gymnasium-robotics is imported when a `MazeTask` is built. `MazeBase` is what PointMaze and
+AntMaze (higoc.envs.antmaze) share: the gymnasium-robotics maze env, its fixed start and goal
+cells, and the cell graph the waypoint controllers plan on.
 """
 
 from __future__ import annotations
 
 import warnings
 from collections import deque
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from higoc.envs.tasks import MAZES, Step, Task, TaskError, task_info
+from higoc.envs.base import Step, Task, TaskError, TaskFamily, TaskInfo
 
 
-class MazeTask(Task):
-    """A gymnasium-robotics PointMaze with a fixed start and goal (``env`` is the raw env)."""
+@dataclass(frozen=True)
+class MazeSpec:
+    env_id: str
+    start_cell: tuple[int, int]
+    goal_cell: tuple[int, int]
+    max_episode_steps: int
 
-    def __init__(self, name: str) -> None:
-        super().__init__(task_info(name))
+
+# Start and goal in opposite corners, as D4RL's antmaze evaluation tasks; step limits about
+# 2.5x the expert's path time (expert steps measured: see higoc.envs.behaviour).
+MAZES: dict[str, MazeSpec] = {
+    "pointmaze-umaze": MazeSpec("PointMaze_UMaze-v3", (3, 1), (1, 1), 300),
+    "pointmaze-medium": MazeSpec("PointMaze_Medium-v3", (6, 1), (1, 6), 600),
+    "pointmaze-large": MazeSpec("PointMaze_Large-v3", (7, 1), (1, 10), 800),
+}
+
+INFOS: dict[str, TaskInfo] = {
+    name: TaskInfo(
+        name=name,
+        kind="maze",
+        obs_dim=6,
+        act_dim=2,
+        step_period_s=0.01,
+        max_episode_steps=spec.max_episode_steps,
+        distance_weights=(1.0, 1.0, 0.0, 0.0, 0.0, 0.0),
+    )
+    for name, spec in MAZES.items()
+}
+
+
+def make_maze_env(env_id: str, **kwargs: Any) -> Any:
+    """A gymnasium-robotics maze env (PointMaze or AntMaze), unwrapped: the time limit is ours,
+    and gymnasium's checker wrappers cost more than a point's physics step."""
+    import gymnasium as gym
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        import gymnasium_robotics
+
+        gym.register_envs(gymnasium_robotics)
+    return gym.make(env_id, continuing_task=False, reset_target=False, **kwargs).unwrapped
+
+
+class MazeBase(Task):
+    """A gymnasium-robotics maze (its MazeEnv: PointMaze or AntMaze) with a fixed start and goal
+    cell (``spec``), and the maze's geometry for waypoint controllers: cells, their centres, BFS
+    paths. ``env`` is the raw env; subclasses say what a step and an observation are."""
+
+    def __init__(self, info: TaskInfo, spec: MazeSpec, **env_kwargs: Any) -> None:
+        super().__init__(info)
         self.observation = "gymnasium-robotics"
-        import gymnasium as gym
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            import gymnasium_robotics
-
-            gym.register_envs(gymnasium_robotics)
-        self.spec = MAZES[name]
-        # the unwrapped env: the time limit is ours, and gymnasium's checker wrappers cost
-        # more than the physics step here
-        self.env = gym.make(self.spec.env_id, continuing_task=False, reset_target=False).unwrapped
+        self.spec = spec
+        self.env: Any = make_maze_env(spec.env_id, **env_kwargs)
         self.maze = self.env.maze
         self.maze_map: list[list[int]] = [[1 if c == 1 else 0 for c in row] for row in self.maze.maze_map]
-        self._options = {"reset_cell": np.array(self.spec.start_cell), "goal_cell": np.array(self.spec.goal_cell)}
+        self._options = {"reset_cell": np.array(spec.start_cell), "goal_cell": np.array(spec.goal_cell)}
 
     def reset(self, seed: int, start_cell: tuple[int, int] | None = None) -> np.ndarray:
         """The episode of ``seed``: the task's start cell, or ``start_cell`` (undirected data,
@@ -61,30 +101,8 @@ class MazeTask(Task):
         self._t = 0
         return self._flat(obs)
 
-    def step(self, action: np.ndarray) -> Step:
-        a = self._check_action(action)  # PointMaze's action space is already [-1, 1]^2
-        obs, _, terminated, _, info = self.env.step(a)
-        self._t += 1
-        success = bool(info.get("success", False))
-        terminated = bool(terminated)
-        reward = 0.0 if success else -1.0
-        truncated = (not terminated) and self._t >= self.info.max_episode_steps
-        return Step(
-            obs=self._flat(obs),
-            reward=float(reward),
-            terminated=terminated,
-            truncated=truncated,
-            crashed=False,
-            success=success,
-        )
-
-    @staticmethod
-    def _flat(obs: dict[str, np.ndarray]) -> np.ndarray:
-        # (x, y, vx, vy) ++ (gx, gy): (6,)
-        out = np.empty(6, dtype=np.float32)
-        out[:4] = obs["observation"]
-        out[4:] = obs["desired_goal"]
-        return out
+    def _flat(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        raise NotImplementedError
 
     # maze geometry, for the waypoint behaviour policies
 
@@ -96,6 +114,9 @@ class MazeTask(Task):
 
     def cell_center(self, cell: tuple[int, int]) -> np.ndarray:
         return np.asarray(self.maze.cell_rowcol_to_xy(np.array(cell)), dtype=np.float64)
+
+    def free_cells(self) -> list[tuple[int, int]]:
+        return [(i, j) for i, row in enumerate(self.maze_map) for j, c in enumerate(row) if c == 0]
 
     def shortest_path(self, start: tuple[int, int], goal: tuple[int, int]) -> list[tuple[int, int]]:
         """BFS over free cells (4-neighbour), start and goal included; [] if unreachable."""
@@ -120,3 +141,37 @@ class MazeTask(Task):
 
     def close(self) -> None:
         self.env.close()
+
+
+class MazeTask(MazeBase):
+    """A gymnasium-robotics PointMaze with a fixed start and goal (``env`` is the raw env)."""
+
+    def __init__(self, name: str) -> None:
+        super().__init__(INFOS[name], MAZES[name])
+
+    def step(self, action: np.ndarray) -> Step:
+        a = self._check_action(action)  # PointMaze's action space is already [-1, 1]^2
+        obs, _, terminated, _, info = self.env.step(a)
+        self._t += 1
+        success = bool(info.get("success", False))
+        terminated = bool(terminated)
+        reward = 0.0 if success else -1.0
+        truncated = (not terminated) and self._t >= self.info.max_episode_steps
+        return Step(
+            obs=self._flat(obs),
+            reward=float(reward),
+            terminated=terminated,
+            truncated=truncated,
+            crashed=False,
+            success=success,
+        )
+
+    def _flat(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        # (x, y, vx, vy) ++ (gx, gy): (6,)
+        out = np.empty(6, dtype=np.float32)
+        out[:4] = obs["observation"]
+        out[4:] = obs["desired_goal"]
+        return out
+
+
+FAMILY = TaskFamily(infos=INFOS, make=lambda name, observation: MazeTask(name))

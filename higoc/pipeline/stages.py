@@ -125,6 +125,8 @@ def build_dataset(
     a run trained here reports ``sac/env_steps`` (and its checkpoints' returns) to ``on_metric``.
     data.behaviour "minari": data.minari_dataset read from the local Minari root, its files
     checked against data.minari_hash (higoc.data.minari_io); nothing is written when they differ.
+    An antmaze task's data: its goal-reaching ant's run (data.sac, on ant-goal) found or trained
+    the same way, commanded through the maze by waypoints (higoc.envs.antmaze_data).
     """
     from higoc.data.datasets import collect_dataset, save_dataset
 
@@ -137,6 +139,10 @@ def build_dataset(
         from higoc.data.minari_io import minari_dataset
 
         ds = minari_dataset(cfg.task, cfg.quality, cfg.data)
+    elif cfg.task_kind == "antmaze":  # the goal-reaching ant of data.sac on the maze's waypoints
+        from higoc.pipeline.behaviour import build_antmaze_dataset
+
+        ds = build_antmaze_dataset(cfg, Path(out_path), behaviour_dir, progress, on_metric)
     else:  # scripted, and the mazes' undirected diverse and play (config checks the task kind)
         ds = collect_dataset(
             cfg.task,

@@ -63,6 +63,7 @@ def test_a_pointmaze_dataset_reads_as_the_maze_task_lays_it_out(root: Path) -> N
     assert ExperimentConfig.model_validate(cfg.to_dict()) == cfg  # the stored config validates as it is
 
     ds = minari_dataset(cfg.task, cfg.quality, cfg.data)
+    maze = MazeTask("pointmaze-umaze")
     lengths = [len(r) for r in rec.rewards]
     np.testing.assert_array_equal(np.diff(ds.episode_starts), lengths)
     for e, (s, t) in enumerate(zip(ds.episode_starts[:-1], ds.episode_starts[1:], strict=True)):
@@ -71,7 +72,7 @@ def test_a_pointmaze_dataset_reads_as_the_maze_task_lays_it_out(root: Path) -> N
         np.testing.assert_array_equal(ds.observations[s:t], flat[:-1])
         np.testing.assert_array_equal(ds.next_observations[s:t], flat[1:])
         # the maze task's own flattening of the env's observation dict, row by row
-        np.testing.assert_array_equal(ds.observations[s], MazeTask._flat({k: v[0] for k, v in o.items()}))
+        np.testing.assert_array_equal(ds.observations[s], maze._flat({k: v[0] for k, v in o.items()}))
         np.testing.assert_array_equal(ds.actions[s:t], rec.actions[e])
         np.testing.assert_array_equal(ds.rewards[s:t], rec.rewards[e].astype(np.float32))
     ends = ds.episode_starts[1:] - 1

@@ -70,12 +70,12 @@ def record_pointmaze(
         for i, ep in enumerate(episodes):
             obs, info = env.reset(seed=seed * 1000 + i, options=options)
             if agent is not None:
-                agent.reset(MazeTask._flat(obs))
+                agent.reset(task._flat(obs))
             seen, acts, rews, terms, truncs = [obs], [], [], [], []
             success = [bool(info.get("success", False))]
             for t in range(ep.steps):
                 if agent is not None:
-                    a = np.clip(np.asarray(agent.act(MazeTask._flat(obs)), dtype=np.float32), -1.0, 1.0)
+                    a = np.clip(np.asarray(agent.act(task._flat(obs)), dtype=np.float32), -1.0, 1.0)
                 else:
                     a = rng.uniform(-1.0, 1.0, size=2).astype(np.float32)
                 obs, r, terminated, _, info = env.step(a)
