@@ -31,7 +31,7 @@ def test_small_run_writes_results(tmp_path: Path) -> None:
         cwd=ROOT,
         capture_output=True,
         text=True,
-        timeout=150,
+        timeout=900,  # a hang guard, not a speed check: about 100 s here with a study on both cores
     )
     print(proc.stdout[-4000:])
     assert proc.returncode == 0, proc.stderr[-3000:]
