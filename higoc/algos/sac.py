@@ -592,6 +592,7 @@ def replay_buffer(
     info = env.info
     buffer = ReplayBuffer(n, info.obs_dim, info.act_dim, 1)
     t0 = time.perf_counter()
+    _log.info("rebuilding the replay buffer of %d env steps by replaying its actions", n)
     finished = len(episode_starts) - 1  # episodes that ended; a segment after them is unfinished
     for e, (a, b) in enumerate(zip(bounds, bounds[1:], strict=False)):
         obs = env.reset(train_seed(seed, e))
@@ -609,6 +610,7 @@ def replay_buffer(
             _log.info("replayed %d of %d env steps (%.0f s)", b, n, time.perf_counter() - t0)
     arrays = buffer.arrays()
     got = buffer_sha256(arrays)
+    _log.info("replayed %d env steps in %.0f s", n, time.perf_counter() - t0)
     if got != sha256:
         raise SACReplayError(
             f"the replayed buffer's sha256 {got[:12]}... differs from the recorded run's {sha256[:12]}...: this env "

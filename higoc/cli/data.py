@@ -285,6 +285,11 @@ def behaviour_train(
         raise typer.Exit(2)
     path = behaviour_path(cfg, store_artifact_path(artifacts, "dataset", cfg.dataset_key()))
     typer.echo(f"SAC run {cfg.behaviour_key()} on {run_of[0]} (seed {run_of[1]}) at {path}", err=True)
+    import logging
+    import sys
+
+    # the run's own notes (a packed checkpoint's replay) on stderr
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", stream=sys.stderr)
     try:
         run = load_or_train_run(cfg, path, progress=progress)
     except StageInterrupted as exc:
