@@ -9,6 +9,7 @@ resolved config and never read this module.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 # Defaults of the hierarchical knobs, applied only where the algorithm uses them.
@@ -199,13 +200,16 @@ PRESETS[("standard", "driving")] = _preset(
     eval_every=2000,
     curve_episodes=10,
 )
-PRESETS[("standard", "maze")] = _preset(
+# the mazes' study budget; antmaze: the same on the ant's 31-d observations (a dataset of 100
+# 1,000-step trajectories, 100,000 transitions; the policies 10,000 steps), on D4RL's sparse
+# reward, with a wider goal latent
+_standard_maze = functools.partial(
+    _preset,
     episodes=100,
     gm_steps=2000,
     pol_steps=10_000,
     hidden=128,
     layers=2,
-    latent=4,
     eval_episodes=100,
     population=256,
     elites=25,
@@ -216,25 +220,8 @@ PRESETS[("standard", "maze")] = _preset(
     curve_episodes=10,
     iql=IQL_MAZE,
 )
-# antmaze: the maze's study budget on the ant's 31-d observations (a dataset of 100 1,000-step
-# trajectories, 100,000 transitions; the policies 10,000 steps), on D4RL's sparse reward
-PRESETS[("standard", "antmaze")] = _preset(
-    episodes=100,
-    gm_steps=2000,
-    pol_steps=10_000,
-    hidden=128,
-    layers=2,
-    latent=8,
-    eval_episodes=100,
-    population=256,
-    elites=25,
-    iterations=5,
-    metrics_every=500,
-    reference_episodes=50,
-    eval_every=2000,
-    curve_episodes=10,
-    iql=IQL_MAZE,
-)
+PRESETS[("standard", "maze")] = _standard_maze(latent=4)
+PRESETS[("standard", "antmaze")] = _standard_maze(latent=8)
 # CQL's published settings, for the policy of every CQL-family learner (CQL, HiGoC's low level,
 # IRIS's task value; the temperature's lr and BC/GCBC follow actor_lr). Sources: the CQL authors'
 # code (github.com/aviralkumar2907/CQL, d4rl/examples/cql_antmaze_new.py and cql_mujoco_new.py,
@@ -300,7 +287,8 @@ PRESETS[("paper", "driving")] = _preset(
     curve_episodes=10,
     policy=CQL_PUBLISHED_POLICY["driving"],
 )
-PRESETS[("paper", "maze")] = _preset(
+_paper_maze = functools.partial(
+    _preset,
     episodes=1000,
     gm_steps=50_000,
     pol_steps=1_000_000,
@@ -315,27 +303,10 @@ PRESETS[("paper", "maze")] = _preset(
     reference_episodes=100,
     eval_every=50_000,
     curve_episodes=10,
-    policy=CQL_PUBLISHED_POLICY["maze"],
     iql=IQL_MAZE,
 )
-PRESETS[("paper", "antmaze")] = _preset(
-    episodes=1000,
-    gm_steps=50_000,
-    pol_steps=1_000_000,
-    hidden=256,
-    layers=3,
-    latent=8,
-    eval_episodes=100,
-    population=512,
-    elites=50,
-    iterations=5,
-    metrics_every=5000,
-    reference_episodes=100,
-    eval_every=50_000,
-    curve_episodes=10,
-    policy=CQL_PUBLISHED_POLICY["antmaze"],
-    iql=IQL_MAZE,
-)
+PRESETS[("paper", "maze")] = _paper_maze(policy=CQL_PUBLISHED_POLICY["maze"])
+PRESETS[("paper", "antmaze")] = _paper_maze(policy=CQL_PUBLISHED_POLICY["antmaze"])
 # cql-published: CQL's published settings above at CQL's budget, 1M gradient steps on every task
 # (CORL: max_timesteps 1e6; the authors' scripts: 3,000 epochs of 1,000 steps), with the paper
 # preset's data, goal model, planner and evaluation, so HiGoC and IRIS run beside it unchanged.
