@@ -74,8 +74,13 @@ def test_kill_9_mid_sweep_then_a_new_dispatcher_finishes_every_run_once(ray_sess
     results = store.results(ids)
     assert {i: len(r) for i, r in results.items()} == {i: 1 for i in ids}
     runs = store.runs(ids)
-    assert all(runs[i].attempts >= 2 for i in held)  # taken over after the lease expired
-    assert "stopping" in (store.root / "d2.log").read_text()
+    # the successor on this host gave the dead dispatcher's runs back at its start, their
+    # attempt not counted (a dispatcher killed with its machine costs its runs nothing), rather
+    # than waiting for their leases to expire and counting a lost worker
+    assert all(runs[i].attempts == 1 for i in held), {i: runs[i].attempts for i in held}
+    log = (store.root / "d2.log").read_text()
+    assert f"run(s) {','.join(map(str, sorted(held)))} given back: their dispatcher on this host is gone" in log
+    assert "stopping" in log
 
 
 @pytest.fixture
