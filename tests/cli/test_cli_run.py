@@ -151,4 +151,5 @@ def test_higoc_run_on_an_antmaze_trains_its_ant_and_scores_by_d4rls_references(t
     runs = sorted(p.name for p in (tmp_path / "w" / "behaviour").iterdir() if p.suffix == ".pt")
     from higoc.config import ExperimentConfig
 
-    assert runs == [f"{ExperimentConfig.model_validate(values).behaviour_key()}.pt"]  # the ant, by its key
+    key = ExperimentConfig.model_validate(values).behaviour_key()
+    assert runs == [f"{key}.packed.pt", f"{key}.pt"]  # the ant, by its key, and its packed copy
