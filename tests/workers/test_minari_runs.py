@@ -96,7 +96,7 @@ def test_the_service_trains_them_and_refuses_what_it_cannot_read(api: Api, umaze
         # refused at the door, nothing stored: a dataset not on this machine, one of no task
         for dataset_id, words in (
             ("D4RL/antmaze/umaze-v1", ["`minari download D4RL/antmaze/umaze-v1`", str(ROOT)]),
-            (opened, ["'PointMaze_Open-v3'", "no task for", "known tasks: intersection"]),
+            (opened, ["'PointMaze_Open-v3'", "no task for", "known tasks: ", "intersection", "pointmaze-umaze"]),
         ):
             resp = c.post("/sweeps", json=_sweep("refused", dataset_id, ["cql"]))
             assert resp.status_code == 422, resp.text
