@@ -28,7 +28,7 @@ import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -227,19 +227,25 @@ class ForeachAdam:
         self.exp_avg_sqs = [torch.zeros_like(p, memory_format=torch.preserve_format) for p in self.params]
         self.steps = 0
 
-    @torch.no_grad()
-    def step(self, grads: Sequence[Tensor]) -> None:
-        grads = list(grads)
+    def next_step(self) -> tuple[float, float]:
+        """Count one step; its scalars: the signed step size -lr / (1 - beta1^t) and
+        sqrt(1 - beta2^t), as torch.optim.Adam computes them (in double; the foreach ops round
+        them to the tensors' float). A fused update (higoc.kernels.sac_fp32) steps with these."""
         self.steps += 1
-        torch._foreach_lerp_(self.exp_avgs, grads, 1 - self.beta1)
-        torch._foreach_mul_(self.exp_avg_sqs, self.beta2)
-        torch._foreach_addcmul_(self.exp_avg_sqs, grads, grads, 1 - self.beta2)
         step = float(self.steps)  # torch keeps it as a float tensor and reads it back
         bias_correction1 = 1 - self.beta1**step
         bias_correction2 = 1 - self.beta2**step
-        step_size = (self.lr / bias_correction1) * -1
+        return (self.lr / bias_correction1) * -1, bias_correction2**0.5
+
+    @torch.no_grad()
+    def step(self, grads: Sequence[Tensor]) -> None:
+        grads = list(grads)
+        step_size, bias_correction2_sqrt = self.next_step()
+        torch._foreach_lerp_(self.exp_avgs, grads, 1 - self.beta1)
+        torch._foreach_mul_(self.exp_avg_sqs, self.beta2)
+        torch._foreach_addcmul_(self.exp_avg_sqs, grads, grads, 1 - self.beta2)
         denom = torch._foreach_sqrt(self.exp_avg_sqs)
-        torch._foreach_div_(denom, bias_correction2**0.5)
+        torch._foreach_div_(denom, bias_correction2_sqrt)
         torch._foreach_add_(denom, self.eps)
         torch._foreach_addcdiv_(self.params, self.exp_avgs, denom, step_size)
 
@@ -255,6 +261,34 @@ class ForeachAdam:
         self.steps = int(state["steps"])
 
 
+# The code that computes a run's updates, recorded in its checkpoints and artifact
+# ("update_path"): this module's PyTorch update (SACTrainer.update), or a fused one that a caller
+# offers (UpdatePaths; higoc.kernels.sac_fp32: "float32, fused sac (avx2)"). Both compute the
+# same SAC step, but in another order of sums, so a run's numbers depend on which: a run
+# continues on the path it started on, and a checkpoint without the field (written before
+# there was a choice) was trained on this one.
+REFERENCE_PATH = "float32, pytorch"
+
+UpdateFn = Callable[[TrainBatch, int], dict[str, Tensor]]
+
+
+class UpdatePaths(Protocol):
+    """The fused updates a caller offers ``train_sac`` (higoc.pipeline passes
+    higoc.kernels.sac_update_paths(): the science never imports the speed code)."""
+
+    def choose(self, spec: CQLSpec, settings: SACSettings) -> str | None:
+        """The path a new run of these sizes takes on this machine (None: the reference)."""
+        ...
+
+    def bind(self, path: str, trainer: SACTrainer) -> UpdateFn | None:
+        """``trainer``'s update on ``path`` (None: that path cannot run here)."""
+        ...
+
+
+class SACPathError(RuntimeError):
+    """A run recorded on an update path that this machine or caller cannot run."""
+
+
 class SACTrainer:
     """Owns the optimisers of one SAC learner; ``update(batch, step)`` is one gradient step.
 
@@ -262,7 +296,8 @@ class SACTrainer:
     critic, temperature, polyak), with shortcuts that leave every number as it was: Adam is
     ``ForeachAdam``, the temperature's gradient is written out (``temperature_grad``) instead of
     taken by autograd, and the temperature is one more parameter of the actor's Adam (same lr;
-    Adam is per element)."""
+    Adam is per element). ``use_path`` hands the update to a fused one (``UpdatePaths``), which
+    steps the same parameters and optimiser states in place."""
 
     def __init__(self, nets: CQLNets, settings: SACSettings, generator: torch.Generator) -> None:
         self.nets = nets
@@ -273,12 +308,34 @@ class SACTrainer:
         self.critic_opt = ForeachAdam(self._critic_params, settings.lr)
         self.actor_opt = ForeachAdam([*self._actor_params, nets.log_alpha], settings.lr)
         self.target_entropy = -float(nets.spec.act_dim)  # Haarnoja et al. 2018
+        self.update_path = REFERENCE_PATH
+        self._fused: UpdateFn | None = None
 
     def optimizers(self) -> dict[str, ForeachAdam]:
         return {"critic_opt": self.critic_opt, "actor_opt": self.actor_opt}
 
+    def use_path(self, path: str, paths: UpdatePaths | None) -> None:
+        """Compute every update from now on with ``path`` (REFERENCE_PATH or one of ``paths``);
+        SACPathError where it cannot run here."""
+        if path == REFERENCE_PATH:
+            self._fused, self.update_path = None, path
+            return
+        fused = paths.bind(path, self) if paths is not None else None
+        if fused is None:
+            raise SACPathError(
+                f"this run's updates are computed by {path!r}, which cannot run here "
+                f"(HIGOC_NATIVE=0, another CPU or no fused paths offered); a run continues on the path it started on"
+            )
+        self._fused, self.update_path = fused, path
+
     def update(self, batch: TrainBatch, step: int) -> dict[str, Tensor]:
         """Critic step, actor and temperature step (against the updated critic), polyak."""
+        if self._fused is not None:
+            return self._fused(batch, step)
+        return self.reference_update(batch, step)
+
+    def reference_update(self, batch: TrainBatch, step: int) -> dict[str, Tensor]:
+        """``update`` in PyTorch through autograd (REFERENCE_PATH), whatever path is in use."""
         nets, s = self.nets, self.settings
         c_loss, metrics = sac_critic_loss(batch, nets, s.discount, self.generator)
         check_finite(c_loss, step)
@@ -433,6 +490,7 @@ def _boundary_state(
         "rng": copy.deepcopy(rng.bit_generator.state),
         "torch_rng": torch.get_rng_state(),
         "buffer_size": run.t,
+        "update_path": trainer.update_path,
     }
 
 
@@ -647,6 +705,7 @@ def train_sac(
     on_metric: MetricSink | None = None,
     resume: ResumeFile | None = None,
     on_step: Callable[[int], None] | None = None,
+    paths: UpdatePaths | None = None,
 ) -> dict[str, Any]:
     """Online SAC on ``task`` for ``settings.env_steps`` env steps; returns the run as a plain
     checkpoint dict (``run_from_dict`` reads it back).
@@ -667,6 +726,11 @@ def train_sac(
     again, continues from it (its metrics replayed into ``on_metric`` first): the returned run
     equals an uninterrupted one's except in its wall times. On SIGTERM it saves the state at
     the last episode end and raises SACInterrupted.
+
+    The updates are computed by the path ``paths`` chooses for these sizes on this machine (a
+    fused update, higoc.kernels.sac_fp32), else by SACTrainer's PyTorch update; the run records
+    which (``update_path``), and a resumed run continues on the path its checkpoint names (the
+    reference where it names none), or raises SACPathError where that path cannot run here.
     """
     env = make_task(task)
     eval_env = make_task(task)  # the checkpoints' episodes leave the training episode where it is
@@ -709,8 +773,12 @@ def train_sac(
             _restore(ckpt, run, nets, trainer, generator, rng, buffer, env, seed)
             for name, at, value in run.metric_log:
                 sink(name, at, value)
+            trainer.use_path(str(ckpt.get("update_path", REFERENCE_PATH)), paths)
             del ckpt
         else:
+            trainer.use_path(
+                (paths.choose(nets.spec, settings) if paths is not None else None) or REFERENCE_PATH, paths
+            )
             run.random_return = evaluate(
                 make_behaviour(eval_env, "random", eval_seed), eval_env, settings.checkpoint_episodes, eval_seed, 0, 1
             ).mean_return
@@ -797,6 +865,7 @@ def train_sac(
         "wall_s": elapsed(),
         # the env step where stop_when_flat ended the run (None: it ran its env_steps)
         "stopped_flat": run.stopped_flat,
+        "update_path": trainer.update_path,  # the code of its updates (REFERENCE_PATH, UpdatePaths)
     }
 
 
@@ -892,6 +961,7 @@ class SACRun:
     buffer: dict[str, np.ndarray]  # every transition, in order (ReplayBuffer.arrays)
     episode_starts: np.ndarray  # (E + 1,) or (E,): where each training episode began
     stopped_flat: int | None = None  # the env step where stop_when_flat ended the run, if it did
+    update_path: str = REFERENCE_PATH  # the code of its updates (a run of older code: the reference)
 
     def actor(self, index: int) -> TanhGaussianActor:
         spec = self.spec
@@ -917,6 +987,7 @@ def run_from_dict(ckpt: dict[str, Any]) -> SACRun:
         buffer={k: v.numpy() for k, v in ckpt["buffer"].items()},
         episode_starts=ckpt["episode_starts"].numpy(),
         stopped_flat=None if ckpt.get("stopped_flat") is None else int(ckpt["stopped_flat"]),
+        update_path=str(ckpt.get("update_path", REFERENCE_PATH)),
     )
 
 
