@@ -1,12 +1,13 @@
 """Code that exists only for speed, and where it plugs in.
 
-The AMX C kernels and their builder (amx.c, amx.py, native.py), the fp32 critic and planner
-kernels for AVX2/AVX-512 (critic_fp32.c/.py, planner_fp32.c/.py), the oneDNN fast paths of the
+The AMX C kernels and their builder (amx.c, amx.py, native.py), the fp32 critic, planner and
+SAC update kernels for AVX2/AVX-512 (critic_fp32.c/.py, planner_fp32.c/.py, sac_fp32.c/.py), the oneDNN fast paths of the
 networks (onednn.py), the fused planner objective (fused_planner.py) and the allocator tuning
 (allocator.py). Each computes what a readable reference in higoc.algos or higoc.planning
 computes, and is tested against it. The science never imports this package: the pipeline
-calls `install` on the networks it builds or loads and gives its planner `plan_kernel(...)`,
-once, from what the machine supports; `critic_path` names the choice for the checkpoint.
+calls `install` on the networks it builds or loads, gives its planner `plan_kernel(...)` and
+its SAC runs `sac_update_paths()`, once, from what the machine supports; `critic_path` names the
+critic's choice for the checkpoint, and a SAC run records its update's path itself.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from higoc.kernels import critic_fp32
 from higoc.kernels.allocator import tune_allocator
 from higoc.kernels.native import cpu_flags
 from higoc.kernels.onednn import FastEnsembleCritic, FastMLP, FastStackedCritic
+from higoc.kernels.sac_fp32 import SACPaths
 
 if TYPE_CHECKING:
     from higoc.planning.planner import PlanKernel
@@ -29,6 +31,7 @@ if TYPE_CHECKING:
 __all__ = [
     "install",
     "plan_kernel",
+    "sac_update_paths",
     "critic_path",
     "stacked_critic_path",
     "tune_allocator",
@@ -74,6 +77,14 @@ def plan_kernel(
 
     tune_allocator()  # every CEM iteration allocates (P*H, hidden) activations afresh
     return FusedObjective.for_planner(goal_model, value, prior_weight)
+
+
+def sac_update_paths() -> SACPaths:
+    """The fused SAC update (higoc.kernels.sac_fp32) as higoc.algos.sac.train_sac's ``paths``:
+    a new run takes it where the CPU has AVX2+FMA and the sizes fit (else PyTorch's update), a
+    resumed run the path its checkpoint recorded. HIGOC_NATIVE=0 or ``sac_fp32.use_kernel(False)``
+    keep new runs on the reference."""
+    return SACPaths()
 
 
 def critic_path(compute_dtype: str, critic: EnsembleCritic, act_dim: int) -> str:

@@ -49,8 +49,8 @@ _CPU_FLAGS = {"amx": ("avx512f", "avx512bw", "avx512vl", "avx512_bf16", "amx_til
 @dataclass(frozen=True)
 class Variant:
     """A library built from a source of another name with its own flags: the fp32 critic
-    (critic_fp32.c) and planner objective (planner_fp32.c) for AVX2+FMA and, the same source at
-    twice the vector width, AVX-512F."""
+    (critic_fp32.c), planner objective (planner_fp32.c) and SAC update (sac_fp32.c) for AVX2+FMA
+    and, the same source at twice the vector width, AVX-512F."""
 
     source: str  # higoc/kernels/<source>.c
     cpu: tuple[str, ...]  # the /proc/cpuinfo flags it needs
@@ -66,6 +66,9 @@ VARIANTS = {
     "planner_fp32_avx512f": Variant(
         "planner_fp32", ("avx512f", "fma"), [*_BASE, "-mavx512f", "-mfma", "-DHIGOC_AVX512"]
     ),
+    # the whole SAC update (sac_fp32.c), the same two widths
+    "sac_fp32_avx2": Variant("sac_fp32", ("avx2", "fma"), [*_BASE, "-mavx2", "-mfma"]),
+    "sac_fp32_avx512f": Variant("sac_fp32", ("avx512f", "fma"), [*_BASE, "-mavx512f", "-mfma", "-DHIGOC_AVX512"]),
 }
 
 _loaded: dict[str, ctypes.CDLL | None] = {}

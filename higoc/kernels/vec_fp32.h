@@ -113,7 +113,7 @@ static inline __attribute__((always_inline)) void tile(const int mr, const int e
     }
 
 /* 64-byte aligned floats (at least one cache line) */
-static float *alloc_floats(long count) {
+static inline float *alloc_floats(long count) {
     long bytes = ((count * (long)sizeof(float) + 63) / 64) * 64;
     return (float *)aligned_alloc(64, bytes > 0 ? bytes : 64);
 }

@@ -59,6 +59,7 @@ from higoc.atomic import write_atomic, write_json_atomic
 from higoc.config import SAC_RULE_FIELDS, ExperimentConfig
 from higoc.data.datasets import Dataset, collect_antmaze_dataset
 from higoc.envs.ant import BAR_FLIP_RATE, BAR_SUCCESS_RATE
+from higoc.kernels import sac_update_paths
 from higoc.pipeline.resume import StageInterrupted
 
 
@@ -164,6 +165,7 @@ def load_or_train_run(
                 on_metric=on_metric,
                 resume=resume,
                 on_step=steps,
+                paths=sac_update_paths(),  # the fused update where it runs; the run records its path
             )
             ckpt["key"] = key
             write_atomic(path, lambda fh: torch.save(ckpt, fh))
