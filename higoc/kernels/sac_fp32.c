@@ -120,9 +120,33 @@ static void colsum(int N, int R, const float *G, float *db) {
     }
 }
 
+/* dst (8 x 8, row stride ldd) = the transpose of src (8 x 8, row stride lds), in AVX registers
+ * (the AVX-512F build has AVX2 too) */
+static inline void transpose8(const float *src, long lds, float *dst, long ldd) {
+    __m256 r[8], t[8], u[8];
+    for (int i = 0; i < 8; i++) r[i] = _mm256_loadu_ps(src + i * lds);
+    for (int i = 0; i < 8; i += 2) {
+        t[i] = _mm256_unpacklo_ps(r[i], r[i + 1]);
+        t[i + 1] = _mm256_unpackhi_ps(r[i], r[i + 1]);
+    }
+    for (int i = 0; i < 8; i += 4) {
+        u[i] = _mm256_shuffle_ps(t[i], t[i + 2], _MM_SHUFFLE(1, 0, 1, 0));
+        u[i + 1] = _mm256_shuffle_ps(t[i], t[i + 2], _MM_SHUFFLE(3, 2, 3, 2));
+        u[i + 2] = _mm256_shuffle_ps(t[i + 1], t[i + 3], _MM_SHUFFLE(1, 0, 1, 0));
+        u[i + 3] = _mm256_shuffle_ps(t[i + 1], t[i + 3], _MM_SHUFFLE(3, 2, 3, 2));
+    }
+    for (int i = 0; i < 4; i++) {
+        _mm256_storeu_ps(dst + i * ldd, _mm256_permute2f128_ps(u[i], u[i + 4], 0x20));
+        _mm256_storeu_ps(dst + (i + 4) * ldd, _mm256_permute2f128_ps(u[i], u[i + 4], 0x31));
+    }
+}
+
 static void transpose(const float *src, int K, int N, float *dst) { /* src (K x N) -> dst (N x K) */
+    const int K8 = K / 8 * 8, N8 = N / 8 * 8;
+    for (int k = 0; k < K8; k += 8)
+        for (int n = 0; n < N8; n += 8) transpose8(src + (long)k * N + n, N, dst + (long)n * K + k, K);
     for (int k = 0; k < K; k++)
-        for (int n = 0; n < N; n++) dst[(long)n * K + k] = src[(long)k * N + n];
+        for (int n = k < K8 ? N8 : 0; n < N; n++) dst[(long)n * K + k] = src[(long)k * N + n];
 }
 
 static float dot(const float *a, const float *b, int H) {
@@ -296,11 +320,13 @@ static void critic_transpose(const sac_call *c, ws_t *w) {
             transpose(c->critic[C_W(l)] + (long)m * H * H, H, H, w->critic_wt + ((long)m * (L - 1) + l - 1) * H * H);
 }
 
-/* From the gradient gq (B) at member m's q: G at its first layer's pre-activation in w->g1, and,
- * where dP is not NULL, the gradients of its parameters below the output into dP (critic
- * layout). w->critic_wt holds the member's hidden weights transposed. */
-static float *critic_backward(const sac_call *c, ws_t *w, int m, const float *gq, const float *XA, float *const *dP) {
-    const int B = c->B, ds = c->ds, da = c->da, H = c->H, L = c->L, K = ds + da;
+/* From the gradient gq (R) at member m's q of the first R rows of its activations ch(m, .): G
+ * at its first layer's pre-activation (R x H, returned: w->g1 or w->g2), and, where dP is not
+ * NULL, the gradients of its parameters into dP (critic layout; XA the rows' inputs).
+ * w->critic_wt holds the member's hidden weights transposed. */
+static float *critic_backward(const sac_call *c, ws_t *w, int m, int R, const float *gq, const float *XA,
+                              float *const *dP) {
+    const int B = R, ds = c->ds, da = c->da, H = c->H, L = c->L, K = ds + da;
     const float *wo = c->critic[C_WO] + (long)m * H;
     const float *top = ch_at(c, w, m, L - 1);
     float *G = w->g1, *G2 = w->g2;
@@ -448,7 +474,7 @@ int higoc_sac_update(const sac_call *c) {
     for (int m = 0; m < E; m++) {
         float *gq = w.qmin; /* scratch (B) */
         for (int b = 0; b < B; b++) gq[b] = (w.q[(long)m * B + b] - w.y[b]) * inv_n;
-        critic_backward(c, &w, m, gq, w.xa, dC);
+        critic_backward(c, &w, m, B, gq, w.xa, dC);
     }
     for (int t = 0; t < critic_count(c); t++)
         adam(c, CP[t], c->critic_m[t], c->critic_v[t], dC[t], critic_size(c, t), c->critic_step_size,
@@ -479,23 +505,28 @@ int higoc_sac_update(const sac_call *c) {
     c->metrics[4] = (float)(-lp_sum / B);
     c->metrics[5] = (float)(q_sum / B);
 
-    /* dJ_pi/da through the min member of each row (-1 / B there), back to the action */
+    /* dJ_pi/da through the min member of each row (-1 / B there, 0 at the others: min's
+     * backward), back to the action: each member's rows gathered to the front of its
+     * activations, so the backward runs over those rows only */
     critic_transpose(c, &w);
     memset(w.dA, 0, sizeof(float) * B * da);
     float *gq = w.y; /* scratch (B): y is used up */
-    const float neg_inv_b = -1.0f / (float)B;
+    int *rows = (int *)w.qmin; /* scratch (B) */
+    for (int b = 0; b < B; b++) gq[b] = -1.0f / (float)B;
     for (int m = 0; m < E; m++) {
-        int any = 0;
-        for (int b = 0; b < B; b++) {
-            gq[b] = w.argmin[b] == m ? neg_inv_b : 0.0f;
-            any |= w.argmin[b] == m;
-        }
-        if (!any) continue;
-        const float *G = critic_backward(c, &w, m, gq, w.xpa, NULL);
-        const float *wa = CP[C_WA] + (long)m * da * H;
+        int R = 0;
         for (int b = 0; b < B; b++)
-            if (w.argmin[b] == m)
-                for (int j = 0; j < da; j++) w.dA[(long)b * da + j] += dot(G + (long)b * H, wa + (long)j * H, H);
+            if (w.argmin[b] == m) rows[R++] = b;
+        if (R == 0) continue;
+        for (int l = 0; l < L; l++) {
+            float *h = ch_at(c, &w, m, l);
+            for (int i = 0; i < R; i++)
+                if (rows[i] != i) memcpy(h + (long)i * H, h + (long)rows[i] * H, sizeof(float) * H);
+        }
+        const float *G = critic_backward(c, &w, m, R, gq, NULL, NULL);
+        const float *wa = CP[C_WA] + (long)m * da * H;
+        for (int i = 0; i < R; i++)
+            for (int j = 0; j < da; j++) w.dA[(long)rows[i] * da + j] = dot(G + (long)i * H, wa + (long)j * H, H);
     }
     /* back through tanh and the Gaussian to the actor's outputs [mu, log sigma] */
     const float a_over_b = alpha * (1.0f / (float)B);
