@@ -123,8 +123,9 @@ def why_not() -> str | None:
 
 def use_kernel(enabled: bool) -> bool:
     """Turn the fused update on or off for new runs in this process (benchmarks' A/B within one
-    run); returns the previous setting. HIGOC_NATIVE=0 turns it off for good. A run that
-    resumes on the fused path needs it on."""
+    run); returns the previous setting. A run resumed from a checkpoint continues on the path it
+    recorded either way. HIGOC_NATIVE=0 turns the kernel off for good (a run recorded on it then
+    cannot resume: higoc.algos.sac.SACPathError)."""
     global _enabled
     before, _enabled = _enabled, enabled
     return before
@@ -136,8 +137,10 @@ def path_of(build: str) -> str:
 
 
 def _library(build: str) -> ctypes.CDLL | None:
-    """The kernel's ``build``, loaded (None where the CPU or compiler cannot run it)."""
-    if not _enabled or build not in ("avx2", "avx512f"):
+    """The kernel's ``build``, loaded (None where the CPU or compiler cannot run it, or
+    HIGOC_NATIVE=0). ``use_kernel`` does not enter here: it keeps new runs off the kernel, while
+    a run that recorded the kernel's path continues on it."""
+    if build not in ("avx2", "avx512f"):
         return None
     lib = native.load(f"sac_fp32_{build}")
     if lib is not None:
