@@ -6,15 +6,18 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 import torch
 
 from higoc.algos.cql import TrainBatch
-from higoc.algos.sac import make_sac_nets, sac_critic_loss, select_expert, select_medium, train_sac
+from higoc.algos.sac import REFERENCE_PATH, make_sac_nets, sac_critic_loss, select_expert, select_medium, train_sac
 from higoc.config import ExperimentConfig, SACSettings
 from higoc.data.datasets import load_dataset
+from higoc.kernels import sac_update_paths
+from higoc.kernels.native import cpu_flags
 from higoc.pipeline import build_dataset
 from higoc.pipeline.behaviour import behaviour_path
 
@@ -208,6 +211,38 @@ def test_sac_learns_to_drive_the_roundabout_longer_than_the_random_policy() -> N
     assert final > untrained + 8.0, (final, untrained)
 
 
+@pytest.mark.slow  # about 70 s of one core, both paths
+@pytest.mark.skipif(not {"avx2", "fma"} <= cpu_flags(), reason="the CPU lacks AVX2 and FMA")
+def test_the_fused_update_learns_as_the_pytorch_update_does() -> None:
+    # the run above on both update paths (higoc.kernels.sac_fp32 and SACTrainer's PyTorch update):
+    # they part at the first update by rounding, so their curves are two samples of one
+    # learner's. Measured (task version 2, one core, AVX2), returns at 2,000 / 4,000 / 6,000 env
+    # steps, seed 0: fused 12.5 / 28.1 / 22.8, PyTorch 14.0 / 31.6 / 29.3 (random 13.6); seed 1:
+    # fused 14.1 / 22.2 / 25.3 (random 9.0). The mean of the last two checkpoints: fused 25.4
+    # against PyTorch 30.4 at seed 0, apart by less than the PyTorch runs' own spread over seeds
+    # (21.2-30.4), and 11.8 above the random policy; asserted: within 8 of each other, and 8 above
+    settings = SACSettings(
+        env_steps=6000,
+        warmup_steps=500,
+        hidden_dim=128,
+        batch_size=128,
+        lr=3e-4,
+        discount=0.99,
+        checkpoint_every=2000,
+        checkpoint_episodes=5,
+    )
+    fused = train_sac("roundabout", settings, seed=0, paths=sac_update_paths())
+    ref = train_sac("roundabout", settings, seed=0)
+    assert fused["update_path"].startswith("float32, fused sac (") and ref["update_path"] == REFERENCE_PATH
+
+    def late(run: dict[str, Any]) -> float:
+        return float(np.mean([p["mean_return"] for p in run["curve"][-2:]]))
+
+    assert fused["random_return"] == ref["random_return"]  # the same checkpoint episodes
+    assert late(fused) > fused["random_return"] + 8.0, (late(fused), fused["random_return"])
+    assert abs(late(fused) - late(ref)) < 8.0, (late(fused), late(ref))
+
+
 def test_foreach_adam_and_the_written_out_temperature_gradient_step_as_torch_does() -> None:
     # SACTrainer's shortcuts leave every number as it was (the behaviour key does not change)
     from higoc.algos.sac import ForeachAdam, temperature_grad
@@ -229,3 +264,17 @@ def test_foreach_adam_and_the_written_out_temperature_gradient_step_as_torch_doe
     for a, b in zip(ours, theirs, strict=True):
         assert torch.equal(a, b.detach())
     assert mine.steps == 60
+
+
+def test_the_update_path_enters_no_key_and_the_table1_run_continues_on_the_pytorch_update() -> None:
+    # the path a run's updates take is recorded in its checkpoints, not hashed into its key: the
+    # Table I SAC run's key is the one its checkpoint was written under, and that checkpoint
+    # (written before the fused update existed) names no path, so it continues on the PyTorch one
+    import json
+
+    studies = Path(__file__).resolve().parents[2] / "studies" / "behaviour"
+    cfg = ExperimentConfig.model_validate(json.loads((studies / "table1-roundabout-sac.json").read_text()))
+    assert cfg.behaviour_key() == "d870cdbe0ddf4d7bdeda9bf9f8032ad0"
+    ckpt = torch.load(studies / "d870cdbe0ddf4d7bdeda9bf9f8032ad0.pt.resume.packed.pt", weights_only=True)
+    assert ckpt["key"] == cfg.behaviour_key() and "update_path" not in ckpt
+    assert str(ckpt.get("update_path", REFERENCE_PATH)) == REFERENCE_PATH  # what train_sac resumes it on

@@ -1,7 +1,12 @@
 """A SAC behaviour run resumes (issue 31, item 1): killed with kill -9 after a resumable checkpoint,
 or sent SIGTERM, a run started again with the same key continues from its checkpoint (it steps
 the training env only for the env steps left) and writes the run an uninterrupted one writes,
-tensor for tensor (fp32, one thread), its wall times aside."""
+tensor for tensor (fp32, one thread), its wall times aside.
+
+The build trains on the fused update where the CPU runs it (higoc.kernels.sac_update_paths: on
+AVX2 these runs are the fused path's) and records the path; a resumed run continues on the path
+its checkpoint names, and a checkpoint without one (written by code before the choice existed)
+continues on the PyTorch update, to the bit of an uninterrupted run of it."""
 
 from __future__ import annotations
 
@@ -20,6 +25,7 @@ import torch
 import higoc.algos.sac as sac
 from higoc.artifacts import packed_path, progress_path, read_progress
 from higoc.config import ExperimentConfig
+from higoc.kernels import native, sac_fp32
 from higoc.pipeline.behaviour import behaviour_path, load_or_train_run, resume_path
 
 torch.set_num_threads(1)
@@ -60,8 +66,10 @@ def _cfg() -> ExperimentConfig:
     )
 
 
-def _start(cfg: ExperimentConfig, path: Path, resume_every: int) -> subprocess.Popen[str]:
+def _start(cfg: ExperimentConfig, path: Path, resume_every: int, native: bool = True) -> subprocess.Popen[str]:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "SDL_VIDEODRIVER": "dummy"}
+    if not native:
+        env["HIGOC_NATIVE"] = "0"  # no kernels: the run takes the PyTorch update
     args = [sys.executable, "-c", _CHILD, json.dumps(cfg.to_dict()), str(path), str(resume_every)]
     return subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
@@ -83,6 +91,12 @@ def _same(a: Any, b: Any, where: str = "run") -> None:
         assert a == b, where
 
 
+# the path a new run takes here
+EXPECTED_PATH = (
+    sac_fp32.path_of(str(sac_fp32.variant())) if {"avx2", "fma"} <= native.cpu_flags() else sac.REFERENCE_PATH
+)
+
+
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     """The uninterrupted run, through the same build."""
@@ -90,7 +104,24 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     path = behaviour_path(cfg, tmp_path_factory.mktemp("reference") / "dataset" / "x.npz")
     load_or_train_run(cfg, path)
     assert not resume_path(path).exists()
-    return dict(torch.load(path, weights_only=True))
+    run = dict(torch.load(path, weights_only=True))
+    assert run["update_path"] == EXPECTED_PATH
+    return run
+
+
+@pytest.fixture(scope="module")
+def reference_pytorch(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """The uninterrupted run on the PyTorch update (the kernel off for new runs)."""
+    cfg = _cfg()
+    path = behaviour_path(cfg, tmp_path_factory.mktemp("reference-pytorch") / "dataset" / "x.npz")
+    before = sac_fp32.use_kernel(False)
+    try:
+        load_or_train_run(cfg, path)
+    finally:
+        sac_fp32.use_kernel(before)
+    run = dict(torch.load(path, weights_only=True))
+    assert run["update_path"] == sac.REFERENCE_PATH
+    return run
 
 
 def _resume_counting(
@@ -139,6 +170,7 @@ def test_kill_9_after_a_checkpoint_resumes_to_the_uninterrupted_run(
     assert 150 <= done < ENV_STEPS - 300, done  # a real part of the run is left to do
     assert saved["buffer"]["observations"].shape[0] == done
     assert done in saved["episode_starts"]  # an episode boundary
+    assert saved["update_path"] == EXPECTED_PATH  # the code of its updates
     # the curve so far, as `higoc behaviour show` reads it from the checkpoint while the run trains
     from higoc.viz.behaviour import read_sac_curve
 
@@ -191,6 +223,8 @@ def test_sigterm_saves_the_last_episode_end_and_exits_then_resumes(
 
     assert not progress_path(path).exists()  # not running any more
 
+    # the kernel off for new runs: the resumed run continues on the path its checkpoint names
+    monkeypatch.setattr(sac_fp32, "_enabled", False)
     run, stepped, _ = _resume_counting(cfg, path, monkeypatch)
     assert stepped == ENV_STEPS - done
     _same(run, reference)
@@ -209,7 +243,8 @@ def test_a_packed_checkpoint_resumes_on_a_fresh_store_to_the_uninterrupted_run(
     path = behaviour_path(cfg, tmp_path / "a" / "dataset" / "x.npz")
     child = _start(cfg, path, resume_every=150)
     deadline = time.monotonic() + 300
-    while not resume_path(path).exists() and child.poll() is None and time.monotonic() < deadline:
+    # the packed copy is written just after the checkpoint: kill once both are there
+    while not packed_path(resume_path(path)).exists() and child.poll() is None and time.monotonic() < deadline:
         time.sleep(0.02)
     child.kill()
     child.wait()
@@ -276,3 +311,41 @@ def test_a_packed_run_unpacks_to_the_same_run_and_a_changed_action_is_refused(
     with pytest.raises(sac.SACReplayError, match="steps differently"):
         unpack_behaviour(tmp_path / "bad.pt", tmp_path / "c" / "behaviour")
     assert not (tmp_path / "c" / "behaviour" / src.name).exists()
+
+
+def test_a_checkpoint_of_older_code_resumes_on_the_pytorch_update_to_the_bit(
+    tmp_path: Path, reference_pytorch: dict[str, Any], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A run started by code from before the fused update (its checkpoint names no update path;
+    a live 1M-step run is one) continues on the PyTorch update where the kernel runs, and ends
+    as the uninterrupted PyTorch run, tensor for tensor."""
+    cfg = _cfg()
+    path = behaviour_path(cfg, tmp_path / "dataset" / "x.npz")
+    ckpt = resume_path(path)
+    child = _start(cfg, path, resume_every=150, native=False)
+    deadline = time.monotonic() + 300
+    while not ckpt.exists() and child.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    child.kill()
+    child.wait()
+    saved = torch.load(ckpt, weights_only=True)
+    done = int(saved["t"])
+    assert 150 <= done < ENV_STEPS - 300, done
+    assert saved["update_path"] == sac.REFERENCE_PATH
+    del saved["update_path"]  # as the older code wrote it
+    torch.save(saved, ckpt)
+    packed_path(ckpt).unlink(missing_ok=True)  # the packed copy too would name the path
+    run, stepped, _ = _resume_counting(cfg, path, monkeypatch)  # the kernel on for new runs
+    assert stepped == ENV_STEPS - done
+    _same(run, reference_pytorch)
+    assert run["update_path"] == sac.REFERENCE_PATH
+
+
+@pytest.mark.skipif(EXPECTED_PATH == sac.REFERENCE_PATH, reason="the CPU lacks AVX2 and FMA")
+def test_the_paths_differ_and_each_run_is_its_own(reference: dict[str, Any], reference_pytorch: dict[str, Any]) -> None:
+    # the same run on the two paths: the same warm-up steps (no updates yet), then another
+    # order of sums, so other actions and another buffer; which is why a run keeps its path
+    warm = _SAC["warmup_steps"]
+    for name in ("observations", "actions"):
+        assert torch.equal(reference["buffer"][name][:warm], reference_pytorch["buffer"][name][:warm])
+    assert not torch.equal(reference["buffer"]["actions"], reference_pytorch["buffer"]["actions"])
