@@ -1,12 +1,16 @@
 """Our SAC behaviour run against stable-baselines3's SAC, env steps per second, in one script run
-(issue 32, item 2).
+(issue 32, item 2): ours on the fused update (higoc.kernels.sac_fp32, what a run takes where the
+CPU has AVX2+FMA), ours on the PyTorch update (SACTrainer's reference) and SB3.
 
     /tmp/sb3venv/bin/python -m bench.sac_compare [--task roundabout] [--steps 3000] [--rounds 2]
+        [--sides fused,pytorch,sb3] [--learner 200]
 
 SB3 is no dependency of the project: run this with a virtualenv that has both, e.g.
 
     python3 -m venv /tmp/sb3venv && /tmp/sb3venv/bin/pip install torch==2.13.0 \\
-        && /tmp/sb3venv/bin/pip install stable-baselines3 -e .
+        && /tmp/sb3venv/bin/pip install stable-baselines3==2.9.2 && /tmp/sb3venv/bin/pip install -e .
+
+(``--sides fused,pytorch`` runs without SB3, in the project's own environment.)
 
 Both sides train on the same task (ours through ``train_sac``; SB3's through ``TaskEnv``, the
 task as a gymnasium env whose episodes reset with the seeds our run uses) with equal networks
@@ -17,23 +21,31 @@ thread (``--threads``). The two sides take turns, ``--rounds`` times, so that a 
 the shared cores hits both; each side's best round is its figure. Ours is timed from its
 step-0 checkpoint to its last (the training loop and one final evaluation episode), SB3's over
 ``learn``. Each rate is also given per CPU second, the work per step, which load from other
-processes barely changes. Prints one line per round and, last, one JSON object.
+processes barely changes. With ``--learner N``, first the learner alone: CPU ms per update of
+the two update paths in turns (N updates a round, synthetic batches of the task's shapes, the
+run's settings). Prints one line per round and, last, one JSON object (with the CPU kind, the
+fused build and the load average before and after).
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import json
+import os
 import time
 from typing import Any
 
 import numpy as np
 import torch
 
-from higoc.algos.sac import CurvePoint, train_sac, train_seed
+from higoc import kernels
+from higoc.algos.cql import TrainBatch
+from higoc.algos.sac import CurvePoint, SACTrainer, UpdatePaths, make_sac_nets, train_sac, train_seed
 from higoc.config import SACSettings
 from higoc.config.presets import SAC_PRESETS
 from higoc.envs.tasks import make_task
+from higoc.kernels import sac_fp32
 
 
 def settings(steps: int, warmup: int) -> SACSettings:
@@ -47,15 +59,54 @@ def settings(steps: int, warmup: int) -> SACSettings:
     )
 
 
-def ours(task: str, s: SACSettings, seed: int) -> dict[str, float]:
+def ours(task: str, s: SACSettings, seed: int, paths: UpdatePaths | None) -> dict[str, float]:
     marks: list[tuple[float, float]] = []
 
     def on_point(point: CurvePoint) -> None:
         marks.append((time.perf_counter(), time.process_time()))
 
-    train_sac(task, s, seed, on_point=on_point)
+    run = train_sac(task, s, seed, on_point=on_point, paths=paths)
+    want = "float32, fused sac" if paths is not None else "float32, pytorch"
+    assert run["update_path"].startswith(want), run["update_path"]
     (w0, c0), (w1, c1) = marks[0], marks[-1]
     return {"steps_per_s": s.env_steps / (w1 - w0), "steps_per_cpu_s": s.env_steps / (c1 - c0)}
+
+
+def learner_ms(task: str, s: SACSettings, updates: int, rounds: int) -> dict[str, float]:
+    """CPU ms per update of each path, best round: the same learner and batches, in turns."""
+    info = make_task(task).info
+    torch.manual_seed(0)
+    nets = make_sac_nets(info.obs_dim, info.act_dim, s)
+    rng = np.random.default_rng(0)
+    b = s.batch_size
+    batches = [
+        TrainBatch.from_numpy(
+            rng.uniform(-1, 1, (b, info.obs_dim)),
+            rng.uniform(-1, 1, (b, info.act_dim)),
+            rng.uniform(-1, 1, (b, info.obs_dim)),
+            rng.normal(size=b),
+            (rng.uniform(size=b) < 0.02).astype(np.float32),
+        )
+        for _ in range(8)
+    ]
+    ref = SACTrainer(nets, s, torch.Generator().manual_seed(0))
+    fused = SACTrainer(copy.deepcopy(nets), s, torch.Generator().manual_seed(0))
+    paths = kernels.sac_update_paths()
+    path = paths.choose(nets.spec, s)
+    assert path is not None, sac_fp32.why_not()
+    fused.use_path(path, paths)
+    best: dict[str, float] = {}
+    for r in range(rounds):
+        for name, tr in (("pytorch", ref), ("fused", fused)):
+            for i in range(5):
+                tr.update(batches[i % 8], i)
+            c0 = time.process_time()
+            for i in range(updates):
+                tr.update(batches[i % 8], i)
+            ms = (time.process_time() - c0) / updates * 1e3
+            print(f"round {r} learner {name}: {ms:.2f} CPU ms an update")
+            best[name] = min(best.get(name, float("inf")), ms)
+    return best
 
 
 def task_env(task: str, seed: int) -> Any:
@@ -124,30 +175,46 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--sides", default="fused,pytorch,sb3", help="which runs take turns: fused, pytorch, sb3")
+    ap.add_argument("--learner", type=int, default=0, help="updates a round of the learner alone first (0: none)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     s = settings(args.steps, args.warmup)
-    best: dict[str, dict[str, float]] = {}
-    for r in range(args.rounds):
-        for name, run in (("ours", ours), ("sb3", sb3)):
-            res = run(args.task, s, args.seed)
-            print(f"round {r} {name}: {res['steps_per_s']:.1f} env steps/s, {res['steps_per_cpu_s']:.1f} per CPU s")
-            for k, v in res.items():
-                best.setdefault(name, {})[k] = max(best.get(name, {}).get(k, 0.0), v)
-    summary = {
+    load_before = os.getloadavg()
+    summary: dict[str, Any] = {
         "task": args.task,
         "env_steps": args.steps,
         "warmup_steps": args.warmup,
         "hidden": [s.hidden_dim] * s.hidden_layers,
         "threads": args.threads,
-        "ours_steps_per_s": round(best["ours"]["steps_per_s"], 1),
-        "sb3_steps_per_s": round(best["sb3"]["steps_per_s"], 1),
-        "ours_steps_per_cpu_s": round(best["ours"]["steps_per_cpu_s"], 1),
-        "sb3_steps_per_cpu_s": round(best["sb3"]["steps_per_cpu_s"], 1),
-        "speedup": round(best["ours"]["steps_per_s"] / best["sb3"]["steps_per_s"], 2),
-        "speedup_cpu": round(best["ours"]["steps_per_cpu_s"] / best["sb3"]["steps_per_cpu_s"], 2),
-        "torch": torch.__version__,
+        "cpu_kind": kernels.cpu_kind(),
+        "fused_build": sac_fp32.variant(),
     }
+    if args.learner:
+        ms = learner_ms(args.task, s, args.learner, args.rounds)
+        summary["learner_cpu_ms"] = {k: round(v, 2) for k, v in ms.items()}
+    sides = {
+        "fused": lambda: ours(args.task, s, args.seed, kernels.sac_update_paths()),
+        "pytorch": lambda: ours(args.task, s, args.seed, None),
+        "sb3": lambda: sb3(args.task, s, args.seed),
+    }
+    names = [n for n in args.sides.split(",") if n]
+    best: dict[str, dict[str, float]] = {}
+    for r in range(args.rounds):
+        for name in names:
+            res = sides[name]()
+            print(f"round {r} {name}: {res['steps_per_s']:.1f} env steps/s, {res['steps_per_cpu_s']:.1f} per CPU s")
+            for k, v in res.items():
+                best.setdefault(name, {})[k] = max(best.get(name, {}).get(k, 0.0), v)
+    for name in names:
+        summary[f"{name}_steps_per_s"] = round(best[name]["steps_per_s"], 1)
+        summary[f"{name}_steps_per_cpu_s"] = round(best[name]["steps_per_cpu_s"], 1)
+    if "sb3" in best:
+        for name in (n for n in names if n != "sb3"):
+            summary[f"{name}_over_sb3"] = round(best[name]["steps_per_s"] / best["sb3"]["steps_per_s"], 2)
+            summary[f"{name}_over_sb3_cpu"] = round(best[name]["steps_per_cpu_s"] / best["sb3"]["steps_per_cpu_s"], 2)
+    summary["load_average"] = [round(v, 2) for v in (*load_before, *os.getloadavg())]
+    summary["torch"] = torch.__version__
     print(json.dumps(summary))
 
 
