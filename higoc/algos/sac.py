@@ -12,7 +12,9 @@ checkpoint policy's own stochastic actions, as D4RL recorded its SAC data.
 
 The networks are the CQL learner's (higoc.algos.cql.CQLNets, goals off) and so are the actor
 and temperature losses; the critic's loss here is the plain soft TD loss, without the
-conservative term. ``SACTrainer.update`` is the only place that steps optimisers.
+conservative term. ``SACTrainer.update`` is the only place that steps optimisers: by the PyTorch
+update here (REFERENCE_PATH) or by a fused one a caller offers (``UpdatePaths``; higoc.pipeline
+offers higoc.kernels.sac_fp32's), the run recording which (``update_path``).
 """
 
 from __future__ import annotations
