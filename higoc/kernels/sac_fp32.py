@@ -257,11 +257,11 @@ class FusedSACUpdate:
         rc = self.lib.higoc_sac_update(ctypes.byref(call))
         if rc != 0:
             # the optimisers that did not step do not count the step (the reference raises
-            # before stepping them)
+            # before stepping them): 2 = the critics stepped, the actor not; else neither
             tr.actor_opt.steps -= 1
-            if rc == 1:
+            if rc != 2:
                 tr.critic_opt.steps -= 1
             if rc in (1, 2):
                 raise Diverged(step)
-            raise RuntimeError(f"higoc_sac_update returned {rc}")
+            raise RuntimeError(f"higoc_sac_update returned {rc} (sizes it does not take)")
         return dict(zip(METRICS, self.metrics.clone().unbind(0), strict=True))
