@@ -1,7 +1,10 @@
 """The whole SAC update in fp32 on AVX2+FMA or AVX-512F (higoc/kernels/sac_fp32.c): what
 higoc.algos.sac.SACTrainer.update computes (critic step on the clipped double-Q soft target,
 actor and temperature step against the stepped critics, polyak), with the backward written out
-and the elementwise ops fused, in one C call an update and no autograd.
+and the elementwise ops fused, in one C call an update and no autograd. The equations are
+Haarnoja et al. 2018, "Soft Actor-Critic Algorithms and Applications": eq. 5 (the critic's soft
+TD loss, with the clipped double-Q target of Sec. 6), eq. 7 (the actor's) and eq. 18 (the
+temperature's), written out with their gradients in the C file's header.
 
 On one core of the Zen 3 kind the PyTorch update spends about 60 % of its time outside its
 matmuls: autograd's graph and some 75 small elementwise ops a pass, each a call into ATen over
