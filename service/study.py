@@ -332,12 +332,16 @@ def save_study(
     sweep_ids: Sequence[int],
     with_policies: bool = False,
     force: bool = False,
+    keep_progress: bool = False,
 ) -> SavedStudy:
     """Write the sweeps ``sweep_ids`` of the store, with what a fresh machine needs to show the
     same tables and carry on, to the bundle ``out_dir`` (module docstring). ``with_policies``
     adds the goal models' and policies' files (their records always travel). The bundle is
     written beside ``out_dir`` and renamed into place; an existing bundle there is replaced
-    only with ``force``, and a folder that is no bundle never."""
+    only with ``force``, and a folder that is no bundle never. ``keep_progress`` (the saves of
+    a running service) refuses to replace a bundle that the store has not caught up with: one
+    holding a sweep the store lacks, or more results than the store holds for these sweeps
+    (a fresh store that was never loaded from it, say)."""
     if not sweep_ids:
         raise StudyError("name at least one sweep (--sweep ID)")
     root = Path(artifacts_root).resolve()
@@ -349,6 +353,8 @@ def save_study(
             raise StudyError(f"{out}: a study bundle is already there; pass --force to replace it")
     ids = sorted(set(int(i) for i in sweep_ids))
     tables = _read_rows(engine, ids)
+    if keep_progress and (out / MANIFEST).is_file():
+        _check_caught_up(read_manifest(out), tables, out)
     kinds = DEFAULT_KINDS | (MODEL_KINDS if with_policies else frozenset())
     files = _plan_files(root, tables["artifacts"], tables["runs"], kinds)
 
@@ -407,6 +413,24 @@ def save_study(
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return SavedStudy(out, ids, counts, dict(sorted(weights.items())), len(files))
+
+
+def _check_caught_up(manifest: Mapping[str, Any], tables: Mapping[str, list[dict[str, Any]]], out: Path) -> None:
+    """StudyError unless the store's rows (``tables``) hold all that the bundle at ``out`` does:
+    each of its sweeps (id and name) and at least as many results."""
+    have = {(int(sw["id"]), str(sw["name"])) for sw in tables["sweeps"]}
+    for sw in manifest.get("sweeps", []):
+        if (int(sw["id"]), str(sw["name"])) not in have:
+            raise StudyError(
+                f"{out}: the bundle there holds sweep {sw['id']} ({sw['name']!r}), which this save leaves out "
+                f"or the store lacks; load it first (higoc study load {out}) or save to another folder"
+            )
+    theirs, ours = int(manifest.get("rows", {}).get("results", 0)), len(tables["results"])
+    if theirs > ours:
+        raise StudyError(
+            f"{out}: the bundle there holds {theirs} results, the store {ours} of these sweeps; "
+            f"load it first (higoc study load {out}) or save to another folder"
+        )
 
 
 def _artifact_rel(a: Mapping[str, Any]) -> str | None:

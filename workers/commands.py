@@ -7,15 +7,37 @@ Heavy imports (ray, torch, uvicorn) stay inside the command bodies so `higoc --h
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import TYPE_CHECKING, Annotated, Optional
 
 import typer
+
+if TYPE_CHECKING:
+    from workers.study_saver import SaveSettings
 
 NumCpus = Annotated[
     Optional[int],
     typer.Option("--num-cpus", min=1, help="CPUs of the local Ray (default: HIGOC_NUM_CPUS, then all)"),
 ]
 LeaseS = Annotated[float, typer.Option("--lease", min=1.0, help="run lease in seconds; renewed every third")]
+SaveSpecs = Annotated[
+    Optional[list[str]],
+    typer.Option(
+        "--save",
+        help="DIR=ID[,ID...]: save these sweeps to the study bundle DIR at the start, every --save-every "
+        "seconds and at the stop (what `higoc study save` writes; a fresh machine carries on with "
+        "`higoc study load DIR`); repeatable, a bundle each",
+    ),
+]
+SaveEvery = Annotated[float, typer.Option("--save-every", help="seconds between the saves of --save")]
+
+
+def _save_settings(specs: Optional[list[str]], every: float) -> SaveSettings | None:
+    from workers.study_saver import SaveSettings
+
+    try:
+        return SaveSettings.of(specs, every)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
 
 
 def register(app: typer.Typer) -> None:
@@ -35,12 +57,18 @@ def register(app: typer.Typer) -> None:
             Optional[str], typer.Option(help="module:attribute of a Pipeline (default: higoc.pipeline)")
         ] = None,
         log_level: Annotated[str, typer.Option(help="debug | info | warning")] = "info",
+        save: SaveSpecs = None,
+        save_every: SaveEvery = 1800.0,
     ) -> None:
         """Run queued runs on Ray (RAY_ADDRESS, or a local loopback Ray) until SIGTERM/SIGINT."""
         from workers.serve import run_dispatcher, setup_logging
 
+        saving = _save_settings(save, save_every)
         setup_logging(log_level)
-        run_dispatcher(num_cpus, lease, max_runs, pipeline, retry_base)
+        try:
+            run_dispatcher(num_cpus, lease, max_runs, pipeline, retry_base, save=saving)
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc)) from None
 
     @app.command("serve")
     def serve(
@@ -49,13 +77,16 @@ def register(app: typer.Typer) -> None:
         num_cpus: NumCpus = None,
         lease: LeaseS = 60.0,
         log_level: Annotated[str, typer.Option(help="debug | info | warning")] = "info",
+        save: SaveSpecs = None,
+        save_every: SaveEvery = 1800.0,
     ) -> None:
         """API, dispatcher and a local Ray on this machine, in one command; Ctrl-C stops all."""
         from workers.serve import run_serve, setup_logging
 
+        saving = _save_settings(save, save_every)
         setup_logging(log_level)
         try:
-            run_serve(host, port, num_cpus, lease, log_level)
+            run_serve(host, port, num_cpus, lease, log_level, save=saving)
         except ValueError as exc:
             raise typer.BadParameter(str(exc)) from None
 

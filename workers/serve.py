@@ -2,7 +2,8 @@
 
 `dispatcher` joins Ray (RAY_ADDRESS, or a local loopback Ray) and works the queue until
 SIGTERM/SIGINT. `serve` is the one-machine service: migrations, the API under uvicorn, a
-dispatcher thread and a local Ray in one process; Ctrl-C stops all three.
+dispatcher thread and a local Ray in one process; Ctrl-C stops all three. Either saves a study
+while it runs where asked (``save``: workers.study_saver).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from types import FrameType
 from typing import Any
 
 from workers.ray_runtime import apply_ray_env
+from workers.study_saver import SaveSettings, start_saver
 
 log = logging.getLogger("higoc.serve")
 
@@ -65,8 +67,10 @@ def run_dispatcher(
     pipeline: str | None = None,
     retry_base_s: float = 5.0,
     upgrade_db: bool = True,
+    save: SaveSettings | None = None,
 ) -> None:
-    """`higoc dispatcher`: work the queue on Ray until SIGTERM or SIGINT."""
+    """`higoc dispatcher`: work the queue on Ray until SIGTERM or SIGINT; with ``save``, the
+    study saved at its start, every interval and at its stop."""
     apply_ray_env()
     from service.settings import Settings
     from service.store import upgrade
@@ -75,6 +79,7 @@ def run_dispatcher(
     settings = Settings()
     if upgrade_db:
         upgrade(settings.database_url)
+    saver = start_saver(settings.database_url, settings.artifacts, save)
     conn = ray_runtime.connect(num_cpus=num_cpus)
     log.info(
         "Ray: %s, %d CPU(s); database %s; artifacts %s",
@@ -96,6 +101,8 @@ def run_dispatcher(
         dispatcher.run(stop)
     finally:
         ray_runtime.shutdown()
+        if saver is not None:
+            saver.stop()
 
 
 def run_serve(
@@ -104,8 +111,10 @@ def run_serve(
     num_cpus: int | None = None,
     lease_s: float = 60.0,
     log_level: str = "info",
+    save: SaveSettings | None = None,
 ) -> None:
-    """`higoc serve`: migrations, API, dispatcher and local Ray together; Ctrl-C stops all."""
+    """`higoc serve`: migrations, API, dispatcher and local Ray together; Ctrl-C stops all. With
+    ``save``, the study saved at the start, every interval and after the dispatcher stopped."""
     apply_ray_env()
     import uvicorn
 
@@ -120,6 +129,7 @@ def run_serve(
     if settings.token is None and not is_loopback(host):
         raise ValueError(f"--host: {host} is not a loopback address; set HIGOC_API_TOKEN to listen on it")
     upgrade(settings.database_url)
+    saver = start_saver(settings.database_url, settings.artifacts, save)
     conn = ray_runtime.connect(num_cpus=num_cpus)
     dispatcher = make_dispatcher(settings.database_url, settings.artifacts, lease_s)
     stop = threading.Event()
@@ -141,4 +151,6 @@ def run_serve(
         stop.set()
         worker.join(timeout=30)
         ray_runtime.shutdown()
+        if saver is not None:
+            saver.stop()
         log.info("stopped API, dispatcher and Ray")
