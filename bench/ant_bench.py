@@ -128,10 +128,13 @@ def collection_steps_per_s(trajectories: int) -> dict[str, float]:
     return {"transitions": n, "seconds": seconds, "steps_per_s": n / seconds, "steps_per_cpu_s": n / cpu}
 
 
-def sac_steps_per_s(warmup: int, updates: int) -> dict[str, Any]:
+def sac_steps_per_s(warmup: int, updates: int, fused: bool = True) -> dict[str, Any]:
     """SAC on ant-goal at the example config's size, ``warmup`` uniform steps then ``updates``
-    env steps with one gradient step each; steps/s of the latter."""
-    from higoc.algos.sac import train_sac
+    env steps with one gradient step each; steps/s of the latter. ``fused``: on the update a
+    new run takes here (higoc.kernels.sac_update_paths: the fused C update where the CPU has
+    AVX2), else on the PyTorch update."""
+    from higoc.algos.sac import REFERENCE_PATH, train_sac
+    from higoc.kernels import sac_update_paths
 
     cfg = ExperimentConfig.model_validate(json.loads(EXAMPLE.read_text()))
     assert cfg.data is not None and cfg.data.sac is not None
@@ -145,8 +148,9 @@ def sac_steps_per_s(warmup: int, updates: int) -> dict[str, Any]:
         if t in (warmup, total):
             stamps[t] = (time.perf_counter(), time.process_time())
 
-    train_sac(ANT_GOAL_TASK, settings, 0, on_step=on_step)
+    run = train_sac(ANT_GOAL_TASK, settings, 0, on_step=on_step, paths=sac_update_paths() if fused else None)
     return {
+        "update_path": str(run.get("update_path", REFERENCE_PATH)),
         "warmup_steps": warmup,
         "update_steps": updates,
         "batch_size": settings.batch_size,
@@ -204,11 +208,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     print(f"2x256 actor, one observation: {r['per_s']:.0f} passes/s ({r['per_cpu_s']:.0f} a CPU s)")
     r = res["collect"] = collection_steps_per_s(1 if args.small else 3)
     print(f"collect antmaze-medium diverse: {r['steps_per_s']:.0f} steps/s ({r['steps_per_cpu_s']:.0f} a CPU s)")
-    r = res["sac"] = sac_steps_per_s(*((300, 300) if args.small else (1000, 2000)))
-    print(
-        f"SAC on ant-goal ({r['hidden']}, batch {r['batch_size']}): {r['steps_per_s']:.1f} env steps/s "
-        f"({r['steps_per_cpu_s']:.1f} a CPU s)"
-    )
+    sizes = (300, 300) if args.small else (1000, 2000)
+    r = res["sac"] = sac_steps_per_s(*sizes)
+    res["sac_reference"] = sac_steps_per_s(*sizes, fused=False)
+    for r in (res["sac"], res["sac_reference"]):
+        print(
+            f"SAC on ant-goal ({r['hidden']}, batch {r['batch_size']}, {r['update_path']}): "
+            f"{r['steps_per_s']:.1f} env steps/s ({r['steps_per_cpu_s']:.1f} a CPU s)"
+        )
     res["estimates"] = {"wall": estimates(res, "steps_per_s"), "cpu": estimates(res, "steps_per_cpu_s")}
     for label, e in (("under this load", res["estimates"]["wall"]), ("on a core of its own", res["estimates"]["cpu"])):
         print(
