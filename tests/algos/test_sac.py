@@ -189,22 +189,26 @@ def test_sac_settings_mean_nothing_for_scripted_data() -> None:
         _cfg("expert", warmup_steps=600)
 
 
+# the learning checks' run: 6,000 env steps on roundabout, checkpoints every 2,000 on 5 episodes
+LEARNING_RUN = SACSettings(
+    env_steps=6000,
+    warmup_steps=500,
+    hidden_dim=128,
+    batch_size=128,
+    lr=3e-4,
+    discount=0.99,
+    checkpoint_every=2000,
+    checkpoint_episodes=5,
+)
+
+
 @pytest.mark.slow  # about 90 s of one core
 def test_sac_learns_to_drive_the_roundabout_longer_than_the_random_policy() -> None:
     # measured on the reward of task version 2 (speed pays; one core, AVX2): the deterministic
     # return at 2,000 / 4,000 / 6,000 env steps is 14.0 / 31.6 / 29.3 for seed 0 (15.5-25.8,
     # 20.9-28.3 and 21.4-23.3 over seeds 1-2), the untrained actor 17.7 and the random policy
     # 13.6 on the same checkpoint episodes: margins of 11.5-15.6 against the asserted 8
-    settings = SACSettings(
-        env_steps=6000,
-        warmup_steps=500,
-        hidden_dim=128,
-        batch_size=128,
-        lr=3e-4,
-        discount=0.99,
-        checkpoint_every=2000,
-        checkpoint_episodes=5,
-    )
+    settings = LEARNING_RUN
     run = train_sac("roundabout", settings, seed=0)
     untrained, final = run["curve"][0]["mean_return"], run["curve"][-1]["mean_return"]
     assert final > run["random_return"] + 8.0, (final, run["random_return"])
@@ -221,16 +225,7 @@ def test_the_fused_update_learns_as_the_pytorch_update_does() -> None:
     # fused 14.1 / 22.2 / 25.3 (random 9.0). The mean of the last two checkpoints: fused 25.4
     # against PyTorch 30.4 at seed 0, apart by less than the PyTorch runs' own spread over seeds
     # (21.2-30.4), and 11.8 above the random policy; asserted: within 8 of each other, and 8 above
-    settings = SACSettings(
-        env_steps=6000,
-        warmup_steps=500,
-        hidden_dim=128,
-        batch_size=128,
-        lr=3e-4,
-        discount=0.99,
-        checkpoint_every=2000,
-        checkpoint_episodes=5,
-    )
+    settings = LEARNING_RUN
     fused = train_sac("roundabout", settings, seed=0, paths=sac_update_paths())
     ref = train_sac("roundabout", settings, seed=0)
     assert fused["update_path"].startswith("float32, fused sac (") and ref["update_path"] == REFERENCE_PATH
