@@ -189,6 +189,36 @@ def test_fused_updates_are_deterministic_and_stay_near_the_reference() -> None:
 
 
 @needs_kernel
+def test_over_many_updates_the_fused_path_drifts_from_the_reference_only_as_rounding_does() -> None:
+    # a learner's updates are chaotic: any two codes part in the end. What the fused path must
+    # not do is part faster than rounding does. The yardstick: the PyTorch update against itself
+    # with every parameter nudged by 1e-7 (relative). Measured (AVX2, 2x128, batch 256, these
+    # seeds): after 100 updates the fused path is 4.3e-8 (relative norm of all actor and critic
+    # parameters) from the reference and the nudged copy 1.6e-5 (on other seeds and batches,
+    # 3,000 updates: fused 4.7e-8 / 7.7e-8 / 1.5e-2 / 8.4e-2 at 100 / 300 / 1,000 / 3,000, nudged
+    # 1.2e-7 / 2.4e-4 / 2.4e-2 / 9.5e-2); a bias in a gradient (a wrong sign, a missing term)
+    # moves parameters by Adam's lr a step, far past 1e-6 within tens of updates
+    def flat(tr: SACTrainer) -> Tensor:
+        return torch.cat([p.detach().flatten() for p in (*tr.nets.actor.parameters(), *tr.nets.critic.parameters())])
+
+    ref, _, draw = _learner(35, 2, 128, 2, 256, seed=2)
+    fused, nudged = _fused(copy.deepcopy(ref)), copy.deepcopy(ref)
+    g = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        for p in nudged.nets.parameters():
+            p.mul_(1 + 1e-7 * torch.randn(p.shape, generator=g))
+    for i in range(100):
+        batch = draw()
+        for tr in (ref, fused, nudged):
+            tr.update(batch, i)
+    base = flat(ref)
+    fused_off = float((flat(fused) - base).norm() / base.norm())
+    rounding = float((flat(nudged) - base).norm() / base.norm())
+    assert fused_off < 1e-6, fused_off
+    assert fused_off < 3 * rounding, (fused_off, rounding)
+
+
+@needs_kernel
 def test_a_diverged_update_raises_and_steps_nothing() -> None:
     tr, b, _ = _learner(35, 2, 64, 2, 32)
     _fused(tr)
