@@ -5,6 +5,7 @@ through build_dataset on the real roundabout, its SAC run cached and shared."""
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 from typing import Any
 
@@ -261,15 +262,17 @@ def test_foreach_adam_and_the_written_out_temperature_gradient_step_as_torch_doe
     assert mine.steps == 60
 
 
-def test_the_update_path_enters_no_key_and_the_table1_run_continues_on_the_pytorch_update() -> None:
+def test_the_update_path_enters_no_key_and_the_table1_runs_checkpoint_names_the_path_it_resumes_on() -> None:
     # the path a run's updates take is recorded in its checkpoints, not hashed into its key: the
-    # Table I SAC run's key is the one its checkpoint was written under, and that checkpoint
-    # (written before the fused update existed) names no path, so it continues on the PyTorch one
+    # Table I SAC run's key is the one its committed checkpoint was written under, whichever
+    # update trained it (the PyTorch one wrote no path: a checkpoint of older code continues on
+    # it, tests/algos/test_sac_resume.py; the run in training now is on the fused update)
     import json
 
     studies = Path(__file__).resolve().parents[2] / "studies" / "behaviour"
     cfg = ExperimentConfig.model_validate(json.loads((studies / "table1-roundabout-sac.json").read_text()))
     assert cfg.behaviour_key() == "d870cdbe0ddf4d7bdeda9bf9f8032ad0"
     ckpt = torch.load(studies / "d870cdbe0ddf4d7bdeda9bf9f8032ad0.pt.resume.packed.pt", weights_only=True)
-    assert ckpt["key"] == cfg.behaviour_key() and "update_path" not in ckpt
-    assert str(ckpt.get("update_path", REFERENCE_PATH)) == REFERENCE_PATH  # what train_sac resumes it on
+    assert ckpt["key"] == cfg.behaviour_key()
+    path = str(ckpt.get("update_path", REFERENCE_PATH))  # what train_sac resumes it on
+    assert path == REFERENCE_PATH or re.fullmatch(r"float32, fused sac \((avx2|avx512f)\)", path), path
