@@ -272,7 +272,9 @@ def test_the_update_path_enters_no_key_and_the_table1_runs_checkpoint_names_the_
     studies = Path(__file__).resolve().parents[2] / "studies" / "behaviour"
     cfg = ExperimentConfig.model_validate(json.loads((studies / "table1-roundabout-sac.json").read_text()))
     assert cfg.behaviour_key() == "d870cdbe0ddf4d7bdeda9bf9f8032ad0"
-    ckpt = torch.load(studies / "d870cdbe0ddf4d7bdeda9bf9f8032ad0.pt.resume.packed.pt", weights_only=True)
+    # the finished run's packed copy, or while it trains its packed resumable checkpoint
+    found = [studies / f"d870cdbe0ddf4d7bdeda9bf9f8032ad0{end}" for end in (".packed.pt", ".pt.resume.packed.pt")]
+    ckpt = torch.load(next(f for f in found if f.exists()), weights_only=True)
     assert ckpt["key"] == cfg.behaviour_key()
     path = str(ckpt.get("update_path", REFERENCE_PATH))  # what train_sac resumes it on
     assert path == REFERENCE_PATH or re.fullmatch(r"float32, fused sac \((avx2|avx512f)\)", path), path
