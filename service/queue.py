@@ -137,6 +137,20 @@ def retry_delay(retry_delay_s: float, attempts: int) -> float:
     return min(retry_delay_s * 2.0 ** max(attempts - 1, 0), MAX_RETRY_DELAY_S)
 
 
+def _given_back(cancel_requested: bool, now: Any) -> dict[str, Any]:
+    """The columns of a run given back by its dispatcher (`release`, `release_orphans`):
+    'queued' at once with that attempt not counted, or 'cancelled' if a cancel was pending."""
+    if cancel_requested:
+        return {"status": RunStatus.CANCELLED, "lease_expires_at": None, "finished_at": now}
+    return {
+        "status": RunStatus.QUEUED,
+        "lease_owner": None,
+        "lease_expires_at": None,
+        "run_after": now,
+        "attempts": Run.attempts - 1,
+    }
+
+
 class RunQueue:
     def __init__(self, engine: Engine) -> None:
         self._engine = engine
@@ -387,17 +401,7 @@ class RunQueue:
             ).one_or_none()
             if run is None:
                 return None
-            values: dict[str, Any] = (
-                {"status": RunStatus.CANCELLED, "lease_expires_at": None, "finished_at": now}
-                if run.cancel_requested
-                else {
-                    "status": RunStatus.QUEUED,
-                    "lease_owner": None,
-                    "lease_expires_at": None,
-                    "run_after": now,
-                    "attempts": Run.attempts - 1,
-                }
-            )
+            values = _given_back(bool(run.cancel_requested), now)
             s.execute(update(Run).where(Run.id == run_id).values(**values).execution_options(synchronize_session=False))
         return RunStatus(values["status"])
 
@@ -427,17 +431,7 @@ class RunQueue:
                 parts = str(r.lease_owner)[len(prefix) :].split(":")
                 if len(parts) != 2 or not parts[0].isdigit() or alive(int(parts[0])):
                     continue
-                values: dict[str, Any] = (
-                    {"status": RunStatus.CANCELLED, "lease_expires_at": None, "finished_at": now}
-                    if r.cancel_requested
-                    else {
-                        "status": RunStatus.QUEUED,
-                        "lease_owner": None,
-                        "lease_expires_at": None,
-                        "run_after": now,
-                        "attempts": Run.attempts - 1,
-                    }
-                )
+                values = _given_back(bool(r.cancel_requested), now)
                 n = _rowcount(
                     s.execute(
                         update(Run)
