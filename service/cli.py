@@ -783,12 +783,85 @@ def study_tables(
         typer.echo(t.table.rstrip("\n"))
 
 
-DOC_BLOCK = re.compile(r"(<!-- higoc (study tables [^\n]*?) -->\n)(.*?)(<!-- end higoc -->)", re.DOTALL)
+@study_app.command("compare")
+def study_compare(
+    bundle: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="a folder `higoc study save` wrote")],
+    a: Annotated[str, typer.Argument(help="a value of FIELD ('-' for none)")],
+    b: Annotated[str, typer.Argument(help="the value A is compared against")],
+    by: Annotated[str, typer.Option("--by", help="comma-separated config fields: one line per cell of them")],
+    sweep: Annotated[
+        list[int] | None,
+        typer.Option(
+            "--sweep", help="a sweep id as the bundle keeps it; several pool their runs (default: every sweep)"
+        ),
+    ] = None,
+    field: Annotated[str, typer.Option(help="config field whose values are compared")] = "label",
+    metric: TableMetric = "normalized_score",
+    reps: Annotated[int, typer.Option(min=100, max=100_000, help="bootstrap resamples")] = 10_000,
+    level: Annotated[float, typer.Option(min=0.5, max=0.999, help="interval coverage")] = 0.95,
+    digits: Annotated[int, typer.Option("--digits", min=0, max=6, help="decimals")] = 1,
+) -> None:
+    """A - B in every cell of --by, as `higoc compare` computes it, from a bundle: a Markdown
+    table (each side's mean over the paired runs, the mean per-seed difference, its bootstrap
+    interval, P(A > B), the paired seeds, the verdict), and a last line over the cells that pair, together."""
+    from higoc.artifacts import RESULT_SCORES
+    from service.fields import TABLE_FIELDS
+    from service.study import StudyError, bundle_comparisons
+
+    by_fields = [f.strip() for f in by.split(",") if f.strip()]
+    bad = [f for f in [*by_fields, field] if f not in TABLE_FIELDS]
+    if bad or not by_fields:
+        _fail(f"--by/--field: unknown or missing field {bad[0] if bad else ''!r}")
+    if field in by_fields:
+        _fail(f"--by: {field!r} is the field compared; name the fields around it")
+    if metric not in RESULT_SCORES:
+        _fail(f"--metric: unknown metric {metric!r}")
+    if a == b:
+        _fail("b: A and B must differ")
+    try:
+        out = bundle_comparisons(bundle, field, a, b, by_fields, metric, reps, level, sweep or ())
+    except StudyError as exc:
+        _fail(str(exc))
+    from service.analysis import value_label
+
+    pct = f"{100 * level:g} %"
+    head = [*by_fields, a, b, f"{a} - {b}", f"{pct} interval", f"P({a} > {b})", "seeds", "verdict"]
+    typer.echo("| " + " | ".join(head) + " |")
+    typer.echo("|" + "---|" * len(by_fields) + "---:|" * 6 + "---|")
+    for c in out:
+        cell = (
+            ["paired cells together", *[""] * (len(by_fields) - 1)]
+            if c.cell is None
+            else [value_label(v) for v in c.cell]
+        )
+        if c.result is None:
+            typer.echo("| " + " | ".join([*cell, "-", "-", "-", "-", "-", "0", str(c.missing)]) + " |")
+            continue
+        d = c.result["difference"]
+        nums = [
+            f"{c.result['a']['mean']:.{digits}f}",
+            f"{c.result['b']['mean']:.{digits}f}",
+            f"{d['mean']:+.{digits}f}",
+            f"[{d['low']:+.{digits}f}, {d['high']:+.{digits}f}]",
+            f"{d['prob_improvement']:.2f}",
+            str(d["seeds"]),
+        ]
+        typer.echo("| " + " | ".join([*cell, *nums, d["verdict"]]) + " |")
+    typer.echo("")
+    typer.echo(
+        f"{metric}; {a} and {b}: means over the runs that pair (same seed, same cell); {a} - {b}: the mean "
+        f"per-seed difference and its percentile bootstrap interval over seeds ({reps} resamples); a verdict "
+        "(holds: the interval above 0; does not hold: below; cannot tell) needs 5 paired seeds."
+    )
+
+
+DOC_BLOCK = re.compile(r"(<!-- higoc (study (?:tables|compare) [^\n]*?) -->\n)(.*?)(<!-- end higoc -->)", re.DOTALL)
 
 
 def render_doc_tables(text: str) -> str:
-    """``text`` with every block between ``<!-- higoc study tables ARGS -->`` and ``<!-- end higoc -->``
-    replaced by what `higoc study tables ARGS` prints now (paths relative to the working directory)."""
+    """``text`` with every block between ``<!-- higoc study tables ARGS -->`` (or ``study compare
+    ARGS``) and ``<!-- end higoc -->`` replaced by what `higoc study tables ARGS` (`higoc study
+    compare ARGS`) prints now (paths relative to the working directory)."""
     import shlex
 
     from typer.testing import CliRunner
@@ -811,7 +884,7 @@ def study_docs(
     check: Annotated[bool, typer.Option("--check", help="change nothing; exit 1 where a table is stale")] = False,
 ) -> None:
     """Refresh the tables a Markdown page prints from studies/: each block between
-    `<!-- higoc study tables ARGS -->` and `<!-- end higoc -->` becomes what that command prints,
+    `<!-- higoc study tables ARGS -->` (or `study compare ARGS`) and `<!-- end higoc -->` becomes what that command prints,
     so a page cannot drift from its data (--check: say which page is stale, exit 1)."""
     stale = []
     for f in files:

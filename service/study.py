@@ -38,7 +38,8 @@ import os
 import shutil
 import tempfile
 import uuid
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path, PurePosixPath
@@ -828,6 +829,30 @@ class BundleTable:
     table: str | dict[str, Any]  # tables.render's output
 
 
+@contextmanager
+def _bundle_store(
+    bundle_dir: str | Path, sweeps: Sequence[int]
+) -> Iterator[tuple[Engine, LoadedStudy, dict[int, str]]]:
+    """The bundle loaded into a temporary SQLite store (no artifacts copied): its engine, the
+    load's id maps and the bundle's sweeps (source id -> name). StudyError for a sweep id the
+    bundle lacks."""
+    from service.store import make_engine, upgrade
+
+    manifest = read_manifest(bundle_dir)
+    known = {int(sw["id"]): str(sw["name"]) for sw in manifest.get("sweeps", [])}
+    unknown = [i for i in sweeps if i not in known]
+    if unknown:
+        raise StudyError(f"sweep {unknown[0]}: not in the bundle (it holds {', '.join(map(str, known)) or 'none'})")
+    with tempfile.TemporaryDirectory(prefix="higoc-study-") as tmp:
+        url = f"sqlite:///{Path(tmp) / 'study.db'}"
+        upgrade(url)
+        engine = make_engine(url)
+        try:
+            yield engine, load_study(engine, Path(tmp) / "artifacts", bundle_dir, copy_files=False), known
+        finally:
+            engine.dispose()
+
+
 def bundle_tables(
     bundle_dir: str | Path,
     rows: Sequence[str],
@@ -843,33 +868,76 @@ def bundle_tables(
     `GET /sweeps/{id}/table` computes it, from the bundle loaded into a temporary SQLite store:
     no service, no artifacts copied."""
     from service import records, tables
-    from service.store import make_engine, upgrade
 
-    manifest = read_manifest(bundle_dir)
-    known = {int(sw["id"]): str(sw["name"]) for sw in manifest.get("sweeps", [])}
-    unknown = [i for i in sweeps if i not in known]
-    if unknown:
-        raise StudyError(f"sweep {unknown[0]}: not in the bundle (it holds {', '.join(map(str, known)) or 'none'})")
-    with tempfile.TemporaryDirectory(prefix="higoc-study-") as tmp:
-        url = f"sqlite:///{Path(tmp) / 'study.db'}"
-        upgrade(url)
-        engine = make_engine(url)
+    with _bundle_store(bundle_dir, sweeps) as (engine, loaded, known):
+        out = []
+        for src in sweeps or sorted(known):
+            runs = records.table_rows(engine, loaded.sweep_ids[src], metric, [*rows, *cols, tables.PRECISION_FIELD])
+            mixed = tables.mixed_precisions(runs, metric, rows, cols)
+            if mixed and not mix_precisions:
+                raise StudyError(
+                    f"sweep {src}: its runs computed in {' and '.join(mixed)} ({tables.PRECISION_FIELD}); "
+                    f"put {tables.PRECISION_FIELD} in rows or cols, or pass --mix-precisions"
+                )
+            table = tables.build_table(runs, metric, list(rows), list(cols), interval)
+            out.append(BundleTable(src, known[src], tables.render(table, fmt, digits)))
+        return out
+
+
+@dataclass(frozen=True)
+class CellComparison:
+    """a - b in one cell of a bundle's comparison (``cell``: the values of its ``by`` fields;
+    None for the cells that pair, together): service.analysis.compare's output, or why there is none."""
+
+    cell: tuple[Any, ...] | None
+    result: dict[str, Any] | None
+    missing: str | None  # "no HiGoC result yet", ... when result is None
+
+
+def bundle_comparisons(
+    bundle_dir: str | Path,
+    field: str,
+    a: str,
+    b: str,
+    by: Sequence[str],
+    metric: str = "normalized_score",
+    reps: int = 10_000,
+    level: float = 0.95,
+    sweeps: Sequence[int] = (),
+) -> list[CellComparison]:
+    """``a - b`` on ``metric`` in every cell of the ``by`` fields (their values over the runs of
+    ``sweeps``, every sweep of the bundle by default, finished or not), as `GET /sweeps/{id}/
+    compare` computes it (runs paired by seed within a cell; service.analysis.compare), and last
+    over every cell together (a seed's difference averaged over the cells that pair it). The
+    runs of several sweeps are pooled, so a variant in a sweep of its own (Table III's terminal
+    value) compares with the runs of another. From the bundle loaded into a temporary store."""
+    from service import analysis, records
+    from service.fields import TABLE_FIELDS, ordered_keys
+
+    with _bundle_store(bundle_dir, sweeps) as (engine, loaded, known):
+        rows = [
+            r
+            for src in sweeps or sorted(known)
+            for r in records.table_rows(engine, loaded.sweep_ids[src], metric, list(TABLE_FIELDS))
+        ]
+
+    def one(cell: tuple[Any, ...] | None, runs: list[dict[str, Any]]) -> CellComparison:
+        have = {
+            v: any(analysis.value_label(r.get(field)) == v and r.get(metric) is not None for r in runs) for v in (a, b)
+        }
+        lacking = [v for v in (a, b) if not have[v]]
+        if lacking:
+            return CellComparison(cell, None, f"no {' or '.join(lacking)} result yet")
         try:
-            loaded = load_study(engine, Path(tmp) / "artifacts", bundle_dir, copy_files=False)
-            out = []
-            for src in sweeps or sorted(known):
-                runs = records.table_rows(engine, loaded.sweep_ids[src], metric, [*rows, *cols, tables.PRECISION_FIELD])
-                mixed = tables.mixed_precisions(runs, metric, rows, cols)
-                if mixed and not mix_precisions:
-                    raise StudyError(
-                        f"sweep {src}: its runs computed in {' and '.join(mixed)} ({tables.PRECISION_FIELD}); "
-                        f"put {tables.PRECISION_FIELD} in rows or cols, or pass --mix-precisions"
-                    )
-                table = tables.build_table(runs, metric, list(rows), list(cols), interval)
-                out.append(BundleTable(src, known[src], tables.render(table, fmt, digits)))
-            return out
-        finally:
-            engine.dispose()
+            return CellComparison(cell, analysis.compare(runs, field, a, b, metric, reps, level), None)
+        except ValueError as exc:  # nothing pairs yet, or the pairs span labels (analysis.compare)
+            reason = str(exc) if str(exc).startswith("pool:") else f"no seed of {a} paired with one of {b} yet"
+            return CellComparison(cell, None, reason)
+
+    sides = [r for r in rows if analysis.value_label(r.get(field)) in (a, b)]
+    cells = ordered_keys(tuple(r.get(f) for f in by) for r in sides)
+    out = [one(cell, [r for r in sides if tuple(r.get(f) for f in by) == cell]) for cell in cells]
+    return [*out, one(None, sides)]
 
 
 def bundle_summary(bundle_dir: str | Path) -> dict[str, Any]:
