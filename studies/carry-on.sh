@@ -23,7 +23,7 @@ PORT="${STUDY_PORT:-8765}"
 SAVE_EVERY="${STUDY_SAVE_EVERY:-1200}"
 COMMIT_EVERY="${STUDY_COMMIT_EVERY:-2400}"
 # the SAC runs trained ahead of the sweeps that need them (configs under the checkout)
-TRAIN_AHEAD="${STUDY_TRAIN_AHEAD:-examples/behaviour/ant-goal-sac.json}"
+TRAIN_AHEAD="${STUDY_TRAIN_AHEAD-examples/behaviour/ant-goal-sac.json}"  # set empty for none
 HIGOC="$CODE/.venv/bin/higoc"
 PY="$CODE/.venv/bin/python"
 
@@ -32,17 +32,26 @@ export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 RAY_worker_niceness=0 RAY_ENABLE_WIND
 export SDL_VIDEODRIVER=dummy MUJOCO_GL=egl PYTHONUNBUFFERED=1 HIGOC_URL="http://127.0.0.1:$PORT"
 mkdir -p "$STORE/logs" "$STORE/pids"
 
-bundles() { for m in "$ROOT"/studies/*/manifest.json; do [ -f "$m" ] && dirname "$m"; done; }
+# the bundles, in the order of their sweeps' ids: loaded so into an empty store they keep their
+# ids, which the service's saves match them by
+bundles() {
+  "$PY" - "$ROOT"/studies/*/manifest.json <<'PY'
+import json, os, sys
+found = [(min((int(s["id"]) for s in json.load(open(m))["sweeps"]), default=0), os.path.dirname(m)) for m in sys.argv[1:] if os.path.isfile(m)]
+print("\n".join(d for _, d in sorted(found)))
+PY
+}
 
 alive() { [ -f "$STORE/pids/$1" ] && kill -0 "$(cat "$STORE/pids/$1")" 2>/dev/null; }
 
-# launch NAME CMD...: in a session of its own, its autogroup at $NICE, pid in pids/NAME
+# launch NAME CMD...: in $CODE, in a session of its own whose autogroup gets $NICE, pid in pids/NAME
 launch() {
   local name=$1; shift
   if alive "$name"; then echo "$name: running already (pid $(cat "$STORE/pids/$name"))"; return; fi
-  (cd "$CODE" && setsid nohup bash -c 'echo '"$NICE"' > /proc/self/autogroup 2>/dev/null || true; exec nice -n '"$NICE"' "$@"' \
-    "$name" "$@" >> "$STORE/logs/$name.log" 2>&1 < /dev/null & echo $! > "$STORE/pids/$name")
-  echo "$name: started (pid $(cat "$STORE/pids/$name"), log $STORE/logs/$name.log)"
+  setsid nohup bash -c 'cd "$1" && shift && { echo "'"$NICE"'" > /proc/self/autogroup; } 2>/dev/null; exec nice -n "'"$NICE"'" "$@"' \
+    "$name" "$CODE" "$@" >> "$STORE/logs/$name.log" 2>&1 < /dev/null &
+  echo $! > "$STORE/pids/$name"
+  echo "$name: started (pid $!, log $STORE/logs/$name.log)"
 }
 
 # --save DIR=IDS for every bundle: the store's ids of the bundle's sweeps, matched by name and
