@@ -33,7 +33,7 @@ browser:
 	  fi; }
 
 test: venv browser typecheck lint
-	$(VENV)/bin/pytest -q -ra
+	$(VENV)/bin/pytest -q -ra --durations=15  # the slowest tests named, to keep the suite well under 20 minutes
 
 typecheck: venv
 	$(VENV)/bin/mypy
