@@ -907,7 +907,8 @@ def bundle_comparisons(
 ) -> list[CellComparison]:
     """``a - b`` on ``metric`` in every cell of the ``by`` fields (their values over the runs of
     ``sweeps``, every sweep of the bundle by default, finished or not), as `GET /sweeps/{id}/
-    compare` computes it (runs paired by seed within a cell; service.analysis.compare), and last
+    compare` computes it (runs paired by seed within a cell; service.analysis.compare) over the
+    seeds both sides have there, so each side's mean is over the runs that pair, and last
     over every cell together (a seed's difference averaged over the cells that pair it). The
     runs of several sweeps are pooled, so a variant in a sweep of its own (Table III's terminal
     value) compares with the runs of another. From the bundle loaded into a temporary store."""
@@ -934,10 +935,21 @@ def bundle_comparisons(
             reason = str(exc) if str(exc).startswith("pool:") else f"no seed of {a} paired with one of {b} yet"
             return CellComparison(cell, None, reason)
 
+    def paired_seeds_only(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        """A cell's runs at the seeds both sides have a result for (so each side's mean is
+        over the runs its difference pairs), or all of them while a side has none."""
+        seeds = [
+            {r["seed"] for r in runs if analysis.value_label(r.get(field)) == v and r.get(metric) is not None}
+            for v in (a, b)
+        ]
+        common = seeds[0] & seeds[1]
+        return [r for r in runs if r["seed"] in common] if common else runs
+
     sides = [r for r in rows if analysis.value_label(r.get(field)) in (a, b)]
-    cells = ordered_keys(tuple(r.get(f) for f in by) for r in sides)
-    out = [one(cell, [r for r in sides if tuple(r.get(f) for f in by) == cell]) for cell in cells]
-    return [*out, one(None, sides)]
+    keys = ordered_keys(tuple(r.get(f) for f in by) for r in sides)
+    cells = {k: paired_seeds_only([r for r in sides if tuple(r.get(f) for f in by) == k]) for k in keys}
+    out = [one(k, runs) for k, runs in cells.items()]
+    return [*out, one(None, [r for runs in cells.values() for r in runs])]
 
 
 def bundle_summary(bundle_dir: str | Path) -> dict[str, Any]:

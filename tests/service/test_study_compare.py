@@ -20,7 +20,7 @@ SEEDS = [0, 1, 2, 3, 4]
 
 
 def score(label: str, quality: str, seed: int) -> float:
-    """HiGoC beats CQL by exactly 10 at every seed on expert data; on medium CQL has no run."""
+    """HiGoC beats CQL by exactly 10 at every seed; on medium data CQL has only seeds 0 and 1."""
     base = 50.0 + 3.0 * seed + (5.0 if quality == "medium" else 0.0)
     return base + {"HiGoC": 10.0, "CQL": 0.0, "HiGoC+V": 7.0}[label]
 
@@ -30,8 +30,8 @@ def finish(queue: RunQueue, sweep_id: int, cells: list, ids: list[int]) -> None:
     assert sorted(c.id for c in claimed) == sorted(ids)
     for cell, rid in zip(cells, ids, strict=True):
         c = cell.config
-        if c.label == "CQL" and c.quality == "medium":
-            continue  # left queued: a cell with one side only
+        if c.label == "CQL" and c.quality == "medium" and c.seed >= 2:
+            continue  # left queued: a cell where one side has 2 of its 5 seeds
         ns = score(str(c.label), c.quality, c.seed)
         assert queue.complete(rid, "w", RunResult(ns, ns, 0.0, 0.0, 4, [ns] * 4, {}), [])
 
@@ -69,9 +69,14 @@ def test_each_cell_its_paired_difference_and_the_cells_together(bundle: Path) ->
     assert d["mean"] == pytest.approx(10.0) and d["low"] == pytest.approx(10.0) and d["high"] == pytest.approx(10.0)
     assert d["seeds"] == 5 and d["prob_improvement"] == 1.0 and d["verdict"] == "holds"
     assert expert.result["a"]["mean"] == pytest.approx(66.0) and expert.result["b"]["mean"] == pytest.approx(56.0)
-    assert medium.result is None and medium.missing == "no CQL result yet"
-    # together: only the expert cell pairs, so the same difference
+    # medium: paired over the 2 seeds CQL has, each side's mean over those seeds alone
+    assert medium.result is not None
+    assert medium.result["difference"]["seeds"] == 2
+    assert medium.result["difference"]["verdict"] == "n = 2: too few seeds to call"
+    assert medium.result["a"]["mean"] == pytest.approx(66.5) and medium.result["b"]["mean"] == pytest.approx(56.5)
+    # together: both cells, a seed's difference averaged over the cells that have it
     assert together.result is not None and together.result["difference"]["mean"] == pytest.approx(10.0)
+    assert together.result["difference"]["seeds"] == 5 and together.result["difference"]["cells"] == 2
 
 
 def test_a_variant_in_another_sweep_pairs_with_the_main_sweeps_runs(bundle: Path) -> None:
@@ -92,8 +97,11 @@ def test_the_cli_prints_a_markdown_table_docs_can_hold(
     lines = res.output.splitlines()
     assert lines[0] == "| quality | HiGoC | CQL | HiGoC - CQL | 95 % interval | P(HiGoC > CQL) | seeds | verdict |"
     assert "| expert | 66.0 | 56.0 | +10.0 | [+10.0, +10.0] | 1.00 | 5 | holds |" in lines
-    assert "| medium | - | - | - | - | - | 0 | no CQL result yet |" in lines
-    assert "| paired cells together | 66.0 | 56.0 | +10.0 | [+10.0, +10.0] | 1.00 | 5 | holds |" in lines
+    assert "| medium | 66.5 | 56.5 | +10.0 | [+10.0, +10.0] | 1.00 | 2 | n = 2: too few seeds to call |" in lines
+    assert any(
+        line.startswith("| paired cells together |") and "| +10.0 | [+10.0, +10.0] | 1.00 | 5 | holds |" in line
+        for line in lines
+    )
     # a docs block of it is refreshed by `higoc study docs`, and --check passes after
     monkeypatch.chdir(tmp_path)
     page = tmp_path / "page.md"
