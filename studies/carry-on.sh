@@ -7,7 +7,7 @@
 #   studies/carry-on.sh status                        runs done and left, the SAC runs' steps, what runs
 #   studies/carry-on.sh stop                          SIGTERM it all (runs given back, last saves), pack, docs
 #
-# Run from the checkout whose studies/ the service saves into. The store is $HIGOC_STORE
+# Run from the checkout whose studies/ the service saves into ($STUDY_ROOT names another). The store is $HIGOC_STORE
 # (default $HOME/higoc-store: higoc.db, artifacts/), logs and pids under it. Each job runs in a
 # session of its own whose autogroup gets $STUDY_NICE (default 10), so work done by hand on the
 # machine (tests, builds) comes first and the studies take what is left (studies/README.md).
@@ -15,7 +15,7 @@
 # to keep editing this one while they run (a Ray worker started later imports the code anew).
 set -euo pipefail
 
-ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+ROOT="${STUDY_ROOT:-$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)}"  # whose studies/ and docs/
 STORE="${HIGOC_STORE:-$HOME/higoc-store}"
 CODE="${STUDY_CODE:-$ROOT}"
 NICE="${STUDY_NICE:-10}"
@@ -158,7 +158,7 @@ stop() {
     sleep 1
   done
   pack
-  (cd "$ROOT" && "$HIGOC" study docs docs/results.md)
+  if [ -f "$ROOT/docs/results.md" ]; then (cd "$ROOT" && "$HIGOC" study docs docs/results.md); fi
   echo "stopped; commit studies/ and docs/results.md to keep them"
 }
 
