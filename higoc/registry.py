@@ -125,6 +125,16 @@ ALGORITHMS: dict[str, Algorithm] = {
             trains_stacked=True,
         ),
         Algorithm(
+            "gcbc",
+            "goal-conditioned BC: BC on the data with the observation's goal relabelled by a later state of "
+            "the same trajectory, commanded at evaluation by the task's goal (mazes)",
+            fields=frozenset(),
+            has_goal_model=False,
+            perturbs_goals=False,
+            policy_fields=(),
+            trains_stacked=True,
+        ),
+        Algorithm(
             "iql",
             "flat IQL on the env reward: expectile value, advantage-weighted actor (Kostrikov et al. 2021)",
             fields=frozenset(),

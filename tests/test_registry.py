@@ -13,6 +13,11 @@ from higoc.config import ExperimentConfig
 from higoc.registry import ALGORITHMS, HIERARCHICAL_FIELDS
 
 
+def task_for(algo: str) -> str:
+    """A task the algorithm runs on: gcbc needs a goal in the observation (a maze)."""
+    return "pointmaze-umaze" if algo == "gcbc" else "roundabout"
+
+
 def test_every_entry_has_its_learner_and_no_learner_lacks_an_entry() -> None:
     """The learners register against the registry's names: the stages' table holds exactly its
     algorithms, the stacked table exactly those whose entry says trains_stacked."""
@@ -57,7 +62,7 @@ def test_an_algorithm_s_policy_key_hashes_exactly_its_policy_fields() -> None:
         assert set(algo.policy_fields) <= algo.fields
         if not algo.fields:
             continue
-        base = ExperimentConfig(task="roundabout", preset="smoke", algo=algo.name)
+        base = ExperimentConfig(task=task_for(algo.name), preset="smoke", algo=algo.name)
         for name, value in [("goal_period", 7), ("beta", 0.5), ("future_goal_prob", 0.5), ("crash_penalty", 1.0)]:
             if name not in algo.fields:
                 continue
@@ -73,7 +78,7 @@ def test_an_algorithm_specific_policy_setting_moves_only_its_owner_s_policy_key(
     owned = {name for a in ALGORITHMS.values() for name in a.policy_settings}
     assert owned == set(ALGORITHM_SETTINGS) and owned <= set(config.PolicySettings.model_fields)
     for algo in ALGORITHMS.values():
-        base = ExperimentConfig(task="roundabout", preset="smoke", algo=algo.name)
+        base = ExperimentConfig(task=task_for(algo.name), preset="smoke", algo=algo.name)
         assert base.policy is not None
         for name in ALGORITHM_SETTINGS:
             value = getattr(base.policy, name)
@@ -82,10 +87,12 @@ def test_an_algorithm_specific_policy_setting_moves_only_its_owner_s_policy_key(
                 changed: object = next(c for c in choices if c != value)
                 if name not in algo.policy_settings:
                     with pytest.raises(ValidationError, match=f"policy.{name}"):
-                        ExperimentConfig(task="roundabout", preset="smoke", algo=algo.name, policy={name: changed})
+                        ExperimentConfig(
+                            task=task_for(algo.name), preset="smoke", algo=algo.name, policy={name: changed}
+                        )
                     continue
             else:
                 changed = value / 2
-            other = ExperimentConfig(task="roundabout", preset="smoke", algo=algo.name, policy={name: changed})
+            other = ExperimentConfig(task=task_for(algo.name), preset="smoke", algo=algo.name, policy={name: changed})
             moved = other.policy_key() != base.policy_key()
             assert moved == (name in algo.policy_settings), (algo.name, name)

@@ -181,6 +181,15 @@ class ExperimentConfig(_Frozen):
         return self
 
     @model_validator(mode="after")
+    def _gcbc_needs_a_goal(self) -> ExperimentConfig:
+        if self.algo == "gcbc" and self.task_kind not in ("maze", "antmaze"):
+            raise ValueError(
+                f"algo: gcbc is commanded by the goal a maze's observation holds; {self.task} "
+                f"({self.task_kind}) has none: use a maze or antmaze task"
+            )
+        return self
+
+    @model_validator(mode="after")
     def _iris_value_is_iris_s(self) -> ExperimentConfig:
         assert self.policy is not None
         if self.policy.iris_value != "cql" and "iris_value" not in self.algorithm.policy_settings:

@@ -88,7 +88,7 @@ MINARI_DATASET_ID_PATTERN = (
 # The pattern is matched against the whole name (re.fullmatch: a `$` would take a final newline).
 MEDIA_DIR = "media"
 MEDIA_NAME_PATTERN = r"[a-z0-9][a-z0-9._-]{0,80}\.(gif|mp4|png|svg|pdf)"
-Algo = Literal["higoc", "cql", "iris", "bc", "iql"]
+Algo = Literal["higoc", "cql", "iris", "bc", "gcbc", "iql"]
 GoalModelKind = Literal["cvae", "vae"]
 Preset = Literal["smoke", "standard", "paper", "cql-published"]
 

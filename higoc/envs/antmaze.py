@@ -64,6 +64,7 @@ INFOS: dict[str, TaskInfo] = {
         step_period_s=0.05,
         max_episode_steps=spec.max_episode_steps,
         distance_weights=(1.0 / CELL_M, 1.0 / CELL_M) + (0.0,) * (OBS_DIM - 2),
+        goal_dims=(OBS_DIM - 2, OBS_DIM - 1),
     )
     for name, spec in ANTMAZES.items()
 }

@@ -37,6 +37,9 @@ class TaskInfo:
     distance_weights: tuple[float, ...]  # len obs_dim; d(s, g) = ||w * (s - g)||_2
     scene: str = ""  # the simulator scene it runs (a variant shares its scene); "" = name
     lane_features: bool = False  # the ego's lane-relative features appended (driving.LANE_FEATURES)
+    # the observation's dimensions that hold the commanded goal's position (a maze's desired
+    # goal), in the order of the position dimensions distance_weights picks; () = no goal in it
+    goal_dims: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         if not self.scene:

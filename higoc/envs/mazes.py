@@ -56,6 +56,7 @@ INFOS: dict[str, TaskInfo] = {
         step_period_s=0.01,
         max_episode_steps=spec.max_episode_steps,
         distance_weights=(1.0, 1.0, 0.0, 0.0, 0.0, 0.0),
+        goal_dims=(4, 5),
     )
     for name, spec in MAZES.items()
 }

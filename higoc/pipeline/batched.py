@@ -417,27 +417,54 @@ def _member_curves(
     return hooks
 
 
-def train_bc_stacked(inputs: Sequence[PolicyInputs]) -> list[dict[str, Any] | BaseException]:
-    """learners.train_bc for every member, stacked."""
-    policies, templates = [], []
+def _train_imitation_stacked(
+    inputs: Sequence[PolicyInputs],
+    data_of: Callable[[PolicyInputs], tuple[Callable[[int, np.random.Generator], tuple[np.ndarray, ...]], Normalizer]],
+    desc: str,
+) -> list[dict[str, Any] | BaseException]:
+    """A BC network for every member, stacked, on the batches and normaliser ``data_of(member's
+    inputs)`` gives: (sample(batch_size, rng) -> (obs, actions), normaliser)."""
+    policies, templates, samplers = [], [], []
     for inp in inputs:
+        sample_of, normalizer = data_of(inp)
         spec = BCSpec(inp.obs_dim, inp.act_dim, inp.settings.hidden_dim, inp.settings.hidden_layers)
         torch.manual_seed(inp.cfg.seed)
-        policies.append(BCPolicy(spec, inp.normalizer))
+        policies.append(BCPolicy(spec, normalizer))
         with torch.random.fork_rng(devices=[]):
             templates.append(BCPolicy(spec, Normalizer(inp.obs_dim)))
-    samplers = [inp.transitions() for inp in inputs]
+        samplers.append(sample_of)
 
     def sample(k: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
-        b = samplers[k].sample_transitions(inputs[k].settings.batch_size, rng)
-        return b.observations, b.actions
+        return samplers[k](inputs[k].settings.batch_size, rng)
 
     holder: dict[str, Any] = {}
     curves = _member_curves(
         inputs, holder, templates, lambda inp, pol: learners.bc_agent(inp.cfg, LoadedPolicy("bc", bc=pol), None)
     )
-    stacked, trainer = _fit_stacked_imitation(inputs, policies, sample, curves, holder, "stacked bc")
+    stacked, trainer = _fit_stacked_imitation(inputs, policies, sample, curves, holder, desc)
     return _outcomes(inputs, trainer.diverged, lambda k: {"bc": bc_checkpoint(stacked.member(k, policies[k]))})
+
+
+def _transition_data(
+    inp: PolicyInputs,
+) -> tuple[Callable[[int, np.random.Generator], tuple[np.ndarray, ...]], Normalizer]:
+    transitions = inp.transitions()
+
+    def sample(n: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+        b = transitions.sample_transitions(n, rng)
+        return b.observations, b.actions
+
+    return sample, inp.normalizer
+
+
+def train_bc_stacked(inputs: Sequence[PolicyInputs]) -> list[dict[str, Any] | BaseException]:
+    """learners.train_bc for every member, stacked."""
+    return _train_imitation_stacked(inputs, _transition_data, "stacked bc")
+
+
+def train_gcbc_stacked(inputs: Sequence[PolicyInputs]) -> list[dict[str, Any] | BaseException]:
+    """learners.train_gcbc for every member, stacked (its hindsight-relabelled batches)."""
+    return _train_imitation_stacked(inputs, learners.hindsight_data, "stacked gcbc")
 
 
 def train_iris_stacked(inputs: Sequence[PolicyInputs]) -> list[dict[str, Any] | BaseException]:
@@ -562,5 +589,6 @@ STACKED_LEARNERS: dict[str, StackedTrainFn] = {
     "cql": train_cql_stacked,
     "iris": train_iris_stacked,
     "bc": train_bc_stacked,
+    "gcbc": train_gcbc_stacked,
     "iql": train_iql_stacked,
 }

@@ -25,13 +25,16 @@ from higoc import kernels
 from higoc.algos.bc import BCPolicy, BCSpec, bc_checkpoint, fit_bc
 from higoc.algos.bcq import BCQNets, BCQTrainer, bcq_checkpoint, make_bcq_nets
 from higoc.algos.cql import CQLNets, CQLTrainer, TrainBatch, cql_checkpoint, make_cql_nets
+from higoc.algos.gcbc import HindsightGoalSampler, goal_normalizer, position_dims
 from higoc.algos.goal_models import GoalModel
 from higoc.algos.iql import IQLNets, IQLTrainer, iql_checkpoint, make_iql_nets
 from higoc.algos.iris import MAX_GOAL_SEGMENTS, FutureGoalSampler, GCBCPolicy, GCBCSpec, fit_gcbc, gcbc_checkpoint
+from higoc.algos.nets import Normalizer
 from higoc.artifacts import ArtifactError
 from higoc.config import ExperimentConfig, PolicySettings
 from higoc.data.sampler import GoalBatch, TransitionBatch, relabelled_reward, scaled_reward
 from higoc.envs.evaluation import Agent
+from higoc.envs.tasks import task_info
 from higoc.kernels import critic_path
 from higoc.pipeline.inputs import LoadedPolicy, PolicyInputs
 from higoc.planning.agents import (
@@ -249,6 +252,46 @@ def train_bc(inputs: PolicyInputs) -> dict[str, Any]:
     return {"bc": bc_checkpoint(bc)}
 
 
+def hindsight_data(
+    inputs: PolicyInputs,
+) -> tuple[Callable[[int, np.random.Generator], tuple[np.ndarray, np.ndarray]], Normalizer]:
+    """GCBC's batches and normaliser (higoc.algos.gcbc): the dataset's steps with the
+    observation's goal dimensions (the task's goal in undirected data) relabelled by the
+    position of a later state of the same trajectory, and the goal dimensions normalised with
+    the position's statistics."""
+    info = task_info(inputs.cfg.task)
+    position = position_dims(info.distance_weights)
+    d = inputs.dataset
+    sampler = HindsightGoalSampler(
+        d.observations, d.next_observations, d.actions, d.episode_starts, info.goal_dims, position
+    )
+    return sampler.sample, goal_normalizer(inputs.normalizer, info.goal_dims, position)
+
+
+def train_gcbc(inputs: PolicyInputs) -> dict[str, Any]:
+    """Goal-conditioned BC (higoc.algos.gcbc): BC's network and loss on hindsight-relabelled
+    goals; at evaluation it acts on the env's observation, the task's goal in it (BC's agent)."""
+    cfg, s = inputs.cfg, inputs.settings
+    sample, normalizer = hindsight_data(inputs)
+    bc = BCPolicy(BCSpec(inputs.obs_dim, inputs.act_dim, s.hidden_dim, s.hidden_layers), normalizer)
+    kernels.install(bc)
+    fit_bc(
+        bc,
+        sample,
+        s.steps,
+        s.batch_size,
+        s.actor_lr,
+        seed=cfg.seed,
+        on_metric=inputs.sink,
+        metrics_every=s.metrics_every,
+        progress=inputs.progress,
+        after_step=inputs.curve(lambda: gcbc_agent(cfg, LoadedPolicy("bc", bc=bc), None), [bc]),
+        compute_dtype=s.compute_dtype,
+        checkpoints=inputs.checkpoints,
+    )
+    return {"bc": bc_checkpoint(bc)}
+
+
 def train_iql(inputs: PolicyInputs) -> dict[str, Any]:
     """Flat IQL on the env reward (higoc.algos.iql), expectile and temperature from policy settings."""
     cfg, s = inputs.cfg, inputs.settings
@@ -334,6 +377,11 @@ def bc_agent(cfg: ExperimentConfig, policy: LoadedPolicy, goal_model: GoalModel 
     return BCAgent(_needs(policy.bc, "bc network"))
 
 
+def gcbc_agent(cfg: ExperimentConfig, policy: LoadedPolicy, goal_model: GoalModel | None) -> Agent:
+    """BC's agent on GCBC's network: the env's observation holds the task's goal, its command."""
+    return bc_agent(cfg, policy, goal_model)
+
+
 def iql_agent(cfg: ExperimentConfig, policy: LoadedPolicy, goal_model: GoalModel | None) -> Agent:
     """The actor's mean action tanh(mu(s)), as the authors evaluate (sample_actions at temperature 0)."""
     return FlatAgent(_needs(policy.iql, "iql networks"))
@@ -359,5 +407,6 @@ LEARNERS: dict[str, Learner] = {
     "cql": Learner(train_cql, cql_agent),
     "iris": Learner(train_iris, iris_agent),
     "bc": Learner(train_bc, bc_agent),
+    "gcbc": Learner(train_gcbc, gcbc_agent),
     "iql": Learner(train_iql, iql_agent),
 }

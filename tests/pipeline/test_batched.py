@@ -70,6 +70,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "higoc-curve": {"algo": "higoc", "policy": {"eval_every": 6, "eval_episodes": 1}},
     "iris": {"algo": "iris"},
     "bc": {"algo": "bc", "policy": {"eval_every": 6, "eval_episodes": 1}},
+    "gcbc": {"algo": "gcbc", "policy": {"eval_every": 6, "eval_episodes": 1}},
     "iql": {"algo": "iql", "policy": {"eval_every": 6, "eval_episodes": 1}},
     "cql-lagrange": {"algo": "cql", "policy": {"cql_target_gap": -50.0, "reward_scale": 4.0, "reward_shift": 2.0}},
 }

@@ -32,6 +32,7 @@ VARIANTS = {
     "iris": {"algo": "iris"},
     "iris-bcq": {"algo": "iris", "policy": {"steps": 12, "metrics_every": 5, "iris_value": "bcq"}},
     "bc": {"algo": "bc"},
+    "gcbc": {"algo": "gcbc"},
     "iql": {"algo": "iql"},
     "higoc-iql": {"algo": "higoc", "policy": {"steps": 12, "metrics_every": 5, "low_level": "iql"}},
     "higoc-curve": {"algo": "higoc", "policy": {"steps": 12, "metrics_every": 5, "eval_every": 6, "eval_episodes": 1}},
@@ -86,10 +87,11 @@ def test_fit_save_load_act(variant: str, dataset_path: Path, tmp_path: Path) -> 
     pipeline.build_policy(cfg, dataset_path, gm_path if cfg.policy_reads_goal_model else None, pol_path, sink)
     pipeline.check_artifact("policy", pol_path)
     names = {n for n, _, _ in metrics}
-    first = "bc/loss" if cfg.algo == "bc" else "critic/td_loss"
+    imitation = cfg.algo in ("bc", "gcbc")
+    first = "bc/loss" if imitation else "critic/td_loss"
     bcq = cfg.policy.iris_value == "bcq"  # type: ignore[union-attr]
     iql = cfg.algo == "iql" or cfg.policy.low_level == "iql"  # type: ignore[union-attr]
-    if cfg.algo == "bc":
+    if imitation:
         assert "critic/td_loss" not in names
     elif iql:
         assert {"critic/td_loss", "value/loss", "value/v", "actor/loss", "actor/weight", "actor/entropy"} <= names
