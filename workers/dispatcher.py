@@ -145,6 +145,9 @@ class Dispatcher:
             self.settings.ray_max_retries,
         )
         self.live: dict[int, LiveRun] = {}
+        # runs held whose policy stage waits to train in a batch with others of its batch key
+        # (`_start_waiting`): claimed one at a time as slots free up, they still batch
+        self.waiting: list[LiveRun] = []
         self.counts = {"completed": 0, "failed": 0, "cancelled": 0, "stale": 0, "lost": 0}
         self._last_reclaim = 0.0
         self._capacity = 0
@@ -214,6 +217,7 @@ class Dispatcher:
             self._reclaim,
             self._shed,
             lambda: self._claim(stop),
+            self._start_waiting,
             self._cancellations,
             self._overdue,
             lambda: self._collect(stop),
@@ -275,21 +279,57 @@ class Dispatcher:
         free = self.capacity() - len(self.live)
         if free <= 0:
             return
-        deferred: list[LiveRun] = []
         for claim in self.queue.claim(self.owner, self.settings.lease_s, limit=free):
-            self._start(claim, deferred if self.batching else None)
+            self._start(claim, self.waiting if self.batching else None)
             # a start may check artifacts it reuses (the first check imports torch, ~3 s; a
             # 25 MB dataset then takes 0.15 s): renew what is due between starts
             self._renew()
-        if deferred:
-            self._start_batched(deferred)
 
-    def _start_batched(self, deferred: list[LiveRun]) -> None:
-        """The policy stages of the runs just claimed that can train together: grouped by
-        policy batch key, each group's distinct policy keys cut into batches of at most
-        batch_policies (and into at least as many batches as the cluster has CPUs while a
-        batch has two members or more, so no CPU idles behind one batch), each acquired as one
-        task (StageCache.acquire_batch); then every run's later stages as usual."""
+    def _tasks_in_flight(self, besides: list[LiveRun]) -> int:
+        """Ray tasks this dispatcher has running or queued (a batch is one task), but those the
+        runs ``besides`` wait on upstream (their dataset, goal model): those run first anyway."""
+        upstream = {id(h) for r in besides for h in r.handles.values() if isinstance(h, StageBuild)}
+        return len(
+            {
+                id(b.batch) if b.batch is not None else id(b)
+                for b in self.cache.in_flight.values()
+                if id(b) not in upstream
+            }
+        )
+
+    def _start_waiting(self) -> None:
+        """Start the policy stages of the waiting runs: a batch key's runs as soon as they fill
+        a batch (batch_policies distinct policy keys), the rest once a CPU would otherwise be
+        free (fewer tasks in flight, besides their own upstream stages, than the cluster has
+        CPUs), split over the CPUs free. Runs freed one at a time (a
+        cell's evaluations finishing one by one) so wait, while the CPU is busy anyway, for the
+        others of their cell, and train stacked instead of alone."""
+        self.waiting[:] = [r for r in self.waiting if self.live.get(r.id) is r]
+        if not self.waiting:
+            return
+        groups: dict[str, dict[str, list[LiveRun]]] = {}
+        for run in self.waiting:
+            bkey = run.cfg.policy_batch_key()
+            assert bkey is not None
+            groups.setdefault(bkey, {}).setdefault(run.plan.stages[run.resume_at][1], []).append(run)
+        size = self.settings.batch_policies
+        free_cpus = self._cpus - self._tasks_in_flight(self.waiting)
+        ready: list[LiveRun] = []
+        for by_key in groups.values():
+            members = list(by_key.values())  # the runs of each policy key, keys in claim order
+            whole = len(members) - len(members) % size
+            take = members if free_cpus > 0 else members[:whole]
+            ready.extend(r for runs in take for r in runs)
+        if ready:
+            self.waiting[:] = [r for r in self.waiting if r not in ready]
+            self._start_batched(ready, max(free_cpus, 1))
+
+    def _start_batched(self, deferred: list[LiveRun], cpus: int) -> None:
+        """The policy stages of ``deferred`` runs: grouped by policy batch key, each group's
+        distinct policy keys cut into batches of at most batch_policies (and into at least as
+        many batches as ``cpus``, the CPUs free for them, while a batch has two members or
+        more, so no CPU idles behind one batch), each acquired as one task
+        (StageCache.acquire_batch); then every run's later stages as usual."""
         groups: dict[str, dict[str, list[LiveRun]]] = {}
         for run in deferred:
             bkey = run.cfg.policy_batch_key()
@@ -300,7 +340,7 @@ class Dispatcher:
         for by_key in groups.values():
             members = list(by_key.values())  # the runs of each policy key, keys in claim order
             batches.extend(members[i : i + size] for i in range(0, len(members), size))
-        while len(batches) < self._cpus and any(len(b) > 1 for b in batches):
+        while len(batches) < cpus and any(len(b) > 1 for b in batches):
             biggest = max(batches, key=len)
             batches.remove(biggest)
             half = (len(biggest) + 1) // 2

@@ -188,3 +188,34 @@ def test_goal_models_swept_with_a_learning_curve_train_in_batches_sharing_seeds(
                 .order_by(MetricRow.step)
             ).all()
         assert list(steps) == [20, 40]  # its own curve, evaluated through its own goal model
+
+
+def test_runs_claimed_one_at_a_time_while_the_cpus_are_busy_still_train_as_one_batch(store: Store) -> None:
+    """A cell's seeds freed one by one (the evaluations of the cell before finishing one at a
+    time) wait for each other while every CPU is busy, and start as one batch once they fill
+    it; a batch they cannot fill starts when a CPU is free."""
+    # two hanging BC policies hold the session's 2 CPUs (a batch of two, split over them)
+    hang = store.add_sweep([smoke(algo="bc", seed=s, label="hang") for s in range(2)], name="busy")
+    d = make(store, batch_policies=3, max_runs=7)
+    wait_for(lambda: (d.step(), all((store.markers / f"hang-{s}.pid").exists() for s in range(2)))[1], 60, "both CPUs")
+    ids: list[int] = []
+    for seed in range(3):  # CQL's seeds of one cell, queued one at a time
+        ids += store.add_sweep([smoke(algo="cql", seed=seed)], name=f"cql-{seed}")
+        wait_for(lambda n=len(ids): (d.step(), len(d.live) == 2 + n)[1], 30, f"seed {seed} claimed")
+        keys = [ExperimentConfig.model_validate(store.runs([i])[i].config).policy_key() for i in ids]
+        if seed < 2:  # waiting: no task of its own yet, the CPUs being busy
+            assert sorted(r.id for r in d.waiting) == ids
+            assert not any(("policy", k) in d.cache.in_flight for k in keys)
+    assert d.waiting == []  # the third filled the batch: the cell's three as one task
+    (batch,) = {id(d.cache.in_flight[("policy", k)].batch) for k in keys}
+    assert len(d.cache.in_flight[("policy", keys[0])].members()) == 3
+    # two more seeds cannot fill a batch: they wait until a CPU is free, then start
+    more = store.add_sweep([smoke(algo="cql", seed=s) for s in (3, 4)], name="cql-rest")
+    wait_for(lambda: (d.step(), len(d.waiting) == 2)[1], 30, "the two to wait")
+    for i in hang:
+        store.queue.request_cancel(i)
+    runs = drain(d, store, ids + more)
+    assert {r.status for r in runs.values()} == {"succeeded"}
+    # the cell's three ran as one task; the two after it as one on the CPU the three left free
+    assert [int(line[1]) for line in log_lines(store) if line[0] == "policy-batch"] == [3, 2]
+    assert Counter(line[0] for line in log_lines(store))["policy"] == 2 + 3 + 2
