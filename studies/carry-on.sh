@@ -22,6 +22,8 @@ NICE="${STUDY_NICE:-10}"
 PORT="${STUDY_PORT:-8765}"
 SAVE_EVERY="${STUDY_SAVE_EVERY:-1200}"
 COMMIT_EVERY="${STUDY_COMMIT_EVERY:-2400}"
+# a SAC run in training is packed less often: each pack is a new file of 10-30 MB in the history
+PACK_EVERY="${STUDY_PACK_EVERY:-7200}"
 # the SAC runs trained ahead of the sweeps that need them (configs under the checkout)
 TRAIN_AHEAD="${STUDY_TRAIN_AHEAD-examples/behaviour/ant-goal-sac.json}"  # set empty for none
 HIGOC="$CODE/.venv/bin/higoc"
@@ -126,14 +128,16 @@ pack() {
   done
 }
 
-# every $COMMIT_EVERY s: the SAC runs packed, the page printed from the bundles the service saved,
-# both committed (only studies/ and docs/results.md, whatever else the work tree holds)
+# every $COMMIT_EVERY s: the page printed from the bundles the service saved, both committed (only
+# studies/ and docs/results.md, whatever else the work tree holds); every $PACK_EVERY s the SAC
+# runs in training packed too (stop packs them whenever it runs)
 autosave() {
   cd "$ROOT"
+  local packed_at=$SECONDS
   while true; do
     sleep "$COMMIT_EVERY"
     date -u
-    pack
+    if [ $((SECONDS - packed_at)) -ge "$PACK_EVERY" ]; then pack; packed_at=$SECONDS; fi
     for _ in 1 2 3; do
       git add studies
       "$HIGOC" study docs docs/results.md
