@@ -224,20 +224,19 @@ def train_iris(inputs: PolicyInputs) -> dict[str, Any]:
     return {**entries, "gcbc": gcbc_checkpoint(gcbc)}
 
 
-def train_bc(inputs: PolicyInputs) -> dict[str, Any]:
-    """Behaviour cloning of the dataset's actions."""
+def _train_bc_network(
+    inputs: PolicyInputs,
+    sample: Callable[[int, np.random.Generator], tuple[np.ndarray, np.ndarray]],
+    normalizer: Normalizer,
+    agent: AgentFn,
+) -> dict[str, Any]:
+    """BC's network fitted on ``sample(batch_size, rng)`` = (obs, actions), its curve by ``agent``."""
     cfg, s = inputs.cfg, inputs.settings
-    bc = BCPolicy(BCSpec(inputs.obs_dim, inputs.act_dim, s.hidden_dim, s.hidden_layers), inputs.normalizer)
+    bc = BCPolicy(BCSpec(inputs.obs_dim, inputs.act_dim, s.hidden_dim, s.hidden_layers), normalizer)
     kernels.install(bc)
-    sampler = inputs.transitions()
-
-    def flat_pairs(n: int, r: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-        b = sampler.sample_transitions(n, r)
-        return b.observations, b.actions
-
     fit_bc(
         bc,
-        flat_pairs,
+        sample,
         s.steps,
         s.batch_size,
         s.actor_lr,
@@ -245,11 +244,22 @@ def train_bc(inputs: PolicyInputs) -> dict[str, Any]:
         on_metric=inputs.sink,
         metrics_every=s.metrics_every,
         progress=inputs.progress,
-        after_step=inputs.curve(lambda: bc_agent(cfg, LoadedPolicy("bc", bc=bc), None), [bc]),
+        after_step=inputs.curve(lambda: agent(cfg, LoadedPolicy("bc", bc=bc), None), [bc]),
         compute_dtype=s.compute_dtype,
         checkpoints=inputs.checkpoints,
     )
     return {"bc": bc_checkpoint(bc)}
+
+
+def train_bc(inputs: PolicyInputs) -> dict[str, Any]:
+    """Behaviour cloning of the dataset's actions."""
+    sampler = inputs.transitions()
+
+    def flat_pairs(n: int, r: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        b = sampler.sample_transitions(n, r)
+        return b.observations, b.actions
+
+    return _train_bc_network(inputs, flat_pairs, inputs.normalizer, bc_agent)
 
 
 def hindsight_data(
@@ -271,25 +281,8 @@ def hindsight_data(
 def train_gcbc(inputs: PolicyInputs) -> dict[str, Any]:
     """Goal-conditioned BC (higoc.algos.gcbc): BC's network and loss on hindsight-relabelled
     goals; at evaluation it acts on the env's observation, the task's goal in it (BC's agent)."""
-    cfg, s = inputs.cfg, inputs.settings
     sample, normalizer = hindsight_data(inputs)
-    bc = BCPolicy(BCSpec(inputs.obs_dim, inputs.act_dim, s.hidden_dim, s.hidden_layers), normalizer)
-    kernels.install(bc)
-    fit_bc(
-        bc,
-        sample,
-        s.steps,
-        s.batch_size,
-        s.actor_lr,
-        seed=cfg.seed,
-        on_metric=inputs.sink,
-        metrics_every=s.metrics_every,
-        progress=inputs.progress,
-        after_step=inputs.curve(lambda: gcbc_agent(cfg, LoadedPolicy("bc", bc=bc), None), [bc]),
-        compute_dtype=s.compute_dtype,
-        checkpoints=inputs.checkpoints,
-    )
-    return {"bc": bc_checkpoint(bc)}
+    return _train_bc_network(inputs, sample, normalizer, gcbc_agent)
 
 
 def train_iql(inputs: PolicyInputs) -> dict[str, Any]:
