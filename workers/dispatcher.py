@@ -124,6 +124,17 @@ def default_owner() -> str:
     return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
 
 
+def _policy_groups(runs: list[LiveRun]) -> list[list[list[LiveRun]]]:
+    """Runs waiting at a policy stage that can batch, grouped by policy batch key: per group, the
+    runs of each distinct policy key (keys, and runs within a key, in claim order)."""
+    groups: dict[str, dict[str, list[LiveRun]]] = {}
+    for run in runs:
+        bkey = run.cfg.policy_batch_key()
+        assert bkey is not None
+        groups.setdefault(bkey, {}).setdefault(run.plan.stages[run.resume_at][1], []).append(run)
+    return [list(by_key.values()) for by_key in groups.values()]
+
+
 class Dispatcher:
     """One dispatcher loop over a RunQueue and a connected Ray."""
 
@@ -307,21 +318,16 @@ class Dispatcher:
         self.waiting[:] = [r for r in self.waiting if self.live.get(r.id) is r]
         if not self.waiting:
             return
-        groups: dict[str, dict[str, list[LiveRun]]] = {}
-        for run in self.waiting:
-            bkey = run.cfg.policy_batch_key()
-            assert bkey is not None
-            groups.setdefault(bkey, {}).setdefault(run.plan.stages[run.resume_at][1], []).append(run)
         size = self.settings.batch_policies
         free_cpus = self._cpus - self._tasks_in_flight(self.waiting)
         ready: list[LiveRun] = []
-        for by_key in groups.values():
-            members = list(by_key.values())  # the runs of each policy key, keys in claim order
+        for members in _policy_groups(self.waiting):
             whole = len(members) - len(members) % size
             take = members if free_cpus > 0 else members[:whole]
             ready.extend(r for runs in take for r in runs)
         if ready:
-            self.waiting[:] = [r for r in self.waiting if r not in ready]
+            started = {r.id for r in ready}
+            self.waiting[:] = [r for r in self.waiting if r.id not in started]
             self._start_batched(ready, max(free_cpus, 1))
 
     def _start_batched(self, deferred: list[LiveRun], cpus: int) -> None:
@@ -330,15 +336,9 @@ class Dispatcher:
         many batches as ``cpus``, the CPUs free for them, while a batch has two members or
         more, so no CPU idles behind one batch), each acquired as one task
         (StageCache.acquire_batch); then every run's later stages as usual."""
-        groups: dict[str, dict[str, list[LiveRun]]] = {}
-        for run in deferred:
-            bkey = run.cfg.policy_batch_key()
-            assert bkey is not None
-            groups.setdefault(bkey, {}).setdefault(run.plan.stages[run.resume_at][1], []).append(run)
         batches: list[list[list[LiveRun]]] = []
         size = self.settings.batch_policies
-        for by_key in groups.values():
-            members = list(by_key.values())  # the runs of each policy key, keys in claim order
+        for members in _policy_groups(deferred):
             batches.extend(members[i : i + size] for i in range(0, len(members), size))
         while len(batches) < cpus and any(len(b) > 1 for b in batches):
             biggest = max(batches, key=len)
