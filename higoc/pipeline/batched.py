@@ -445,21 +445,9 @@ def _train_imitation_stacked(
     return _outcomes(inputs, trainer.diverged, lambda k: {"bc": bc_checkpoint(stacked.member(k, policies[k]))})
 
 
-def _transition_data(
-    inp: PolicyInputs,
-) -> tuple[Callable[[int, np.random.Generator], tuple[np.ndarray, ...]], Normalizer]:
-    transitions = inp.transitions()
-
-    def sample(n: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
-        b = transitions.sample_transitions(n, rng)
-        return b.observations, b.actions
-
-    return sample, inp.normalizer
-
-
 def train_bc_stacked(inputs: Sequence[PolicyInputs]) -> list[dict[str, Any] | BaseException]:
     """learners.train_bc for every member, stacked."""
-    return _train_imitation_stacked(inputs, _transition_data, "stacked bc")
+    return _train_imitation_stacked(inputs, learners.transition_data, "stacked bc")
 
 
 def train_gcbc_stacked(inputs: Sequence[PolicyInputs]) -> list[dict[str, Any] | BaseException]:

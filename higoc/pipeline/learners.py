@@ -251,15 +251,23 @@ def _train_bc_network(
     return {"bc": bc_checkpoint(bc)}
 
 
-def train_bc(inputs: PolicyInputs) -> dict[str, Any]:
-    """Behaviour cloning of the dataset's actions."""
+def transition_data(
+    inputs: PolicyInputs,
+) -> tuple[Callable[[int, np.random.Generator], tuple[np.ndarray, np.ndarray]], Normalizer]:
+    """BC's batches and normaliser: (obs, actions) of the dataset's plain transitions."""
     sampler = inputs.transitions()
 
     def flat_pairs(n: int, r: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         b = sampler.sample_transitions(n, r)
         return b.observations, b.actions
 
-    return _train_bc_network(inputs, flat_pairs, inputs.normalizer, bc_agent)
+    return flat_pairs, inputs.normalizer
+
+
+def train_bc(inputs: PolicyInputs) -> dict[str, Any]:
+    """Behaviour cloning of the dataset's actions."""
+    sample, normalizer = transition_data(inputs)
+    return _train_bc_network(inputs, sample, normalizer, bc_agent)
 
 
 def hindsight_data(
