@@ -922,11 +922,12 @@ def bundle_comparisons(
             for r in records.table_rows(engine, loaded.sweep_ids[src], metric, list(TABLE_FIELDS))
         ]
 
+    def scored_seeds(runs: list[dict[str, Any]], value: str) -> set[int]:
+        """The seeds of ``runs`` at ``field`` = value that have a result."""
+        return {r["seed"] for r in runs if analysis.value_label(r.get(field)) == value and r.get(metric) is not None}
+
     def one(cell: tuple[Any, ...] | None, runs: list[dict[str, Any]]) -> CellComparison:
-        have = {
-            v: any(analysis.value_label(r.get(field)) == v and r.get(metric) is not None for r in runs) for v in (a, b)
-        }
-        lacking = [v for v in (a, b) if not have[v]]
+        lacking = [v for v in (a, b) if not scored_seeds(runs, v)]
         if lacking:
             return CellComparison(cell, None, f"no {' or '.join(lacking)} result yet")
         try:
@@ -938,11 +939,7 @@ def bundle_comparisons(
     def paired_seeds_only(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
         """A cell's runs at the seeds both sides have a result for (so each side's mean is
         over the runs its difference pairs), or all of them while a side has none."""
-        seeds = [
-            {r["seed"] for r in runs if analysis.value_label(r.get(field)) == v and r.get(metric) is not None}
-            for v in (a, b)
-        ]
-        common = seeds[0] & seeds[1]
+        common = scored_seeds(runs, a) & scored_seeds(runs, b)
         return [r for r in runs if r["seed"] in common] if common else runs
 
     sides = [r for r in rows if analysis.value_label(r.get(field)) in (a, b)]
