@@ -1,4 +1,4 @@
-"""Service commands of the `higoc` script: api, db upgrade, sweep submit/show/list/cancel/retry,
+"""Service commands of the `higoc` script: api, db upgrade, sweep submit/show/list/priority/cancel/retry,
 runs list/show/cancel, table, compare, export, study save/load/tables and plot (a sweep; `plot` is a group the science
 layer adds the pictures of one run to).
 
@@ -123,12 +123,18 @@ def db_upgrade(revision: Annotated[str, typer.Argument(help="target revision")] 
 def sweep_submit(
     file: Annotated[Path, typer.Argument(exists=True, dir_okay=False, help="sweep .json or .yaml")],
     idempotency_key: Annotated[str | None, typer.Option(help="repeat-safe submission key")] = None,
+    priority: Annotated[
+        int | None,
+        typer.Option(help="claim order, higher first (-1000 to 1000; default: the file's, else 0)"),
+    ] = None,
 ) -> None:
     """POST a sweep file; prints the sweep id and run count."""
     try:
         body = load_sweep_file(file)
     except (ValueError, OSError) as exc:
         _fail(str(exc))
+    if priority is not None:
+        body["priority"] = priority
     headers = {"Idempotency-Key": idempotency_key} if idempotency_key else {}
     with _client() as c:
         out = _check(c.post("/sweeps", json=body, headers=headers)).json()
@@ -170,7 +176,7 @@ def sweep_show(sweep_id: int) -> None:
     with _client() as c:
         out = _check(c.get(f"/sweeps/{sweep_id}")).json()
         running = running_progress(c, sweep_id) if out["counts"]["running"] else []
-    typer.echo(f"sweep {out['id']} {out['name']!r}: {out['runs']} runs")
+    typer.echo(f"sweep {out['id']} {out['name']!r}: {out['runs']} runs, priority {out['priority']}")
     for status, n in out["counts"].items():
         typer.echo(f"  {status:<10} {n}")
     for line in running:
@@ -251,23 +257,34 @@ def sweep_list(
     offset: Annotated[int, typer.Option(min=0)] = 0,
     as_json: Annotated[bool, typer.Option("--json", help="the API's JSON")] = False,
 ) -> None:
-    """Sweeps, oldest first: id, name, created, runs by status."""
+    """Sweeps, oldest first: id, name, created, priority, runs by status."""
     with _client() as c:
         out = _check(c.get("/sweeps", params={"limit": limit, "offset": offset})).json()
     if as_json:
         typer.echo(json.dumps(out, indent=1))
         return
     typer.echo(
-        f"{'id':>5}  {'created (UTC)':<19}  {'runs':>5}  {'queued':>6} {'running':>7} {'succeeded':>9} "
+        f"{'id':>5}  {'created (UTC)':<19}  {'prio':>4}  {'runs':>5}  {'queued':>6} {'running':>7} {'succeeded':>9} "
         f"{'failed':>6} {'cancelled':>9}  name"
     )
     for sw in out["items"]:
         k = sw["counts"]
         typer.echo(
-            f"{sw['id']:>5}  {sw['created_at'][:19].replace('T', ' '):<19}  {sw['runs']:>5}  {k['queued']:>6} "
+            f"{sw['id']:>5}  {sw['created_at'][:19].replace('T', ' '):<19}  {sw['priority']:>4}  {sw['runs']:>5}  {k['queued']:>6} "
             f"{k['running']:>7} {k['succeeded']:>9} {k['failed']:>6} {k['cancelled']:>9}  {sw['name']}"
         )
     typer.echo(f"{len(out['items'])} of {out['total']} sweeps")
+
+
+@sweep_app.command("priority")
+def sweep_priority(
+    sweep_id: int,
+    priority: Annotated[int, typer.Argument(help="claim order, higher first (-1000 to 1000)")],
+) -> None:
+    """Set a sweep's priority: its queued runs are claimed before those of lower ones."""
+    with _client() as c:
+        out = _check(c.patch(f"/sweeps/{sweep_id}", json={"priority": priority})).json()
+    typer.echo(f"sweep {sweep_id}: priority {out['priority']} ({out['queued']} queued runs)")
 
 
 @sweep_app.command("cancel")

@@ -89,6 +89,7 @@ class ClaimedRun:
     max_attempts: int
     lease_owner: str
     lease_expires_at: datetime
+    priority: int = 0  # its sweep's (claim order)
 
 
 @dataclass(frozen=True)
@@ -162,7 +163,8 @@ class RunQueue:
 
     def claim(self, owner: str, lease_seconds: float, limit: int = 1, sweep_id: int | None = None) -> list[ClaimedRun]:
         """Lease up to ``limit`` runs to ``owner``: queued ones whose run_after has come and
-        whose cancel flag is clear, oldest first, and running ones whose lease expired.
+        whose cancel flag is clear, and running ones whose lease expired; those of the highest
+        priority (their sweep's) first, the oldest first within a priority.
         attempts + 1 on each. Atomic: no run is leased to two owners at once. ``sweep_id``
         limits the claim to one sweep (a dispatcher dedicated to a study)."""
         if limit < 1 or lease_seconds <= 0:
@@ -174,7 +176,11 @@ class RunQueue:
             claimable = self._claimable(now, sweep_id)
             ids = list(
                 s.scalars(
-                    select(Run.id).where(claimable).order_by(Run.id).limit(limit).with_for_update(skip_locked=True)
+                    select(Run.id)
+                    .where(claimable)
+                    .order_by(Run.priority.desc(), Run.id)
+                    .limit(limit)
+                    .with_for_update(skip_locked=True)
                 )
             )
             if not ids:
@@ -189,13 +195,14 @@ class RunQueue:
                     attempts=Run.attempts + 1,
                     started_at=now,
                 )
-                .returning(Run.id, Run.sweep_id, Run.config, Run.attempts, Run.max_attempts)
+                .returning(Run.id, Run.sweep_id, Run.config, Run.attempts, Run.max_attempts, Run.priority)
                 .execution_options(synchronize_session=False)
             ).all()
-        return sorted(
-            (ClaimedRun(r.id, r.sweep_id, r.config, r.attempts, r.max_attempts, owner, expires) for r in rows),
-            key=lambda c: c.id,
-        )
+        # in claim order: the dispatcher starts them so
+        return [
+            ClaimedRun(r.id, r.sweep_id, r.config, r.attempts, r.max_attempts, owner, expires, r.priority)
+            for r in sorted(rows, key=lambda r: (-r.priority, r.id))
+        ]
 
     @staticmethod
     def _claimable(now: datetime, sweep_id: int | None) -> ColumnElement[bool]:

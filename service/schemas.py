@@ -46,6 +46,9 @@ def _check_text(text: str) -> None:
         raise ValueError("must not contain lone UTF-16 surrogates (\\ud800-\\udfff)") from None
 
 
+PRIORITY_MIN, PRIORITY_MAX = -1000, 1000  # a sweep's priority (the queue's claim order)
+
+
 class SweepRequest(BaseModel):
     """A sweep: ``base`` config fields, and a grid (axis -> value or values, or a list of such
     mappings whose union is taken). Dotted axes override inside a group: ``policy.steps``."""
@@ -60,6 +63,13 @@ class SweepRequest(BaseModel):
     )
     base: dict[str, Any] = Field(default_factory=dict)
     grid: dict[str, AxisValue] | list[dict[str, AxisValue]] = Field(default_factory=dict)
+    priority: int = Field(
+        default=0,
+        ge=PRIORITY_MIN,
+        le=PRIORITY_MAX,
+        description="claim order: the queue runs a higher priority's runs first, then the oldest; "
+        "not part of the request an Idempotency-Key stands for (PATCH /sweeps/{id} changes it)",
+    )
 
     @field_validator("name", "base", "grid", mode="before")
     @classmethod
@@ -91,6 +101,7 @@ class SweepBrief(BaseModel):
     id: int
     name: str
     created_at: datetime
+    priority: int
     runs: int
     counts: StatusCounts
 
@@ -213,6 +224,22 @@ class CancelOut(BaseModel):
 class RetryOut(BaseModel):
     sweep_id: int
     requeued: list[int]
+
+
+class SweepPatch(BaseModel):
+    """What of a sweep may change after it is submitted: its priority."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    priority: int = Field(
+        ge=PRIORITY_MIN, le=PRIORITY_MAX, description="claim order: higher first (the sweep's queued runs move)"
+    )
+
+
+class SweepPatched(BaseModel):
+    sweep_id: int
+    priority: int
+    queued: int = Field(description="its queued runs, which now claim at this priority")
 
 
 class SweepCancelOut(BaseModel):

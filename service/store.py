@@ -107,6 +107,8 @@ class Sweep(Base):
     request_hash: Mapped[str] = mapped_column(String(64))
     idempotency_key: Mapped[str | None] = mapped_column(String(200), unique=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    # claim order: runs of a higher priority first, then the oldest (its runs hold a copy)
+    priority: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
 
 
 class Run(Base):
@@ -128,6 +130,8 @@ class Run(Base):
     lease_expires_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
     run_after: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
+    # its sweep's priority (RunQueue.claim: higher first, then by id)
+    priority: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     error: Mapped[str | None] = mapped_column(Text)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     started_at: Mapped[datetime | None] = mapped_column(UTCDateTime)

@@ -30,6 +30,7 @@ class SweepRecord(TypedDict):
     id: int
     name: str
     created_at: datetime
+    priority: int
     runs: int
     counts: StatusCounts
 
@@ -63,9 +64,11 @@ def create_sweep(
     cells: list[Cell],
     idempotency_key: str | None,
     max_attempts: int = 3,
+    priority: int = 0,
 ) -> tuple[int, list[int], bool]:
-    """Store the sweep and one queued run per cell. Returns (id, run ids, created); a racing
-    request with the same Idempotency-Key gets the first one's sweep (created False)."""
+    """Store the sweep and one queued run per cell, at ``priority`` (the queue claims higher
+    first). Returns (id, run ids, created); a racing request with the same Idempotency-Key
+    gets the first one's sweep (created False), at the first one's priority."""
     req_hash = request_hash(request)
     if idempotency_key is not None:
         found = find_idempotent(engine, idempotency_key, req_hash)
@@ -75,7 +78,12 @@ def create_sweep(
     try:
         with Session(write_engine(engine)) as s, s.begin():
             sweep = Sweep(
-                name=name, request=dict(request), request_hash=req_hash, idempotency_key=idempotency_key, created_at=now
+                name=name,
+                request=dict(request),
+                request_hash=req_hash,
+                idempotency_key=idempotency_key,
+                created_at=now,
+                priority=priority,
             )
             s.add(sweep)
             s.flush()
@@ -95,6 +103,7 @@ def create_sweep(
                         "run_after": now,
                         "cancel_requested": False,
                         "created_at": now,
+                        "priority": priority,
                         **{c: d[c] for c in RUN_CONFIG_COLUMNS},
                     }
                 )
@@ -130,6 +139,7 @@ def sweep_summary(engine: Engine, sweep_id: int) -> SweepSummary:
             id=sweep.id,
             name=sweep.name,
             created_at=sweep.created_at,
+            priority=sweep.priority,
             idempotency_key=sweep.idempotency_key,
             runs=sum(counts.values()),
             counts=counts,
@@ -154,12 +164,31 @@ def list_sweeps(engine: Engine, limit: int, offset: int) -> tuple[list[SweepReco
                 id=sw.id,
                 name=sw.name,
                 created_at=sw.created_at,
+                priority=sw.priority,
                 runs=sum(counts[sw.id].values()),
                 counts=counts[sw.id],
             )
             for sw in sweeps
         ]
     return items, total
+
+
+def set_priority(engine: Engine, sweep_id: int, priority: int) -> int:
+    """The sweep's priority, and its runs' (each holds a copy: RunQueue.claim orders by it).
+    A run already claimed keeps its lease; retried or requeued later, it has the new one.
+    Returns how many of its runs are queued (what the change reorders)."""
+    with write_session(engine) as s:
+        sweep = s.get(Sweep, sweep_id)
+        if sweep is None:
+            raise NotFound("sweep", sweep_id)
+        sweep.priority = priority
+        s.execute(
+            update(Run)
+            .where(Run.sweep_id == sweep_id)
+            .values(priority=priority)
+            .execution_options(synchronize_session=False)
+        )
+        return int(s.scalar(select(func.count()).where(Run.sweep_id == sweep_id, Run.status == RunStatus.QUEUED)) or 0)
 
 
 def sweep_exists(engine: Engine, sweep_id: int) -> None:

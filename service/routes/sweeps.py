@@ -10,7 +10,16 @@ from fastapi import Header, Response
 from service import sweep_records
 from service.deps import ERRORS, EngineDep, IdPath, Limit, Offset, Router, SettingsDep
 from service.errors import RequestInvalid
-from service.schemas import RetryOut, SweepCancelOut, SweepCreated, SweepDetail, SweepPage, SweepRequest
+from service.schemas import (
+    RetryOut,
+    SweepCancelOut,
+    SweepCreated,
+    SweepDetail,
+    SweepPage,
+    SweepPatch,
+    SweepPatched,
+    SweepRequest,
+)
 from service.sweeps import expand
 
 router = Router(prefix="/sweeps", tags=["sweeps"])
@@ -35,9 +44,9 @@ def create_sweep(
         str | None, Header(alias="Idempotency-Key", min_length=1, max_length=200, pattern=r"^[\x21-\x7e]+$")
     ] = None,
 ) -> SweepCreated:
-    """Expand the grid into runs and queue them. A repeat with the same Idempotency-Key
-    returns the first request's sweep (200)."""
-    request = body.model_dump(mode="json")
+    """Expand the grid into runs and queue them at the request's priority. A repeat with the
+    same Idempotency-Key returns the first request's sweep (200), whatever its priority."""
+    request = body.model_dump(mode="json", exclude={"priority"})
     if idempotency_key is not None:
         found = sweep_records.find_idempotent(engine, idempotency_key, sweep_records.request_hash(request))
         if found is not None:
@@ -46,7 +55,9 @@ def create_sweep(
     cells = expand(body.base, body.grid, settings.max_runs)
     if not cells:
         raise RequestInvalid([{"loc": ["body", "grid"], "msg": "the grid makes no runs", "type": "empty_grid"}])
-    sweep_id, run_ids, created = sweep_records.create_sweep(engine, body.name, request, cells, idempotency_key)
+    sweep_id, run_ids, created = sweep_records.create_sweep(
+        engine, body.name, request, cells, idempotency_key, priority=body.priority
+    )
     if not created:
         response.status_code = 200
     return SweepCreated(id=sweep_id, run_ids=run_ids, runs=len(run_ids))
@@ -62,6 +73,14 @@ def list_sweeps(engine: EngineDep, limit: Limit = 100, offset: Offset = 0) -> Sw
 def get_sweep(sweep_id: IdPath, engine: EngineDep) -> SweepDetail:
     """The sweep, with its run counts by status."""
     return SweepDetail.model_validate(sweep_records.sweep_summary(engine, sweep_id))
+
+
+@router.patch("/{sweep_id}", response_model=SweepPatched, responses=ERRORS)
+def patch_sweep(sweep_id: IdPath, body: SweepPatch, engine: EngineDep) -> SweepPatched:
+    """Change the sweep's priority: its queued runs are claimed at the new one (higher first,
+    then the oldest); running runs keep their leases. Its request and runs are untouched."""
+    queued = sweep_records.set_priority(engine, sweep_id, body.priority)
+    return SweepPatched(sweep_id=sweep_id, priority=body.priority, queued=queued)
 
 
 @router.post("/{sweep_id}/retry", response_model=RetryOut, responses=ERRORS)

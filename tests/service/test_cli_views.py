@@ -58,7 +58,7 @@ def _submit(n: int) -> int:
 def test_sweep_list_cancel_retry(cli_env: None, finished: int) -> None:
     listed = _run("sweep", "list", "--limit", "1000")
     (line,) = [ln for ln in listed.splitlines() if ln.split()[:1] == [str(finished)] and "cli-views-" in ln]
-    assert line.split()[3:9] == ["12", "0", "0", "11", "0", "1"]  # runs, queued .. cancelled
+    assert line.split()[3:10] == ["0", "12", "0", "0", "11", "0", "1"]  # priority, runs, queued .. cancelled
     sweep_id = _submit(3)
     assert f"sweep {sweep_id}: 3 queued runs cancelled, 0 running runs flagged" in _run(
         "sweep", "cancel", str(sweep_id)

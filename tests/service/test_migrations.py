@@ -24,7 +24,7 @@ def _tables(url: str) -> set[str]:
 
 def test_upgrade_from_empty_and_downgrade_to_base(db_url: str) -> None:
     # db_url arrives migrated; take it down to base first, then up again
-    assert current_revision(db_url) == "0001"
+    assert current_revision(db_url) == "0002"
     assert _tables(db_url) == TABLES == set(Base.metadata.tables)
     downgrade(db_url, "base")
     assert _tables(db_url) == set()
@@ -62,7 +62,7 @@ def test_db_upgrade_command(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> 
     monkeypatch.setenv("HIGOC_DATABASE_URL", f"sqlite:///{db}")
     result = CliRunner().invoke(app, ["db", "upgrade"])
     assert result.exit_code == 0, result.output
-    assert "revision 0001" in result.output
+    assert "revision 0002" in result.output
     assert _tables(f"sqlite:///{db}") == TABLES
 
 
@@ -89,4 +89,4 @@ def test_concurrent_upgrades_of_a_fresh_database_both_succeed(db_url: str) -> No
     for t in threads:
         t.join(120)
     assert errors == []
-    assert _tables(db_url) == TABLES and current_revision(db_url) == "0001"
+    assert _tables(db_url) == TABLES and current_revision(db_url) == "0002"
