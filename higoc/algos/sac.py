@@ -130,7 +130,8 @@ class ReplayBuffer:
         "successes",
     )
 
-    def __init__(self, capacity: int, obs_dim: int, act_dim: int, batch_size: int) -> None:
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, batch_size: int, crash_penalty: float = 0.0) -> None:
+        self.crash_penalty = float(crash_penalty)
         self.observations = np.zeros((capacity, obs_dim), dtype=np.float32)
         self.actions = np.zeros((capacity, act_dim), dtype=np.float32)
         self.rewards = np.zeros(capacity, dtype=np.float32)
@@ -140,6 +141,8 @@ class ReplayBuffer:
         self.collisions = np.zeros(capacity, dtype=np.bool_)
         self.successes = np.zeros(capacity, dtype=np.bool_)  # the task's success flag (for the meta)
         self._dones = np.zeros(capacity, dtype=np.float32)  # terminals as the TD target's 0/1
+        # the TD target's reward: the task's, less crash_penalty on a crash (the recorded one stays)
+        self._train_rewards = np.zeros(capacity, dtype=np.float32)
         self.size = 0
         self._out = (  # the batch's arrays, which its tensors share
             np.zeros((batch_size, obs_dim), dtype=np.float32),
@@ -155,6 +158,7 @@ class ReplayBuffer:
         self.observations[i] = obs
         self.actions[i] = action
         self.rewards[i] = reward
+        self._train_rewards[i] = reward - self.crash_penalty if step.crashed else reward
         self.next_observations[i] = next_obs
         self.terminals[i] = step.terminated
         self._dones[i] = float(step.terminated)
@@ -170,14 +174,14 @@ class ReplayBuffer:
                 self.observations[idx],
                 self.actions[idx],
                 self.next_observations[idx],
-                self.rewards[idx],
+                self._train_rewards[idx],
                 self._dones[idx],
             )
         obs, act, next_obs, rew, done = self._out
         np.take(self.observations, idx, axis=0, out=obs)
         np.take(self.actions, idx, axis=0, out=act)
         np.take(self.next_observations, idx, axis=0, out=next_obs)
-        np.take(self.rewards, idx, out=rew)
+        np.take(self._train_rewards, idx, out=rew)
         np.take(self._dones, idx, out=done)
         return self._batch
 
@@ -192,6 +196,7 @@ class ReplayBuffer:
         for name in self.FIELDS:
             getattr(self, name)[:n] = arrays[name]
         self._dones[:n] = self.terminals[:n]
+        self._train_rewards[:n] = self.rewards[:n] - np.float32(self.crash_penalty) * self.collisions[:n]
         self.size = n
 
 
@@ -752,7 +757,9 @@ def train_sac(
         generator = torch.Generator().manual_seed(seed)
         rng = np.random.default_rng(seed)
         trainer = SACTrainer(nets, settings, generator)
-        buffer = ReplayBuffer(settings.env_steps, info.obs_dim, info.act_dim, settings.batch_size)
+        buffer = ReplayBuffer(
+            settings.env_steps, info.obs_dim, info.act_dim, settings.batch_size, settings.crash_penalty
+        )
         eval_seed = checkpoint_seed(seed)
 
         def elapsed() -> float:

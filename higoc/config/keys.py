@@ -129,6 +129,9 @@ def behaviour_key(cfg: Keyed) -> str | None:
     assert cfg.data is not None and cfg.data.sac is not None
     task, seed = run_of
     run = cfg.data.sac.model_dump(mode="json")
+    if not run["crash_penalty"]:
+        # the task's reward alone, as every run before the field: its key stays
+        del run["crash_penalty"]
     if run["stop_when_flat"]:
         # the flattening test then ends the run: its two fields decide what it computes
         del run["medium_band"]

@@ -193,6 +193,14 @@ class SACSettings(_Frozen):
         description="x (rule): the flattening test's margin, a share of the span between the random return "
         "and the best checkpoint's (recorded as converged in the dataset meta; the expert is chosen either way)",
     )
+    crash_penalty: float = Field(
+        0.0,
+        ge=0,
+        le=1e6,
+        description="subtracted from the reward of a step that ends its episode in a crash (a collision; the "
+        "ant's flip) in SAC's TD target only: the buffer, the curve and every dataset keep the task's reward; "
+        "0: none (and then not in the run's key)",
+    )
     stop_when_flat: bool = Field(
         False,
         description="end the run at the first checkpoint where the expert rule finds its curve flattened "

@@ -76,10 +76,18 @@ def test_one_ant_run_serves_every_maze_behaviour_data_seed_and_algo() -> None:
 
 def test_the_run_key_moves_with_the_runs_settings_and_not_with_the_rules() -> None:
     base = _cfg()
-    for name, value in [("env_steps", 1200), ("hidden_dim", 32), ("warmup_steps", 50), ("checkpoint_episodes", 2)]:
+    for name, value in [
+        ("env_steps", 1200),
+        ("hidden_dim", 32),
+        ("warmup_steps", 50),
+        ("checkpoint_episodes", 2),
+        ("crash_penalty", 50.0),
+    ]:
         moved = _cfg(sac={**_SAC, name: value})
         assert moved.behaviour_key() != base.behaviour_key(), name
         assert moved.dataset_key() != base.dataset_key(), name
+    # no penalty is the task's reward alone, the run every key before the field named
+    assert _cfg(sac={**_SAC, "crash_penalty": 0.0}).behaviour_key() == base.behaviour_key()
     ruled = _cfg(sac={**_SAC, "expert_window": 5})  # picks another checkpoint of the same run
     assert ruled.behaviour_key() == base.behaviour_key() and ruled.dataset_key() != base.dataset_key()
     # not the key of a SAC run of the maze task itself, nor of any driving run of these settings

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from pydantic import ValidationError
 
 from higoc.algos.cql import TrainBatch
 from higoc.algos.sac import REFERENCE_PATH, make_sac_nets, sac_critic_loss, select_expert, select_medium, train_sac
@@ -278,3 +279,36 @@ def test_the_update_path_enters_no_key_and_the_table1_runs_checkpoint_names_the_
     assert ckpt["key"] == cfg.behaviour_key()
     path = str(ckpt.get("update_path", REFERENCE_PATH))  # what train_sac resumes it on
     assert path == REFERENCE_PATH or re.fullmatch(r"float32, fused sac \((avx2|avx512f)\)", path), path
+
+
+def test_the_crash_penalty_enters_the_td_target_only() -> None:
+    # data.sac.crash_penalty: the TD target's reward of a crash step is the task's less the
+    # penalty; what the buffer records (medium-replay's rewards, the curve) stays the task's
+    from types import SimpleNamespace
+
+    from higoc.algos.sac import ReplayBuffer
+
+    def step(crashed: bool) -> SimpleNamespace:
+        return SimpleNamespace(terminated=crashed, truncated=False, crashed=crashed, success=False)
+
+    rewards = [1.0, 2.0, 3.0, 4.0]
+    crashed = [False, True, False, True]
+    buffers = [ReplayBuffer(4, 3, 2, 4, crash_penalty=p) for p in (0.0, 10.0)]
+    for buf in buffers:
+        for r, c in zip(rewards, crashed, strict=True):
+            buf.add(np.zeros(3, np.float32), np.zeros(2, np.float32), r, np.zeros(3, np.float32), step(c))
+    plain, penalised = buffers
+    for buf in buffers:
+        assert buf.arrays()["rewards"].tolist() == rewards
+    rng = np.random.default_rng(0)
+    idx = np.random.default_rng(0).integers(0, 4, size=4)
+    got = penalised.sample(4, rng).rewards.numpy()
+    want = np.array([rewards[i] - (10.0 if crashed[i] else 0.0) for i in idx], np.float32)
+    np.testing.assert_array_equal(got, want)
+    assert plain.sample(4, np.random.default_rng(0)).rewards.numpy().tolist() == [rewards[i] for i in idx]
+    # a resumed run's buffer (restored from the recorded arrays) penalises the same steps
+    restored = ReplayBuffer(4, 3, 2, 4, crash_penalty=10.0)
+    restored.restore({k: v.copy() for k, v in penalised.arrays().items()})
+    np.testing.assert_array_equal(restored.sample(4, np.random.default_rng(0)).rewards.numpy(), want)
+    with pytest.raises(ValidationError, match="crash_penalty"):
+        ExperimentConfig(task="roundabout", preset="smoke", data={"behaviour": "sac", "sac": {"crash_penalty": -1}})
