@@ -19,6 +19,7 @@ import numpy as np
 
 from higoc.atomic import write_atomic
 from higoc.data.coverage import position_coverage
+from higoc.envs.ant import up_z
 from higoc.envs.antmaze import D4RL_REFERENCES, AntMazeTask
 from higoc.envs.antmaze_data import ACTION_NOISE, AntPolicy, make_ant_undirected
 from higoc.envs.antmaze_data import describe as describe_ant
@@ -494,7 +495,8 @@ def collect_antmaze_dataset(
     header's source holds ``source`` (which ant: higoc.pipeline.behaviour) and what the data
     covers: the share of the maze's free area visited (higoc.data.coverage, quarter-cell grid),
     the share of steps at the goal (reward 1), the share of commanded goals that were the task's
-    goal cell; goal_reached_fraction is the share of trajectories that pass the goal,
+    goal cell, the shares of steps and of trajectories with the ant flipped over;
+    goal_reached_fraction is the share of trajectories that pass the goal,
     start_near_start_fraction the share that start within one cell of the task's start.
     """
     if episodes < 1:
@@ -514,6 +516,9 @@ def collect_antmaze_dataset(
         if isinstance(task, str):
             env.close()
     cov = position_coverage(rec.arrays["observations"], "antmaze", len(free))
+    # the torso's quaternion (w, x, y, z) is the observation's 3:7 (x, y, z first)
+    flips = np.array([up_z(q) < 0.0 for q in rec.arrays["observations"][:, 3:7]])
+    heads = np.asarray(rec.arrays["episode_starts"][:-1], dtype=np.int64)
     random_return, expert_return = D4RL_REFERENCES
     meta = DatasetMeta(
         task=name,
@@ -540,6 +545,10 @@ def collect_antmaze_dataset(
             "goal_step_share": float(np.mean(rec.arrays["rewards"] > 0)),
             "commanded": len(agent.commanded),
             "commanded_task_goal_share": commanded_goal,
+            # the ant on its back (higoc.envs.ant.flipped): the follower goes on commanding it
+            # to the trajectory's end, as D4RL's did
+            "flipped_step_share": float(np.mean(flips)),
+            "flipped_trajectory_share": float(np.mean(np.maximum.reduceat(flips, heads))),
         },
     )
     return rec.dataset(meta)

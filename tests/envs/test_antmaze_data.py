@@ -196,6 +196,13 @@ def test_an_antmaze_dataset_round_trips_and_its_header_says_what_it_covers(tmp_p
         np.mean([back.rewards[a:b].max() for a, b in [(0, 300), (300, 600), (600, 900)]])
     )
     assert m.source["goal_step_share"] == pytest.approx(float(np.mean(back.rewards)))
+    # the ant on its back, by the ant task's own test on the proprioceptive part (obs 2:29)
+    from higoc.envs.ant import flipped
+
+    on_back = np.array([flipped(o[2:29]) for o in back.observations])
+    assert m.source["flipped_step_share"] == pytest.approx(float(on_back.mean()))
+    per_trajectory = [on_back[a:b].any() for a, b in [(0, 300), (300, 600), (600, 900)]]
+    assert m.source["flipped_trajectory_share"] == pytest.approx(float(np.mean(per_trajectory)))
     refs = m.references()
     assert "ref_max_score" in refs["expert"] and "ref_min_score" in refs["random"]
     # `higoc data inspect` reads it: the maze's free area in cells, D4RL's references
