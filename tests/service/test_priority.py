@@ -24,6 +24,7 @@ from service.sweeps import expand
 from workers.cli import app
 
 from .conftest import TOKEN, Server, add_runs
+from .test_api import _sweep as _body
 
 
 def _sweep_at(engine: Engine, priority: int, n: int = 2) -> list[int]:
@@ -66,16 +67,6 @@ def test_expired_lease_of_a_priority_run_is_claimed_first(engine: Engine, queue:
     assert first.id == urgent
     time.sleep(0.3)
     assert [c.id for c in queue.claim("w", 60, limit=2)] == [urgent, old[0]]
-
-
-def _body(**over: object) -> dict[str, object]:
-    body: dict[str, object] = {
-        "name": f"prio-{uuid.uuid4().hex[:8]}",
-        "base": {"task": "roundabout", "preset": "smoke"},
-        "grid": {"seed": [0, 1]},
-    }
-    body.update(over)
-    return body
 
 
 def test_priority_over_the_api(api: httpx.Client) -> None:
