@@ -20,7 +20,7 @@ import ray
 
 from higoc.artifacts import STAGE_KINDS, read_evaluation, store_artifact_path
 from higoc.config import ExperimentConfig
-from workers.tasks import Pipeline, read_metrics, run_policy_batch, run_stage
+from workers.tasks import Pipeline, read_metrics, run_policy_batch, run_stage, started_path
 
 log = logging.getLogger("higoc.stages")
 
@@ -64,8 +64,10 @@ class StageBuild:
     ref: Any  # ray.ObjectRef
     builder_run_id: int
     users: set[int] = field(default_factory=set)
-    bound_s: float = float("inf")  # wall-clock bound of the Ray task (stage_time_bound_s)
-    deadline: float = float("inf")  # time.monotonic() past which it is cancelled
+    bound_s: float = float("inf")  # wall-clock bound of the Ray task once it runs (stage_time_bound_s)
+    # time.monotonic() past which it is cancelled: bound_s after its task was first seen
+    # running (its started marker, workers.tasks.started_path); until then none
+    deadline: float = float("inf")
     # the builds of one batched Ray task (run_policy_batch), this one among them; None: its own task
     batch: list[StageBuild] | None = None
 
@@ -250,6 +252,7 @@ class StageCache:
             self.store.mark_artifact_used(kind, key, run_id)
             return found
         path = self.artifact_path(kind, key)
+        started_path(path).unlink(missing_ok=True)  # an earlier attempt's, which would start its clock now
         args = {name: (h.ref if isinstance(h, StageBuild) else h.as_task_arg()) for name, h in upstream.items()}
         ref = run_stage.options(
             num_cpus=1,
@@ -267,7 +270,7 @@ class StageCache:
             args.get("policy"),
             args.get("task_critic"),
         )
-        build = StageBuild(kind, key, str(path), ref, run_id, {run_id}, bound_s, time.monotonic() + bound_s)
+        build = StageBuild(kind, key, str(path), ref, run_id, {run_id}, bound_s)
         self.in_flight[(kind, key)] = build
         self.builds_submitted[kind] += 1
         log.info("build %s %s for run %d", kind, key, run_id)
@@ -308,6 +311,8 @@ class StageCache:
             return None if h is None else (h.ref if isinstance(h, StageBuild) else h.as_task_arg())
 
         paths = [self.artifact_path(kind, m.key) for m in members]
+        for p in paths:
+            started_path(p).unlink(missing_ok=True)
         refs = run_policy_batch.options(
             num_cpus=1,
             num_returns=len(members),
@@ -323,10 +328,9 @@ class StageCache:
             *(arg(m.upstream.get("goal_model")) for m in members),
         )
         bound = sum(m.bound_s for m in members)
-        deadline = time.monotonic() + bound
         batch: list[StageBuild] = []
         for m, path, ref in zip(members, paths, refs, strict=True):
-            build = StageBuild(kind, m.key, str(path), ref, m.run_ids[0], set(m.run_ids), bound, deadline, batch)
+            build = StageBuild(kind, m.key, str(path), ref, m.run_ids[0], set(m.run_ids), bound, batch=batch)
             batch.append(build)
             self.in_flight[(kind, m.key)] = build
         self.builds_submitted[kind] += len(members)
@@ -367,8 +371,14 @@ class StageCache:
         return members
 
     def overdue(self) -> list[StageBuild]:
-        """Builds in flight past their deadline (hung, or far slower than their budget)."""
+        """Builds in flight past their deadline (hung, or far slower than their budget): bound_s
+        after their Ray task was first seen running (its started marker). A build still behind
+        its upstream stages, or queued for a CPU, has no deadline yet: waiting is not hanging."""
         now = time.monotonic()
+        for b in self.in_flight.values():
+            if b.deadline == float("inf") and b.bound_s != float("inf") and started_path(b.path).exists():
+                for member in b.members():  # one task: its clock starts for every member at once
+                    member.deadline = now + member.bound_s
         return [b for b in self.in_flight.values() if now > b.deadline]
 
     def build_for(self, ref: Any) -> StageBuild | None:

@@ -153,6 +153,21 @@ def read_metrics(artifact: str | Path) -> list[tuple[str, int, float]]:
         return []  # a curve is nice to have; a missing one never blocks reuse
 
 
+def started_path(artifact: str | Path) -> Path:
+    """The marker a stage's Ray task writes beside its artifact when it starts running: the
+    dispatcher counts a stage's time bound from then (StageCache.overdue), not from its
+    submission, so time spent behind its upstream stages or waiting for a CPU is never a hang.
+    A hidden name: a study bundle leaves it behind (service.study._companions)."""
+    path = Path(artifact)
+    return path.parent / f".{path.name}.started"
+
+
+def _mark_started(out_paths: list[Path]) -> None:
+    for out in out_paths:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        started_path(out).write_text(f"{os.getpid()} {time.time():.3f}\n")
+
+
 def _input_path(upstream: dict[str, Any] | None) -> str | None:
     return None if upstream is None else str(upstream["path"])
 
@@ -170,6 +185,7 @@ def _run_stage(
 ) -> dict[str, Any]:
     """Build one stage. Upstream outputs arrive resolved (Ray passes a finished ref's value);
     ``task_critic``: the policy artifact an evaluation with a terminal value reads."""
+    _mark_started([Path(out_path)])
     for name, value in RAY_ENV.items():
         os.environ.setdefault(name, value)
     pipeline.prepare()
@@ -221,6 +237,7 @@ def _run_policy_batch(
 ) -> tuple[dict[str, Any] | BaseException, ...]:
     """Build the policy stages ``keys`` as one stacked program; one return per member, each
     what `_run_stage` returns for it alone, or the exception that stopped that member."""
+    _mark_started([Path(p) for p in out_paths])
     for name, value in RAY_ENV.items():
         os.environ.setdefault(name, value)
     pipeline.prepare()

@@ -345,3 +345,15 @@ def test_a_stopped_dispatcher_gives_its_runs_back_without_charging_an_attempt(ra
     finally:
         assert stop(second) == 0
     assert {r.attempts for r in store.runs(ids).values()} == {1}  # max_attempts 1 was enough
+
+
+def test_a_stage_waiting_behind_its_upstream_is_not_hung(store: Store) -> None:
+    # every stage takes 1.2 s and is bounded at 3 s: the evaluation, submitted with the rest
+    # at the claim, starts 3.6 s later, behind the dataset, goal model and policy. Its bound
+    # counts from its start (its task's started marker), so the run succeeds on its first try
+    ids = store.add_sweep([smoke(algo="higoc", label="slow", seed=10)], max_attempts=1)
+    d = make(store, delay_s=1.2, stage_time_scale=0.0, stage_time_min_s=3.0)
+    runs = drain(d, store, ids, timeout_s=90)
+    run = runs[ids[0]]
+    assert run.status == "succeeded" and run.attempts == 1, run.error
+    assert d.cache.in_flight == {}
