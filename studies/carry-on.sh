@@ -87,8 +87,9 @@ start() {
   [ -x "$HIGOC" ] || { echo "no $HIGOC: run make venv in $CODE first" >&2; exit 1; }
   "$HIGOC" db upgrade >/dev/null
   for b in $(bundles); do "$HIGOC" study load "$b" | grep -E "^(loaded|nothing added|added|queued)" || true; done
-  # checkpoints of runs in training (a finished run travels in its bundle and is rebuilt where used)
-  packed=$(ls "$ROOT"/studies/behaviour/*.pt.resume.packed.pt 2>/dev/null || true)
+  # the SAC runs trained ahead: checkpoints of runs in training, and finished runs no bundle
+  # carries yet (a bundle's own travel with it and are rebuilt where used)
+  packed=$(ls "$ROOT"/studies/behaviour/*.packed.pt 2>/dev/null || true)
   [ -z "$packed" ] || "$HIGOC" behaviour unpack $packed --artifacts "$HIGOC_ARTIFACTS"
   launch serve "$HIGOC" serve --port "$PORT" --num-cpus "$cpus" --save-every "$SAVE_EVERY" $(save_options)
   for cfg in $TRAIN_AHEAD; do
