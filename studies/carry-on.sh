@@ -25,8 +25,8 @@ COMMIT_EVERY="${STUDY_COMMIT_EVERY:-2400}"
 # a SAC run in training is packed less often: each pack is a new file of 10-30 MB in the history
 PACK_EVERY="${STUDY_PACK_EVERY:-7200}"
 # the SAC runs trained ahead of the sweeps that need them (configs under the checkout)
-# (a finished run's job ends at once: the first ant is done, the second, which prices its flips, trains)
-TRAIN_AHEAD="${STUDY_TRAIN_AHEAD-examples/behaviour/ant-goal-sac.json examples/behaviour/ant-goal-sac-crash-penalty.json}"  # set empty for none
+# (a finished run's job ends at once: the first ant is done; the second walks chained goals and prices its flips)
+TRAIN_AHEAD="${STUDY_TRAIN_AHEAD-examples/behaviour/ant-goal-sac.json examples/behaviour/ant-goal-sac-chained.json}"  # set empty for none
 HIGOC="$CODE/.venv/bin/higoc"
 PY="$CODE/.venv/bin/python"
 

@@ -130,7 +130,7 @@ class ReplayBuffer:
         "successes",
     )
 
-    def __init__(self, capacity: int, obs_dim: int, act_dim: int, batch_size: int, crash_penalty: float = 0.0) -> None:
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, batch_size: int, crash_penalty: float) -> None:
         self.crash_penalty = float(crash_penalty)
         self.observations = np.zeros((capacity, obs_dim), dtype=np.float32)
         self.actions = np.zeros((capacity, act_dim), dtype=np.float32)
@@ -655,7 +655,7 @@ def replay_buffer(
     if bounds[0] != 0 or any(b <= a for a, b in zip(bounds, bounds[1:], strict=False)) or bounds[-1] != n:
         raise SACReplayError(f"episode starts {bounds[:3]}...{bounds[-3:]} do not cut {n} actions into episodes")
     info = env.info
-    buffer = ReplayBuffer(n, info.obs_dim, info.act_dim, 1)
+    buffer = ReplayBuffer(n, info.obs_dim, info.act_dim, 1, crash_penalty=0.0)  # what it recorded: no TD target here
     t0 = time.perf_counter()
     _log.info("rebuilding the replay buffer of %d env steps by replaying its actions", n)
     finished = len(episode_starts) - 1  # episodes that ended; a segment after them is unfinished

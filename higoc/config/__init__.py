@@ -41,6 +41,7 @@ from higoc.config.presets import (
 )
 from higoc.config.schema import (
     ALGOS,
+    ANT_GOAL_CHAIN_TASK,
     ANT_GOAL_TASK,
     ANT_RUN_SEED,
     BEHAVIOURS,
@@ -95,6 +96,7 @@ __all__ = [
     "SAC_PRESETS",
     # schema
     "ALGOS",
+    "ANT_GOAL_CHAIN_TASK",
     "ANT_GOAL_TASK",
     "ANT_RUN_SEED",
     "BEHAVIOURS",

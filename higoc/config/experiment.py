@@ -19,6 +19,7 @@ from higoc.config import keys, minari_root
 from higoc.config.keys import canonical_json, stable_hash
 from higoc.config.presets import ANT_SAC_PRESETS, HIERARCHICAL_DEFAULTS, PRESETS, SAC_PRESETS
 from higoc.config.schema import (
+    ANT_GOAL_TASK,
     BEHAVIOURS,
     MAX_SEED,
     RELEVANT_FIELDS,
@@ -172,6 +173,8 @@ class ExperimentConfig(_Frozen):
                 "data.sac: means nothing unless data.behaviour is 'sac' (or the task is an antmaze, whose "
                 "data.sac is its goal-reaching ant); leave it unset"
             )
+        if self.data.sac is not None and self.data.sac.ant_task != ANT_GOAL_TASK and self.task_kind != "antmaze":
+            raise ValueError("data.sac.ant_task: the goal-reaching ant's task, for antmaze data only; leave it unset")
         if self.quality == "medium-replay" and self.data.behaviour != "sac":
             raise ValueError("quality: medium-replay is the SAC replay buffer; it needs data.behaviour 'sac'")
         if self.task_kind == "antmaze" and self.quality != "expert":
@@ -350,7 +353,7 @@ class ExperimentConfig(_Frozen):
 
     def behaviour_run(self) -> tuple[str, int] | None:
         """The task and seed of the SAC run behind the data (None where there is none): the
-        config's task and data seed (behaviour sac), or on antmaze ANT_GOAL_TASK and ANT_RUN_SEED."""
+        config's task and data seed (behaviour sac), or on antmaze the ant's task (data.sac.ant_task) and ANT_RUN_SEED."""
         return keys.behaviour_run(self)
 
     def dataset_key(self) -> str:

@@ -13,7 +13,6 @@ import json
 from typing import Any, Protocol
 
 from higoc.config.schema import (
-    ANT_GOAL_TASK,
     ANT_RUN_SEED,
     SAC_RULE_FIELDS,
     TASKS,
@@ -108,12 +107,12 @@ class Keyed(Protocol):
 def behaviour_run(cfg: Keyed) -> tuple[str, int] | None:
     """The task and seed of the SAC run behind a config's data (None where there is none): a
     sac dataset's run is on the config's task with the data seed; an antmaze dataset's is the
-    goal-reaching ant's, on ANT_GOAL_TASK with ANT_RUN_SEED, whatever the maze and data seed."""
+    goal-reaching ant's, on its task (data.sac.ant_task) with ANT_RUN_SEED, whatever the maze and data seed."""
     assert cfg.data is not None
     if cfg.data.sac is None:
         return None
     if TASKS[cfg.task] == "antmaze":
-        return ANT_GOAL_TASK, ANT_RUN_SEED
+        return cfg.data.sac.ant_task, ANT_RUN_SEED
     return cfg.task, cfg.data.seed
 
 
@@ -122,7 +121,7 @@ def behaviour_key(cfg: Keyed) -> str | None:
     the run's task (`behaviour_run`) and its version, the run's settings (data.sac without
     SAC_RULE_FIELDS; with ``stop_when_flat``, the run's own and the flattening test's
     expert_window and expert_tolerance) and its seed. The expert, medium and medium-replay datasets of one task
-    share it; so do every antmaze dataset of one ant (its task is ANT_GOAL_TASK)."""
+    share it; so do every antmaze dataset of one ant (its task is data.sac.ant_task)."""
     run_of = behaviour_run(cfg)
     if run_of is None:
         return None
@@ -132,6 +131,7 @@ def behaviour_key(cfg: Keyed) -> str | None:
     if not run["crash_penalty"]:
         # the task's reward alone, as every run before the field: its key stays
         del run["crash_penalty"]
+    del run["ant_task"]  # the run's task, hashed as its task below
     if run["stop_when_flat"]:
         # the flattening test then ends the run: its two fields decide what it computes
         del run["medium_band"]

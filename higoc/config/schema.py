@@ -52,6 +52,8 @@ TASKS: dict[str, TaskKind] = {
 # antmaze config's data.sac is that run (ExperimentConfig.behaviour_key), trained with seed
 # ANT_RUN_SEED whatever the data seed, so every antmaze dataset of one ant shares the ant.
 ANT_GOAL_TASK = "ant-goal"
+# the same ant commanded on from goal to goal for 1,000 steps, as the data's follower commands it
+ANT_GOAL_CHAIN_TASK = "ant-goal-chain"
 ANT_RUN_SEED = 0
 
 Quality = Literal["expert", "medium", "medium-replay"]
@@ -192,6 +194,12 @@ class SACSettings(_Frozen):
         le=1,
         description="x (rule): the flattening test's margin, a share of the span between the random return "
         "and the best checkpoint's (recorded as converged in the dataset meta; the expert is chosen either way)",
+    )
+    ant_task: Literal["ant-goal", "ant-goal-chain"] = Field(
+        "ant-goal",
+        description="the goal-reaching ant's task (antmaze data only, higoc.envs.ant): 'ant-goal', an episode "
+        "per goal; 'ant-goal-chain', 1,000-step episodes in which each arrival commands the next goal, as the "
+        "data's waypoint follower does (not in the run's key when 'ant-goal')",
     )
     crash_penalty: float = Field(
         0.0,

@@ -40,6 +40,17 @@ does the commanding). This is that policy's task:
 - Flipped: the torso's up axis points below the horizon (its z component, 1 - 2 (qx^2 +
   qy^2) from the orientation quaternion, is < 0).
 
+``ant-goal-chain`` (ANT_GOAL_CHAIN_TASK) is the same ant commanded on: an arrival does not end
+the episode but commands the next goal (U[GOAL_DISTANCE_M] from where the ant arrived, a uniform
+direction, from the reset seed's stream), for CHAIN_EPISODE_STEPS steps (50 s, as the data's
+1,000-step trajectories); only a flip ends it early. That is how the data's waypoint follower
+commands the ant (higoc.envs.antmaze_data), and what an episode per goal never shows its policy:
+an ant arriving at speed and sent on, for many goals in a row. (The first ant, trained on
+``ant-goal``, flipped on 4 % of single goals but in 50 % of 600-step walks chained so in open
+space, and with the data's follower in 72 % of antmaze-medium's 1,000-step trajectories:
+docs/antmaze.md.) Success there is the same flag: some goal reached within REACH_RADIUS_M and
+never flipped, here over the whole walk.
+
 gymnasium's MuJoCo is imported when an `AntGoalTask` is built.
 """
 
@@ -54,7 +65,9 @@ import numpy as np
 from higoc.envs.base import Step, Task, TaskFamily, TaskInfo
 
 ANT_GOAL_TASK = "ant-goal"  # higoc.config.ANT_GOAL_TASK names the same
+ANT_GOAL_CHAIN_TASK = "ant-goal-chain"  # and higoc.config.ANT_GOAL_CHAIN_TASK
 EPISODE_STEPS = 300
+CHAIN_EPISODE_STEPS = 1000
 STEP_PERIOD_S = 0.05  # Ant-v5 and AntMaze: frame skip 5 x 0.01 s
 GOAL_DISTANCE_M = (3.0, 7.0)
 ARRIVE_RADIUS_M = 0.5  # the episode ends here (D4RL's antmaze success radius)
@@ -85,7 +98,16 @@ INFOS: dict[str, TaskInfo] = {
         max_episode_steps=EPISODE_STEPS,
         # the relative goal: two states with the same goal lie apart by their positions' difference
         distance_weights=(0.0,) * PROPRIO_DIM + (1.0, 1.0),
-    )
+    ),
+    ANT_GOAL_CHAIN_TASK: TaskInfo(
+        name=ANT_GOAL_CHAIN_TASK,
+        kind="locomotion",
+        obs_dim=OBS_DIM,
+        act_dim=ACT_DIM,
+        step_period_s=STEP_PERIOD_S,
+        max_episode_steps=CHAIN_EPISODE_STEPS,
+        distance_weights=(0.0,) * PROPRIO_DIM + (1.0, 1.0),
+    ),
 }
 
 
@@ -152,14 +174,17 @@ class AntGoalTask(Task):
         super().__init__(INFOS[name])
         self.observation = "gymnasium"
         self.env = make_ant_env()
+        self.chain = name == ANT_GOAL_CHAIN_TASK  # an arrival commands the next goal
         self.goal = np.zeros(2)
+        self._goals = np.random.default_rng(0)
         self._dist = 0.0
         self._reached = False
 
     def reset(self, seed: int) -> np.ndarray:
         obs, _ = self.env.reset(seed=int(seed))
-        # the goal from its own stream of the seed: the ant's reset noise stays Ant-v5's
-        self.goal = sample_goal(np.random.default_rng([int(seed), 1]), obs[:2])
+        # the goals from their own stream of the seed: the ant's reset noise stays Ant-v5's
+        self._goals = np.random.default_rng([int(seed), 1])
+        self.goal = sample_goal(self._goals, obs[:2])
         self._t = 0
         self._reached = False
         self._dist = float(np.hypot(*(obs[:2] - self.goal)))
@@ -176,12 +201,17 @@ class AntGoalTask(Task):
         flip = flipped(proprio)
         self._reached = (self._reached or dist <= REACH_RADIUS_M) and not flip
         arrived = dist <= ARRIVE_RADIUS_M and not flip
+        if arrived and self.chain:
+            # the next goal, from here; progress is measured towards it from the next step
+            self.goal = sample_goal(self._goals, xy)
+            self._dist = float(np.hypot(*(xy - self.goal)))
+            arrived = False
         terminated = flip or arrived
         return Step(
             obs=policy_observation(proprio, xy, self.goal),
             reward=float(reward),
             terminated=terminated,
-            truncated=(not terminated) and self._t >= EPISODE_STEPS,
+            truncated=(not terminated) and self._t >= self.info.max_episode_steps,
             crashed=flip,
             success=self._reached,
         )

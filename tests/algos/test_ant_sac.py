@@ -88,6 +88,15 @@ def test_the_run_key_moves_with_the_runs_settings_and_not_with_the_rules() -> No
         assert moved.dataset_key() != base.dataset_key(), name
     # no penalty is the task's reward alone, the run every key before the field named
     assert _cfg(sac={**_SAC, "crash_penalty": 0.0}).behaviour_key() == base.behaviour_key()
+    # the ant's task: the default is every earlier run's; the chained walk is another run
+    assert _cfg(sac={**_SAC, "ant_task": "ant-goal"}).behaviour_key() == base.behaviour_key()
+    chained = _cfg(sac={**_SAC, "ant_task": "ant-goal-chain"})
+    assert chained.behaviour_run() == ("ant-goal-chain", ANT_RUN_SEED)
+    assert chained.behaviour_key() != base.behaviour_key() and chained.dataset_key() != base.dataset_key()
+    with pytest.raises(ValueError, match="data.sac.ant_task"):
+        ExperimentConfig(
+            task="roundabout", preset="smoke", data={"behaviour": "sac", "sac": {**_SAC, "ant_task": "ant-goal-chain"}}
+        )
     ruled = _cfg(sac={**_SAC, "expert_window": 5})  # picks another checkpoint of the same run
     assert ruled.behaviour_key() == base.behaviour_key() and ruled.dataset_key() != base.dataset_key()
     # not the key of a SAC run of the maze task itself, nor of any driving run of these settings

@@ -163,3 +163,50 @@ def test_its_ant_is_antmazes_ant_a_step_from_the_same_state_is_the_same_step() -
     finally:
         plane.close()
         maze.close()
+
+
+def test_the_chained_task_commands_the_next_goal_on_arrival_and_runs_a_thousand_steps() -> None:
+    from higoc.config import ANT_GOAL_CHAIN_TASK
+
+    assert ANT_GOAL_CHAIN_TASK not in TASKS and ANT_GOAL_CHAIN_TASK == antmod.ANT_GOAL_CHAIN_TASK
+    info = task_info(ANT_GOAL_CHAIN_TASK)
+    assert (info.kind, info.obs_dim, info.max_episode_steps) == ("locomotion", 29, antmod.CHAIN_EPISODE_STEPS)
+    chain = make_task(ANT_GOAL_CHAIN_TASK)
+    single = make_task(ANT_GOAL_TASK)
+    assert isinstance(chain, AntGoalTask) and isinstance(single, AntGoalTask)
+    try:
+        # the same seed: the same ant and the same first goal as the task of one goal an episode
+        np.testing.assert_array_equal(chain.reset(3), single.reset(3))
+        first = chain.goal.copy()
+        env = chain.env
+        qpos, qvel = env.data.qpos.copy(), np.zeros(env.model.nv)
+        unit = (first - chain.xy) / np.hypot(*(first - chain.xy))
+        qpos[:2] = first - 0.3 * unit  # arrived
+        env.set_state(qpos, qvel)
+        before = chain._dist
+        step = chain.step(np.zeros(8))
+        # paid for the progress onto the goal, then sent on: not ended, a new goal 3-7 m on,
+        # seen in the observation, and a success so far
+        after = float(np.hypot(*(first - chain.xy)))
+        assert after <= ARRIVE_RADIUS_M
+        assert step.reward == pytest.approx((before - after) / antmod.STEP_PERIOD_S, rel=1e-6)
+        assert not (step.terminated or step.truncated) and step.success
+        assert not np.allclose(chain.goal, first)
+        assert GOAL_DISTANCE_M[0] - 0.01 <= np.hypot(*(chain.goal - chain.xy)) <= GOAL_DISTANCE_M[1] + 0.01
+        np.testing.assert_allclose(step.obs[-2:], relative_goal(step.obs[:27], chain.xy, chain.goal), atol=1e-5)
+        # progress is measured towards the new goal from here: no jump in the next step's reward
+        step = chain.step(np.zeros(8))
+        assert abs(step.reward) < 1.0
+        # the single task ends there instead
+        single.reset(3)
+        single.env.set_state(qpos, qvel)
+        assert single.step(np.zeros(8)).terminated
+        # lying still it runs to 1,000 steps, a success that stays one
+        steps = 2
+        while not (step.terminated or step.truncated):
+            step = chain.step(np.zeros(8))
+            steps += 1
+        assert steps == antmod.CHAIN_EPISODE_STEPS and step.truncated and step.success
+    finally:
+        chain.close()
+        single.close()
