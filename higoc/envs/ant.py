@@ -88,26 +88,23 @@ ANT_KWARGS: dict[str, Any] = {
     "terminate_when_unhealthy": False,
 }
 
-INFOS: dict[str, TaskInfo] = {
-    ANT_GOAL_TASK: TaskInfo(
-        name=ANT_GOAL_TASK,
+
+def _info(name: str, episode_steps: int) -> TaskInfo:
+    return TaskInfo(
+        name=name,
         kind="locomotion",
         obs_dim=OBS_DIM,
         act_dim=ACT_DIM,
         step_period_s=STEP_PERIOD_S,
-        max_episode_steps=EPISODE_STEPS,
+        max_episode_steps=episode_steps,
         # the relative goal: two states with the same goal lie apart by their positions' difference
         distance_weights=(0.0,) * PROPRIO_DIM + (1.0, 1.0),
-    ),
-    ANT_GOAL_CHAIN_TASK: TaskInfo(
-        name=ANT_GOAL_CHAIN_TASK,
-        kind="locomotion",
-        obs_dim=OBS_DIM,
-        act_dim=ACT_DIM,
-        step_period_s=STEP_PERIOD_S,
-        max_episode_steps=CHAIN_EPISODE_STEPS,
-        distance_weights=(0.0,) * PROPRIO_DIM + (1.0, 1.0),
-    ),
+    )
+
+
+INFOS: dict[str, TaskInfo] = {
+    ANT_GOAL_TASK: _info(ANT_GOAL_TASK, EPISODE_STEPS),
+    ANT_GOAL_CHAIN_TASK: _info(ANT_GOAL_CHAIN_TASK, CHAIN_EPISODE_STEPS),
 }
 
 
