@@ -68,7 +68,8 @@ def test_maze_fixed_start_goal_and_distance() -> None:
 
 def test_unknown_task_names_the_known_ones() -> None:
     with pytest.raises(
-        TaskError, match="known tasks: ant-goal, antmaze-large, antmaze-medium, antmaze-umaze, intersection"
+        TaskError,
+        match="known tasks: ant-goal, ant-goal-chain, antmaze-large, antmaze-medium, antmaze-umaze, intersection",
     ):
         make_task("antmaze-huge")
 
