@@ -195,8 +195,7 @@ def _run_stage(
     def on_metric(name: str, step: int, value: float) -> None:
         metrics.append((name, int(step), float(value)))
 
-    out = Path(out_path)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    out = Path(out_path)  # its folder made by _mark_started
     inputs: StageInputs = {
         "dataset": _input_path(dataset),
         "goal_model": _input_path(goal_model),
@@ -250,8 +249,6 @@ def _run_policy_batch(
 
         return on_metric
 
-    for p in out_paths:
-        Path(p).parent.mkdir(parents=True, exist_ok=True)
     inputs: list[StageInputs] = [
         {"dataset": _input_path(dataset), "goal_model": _input_path(gm), "policy": None} for gm in goal_models
     ]

@@ -141,8 +141,6 @@ class ReplayBuffer:
         self.collisions = np.zeros(capacity, dtype=np.bool_)
         self.successes = np.zeros(capacity, dtype=np.bool_)  # the task's success flag (for the meta)
         self._dones = np.zeros(capacity, dtype=np.float32)  # terminals as the TD target's 0/1
-        # the TD target's reward: the task's, less crash_penalty on a crash (the recorded one stays)
-        self._train_rewards = np.zeros(capacity, dtype=np.float32)
         self.size = 0
         self._out = (  # the batch's arrays, which its tensors share
             np.zeros((batch_size, obs_dim), dtype=np.float32),
@@ -158,7 +156,6 @@ class ReplayBuffer:
         self.observations[i] = obs
         self.actions[i] = action
         self.rewards[i] = reward
-        self._train_rewards[i] = reward - self.crash_penalty if step.crashed else reward
         self.next_observations[i] = next_obs
         self.terminals[i] = step.terminated
         self._dones[i] = float(step.terminated)
@@ -174,16 +171,24 @@ class ReplayBuffer:
                 self.observations[idx],
                 self.actions[idx],
                 self.next_observations[idx],
-                self._train_rewards[idx],
+                self._td_rewards(idx, self.rewards[idx]),
                 self._dones[idx],
             )
         obs, act, next_obs, rew, done = self._out
         np.take(self.observations, idx, axis=0, out=obs)
         np.take(self.actions, idx, axis=0, out=act)
         np.take(self.next_observations, idx, axis=0, out=next_obs)
-        np.take(self._train_rewards, idx, out=rew)
+        self._td_rewards(idx, np.take(self.rewards, idx, out=rew))
         np.take(self._dones, idx, out=done)
         return self._batch
+
+    def _td_rewards(self, idx: np.ndarray, rewards: np.ndarray) -> np.ndarray:
+        """``rewards`` (the recorded ones at ``idx``) as the TD target's, in place: less
+        crash_penalty where the step crashed. Derived at sampling, in float32, so a resumed run's
+        buffer gives the uninterrupted run's targets."""
+        if self.crash_penalty:
+            rewards -= np.float32(self.crash_penalty) * self.collisions[idx]
+        return rewards
 
     def arrays(self, size: int | None = None) -> dict[str, np.ndarray]:
         """The first ``size`` (default: all) transitions, as views."""
@@ -196,7 +201,6 @@ class ReplayBuffer:
         for name in self.FIELDS:
             getattr(self, name)[:n] = arrays[name]
         self._dones[:n] = self.terminals[:n]
-        self._train_rewards[:n] = self.rewards[:n] - np.float32(self.crash_penalty) * self.collisions[:n]
         self.size = n
 
 
